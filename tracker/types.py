@@ -6,7 +6,7 @@ import enum
 from dataclasses import dataclass
 
 
-class TrackState(str, enum.Enum):
+class TrackState(enum.StrEnum):
     """Tracker health as reported with every result."""
 
     TRACKING = "tracking"

@@ -1,0 +1,112 @@
+"""Model weights as safetensors files (never pickle), with the config inside and SHA-256 checks.
+
+A shipped model is ``tracker/weights/<name>.safetensors`` plus its model card ``<name>.md``, whose
+``SHA-256:`` line must match the file. ``tracker/weights/DEFAULT`` names the default model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import re
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from .config import ModelConfig, model_config_from_dict, model_config_to_dict
+from .tsiamtpn import TSiamTPN
+
+logger = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+_SHA_LINE = re.compile(r"SHA-256[^0-9a-fA-F]*([0-9a-fA-F]{64})")
+
+
+def sha256_of(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def card_sha256(card: str | Path) -> str:
+    """The SHA-256 written in a model card (a line containing ``SHA-256`` and 64 hex digits)."""
+    m = _SHA_LINE.search(Path(card).read_text(encoding="utf-8"))
+    if not m:
+        raise ValueError(f"model card {card} has no 'SHA-256: <hex>' line")
+    return m.group(1).lower()
+
+
+def save_weights(
+    model: TSiamTPN, path: str | Path, dtype: torch.dtype = torch.float16, extra: dict[str, str] | None = None
+) -> str:
+    """Write the model's state (floating tensors cast to ``dtype``) and config; returns the SHA-256."""
+    state = {}
+    for k, v in model.state_dict().items():
+        v = v.detach().cpu()
+        state[k] = (v.to(dtype) if v.is_floating_point() else v).contiguous()
+    # The saved weights already contain the backbone: rebuilding must not load ImageNet weights again.
+    cfg = dataclasses.replace(model.cfg, backbone=dataclasses.replace(model.cfg.backbone, pretrained=None))
+    meta = {"config": json.dumps(model_config_to_dict(cfg)), **(extra or {})}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    save_file(state, str(path), metadata=meta)
+    return sha256_of(path)
+
+
+def read_config(path: str | Path) -> ModelConfig:
+    """The model config stored in a weights file."""
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
+    if "config" not in meta:
+        raise ValueError(f"{path} carries no model config in its metadata")
+    return model_config_from_dict(json.loads(meta["config"]))
+
+
+def load_weights(model: TSiamTPN, path: str | Path, sha256: str | None = None) -> None:
+    """Load a safetensors file into ``model`` (strict), after checking its SHA-256 when given."""
+    if sha256 is not None:
+        actual = sha256_of(path)
+        if actual != sha256.lower():
+            raise ValueError(f"{path}: SHA-256 {actual} does not match the expected {sha256}")
+    ref = model.state_dict()
+    state = {}
+    with safe_open(str(path), framework="pt") as fh:
+        for k in fh.keys():  # noqa: SIM118 (safe_open has no __iter__)
+            t = fh.get_tensor(k)
+            state[k] = t.to(ref[k].dtype) if k in ref else t
+    model.load_state_dict(state, strict=True)
+
+
+def load_model(path: str | Path, sha256: str | None = None) -> tuple[TSiamTPN, ModelConfig]:
+    """Rebuild the network from a weights file's own config and load it (eval mode)."""
+    cfg = read_config(path)
+    model = TSiamTPN(cfg)
+    load_weights(model, path, sha256)
+    return model.eval(), cfg
+
+
+def default_model_path() -> Path | None:
+    """The shipped default weights named in ``tracker/weights/DEFAULT``, or None if none ship."""
+    pointer = WEIGHTS_DIR / "DEFAULT"
+    if not pointer.is_file():
+        return None
+    name = pointer.read_text(encoding="utf-8").strip()
+    path = WEIGHTS_DIR / f"{name}.safetensors"
+    if not path.is_file():
+        raise FileNotFoundError(f"tracker/weights/DEFAULT names {name!r} but {path} is missing")
+    return path
+
+
+def load_default_model() -> tuple[TSiamTPN, ModelConfig]:
+    """The shipped default model, SHA-256 checked against its card; random init if none ships."""
+    path = default_model_path()
+    if path is None:
+        logger.warning("no shipped weights (tracker/weights/DEFAULT missing): using an UNTRAINED network")
+        cfg = ModelConfig()
+        return TSiamTPN(cfg).eval(), cfg
+    return load_model(path, card_sha256(path.with_suffix(".md")))
