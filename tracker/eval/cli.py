@@ -1,0 +1,143 @@
+"""``tsiamtpn eval`` and ``tsiamtpn bench``: argument sets and entry points for ``tracker.cli``.
+
+Both take several trackers in one run (``--tracker a --tracker b`` or ``--tracker a,b``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import cv2
+
+from tracker.eval.bench import FRAME_H, FRAME_W, bench
+from tracker.eval.metrics import aggregate
+from tracker.eval.plots import save_plots
+from tracker.eval.readers import FORMATS, detect_format, load_sequences
+from tracker.eval.report import bench_report, eval_report, eval_tables, format_table, machine_name, write_json
+from tracker.eval.runner import evaluate
+from tracker.eval.trackers import (
+    FORMAT_PRESETS,
+    TRACKERS,
+    Tracker,
+    TrackerOptions,
+    TrackerUnavailableError,
+    make_tracker,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _tracker_names(values: list[str] | None) -> list[str]:
+    names = [n.strip() for v in values or ["tsiamtpn"] for n in v.split(",") if n.strip()]
+    unknown = [n for n in names if n not in TRACKERS]
+    if unknown:
+        raise ValueError(f"unknown tracker(s) {', '.join(unknown)}; choose from {', '.join(TRACKERS)}")
+    return list(dict.fromkeys(names))  # keep order, drop repeats
+
+
+def _tracker_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--tracker",
+        action="append",
+        metavar="NAME",
+        help=f"tracker(s) to run, repeatable or comma separated: {', '.join(TRACKERS)} (default tsiamtpn)",
+    )
+    p.add_argument(
+        "--peer-models", type=Path, default=None, metavar="DIR", help="folder of the peer ONNX models"
+    )
+    p.add_argument("--backend", default="auto", help="T-SiamTPN inference backend (default auto)")
+    p.add_argument("--threads", type=int, default=1, help="threads per tracker (OpenCV and T-SiamTPN)")
+    p.add_argument("--preset", default=None, help="T-SiamTPN tracker preset (default: the dataset's own)")
+    p.add_argument("--weights", type=Path, default=None, help="T-SiamTPN safetensors (default: shipped)")
+    p.add_argument("--siamtpn-weights", type=Path, default=None, help="SiamTPN baseline safetensors")
+
+
+def _build_trackers(args: argparse.Namespace, preset: str | None) -> dict[str, Tracker]:
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    cv2.setNumThreads(args.threads)
+    options = TrackerOptions(
+        peer_models_dir=args.peer_models,
+        backend=args.backend,
+        threads=args.threads,
+        preset=args.preset or preset,
+        weights=args.weights,
+        siamtpn_weights=args.siamtpn_weights,
+    )
+    return {name: make_tracker(name, options) for name in _tracker_names(args.tracker)}
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``tsiamtpn eval``."""
+    p.add_argument("--root", type=Path, required=True, metavar="DIR", help="dataset folder")
+    p.add_argument("--format", default="auto", choices=FORMATS, help="dataset layout (default: detect)")
+    p.add_argument("--sequence", action="append", metavar="NAME", help="evaluate only these sequences")
+    p.add_argument(
+        "--results-dir",
+        type=Path,
+        default=Path("eval-out"),
+        metavar="OUT",
+        help="raw results OUT/<seq>.txt (OUT/<tracker>/<seq>.txt for several trackers) and plots",
+    )
+    p.add_argument(
+        "--json", type=Path, default=None, metavar="FILE", help="JSON report (default OUT/eval.json)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _tracker_arguments(p)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Run ``tsiamtpn eval``; returns the exit status."""
+    fmt = detect_format(args.root) if args.format == "auto" else args.format
+    names = [n for v in args.sequence for n in v.split(",")] if args.sequence else None
+    sequences = load_sequences(args.root, fmt, names)
+    try:
+        trackers = _build_trackers(args, FORMAT_PRESETS.get(fmt))
+    except TrackerUnavailableError as exc:
+        print(f"tsiamtpn eval: error: {exc}", file=sys.stderr)
+        return 2
+    out: Path = args.results_dir
+    runs = evaluate(
+        trackers, sequences, out, per_tracker_dirs=len(trackers) > 1, show_progress=not args.no_progress
+    )
+    attributes = {s.name: s.attributes for s in sequences if s.attributes}
+    doc = eval_report(runs, attributes, dataset=str(args.root), fmt=fmt)
+    json_path: Path = args.json or out / "eval.json"
+    write_json(json_path, doc)
+    plots = save_plots(
+        {n: aggregate(r.scores) for n, r in runs.items()}, out, title=f"{args.root.name} ({fmt})"
+    )
+    print(eval_tables(doc))
+    print(f"\nraw results in {out}/, report {json_path}, plots {', '.join(str(p) for p in plots)}")
+    return 0
+
+
+def add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``tsiamtpn bench``."""
+    p.add_argument("--frames", type=int, default=200, help="timed track() calls per tracker")
+    p.add_argument("--warmup", type=int, default=20, help="untimed track() calls first")
+    p.add_argument("--inits", type=int, default=10, help="timed initialize() calls (template encoding)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="JSON report")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _tracker_arguments(p)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    """Run ``tsiamtpn bench``; returns the exit status."""
+    try:
+        trackers = _build_trackers(args, None)
+    except TrackerUnavailableError as exc:
+        print(f"tsiamtpn bench: error: {exc}", file=sys.stderr)
+        return 2
+    results = bench(trackers, args.frames, args.warmup, args.inits, show_progress=not args.no_progress)
+    rows = [
+        [n, r.track_ms_p50, r.track_ms_p95, r.fps, r.init_ms_p50, r.init_ms_p95] for n, r in results.items()
+    ]
+    print(f"input {FRAME_W}x{FRAME_H}, {args.threads} thread(s), {machine_name()}")
+    print(format_table(["tracker", "p50 ms", "p95 ms", "FPS", "init p50 ms", "init p95 ms"], rows))
+    if args.json is not None:
+        write_json(args.json, bench_report(results, args.backend, args.threads))
+    return 0

@@ -1,0 +1,155 @@
+"""A test sequence: lazily decoded RGB frames plus per-frame ground-truth boxes.
+
+Frames are read one at a time when iterated, so a long sequence never sits in memory.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+_SEPARATORS = re.compile(r"[,\s;]+")
+
+
+def read_boxes(path: Path) -> np.ndarray:
+    """Read ``x,y,w,h`` rows (comma, tab or space separated) into an (N, 4) float array.
+
+    ``NaN`` (any case) is kept as NaN: it marks a frame where the target is absent.
+    """
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        text = line.strip()
+        if not text:
+            continue
+        tokens = [t for t in _SEPARATORS.split(text) if t]
+        if len(tokens) < 4:
+            raise ValueError(f"{path}:{lineno}: expected 4 values x,y,w,h, got {text!r}")
+        try:
+            values = [float(t) for t in tokens[:4]]
+        except ValueError as exc:
+            raise ValueError(f"{path}:{lineno}: not a number in {text!r}") from exc
+        rows.append(values)
+    if not rows:
+        raise ValueError(f"{path}: no boxes")
+    return np.asarray(rows, dtype=np.float64)
+
+
+def read_flags(path: Path) -> np.ndarray:
+    """Read 0/1 flags, one per line or comma separated on one line (LaSOT, GOT-10k labels)."""
+    tokens = [t for t in _SEPARATORS.split(path.read_text().strip()) if t]
+    try:
+        return np.asarray([int(float(t)) for t in tokens], dtype=bool)
+    except ValueError as exc:
+        raise ValueError(f"{path}: flags must be 0 or 1") from exc
+
+
+class ImageFrames:
+    """Frames stored as image files, decoded on demand."""
+
+    def __init__(self, paths: list[Path]) -> None:
+        if not paths:
+            raise ValueError("no image files")
+        self.paths = paths
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        for p in self.paths:
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is None:
+                raise OSError(f"cannot decode image {p}")
+            yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class VideoFrames:
+    """Frames of one video file, decoded in order; ``count`` frames from frame ``start`` (0-based)."""
+
+    def __init__(self, path: Path, count: int, start: int = 0) -> None:
+        if count <= 0:
+            raise ValueError(f"{path}: frame count must be positive, got {count}")
+        self.path = path
+        self.count = count
+        self.start = start
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise OSError(f"cannot open video {self.path}")
+        try:
+            # Decode and drop instead of seeking: seeking H.264 by index is not frame-exact.
+            for _ in range(self.start):
+                if not cap.grab():
+                    raise OSError(f"{self.path}: ends before frame {self.start}")
+            for i in range(self.count):
+                ok, img = cap.read()
+                if not ok:
+                    raise OSError(f"{self.path}: ends after {self.start + i} frames, expected {self.count}")
+                yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        finally:
+            cap.release()
+
+
+def video_frame_count(path: Path) -> int:
+    """Frame count from the container; decodes the whole video when the container does not say."""
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise OSError(f"cannot open video {path}")
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        if n > 0:
+            return n
+        n = 0
+        while cap.grab():
+            n += 1
+        return n
+    finally:
+        cap.release()
+
+
+@dataclass(frozen=True, eq=False)
+class Sequence:
+    """One tracking sequence. ``gt`` is (N, 4) x,y,w,h with NaN rows where the target is absent."""
+
+    name: str
+    frames: ImageFrames | VideoFrames
+    gt: np.ndarray
+    attributes: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if self.gt.ndim != 2 or self.gt.shape[1] != 4:
+            raise ValueError(f"{self.name}: ground truth must be (N, 4), got {self.gt.shape}")
+        if len(self.frames) != len(self.gt):
+            raise ValueError(f"{self.name}: {len(self.frames)} frames but {len(self.gt)} ground-truth rows")
+
+    def __len__(self) -> int:
+        return len(self.gt)
+
+
+def with_absent(gt: np.ndarray, absent: np.ndarray, name: str) -> np.ndarray:
+    """Copy of ``gt`` with rows flagged absent set to NaN."""
+    if len(absent) != len(gt):
+        raise ValueError(f"{name}: {len(absent)} absence flags for {len(gt)} ground-truth rows")
+    out = gt.copy()
+    out[absent] = np.nan
+    return out
+
+
+def match_frames(name: str, images: list[Path], gt: np.ndarray) -> list[Path]:
+    """Pair images with ground truth rows; extra trailing images (unannotated) are dropped."""
+    if len(images) < len(gt):
+        raise ValueError(f"{name}: {len(images)} images but {len(gt)} ground-truth rows")
+    if len(images) > len(gt):
+        log.info("%s: using the first %d of %d images (annotated range)", name, len(gt), len(images))
+    return images[: len(gt)]
