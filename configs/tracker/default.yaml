@@ -1,0 +1,30 @@
+# T-SiamTPN tracker defaults: the reference code's settings (spec §8.2). Every key is here; the
+# per-benchmark presets beside this file override only what differs (`base: default`).
+# Frames are RGB uint8 H×W×3; the network's input sizes (80 / 320 px) come from the model config.
+hanning_factor: 0.01          # score = (1 − h)·p + h·hanning
+crops:
+  template_factor: 1.5        # template crop side = ceil(sqrt(w·h)·factor), resized to 80 px
+  search_factor: 5.0          # search crop, resized to 320 px
+  clip_margin_px: 10.0        # output box clipped to the frame, keeping at least this size
+smoothing:                    # paper Alg. 1
+  enabled: true
+  alpha: 0.9
+correction:                   # paper Alg. 2
+  enabled: false
+  theta_d: 1.5                # centre jump > θ_d × previous diagonal → correct
+  theta_s: 2.0                # area growth > θ_s → correct (shrinkage is not tested)
+  max_corrections: 1          # per sequence, as in the reference code; null = unlimited
+update:                       # paper Alg. 3
+  enabled: true
+  interval_frames: 150        # U
+  conf_th: 0.75               # strict >, on the window-blended score
+health:
+  uncertain_conf_th: 0.3      # conf below this → state "uncertain"
+recovery:                     # lost / re-acquire, beyond the paper (see follow.yaml)
+  enabled: false
+  lost_after_frames: 10       # K consecutive uncertain frames → "lost"
+  reacquire_conf_th: 0.5
+  widen_factors: [7.5, 10.0]  # wider search factors tried in turn around the last confident box
+  frames_per_widen: 5
+  scan_tiles_per_frame: 2     # then a coarse whole-frame scan with the static template
+  scan_overlap: 0.25

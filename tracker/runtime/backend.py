@@ -1,0 +1,135 @@
+"""The inference-backend interface the tracker runs on, and the registry that builds backends.
+
+A backend turns a normalised template crop into a cached feature (opaque to the tracker) and a
+normalised search crop plus the cached features into a foreground probability and an ltrb box per
+grid point. Names for :func:`make_backend`: ``torch`` (fp32 eager), ``torch-bf16`` (bf16 autocast),
+``onnx`` (ONNX Runtime fp32), ``onnx-int8`` (ONNX Runtime, dynamic int8 quantisation), ``pixel``
+(model-free normalised cross-correlation, for tests and simulation) and ``auto``.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+Feature = Any  # a backend's cached template feature; only that backend reads it
+
+BACKEND_NAMES = ("torch", "torch-bf16", "onnx", "onnx-int8", "pixel", "auto")
+
+
+class InferenceBackend(abc.ABC):
+    """Template encoder plus per-frame network behind one small interface.
+
+    Inputs are float32 arrays 3×S×S, ImageNet-normalised RGB (``crops.normalize``). ``track``
+    returns ``score`` (N,) foreground probabilities in [0, 1] and ``ltrb`` (N, 4) ≥ 0 distances in
+    normalised search-crop units, N = (search_size/16)² grid points in row-major order.
+    """
+
+    name: str
+    template_size: int
+    search_size: int
+    num_templates: int
+
+    @abc.abstractmethod
+    def encode_template(self, crop_norm: np.ndarray) -> Feature:
+        """Encode one normalised template crop (3 × template_size²)."""
+
+    @abc.abstractmethod
+    def track(self, search_norm: np.ndarray, feats: Sequence[Feature]) -> tuple[np.ndarray, np.ndarray]:
+        """Score one normalised search crop against ``num_templates`` cached features.
+
+        ``feats`` is in slot order [static, dyn_1 (oldest) .. dyn_M (newest)].
+        """
+
+    def check_template(self, crop_norm: np.ndarray) -> None:
+        _check_input(crop_norm, self.template_size, "template")
+
+    def check_search(self, search_norm: np.ndarray, feats: Sequence[Feature]) -> None:
+        _check_input(search_norm, self.search_size, "search")
+        if len(feats) != self.num_templates:
+            raise ValueError(
+                f"{self.name}: expected {self.num_templates} template features, got {len(feats)}"
+            )
+
+
+def _check_input(x: np.ndarray, size: int, what: str) -> None:
+    if x.shape != (3, size, size) or x.dtype != np.float32:
+        raise ValueError(f"{what} input must be float32 (3, {size}, {size}), got {x.dtype} {x.shape}")
+
+
+def foreground_probability(cls_logits: np.ndarray) -> np.ndarray:
+    """Head logits (1, C, n, n) → (n·n,) probabilities: sigmoid for C = 1, softmax[1] for C = 2."""
+    logits = np.asarray(cls_logits, dtype=np.float64)
+    if logits.ndim != 4 or logits.shape[0] != 1 or logits.shape[1] not in (1, 2):
+        raise ValueError(f"classification logits must be (1, 1|2, n, n), got {logits.shape}")
+    if logits.shape[1] == 1:
+        flat = logits[0, 0].reshape(-1)
+        # exp of −|x| never overflows; the two branches are the same sigmoid.
+        e = np.exp(-np.abs(flat))
+        return np.where(flat >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    diff = (logits[0, 1] - logits[0, 0]).reshape(-1)
+    e = np.exp(-np.abs(diff))
+    return np.where(diff >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
+def ltrb_rows(ltrb_map: np.ndarray) -> np.ndarray:
+    """Head box map (1, 4, n, n) → (n·n, 4) rows in row-major grid order."""
+    arr = np.asarray(ltrb_map, dtype=np.float64)
+    if arr.ndim != 4 or arr.shape[:2] != (1, 4):
+        raise ValueError(f"box map must be (1, 4, n, n), got {arr.shape}")
+    return arr[0].reshape(4, -1).T
+
+
+def cpu_has_bf16() -> bool:
+    """True where the CPU has native bf16 arithmetic (AVX-512-BF16 or AMX)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
+            flags = next((line for line in fh if line.startswith("flags")), "")
+    except OSError:
+        return False
+    return any(f in flags.split() for f in ("avx512_bf16", "amx_bf16"))
+
+
+def make_backend(name: str, model: Any = None, threads: int = 1, **options: Any) -> InferenceBackend:
+    """Build a backend by name (see module doc); ``threads`` = intra-op threads.
+
+    ``model`` is the ``torch.nn.Module`` from ``tracker.model.build_model`` (unused by ``pixel``).
+    ``options`` go to the backend's constructor (e.g. ``cache_dir`` for the ONNX backends,
+    ``compile`` for the torch ones).
+    """
+    if name not in BACKEND_NAMES:
+        raise ValueError(f"unknown backend {name!r}; choose one of {', '.join(BACKEND_NAMES)}")
+    if threads < 1:
+        raise ValueError(f"threads must be ≥ 1, got {threads}")
+    if name == "auto":
+        name = auto_backend_name()
+        log.info("backend auto → %s", name)
+    if name == "pixel":
+        from tracker.runtime.pixel_backend import PixelCorrelationBackend
+
+        return PixelCorrelationBackend(**options)
+    if model is None:
+        raise ValueError(f"backend {name!r} needs a model")
+    if name in ("torch", "torch-bf16"):
+        from tracker.runtime.torch_backend import TorchBackend
+
+        precision = "bf16" if name == "torch-bf16" else "fp32"
+        return TorchBackend(model, precision=precision, threads=threads, **options)
+    from tracker.runtime.onnx_backend import OnnxBackend
+
+    return OnnxBackend(model, precision="int8" if name == "onnx-int8" else "fp32", threads=threads, **options)
+
+
+def auto_backend_name() -> str:
+    """The fastest backend on this machine, by the measured order (see tracker/runtime/README.md)."""
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return "torch-bf16" if cpu_has_bf16() else "torch"
+    return "onnx-int8"

@@ -1,0 +1,257 @@
+"""Typed tracker configuration loaded from YAML (``configs/tracker/``).
+
+``configs/tracker/default.yaml`` holds every key. A preset (``uav123.yaml``, ``follow.yaml``, ...)
+names ``base: default`` and overrides only what differs; :func:`load_tracker_config` merges them.
+The network's input sizes come from the model, not from here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PRESET_DIR = REPO_ROOT / "configs" / "tracker"
+
+PRESETS = (
+    "default",
+    "uav123",
+    "uav123_10fps",
+    "uav20l",
+    "uavdt",
+    "uavtrack112",
+    "uavtrack112l",
+    "dtb70",
+    "got10k",
+    "lasot",
+    "otb100",
+    "follow",
+    "siamtpn",
+)
+
+
+class TrackerConfigError(ValueError):
+    """A tracker config value is missing, unknown or out of range; the message names the field."""
+
+
+@dataclass(frozen=True)
+class CropConfig:
+    """Crop factors (spec §7): crop side = ceil(sqrt(w·h)·factor) image pixels."""
+
+    template_factor: float = 1.5
+    search_factor: float = 5.0
+    clip_margin_px: float = 10.0
+
+
+@dataclass(frozen=True)
+class SmoothingConfig:
+    """Box smoothing (paper Alg. 1): box ← α·new + (1−α)·previous, element-wise on (x, y, w, h)."""
+
+    enabled: bool = True
+    alpha: float = 0.9
+
+
+@dataclass(frozen=True)
+class CorrectionConfig:
+    """Box correction (paper Alg. 2).
+
+    A jump of the centre by more than ``theta_d`` × the previous box's diagonal, or an area growth
+    above ``theta_s``, restores the last stable box and dynamic templates. ``max_corrections``:
+    corrections allowed per sequence (the reference code: 1); ``None`` = unlimited.
+    """
+
+    enabled: bool = False
+    theta_d: float = 1.5
+    theta_s: float = 2.0
+    max_corrections: int | None = 1
+
+
+@dataclass(frozen=True)
+class UpdateConfig:
+    """Dynamic template update (paper Alg. 3): every ``interval_frames`` frames when conf > conf_th."""
+
+    enabled: bool = True
+    interval_frames: int = 150
+    conf_th: float = 0.75
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    """Confidence below ``uncertain_conf_th`` marks a frame uncertain (reported in every result)."""
+
+    uncertain_conf_th: float = 0.3
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Lost-target handling, beyond the paper (off in the benchmark presets).
+
+    After ``lost_after_frames`` consecutive uncertain frames the tracker reports ``lost``, returns to
+    the last confident box and searches wider: each factor of ``widen_factors`` for
+    ``frames_per_widen`` frames, then a coarse scan of the whole frame with the static template,
+    ``scan_tiles_per_frame`` search-sized tiles per frame (tiles overlap by ``scan_overlap``), until
+    a candidate scores above ``reacquire_conf_th``.
+    """
+
+    enabled: bool = False
+    lost_after_frames: int = 10
+    reacquire_conf_th: float = 0.5
+    widen_factors: tuple[float, ...] = (7.5, 10.0)
+    frames_per_widen: int = 5
+    scan_tiles_per_frame: int = 2
+    scan_overlap: float = 0.25
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Everything the tracker's behaviour depends on; ``name`` is the preset it came from."""
+
+    name: str = "default"
+    hanning_factor: float = 0.01
+    crops: CropConfig = field(default_factory=CropConfig)
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    correction: CorrectionConfig = field(default_factory=CorrectionConfig)
+    update: UpdateConfig = field(default_factory=UpdateConfig)
+    health: HealthConfig = field(default_factory=HealthConfig)
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+
+    def __post_init__(self) -> None:
+        rec = self.recovery
+        checks = [
+            ("hanning_factor", 0.0 <= self.hanning_factor <= 1.0, "in [0, 1]"),
+            ("crops.template_factor", self.crops.template_factor > 0, "> 0"),
+            ("crops.search_factor", self.crops.search_factor > 0, "> 0"),
+            ("crops.clip_margin_px", self.crops.clip_margin_px >= 0, "≥ 0"),
+            ("smoothing.alpha", 0.0 < self.smoothing.alpha <= 1.0, "in (0, 1]"),
+            ("correction.theta_d", self.correction.theta_d > 0, "> 0"),
+            ("correction.theta_s", self.correction.theta_s > 1, "> 1"),
+            (
+                "correction.max_corrections",
+                self.correction.max_corrections is None or self.correction.max_corrections >= 0,
+                "≥ 0 or null",
+            ),
+            ("update.interval_frames", self.update.interval_frames >= 1, "≥ 1"),
+            ("update.conf_th", 0.0 <= self.update.conf_th <= 1.0, "in [0, 1]"),
+            ("health.uncertain_conf_th", 0.0 <= self.health.uncertain_conf_th <= 1.0, "in [0, 1]"),
+            ("recovery.lost_after_frames", rec.lost_after_frames >= 1, "≥ 1"),
+            ("recovery.reacquire_conf_th", 0.0 <= rec.reacquire_conf_th <= 1.0, "in [0, 1]"),
+            (
+                "recovery.widen_factors",
+                all(f > self.crops.search_factor for f in rec.widen_factors),
+                "each > crops.search_factor",
+            ),
+            ("recovery.frames_per_widen", rec.frames_per_widen >= 1, "≥ 1"),
+            ("recovery.scan_tiles_per_frame", rec.scan_tiles_per_frame >= 1, "≥ 1"),
+            ("recovery.scan_overlap", 0.0 <= rec.scan_overlap < 1.0, "in [0, 1)"),
+        ]
+        for name, ok, allowed in checks:
+            if not ok:
+                raise TrackerConfigError(f"tracker config {self.name!r}: {name} must be {allowed}")
+
+
+def _convert(hint: Any, value: Any, path: str) -> Any:
+    """Check one YAML value against its field type and convert it (lists → tuples, ints → floats)."""
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, path)  # type: ignore[arg-type]
+    if hint == int | None:
+        return None if value is None else _convert(int, value, path)
+    if hint == tuple[float, ...]:
+        if not isinstance(value, list | tuple):
+            raise TrackerConfigError(f"tracker config: {path} must be a list of numbers, got {value!r}")
+        return tuple(_convert(float, v, path) for v in value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise TrackerConfigError(f"tracker config: {path} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise TrackerConfigError(f"tracker config: {path} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+            raise TrackerConfigError(f"tracker config: {path} must be a finite number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise TrackerConfigError(f"tracker config: {path} must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config field type {hint!r} at {path}")
+
+
+def _build(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise TrackerConfigError(f"tracker config: {where or '<root>'} must be a mapping")
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise TrackerConfigError(
+            f"tracker config: unknown key(s) {unknown} in {where or '<root>'}; allowed: {sorted(names)}"
+        )
+    kwargs = {k: _convert(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _resolve(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+    if path in seen:
+        raise TrackerConfigError(f"tracker config: circular 'base' chain through {path}")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = yaml.safe_load(fh) or {}
+    except FileNotFoundError:
+        raise TrackerConfigError(f"tracker config file not found: {path}") from None
+    if not isinstance(data, dict):
+        raise TrackerConfigError(f"{path}: expected a mapping at the top level")
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    base_path = _preset_path(base) if "/" not in str(base) else (path.parent / base)
+    return _merge(_resolve(base_path.resolve(), (*seen, path)), data)
+
+
+def _preset_path(name: str) -> Path:
+    return PRESET_DIR / f"{name}.yaml"
+
+
+def tracker_config_from_dict(data: dict[str, Any]) -> TrackerConfig:
+    """Build and validate a :class:`TrackerConfig` from a (merged) mapping."""
+    cfg: TrackerConfig = _build(TrackerConfig, data, "")
+    return cfg
+
+
+def load_tracker_config(preset_or_path: str | Path = "default") -> TrackerConfig:
+    """Load a preset by name (``"uav123"``, ``"follow"``, ...) or a YAML file by path.
+
+    The file's ``base`` key (a preset name, or a path relative to the file) is loaded first and
+    the file's keys override it; ``name`` defaults to the file's stem.
+    """
+    text = str(preset_or_path)
+    path = Path(text) if text.endswith((".yaml", ".yml")) else _preset_path(text)
+    if not path.is_file():
+        raise TrackerConfigError(f"unknown tracker preset or file {text!r}; presets: {', '.join(PRESETS)}")
+    data = _resolve(path.resolve(), ())
+    data.setdefault("name", path.stem)
+    try:
+        return tracker_config_from_dict(data)
+    except TrackerConfigError as exc:
+        raise TrackerConfigError(f"{path}: {exc}") from None
+
+
+def with_overrides(cfg: TrackerConfig, overrides: dict[str, Any]) -> TrackerConfig:
+    """A copy of ``cfg`` with nested overrides (``{"update": {"enabled": False}}``), validated."""
+    return tracker_config_from_dict(_merge(dataclasses.asdict(cfg), overrides))

@@ -1,0 +1,295 @@
+"""The T-SiamTPN single-object tracker (spec §7–§8, paper Algorithms 1–3) plus lost / re-acquire.
+
+Frames are RGB uint8 arrays H×W×3 (convert OpenCV's BGR before calling). Boxes are (x, y, w, h) in
+pixels of the frame. Per frame the tracker crops the search region around its state, runs the
+backend, blends the score with a Hanning window, decodes and maps the best box back to the image,
+clips it, then smooths (Alg. 1), corrects (Alg. 2) and updates the dynamic templates (Alg. 3) as the
+config says. With ``recovery.enabled`` a run of low-confidence frames turns the state to ``lost``:
+the dynamic templates are frozen and the search widens until the target is found again.
+
+Every call validates its input before touching any state, so a rejected call (``ValueError``)
+leaves the tracker exactly as it was; the whole per-frame state is one frozen record swapped in at
+the end of a successful call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tracker.model.decode import grid_centers, hanning_window
+from tracker.runtime.backend import Feature, InferenceBackend
+from tracker.runtime.config import TrackerConfig
+from tracker.runtime.crops import clip_box, crop_window, map_back, normalize, sample_crop
+from tracker.types import Box, TrackResult, TrackState
+
+log = logging.getLogger(__name__)
+
+BoxT = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class _Slot:
+    """One template: its crop (kept so a correction can restore it) and its cached feature."""
+
+    crop: np.ndarray
+    feat: Feature
+
+
+@dataclass(frozen=True)
+class _Stable:
+    """The last stable frame's box and dynamic templates (Alg. 2's S_s)."""
+
+    box: BoxT
+    dynamic: tuple[_Slot, ...]
+
+
+@dataclass(frozen=True)
+class _State:
+    box: BoxT  # current state: output box and next search centre
+    static: _Slot
+    dynamic: tuple[_Slot, ...]
+    frame_index: int = 0
+    health: TrackState = TrackState.TRACKING
+    last_stable: _Stable | None = None
+    corrections: int = 0
+    low_frames: int = 0  # consecutive frames below the uncertain threshold
+    anchor: BoxT | None = None  # last confident box: where a lost search is centred
+    lost_frames: int = 0
+    scan_cursor: int = 0
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    box: BoxT
+    confidence: float
+
+
+class TSiamTPNTracker:
+    """``initialize(frame, box)`` once, then ``track(frame)`` per frame.
+
+    With the ``siamtpn`` preset and a SiamTPN network (one template, xcorr, softmax) it behaves as
+    the SiamTPN baseline: no smoothing, correction or update.
+    """
+
+    def __init__(self, backend: InferenceBackend, config: TrackerConfig | None = None) -> None:
+        self.backend = backend
+        self.config = config or TrackerConfig()
+        n = backend.search_size // 16
+        self._grid = np.asarray(grid_centers(n), dtype=np.float64)
+        self._hann = np.asarray(hanning_window(n), dtype=np.float64)
+        self._state: _State | None = None
+
+    # ----------------------------------------------------------------- public API
+    @property
+    def initialized(self) -> bool:
+        return self._state is not None
+
+    @property
+    def state(self) -> TrackState | None:
+        """Health after the last call; ``None`` before ``initialize``."""
+        return None if self._state is None else self._state.health
+
+    @property
+    def box(self) -> Box | None:
+        return None if self._state is None else Box(*self._state.box)
+
+    def reset(self) -> None:
+        """Forget the target; ``track`` needs a new ``initialize``."""
+        self._state = None
+
+    def initialize(self, frame: np.ndarray, box: Box | Sequence[float]) -> None:
+        """Start tracking ``box`` (x, y, w, h in pixels; must overlap the frame) in ``frame``."""
+        _check_frame(frame)
+        b = _check_box(box, frame.shape[1], frame.shape[0])
+        static = self._template(frame, b)
+        dynamic = tuple(static for _ in range(self.backend.num_templates - 1))
+        self._state = _State(box=b, static=static, dynamic=dynamic, last_stable=_Stable(b, dynamic), anchor=b)
+
+    def track(self, frame: np.ndarray) -> TrackResult:
+        """Track one frame; returns the box, the window-blended confidence and the health state."""
+        if self._state is None:
+            raise ValueError("track() called before initialize()")
+        _check_frame(frame)
+        st = dataclasses.replace(self._state, frame_index=self._state.frame_index + 1)
+        if st.health is TrackState.LOST:
+            st, conf = self._recover(frame, st)
+        else:
+            st, conf = self._step(frame, st)
+        self._state = st
+        return TrackResult(box=Box(*st.box), confidence=conf, state=st.health, frame_index=st.frame_index)
+
+    # ----------------------------------------------------------------- per-frame logic
+    def _step(self, frame: np.ndarray, st: _State) -> tuple[_State, float]:
+        cfg = self.config
+        feats = [st.static.feat, *(s.feat for s in st.dynamic)]
+        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor)
+        prev = st.box
+        box = cand.box
+        if cfg.smoothing.enabled:
+            box = _blend(box, prev, cfg.smoothing.alpha)
+        dynamic, last_stable, corrections = st.dynamic, st.last_stable, st.corrections
+        c = cfg.correction
+        if c.enabled and (c.max_corrections is None or corrections < c.max_corrections):
+            if _jumped(box, prev, c.theta_d, c.theta_s):
+                restore = last_stable or _Stable(prev, dynamic)
+                log.debug("frame %d: box correction, back to %s", st.frame_index, restore.box)
+                box, dynamic, corrections = restore.box, restore.dynamic, corrections + 1
+            else:
+                last_stable = _Stable(box, dynamic)
+        low = cand.confidence < cfg.health.uncertain_conf_th
+        low_frames = st.low_frames + 1 if low else 0
+        health = TrackState.UNCERTAIN if low else TrackState.TRACKING
+        st = dataclasses.replace(
+            st,
+            box=box,
+            dynamic=dynamic,
+            last_stable=last_stable,
+            corrections=corrections,
+            low_frames=low_frames,
+        )
+        if health is TrackState.TRACKING:
+            st = dataclasses.replace(st, anchor=box)
+            if self._update_due(st.frame_index, cand.confidence):
+                st = dataclasses.replace(st, dynamic=(*st.dynamic[1:], self._template(frame, box)))
+        elif cfg.recovery.enabled and low_frames >= cfg.recovery.lost_after_frames:
+            log.info("frame %d: target lost after %d uncertain frames", st.frame_index, low_frames)
+            health = TrackState.LOST
+            st = dataclasses.replace(st, box=st.anchor or box, lost_frames=0, scan_cursor=0)
+        return dataclasses.replace(st, health=health), cand.confidence
+
+    def _update_due(self, frame_index: int, conf: float) -> bool:
+        u = self.config.update
+        return (
+            u.enabled
+            and self.backend.num_templates > 1
+            and frame_index % u.interval_frames == 0
+            and conf > u.conf_th
+        )
+
+    def _recover(self, frame: np.ndarray, st: _State) -> tuple[_State, float]:
+        """One frame of the lost-target search: wider crops first, then a tiled whole-frame scan."""
+        rec = self.config.recovery
+        anchor = st.anchor or st.box
+        lost_frames = st.lost_frames + 1
+        stage = (lost_frames - 1) // rec.frames_per_widen
+        cursor = st.scan_cursor
+        if stage < len(rec.widen_factors):
+            feats = [st.static.feat, *(s.feat for s in st.dynamic)]
+            best = self._search(frame, anchor, rec.widen_factors[stage], feats, self.config.hanning_factor)
+        else:
+            static_only = [st.static.feat] * self.backend.num_templates
+            tiles = self._scan_tiles(frame, anchor)
+            best = _Candidate(anchor, 0.0)
+            for k in range(min(rec.scan_tiles_per_frame, len(tiles))):
+                centre = tiles[(cursor + k) % len(tiles)]
+                tile_box = (centre[0] - anchor[2] / 2, centre[1] - anchor[3] / 2, anchor[2], anchor[3])
+                # Position in a tile says nothing about the target, so no window prior here.
+                cand = self._search(frame, tile_box, self.config.crops.search_factor, static_only, 0.0)
+                if cand.confidence > best.confidence:
+                    best = cand
+            cursor = (cursor + rec.scan_tiles_per_frame) % len(tiles)
+        if best.confidence > rec.reacquire_conf_th:
+            log.info("frame %d: target re-acquired (conf %.3f)", st.frame_index, best.confidence)
+            st = dataclasses.replace(
+                st,
+                box=best.box,
+                anchor=best.box,
+                health=TrackState.TRACKING,
+                low_frames=0,
+                lost_frames=0,
+                last_stable=_Stable(best.box, st.dynamic),
+            )
+            return st, best.confidence
+        st = dataclasses.replace(st, box=anchor, lost_frames=lost_frames, scan_cursor=cursor)
+        return st, best.confidence
+
+    def _scan_tiles(self, frame: np.ndarray, anchor: BoxT) -> list[tuple[float, float]]:
+        """Search-sized tile centres covering the frame, nearest to the anchor first."""
+        h, w = frame.shape[:2]
+        side = crop_window(anchor, self.config.crops.search_factor, self.backend.search_size).size
+        stride = max(1.0, side * (1.0 - self.config.recovery.scan_overlap))
+
+        def centres(extent: int) -> list[float]:
+            if side >= extent:
+                return [extent / 2.0]
+            count = math.ceil((extent - side) / stride) + 1
+            return list(np.linspace(side / 2.0, extent - side / 2.0, count))
+
+        ax, ay = anchor[0] + anchor[2] / 2, anchor[1] + anchor[3] / 2
+        tiles = [(x, y) for y in centres(h) for x in centres(w)]
+        return sorted(tiles, key=lambda c: (c[0] - ax) ** 2 + (c[1] - ay) ** 2)
+
+    # ----------------------------------------------------------------- network plumbing
+    def _template(self, frame: np.ndarray, box: BoxT) -> _Slot:
+        crop, _, _ = sample_crop(frame, box, self.config.crops.template_factor, self.backend.template_size)
+        return _Slot(crop=crop, feat=self.backend.encode_template(normalize(crop)))
+
+    def _search(
+        self, frame: np.ndarray, around: BoxT, factor: float, feats: list[Feature], hanning: float
+    ) -> _Candidate:
+        """Run the network on the crop around ``around``; the best box in image pixels, clipped."""
+        crop, win, _ = sample_crop(frame, around, factor, self.backend.search_size)
+        score, ltrb = self.backend.track(normalize(crop), feats)
+        score = np.asarray(score, dtype=np.float64)
+        ltrb = np.asarray(ltrb, dtype=np.float64)
+        if score.shape != self._hann.shape or ltrb.shape != (*self._hann.shape, 4):
+            raise RuntimeError(f"backend {self.backend.name} returned score {score.shape}, ltrb {ltrb.shape}")
+        if not (np.isfinite(score).all() and np.isfinite(ltrb).all()):
+            # Never let a non-finite network output become a box; treat the frame as a miss.
+            log.warning("backend %s returned non-finite output; frame treated as a miss", self.backend.name)
+            return _Candidate(around, 0.0)
+        blended = (1.0 - hanning) * np.clip(score, 0.0, 1.0) + hanning * self._hann
+        k = int(np.argmax(blended))
+        g = self._grid[k]
+        xyxy = np.concatenate([g - ltrb[k, :2], g + ltrb[k, 2:]])
+        centre = (around[0] + around[2] / 2, around[1] + around[3] / 2)
+        box = map_back(xyxy, win, centre)
+        h, w = frame.shape[:2]
+        return _Candidate(clip_box(box, w, h, self.config.crops.clip_margin_px), float(blended[k]))
+
+
+def _blend(new: BoxT, prev: BoxT, alpha: float) -> BoxT:
+    """Alg. 1: α·new + (1−α)·prev on (x, y, w, h)."""
+    x, y, w, h = (alpha * n + (1.0 - alpha) * p for n, p in zip(new, prev))
+    return (x, y, w, h)
+
+
+def _jumped(box: BoxT, prev: BoxT, theta_d: float, theta_s: float) -> bool:
+    """Alg. 2's test: centre moved more than θ_d × previous diagonal, or area grew more than θ_s."""
+    d = math.hypot(box[0] + box[2] / 2 - prev[0] - prev[2] / 2, box[1] + box[3] / 2 - prev[1] - prev[3] / 2)
+    r = (box[2] * box[3]) / (prev[2] * prev[3])
+    return d > theta_d * math.hypot(prev[2], prev[3]) or r > theta_s
+
+
+def _check_frame(frame: object) -> None:
+    if not isinstance(frame, np.ndarray):
+        raise ValueError(f"frame must be a numpy array, got {type(frame).__name__}")
+    if frame.dtype != np.uint8:
+        raise ValueError(f"frame must be uint8 RGB, got dtype {frame.dtype}")
+    if frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"frame must be H×W×3 (RGB), got shape {frame.shape}")
+    if frame.shape[0] == 0 or frame.shape[1] == 0:
+        raise ValueError(f"frame is empty: shape {frame.shape}")
+
+
+def _check_box(box: Box | Sequence[float], width: int, height: int) -> BoxT:
+    values = box.as_tuple() if isinstance(box, Box) else tuple(box)
+    if len(values) != 4:
+        raise ValueError(f"box must be (x, y, w, h), got {values!r}")
+    try:
+        x, y, w, h = (float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"box values must be numbers, got {values!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, w, h)):
+        raise ValueError(f"box must be finite, got {values!r}")
+    if w <= 0 or h <= 0:
+        raise ValueError(f"box must have positive size, got w={w}, h={h}")
+    if x >= width or y >= height or x + w <= 0 or y + h <= 0:
+        raise ValueError(f"box {values!r} lies outside the {width}×{height} frame")
+    return (x, y, w, h)
