@@ -1,0 +1,202 @@
+"""Build a running daemon from a validated Config: frame source, tracker, controller, link, outputs."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from companion.camera_component import CameraComponent
+from companion.clock import Clock, MonotonicClock
+from companion.config import Config
+from companion.daemon import Daemon, StreamerConfig
+from companion.endpoint import OperatorEndpoint
+from companion.frames import CaptureThread, Frame, FrameReader, Mailbox, make_reader
+from companion.link.base import Link
+from companion.link.mavsdk_link import MavsdkLink
+from companion.link.pymavlink_link import PymavlinkLink
+from companion.logs import JsonlLog, VideoLog
+from companion.operator import OperatorContext
+from companion.tlog import TlogWriter
+from companion.trackers import FrameTracker, NetworkTracker, OracleTracker
+from control import ControlConfig, FollowController
+from tracker.types import Box
+
+log = logging.getLogger(__name__)
+
+
+def control_config(cfg: Config, width_px: int, height_px: int) -> ControlConfig:
+    """The ``control:`` section, with the camera section's geometry as defaults."""
+    camera = {
+        "hfov_deg": cfg.camera.hfov_deg,
+        "mount_pitch_deg": cfg.camera.mount_pitch_deg,
+        "width_px": width_px,
+        "height_px": height_px,
+    }
+    return ControlConfig.from_dict(cfg.control, camera=camera)
+
+
+def make_tracker(cfg: Config) -> FrameTracker:
+    t = cfg.tracker
+    if t.kind == "oracle":
+        return OracleTracker(t.oracle_noise_px, t.oracle_dropout, t.oracle_seed)
+    return NetworkTracker(t.weights, t.preset, t.backend, t.threads)
+
+
+def make_link(cfg: Config, clock: Clock, tlog: TlogWriter | None) -> Link:
+    m = cfg.mavlink
+    if m.backend == "mavsdk":
+        return MavsdkLink(
+            m.url,
+            baud=m.baud,
+            sysid=m.sysid,
+            compid=m.compid,
+            autopilot=m.autopilot,
+            wait_heartbeat_s=m.wait_heartbeat_s,
+            clock=clock,
+        )
+    return PymavlinkLink(
+        m.url,
+        baud=m.baud,
+        sysid=m.sysid,
+        compid=m.compid,
+        autopilot=m.autopilot,
+        wait_heartbeat_s=m.wait_heartbeat_s,
+        clock=clock,
+        tlog=tlog,
+    )
+
+
+@dataclass
+class Running:
+    """A built daemon and what must be closed after it ran."""
+
+    daemon: Daemon
+    capture: CaptureThread
+    link: Link
+    camera: CameraComponent | None
+    tracker: FrameTracker
+    out_dir: Path
+    stack: ExitStack
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def run(self) -> int:
+        with self.stack:
+            self.capture.start()
+            return self.daemon.run()
+
+
+def build(
+    cfg: Config,
+    *,
+    reader: FrameReader | None = None,
+    clock: Clock | None = None,
+    auto_select: Callable[[Frame], Box | None] | None = None,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
+    image_size: tuple[int, int] | None = None,
+) -> Running:
+    """Wire the parts; the link is connected (waits for the vehicle) before this returns."""
+    clock = clock or MonotonicClock()
+    stack = ExitStack()
+    out_dir = Path(cfg.output.dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tlog = TlogWriter(out_dir / "telemetry.tlog") if cfg.output.tlog else None
+    if tlog is not None:
+        stack.callback(tlog.close)
+    width_px, height_px = image_size or (cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
+    ctrl_cfg = control_config(cfg, width_px, height_px)  # validate before touching any device
+    tracker = make_tracker(cfg)
+    reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
+    mailbox = Mailbox()
+    paced = not reader.live and cfg.camera.pace == "realtime"
+    capture = CaptureThread(
+        reader,
+        mailbox,
+        clock=clock,
+        period_s=1.0 / cfg.camera.fps if paced else 0.0,
+        lockstep=not reader.live and cfg.camera.pace == "lockstep",
+        loop=cfg.camera.loop,
+        reconnect_initial_s=cfg.camera.reconnect_initial_s,
+        reconnect_max_s=cfg.camera.reconnect_max_s,
+    )
+    stack.callback(capture.join, 2.0)
+    stack.callback(capture.stop)
+    link = make_link(cfg, clock, tlog)
+    link.start()
+    stack.callback(link.close)
+    jsonl = JsonlLog(out_dir / "frames.jsonl") if cfg.output.jsonl else None
+    if jsonl is not None:
+        stack.callback(jsonl.close)
+    video = VideoLog(out_dir / "annotated.mp4", cfg.camera.fps) if cfg.output.video else None
+    if video is not None:
+        stack.callback(video.close)
+    m = cfg.mavlink
+    streamer = StreamerConfig(
+        rate_hz=m.setpoint_rate_hz,
+        setpoint_timeout_s=m.setpoint_timeout_s,
+        heartbeat_timeout_s=m.heartbeat_timeout_s,
+        px4_prestream_s=m.px4_prestream_s,
+        stop_burst_s=m.stop_burst_s,
+        request_mode=m.request_mode,
+        max_horizontal_m_s=m.max_horizontal_m_s,
+        max_vertical_m_s=m.max_vertical_m_s,
+        max_yaw_rate_rad_s=math.radians(m.max_yaw_rate_deg_s),
+    )
+
+    def make_controller() -> FollowController:
+        return FollowController(ctrl_cfg)
+
+    daemon = Daemon(
+        link=link,
+        mailbox=mailbox,
+        tracker=tracker,
+        make_controller=make_controller,
+        clock=clock,
+        streamer=streamer,
+        out_dir=out_dir,
+        frame_timeout_s=cfg.daemon.frame_timeout_s,
+        duration_s=cfg.daemon.duration_s,
+        jsonl=jsonl,
+        video=video,
+        auto_select=auto_select,
+        on_step=on_step,
+    )
+    stack.callback(daemon.request_stop)
+    camera = None
+    if m.camera:
+        ctx = OperatorContext(
+            camera_compid=m.camera_compid, image_width_px=width_px, image_height_px=height_px
+        )
+        camera = CameraComponent(
+            ctx,
+            daemon.apply_action,
+            daemon.tracking_status,
+            sysid=m.sysid,
+            hfov_deg=cfg.camera.hfov_deg,
+            video_uri=m.video_uri,
+            default_status_rate_hz=m.status_rate_hz,
+            clock=clock,
+        )
+        if isinstance(link, PymavlinkLink):
+            camera.attach(link.make_sender(m.camera_compid))
+            link.handlers.append(camera.on_message)
+        if m.operator_url:
+            endpoint = OperatorEndpoint(m.operator_url, m.sysid, m.camera_compid, camera.on_message, tlog)
+            camera.attach(endpoint.sender)
+            endpoint.start()
+            stack.callback(endpoint.close)
+        daemon.tickers.append(camera.tick)
+    log.info("tracker: %s; link: %s %s", tracker.name, m.backend, m.url)
+    return Running(
+        daemon=daemon,
+        capture=capture,
+        link=link,
+        camera=camera,
+        tracker=tracker,
+        out_dir=out_dir,
+        stack=stack,
+    )

@@ -1,0 +1,295 @@
+"""``companion``: run the daemon, pick targets, read its status, render reports, run the demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import signal
+import sys
+from pathlib import Path
+from types import FrameType
+
+from companion.config import ConfigError, describe_options, load_config
+
+log = logging.getLogger("companion")
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(values) != n:
+        raise SystemExit(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    return values
+
+
+def _install_signals(stop: object) -> None:
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        log.warning("signal %d: stopping (zero velocity first)", signum)
+        stop()  # type: ignore[operator]
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    if cfg.camera.source == "sim" or cfg.mavlink.url == "sim":
+        from companion.sim import run_sim
+
+        return run_sim(cfg, install_signals=_install_signals)
+    from companion.app import build
+    from companion.link.base import LinkError
+
+    try:
+        running = build(cfg)
+    except (LinkError, OSError) as exc:
+        print(f"cannot start: {exc}", file=sys.stderr)
+        return 1
+    _install_signals(running.daemon.request_stop)
+    return running.run()
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from companion.sim import DemoOptions, run_demo
+
+    summary = run_demo(
+        DemoOptions(
+            out_dir=Path(args.out),
+            duration_s=args.duration,
+            personality=args.personality,
+            tracker=args.tracker,
+            speed=args.speed,
+            scenario=args.scenario,
+            video=not args.no_video,
+        )
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+    return 0 if summary.get("completed") else 1
+
+
+def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from companion.client import OperatorClient, client_url
+
+    url = args.url
+    if url is None:
+        try:
+            url = client_url(load_config(args.config).mavlink.operator_url)
+        except ConfigError as exc:
+            raise SystemExit(f"config error: {exc}") from None
+    client = OperatorClient(url, timeout_s=args.timeout)
+    client.connect()
+    return client
+
+
+def _print_ack(result: int) -> int:
+    from companion.client import RESULT_NAMES
+
+    print(RESULT_NAMES.get(result, str(result)))
+    return 0 if result == 0 else 1
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    x, y, w, h = _floats(args.box, 4, "--box")
+    client = _client(args)
+    try:
+        if not args.norm:
+            width, height = client.camera_resolution()
+            x, y, w, h = x / width, y / height, w / width, h / height
+        return _print_ack(client.track_rectangle(x, y, x + w, y + h))
+    finally:
+        client.close()
+
+
+def cmd_point(args: argparse.Namespace) -> int:
+    x, y = _floats(args.xy, 2, "--xy")
+    client = _client(args)
+    try:
+        radius = args.radius
+        if not args.norm:
+            width, height = client.camera_resolution()
+            x, y, radius = x / width, y / height, radius / width
+        return _print_ack(client.track_point(x, y, radius))
+    finally:
+        client.close()
+
+
+def cmd_stop(args: argparse.Namespace) -> int:
+    client = _client(args)
+    try:
+        return _print_ack(client.stop())
+    finally:
+        client.close()
+
+
+STATUS_LABELS = {0: "idle", 1: "active", 3: "active+error", 9: "active+coasting"}
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    client = _client(args)
+    try:
+        result, report = client.status()
+    finally:
+        client.close()
+    if result != 0:
+        return _print_ack(result)
+    out = {
+        "state": report.text,
+        "tracking": STATUS_LABELS.get(report.tracking_status, report.tracking_status),
+        "box_norm": report.box_norm,
+        **report.values,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:>12}: {v:.3f}" if isinstance(v, float) else f"{k:>12}: {v}")
+    return 0
+
+
+def cmd_snapshot(args: argparse.Namespace) -> int:
+    client = _client(args)
+    try:
+        result, url = client.snapshot()
+    finally:
+        client.close()
+    if result != 0 or not url.startswith("file://"):
+        print(f"snapshot failed ({result}, {url!r})", file=sys.stderr)
+        return 1
+    shutil.copyfile(url[len("file://") :], args.out)
+    print(args.out)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from companion.report import render_report
+
+    for path in render_report(args.log, args.out):
+        print(path)
+    return 0
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from companion.benchmark import run_latency_benchmark
+
+    result = run_latency_benchmark(
+        frames=args.frames, width_px=args.width, height_px=args.height, tracker=args.tracker
+    )
+    print(json.dumps(result, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    from companion.sim import run_soak
+
+    result = run_soak(minutes=args.minutes, speed=args.speed, out_dir=Path(args.out))
+    print(json.dumps(result, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0 if result.get("passed") else 1
+
+
+def cmd_options(_args: argparse.Namespace) -> int:
+    for name, default, doc in describe_options():
+        print(f"{name} = {default!r}\n    {doc}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion", description=__doc__)
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run the daemon (defaults: the simulator demo)")
+    r.add_argument("--config", help="YAML file (default: configs/default.yaml)")
+    r.add_argument("overrides", nargs="*", help="section.option=value")
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demo", help="closed-loop demo: fake autopilot + world + the daemon")
+    d.add_argument("--out", default="demo-out")
+    d.add_argument("--json", help="write the summary as JSON here")
+    d.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
+    d.add_argument("--personality", default="arducopter", choices=("arducopter", "px4"))
+    d.add_argument("--tracker", default="tsiamtpn", choices=("tsiamtpn", "oracle"))
+    d.add_argument("--scenario", default="walker", choices=("walker", "car"))
+    d.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    d.add_argument("--no-video", action="store_true")
+    d.set_defaults(func=cmd_demo)
+
+    def operator(name: str, help_text: str) -> argparse.ArgumentParser:
+        sp = sub.add_parser(name, help=help_text)
+        sp.add_argument("--url", help="daemon operator endpoint (default: from the config's operator_url)")
+        sp.add_argument("--config", help="config to read operator_url from")
+        sp.add_argument("--timeout", type=float, default=5.0)
+        return sp
+
+    t = operator("track", "track a box")
+    t.add_argument("--box", required=True, help="x,y,w,h (pixels, or 0..1 with --norm)")
+    t.add_argument("--norm", action="store_true")
+    t.set_defaults(func=cmd_track)
+    pt = operator("point", "track around a point")
+    pt.add_argument("--xy", required=True, help="X,Y (pixels, or 0..1 with --norm)")
+    pt.add_argument("--radius", type=float, default=0.0, help="half size (pixels, or fraction of width)")
+    pt.add_argument("--norm", action="store_true")
+    pt.set_defaults(func=cmd_point)
+    operator("stop", "stop tracking and commanding").set_defaults(func=cmd_stop)
+    st = operator("status", "state, confidence, bearing, range, last setpoint, rates")
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=cmd_status)
+    sn = operator("snapshot", "current frame with a pixel grid")
+    sn.add_argument("--out", default="frame.jpg")
+    sn.set_defaults(func=cmd_snapshot)
+
+    rp = sub.add_parser("report", help="PNG plots from a frames.jsonl")
+    rp.add_argument("log")
+    rp.add_argument("--out", help="folder (default: beside the log)")
+    rp.set_defaults(func=cmd_report)
+
+    b = sub.add_parser("benchmark", help="capture-to-setpoint latency with the default model")
+    b.add_argument("--frames", type=int, default=300)
+    b.add_argument("--width", type=int, default=1280)
+    b.add_argument("--height", type=int, default=720)
+    b.add_argument("--tracker", default="tsiamtpn", choices=("tsiamtpn", "oracle"))
+    b.add_argument("--json")
+    b.set_defaults(func=cmd_benchmark)
+
+    so = sub.add_parser("soak", help="long simulated flight: memory and latency must not grow")
+    so.add_argument("--minutes", type=float, default=30.0, help="simulated minutes")
+    so.add_argument("--speed", type=float, default=4.0)
+    so.add_argument("--out", default="runs/soak")
+    so.add_argument("--json")
+    so.set_defaults(func=cmd_soak)
+
+    sub.add_parser("options", help="list every config option").set_defaults(func=cmd_options)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args))
+    except Exception as exc:
+        if args.verbose:
+            raise
+        if exc.__class__.__name__ == "ClientError":
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

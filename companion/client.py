@@ -1,0 +1,174 @@
+"""Operator client: what ``companion track|point|stop|status|snapshot`` speak to the daemon (MAVLink)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink import mavutil
+
+import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
+from companion.operator import (
+    MAV_CMD_CAMERA_STOP_TRACKING,
+    MAV_CMD_CAMERA_TRACK_POINT,
+    MAV_CMD_CAMERA_TRACK_RECTANGLE,
+    MAV_CMD_IMAGE_START_CAPTURE,
+    MAV_CMD_REQUEST_MESSAGE,
+    MSG_CAMERA_INFORMATION,
+    MSG_CAMERA_TRACKING_IMAGE_STATUS,
+)
+
+RESULT_NAMES = {
+    0: "ACCEPTED",
+    1: "TEMPORARILY_REJECTED",
+    2: "DENIED",
+    3: "UNSUPPORTED",
+    4: "FAILED",
+    5: "IN_PROGRESS",
+    6: "CANCELLED",
+}
+
+
+class ClientError(RuntimeError):
+    pass
+
+
+def client_url(operator_url: str) -> str:
+    """The daemon listens with ``udpin:HOST:PORT``; the client talks to it with ``udpout:HOST:PORT``."""
+    if operator_url.startswith("udpin:"):
+        host, _, port = operator_url[len("udpin:") :].rpartition(":")
+        return f"udpout:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
+    return operator_url
+
+
+@dataclass
+class StatusReport:
+    tracking_status: int = 0
+    tracking_mode: int = 0
+    box_norm: tuple[float, float, float, float] | None = None
+    values: dict[str, float] = field(default_factory=dict)
+    text: str = ""
+
+
+class OperatorClient:
+    def __init__(self, url: str, *, sysid: int = 255, compid: int = 190, timeout_s: float = 5.0) -> None:
+        self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+        self.timeout_s = timeout_s
+        self.camera_system = 1
+        self.camera_component = 100
+        self.resolution: tuple[int, int] | None = None
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def _recv(self, types: list[str], deadline: float) -> Any:
+        while time.monotonic() < deadline:
+            msg = self.conn.recv_match(type=types, blocking=True, timeout=0.1)
+            if msg is not None:
+                return msg
+        return None
+
+    def connect(self) -> None:
+        """Announce ourselves (the daemon answers the last sender) and wait for the camera heartbeat."""
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            self.conn.mav.heartbeat_send(
+                mavutil.mavlink.MAV_TYPE_GCS,
+                mavutil.mavlink.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mavutil.mavlink.MAV_STATE_ACTIVE,
+            )
+            msg = self._recv(["HEARTBEAT"], min(deadline, time.monotonic() + 1.0))
+            if msg is not None and msg.type == mavutil.mavlink.MAV_TYPE_CAMERA:
+                self.camera_system = msg.get_srcSystem()
+                self.camera_component = msg.get_srcComponent()
+                return
+        raise ClientError(
+            f"no camera component heartbeat within {self.timeout_s:.0f} s (is the daemon running?)"
+        )
+
+    def command(self, command: int, *params: float, collect: tuple[str, ...] = ()) -> tuple[int, list[Any]]:
+        """COMMAND_LONG with retransmission; returns the ACK result and messages of ``collect`` types."""
+        p = [*params, *([0.0] * (7 - len(params)))]
+        collected: list[Any] = []
+        for confirmation in range(3):
+            self.conn.mav.command_long_send(
+                self.camera_system, self.camera_component, command, confirmation, *p
+            )
+            deadline = time.monotonic() + self.timeout_s / 3
+            while True:
+                msg = self._recv(["COMMAND_ACK", *collect], deadline)
+                if msg is None:
+                    break
+                if msg.get_type() == "COMMAND_ACK":
+                    if msg.command == command:
+                        # give messages that follow the ACK (status values) a moment to arrive
+                        end = time.monotonic() + 0.3
+                        while collect and (m := self._recv(list(collect), end)) is not None:
+                            collected.append(m)
+                        return int(msg.result), collected
+                else:
+                    collected.append(msg)
+        raise ClientError(f"no COMMAND_ACK for command {command} after 3 tries")
+
+    def camera_resolution(self) -> tuple[int, int]:
+        if self.resolution is None:
+            result, msgs = self.command(
+                MAV_CMD_REQUEST_MESSAGE, MSG_CAMERA_INFORMATION, collect=("CAMERA_INFORMATION",)
+            )
+            info = next((m for m in msgs if m.get_type() == "CAMERA_INFORMATION"), None)
+            if info is None:
+                deadline = time.monotonic() + 1.0
+                info = self._recv(["CAMERA_INFORMATION"], deadline)
+            if info is None:
+                raise ClientError(
+                    f"camera sent no CAMERA_INFORMATION (ack {RESULT_NAMES.get(result, result)})"
+                )
+            self.resolution = (int(info.resolution_h), int(info.resolution_v))
+        return self.resolution
+
+    def track_rectangle(self, x0: float, y0: float, x1: float, y1: float) -> int:
+        return self.command(MAV_CMD_CAMERA_TRACK_RECTANGLE, x0, y0, x1, y1, 0.0)[0]
+
+    def track_point(self, x: float, y: float, radius: float = 0.0) -> int:
+        return self.command(MAV_CMD_CAMERA_TRACK_POINT, x, y, radius, 0.0)[0]
+
+    def stop(self) -> int:
+        return self.command(MAV_CMD_CAMERA_STOP_TRACKING, 0.0)[0]
+
+    def status(self) -> tuple[int, StatusReport]:
+        result, msgs = self.command(
+            MAV_CMD_REQUEST_MESSAGE,
+            MSG_CAMERA_TRACKING_IMAGE_STATUS,
+            collect=("CAMERA_TRACKING_IMAGE_STATUS", "NAMED_VALUE_FLOAT", "STATUSTEXT"),
+        )
+        report = StatusReport()
+        for m in msgs:
+            kind = m.get_type()
+            if kind == "CAMERA_TRACKING_IMAGE_STATUS":
+                report.tracking_status = m.tracking_status
+                report.tracking_mode = m.tracking_mode
+                box = (m.rec_top_x, m.rec_top_y, m.rec_bottom_x, m.rec_bottom_y)
+                report.box_norm = box if all(math.isfinite(v) for v in box) else None
+            elif kind == "NAMED_VALUE_FLOAT":
+                name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
+                report.values[name.rstrip("\0")] = float(m.value)
+            elif kind == "STATUSTEXT" and not report.text:
+                report.text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+        return result, report
+
+    def snapshot(self) -> tuple[int, str]:
+        """Ask for one image; returns the ACK and the file URL from CAMERA_IMAGE_CAPTURED."""
+        result, msgs = self.command(
+            MAV_CMD_IMAGE_START_CAPTURE, 0.0, 0.0, 1.0, 0.0, collect=("CAMERA_IMAGE_CAPTURED",)
+        )
+        cap = next((m for m in msgs if m.get_type() == "CAMERA_IMAGE_CAPTURED"), None)
+        if cap is None and result == 0:
+            cap = self._recv(["CAMERA_IMAGE_CAPTURED"], time.monotonic() + 2.0)
+        url = (
+            "" if cap is None else (cap.file_url if isinstance(cap.file_url, str) else cap.file_url.decode())
+        )
+        return result, url.rstrip("\0")

@@ -1,0 +1,292 @@
+"""Daemon configuration: typed sections, YAML loading, ``key=value`` overrides and validation.
+
+Every option carries its documentation, type and allowed values in the field metadata, so a bad value
+fails at start with a message that names the field and what it accepts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
+
+
+def _opt(
+    default: Any,
+    doc: str,
+    *,
+    choices: tuple[Any, ...] | None = None,
+    lo: float | None = None,
+    hi: float | None = None,
+) -> Any:
+    return field(default=default, metadata={"doc": doc, "choices": choices, "lo": lo, "hi": hi})
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    source: str = _opt(
+        "sim",
+        "frames: 'sim' (simulated world), a camera index ('0'), a device path "
+        "(/dev/video0), a video file, an RTSP/HTTP URL, a GStreamer pipeline "
+        "('gst:...'), or an image folder",
+    )
+    width_px: int = _opt(1280, "requested capture width in pixels (0 = the source's own)", lo=0, hi=8192)
+    height_px: int = _opt(720, "requested capture height in pixels (0 = the source's own)", lo=0, hi=8192)
+    fps: float = _opt(
+        30.0, "frame rate for image folders, files paced in real time, and the simulator", lo=0.1, hi=240.0
+    )
+    pace: str = _opt(
+        "realtime",
+        "files/folders: 'realtime' plays at fps and drops what the tracker "
+        "misses; 'lockstep' hands every frame to the tracker (replays, tests)",
+        choices=("realtime", "lockstep"),
+    )
+    loop: bool = _opt(False, "restart a file or folder at its end instead of ending the run")
+    hfov_deg: float = _opt(
+        90.0, "horizontal field of view of the (undistorted) image in degrees", lo=1.0, hi=179.0
+    )
+    mount_pitch_deg: float = _opt(
+        -20.0, "camera pitch on its mount, degrees (negative = looking down)", lo=-90.0, hi=30.0
+    )
+    reconnect_initial_s: float = _opt(
+        0.5, "first wait before reopening a camera that went away", lo=0.01, hi=60.0
+    )
+    reconnect_max_s: float = _opt(
+        8.0, "longest wait between reopen attempts (the backoff doubles up to this)", lo=0.01, hi=600.0
+    )
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    kind: str = _opt(
+        "tsiamtpn",
+        "'tsiamtpn' (the network) or 'oracle' (test/sim only: reads the simulated world's ground-truth box)",
+        choices=("tsiamtpn", "oracle"),
+    )
+    weights: str = _opt("default", "'default' (the shipped weights) or a .safetensors path")
+    preset: str = _opt("follow", "tracker preset name (configs/tracker/*.yaml) or a YAML path")
+    backend: str = _opt(
+        "auto", "inference backend", choices=("auto", "torch", "torch-bf16", "onnx", "onnx-int8", "pixel")
+    )
+    threads: int = _opt(
+        1, "inference threads (the companion has few cores: leave one for the rest)", lo=1, hi=64
+    )
+    oracle_noise_px: float = _opt(
+        0.0, "oracle only: Gaussian noise (std, pixels) on box corners", lo=0.0, hi=200.0
+    )
+    oracle_dropout: float = _opt(
+        0.0, "oracle only: probability that a visible target is reported lost", lo=0.0, hi=1.0
+    )
+    oracle_seed: int = _opt(0, "oracle only: random seed for noise and dropout", lo=0, hi=2**31 - 1)
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    backend: str = _opt("pymavlink", "link implementation", choices=("pymavlink", "mavsdk"))
+    url: str = _opt(
+        "udpin:127.0.0.1:14550",
+        "vehicle connection: udpin:HOST:PORT, udpout:HOST:PORT, "
+        "tcp:HOST:PORT, or a serial device (/dev/ttyAMA0); the mavsdk backend also takes "
+        "its own udpin:// style URLs",
+    )
+    baud: int = _opt(921600, "serial baud rate", lo=1200, hi=12_000_000)
+    sysid: int = _opt(1, "our system id (the vehicle's)", lo=1, hi=255)
+    compid: int = _opt(191, "our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)", lo=1, hi=255)
+    camera: bool = _opt(True, "run the MAVLink camera component (target selection from a GCS video view)")
+    camera_compid: int = _opt(100, "camera component id (QGC listens to 100..105)", lo=100, hi=105)
+    operator_url: str = _opt(
+        "udpin:127.0.0.1:14590",
+        "extra endpoint of the camera component for the 'companion' CLI and direct GCS links ('' = none)",
+    )
+    autopilot: str = _opt(
+        "auto",
+        "autopilot behaviour: 'auto' from its heartbeat, or forced",
+        choices=("auto", "ardupilot", "px4"),
+    )
+    request_mode: bool = _opt(
+        True,
+        "switch the vehicle to GUIDED/OFFBOARD ourselves when a target is "
+        "selected (false: wait for the pilot to switch)",
+    )
+    setpoint_rate_hz: float = _opt(20.0, "setpoint stream rate", lo=2.5, hi=50.0)
+    setpoint_timeout_s: float = _opt(
+        0.3, "a control setpoint older than this is replaced by zero velocity", lo=0.05, hi=2.0
+    )
+    heartbeat_timeout_s: float = _opt(
+        2.0, "vehicle heartbeat silence that counts as link loss", lo=0.5, hi=30.0
+    )
+    wait_heartbeat_s: float = _opt(30.0, "how long to wait for the vehicle at start", lo=0.5, hi=3600.0)
+    px4_prestream_s: float = _opt(
+        1.0, "PX4: stream zero setpoints this long before asking for OFFBOARD", lo=0.2, hi=10.0
+    )
+    stop_burst_s: float = _opt(
+        0.5, "zero-velocity setpoints sent this long when we stop commanding", lo=0.1, hi=5.0
+    )
+    video_uri: str = _opt(
+        "",
+        "video stream URI announced in VIDEO_STREAM_INFORMATION so a GCS can show "
+        "the picture it selects targets on (e.g. rtsp://192.168.1.10:8554/cam)",
+    )
+    max_horizontal_m_s: float = _opt(
+        10.0, "last-line clamp on the commanded horizontal speed", lo=0.0, hi=30.0
+    )
+    max_vertical_m_s: float = _opt(2.0, "last-line clamp on the commanded vertical speed", lo=0.0, hi=10.0)
+    max_yaw_rate_deg_s: float = _opt(90.0, "last-line clamp on the commanded yaw rate", lo=0.0, hi=360.0)
+    status_rate_hz: float = _opt(
+        0.0, "CAMERA_TRACKING_IMAGE_STATUS rate before a GCS asks (0 = only when asked)", lo=0.0, hi=50.0
+    )
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    dir: str = _opt("runs/latest", "folder for the logs of this run")
+    jsonl: bool = _opt(True, "write frames.jsonl: one line per frame")
+    video: bool = _opt(False, "write annotated.mp4 (box, state, setpoint drawn on each frame)")
+    tlog: bool = _opt(True, "write telemetry.tlog (every MAVLink message in and out)")
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    frame_timeout_s: float = _opt(
+        0.5,
+        "no new frame for this long: the camera is silent and the control law gets no observation",
+        lo=0.05,
+        hi=10.0,
+    )
+    duration_s: float = _opt(0.0, "stop after this many seconds (0 = run until signalled)", lo=0.0, hi=1e7)
+    auto_select: bool = _opt(
+        False, "select the target at start without an operator (simulator only: the world's ground-truth box)"
+    )
+
+
+@dataclass(frozen=True)
+class Config:
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    control: dict[str, Any] = field(default_factory=dict)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+
+
+_SECTIONS: dict[str, type] = {
+    "camera": CameraConfig,
+    "tracker": TrackerConfig,
+    "mavlink": MavlinkConfig,
+    "output": OutputConfig,
+    "daemon": DaemonConfig,
+}
+
+
+def _coerce(path: str, value: Any, f: dataclasses.Field[Any]) -> Any:
+    kind = (
+        f.type
+        if isinstance(f.type, type)
+        else {"str": str, "int": int, "float": float, "bool": bool}[str(f.type)]
+    )
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a finite number, got {value!r}")
+    elif kind is str:
+        if isinstance(value, int) and not isinstance(value, bool):
+            value = str(value)  # camera.source: 0 means camera index 0
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+    meta = f.metadata
+    if meta.get("choices") and value not in meta["choices"]:
+        allowed = ", ".join(str(c) for c in meta["choices"])
+        raise ConfigError(f"{path}: {value!r} is not one of: {allowed}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{path}: {value!r} is outside the allowed range [{lo}, {hi}]")
+    return value
+
+
+def _build_section(name: str, cls: type, raw: Any) -> Any:
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{name}: expected a mapping, got {type(raw).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        raise ConfigError(f"{name}.{unknown[0]}: unknown option (allowed: {', '.join(fields)})")
+    values = {k: _coerce(f"{name}.{k}", v, fields[k]) for k, v in raw.items()}
+    section = cls(**values)
+    if cls is CameraConfig and section.reconnect_max_s < section.reconnect_initial_s:
+        raise ConfigError("camera.reconnect_max_s: must be >= camera.reconnect_initial_s")
+    return section
+
+
+def config_from_dict(raw: dict[str, Any]) -> Config:
+    """Validate a parsed YAML mapping; unknown sections and options are errors."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"config: expected a mapping of sections, got {type(raw).__name__}")
+    allowed = [*_SECTIONS, "control"]
+    unknown = sorted(set(raw) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(allowed)})")
+    control = raw.get("control") or {}
+    if not isinstance(control, dict):
+        raise ConfigError("control: expected a mapping")
+    sections = {name: _build_section(name, cls, raw.get(name)) for name, cls in _SECTIONS.items()}
+    return Config(control=dict(control), **sections)
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``section.option=value`` strings (value parsed as YAML) to a raw mapping."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or len(parts) != 2 or not all(parts):
+            raise ConfigError(f"override {item!r}: expected section.option=value")
+        section, option = parts
+        value = yaml.safe_load(text) if text.strip() else ""
+        out.setdefault(section, {})
+        if not isinstance(out[section], dict):
+            raise ConfigError(f"{section}: expected a mapping")
+        out[section][option] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Read YAML (the shipped default when ``path`` is None), apply overrides, validate."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    try:
+        raw = yaml.safe_load(p.read_text()) or {}
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {p}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {p} is not valid YAML: {exc}") from exc
+    return config_from_dict(apply_overrides(raw, overrides or []))
+
+
+def describe_options() -> list[tuple[str, Any, str]]:
+    """(dotted name, default, doc) for every option, for docs and ``companion config --help``."""
+    rows = []
+    for name, cls in _SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            choices = f.metadata.get("choices")
+            doc = f.metadata["doc"] + (f" [{' | '.join(map(str, choices))}]" if choices else "")
+            rows.append((f"{name}.{f.name}", f.default, doc))
+    return rows

@@ -1,0 +1,606 @@
+"""The daemon loop: newest frame -> tracker -> control -> latest setpoint, and a 20 Hz setpoint streamer.
+
+Threads: capture (one-slot mailbox), this main loop, the streamer (which is also the watchdog for the
+vehicle link and for stale setpoints), the link's receive thread and the operator endpoint. Every way
+out of commanding -- target loss, link loss, pilot mode change, a signal, an error -- ends in explicit
+zero-velocity setpoints.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+
+from companion.camera_component import (
+    STATUS_ACTIVE,
+    STATUS_COASTING,
+    STATUS_ERROR,
+    STATUS_IDLE,
+    TrackingStatus,
+)
+from companion.clock import Clock
+from companion.frames import Frame, Mailbox
+from companion.link.base import Link, Telemetry
+from companion.logs import JsonlLog, VideoLog, annotate, draw_grid
+from companion.operator import ACCEPTED, FAILED, TEMPORARILY_REJECTED, Action, ActionKind, NormBox
+from companion.trackers import FrameTracker, result_is_sane
+from control.types import AttitudeSample, FollowState, Setpoint, TargetObservation, VehicleState
+from tracker.types import Box
+
+log = logging.getLogger(__name__)
+
+
+class DaemonState(enum.StrEnum):
+    IDLE = "idle"  # no target selected; nothing commanded
+    ENGAGING = "engaging"  # target selected; waiting for GUIDED/OFFBOARD (PX4: pre-streaming zeros)
+    FOLLOWING = "following"  # in the follow mode, streaming the control setpoints
+    PILOT = "pilot"  # the pilot left the follow mode: we stopped commanding until a new selection
+    LINK_LOST = "link_lost"  # vehicle heartbeat lost: we stopped commanding until a new selection
+    STOPPED = "stopped"
+
+
+class Controller(Protocol):
+    def update(
+        self, observation: TargetObservation | None, vehicle: VehicleState, now_s: float
+    ) -> Setpoint: ...
+
+
+@dataclass(frozen=True)
+class StreamerConfig:
+    rate_hz: float = 20.0
+    setpoint_timeout_s: float = 0.3
+    heartbeat_timeout_s: float = 2.0
+    px4_prestream_s: float = 1.0
+    stop_burst_s: float = 0.5
+    request_mode: bool = True
+    mode_retry_s: float = 1.0
+    max_horizontal_m_s: float = 10.0
+    max_vertical_m_s: float = 2.0
+    max_yaw_rate_rad_s: float = math.radians(60.0)
+
+
+@dataclass
+class Rates:
+    """Event counters over a sliding window, reported as Hz."""
+
+    window_s: float = 2.0
+    _times: dict[str, deque[float]] = field(default_factory=dict)
+
+    def tick(self, name: str, t_s: float) -> None:
+        q = self._times.setdefault(name, deque())
+        q.append(t_s)
+        while q and q[0] < t_s - self.window_s:
+            q.popleft()
+
+    def hz(self, name: str, now_s: float) -> float:
+        q = self._times.get(name)
+        if not q:
+            return 0.0
+        recent = [t for t in q if t >= now_s - self.window_s]
+        return len(recent) / self.window_s
+
+
+ZERO = (0.0, 0.0, 0.0, 0.0)
+
+
+def guard_setpoint(sp: Setpoint, cfg: StreamerConfig) -> tuple[tuple[float, float, float, float], str]:
+    """The velocity to send for ``sp``: zero if anything is non-finite, otherwise clamped to the limits."""
+    values = (sp.vx_m_s, sp.vy_m_s, sp.vz_m_s, sp.yaw_rate_rad_s)
+    if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+        return ZERO, "non-finite setpoint replaced by zero"
+    vx, vy, vz, yr = (float(v) for v in values)
+    note = ""
+    h = math.hypot(vx, vy)
+    if h > cfg.max_horizontal_m_s:
+        vx, vy = vx * cfg.max_horizontal_m_s / h, vy * cfg.max_horizontal_m_s / h
+        note = "horizontal speed clamped"
+    if abs(vz) > cfg.max_vertical_m_s:
+        vz = math.copysign(cfg.max_vertical_m_s, vz)
+        note = "vertical speed clamped"
+    if abs(yr) > cfg.max_yaw_rate_rad_s:
+        yr = math.copysign(cfg.max_yaw_rate_rad_s, yr)
+        note = "yaw rate clamped"
+    return (vx, vy, vz, yr), note
+
+
+@dataclass
+class _Shared:
+    """State the main loop, the streamer and the operator threads share (under ``Daemon._lock``)."""
+
+    state: DaemonState = DaemonState.IDLE
+    pending: tuple[NormBox, int] | None = None  # operator selection not yet applied to a frame
+    tracking_mode: int = 0
+    stop_requested: bool = False
+    setpoint: Setpoint | None = None
+    setpoint_made_s: float = -math.inf
+    engaged_s: float = math.inf  # when the current selection was made (for the PX4 pre-stream)
+    last_mode_request_s: float = -math.inf
+    burst_until_s: float = -math.inf
+    was_in_follow_mode: bool = False
+    last_sent: tuple[float, float, float, float] = ZERO
+    last_box: Box | None = None
+    last_confidence: float = 0.0
+    follow_state: str = ""
+    frame_size: tuple[int, int] = (0, 0)
+    diagnostics: dict[str, float] = field(default_factory=dict)
+    snapshot_request: bool = False
+    snapshot_path: str = ""
+    state_changes: list[tuple[float, str]] = field(default_factory=list)
+
+
+class Daemon:
+    def __init__(
+        self,
+        *,
+        link: Link,
+        mailbox: Mailbox,
+        tracker: FrameTracker,
+        make_controller: Callable[[], Any],
+        clock: Clock,
+        streamer: StreamerConfig,
+        out_dir: Path,
+        frame_timeout_s: float = 0.5,
+        duration_s: float = 0.0,
+        jsonl: JsonlLog | None = None,
+        video: VideoLog | None = None,
+        auto_select: Callable[[Frame], Box | None] | None = None,
+        on_step: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.link = link
+        self.mailbox = mailbox
+        self.tracker = tracker
+        self.make_controller = make_controller
+        self.controller = make_controller()
+        self.clock = clock
+        self.cfg = streamer
+        self.out_dir = out_dir
+        self.frame_timeout_s = frame_timeout_s
+        self.duration_s = duration_s
+        self.jsonl = jsonl
+        self.video = video
+        self.auto_select = auto_select
+        self.on_step = on_step
+        self.rates = Rates()
+        self.latencies_ms: deque[float] = deque(maxlen=100_000)
+        self._lock = threading.Lock()
+        self._s = _Shared()
+        self._tracking = False
+        self._last_frame: Frame | None = None
+        self._last_attitude_t_s = -math.inf
+        self._streamer = threading.Thread(target=self._stream_loop, name="streamer", daemon=True)
+        self._streamer_done = threading.Event()
+        self.frames_processed = 0
+        self.tracker_time_s = 0.0
+        self.zero_setpoints_sent = 0
+        self.setpoints_sent = 0
+        self.tickers: list[Callable[[], None]] = []  # run by the streamer every tick (camera component)
+
+    # -- operator actions (any thread) ------------------------------------------------------------
+    def apply_action(self, action: Action) -> tuple[int, str]:
+        """Carry out an accepted operator action; returns the final ACK result and a status text."""
+        with self._lock:
+            if action.kind == ActionKind.SELECT and action.box is not None:
+                if self._s.stop_requested:
+                    return TEMPORARILY_REJECTED, "daemon stopping"
+                self._s.pending = (action.box, action.tracking_mode)
+                return ACCEPTED, "target selected"
+            if action.kind == ActionKind.STOP:
+                self._s.pending = None
+                self._s.tracking_mode = 0
+                self._stop_commanding_locked(DaemonState.IDLE, "operator stop")
+                self._tracking = False
+                return ACCEPTED, "tracking stopped"
+            if action.kind == ActionKind.SNAPSHOT:
+                frame = self._last_frame
+        if action.kind == ActionKind.SNAPSHOT:
+            if frame is None:
+                return TEMPORARILY_REJECTED, "no frame yet"
+            path = self.save_snapshot(frame)
+            return (ACCEPTED, path) if path else (FAILED, "snapshot failed")
+        return FAILED, "unknown action"
+
+    def save_snapshot(self, frame: Frame) -> str:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / f"snapshot-{frame.index:06d}.jpg"
+        ok = cv2.imwrite(str(path), cv2.cvtColor(draw_grid(frame.image_rgb), cv2.COLOR_RGB2BGR))
+        with self._lock:
+            self._s.snapshot_path = str(path.resolve()) if ok else ""
+            return self._s.snapshot_path
+
+    @property
+    def snapshot_path(self) -> str:
+        with self._lock:
+            return self._s.snapshot_path
+
+    def request_stop(self) -> None:
+        with self._lock:
+            self._s.stop_requested = True
+        self.mailbox.close()
+
+    @property
+    def state(self) -> DaemonState:
+        with self._lock:
+            return self._s.state
+
+    @property
+    def state_changes(self) -> list[tuple[float, str]]:
+        with self._lock:
+            return list(self._s.state_changes)
+
+    def tracking_status(self) -> TrackingStatus:
+        now = self.clock.now_s()
+        with self._lock:
+            s = self._s
+            values = dict(s.diagnostics)
+            values.update(
+                {
+                    "conf": s.last_confidence,
+                    "sp_vx": s.last_sent[0],
+                    "sp_vy": s.last_sent[1],
+                    "sp_vz": s.last_sent[2],
+                    "sp_yawr": s.last_sent[3],
+                    "fps_trk": self.rates.hz("frame", now),
+                    "hz_sp": self.rates.hz("setpoint", now),
+                }
+            )
+            text = f"{s.state.value} {s.follow_state or '-'}"
+            if not self._tracking:
+                return TrackingStatus(STATUS_IDLE, 0, None, values, text)
+            flags = STATUS_ACTIVE
+            if s.follow_state == FollowState.COASTING.value:
+                flags |= STATUS_COASTING
+            elif s.follow_state in (FollowState.HOLD.value, FollowState.GIVE_UP.value):
+                flags |= STATUS_ERROR
+            box_norm = None
+            w, h = s.frame_size
+            if s.last_box is not None and w > 0 and h > 0:
+                b = s.last_box
+                box_norm = (
+                    max(0.0, b.x / w),
+                    max(0.0, b.y / h),
+                    min(1.0, (b.x + b.w) / w),
+                    min(1.0, (b.y + b.h) / h),
+                )
+            return TrackingStatus(flags, s.tracking_mode, box_norm, values, text)
+
+    # -- state helpers (hold the lock) --------------------------------------------------------------
+    def _set_state_locked(self, state: DaemonState, why: str) -> None:
+        if state != self._s.state:
+            log.info("daemon %s -> %s (%s)", self._s.state.value, state.value, why)
+            self._s.state = state
+            self._s.state_changes.append((self.clock.now_s(), f"{state.value}: {why}"))
+
+    def _stop_commanding_locked(self, state: DaemonState, why: str) -> None:
+        if self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
+            self._s.burst_until_s = self.clock.now_s() + self.cfg.stop_burst_s
+        self._s.engaged_s = math.inf
+        self._set_state_locked(state, why)
+
+    # -- vehicle state ------------------------------------------------------------------------------
+    def _vehicle_state(self, now_s: float) -> VehicleState:
+        tel = self.link.telemetry()
+        if tel is None:
+            return VehicleState(
+                t_s=-math.inf, height_agl_m=None, velocity_ned_m_s=None, in_follow_mode=False, armed=False
+            )
+        attitude = None
+        if math.isfinite(tel.attitude_t_s) and tel.attitude_t_s > self._last_attitude_t_s:
+            attitude = AttitudeSample(tel.attitude_t_s, tel.roll_rad, tel.pitch_rad, tel.yaw_rad)
+            self._last_attitude_t_s = tel.attitude_t_s
+        fresh_pos = math.isfinite(tel.position_t_s) and now_s - tel.position_t_s < 1.0
+        velocity = (tel.vn_m_s, tel.ve_m_s, tel.vd_m_s) if fresh_pos else None
+        height = tel.height_agl_m if math.isfinite(tel.height_agl_m) else None
+        t_s = tel.attitude_t_s if math.isfinite(tel.attitude_t_s) else tel.heartbeat_t_s
+        with self._lock:
+            commanding = self._s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
+        return VehicleState(
+            t_s=t_s,
+            height_agl_m=height,
+            velocity_ned_m_s=velocity,
+            in_follow_mode=tel.in_follow_mode and commanding,
+            armed=tel.armed,
+            attitude=attitude,
+        )
+
+    # -- main loop ----------------------------------------------------------------------------------
+    def run(self) -> int:
+        """Run until stopped, the duration passes or the frame source ends; returns an exit code."""
+        start_s = self.clock.now_s()
+        self._streamer.start()
+        code = 0
+        try:
+            while True:
+                with self._lock:
+                    if self._s.stop_requested:
+                        break
+                if self.duration_s > 0 and self.clock.now_s() - start_s >= self.duration_s:
+                    break
+                frame = self.mailbox.get(timeout_s=0.05)
+                if frame is None:
+                    if self.mailbox.closed:
+                        break
+                    self._no_frame()
+                    continue
+                self._step(frame)
+        except Exception:
+            log.exception("daemon loop failed; stopping with zero velocity")
+            code = 1
+        finally:
+            self._shutdown()
+        return code
+
+    def _no_frame(self) -> None:
+        """Camera watchdog: without a frame for ``frame_timeout_s`` the control law gets no observation."""
+        now = self.clock.now_s()
+        last = self._last_frame
+        if last is not None and now - last.t_capture_s < self.frame_timeout_s:
+            return
+        if self._tracking:
+            sp = self.controller.update(None, self._vehicle_state(now), now)
+            self._publish(sp, now)
+
+    def _apply_selection(self, frame: Frame) -> None:
+        with self._lock:
+            pending = self._s.pending
+            self._s.pending = None
+        if pending is None and not self._tracking and self.auto_select is not None:
+            box = self.auto_select(frame)
+            if box is not None:
+                h, w = frame.image_rgb.shape[:2]
+                pending = (NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h), 2)
+                self.auto_select = None
+        if pending is None:
+            return
+        norm, mode = pending
+        h, w = frame.image_rgb.shape[:2]
+        box = Box(*norm.to_pixels(w, h))
+        self.tracker.initialize(frame, box)
+        self.controller = self.make_controller()
+        self._tracking = True
+        with self._lock:
+            self._s.tracking_mode = mode
+            self._s.last_box = box
+            self._s.engaged_s = self.clock.now_s()
+            self._s.last_mode_request_s = -math.inf
+            self._s.was_in_follow_mode = False
+            self._set_state_locked(
+                DaemonState.ENGAGING, f"target selected at {[round(v) for v in box.as_tuple()]}"
+            )
+        log.info("tracking %s with %s", box, self.tracker.name)
+
+    def _step(self, frame: Frame) -> None:
+        self._last_frame = frame
+        h, w = frame.image_rgb.shape[:2]
+        with self._lock:
+            self._s.frame_size = (w, h)
+        self._apply_selection(frame)
+        record: dict[str, Any] = {
+            "frame": frame.index,
+            "t_capture_s": frame.t_capture_s,
+            "truth_box": frame.truth_box.as_tuple() if frame.truth_box else None,
+        }
+        observation: TargetObservation | None = None
+        if self._tracking:
+            t0 = time.perf_counter()
+            result = self.tracker.track(frame)
+            self.tracker_time_s += time.perf_counter() - t0
+            if result_is_sane(result, w, h):
+                b = result.box
+                observation = TargetObservation(
+                    b.x,
+                    b.y,
+                    b.w,
+                    b.h,
+                    float(result.confidence),
+                    frame.t_capture_s,
+                    tracker_state=result.state.value,
+                    image_width_px=w,
+                    image_height_px=h,
+                )
+                record.update(
+                    box=b.as_tuple(), confidence=result.confidence, tracker_state=result.state.value
+                )
+                with self._lock:
+                    self._s.last_box = b
+                    self._s.last_confidence = float(result.confidence)
+            else:
+                log.warning("tracker returned an unusable result %s; treated as no observation", result)
+                record.update(tracker_state="invalid")
+        now = self.clock.now_s()
+        vehicle = self._vehicle_state(now)
+        sp = self.controller.update(observation, vehicle, now) if self._tracking else None
+        made_s = self.clock.now_s()
+        if sp is not None:
+            self._publish(sp, made_s)
+            latency_ms = (made_s - frame.t_capture_s) * 1000.0 / getattr(self.clock, "speed", 1.0)
+            self.latencies_ms.append(latency_ms)
+            record["latency_ms"] = latency_ms
+        self.frames_processed += 1
+        self.rates.tick("frame", made_s)
+        record.update(self._record_tail(sp, made_s, vehicle))
+        if self.jsonl is not None:
+            self.jsonl.write(record)
+        if self.video is not None:
+            self.video.write(annotate(frame.image_rgb, record))
+        if self.on_step is not None:
+            self.on_step(record)
+
+    def _record_tail(self, sp: Setpoint | None, now_s: float, vehicle: VehicleState) -> dict[str, Any]:
+        tel = self.link.telemetry()
+        with self._lock:
+            s = self._s
+            out: dict[str, Any] = {
+                "t_s": now_s,
+                "daemon_state": s.state.value,
+                "follow_state": sp.follow_state.value if sp else None,
+                "setpoint": None
+                if sp is None
+                else {
+                    "vx_m_s": sp.vx_m_s,
+                    "vy_m_s": sp.vy_m_s,
+                    "vz_m_s": sp.vz_m_s,
+                    "yaw_rate_rad_s": sp.yaw_rate_rad_s,
+                    "active": sp.active,
+                    "reason": sp.reason,
+                },
+                "sent": list(s.last_sent),
+                **s.diagnostics,
+            }
+        if tel is not None:
+            out["vehicle"] = {
+                "mode": tel.mode,
+                "armed": tel.armed,
+                "yaw_rad": tel.yaw_rad,
+                "north_m": tel.north_m,
+                "east_m": tel.east_m,
+                "down_m": tel.down_m,
+                "height_agl_m": tel.height_agl_m,
+            }
+        return out
+
+    def _publish(self, sp: Setpoint, made_s: float) -> None:
+        diag = self._diagnostics()
+        with self._lock:
+            if sp.follow_state.value != self._s.follow_state:
+                self._s.state_changes.append((made_s, f"follow {sp.follow_state.value}"))
+            self._s.setpoint = sp
+            self._s.setpoint_made_s = made_s
+            self._s.follow_state = sp.follow_state.value
+            self._s.diagnostics = diag
+
+    def _diagnostics(self) -> dict[str, float]:
+        fn = getattr(self.controller, "diagnostics", None)
+        return dict(fn()) if callable(fn) else {}
+
+    # -- streamer / watchdog ------------------------------------------------------------------------
+    def _stream_loop(self) -> None:
+        period_s = 1.0 / self.cfg.rate_hz
+        next_s = self.clock.now_s()
+        try:
+            while True:
+                with self._lock:
+                    stopping = self._s.stop_requested
+                if stopping:
+                    break
+                self._stream_tick(self.clock.now_s())
+                for tick in self.tickers:
+                    tick()
+                next_s += period_s
+                now = self.clock.now_s()
+                if next_s < now - period_s:  # fell behind (slow machine): do not burst to catch up
+                    next_s = now
+                self.clock.sleep(next_s - now)
+        except Exception:
+            log.exception("streamer failed")
+        finally:
+            self._streamer_done.set()
+
+    def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
+        try:
+            self.link.send_velocity_body(*values)
+        except (OSError, ValueError) as exc:
+            log.warning("setpoint send failed: %s", exc)
+            return
+        self.setpoints_sent += 1
+        if values == ZERO:
+            self.zero_setpoints_sent += 1
+        self.rates.tick("setpoint", now_s)
+        with self._lock:
+            self._s.last_sent = values
+
+    def _stream_tick(self, now_s: float) -> None:
+        tel = self.link.telemetry()
+        link_ok = tel is not None and now_s - tel.heartbeat_t_s <= self.cfg.heartbeat_timeout_s
+        send: tuple[float, float, float, float] | None = None
+        request_mode = False
+        with self._lock:
+            s = self._s
+            if not link_ok and s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING):
+                self._stop_commanding_locked(DaemonState.LINK_LOST, "vehicle heartbeat lost")
+            elif link_ok and tel is not None:
+                send, request_mode = self._decide_locked(tel, now_s)
+            if send is None and now_s < s.burst_until_s:
+                send = ZERO
+        if send is not None:
+            self._send(send, now_s)
+        if request_mode:
+            try:
+                self.link.request_follow_mode()
+            except OSError as exc:
+                log.warning("mode request failed: %s", exc)
+
+    def _decide_locked(
+        self, tel: Telemetry, now_s: float
+    ) -> tuple[tuple[float, float, float, float] | None, bool]:
+        s = self._s
+        if s.state == DaemonState.FOLLOWING:
+            if not tel.in_follow_mode or not tel.armed:
+                self._stop_commanding_locked(DaemonState.PILOT, f"vehicle left the follow mode ({tel.mode})")
+                return None, False
+            return self._current_setpoint_locked(now_s), False
+        if s.state != DaemonState.ENGAGING:
+            return None, False
+        if tel.in_follow_mode and tel.armed:
+            self._set_state_locked(DaemonState.FOLLOWING, f"vehicle in {tel.mode}")
+            return self._current_setpoint_locked(now_s), False
+        want_request = (
+            self.cfg.request_mode and tel.armed and now_s - s.last_mode_request_s >= self.cfg.mode_retry_s
+        )
+        if tel.autopilot == "px4":
+            # PX4 refuses OFFBOARD unless setpoints already stream: pre-stream zeros
+            ready = now_s - s.engaged_s >= self.cfg.px4_prestream_s
+            if want_request and ready:
+                s.last_mode_request_s = now_s
+                return ZERO, True
+            return ZERO, False
+        if want_request:
+            s.last_mode_request_s = now_s
+            return None, True
+        return None, False
+
+    def _current_setpoint_locked(self, now_s: float) -> tuple[float, float, float, float]:
+        s = self._s
+        sp = s.setpoint
+        if sp is None or now_s - s.setpoint_made_s > self.cfg.setpoint_timeout_s:
+            return ZERO  # tracker or camera stalled: stop rather than fly an old command
+        if not sp.active or sp.follow_state in (
+            FollowState.HOLD,
+            FollowState.GIVE_UP,
+            FollowState.DISENGAGED,
+        ):
+            return ZERO
+        values, note = guard_setpoint(sp, self.cfg)
+        if note:
+            log.warning("%s: %s", note, sp)
+        return values
+
+    # -- shutdown -----------------------------------------------------------------------------------
+    def _shutdown(self) -> None:
+        with self._lock:
+            was_commanding = self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING)
+            self._s.stop_requested = True
+            self._set_state_locked(DaemonState.STOPPED, "shutdown")
+        self._streamer_done.wait(timeout=2.0)
+        tel = self.link.telemetry()
+        if was_commanding or (tel is not None and tel.in_follow_mode):
+            period_s = 1.0 / self.cfg.rate_hz
+            end_s = self.clock.now_s() + self.cfg.stop_burst_s
+            while self.clock.now_s() < end_s:
+                self._send(ZERO, self.clock.now_s())
+                self.clock.sleep(period_s)
+        log.info(
+            "daemon stopped: %d frames, %d setpoints (%d zero)",
+            self.frames_processed,
+            self.setpoints_sent,
+            self.zero_setpoints_sent,
+        )

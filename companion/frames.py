@@ -1,0 +1,293 @@
+"""Frame sources, capture thread and the one-slot mailbox that keeps only the newest frame."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from companion.clock import Clock, MonotonicClock
+from tracker.types import Box
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One captured RGB image; ``t_capture_s`` is the daemon clock at capture.
+
+    ``truth_box`` is only set by simulated sources (the world's ground truth, None when the target is
+    not visible) and is read only by the oracle tracker and the logs.
+    """
+
+    image_rgb: np.ndarray
+    t_capture_s: float
+    index: int
+    truth_box: Box | None = None
+
+
+class FrameReader(Protocol):
+    """A source of raw images. ``read`` returns None for a failed/empty read; raises EOFError at the end."""
+
+    def open(self) -> None: ...
+
+    def read(self) -> tuple[np.ndarray | None, Box | None]: ...
+
+    def close(self) -> None: ...
+
+    @property
+    def live(self) -> bool: ...
+
+
+def valid_image(img: object) -> bool:
+    return (
+        isinstance(img, np.ndarray)
+        and img.dtype == np.uint8
+        and img.ndim == 3
+        and img.shape[2] == 3
+        and img.shape[0] >= 16
+        and img.shape[1] >= 16
+    )
+
+
+class OpenCVReader:
+    """Camera index, device path, video file, RTSP/HTTP URL or ``gst:`` GStreamer pipeline."""
+
+    def __init__(self, spec: str, width_px: int = 0, height_px: int = 0) -> None:
+        self.spec = spec
+        self.width_px = width_px
+        self.height_px = height_px
+        self._cap: cv2.VideoCapture | None = None
+        self._live = spec.isdigit() or spec.startswith(("/dev/", "rtsp://", "http://", "https://", "gst:"))
+
+    @property
+    def live(self) -> bool:
+        return self._live
+
+    def open(self) -> None:
+        if self.spec.isdigit():
+            cap = cv2.VideoCapture(int(self.spec))
+        elif self.spec.startswith("gst:"):
+            cap = cv2.VideoCapture(self.spec[4:], cv2.CAP_GSTREAMER)
+        else:
+            cap = cv2.VideoCapture(self.spec)
+        if not cap.isOpened():
+            cap.release()
+            raise OSError(f"cannot open camera source {self.spec!r}")
+        if self._live and self.width_px and self.height_px:
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width_px)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height_px)
+        self._cap = cap
+
+    def read(self) -> tuple[np.ndarray | None, Box | None]:
+        if self._cap is None:
+            raise OSError("source not open")
+        ok, bgr = self._cap.read()
+        if not ok:
+            if not self._live:
+                raise EOFError(self.spec)
+            return None, None
+        if not valid_image(bgr):
+            return None, None
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+class ImageFolderReader:
+    """Sorted images of a folder; unreadable files come back as failed reads."""
+
+    live = False
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        self._files: list[Path] = []
+        self._next = 0
+
+    def open(self) -> None:
+        files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise OSError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {self.folder}")
+        self._files = files
+        self._next = 0
+
+    def read(self) -> tuple[np.ndarray | None, Box | None]:
+        if self._next >= len(self._files):
+            raise EOFError(str(self.folder))
+        path = self._files[self._next]
+        self._next += 1
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if not valid_image(bgr):
+            log.warning("unreadable image %s", path)
+            return None, None
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None
+
+    def close(self) -> None:
+        self._files = []
+
+
+def make_reader(spec: str, width_px: int = 0, height_px: int = 0) -> FrameReader:
+    """Pick the reader for a ``camera.source`` string (the simulator is wired by the daemon)."""
+    if Path(spec).is_dir():
+        return ImageFolderReader(spec)
+    return OpenCVReader(spec, width_px, height_px)
+
+
+class Mailbox:
+    """One slot: ``put`` replaces what is there (counting it as dropped), ``get`` takes the newest."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: Frame | None = None
+        self.dropped = 0
+        self.closed = False
+
+    def put(self, frame: Frame) -> None:
+        with self._cond:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = frame
+            self._cond.notify_all()
+
+    def get(self, timeout_s: float) -> Frame | None:
+        """Newest frame, or None after ``timeout_s`` (wall seconds) or when closed and empty."""
+        with self._cond:
+            if self._item is None and not self.closed:
+                self._cond.wait(timeout_s)
+            item, self._item = self._item, None
+            self._cond.notify_all()
+            return item
+
+    def wait_empty(self, timeout_s: float) -> bool:
+        with self._cond:
+            if self._item is not None and not self.closed:
+                self._cond.wait(timeout_s)
+            return self._item is None
+
+    def close(self) -> None:
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+
+@dataclass
+class CaptureStats:
+    captured: int = 0
+    bad: int = 0
+    reconnects: int = 0
+    ended: bool = False
+
+
+class CaptureThread(threading.Thread):
+    """Reads frames, timestamps them at capture, and posts the newest into a mailbox.
+
+    Live sources that fail are reopened with exponential backoff; bad frames are skipped and counted.
+    ``lockstep`` waits for the consumer to take each frame (replays); ``period_s`` paces files/folders.
+    """
+
+    def __init__(
+        self,
+        reader: FrameReader,
+        mailbox: Mailbox,
+        *,
+        clock: Clock | None = None,
+        period_s: float = 0.0,
+        lockstep: bool = False,
+        loop: bool = False,
+        reconnect_initial_s: float = 0.5,
+        reconnect_max_s: float = 8.0,
+        on_frame: Callable[[Frame], None] | None = None,
+    ) -> None:
+        super().__init__(name="capture", daemon=True)
+        self.reader = reader
+        self.mailbox = mailbox
+        self.clock = clock or MonotonicClock()
+        self.period_s = period_s
+        self.lockstep = lockstep
+        self.loop = loop
+        self.reconnect_initial_s = reconnect_initial_s
+        self.reconnect_max_s = reconnect_max_s
+        self.on_frame = on_frame
+        self.stats = CaptureStats()
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _open_with_backoff(self) -> bool:
+        wait_s = self.reconnect_initial_s
+        while not self._stop.is_set():
+            try:
+                self.reader.open()
+                return True
+            except OSError as exc:
+                if not self.reader.live:
+                    raise
+                log.warning("camera unavailable (%s); retrying in %.1f s", exc, wait_s)
+                self.stats.reconnects += 1
+                self._stop.wait(wait_s)
+                wait_s = min(wait_s * 2.0, self.reconnect_max_s)
+        return False
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except Exception:
+            log.exception("capture thread failed")
+        finally:
+            self.stats.ended = True
+            self.reader.close()
+            self.mailbox.close()
+
+    def _run(self) -> None:
+        if not self._open_with_backoff():
+            return
+        consecutive_bad = 0
+        next_t = self.clock.now_s()
+        while not self._stop.is_set():
+            try:
+                image, truth = self.reader.read()
+            except EOFError:
+                if not self.loop:
+                    log.info("frame source ended after %d frames", self.stats.captured)
+                    return
+                self.reader.close()
+                self.reader.open()
+                continue
+            t_capture_s = self.clock.now_s()
+            if image is None or not valid_image(image):
+                self.stats.bad += 1
+                consecutive_bad += 1
+                if self.reader.live and consecutive_bad >= 30:
+                    log.warning("camera returns no frames; reopening")
+                    self.reader.close()
+                    consecutive_bad = 0
+                    if not self._open_with_backoff():
+                        return
+                continue
+            consecutive_bad = 0
+            frame = Frame(
+                image_rgb=image, t_capture_s=t_capture_s, index=self.stats.captured, truth_box=truth
+            )
+            self.stats.captured += 1
+            if self.on_frame is not None:
+                self.on_frame(frame)
+            if self.lockstep:
+                while not self.mailbox.wait_empty(0.1):
+                    if self._stop.is_set():
+                        return
+            self.mailbox.put(frame)
+            if self.period_s > 0:
+                next_t += self.period_s
+                self.clock.sleep(next_t - self.clock.now_s())

@@ -1,0 +1,173 @@
+"""MAVSDK 4.x backend (``pip install mavsdk``): offboard velocity-body setpoints and telemetry callbacks.
+
+MAVSDK speaks to the vehicle itself, so this backend carries no camera component on the vehicle link;
+the camera component still runs on ``mavlink.operator_url``. ``url`` is a MAVSDK connection URL
+(``udpin://127.0.0.1:14550``); pymavlink-style ``udpin:HOST:PORT`` is converted.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import replace
+from typing import Any
+
+from companion.clock import Clock, MonotonicClock
+from companion.link.base import FOLLOW_MODES, AttitudeHistory, AttitudeSample, LinkError, Telemetry
+
+log = logging.getLogger(__name__)
+
+
+def mavsdk_url(url: str) -> str:
+    """``udpin:127.0.0.1:14550`` -> ``udpin://127.0.0.1:14550``; serial device -> ``serial://dev:baud``."""
+    if "://" in url:
+        return url
+    scheme, sep, rest = url.partition(":")
+    if sep and scheme in ("udpin", "udpout", "tcp", "tcpin", "tcpout", "udp"):
+        scheme = {"udp": "udpin", "tcp": "tcpout"}.get(scheme, scheme)
+        return f"{scheme}://{rest}"
+    return f"serial://{url}"
+
+
+class MavsdkLink:
+    def __init__(
+        self,
+        url: str,
+        *,
+        baud: int = 921600,
+        sysid: int = 1,
+        compid: int = 191,
+        autopilot: str = "auto",
+        wait_heartbeat_s: float = 30.0,
+        clock: Clock | None = None,
+    ) -> None:
+        self.url = mavsdk_url(url) if not url.startswith("/dev/") else f"serial://{url}:{baud}"
+        self.sysid = sysid
+        self.compid = compid
+        self.forced_autopilot = autopilot
+        self.wait_heartbeat_s = wait_heartbeat_s
+        self.clock = clock or MonotonicClock()
+        self.attitude = AttitudeHistory()
+        self._lock = threading.Lock()
+        self._telemetry: Telemetry | None = None
+        self._stop = threading.Event()
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._offboard: Any = None
+        self._telemetry_plugin: Any = None
+        self._offboard_started = False
+        self._setpoint_cls: Any = None
+        self._poll: threading.Thread | None = None
+        self.setpoints_sent = 0
+
+    def start(self) -> None:
+        try:
+            from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk
+            from mavsdk.plugins.offboard import Offboard, VelocityBodyYawspeed
+            from mavsdk.plugins.telemetry import Telemetry as MavsdkTelemetry
+        except ImportError as exc:
+            raise LinkError(
+                "mavlink.backend 'mavsdk' needs the mavsdk 4.x package (pip install mavsdk)"
+            ) from exc
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        cfg.system_id = self.sysid
+        cfg.component_id = self.compid  # MAVSDK 4.x would otherwise use 195
+        self._mavsdk = Mavsdk(cfg)
+        result = self._mavsdk.add_any_connection(self.url)
+        log.info("mavsdk connection %s: %s", self.url, result)
+        system = self._mavsdk.first_autopilot(timeout_s=self.wait_heartbeat_s)
+        if system is None:
+            raise LinkError(f"no vehicle heartbeat on {self.url} within {self.wait_heartbeat_s:.1f} s")
+        self._system = system
+        if self.forced_autopilot != "auto":
+            autopilot = self.forced_autopilot
+        else:
+            kind = system.autopilot_type()
+            autopilot = {Autopilot.PX4: "px4", Autopilot.ARDUPILOT: "ardupilot"}.get(kind, "unknown")
+        now = self.clock.now_s()
+        self._telemetry = Telemetry(heartbeat_t_s=now, autopilot=autopilot, mode="UNKNOWN", armed=False)
+        self._setpoint_cls = VelocityBodyYawspeed
+        self._offboard = Offboard(system)
+        tel = MavsdkTelemetry(system)
+        self._telemetry_plugin = tel
+        tel.subscribe_flight_mode(lambda mode, _ud: self._on_mode(mode.name))
+        tel.subscribe_armed(lambda armed, _ud: self._update(armed=bool(armed)))
+        tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
+        tel.subscribe_position_velocity_ned(lambda pv, _ud: self._on_position(pv))
+        self._poll = threading.Thread(target=self._poll_connected, name="mavsdk-poll", daemon=True)
+        self._poll.start()
+
+    def _update(self, **values: Any) -> None:
+        with self._lock:
+            if self._telemetry is not None:
+                self._telemetry = replace(self._telemetry, **values)
+
+    def _on_mode(self, name: str) -> None:
+        with self._lock:
+            autopilot = self._telemetry.autopilot if self._telemetry else "unknown"
+        # MAVSDK reports ArduPilot GUIDED as OFFBOARD: use the autopilot's own name for the follow mode
+        mode = FOLLOW_MODES.get(autopilot, name) if name == "OFFBOARD" else name
+        self._update(mode=mode)
+        if name != "OFFBOARD":
+            self._offboard_started = False
+
+    def _on_attitude(self, e: Any) -> None:
+        now = self.clock.now_s()
+        roll, pitch, yaw = (math.radians(v) for v in (e.roll_deg, e.pitch_deg, e.yaw_deg))
+        self.attitude.add(AttitudeSample(now, roll, pitch, yaw))
+        self._update(roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, attitude_t_s=now)
+
+    def _on_position(self, pv: Any) -> None:
+        p, v = pv.position, pv.velocity
+        self._update(
+            north_m=p.north_m,
+            east_m=p.east_m,
+            down_m=p.down_m,
+            vn_m_s=v.north_m_s,
+            ve_m_s=v.east_m_s,
+            vd_m_s=v.down_m_s,
+            position_t_s=self.clock.now_s(),
+            height_agl_m=-p.down_m,
+        )
+
+    def _poll_connected(self) -> None:
+        # MAVSDK hides heartbeats; its "connected" flag (heartbeats within its own timeout) stands in
+        while not self._stop.is_set():
+            if self._system is not None and self._system.is_connected():
+                self._update(heartbeat_t_s=self.clock.now_s())
+            self._stop.wait(0.1)
+
+    def telemetry(self) -> Telemetry | None:
+        with self._lock:
+            return self._telemetry
+
+    def send_velocity_body(
+        self, forward_m_s: float, right_m_s: float, down_m_s: float, yaw_rate_rad_s: float
+    ) -> None:
+        values = (forward_m_s, right_m_s, down_m_s, yaw_rate_rad_s)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"non-finite setpoint {values}")
+        sp = self._setpoint_cls(forward_m_s, right_m_s, down_m_s, math.degrees(yaw_rate_rad_s))
+        self._offboard.set_velocity_body(sp)
+        self.setpoints_sent += 1
+
+    def request_follow_mode(self) -> None:
+        if self._offboard_started:
+            return
+        # offboard.start() blocks until the vehicle answers: keep it off the streamer thread
+        threading.Thread(target=self._start_offboard, name="mavsdk-offboard", daemon=True).start()
+
+    def _start_offboard(self) -> None:
+        try:
+            self._offboard.start()
+            self._offboard_started = True
+        except Exception as exc:
+            log.warning("offboard start refused: %s", exc)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._poll is not None:
+            self._poll.join(timeout=1.0)
+        if self._mavsdk is not None:
+            self._mavsdk.destroy()

@@ -1,0 +1,301 @@
+"""pymavlink backend: heartbeats as an onboard computer, telemetry, mode requests, body-frame setpoints."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+from pymavlink import mavutil
+
+import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
+from companion.clock import Clock, MonotonicClock
+from companion.link.base import AttitudeHistory, AttitudeSample, LinkError, Telemetry
+from companion.tlog import TlogWriter
+
+log = logging.getLogger(__name__)
+mavlink = mavutil.mavlink
+
+FRAME_BODY_NED = 8
+MASK_VELOCITY_YAW_RATE = 1479
+COMPANION_HEARTBEAT_S = 1.0
+
+Handler = Callable[[Any, "Sender"], None]
+
+
+class Sender:
+    """A MAVLink encoder for one of our components, writing through a shared connection under a lock."""
+
+    def __init__(
+        self, conn: Any, lock: threading.Lock, sysid: int, compid: int, tlog: TlogWriter | None
+    ) -> None:
+        self.mav = mavlink.MAVLink(conn, srcSystem=sysid, srcComponent=compid)
+        if tlog is not None:
+            self.mav.set_send_callback(tlog.write)
+        self.lock = lock
+        self.compid = compid
+
+    def send(self, method: str, *args: Any, **kwargs: Any) -> None:
+        """``send("heartbeat_send", ...)``: calls the encoder's ``*_send`` under the connection lock."""
+        with self.lock:
+            getattr(self.mav, method)(*args, **kwargs)
+
+
+def open_connection(url: str, baud: int, sysid: int, compid: int) -> Any:
+    try:
+        return mavutil.mavlink_connection(
+            url, baud=baud, source_system=sysid, source_component=compid, autoreconnect=url.startswith("tcp")
+        )
+    except Exception as exc:
+        raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from exc
+
+
+def decode_autopilot(hb: Any) -> str:
+    if hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return "ardupilot"
+    if hb.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        return "px4"
+    return "unknown"
+
+
+class PymavlinkLink:
+    """One connection to the vehicle; a receive thread keeps ``telemetry()`` current."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        baud: int = 921600,
+        sysid: int = 1,
+        compid: int = 191,
+        autopilot: str = "auto",
+        wait_heartbeat_s: float = 30.0,
+        clock: Clock | None = None,
+        tlog: TlogWriter | None = None,
+    ) -> None:
+        self.url = url
+        self.baud = baud
+        self.sysid = sysid
+        self.compid = compid
+        self.forced_autopilot = autopilot
+        self.wait_heartbeat_s = wait_heartbeat_s
+        self.clock = clock or MonotonicClock()
+        self.tlog = tlog
+        self.attitude = AttitudeHistory()
+        self.target_system = 1
+        self.target_component = 1
+        self.handlers: list[Handler] = []
+        self.acks: dict[int, int] = {}
+        self._conn: Any = None
+        self._lock = threading.Lock()
+        self._state_lock = threading.Lock()
+        self._telemetry: Telemetry | None = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.sender: Sender | None = None
+        self.setpoints_sent = 0
+
+    # -- setup -------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._conn = open_connection(self.url, self.baud, self.sysid, self.compid)
+        self.sender = self.make_sender(self.compid)
+        hb_thread = threading.Thread(target=self._heartbeat_loop, name="mav-heartbeat", daemon=True)
+        hb_thread.start()
+        self._threads.append(hb_thread)
+        self._wait_vehicle()
+        rx = threading.Thread(target=self._rx_loop, name="mav-rx", daemon=True)
+        rx.start()
+        self._threads.append(rx)
+        log.info(
+            "vehicle %d/%d (%s) in %s",
+            self.target_system,
+            self.target_component,
+            self._telemetry.autopilot if self._telemetry else "?",
+            self._telemetry.mode if self._telemetry else "?",
+        )
+
+    def make_sender(self, compid: int) -> Sender:
+        if self._conn is None:
+            raise LinkError("link not started")
+        return Sender(self._conn, self._lock, self.sysid, compid, self.tlog)
+
+    def _wait_vehicle(self) -> None:
+        deadline = self.clock.now_s() + self.wait_heartbeat_s
+        while self.clock.now_s() < deadline and not self._stop.is_set():
+            msg = self._conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            if self.tlog is not None:
+                self.tlog.write(msg)
+            if mavutil.probably_vehicle_heartbeat(msg):
+                self.target_system = msg.get_srcSystem()
+                self.target_component = msg.get_srcComponent()
+                self._on_heartbeat(msg)
+                return
+        raise LinkError(f"no vehicle heartbeat on {self.url} within {self.wait_heartbeat_s:.1f} s")
+
+    # -- threads -----------------------------------------------------------------------------------
+    def _heartbeat_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                assert self.sender is not None
+                self.sender.send(
+                    "heartbeat_send",
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
+                )
+            except OSError as exc:
+                log.warning("heartbeat send failed: %s", exc)
+            self._stop.wait(COMPANION_HEARTBEAT_S / getattr(self.clock, "speed", 1.0))
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(blocking=True, timeout=0.1)
+            except OSError as exc:
+                log.warning("receive failed: %s", exc)
+                self._stop.wait(0.1)
+                continue
+            if msg is None:
+                continue
+            if msg.get_type() == "BAD_DATA":
+                continue
+            if self.tlog is not None:
+                self.tlog.write(msg)
+            try:
+                self._dispatch(msg)
+            except Exception:
+                log.exception("error handling %s", msg.get_type())
+
+    def _dispatch(self, msg: Any) -> None:
+        kind = msg.get_type()
+        from_vehicle = msg.get_srcSystem() == self.target_system and (
+            msg.get_srcComponent() == self.target_component
+        )
+        if from_vehicle:
+            if kind == "HEARTBEAT":
+                self._on_heartbeat(msg)
+            elif kind == "ATTITUDE":
+                self._on_attitude(msg)
+            elif kind == "LOCAL_POSITION_NED":
+                self._on_local_position(msg)
+            elif kind == "GLOBAL_POSITION_INT":
+                self._update(height_agl_m=msg.relative_alt / 1000.0)
+            elif kind == "DISTANCE_SENSOR" and msg.current_distance > 0:
+                self._update(height_agl_m=msg.current_distance / 100.0)
+            elif kind == "COMMAND_ACK":
+                self.acks[msg.command] = msg.result
+        assert self.sender is not None
+        for handler in self.handlers:
+            handler(msg, self.sender)
+
+    # -- telemetry ---------------------------------------------------------------------------------
+    def _on_heartbeat(self, hb: Any) -> None:
+        autopilot = decode_autopilot(hb) if self.forced_autopilot == "auto" else self.forced_autopilot
+        now = self.clock.now_s()
+        mode = mavutil.mode_string_v10(hb)
+        armed = bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        with self._state_lock:
+            if self._telemetry is None:
+                self._telemetry = Telemetry(heartbeat_t_s=now, autopilot=autopilot, mode=mode, armed=armed)
+            else:
+                self._telemetry = replace(
+                    self._telemetry, heartbeat_t_s=now, autopilot=autopilot, mode=mode, armed=armed
+                )
+
+    def _update(self, **values: float) -> None:
+        with self._state_lock:
+            if self._telemetry is not None:
+                self._telemetry = replace(self._telemetry, **values)
+
+    def _on_attitude(self, msg: Any) -> None:
+        now = self.clock.now_s()
+        self.attitude.add(AttitudeSample(now, msg.roll, msg.pitch, msg.yaw))
+        self._update(
+            roll_rad=msg.roll,
+            pitch_rad=msg.pitch,
+            yaw_rad=msg.yaw,
+            yaw_rate_rad_s=msg.yawspeed,
+            attitude_t_s=now,
+        )
+
+    def _on_local_position(self, msg: Any) -> None:
+        self._update(
+            north_m=msg.x,
+            east_m=msg.y,
+            down_m=msg.z,
+            vn_m_s=msg.vx,
+            ve_m_s=msg.vy,
+            vd_m_s=msg.vz,
+            position_t_s=self.clock.now_s(),
+        )
+        with self._state_lock:
+            if self._telemetry is not None and not math.isfinite(self._telemetry.height_agl_m):
+                self._telemetry = replace(self._telemetry, height_agl_m=-msg.z)
+
+    def telemetry(self) -> Telemetry | None:
+        with self._state_lock:
+            return self._telemetry
+
+    # -- commands ----------------------------------------------------------------------------------
+    def send_velocity_body(
+        self, forward_m_s: float, right_m_s: float, down_m_s: float, yaw_rate_rad_s: float
+    ) -> None:
+        values = (forward_m_s, right_m_s, down_m_s, yaw_rate_rad_s)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"non-finite setpoint {values}")  # the caller's guard already zeroed these
+        assert self.sender is not None
+        t_ms = int(self.clock.now_s() * 1000) & 0xFFFFFFFF
+        self.sender.send(
+            "set_position_target_local_ned_send",
+            t_ms,
+            self.target_system,
+            self.target_component,
+            FRAME_BODY_NED,
+            MASK_VELOCITY_YAW_RATE,
+            0.0,
+            0.0,
+            0.0,
+            forward_m_s,
+            right_m_s,
+            down_m_s,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            yaw_rate_rad_s,
+        )
+        self.setpoints_sent += 1
+
+    def request_follow_mode(self) -> None:
+        tel = self.telemetry()
+        autopilot = tel.autopilot if tel else self.forced_autopilot
+        assert self.sender is not None
+        # custom mode flag, then PX4 main mode OFFBOARD (6) or ArduCopter GUIDED (4)
+        params = (1.0, 6.0, 0.0) if autopilot == "px4" else (1.0, 4.0, 0.0)
+        self.acks.pop(mavlink.MAV_CMD_DO_SET_MODE, None)
+        self.sender.send(
+            "command_long_send",
+            self.target_system,
+            self.target_component,
+            mavlink.MAV_CMD_DO_SET_MODE,
+            0,
+            *params,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        if self._conn is not None:
+            self._conn.close()

@@ -1,0 +1,118 @@
+"""Per-frame JSONL log and the optional annotated video."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+
+def _clean(value: Any) -> Any:
+    """JSON has no NaN/inf: write them as null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+class JsonlLog:
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = self.path.open("w", encoding="utf-8")
+        self._lock = threading.Lock()
+
+    def write(self, record: dict[str, Any]) -> None:
+        line = json.dumps(_clean(record), separators=(",", ":"))
+        with self._lock:
+            if not self._f.closed:
+                self._f.write(line + "\n")
+
+    def close(self) -> None:
+        with self._lock:
+            self._f.close()
+
+
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    with Path(path).open(encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+STATE_COLOURS = {
+    "tracking": (0, 220, 0),
+    "acquiring": (0, 200, 255),
+    "coasting": (255, 200, 0),
+    "hold": (255, 80, 0),
+    "give_up": (255, 0, 0),
+    "disengaged": (160, 160, 160),
+}
+
+
+def annotate(image_rgb: np.ndarray, record: dict[str, Any]) -> np.ndarray:
+    """Box, follow state, confidence and setpoint drawn on a copy of the frame (RGB)."""
+    out = image_rgb.copy()
+    colour = STATE_COLOURS.get(str(record.get("follow_state")), (255, 255, 255))
+    box = record.get("box")
+    if box is not None and record.get("tracker_state") not in (None, "lost"):
+        x, y, w, h = (round(v) for v in box)
+        cv2.rectangle(out, (x, y), (x + w, y + h), colour, 2)
+    truth = record.get("truth_box")
+    if truth is not None:
+        x, y, w, h = (round(v) for v in truth)
+        cv2.rectangle(out, (x, y), (x + w, y + h), (255, 0, 255), 1)
+    sp = record.get("setpoint") or {}
+    lines = [
+        f"{record.get('daemon_state', '?')} / {record.get('follow_state', '?')}  "
+        f"conf {record.get('confidence', 0) or 0:.2f}",
+        f"vx {sp.get('vx_m_s', 0):+.1f} vy {sp.get('vy_m_s', 0):+.1f} vz {sp.get('vz_m_s', 0):+.1f} m/s  "
+        f"yaw {math.degrees(sp.get('yaw_rate_rad_s', 0)):+.0f} deg/s",
+    ]
+    for i, text in enumerate(lines):
+        y = 22 + 22 * i
+        cv2.putText(out, text, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, text, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def draw_grid(image_rgb: np.ndarray, step_px: int = 100) -> np.ndarray:
+    """The frame with a labelled pixel grid, so an operator can read box coordinates off it."""
+    out = image_rgb.copy()
+    h, w = out.shape[:2]
+    for x in range(0, w, step_px):
+        cv2.line(out, (x, 0), (x, h - 1), (255, 255, 0), 1)
+        cv2.putText(out, str(x), (x + 2, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
+    for y in range(0, h, step_px):
+        cv2.line(out, (0, y), (w - 1, y), (255, 255, 0), 1)
+        cv2.putText(out, str(y), (2, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
+    return out
+
+
+class VideoLog:
+    """Annotated frames to an MP4 (opened at the first frame's size)."""
+
+    def __init__(self, path: str | Path, fps: float) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.fps = fps
+        self._writer: cv2.VideoWriter | None = None
+        self.frames = 0
+
+    def write(self, image_rgb: np.ndarray) -> None:
+        if self._writer is None:
+            h, w = image_rgb.shape[:2]
+            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+        self._writer.write(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None

@@ -1,0 +1,167 @@
+"""Operator commands (camera-tracking protocol), one code path for the GCS camera component and the CLI.
+
+``handle_command`` is a pure function of (command, context) -> (ack result, action): it touches no
+socket and no daemon state, so authorization can wrap it and fuzzers can drive it.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+# MAVLink ids used here (common.xml)
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_CAMERA_INFORMATION = 521
+MAV_CMD_IMAGE_START_CAPTURE = 2000
+MAV_CMD_CAMERA_TRACK_POINT = 2004
+MAV_CMD_CAMERA_TRACK_RECTANGLE = 2005
+MAV_CMD_CAMERA_STOP_TRACKING = 2010
+
+MSG_CAMERA_INFORMATION = 259
+MSG_VIDEO_STREAM_INFORMATION = 269
+MSG_CAMERA_TRACKING_IMAGE_STATUS = 275
+
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+
+SUPPORTED_MESSAGES = (MSG_CAMERA_INFORMATION, MSG_VIDEO_STREAM_INFORMATION, MSG_CAMERA_TRACKING_IMAGE_STATUS)
+
+
+@dataclass(frozen=True)
+class NormBox:
+    """Box in normalized image coordinates (0..1, origin top-left): corners (x0, y0) and (x1, y1)."""
+
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+
+    def to_pixels(self, width_px: int, height_px: int) -> tuple[float, float, float, float]:
+        """(x, y, w, h) in pixels."""
+        return (
+            self.x0 * width_px,
+            self.y0 * height_px,
+            (self.x1 - self.x0) * width_px,
+            (self.y1 - self.y0) * height_px,
+        )
+
+
+class ActionKind(enum.Enum):
+    SELECT = "select"  # start tracking ``box``
+    STOP = "stop"  # stop tracking and commanding
+    SEND_MESSAGE = "send_message"  # reply with message ``message_id`` once
+    SET_INTERVAL = "set_interval"  # stream ``message_id`` every ``interval_us`` (<= 0: off)
+    SNAPSHOT = "snapshot"  # save the current frame with a grid
+
+
+@dataclass(frozen=True)
+class Action:
+    kind: ActionKind
+    box: NormBox | None = None
+    tracking_mode: int = 0  # 1 point, 2 rectangle (CAMERA_TRACKING_MODE)
+    message_id: int = 0
+    interval_us: int = 0
+
+
+@dataclass(frozen=True)
+class CommandIn:
+    """A COMMAND_LONG/COMMAND_INT as received: id, the seven params, and who sent it to whom."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    source_system: int = 255
+    source_component: int = 190
+    target_component: int = 0
+
+
+@dataclass(frozen=True)
+class OperatorContext:
+    camera_compid: int = 100
+    image_width_px: int = 1280
+    image_height_px: int = 720
+    min_box_px: float = 4.0
+    point_default_radius: float = 0.04  # of image width, when TRACK_POINT sends radius 0
+    min_interval_us: int = 20_000  # fastest status stream we agree to (50 Hz)
+
+
+def _finite(*values: float) -> bool:
+    return all(isinstance(v, int | float) and math.isfinite(v) for v in values)
+
+
+def _camera_id_ok(value: float, ctx: OperatorContext) -> bool:
+    # 0 = all cameras, NaN = unset (older senders), 1 = first camera, or our compid
+    if not math.isfinite(value):
+        return True
+    return value in (0.0, 1.0, float(ctx.camera_compid))
+
+
+def rectangle_box(x0: float, y0: float, x1: float, y1: float, ctx: OperatorContext) -> NormBox | None:
+    """A valid, non-inverted box inside the image and at least ``min_box_px`` on each side, else None."""
+    if not _finite(x0, y0, x1, y1):
+        return None
+    if not (0.0 <= x0 < x1 <= 1.0 and 0.0 <= y0 < y1 <= 1.0):
+        return None
+    if (x1 - x0) * ctx.image_width_px < ctx.min_box_px or (y1 - y0) * ctx.image_height_px < ctx.min_box_px:
+        return None
+    return NormBox(x0, y0, x1, y1)
+
+
+def point_box(x: float, y: float, radius: float, ctx: OperatorContext) -> NormBox | None:
+    """Square box of half-side ``radius`` (fraction of image width) around the point, clipped to the image."""
+    if not _finite(x, y, radius) or not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0 and 0.0 <= radius <= 1.0):
+        return None
+    r = radius if radius > 0 else ctx.point_default_radius
+    half_w = r
+    half_h = r * ctx.image_width_px / ctx.image_height_px
+    return rectangle_box(
+        max(0.0, x - half_w), max(0.0, y - half_h), min(1.0, x + half_w), min(1.0, y + half_h), ctx
+    )
+
+
+def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | None]:
+    """COMMAND_ACK result for ``cmd`` and what the daemon should do (None: nothing)."""
+    p = cmd.params
+    if cmd.command == MAV_CMD_CAMERA_TRACK_RECTANGLE:
+        if not _camera_id_ok(p[4], ctx):
+            return DENIED, None
+        box = rectangle_box(p[0], p[1], p[2], p[3], ctx)
+        if box is None:
+            return DENIED, None
+        return ACCEPTED, Action(ActionKind.SELECT, box=box, tracking_mode=2)
+    if cmd.command == MAV_CMD_CAMERA_TRACK_POINT:
+        if not _camera_id_ok(p[3], ctx):
+            return DENIED, None
+        box = point_box(p[0], p[1], p[2], ctx)
+        if box is None:
+            return DENIED, None
+        return ACCEPTED, Action(ActionKind.SELECT, box=box, tracking_mode=1)
+    if cmd.command == MAV_CMD_CAMERA_STOP_TRACKING:
+        if not _camera_id_ok(p[0], ctx):
+            return DENIED, None
+        return ACCEPTED, Action(ActionKind.STOP)
+    if cmd.command == MAV_CMD_REQUEST_MESSAGE:
+        if not _finite(p[0]) or int(p[0]) not in SUPPORTED_MESSAGES:
+            return UNSUPPORTED, None
+        return ACCEPTED, Action(ActionKind.SEND_MESSAGE, message_id=int(p[0]))
+    if cmd.command == MAV_CMD_REQUEST_CAMERA_INFORMATION:
+        return ACCEPTED, Action(ActionKind.SEND_MESSAGE, message_id=MSG_CAMERA_INFORMATION)
+    if cmd.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+        if not _finite(p[0], p[1]) or int(p[0]) != MSG_CAMERA_TRACKING_IMAGE_STATUS:
+            return UNSUPPORTED, None
+        interval = int(p[1])
+        if interval == 0:
+            interval = 500_000  # "default rate": QGC's 2 Hz
+        if 0 < interval < ctx.min_interval_us:
+            return DENIED, None
+        return ACCEPTED, Action(
+            ActionKind.SET_INTERVAL,
+            message_id=MSG_CAMERA_TRACKING_IMAGE_STATUS,
+            interval_us=max(interval, -1),
+        )
+    if cmd.command == MAV_CMD_IMAGE_START_CAPTURE:
+        # single image only (param3 = 1 image, 0 would mean "until stopped")
+        if not _finite(p[2]) or int(p[2]) != 1:
+            return UNSUPPORTED, None
+        return ACCEPTED, Action(ActionKind.SNAPSHOT)
+    return UNSUPPORTED, None
