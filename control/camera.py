@@ -1,0 +1,73 @@
+"""Pinhole camera with OpenCV distortion: pixels to unit rays in the camera frame, and back."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from control.config import CameraConfig
+
+# Iterate the undistortion to convergence: OpenCV's default is 5 fixed iterations.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+
+
+class CameraModel:
+    """Intrinsics ``K`` and distortion ``dist`` for one image resolution."""
+
+    def __init__(self, cfg: CameraConfig) -> None:
+        w, h = cfg.width_px, cfg.height_px
+        if cfg.fx_px is not None:
+            fx = cfg.fx_px
+            fy = cfg.fy_px if cfg.fy_px is not None else fx
+        else:
+            fx = (w / 2.0) / math.tan(math.radians(cfg.hfov_deg) / 2.0)
+            fy = (h / 2.0) / math.tan(math.radians(cfg.vfov_deg) / 2.0) if cfg.vfov_deg is not None else fx
+            if cfg.fy_px is not None:
+                fy = cfg.fy_px
+        cx = cfg.cx_px if cfg.cx_px is not None else w / 2.0
+        cy = cfg.cy_px if cfg.cy_px is not None else h / 2.0
+        self.width_px = w
+        self.height_px = h
+        self.K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        self.dist = np.asarray(cfg.dist_coeffs, dtype=np.float64)
+        self._scaled: dict[tuple[int, int], npt.NDArray[np.float64]] = {}
+
+    @property
+    def fx_px(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy_px(self) -> float:
+        return float(self.K[1, 1])
+
+    def _k_for(self, image_size: tuple[int, int] | None) -> npt.NDArray[np.float64]:
+        if image_size is None or image_size == (self.width_px, self.height_px):
+            return self.K
+        if image_size not in self._scaled:
+            sx, sy = image_size[0] / self.width_px, image_size[1] / self.height_px
+            self._scaled[image_size] = np.diag([sx, sy, 1.0]) @ self.K
+        return self._scaled[image_size]
+
+    def rays(
+        self, points_px: npt.ArrayLike, image_size: tuple[int, int] | None = None
+    ) -> npt.NDArray[np.float64]:
+        """Unit rays (N, 3) through pixel points (N, 2) by undistortion, in the camera frame."""
+        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
+        k = self._k_for(image_size)
+        if self.dist.size:
+            norm = cv2.undistortPoints(pts, k, self.dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+        else:
+            norm = cv2.undistortPoints(pts, k, None).reshape(-1, 2)
+        rays = np.concatenate([norm, np.ones((norm.shape[0], 1))], axis=1)
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def project(self, rays_cam: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Pixels (N, 2) of camera-frame directions (N, 3) with z > 0 (for simulations and tests)."""
+        pts = np.asarray(rays_cam, dtype=np.float64).reshape(-1, 3)
+        out, _ = cv2.projectPoints(
+            pts, np.zeros(3), np.zeros(3), self.K, self.dist if self.dist.size else None
+        )
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)

@@ -1,0 +1,362 @@
+"""Typed, validated configuration of ``control/`` (the daemon's ``control:`` YAML section).
+
+Every option documents itself in its field metadata (``doc``, allowed range or choices), so a bad
+value fails at start with a message that names the field and what it accepts. Angles in the config
+are in degrees (``_deg``) because people write them; the code converts once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ControlConfigError(ValueError):
+    """A control configuration value is unknown, of the wrong type or out of range."""
+
+
+def _opt(
+    default: Any,
+    doc: str,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    choices: tuple[Any, ...] | None = None,
+) -> Any:
+    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "choices": choices})
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Camera model: intrinsics (fx/fy/cx/cy + OpenCV distortion) or fields of view, and the mount.
+
+    When ``fx_px`` is given the pinhole intrinsics are used (``fy_px`` defaults to ``fx_px``,
+    ``cx_px/cy_px`` to the image centre); otherwise ``hfov_deg`` (and ``vfov_deg``, default from the
+    aspect ratio with square pixels) describe an undistorted pinhole camera.
+    """
+
+    width_px: int = _opt(1280, "calibrated image width in pixels", lo=1, hi=16384)
+    height_px: int = _opt(720, "calibrated image height in pixels", lo=1, hi=16384)
+    fx_px: float | None = _opt(None, "focal length x in pixels (None = from hfov_deg)", lo=1.0, hi=1e6)
+    fy_px: float | None = _opt(
+        None, "focal length y in pixels (None = fx_px or from vfov_deg)", lo=1.0, hi=1e6
+    )
+    cx_px: float | None = _opt(None, "principal point x in pixels (None = width/2)", lo=-1e5, hi=1e5)
+    cy_px: float | None = _opt(None, "principal point y in pixels (None = height/2)", lo=-1e5, hi=1e5)
+    dist_coeffs: tuple[float, ...] = _opt(
+        (), "OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]); [] = none"
+    )
+    hfov_deg: float = _opt(90.0, "horizontal field of view, used when fx_px is None", lo=1.0, hi=170.0)
+    vfov_deg: float | None = _opt(None, "vertical field of view (None = square pixels)", lo=1.0, hi=170.0)
+    mount_roll_deg: float = _opt(0.0, "camera mount roll relative to the body", lo=-180.0, hi=180.0)
+    mount_pitch_deg: float = _opt(
+        -35.0, "camera mount pitch relative to the body (negative = looking down)", lo=-90.0, hi=90.0
+    )
+    mount_yaw_deg: float = _opt(
+        0.0, "camera mount yaw relative to the nose (positive = right)", lo=-180.0, hi=180.0
+    )
+    capture_latency_s: float = _opt(
+        0.05, "exposure-to-timestamp latency: attitude is taken at t_capture_s minus this", lo=0.0, hi=1.0
+    )
+
+
+@dataclass(frozen=True)
+class AttitudeConfig:
+    """Attitude history used to rotate rays at the frame's exposure time."""
+
+    history_s: float = _opt(2.0, "how much attitude history is kept", lo=0.1, hi=30.0)
+    max_extrapolation_s: float = _opt(
+        0.1, "an exposure time this far outside the history still uses the nearest sample", lo=0.0, hi=1.0
+    )
+    max_gap_s: float = _opt(
+        0.5, "two attitude samples further apart than this are not interpolated", lo=0.01, hi=5.0
+    )
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Kalman filter on azimuth, elevation (constant rate) and horizontal range (constant speed)."""
+
+    angle_sigma_deg: float = _opt(
+        0.5, "azimuth/elevation measurement noise at confidence 1 (std)", lo=0.001, hi=30.0
+    )
+    angle_accel_sigma_deg_s2: float = _opt(
+        20.0, "process noise: angular acceleration (std) of azimuth and elevation", lo=0.001, hi=1000.0
+    )
+    range_accel_sigma_m_s2: float = _opt(
+        3.0, "process noise: the target's acceleration along the line of sight (std)", lo=0.001, hi=100.0
+    )
+    initial_rate_sigma_deg_s: float = _opt(30.0, "initial angular-rate uncertainty (std)", lo=0.01, hi=1000.0)
+    initial_target_speed_sigma_m_s: float = _opt(
+        5.0, "initial uncertainty (std) of the target's speed along the line of sight", lo=0.01, hi=100.0
+    )
+    min_confidence_scale: float = _opt(
+        0.1, "measurement noise is divided by max(confidence, this)", lo=0.01, hi=1.0
+    )
+    gate_sigma: float = _opt(
+        4.0,
+        "innovation gate: a measurement more than this many sigmas (Mahalanobis) away is rejected",
+        lo=1.0,
+        hi=100.0,
+    )
+    reset_after_rejections: int = _opt(
+        8,
+        "this many rejected but confident measurements in a row restart the filter on the newest",
+        lo=1,
+        hi=1000,
+    )
+
+
+@dataclass(frozen=True)
+class TargetSize:
+    """Known physical size of a target class: ``size_m`` along the box ``axis``."""
+
+    axis: str = _opt("height", "which box side is measured", choices=("height", "width"))
+    size_m: float = _opt(1.7, "real extent along that axis", lo=0.05, hi=100.0)
+    depth_m: float = _opt(
+        0.4,
+        "horizontal depth seen along the line of sight (adds to the box height when looking down)",
+        lo=0.0,
+        hi=100.0,
+    )
+    size_rel_sigma: float = _opt(0.1, "relative uncertainty of the size (std / size)", lo=0.0, hi=1.0)
+
+
+def _default_targets() -> dict[str, TargetSize]:
+    return {
+        "person": TargetSize(axis="height", size_m=1.7, depth_m=0.4, size_rel_sigma=0.1),
+        "car": TargetSize(axis="width", size_m=1.8, depth_m=4.5, size_rel_sigma=0.15),
+    }
+
+
+@dataclass(frozen=True)
+class RangeConfig:
+    """Range from the flat-ground intersection fused with the box size of a known target class."""
+
+    default_class: str = _opt("person", "target class when the observation names none")
+    targets: dict[str, TargetSize] = field(
+        default_factory=_default_targets,
+        metadata={"doc": "known sizes per class: {name: {axis, size_m, depth_m, size_rel_sigma}}"},
+    )
+    box_sigma_px: float = _opt(2.0, "box edge noise (std) in pixels", lo=0.0, hi=100.0)
+    height_sigma_m: float = _opt(0.3, "height-above-ground noise (std)", lo=0.0, hi=100.0)
+    ground_rel_sigma: float = _opt(
+        0.05, "flat-ground model error (std / range): slopes, target's own height", lo=0.0, hi=1.0
+    )
+    min_depression_deg: float = _opt(
+        3.0, "the ground intersection is only used this far below the horizon", lo=0.1, hi=89.0
+    )
+    max_range_m: float = _opt(200.0, "range estimates beyond this are discarded", lo=1.0, hi=10000.0)
+    agreement_sigma: float = _opt(
+        3.0, "ground and size ranges further apart than this many combined sigmas disagree", lo=0.5, hi=100.0
+    )
+    prefer_on_disagreement: str = _opt(
+        "filter",
+        "on disagreement use the estimate closer to the filter ('filter'), or always one",
+        choices=("filter", "ground", "size"),
+    )
+
+
+@dataclass(frozen=True)
+class FollowConfig:
+    """Follow law and output limits."""
+
+    follow_distance_m: float = _opt(10.0, "desired horizontal distance to the target", lo=1.0, hi=200.0)
+    follow_height_m: float = _opt(8.0, "desired height above ground", lo=1.0, hi=500.0)
+    min_height_m: float = _opt(
+        3.0, "hard floor: never descend below this height above ground", lo=0.5, hi=500.0
+    )
+    floor_climb_m_s: float = _opt(0.5, "climb speed commanded while below the floor", lo=0.05, hi=10.0)
+    yaw_gain_per_s: float = _opt(2.0, "yaw rate per rad of azimuth error", lo=0.0, hi=20.0)
+    yaw_rate_ff_gain: float = _opt(1.0, "share of the filtered azimuth rate fed forward", lo=0.0, hi=2.0)
+    yaw_deadband_deg: float = _opt(0.5, "azimuth error ignored by the proportional term", lo=0.0, hi=30.0)
+    range_gain_per_s: float = _opt(1.2, "forward speed per metre of range error", lo=0.0, hi=20.0)
+    range_deadband_m: float = _opt(0.2, "range error ignored by the proportional term", lo=0.0, hi=50.0)
+    velocity_ff_gain: float = _opt(
+        1.0, "share of the target's estimated velocity along the line of sight fed forward", lo=0.0, hi=2.0
+    )
+    lateral_ff_gain: float = _opt(
+        0.0,
+        "share of the target's velocity across the line of sight fed forward (0 = yaw only)",
+        lo=0.0,
+        hi=2.0,
+    )
+    follow_angle_deg: float | None = _opt(
+        None,
+        "keep this angle from the target's course (180 = behind, clockwise); None = any",
+        lo=-180.0,
+        hi=180.0,
+    )
+    follow_angle_gain_per_s: float = _opt(
+        0.3, "sideways speed per rad of follow-angle error per metre of range", lo=0.0, hi=10.0
+    )
+    follow_angle_min_speed_m_s: float = _opt(
+        1.0, "the target's course is only trusted above this speed", lo=0.0, hi=50.0
+    )
+    height_gain_per_s: float = _opt(0.8, "vertical speed per metre of height error", lo=0.0, hi=20.0)
+    height_deadband_m: float = _opt(0.2, "height error ignored", lo=0.0, hi=50.0)
+    max_horizontal_speed_m_s: float = _opt(
+        10.0, "limit on the horizontal speed (vector norm)", lo=0.0, hi=50.0
+    )
+    max_climb_m_s: float = _opt(2.0, "limit on the upward speed", lo=0.0, hi=20.0)
+    max_descent_m_s: float = _opt(1.5, "limit on the downward speed", lo=0.0, hi=20.0)
+    max_yaw_rate_deg_s: float = _opt(60.0, "limit on the yaw rate", lo=0.0, hi=720.0)
+    max_horizontal_accel_m_s2: float = _opt(
+        4.0, "limit on the horizontal acceleration (norm)", lo=0.01, hi=50.0
+    )
+    max_vertical_accel_m_s2: float = _opt(2.0, "limit on the vertical acceleration", lo=0.01, hi=50.0)
+    max_yaw_accel_deg_s2: float = _opt(180.0, "limit on the yaw acceleration", lo=0.1, hi=10000.0)
+    max_horizontal_jerk_m_s3: float = _opt(8.0, "limit on the horizontal jerk (norm)", lo=0.01, hi=1000.0)
+    max_vertical_jerk_m_s3: float = _opt(5.0, "limit on the vertical jerk", lo=0.01, hi=1000.0)
+    max_yaw_jerk_deg_s3: float = _opt(1000.0, "limit on the yaw jerk", lo=0.1, hi=100000.0)
+    max_tick_s: float = _opt(
+        0.5,
+        "a gap between ticks longer than this restarts the limiters from the last output",
+        lo=0.01,
+        hi=10.0,
+    )
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Lost-target state machine timing and thresholds."""
+
+    min_confidence: float = _opt(0.3, "frames below this confidence count as missing", lo=0.0, hi=1.0)
+    reacquire_confidence: float = _opt(0.6, "confidence needed by the re-acquire frames", lo=0.0, hi=1.0)
+    reacquire_frames: int = _opt(5, "consecutive confident frames needed to (re-)acquire", lo=1, hi=1000)
+    loss_timeout_s: float = _opt(
+        0.3, "no good frame for this long while TRACKING starts COASTING", lo=0.01, hi=10.0
+    )
+    coast_time_s: float = _opt(
+        1.5, "COASTING lasts this long after the last good frame, then HOLD", lo=0.0, hi=30.0
+    )
+    give_up_time_s: float = _opt(
+        10.0, "HOLD turns into GIVE_UP this long after the last good frame", lo=0.1, hi=3600.0
+    )
+    give_up_needs_confirm: bool = _opt(True, "after GIVE_UP only an operator confirm re-acquires")
+    max_observation_age_s: float = _opt(
+        0.5, "observations captured longer ago than this are stale and ignored", lo=0.01, hi=10.0
+    )
+    max_state_age_s: float = _opt(0.5, "vehicle state older than this is unsafe", lo=0.01, hi=10.0)
+    max_future_s: float = _opt(
+        0.05, "timestamps this far after now_s are accepted (clock jitter)", lo=0.0, hi=1.0
+    )
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Everything ``FollowController`` needs; build it with ``ControlConfig.from_dict``."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)  # camera model and mount
+    attitude: AttitudeConfig = field(default_factory=AttitudeConfig)  # attitude history and interpolation
+    filter: FilterConfig = field(default_factory=FilterConfig)  # bearing/range Kalman filter
+    range: RangeConfig = field(default_factory=RangeConfig)  # range estimation
+    follow: FollowConfig = field(default_factory=FollowConfig)  # follow law and limits
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)  # lost-target supervisor
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any] | None, camera: dict[str, Any] | None = None) -> ControlConfig:
+        """Validate a ``control:`` mapping; ``camera`` (e.g. the daemon's ``camera:`` section, only the
+        keys this camera model knows) gives defaults that ``control.camera`` overrides."""
+        raw = dict(raw or {})
+        if not isinstance(raw, dict):
+            raise ControlConfigError(f"control: expected a mapping, got {type(raw).__name__}")
+        if camera is not None:
+            known = {f.name for f in dataclasses.fields(CameraConfig)}
+            merged = {k: v for k, v in camera.items() if k in known}
+            sub = raw.get("camera") or {}
+            if not isinstance(sub, dict):
+                raise ControlConfigError("control.camera: expected a mapping")
+            merged.update(sub)
+            raw["camera"] = merged
+        cfg = _build(cls, raw, "control")
+        if isinstance(raw.get("range"), dict) and "targets" in raw["range"]:
+            # named classes replace or extend the built-in ones instead of dropping them
+            targets = {**_default_targets(), **cfg.range.targets}
+            cfg = dataclasses.replace(cfg, range=dataclasses.replace(cfg.range, targets=targets))
+        _check_consistency(cfg)
+        return cfg
+
+
+def _check_consistency(cfg: ControlConfig) -> None:
+    if cfg.range.default_class not in cfg.range.targets:
+        raise ControlConfigError(
+            f"control.range.default_class: {cfg.range.default_class!r} is not one of: "
+            f"{', '.join(cfg.range.targets)}"
+        )
+    if cfg.follow.min_height_m >= cfg.follow.follow_height_m:
+        raise ControlConfigError("control.follow.min_height_m: must be below follow.follow_height_m")
+    if cfg.supervisor.give_up_time_s < cfg.supervisor.coast_time_s:
+        raise ControlConfigError("control.supervisor.give_up_time_s: must be >= supervisor.coast_time_s")
+    n = len(cfg.camera.dist_coeffs)
+    if n not in (0, 4, 5, 8, 12, 14):
+        raise ControlConfigError(f"control.camera.dist_coeffs: expected 0, 4, 5, 8, 12 or 14 values, got {n}")
+
+
+def _build(cls: type, raw: Any, path: str) -> Any:
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ControlConfigError(f"{path}: expected a mapping, got {type(raw).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        raise ControlConfigError(f"{path}.{unknown[0]}: unknown option (allowed: {', '.join(fields)})")
+    hints = typing.get_type_hints(cls)
+    values = {k: _coerce(f"{path}.{k}", v, hints[k], fields[k]) for k, v in raw.items()}
+    return cls(**values)
+
+
+def _coerce(path: str, value: Any, hint: Any, f: dataclasses.Field[Any]) -> Any:
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return _build(hint, value, path)
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType) and type(None) in args:
+        if value is None:
+            return None
+        inner = next(a for a in args if a is not type(None))
+        return _coerce(path, value, inner, f)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ControlConfigError(f"{path}: expected a mapping, got {type(value).__name__}")
+        item_type = args[1]
+        return {str(k): _coerce(f"{path}.{k}", v, item_type, f) for k, v in value.items()}
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ControlConfigError(f"{path}: expected a list, got {type(value).__name__}")
+        return tuple(_scalar(f"{path}[{i}]", v, args[0], f) for i, v in enumerate(value))
+    return _scalar(path, value, hint, f)
+
+
+def _scalar(path: str, value: Any, kind: Any, f: dataclasses.Field[Any]) -> Any:
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ControlConfigError(f"{path}: expected true or false, got {value!r}")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ControlConfigError(f"{path}: expected an integer, got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ControlConfigError(f"{path}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ControlConfigError(f"{path}: expected a finite number, got {value!r}")
+    elif kind is str and not isinstance(value, str):
+        raise ControlConfigError(f"{path}: expected a string, got {value!r}")
+    meta = f.metadata
+    choices = meta.get("choices")
+    if choices and value not in choices:
+        raise ControlConfigError(f"{path}: {value!r} is not one of: {', '.join(map(str, choices))}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and ((lo is not None and value < lo) or (hi is not None and value > hi))
+    ):
+        raise ControlConfigError(f"{path}: {value!r} is outside the allowed range [{lo}, {hi}]")
+    return value

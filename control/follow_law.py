@@ -1,0 +1,100 @@
+"""Follow law: desired NED velocity and yaw rate from the filtered bearing and range.
+
+Along the line of sight the forward speed closes the range error and feeds forward the target's
+own speed; across it an optional follow angle steers the vehicle around the target; yaw turns the
+camera onto the target with the filtered azimuth rate fed forward; vertical speed holds the height
+above ground and never descends through the floor. Limits are applied afterwards (``limits.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.config import FollowConfig
+from control.kalman import Estimate
+from control.rotations import wrap_pi
+
+
+@dataclass(frozen=True)
+class FollowCommand:
+    """Unlimited command: horizontal velocity in NED, vertical speed (down positive), yaw rate."""
+
+    vn_m_s: float
+    ve_m_s: float
+    vd_m_s: float
+    yaw_rate_rad_s: float
+    azimuth_error_rad: float
+    range_error_m: float | None
+    target_velocity_ne_m_s: tuple[float, float] | None
+
+
+def deadband(value: float, width: float) -> float:
+    """Continuous deadband: zero inside ±width, shifted linear outside."""
+    return math.copysign(max(abs(value) - width, 0.0), value)
+
+
+def vertical_speed(height_agl_m: float, cfg: FollowConfig) -> float:
+    """Down-positive speed that holds the follow height and keeps above the hard floor."""
+    if height_agl_m <= cfg.min_height_m:
+        return -cfg.floor_climb_m_s
+    vd = cfg.height_gain_per_s * deadband(height_agl_m - cfg.follow_height_m, cfg.height_deadband_m)
+    # approach the floor no faster than the gain allows, so the descent ends at the floor
+    return min(vd, cfg.height_gain_per_s * (height_agl_m - cfg.min_height_m))
+
+
+def follow_command(
+    est: Estimate,
+    vehicle_yaw_rad: float,
+    mount_yaw_rad: float,
+    vehicle_velocity_ne_m_s: tuple[float, float],
+    height_agl_m: float,
+    cfg: FollowConfig,
+    scale: float = 1.0,
+) -> FollowCommand:
+    """The follow law for one tick; ``scale`` in [0, 1] shrinks the horizontal and yaw parts
+    (COASTING decelerates with it)."""
+    az = est.azimuth_rad
+    u_los = np.array([math.cos(az), math.sin(az)])
+    u_right = np.array([-math.sin(az), math.cos(az)])
+
+    az_err = wrap_pi(az - mount_yaw_rad - vehicle_yaw_rad)
+    yaw_rate = cfg.yaw_gain_per_s * deadband(az_err, math.radians(cfg.yaw_deadband_deg))
+    yaw_rate += cfg.yaw_rate_ff_gain * est.azimuth_rate_rad_s
+
+    v_h = np.zeros(2)
+    range_err = None
+    target_v = None
+    if est.range_m is not None and est.target_speed_along_m_s is not None:
+        r = est.range_m
+        v_vehicle = np.asarray(vehicle_velocity_ne_m_s, dtype=np.float64)
+        # along the line of sight the range filter estimates the target's speed itself; across it,
+        # target velocity = vehicle velocity + r * azimuth rate
+        t_along = est.target_speed_along_m_s
+        t_across = float(v_vehicle @ u_right) + r * est.azimuth_rate_rad_s
+        tv = t_along * u_los + t_across * u_right
+        target_v = (float(tv[0]), float(tv[1]))
+        range_err = r - cfg.follow_distance_m
+        along = cfg.range_gain_per_s * deadband(range_err, cfg.range_deadband_m)
+        along += cfg.velocity_ff_gain * t_along
+        across = cfg.lateral_ff_gain * t_across
+        speed = float(np.linalg.norm(tv))
+        if cfg.follow_angle_deg is not None and speed >= cfg.follow_angle_min_speed_m_s:
+            course = math.atan2(tv[1], tv[0])
+            az_wanted = course + math.radians(cfg.follow_angle_deg) + math.pi
+            # moving right of the line of sight turns the azimuth to the target anticlockwise
+            across += cfg.follow_angle_gain_per_s * r * wrap_pi(az - az_wanted)
+        v_h = along * u_los + across * u_right
+
+    s = min(max(scale, 0.0), 1.0)
+    return FollowCommand(
+        vn_m_s=float(v_h[0]) * s,
+        ve_m_s=float(v_h[1]) * s,
+        vd_m_s=vertical_speed(height_agl_m, cfg),
+        yaw_rate_rad_s=yaw_rate * s,
+        azimuth_error_rad=az_err,
+        range_error_m=range_err,
+        target_velocity_ne_m_s=target_v,
+    )

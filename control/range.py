@@ -1,0 +1,131 @@
+"""Horizontal range to the target: flat-ground intersection fused with the known target size."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.bearing import BearingModel, bearing_of
+from control.config import RangeConfig, TargetSize
+from control.rotations import Matrix
+
+
+@dataclass(frozen=True)
+class RangeEstimate:
+    """One fused horizontal range with its sigma, the two sources (None = unavailable) and a note."""
+
+    range_m: float
+    sigma_m: float
+    ground_m: float | None
+    size_m: float | None
+    note: str = ""
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    return math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b)))
+
+
+def ground_range(
+    depression_rad: float, height_agl_m: float, depth_m: float, fy_px: float, cfg: RangeConfig
+) -> tuple[float, float] | None:
+    """Range and sigma from the ray to the target's ground contact (box bottom) hitting flat ground."""
+    if depression_rad < math.radians(cfg.min_depression_deg) or height_agl_m <= 0.0:
+        return None
+    tan_d = math.tan(depression_rad)
+    r_contact = height_agl_m / tan_d
+    # the box bottom is the near edge of the target's footprint; its centre is half a depth further
+    r = r_contact + depth_m / 2.0
+    sigma_angle = cfg.box_sigma_px / fy_px
+    d_angle = height_agl_m / math.sin(depression_rad) ** 2 * sigma_angle
+    d_height = cfg.height_sigma_m / tan_d
+    sigma = math.sqrt(d_angle**2 + d_height**2 + (cfg.ground_rel_sigma * r) ** 2)
+    return r, sigma
+
+
+def size_range(
+    angle_rad: float, extent_px: float, depression_rad: float, target: TargetSize, cfg: RangeConfig
+) -> tuple[float, float] | None:
+    """Range and sigma from the angle a known target size subtends."""
+    if angle_rad <= 0.0 or extent_px <= 0.0:
+        return None
+    if target.axis == "height":
+        # looking down, the box height spans the standing height foreshortened plus some depth
+        d = max(depression_rad, 0.0)
+        extent_m = target.size_m * math.cos(d) + target.depth_m * math.sin(d)
+    else:
+        extent_m = target.size_m
+    slant = extent_m / (2.0 * math.tan(angle_rad / 2.0))
+    r = slant * math.cos(depression_rad)
+    rel = math.hypot(target.size_rel_sigma, math.sqrt(2.0) * cfg.box_sigma_px / extent_px)
+    return r, r * rel
+
+
+def estimate_range(
+    model: BearingModel,
+    box: tuple[float, float, float, float],
+    r_ned_body: Matrix,
+    gimbal: tuple[float, float, float],
+    image_size: tuple[int, int] | None,
+    height_agl_m: float | None,
+    target: TargetSize,
+    cfg: RangeConfig,
+    predicted: tuple[float, float] | None,
+) -> RangeEstimate | None:
+    """Fuse ground and size ranges for one box ``(x, y, w, h)``; None when neither is usable."""
+    x, y, w, h = box
+    cx, cy = x + w / 2.0, y + h / 2.0
+    if target.axis == "height":
+        pts = [[cx, cy], [cx, y + h], [cx, y], [cx, y + h]]
+        extent_px = h
+    else:
+        pts = [[cx, cy], [cx, y + h], [x, cy], [x + w, cy]]
+        extent_px = w
+    rays = model.rays_ned(pts, r_ned_body, gimbal, image_size)
+    depression_centre = -bearing_of(rays[0]).elevation_rad
+    depression_bottom = -bearing_of(rays[1]).elevation_rad
+    fy = model.camera.fy_px
+    if image_size is not None:
+        fy *= image_size[1] / model.camera.height_px
+    ground = (
+        ground_range(depression_bottom, height_agl_m, target.depth_m, fy, cfg)
+        if height_agl_m is not None
+        else None
+    )
+    size = size_range(_angle_between(rays[2], rays[3]), extent_px, depression_centre, target, cfg)
+    cands = [c for c in (ground, size) if c is not None and 0.0 < c[0] <= cfg.max_range_m]
+    ground = ground if ground in cands else None
+    size = size if size in cands else None
+    g_m = ground[0] if ground else None
+    s_m = size[0] if size else None
+    if ground and size:
+        diff = abs(ground[0] - size[0])
+        if diff <= cfg.agreement_sigma * math.hypot(ground[1], size[1]):
+            w_g, w_s = 1.0 / ground[1] ** 2, 1.0 / size[1] ** 2
+            r = (w_g * ground[0] + w_s * size[0]) / (w_g + w_s)
+            return RangeEstimate(r, 1.0 / math.sqrt(w_g + w_s), g_m, s_m)
+        choice = _choose(ground, size, cfg.prefer_on_disagreement, predicted)
+        name = "ground" if choice is ground else "size"
+        note = f"ground {ground[0]:.1f} m and size {size[0]:.1f} m disagree: using {name}"
+        return RangeEstimate(choice[0], choice[1], g_m, s_m, note)
+    if ground:
+        return RangeEstimate(ground[0], ground[1], g_m, None)
+    if size:
+        return RangeEstimate(size[0], size[1], None, s_m)
+    return None
+
+
+def _choose(
+    ground: tuple[float, float],
+    size: tuple[float, float],
+    prefer: str,
+    predicted: tuple[float, float] | None,
+) -> tuple[float, float]:
+    if prefer == "ground":
+        return ground
+    if prefer == "size":
+        return size
+    if predicted is not None:
+        return ground if abs(ground[0] - predicted[0]) <= abs(size[0] - predicted[0]) else size
+    return ground if ground[1] <= size[1] else size
