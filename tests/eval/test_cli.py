@@ -1,0 +1,107 @@
+"""``tsiamtpn eval`` / ``bench`` end to end on a generated clip, with OpenCV's MIL tracker."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tracker.eval.bench import synthetic_clip
+from tracker.eval.cli import add_bench_arguments, add_eval_arguments, run_bench, run_eval
+
+
+def make_dataset(root: Path, n: int = 8) -> None:
+    """Two sequences of a bright square sliding right on a dark textured background."""
+    rng = np.random.default_rng(1)
+    background = rng.integers(0, 60, (96, 128, 3), dtype=np.uint8)
+    for name, step in (("slow", 2), ("fast", 4)):
+        (root / name / "img").mkdir(parents=True)
+        rows = []
+        for i in range(n):
+            img = background.copy()
+            x = 20 + step * i
+            img[30:54, x : x + 24] = (40, 200, 250)
+            cv2.imwrite(str(root / name / "img" / f"{i + 1:06d}.jpg"), img)
+            rows.append(f"{x},30,24,24" if i != 3 else "NaN,NaN,NaN,NaN")
+        (root / name / "groundtruth.txt").write_text("\n".join(rows) + "\n")
+    (root / "index.json").write_text(json.dumps([{"name": "fast", "attributes": ["FM"]}]))
+
+
+def parse(add, argv: list[str]) -> argparse.Namespace:  # type: ignore[no-untyped-def]
+    p = argparse.ArgumentParser()
+    add(p)
+    return p.parse_args(argv)
+
+
+def test_eval_writes_results_json_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    make_dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    argv = ["--root", str(tmp_path / "data"), "--tracker", "mil", "--results-dir", str(out), "--no-progress"]
+    assert run_eval(parse(add_eval_arguments, [*argv, "--json", str(tmp_path / "r.json")])) == 0
+    doc = json.loads((tmp_path / "r.json").read_text())
+    overall = doc["overall"]
+    for key in ("success_auc", "precision_20", "norm_precision", "fps"):
+        assert isinstance(overall[key], float)
+    assert 0 <= overall["success_auc"] <= 100 and overall["fps"] > 0
+    assert set(doc["sequences"]) == {"slow", "fast"}
+    assert doc["sequences"]["slow"]["frames_counted"] == 7  # the NaN frame is left out
+    assert set(doc["results"]["mil"]["attributes"]) == {"FM"}
+    lines = (out / "slow.txt").read_text().splitlines()
+    assert len(lines) == 8 and lines[0] == "20.00,30.00,24.00,24.00"
+    for png in ("success_plot.png", "precision_plot.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    printed = capsys.readouterr().out
+    assert "AUC" in printed and "slow" in printed and "FM" in printed
+
+
+def test_eval_several_trackers_get_their_own_folders(tmp_path: Path) -> None:
+    make_dataset(tmp_path / "data", n=5)
+    out = tmp_path / "out"
+    argv = ["--root", str(tmp_path / "data"), "--tracker", "mil,tsiamtpn", "--backend", "pixel"]
+    assert run_eval(parse(add_eval_arguments, [*argv, "--results-dir", str(out), "--no-progress"])) == 0
+    doc = json.loads((out / "eval.json").read_text())
+    assert doc["trackers"] == ["mil", "tsiamtpn"]
+    assert (out / "mil" / "fast.txt").is_file() and (out / "tsiamtpn" / "fast.txt").is_file()
+
+
+def test_eval_unavailable_tracker_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    make_dataset(tmp_path / "data", n=3)
+    args = parse(add_eval_arguments, ["--root", str(tmp_path / "data"), "--tracker", "vittrack"])
+    assert run_eval(args) == 2
+    assert "--peer-models" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown tracker"):
+        run_eval(parse(add_eval_arguments, ["--root", str(tmp_path / "data"), "--tracker", "foo"]))
+
+
+def test_bench_reports_latency_per_tracker(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["--tracker", "mil", "--tracker", "tsiamtpn", "--backend", "pixel", "--frames", "6", "--warmup", "2"]
+    args = parse(add_bench_arguments, [*argv, "--inits", "2", "--json", str(tmp_path / "b.json"), "--no-progress"])
+    assert run_bench(args) == 0
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert doc["input"] == "1280x720"
+    for name in ("mil", "tsiamtpn"):
+        r = doc["results"][name]
+        assert r["fps"] > 0 and r["frames"] == 6 and r["inits"] == 2
+        assert r["track_ms_p95"] >= r["track_ms_p50"] > 0
+    assert "p50 ms" in capsys.readouterr().out
+
+
+def test_synthetic_clip_is_720p_with_the_target_inside() -> None:
+    frames, boxes = synthetic_clip(4)
+    assert frames[0].shape == (720, 1280, 3)
+    for f, (x, y, w, h) in zip(frames, boxes):
+        assert 0 <= x and x + w <= 1280 and 0 <= y and y + h <= 720
+        assert not np.array_equal(f[int(y) : int(y + h), int(x) : int(x + w)], frames[0][0:1, 0:1])
+
+
+def test_main_cli_dispatches_eval(tmp_path: Path) -> None:
+    from tracker.cli import main
+
+    make_dataset(tmp_path / "data", n=3)
+    out = tmp_path / "o"
+    assert main(["eval", "--root", str(tmp_path / "data"), "--tracker", "mil", "--results-dir", str(out)]) == 0
+    assert json.loads((out / "eval.json").read_text())["trackers"] == ["mil"]
