@@ -147,14 +147,11 @@ def build(
         max_yaw_rate_rad_s=math.radians(m.max_yaw_rate_deg_s),
     )
 
-    def make_controller() -> FollowController:
-        return FollowController(ctrl_cfg)
-
     daemon = Daemon(
         link=link,
         mailbox=mailbox,
         tracker=tracker,
-        make_controller=make_controller,
+        controller=FollowController(ctrl_cfg),
         clock=clock,
         streamer=streamer,
         out_dir=out_dir,

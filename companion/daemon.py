@@ -50,9 +50,19 @@ class DaemonState(enum.StrEnum):
 
 
 class Controller(Protocol):
+    """What the daemon needs of ``control.FollowController``."""
+
     def update(
-        self, observation: TargetObservation | None, vehicle: VehicleState, now_s: float
+        self, observation: TargetObservation | None, vehicle: VehicleState | None, now_s: float
     ) -> Setpoint: ...
+
+    def reset(self) -> None: ...
+
+    def operator_confirm(self) -> None: ...
+
+    def add_attitude(self, sample: AttitudeSample) -> None: ...
+
+    def telemetry(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -145,7 +155,7 @@ class Daemon:
         link: Link,
         mailbox: Mailbox,
         tracker: FrameTracker,
-        make_controller: Callable[[], Any],
+        controller: Controller,
         clock: Clock,
         streamer: StreamerConfig,
         out_dir: Path,
@@ -159,8 +169,7 @@ class Daemon:
         self.link = link
         self.mailbox = mailbox
         self.tracker = tracker
-        self.make_controller = make_controller
-        self.controller = make_controller()
+        self.controller = controller
         self.clock = clock
         self.cfg = streamer
         self.out_dir = out_dir
@@ -293,10 +302,10 @@ class Daemon:
             return VehicleState(
                 t_s=-math.inf, height_agl_m=None, velocity_ned_m_s=None, in_follow_mode=False, armed=False
             )
-        attitude = None
-        if math.isfinite(tel.attitude_t_s) and tel.attitude_t_s > self._last_attitude_t_s:
-            attitude = AttitudeSample(tel.attitude_t_s, tel.roll_rad, tel.pitch_rad, tel.yaw_rad)
-            self._last_attitude_t_s = tel.attitude_t_s
+        # every ATTITUDE since the last tick goes into the controller's history (frame-time alignment)
+        for a in self.link.attitude.since(self._last_attitude_t_s):
+            self.controller.add_attitude(AttitudeSample(a.t_s, a.roll_rad, a.pitch_rad, a.yaw_rad))
+            self._last_attitude_t_s = a.t_s
         fresh_pos = math.isfinite(tel.position_t_s) and now_s - tel.position_t_s < 1.0
         velocity = (tel.vn_m_s, tel.ve_m_s, tel.vd_m_s) if fresh_pos else None
         height = tel.height_agl_m if math.isfinite(tel.height_agl_m) else None
@@ -309,7 +318,6 @@ class Daemon:
             velocity_ned_m_s=velocity,
             in_follow_mode=tel.in_follow_mode and commanding,
             armed=tel.armed,
-            attitude=attitude,
         )
 
     # -- main loop ----------------------------------------------------------------------------------
@@ -365,7 +373,8 @@ class Daemon:
         h, w = frame.image_rgb.shape[:2]
         box = Box(*norm.to_pixels(w, h))
         self.tracker.initialize(frame, box)
-        self.controller = self.make_controller()
+        self.controller.reset()
+        self.controller.operator_confirm()  # the operator's box is the target: acquire on the first frame
         self._tracking = True
         with self._lock:
             self._s.tracking_mode = mode
@@ -427,7 +436,7 @@ class Daemon:
             record["latency_ms"] = latency_ms
         self.frames_processed += 1
         self.rates.tick("frame", made_s)
-        record.update(self._record_tail(sp, made_s, vehicle))
+        record.update(self._record_tail(sp, made_s))
         if self.jsonl is not None:
             self.jsonl.write(record)
         if self.video is not None:
@@ -435,7 +444,7 @@ class Daemon:
         if self.on_step is not None:
             self.on_step(record)
 
-    def _record_tail(self, sp: Setpoint | None, now_s: float, vehicle: VehicleState) -> dict[str, Any]:
+    def _record_tail(self, sp: Setpoint | None, now_s: float) -> dict[str, Any]:
         tel = self.link.telemetry()
         with self._lock:
             s = self._s
@@ -456,6 +465,10 @@ class Daemon:
                 "sent": list(s.last_sent),
                 **s.diagnostics,
             }
+        if sp is not None:
+            control = self.controller.telemetry()
+            control.pop("setpoint", None)
+            out["control"] = control
         if tel is not None:
             out["vehicle"] = {
                 "mode": tel.mode,
@@ -479,8 +492,13 @@ class Daemon:
             self._s.diagnostics = diag
 
     def _diagnostics(self) -> dict[str, float]:
-        fn = getattr(self.controller, "diagnostics", None)
-        return dict(fn()) if callable(fn) else {}
+        """Bearing and range for the status report (NAMED_VALUE_FLOAT names, at most 10 chars)."""
+        t = self.controller.telemetry()
+        out = {}
+        for name, key in (("brg_deg", "kf_az_deg"), ("elev_deg", "kf_el_deg"), ("range_m", "kf_range_m")):
+            v = t.get(key)
+            out[name] = float(v) if isinstance(v, int | float) else math.nan
+        return out
 
     # -- streamer / watchdog ------------------------------------------------------------------------
     def _stream_loop(self) -> None:

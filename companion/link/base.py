@@ -65,6 +65,11 @@ class AttitudeHistory:
             while self._samples and self._samples[0].t_s < sample.t_s - self.horizon_s:
                 self._samples.popleft()
 
+    def since(self, t_s: float) -> list[AttitudeSample]:
+        """Samples received after ``t_s``, oldest first."""
+        with self._lock:
+            return [s for s in self._samples if s.t_s > t_s]
+
     def at(self, t_s: float) -> AttitudeSample | None:
         """Linear interpolation (yaw on the circle); clamped to the oldest/newest sample."""
         with self._lock:

@@ -130,7 +130,7 @@ class PymavlinkLink:
                 continue
             if self.tlog is not None:
                 self.tlog.write(msg)
-            if mavutil.probably_vehicle_heartbeat(msg):
+            if self._conn.probably_vehicle_heartbeat(msg):
                 self.target_system = msg.get_srcSystem()
                 self.target_component = msg.get_srcComponent()
                 self._on_heartbeat(msg)

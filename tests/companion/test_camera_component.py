@@ -1,0 +1,95 @@
+"""Camera component on an operator endpoint, driven by the CLI's client over loopback UDP."""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+
+import pytest
+
+from companion.camera_component import STATUS_ACTIVE, STATUS_COASTING, CameraComponent, TrackingStatus
+from companion.client import OperatorClient
+from companion.endpoint import OperatorEndpoint
+from companion.operator import ACCEPTED, DENIED, Action, ActionKind, OperatorContext
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture()
+def camera():
+    actions: list[Action] = []
+    status = {"value": TrackingStatus()}
+
+    def apply(action: Action) -> tuple[int, str]:
+        actions.append(action)
+        return ACCEPTED, "ok"
+
+    ctx = OperatorContext(camera_compid=100, image_width_px=640, image_height_px=360)
+    cam = CameraComponent(ctx, apply, lambda: status["value"], sysid=1, hfov_deg=90.0)
+    port = free_port()
+    endpoint = OperatorEndpoint(f"udpin:127.0.0.1:{port}", 1, 100, cam.on_message)
+    cam.attach(endpoint.sender)
+    endpoint.start()
+    stop = threading.Event()
+
+    def ticker() -> None:
+        while not stop.is_set():
+            cam.tick()
+            time.sleep(0.02)
+
+    t = threading.Thread(target=ticker, daemon=True)
+    t.start()
+    client = OperatorClient(f"udpout:127.0.0.1:{port}", timeout_s=3.0)
+    client.connect()
+    yield client, actions, status
+    stop.set()
+    t.join()
+    client.close()
+    endpoint.close()
+
+
+def test_information_rectangle_point_stop(camera) -> None:
+    client, actions, _ = camera
+    assert (client.camera_system, client.camera_component) == (1, 100)
+    assert client.camera_resolution() == (640, 360)
+    assert client.track_rectangle(0.25, 0.25, 0.5, 0.75) == ACCEPTED
+    assert client.track_rectangle(0.5, 0.25, 0.25, 0.75) == DENIED  # inverted: DENIED, no action
+    assert client.track_point(0.5, 0.5, 0.1) == ACCEPTED
+    assert client.stop() == ACCEPTED
+    kinds = [a.kind for a in actions]
+    assert kinds == [ActionKind.SELECT, ActionKind.SELECT, ActionKind.STOP]
+    assert actions[0].box.x0 == 0.25 and actions[0].tracking_mode == 2
+    assert actions[1].tracking_mode == 1
+
+
+def test_capability_flags_and_status_stream(camera) -> None:
+    client, _, status = camera
+    from companion.operator import MAV_CMD_REQUEST_MESSAGE, MAV_CMD_SET_MESSAGE_INTERVAL
+
+    _, msgs = client.command(MAV_CMD_REQUEST_MESSAGE, 259, collect=("CAMERA_INFORMATION",))
+    info = msgs[0]
+    assert info.flags & 512 and info.flags & 1024 and info.flags & 256  # point, rectangle, video
+    status["value"] = TrackingStatus(STATUS_ACTIVE | STATUS_COASTING, 2, (0.1, 0.2, 0.3, 0.4))
+    assert client.command(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 100_000)[0] == ACCEPTED  # 10 Hz
+    t0 = time.monotonic()
+    got = []
+    while time.monotonic() - t0 < 1.0:
+        m = client.conn.recv_match(type="CAMERA_TRACKING_IMAGE_STATUS", blocking=True, timeout=0.1)
+        if m is not None:
+            got.append(m)
+    assert 6 <= len(got) <= 14, len(got)
+    assert got[-1].tracking_status == STATUS_ACTIVE | STATUS_COASTING
+    assert (got[-1].rec_top_x, got[-1].rec_bottom_y) == pytest.approx((0.1, 0.4))
+    assert math.isnan(got[-1].radius)
+    assert client.command(MAV_CMD_SET_MESSAGE_INTERVAL, 275, -1)[0] == ACCEPTED
+    time.sleep(0.2)
+    while client.conn.recv_match(type="CAMERA_TRACKING_IMAGE_STATUS", blocking=False) is not None:
+        pass
+    time.sleep(0.5)
+    assert client.conn.recv_match(type="CAMERA_TRACKING_IMAGE_STATUS", blocking=True, timeout=0.3) is None
