@@ -24,7 +24,10 @@ def test_every_option_is_documented() -> None:
 @pytest.mark.parametrize(
     ("raw", "fragment"),
     [
-        ({"mavlink": {"backend": "dronekit"}}, "mavlink.backend: 'dronekit' is not one of: pymavlink, mavsdk"),
+        (
+            {"mavlink": {"backend": "dronekit"}},
+            "mavlink.backend: 'dronekit' is not one of: pymavlink, mavsdk",
+        ),
         ({"tracker": {"kind": "csrt"}}, "tracker.kind: 'csrt' is not one of: tsiamtpn, oracle"),
         ({"camera": {"fps": 0}}, "camera.fps: 0.0 is outside the allowed range [0.1, 240.0]"),
         ({"camera": {"fps": "fast"}}, "camera.fps: expected a number"),

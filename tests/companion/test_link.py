@@ -21,12 +21,16 @@ def test_link_identity_telemetry_mode_and_setpoint(personality: str) -> None:
             hb = ap.wait_received("HEARTBEAT", where=lambda m: m.src_component == 191)[0]
             assert hb.fields["type"] == 18  # MAV_TYPE_ONBOARD_CONTROLLER
             assert hb.fields["autopilot"] == 8  # MAV_AUTOPILOT_INVALID
-            assert ap.wait_until(lambda: (t := link.telemetry()) is not None and math.isfinite(t.attitude_t_s))
+            assert ap.wait_until(
+                lambda: (t := link.telemetry()) is not None and math.isfinite(t.attitude_t_s)
+            )
             tel = link.telemetry()
             assert tel.autopilot == ("px4" if personality == "px4" else "ardupilot")
             assert not tel.armed and not tel.in_follow_mode
             assert ap.arm() and ap.takeoff(10.0, teleport=True)
-            assert ap.wait_until(lambda: link.telemetry().armed and abs(link.telemetry().height_agl_m - 10) < 0.5)
+            assert ap.wait_until(
+                lambda: link.telemetry().armed and abs(link.telemetry().height_agl_m - 10) < 0.5
+            )
             if personality == "px4":  # PX4 needs a live stream before OFFBOARD
                 for _ in range(10):
                     link.send_velocity_body(0.0, 0.0, 0.0, 0.0)
@@ -37,7 +41,8 @@ def test_link_identity_telemetry_mode_and_setpoint(personality: str) -> None:
             sp = ap.wait_received("SET_POSITION_TARGET_LOCAL_NED", where=lambda m: m.fields["vx"] > 1.0)[-1]
             assert sp.fields["coordinate_frame"] == FRAME_BODY_NED
             assert sp.fields["type_mask"] == MASK_VELOCITY_YAW_RATE
-            assert (sp.fields["vx"], sp.fields["vy"], sp.fields["yaw_rate"]) == pytest.approx((1.5, -0.5, 0.2))
+            got = (sp.fields["vx"], sp.fields["vy"], sp.fields["yaw_rate"])
+            assert got == pytest.approx((1.5, -0.5, 0.2))
             assert sp.src_component == 191
             with pytest.raises(ValueError):
                 link.send_velocity_body(math.nan, 0.0, 0.0, 0.0)

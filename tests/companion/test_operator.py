@@ -93,10 +93,21 @@ floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_fr
 
 
 @settings(max_examples=300, deadline=None)
-@given(command=st.sampled_from([MAV_CMD_CAMERA_TRACK_RECTANGLE, MAV_CMD_CAMERA_TRACK_POINT,
-                                MAV_CMD_CAMERA_STOP_TRACKING, MAV_CMD_SET_MESSAGE_INTERVAL,
-                                MAV_CMD_REQUEST_MESSAGE, MAV_CMD_IMAGE_START_CAPTURE, 0, 65535]),
-       params=st.tuples(floats, floats, floats, floats, floats, floats, floats))
+@given(
+    command=st.sampled_from(
+        [
+            MAV_CMD_CAMERA_TRACK_RECTANGLE,
+            MAV_CMD_CAMERA_TRACK_POINT,
+            MAV_CMD_CAMERA_STOP_TRACKING,
+            MAV_CMD_SET_MESSAGE_INTERVAL,
+            MAV_CMD_REQUEST_MESSAGE,
+            MAV_CMD_IMAGE_START_CAPTURE,
+            0,
+            65535,
+        ]
+    ),
+    params=st.tuples(floats, floats, floats, floats, floats, floats, floats),
+)
 def test_fuzz_never_raises_and_selections_are_inside_the_image(command: int, params: tuple) -> None:
     result, action = handle_command(CommandIn(command=command, params=params), CTX)
     assert result in (0, 1, 2, 3, 4)
