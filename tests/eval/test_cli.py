@@ -78,8 +78,9 @@ def test_eval_unavailable_tracker_exits_2(tmp_path: Path, capsys: pytest.Capture
 
 
 def test_bench_reports_latency_per_tracker(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    argv = ["--tracker", "mil", "--tracker", "tsiamtpn", "--backend", "pixel", "--frames", "6", "--warmup", "2"]
-    args = parse(add_bench_arguments, [*argv, "--inits", "2", "--json", str(tmp_path / "b.json"), "--no-progress"])
+    argv = ["--tracker", "mil", "--tracker", "tsiamtpn", "--backend", "pixel", "--frames", "6"]
+    argv += ["--warmup", "2", "--inits", "2", "--json", str(tmp_path / "b.json"), "--no-progress"]
+    args = parse(add_bench_arguments, argv)
     assert run_bench(args) == 0
     doc = json.loads((tmp_path / "b.json").read_text())
     assert doc["input"] == "1280x720"
@@ -94,7 +95,7 @@ def test_synthetic_clip_is_720p_with_the_target_inside() -> None:
     frames, boxes = synthetic_clip(4)
     assert frames[0].shape == (720, 1280, 3)
     for f, (x, y, w, h) in zip(frames, boxes):
-        assert 0 <= x and x + w <= 1280 and 0 <= y and y + h <= 720
+        assert x >= 0 and x + w <= 1280 and y >= 0 and y + h <= 720
         assert not np.array_equal(f[int(y) : int(y + h), int(x) : int(x + w)], frames[0][0:1, 0:1])
 
 
@@ -103,5 +104,6 @@ def test_main_cli_dispatches_eval(tmp_path: Path) -> None:
 
     make_dataset(tmp_path / "data", n=3)
     out = tmp_path / "o"
-    assert main(["eval", "--root", str(tmp_path / "data"), "--tracker", "mil", "--results-dir", str(out)]) == 0
+    argv = ["eval", "--root", str(tmp_path / "data"), "--tracker", "mil", "--results-dir", str(out)]
+    assert main(argv) == 0
     assert json.loads((out / "eval.json").read_text())["trackers"] == ["mil"]

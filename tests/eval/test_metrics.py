@@ -24,6 +24,7 @@ from tracker.eval.metrics import (
 )
 
 NAN4 = [math.nan] * 4
+SHIFT = np.array([100.0, 0.0, 0.0, 0.0])  # moves a box 100 px right
 
 
 def test_threshold_grids_are_the_toolkits() -> None:
@@ -102,9 +103,9 @@ def test_sequence_mean_differs_from_frame_pooling() -> None:
     gt_long = np.array([[0, 0, 10, 10]] * 9, float)
     gt_short = np.array([[0, 0, 10, 10]], float)
     a = score_sequence("long", gt_long.copy(), gt_long)  # all perfect
-    b = score_sequence("short", gt_short + [[100, 0, 0, 0]], gt_short)  # all missed
+    b = score_sequence("short", gt_short + SHIFT, gt_short)  # all missed
     mean = aggregate([a, b])
-    pooled = aggregate_frames([(gt_long.copy(), gt_long), (gt_short + [[100, 0, 0, 0]], gt_short)])
+    pooled = aggregate_frames([(gt_long.copy(), gt_long), (gt_short + SHIFT, gt_short)])
     assert mean.precision_20 == pytest.approx(0.5)
     assert pooled.precision_20 == pytest.approx(0.9)
     assert mean.success_auc == pytest.approx(0.5 * 20 / 21)
@@ -114,16 +115,16 @@ def test_sequence_mean_differs_from_frame_pooling() -> None:
 def test_per_attribute_groups_sequences() -> None:
     gt = np.array([[0, 0, 10, 10]] * 2, float)
     good = score_sequence("good", gt.copy(), gt)
-    bad = score_sequence("bad", gt + [[100, 0, 0, 0]], gt)
+    bad = score_sequence("bad", gt + SHIFT, gt)
     table = per_attribute([good, bad], {"good": ["SV", "LR"], "bad": ["SV"]})
     assert list(table) == ["LR", "SV"]
     assert table["LR"].precision_20 == 1.0 and table["LR"].sequences == 1
     assert table["SV"].precision_20 == 0.5 and table["SV"].sequences == 2
 
 
-box = st.tuples(
-    st.floats(-50, 50), st.floats(-50, 50), st.floats(0.5, 60), st.floats(0.5, 60)
-).map(lambda b: np.array([b], float))
+box = st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(0.5, 60), st.floats(0.5, 60)).map(
+    lambda b: np.array([b], float)
+)
 
 
 @given(box, box)

@@ -63,7 +63,7 @@ def test_clips_layout_with_nan_rows_and_index_attributes(tmp_path: Path) -> None
 def test_video_layout(tmp_path: Path) -> None:
     d = tmp_path / "clip"
     d.mkdir()
-    writer = cv2.VideoWriter(str(d / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, (W, H))
+    writer = cv2.VideoWriter(str(d / "video.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), 10, (W, H))
     for i in range(5):
         writer.write(np.full((H, W, 3), 40 * i, np.uint8))
     writer.release()
