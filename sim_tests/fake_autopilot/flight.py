@@ -1,0 +1,333 @@
+"""Mode, arming, takeoff/land/RTL and setpoint-timeout rules of the fake autopilot.
+
+No I/O here: :class:`FlightLogic` is driven with simulation times by the autopilot's receive and
+tick paths and tells the airframe model what to do (a :class:`Guidance`) every tick.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from sim_tests.fake_autopilot.personality import MAV_AUTOPILOT_ARDUPILOTMEGA, Personality
+from sim_tests.fake_autopilot.setpoints import decode_setpoint
+from sim_tests.fake_autopilot.vehicle import Guidance, MulticopterModel, SpeedLimits
+
+log = logging.getLogger(__name__)
+
+# MAV_RESULT
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+# MAV_SEVERITY
+SEVERITY_CRITICAL, SEVERITY_WARNING, SEVERITY_INFO = 2, 4, 6
+
+ARDUCOPTER_NEEDS_POSITION = frozenset(
+    {"GUIDED", "LOITER", "POSHOLD", "RTL", "SMART_RTL", "AUTO", "CIRCLE", "BRAKE", "FOLLOW", "DRIFT"}
+)
+PX4_NO_POSITION_NEEDED = frozenset({"MANUAL", "STABILIZED", "ACRO", "ALTCTL"})
+HOLD_CAPTURE_SPEED_M_S = 0.3
+PX4_STREAM_MIN_COUNT = 3  # >2 Hz: three setpoints within one second
+
+Notify = Callable[[int, str], None]
+
+
+class FlightLogic:
+    """The rules. ``notify(severity, text)`` is called for every STATUSTEXT-worthy event."""
+
+    def __init__(
+        self,
+        personality: Personality,
+        model: MulticopterModel,
+        params: dict[str, float],
+        notify: Notify | None = None,
+    ) -> None:
+        self.p = personality
+        self.model = model
+        self.params = params
+        self._notify = notify or (lambda severity, text: None)
+        self.mode = personality.boot_mode
+        self.armed = False
+        self.position_ok = True
+        self.home_ned_m = (float(model.pos[0]), float(model.pos[1]), 0.0)
+        self.task = "hold"  # hold | velocity | takeoff | land | rtl | idle
+        self._guidance: Guidance = Guidance()
+        self._hold_pos: tuple[float, float, float] | None = None
+        self._hold_yaw = model.yaw
+        self._takeoff_alt_m = 0.0
+        self._rtl_phase = "climb"
+        self._last_setpoint_s: float | None = None  # last setpoint flown (ArduCopter GUID_TIMEOUT)
+        self._stream_s: deque[float] = deque(maxlen=PX4_STREAM_MIN_COUNT)  # PX4 proof of life
+        self._px4_latest: Guidance | None = None
+        self._ground_since_s: float | None = None
+        self.setpoints_flown = 0
+
+    # ----------------------------------------------------------------- helpers
+    @property
+    def is_arducopter(self) -> bool:
+        return self.p.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA
+
+    @property
+    def in_follow_mode(self) -> bool:
+        return self.mode == self.p.follow_mode
+
+    def _say(self, severity: int, text: str) -> None:
+        log.info("%s: %s", self.p.name, text)
+        self._notify(severity, text)
+
+    def _reject(self) -> int:
+        return FAILED if self.is_arducopter else TEMPORARILY_REJECTED
+
+    def hold_here(self) -> None:
+        """Brake, then hold the position where the vehicle stops, keeping the heading."""
+        self.task = "hold"
+        self._hold_pos = None
+        self._hold_yaw = self.model.yaw
+
+    def speed_limits(self) -> SpeedLimits:
+        q = self.params
+        if self.is_arducopter:
+            limits = SpeedLimits(
+                q["WPNAV_SPEED"] / 100.0, q["WPNAV_SPEED_UP"] / 100.0, q["WPNAV_SPEED_DN"] / 100.0
+            )
+            if self.task == "land":
+                limits = SpeedLimits(limits.max_xy_m_s, limits.max_up_m_s, q["LAND_SPEED"] / 100.0)
+            return limits
+        limits = SpeedLimits(q["MPC_XY_VEL_MAX"], q["MPC_Z_VEL_MAX_UP"], q["MPC_Z_VEL_MAX_DN"])
+        if self.task == "takeoff":
+            limits = SpeedLimits(limits.max_xy_m_s, q["MPC_TKO_SPEED"], limits.max_down_m_s)
+        elif self.task == "land":
+            limits = SpeedLimits(limits.max_xy_m_s, limits.max_up_m_s, q["MPC_LAND_SPEED"])
+        return limits
+
+    def stream_alive(self, now_s: float) -> bool:
+        """PX4's offboard precondition: a >2 Hz setpoint stream whose newest sample is fresh."""
+        if len(self._stream_s) < PX4_STREAM_MIN_COUNT:
+            return False
+        return self._stream_s[-1] - self._stream_s[0] < 1.0 and now_s - self._stream_s[-1] < 0.5
+
+    # ----------------------------------------------------------------- modes
+    def set_mode(self, mode: str, now_s: float) -> tuple[int, str]:
+        """Switch mode as a DO_SET_MODE would; returns (MAV_RESULT, reason)."""
+        if mode not in self.p.modes:
+            return UNSUPPORTED, f"unknown mode {mode}"
+        if mode == self.mode:
+            return ACCEPTED, ""
+        needs_position = (
+            mode in ARDUCOPTER_NEEDS_POSITION if self.is_arducopter else mode not in PX4_NO_POSITION_NEEDED
+        )
+        if needs_position and not self.position_ok:
+            self._say(SEVERITY_CRITICAL, f"Mode change to {mode} failed: requires position")
+            return self._reject(), "no position estimate"
+        if not self.is_arducopter and mode == self.p.follow_mode and not self.stream_alive(now_s):
+            self._say(SEVERITY_CRITICAL, "Switching to Offboard rejected: no setpoint stream")
+            return TEMPORARILY_REJECTED, "no offboard setpoint stream"
+        if not self.is_arducopter and mode == self.p.takeoff_mode and not self.armed:
+            return TEMPORARILY_REJECTED, "takeoff needs an armed vehicle"
+        self.enter_mode(mode, now_s)
+        return ACCEPTED, ""
+
+    def enter_mode(self, mode: str, now_s: float) -> None:
+        old = self.mode
+        self.mode = mode
+        log.info("%s: mode %s -> %s at %.2f s", self.p.name, old, mode, now_s)
+        if mode == self.p.follow_mode:
+            self._last_setpoint_s = None
+            if not self.is_arducopter and self._px4_latest is not None:
+                self._fly(self._px4_latest, now_s)
+            else:
+                self.hold_here()  # ArduCopter GUIDED starts by stopping
+        elif mode == self.p.land_mode:
+            self.task = "land"
+            self._hold_pos = None
+        elif mode == self.p.rtl_mode:
+            self.task = "rtl"
+            self._rtl_phase = "climb"
+        elif mode == self.p.takeoff_mode:
+            self._begin_takeoff(self.params["MIS_TAKEOFF_ALT"])
+        else:
+            self.hold_here()
+
+    # ----------------------------------------------------------------- arming
+    def arm(self, now_s: float, force: bool = False) -> tuple[int, str]:
+        if self.armed:
+            return ACCEPTED, ""
+        if not force:
+            reason = ""
+            if self.mode in self.p.not_armable:
+                reason = f"mode {self.mode} not armable"
+            elif not self.position_ok:
+                reason = "no position estimate"
+            elif not self.is_arducopter and self.mode == self.p.follow_mode and not self.stream_alive(now_s):
+                reason = "offboard setpoint stream missing"
+            if reason:
+                self._say(
+                    SEVERITY_CRITICAL, f"{'PreArm' if self.is_arducopter else 'Arming denied'}: {reason}"
+                )
+                return self._reject(), reason
+        self.armed = True
+        self._ground_since_s = now_s
+        self.home_ned_m = (float(self.model.pos[0]), float(self.model.pos[1]), 0.0)
+        self._say(SEVERITY_INFO, "Arming motors" if self.is_arducopter else "Armed by external command")
+        return ACCEPTED, ""
+
+    def disarm(self, now_s: float, force: bool = False) -> tuple[int, str]:
+        if not self.armed:
+            return ACCEPTED, ""
+        if not self.model.on_ground and not force:
+            return self._reject(), "vehicle is flying"
+        self.armed = False
+        self._ground_since_s = None
+        self.hold_here()
+        self._say(SEVERITY_INFO, "Disarming motors" if self.is_arducopter else "Disarmed")
+        return ACCEPTED, ""
+
+    # ----------------------------------------------------------------- takeoff / land
+    def _begin_takeoff(self, alt_m: float) -> None:
+        self.task = "takeoff"
+        self._takeoff_alt_m = alt_m
+        self._hold_pos = (float(self.model.pos[0]), float(self.model.pos[1]), -alt_m)
+        self._hold_yaw = self.model.yaw
+
+    def takeoff(self, param7: float, now_s: float, home_amsl_m: float) -> tuple[int, str]:
+        """MAV_CMD_NAV_TAKEOFF: ArduCopter needs GUIDED + armed and takes param7 as relative metres;
+        PX4 needs an armed vehicle and takes param7 as AMSL metres (NaN = MIS_TAKEOFF_ALT)."""
+        if not self.armed:
+            return self._reject(), "not armed"
+        if not self.model.on_ground:
+            return self._reject(), "already flying"
+        if self.is_arducopter:
+            if self.mode != "GUIDED":
+                return FAILED, "takeoff needs GUIDED"
+            if not (math.isfinite(param7) and param7 > 0.0):
+                return FAILED, f"bad takeoff altitude {param7}"
+            self._begin_takeoff(param7)
+            return ACCEPTED, ""
+        alt_m = param7 - home_amsl_m if math.isfinite(param7) else self.params["MIS_TAKEOFF_ALT"]
+        if alt_m <= 0.0:
+            return DENIED, f"takeoff altitude {alt_m:.1f} m above home is not positive"
+        self.mode = self.p.takeoff_mode or self.mode
+        self._begin_takeoff(alt_m)
+        return ACCEPTED, ""
+
+    # ----------------------------------------------------------------- setpoints
+    def on_setpoint(self, fields: dict[str, Any], now_s: float) -> str:
+        """Handle one SET_POSITION_TARGET_LOCAL_NED; returns what was done with it."""
+        decision = decode_setpoint(
+            self.p,
+            fields,
+            (float(self.model.pos[0]), float(self.model.pos[1]), float(self.model.pos[2])),
+            self.model.yaw,
+            face_travel_default=self.params.get("WP_YAW_BEHAVIOR", 0.0) != 0.0,
+        )
+        if decision.proof_of_life and not self.is_arducopter:
+            self._stream_s.append(now_s)
+            self._px4_latest = decision.guidance
+        if not self.in_follow_mode:
+            return f"ignored: mode {self.mode}"
+        if decision.stop:
+            self.hold_here()
+            self._say(SEVERITY_WARNING, f"Guided target rejected ({decision.reason})")
+            return f"stopped: {decision.reason}"
+        if decision.guidance is None:
+            return f"ignored: {decision.reason}"
+        if self.model.on_ground and self.is_arducopter:
+            return "ignored: landed (take off first)"
+        self._fly(decision.guidance, now_s)
+        return "flown"
+
+    def _fly(self, guidance: Guidance, now_s: float) -> None:
+        self.task = "velocity"
+        self._guidance = guidance
+        self._last_setpoint_s = now_s
+        self.setpoints_flown += 1
+
+    # ----------------------------------------------------------------- tick
+    def tick(self, now_s: float) -> Guidance:
+        """Apply timeouts and task progress at ``now_s``; return what the airframe should do."""
+        self._timeouts(now_s)
+        self._progress(now_s)
+        return self._current_guidance()
+
+    def _timeouts(self, now_s: float) -> None:
+        if self.in_follow_mode and self.task == "velocity" and self._last_setpoint_s is not None:
+            if self.is_arducopter:
+                if now_s - self._last_setpoint_s > self.params["GUID_TIMEOUT"]:
+                    self._say(SEVERITY_WARNING, "GUIDED: target timed out, stopping")
+                    self.hold_here()
+            elif self._stream_s and now_s - self._stream_s[-1] > self.params["COM_OF_LOSS_T"]:
+                self._offboard_failsafe(now_s)
+        if self.armed and self.model.on_ground and self.task not in ("takeoff", "velocity"):
+            if self._ground_since_s is None:
+                self._ground_since_s = now_s
+            delay = self.params["DISARM_DELAY" if self.is_arducopter else "COM_DISARM_PRFLT"]
+            if delay > 0 and now_s - self._ground_since_s > delay:
+                self.armed = False
+                self._say(SEVERITY_INFO, "Auto disarmed: no takeoff")
+        elif not self.model.on_ground:
+            self._ground_since_s = None
+
+    def _offboard_failsafe(self, now_s: float) -> None:
+        action = int(self.params["COM_OBL_RC_ACT"])
+        target = {0: "POSCTL", 1: "ALTCTL", 3: self.p.rtl_mode, 4: self.p.land_mode}.get(
+            action, self.p.hold_mode
+        )
+        self._say(SEVERITY_CRITICAL, f"Failsafe: offboard setpoints lost, switching to {target}")
+        self.enter_mode(target, now_s)
+
+    def _progress(self, now_s: float) -> None:
+        m = self.model
+        if self.task == "hold" and self._hold_pos is None and np.linalg.norm(m.vel) < HOLD_CAPTURE_SPEED_M_S:
+            self._hold_pos = (float(m.pos[0]), float(m.pos[1]), float(m.pos[2]))
+        elif self.task == "takeoff" and -m.pos[2] >= self._takeoff_alt_m - 0.1:
+            if self.is_arducopter:
+                self.hold_here()
+            else:
+                self.enter_mode(self.p.hold_mode, now_s)
+        elif self.task == "land" and m.on_ground and self.armed and np.linalg.norm(m.vel) < 0.05:
+            self.armed = False
+            self._say(SEVERITY_INFO, "Landed: disarmed")
+        elif self.task == "rtl":
+            self._rtl_progress()
+
+    def _rtl_progress(self) -> None:
+        m = self.model
+        rtl_alt_m = self.params["RTL_ALT"] / 100.0 if self.is_arducopter else self.params["RTL_RETURN_ALT"]
+        if self._rtl_phase == "climb" and -m.pos[2] >= min(rtl_alt_m, 100.0) - 0.3:
+            self._rtl_phase = "return"
+        elif self._rtl_phase == "return":
+            d = math.hypot(m.pos[0] - self.home_ned_m[0], m.pos[1] - self.home_ned_m[1])
+            if d < 0.5 and np.linalg.norm(m.vel) < 0.5:
+                self.task = "land"
+                self._hold_pos = (self.home_ned_m[0], self.home_ned_m[1], math.nan)
+
+    def _current_guidance(self) -> Guidance:
+        m = self.model
+        if self.task == "velocity":
+            return self._guidance
+        if self.task == "hold":
+            if self._hold_pos is None:
+                return Guidance(yaw_rad=self._hold_yaw)  # brake first, then hold where it stopped
+            return Guidance(position_ned_m=self._hold_pos, yaw_rad=self._hold_yaw)
+        if self.task == "takeoff":
+            return Guidance(position_ned_m=self._hold_pos or (math.nan,) * 3, yaw_rad=self._hold_yaw)
+        if self.task == "land":
+            if self._hold_pos is None:
+                self._hold_pos = (float(m.pos[0]), float(m.pos[1]), math.nan)
+            return Guidance(
+                velocity_ned_m_s=(0.0, 0.0, 50.0),  # clamped to the landing speed
+                position_ned_m=(self._hold_pos[0], self._hold_pos[1], math.nan),
+                yaw_rad=self._hold_yaw,
+            )
+        if self.task == "rtl":
+            rtl_alt_m = (
+                self.params["RTL_ALT"] / 100.0 if self.is_arducopter else self.params["RTL_RETURN_ALT"]
+            )
+            z = -max(rtl_alt_m, -float(m.pos[2]))
+            if self._rtl_phase == "climb":
+                return Guidance(position_ned_m=(float(m.pos[0]), float(m.pos[1]), z), yaw_rad=m.yaw)
+            return Guidance(position_ned_m=(self.home_ned_m[0], self.home_ned_m[1], z), face_travel=True)
+        return Guidance()

@@ -1,0 +1,199 @@
+"""What differs between the ArduCopter-like and the PX4-like fake: mode numbers, rules, parameters.
+
+Numbers follow ``mavlink-followme-notes.md`` §1.5: ArduCopter puts its mode number in
+``custom_mode``; PX4 packs ``(main << 16) | (sub << 24)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
+
+ARDUCOPTER_MODES: dict[str, int] = {
+    "STABILIZE": 0,
+    "ACRO": 1,
+    "ALT_HOLD": 2,
+    "AUTO": 3,
+    "GUIDED": 4,
+    "LOITER": 5,
+    "RTL": 6,
+    "CIRCLE": 7,
+    "LAND": 9,
+    "DRIFT": 11,
+    "SPORT": 13,
+    "POSHOLD": 16,
+    "BRAKE": 17,
+    "SMART_RTL": 21,
+    "FOLLOW": 23,
+}
+
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6, "FOLLOW_TARGET": 8}
+
+PX4_MODES: dict[str, int] = {name: main << 16 for name, main in PX4_MAIN.items() if name != "AUTO"}
+PX4_MODES.update({f"AUTO.{sub}": (4 << 16) | (num << 24) for sub, num in PX4_AUTO_SUB.items()})
+
+
+@dataclass(frozen=True)
+class Personality:
+    """One autopilot flavour.
+
+    ``follow_mode`` is the mode that flies SET_POSITION_TARGET_LOCAL_NED (GUIDED / OFFBOARD);
+    ``hold_mode`` is where the vehicle goes after takeoff or when it gives up on a stream;
+    ``takeoff_mode`` is None where takeoff happens inside the current mode (ArduCopter GUIDED).
+    ``params`` are the defaults of the parameters the fake reads (all REAL32 on the wire).
+    ``streams_hz`` are the default telemetry rates (0 = only on request).
+    """
+
+    name: str
+    autopilot_type: int
+    modes: dict[str, int]
+    follow_mode: str
+    hold_mode: str
+    land_mode: str
+    rtl_mode: str
+    takeoff_mode: str | None
+    boot_mode: str
+    not_armable: frozenset[str]
+    params: dict[str, float]
+    streams_hz: dict[str, float]
+    home_lat_lon_alt: tuple[float, float, float]
+    version: int
+    aliases: dict[str, str] = field(default_factory=dict)
+
+    def custom_mode(self, mode: str) -> int:
+        return self.modes[mode]
+
+    def mode_name(self, custom_mode: int) -> str | None:
+        for name, number in self.modes.items():
+            if number == custom_mode:
+                return name
+        return None
+
+    def canonical(self, mode: str) -> str:
+        """Mode name from a user-facing spelling (``"hold"``, ``"guided"``, ``"AUTO.LOITER"``)."""
+        key = mode.upper()
+        key = self.aliases.get(key, key)
+        if key not in self.modes:
+            raise ValueError(f"{self.name} has no mode {mode!r}; known: {sorted(self.modes)}")
+        return key
+
+    def decode_set_mode(self, base_mode: float, main: float, sub: float) -> str | None:
+        """Mode asked for by DO_SET_MODE params 1-3 (NaN accepted as 0), None if not a known mode."""
+
+        def as_int(x: float) -> int:
+            return int(x) if math.isfinite(x) else 0
+
+        if not as_int(base_mode) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            return None
+        if self.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA:
+            return self.mode_name(as_int(main))
+        main_i, sub_i = as_int(main), as_int(sub)
+        if main_i == PX4_MAIN["AUTO"] and sub_i == 0:
+            sub_i = PX4_AUTO_SUB["MISSION"]  # PX4: bare AUTO means mission
+        elif main_i != PX4_MAIN["AUTO"]:
+            sub_i = 0
+        return self.mode_name((main_i << 16) | (sub_i << 24))
+
+
+ARDUCOPTER = Personality(
+    name="arducopter",
+    autopilot_type=MAV_AUTOPILOT_ARDUPILOTMEGA,
+    modes=ARDUCOPTER_MODES,
+    follow_mode="GUIDED",
+    hold_mode="LOITER",
+    land_mode="LAND",
+    rtl_mode="RTL",
+    takeoff_mode=None,
+    boot_mode="STABILIZE",
+    not_armable=frozenset({"AUTO", "RTL", "SMART_RTL", "LAND", "BRAKE", "CIRCLE", "FOLLOW"}),
+    params={
+        "GUID_TIMEOUT": 3.0,
+        "WPNAV_SPEED": 1000.0,  # cm/s
+        "WPNAV_SPEED_UP": 250.0,
+        "WPNAV_SPEED_DN": 150.0,
+        "LAND_SPEED": 50.0,  # cm/s
+        "RTL_ALT": 1500.0,  # cm
+        "DISARM_DELAY": 10.0,
+        "WP_YAW_BEHAVIOR": 2.0,  # face direction of travel
+        "SYSID_THISMAV": 1.0,
+    },
+    streams_hz={
+        "HEARTBEAT": 1.0,
+        "SYS_STATUS": 1.0,
+        "GPS_RAW_INT": 2.0,
+        "ATTITUDE": 10.0,
+        "LOCAL_POSITION_NED": 10.0,
+        "GLOBAL_POSITION_INT": 10.0,
+        "VFR_HUD": 4.0,
+        "EXTENDED_SYS_STATE": 0.0,
+        "HOME_POSITION": 0.0,
+        "ATTITUDE_QUATERNION": 0.0,
+    },
+    home_lat_lon_alt=(-35.363261, 149.165230, 584.0),  # ArduPilot SITL's default home
+    version=(4 << 24) | (6 << 16) | (0 << 8) | 255,
+    aliases={"HOLD": "LOITER"},
+)
+
+PX4 = Personality(
+    name="px4",
+    autopilot_type=MAV_AUTOPILOT_PX4,
+    modes=PX4_MODES,
+    follow_mode="OFFBOARD",
+    hold_mode="AUTO.LOITER",
+    land_mode="AUTO.LAND",
+    rtl_mode="AUTO.RTL",
+    takeoff_mode="AUTO.TAKEOFF",
+    boot_mode="AUTO.LOITER",
+    not_armable=frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.FOLLOW_TARGET", "AUTO.READY"}),
+    params={
+        "COM_OF_LOSS_T": 1.0,
+        # PX4's default is 0 (Position); the fake defaults to Hold, as the daemon's tests expect.
+        "COM_OBL_RC_ACT": 5.0,
+        "MPC_XY_VEL_MAX": 12.0,
+        "MPC_Z_VEL_MAX_UP": 3.0,
+        "MPC_Z_VEL_MAX_DN": 1.5,
+        "MPC_TKO_SPEED": 1.5,
+        "MPC_LAND_SPEED": 0.7,
+        "MIS_TAKEOFF_ALT": 2.5,
+        "RTL_RETURN_ALT": 30.0,
+        "COM_DISARM_PRFLT": 10.0,
+        "MAV_SYS_ID": 1.0,
+    },
+    streams_hz={
+        "HEARTBEAT": 1.0,
+        "SYS_STATUS": 1.0,
+        "GPS_RAW_INT": 1.0,
+        "ATTITUDE": 20.0,
+        "ATTITUDE_QUATERNION": 10.0,
+        "LOCAL_POSITION_NED": 10.0,
+        "GLOBAL_POSITION_INT": 5.0,
+        "VFR_HUD": 4.0,
+        "EXTENDED_SYS_STATE": 1.0,
+        "HOME_POSITION": 0.5,
+    },
+    home_lat_lon_alt=(47.397742, 8.545594, 488.0),  # PX4 SITL's default home
+    version=(1 << 24) | (15 << 16) | (0 << 8) | 255,
+    aliases={
+        "HOLD": "AUTO.LOITER",
+        "LOITER": "AUTO.LOITER",
+        "TAKEOFF": "AUTO.TAKEOFF",
+        "LAND": "AUTO.LAND",
+        "RTL": "AUTO.RTL",
+        "MISSION": "AUTO.MISSION",
+        "POSITION": "POSCTL",
+        "ALTITUDE": "ALTCTL",
+    },
+)
+
+PERSONALITIES = {"arducopter": ARDUCOPTER, "px4": PX4}
+
+
+def get_personality(name: str) -> Personality:
+    try:
+        return PERSONALITIES[name.lower()]
+    except KeyError:
+        raise ValueError(f"unknown personality {name!r}; choose one of {sorted(PERSONALITIES)}") from None

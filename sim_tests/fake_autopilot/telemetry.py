@@ -1,0 +1,196 @@
+"""Outgoing MAVLink messages built from the airframe and the flight logic."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sim_tests.fake_autopilot.flight import FlightLogic
+from sim_tests.fake_autopilot.personality import MAV_AUTOPILOT_ARDUPILOTMEGA
+from sim_tests.fake_autopilot.vehicle import VehicleSnapshot
+
+EARTH_RADIUS_M = 6_378_137.0
+MAV_TYPE_QUADROTOR = 2
+MODE_FLAG_CUSTOM, MODE_FLAG_ARMED = 1, 128
+STATE_STANDBY, STATE_ACTIVE = 3, 4
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+SENSORS = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 16384 | 32768 | 2097152
+SENSOR_GPS = 32
+CAP_BASE = (
+    1 | 2 | 4 | 8 | 128 | 256 | 8192
+)  # mission/param float+int, COMMAND_INT, local+global setpoints, MAVLink 2
+CAP_PARAM_C_CAST, CAP_PARAM_BYTEWISE = 131072, 4096
+
+
+@dataclass(frozen=True)
+class GeoPoint:
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+
+
+def ned_to_geo(home: GeoPoint, north_m: float, east_m: float, down_m: float) -> GeoPoint:
+    """Flat-earth offset from ``home`` (fine over the few hundred metres a test flies)."""
+    lat = home.lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = home.lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(home.lat_deg))))
+    return GeoPoint(lat, lon, home.alt_amsl_m - down_m)
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles to a (w, x, y, z) quaternion."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+class TelemetryBuilder:
+    """Builds each streamable message by name; ``build(name)`` returns None for unknown names."""
+
+    def __init__(self, mav: mavlink.MAVLink, logic: FlightLogic, home: GeoPoint) -> None:
+        self.mav = mav
+        self.logic = logic
+        self.home = home
+        self._builders = {
+            "HEARTBEAT": self.heartbeat,
+            "SYS_STATUS": self.sys_status,
+            "GPS_RAW_INT": self.gps_raw_int,
+            "ATTITUDE": self.attitude,
+            "ATTITUDE_QUATERNION": self.attitude_quaternion,
+            "LOCAL_POSITION_NED": self.local_position_ned,
+            "GLOBAL_POSITION_INT": self.global_position_int,
+            "VFR_HUD": self.vfr_hud,
+            "EXTENDED_SYS_STATE": self.extended_sys_state,
+            "HOME_POSITION": self.home_position,
+            "AUTOPILOT_VERSION": self.autopilot_version,
+        }
+
+    @property
+    def names(self) -> frozenset[str]:
+        return frozenset(self._builders)
+
+    def build(self, name: str, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message | None:
+        builder = self._builders.get(name)
+        return builder(s, boot_ms) if builder else None
+
+    def heartbeat(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        lg = self.logic
+        return self.mav.heartbeat_encode(
+            MAV_TYPE_QUADROTOR,
+            lg.p.autopilot_type,
+            MODE_FLAG_CUSTOM | (MODE_FLAG_ARMED if lg.armed else 0),
+            lg.p.custom_mode(lg.mode),
+            STATE_ACTIVE if lg.armed else STATE_STANDBY,
+        )
+
+    def sys_status(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        health = SENSORS if self.logic.position_ok else SENSORS & ~SENSOR_GPS
+        return self.mav.sys_status_encode(SENSORS, SENSORS, health, 200, 16_000, 1_000, 80, 0, 0, 0, 0, 0, 0)
+
+    def gps_raw_int(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        g = ned_to_geo(self.home, *s.position_ned_m)
+        ok = self.logic.position_ok
+        cog = round(math.degrees(math.atan2(s.velocity_ned_m_s[1], s.velocity_ned_m_s[0])) % 360 * 100)
+        return self.mav.gps_raw_int_encode(
+            boot_ms * 1000,
+            3 if ok else 1,
+            round(g.lat_deg * 1e7),
+            round(g.lon_deg * 1e7),
+            round(g.alt_amsl_m * 1000),
+            80 if ok else 9999,
+            120 if ok else 9999,
+            round(s.ground_speed_m_s * 100),
+            cog % 36000 if s.ground_speed_m_s > 0.2 else 65535,
+            12 if ok else 0,
+        )
+
+    def attitude(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        return self.mav.attitude_encode(
+            boot_ms,
+            s.roll_rad,
+            s.pitch_rad,
+            s.yaw_rad,
+            s.roll_rate_rad_s,
+            s.pitch_rate_rad_s,
+            s.yaw_rate_rad_s,
+        )
+
+    def attitude_quaternion(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        q = euler_to_quaternion(s.roll_rad, s.pitch_rad, s.yaw_rad)
+        return self.mav.attitude_quaternion_encode(
+            boot_ms, *q, s.roll_rate_rad_s, s.pitch_rate_rad_s, s.yaw_rate_rad_s
+        )
+
+    def local_position_ned(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        return self.mav.local_position_ned_encode(boot_ms, *s.position_ned_m, *s.velocity_ned_m_s)
+
+    def global_position_int(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        g = ned_to_geo(self.home, *s.position_ned_m)
+        v = s.velocity_ned_m_s
+        return self.mav.global_position_int_encode(
+            boot_ms,
+            round(g.lat_deg * 1e7),
+            round(g.lon_deg * 1e7),
+            round(g.alt_amsl_m * 1000),
+            round(s.height_m * 1000),
+            round(v[0] * 100),
+            round(v[1] * 100),
+            round(v[2] * 100),
+            round(math.degrees(s.yaw_rad) % 360 * 100) % 36000,
+        )
+
+    def vfr_hud(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        g = ned_to_geo(self.home, *s.position_ned_m)
+        throttle = 0 if s.on_ground else 50
+        return self.mav.vfr_hud_encode(
+            s.ground_speed_m_s,
+            s.ground_speed_m_s,
+            round(math.degrees(s.yaw_rad) % 360) % 360,
+            throttle,
+            g.alt_amsl_m,
+            -s.velocity_ned_m_s[2],
+        )
+
+    def landed_state(self, s: VehicleSnapshot) -> int:
+        if s.on_ground:
+            return LANDED_ON_GROUND
+        if self.logic.task == "takeoff":
+            return LANDED_TAKEOFF
+        if self.logic.task == "land":
+            return LANDED_LANDING
+        return LANDED_IN_AIR
+
+    def extended_sys_state(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        return self.mav.extended_sys_state_encode(0, self.landed_state(s))
+
+    def home_position(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        h = self.logic.home_ned_m
+        g = ned_to_geo(self.home, h[0], h[1], h[2])
+        return self.mav.home_position_encode(
+            round(g.lat_deg * 1e7),
+            round(g.lon_deg * 1e7),
+            round(g.alt_amsl_m * 1000),
+            h[0],
+            h[1],
+            h[2],
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            boot_ms * 1000,
+        )
+
+    def autopilot_version(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        ap = self.logic.p.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA
+        caps = CAP_BASE | (CAP_PARAM_C_CAST if ap else CAP_PARAM_BYTEWISE)
+        zeros = [0] * 8
+        return self.mav.autopilot_version_encode(
+            caps, self.logic.p.version, 0, 0, 0, zeros, zeros, zeros, 0, 0, 0x5EED_F00D
+        )

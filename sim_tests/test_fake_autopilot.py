@@ -1,0 +1,417 @@
+"""Fake autopilot over real UDP with a pymavlink client, on a stepped clock (fast, deterministic)."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Iterator
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+from sim_tests.fake_autopilot import FakeAutopilot
+
+ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+CMD_SET_MODE, CMD_ARM, CMD_TAKEOFF = 176, 400, 22
+CMD_SET_INTERVAL, CMD_REQUEST_MESSAGE = 511, 512
+BODY_NED, LOCAL_NED, LOCAL_OFFSET_NED = 8, 1, 7
+MASK_VEL_YAWRATE, MASK_VEL_ONLY = 1479, 3527
+PX4_OFFBOARD = 6 << 16
+PX4_HOLD = (4 << 16) | (3 << 24)
+
+
+class Client:
+    """A companion computer (sysid 1, compid 191) talking to the fake over UDP."""
+
+    def __init__(self, ap: FakeAutopilot) -> None:
+        self.ap = ap
+        self.conn = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{ap.port}", source_system=1, source_component=191
+        )
+        self.conn.mav.heartbeat_send(18, 8, 0, 0, 4)
+        self.ap.wait_received("HEARTBEAT")
+        self.before_ack: list = []
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def drain(self) -> list:
+        out = []
+        while (m := self.conn.recv_match(blocking=False)) is not None:
+            out.append(m)
+        return out
+
+    def command(self, command: int, *params: float) -> int:
+        """COMMAND_LONG; returns the ACK result after checking it is addressed to us."""
+        self.drain()
+        p = [*params] + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(1, 1, command, 0, *p)
+        deadline = time.monotonic() + 3.0
+        self.before_ack = []
+        while time.monotonic() < deadline:
+            ack = self.conn.recv_match(blocking=True, timeout=0.5)
+            if ack is not None and ack.get_type() != "COMMAND_ACK":
+                self.before_ack.append(ack)
+            elif ack is not None and ack.command == command:
+                assert (ack.target_system, ack.target_component) == (1, 191)
+                return int(ack.result)
+        raise AssertionError(f"no COMMAND_ACK for {command}")
+
+    def setpoint(
+        self,
+        vx: float = 0.0,
+        vy: float = 0.0,
+        vz: float = 0.0,
+        yaw_rate: float = 0.0,
+        frame: int = BODY_NED,
+        mask: int = MASK_VEL_YAWRATE,
+        xyz: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        yaw: float = 0.0,
+        stamp_ms: int = 0,
+    ) -> None:
+        """Send one SET_POSITION_TARGET_LOCAL_NED and wait until the fake has it."""
+        n = len(self.ap.received_of("SET_POSITION_TARGET_LOCAL_NED"))
+        self.conn.mav.set_position_target_local_ned_send(
+            stamp_ms, 1, 1, frame, mask, *xyz, vx, vy, vz, 0, 0, 0, yaw, yaw_rate
+        )
+        self.ap.wait_received("SET_POSITION_TARGET_LOCAL_NED", count=n + 1, timeout_s=2.0)
+
+    def stream(self, seconds: float, rate_hz: float = 10.0, **kw: float) -> None:
+        for _ in range(round(seconds * rate_hz)):
+            self.setpoint(**kw)
+            self.ap.advance(1.0 / rate_hz)
+
+
+@pytest.fixture
+def arducopter() -> Iterator[FakeAutopilot]:
+    with FakeAutopilot("arducopter", clock="stepped") as ap:
+        yield ap
+
+
+@pytest.fixture
+def px4() -> Iterator[FakeAutopilot]:
+    with FakeAutopilot("px4", clock="stepped") as ap:
+        yield ap
+
+
+def _client(ap: FakeAutopilot) -> Client:
+    return Client(ap)
+
+
+def _hover(ap: FakeAutopilot, c: Client, alt_m: float = 10.0) -> None:
+    """Armed and hovering at ``alt_m`` in the follow mode (PX4: hold; OFFBOARD needs a stream)."""
+    if ap.personality.name == "arducopter":
+        assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
+    assert c.command(CMD_ARM, 1) == ACCEPTED
+    assert ap.takeoff(alt_m, teleport=True)
+    ap.advance(0.2)
+
+
+def _speed(ap: FakeAutopilot) -> float:
+    return ap.vehicle.ground_speed_m_s
+
+
+def test_arducopter_guided_arm_takeoff_and_acks(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    assert c.command(CMD_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == FAILED  # not armed
+    assert c.command(CMD_SET_MODE, 1, 99) == UNSUPPORTED  # no such mode
+    assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
+    ap.advance(1.1)
+    hb = c.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+    assert hb.custom_mode == 4 and hb.autopilot == 3 and hb.type == 2
+    assert c.command(CMD_ARM, 1) == ACCEPTED
+    assert c.command(CMD_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == ACCEPTED
+    ap.advance(6.0)
+    v = ap.vehicle
+    assert v.height_m == pytest.approx(5.0, abs=0.3)
+    assert v.ground_speed_m_s < 0.1
+    c.drain()
+    ap.advance(1.1)
+    hb = [m for m in c.drain() if m.get_type() == "HEARTBEAT"][-1]
+    assert hb.base_mode & 128  # armed flag
+    assert c.command(CMD_SET_MODE, 1, 9) == ACCEPTED  # LAND
+    ap.advance(15.0)
+    assert ap.vehicle.on_ground and not ap.armed and ap.mode == "LAND"
+    c.close()
+
+
+def test_arducopter_refuses_arm_in_rtl_and_takeoff_outside_guided(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    assert c.command(CMD_SET_MODE, 1, 6) == ACCEPTED  # RTL
+    assert c.command(CMD_ARM, 1) == FAILED
+    assert any("PreArm" in e.detail for e in ap.events if e.kind == "text")
+    assert c.command(CMD_SET_MODE, 1, 5) == ACCEPTED  # LOITER
+    assert c.command(CMD_ARM, 1) == ACCEPTED
+    assert c.command(CMD_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == FAILED
+    c.close()
+
+
+def test_arducopter_keeps_last_velocity_until_guid_timeout(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c)
+    c.stream(2.0, vx=2.0)
+    stop_pos = ap.vehicle.position_ned_m
+    ap.advance(2.8)  # still inside GUID_TIMEOUT (3 s): keeps flying 2 m/s north
+    assert _speed(ap) == pytest.approx(2.0, abs=0.05)
+    ap.advance(3.0)
+    assert _speed(ap) < 0.05
+    travelled = ap.vehicle.position_ned_m[0] - stop_pos[0]
+    assert 6.0 < travelled < 8.0  # ~3 s at 2 m/s plus the braking distance
+    assert any("timed out" in e.detail for e in ap.events)
+    c.close()
+
+
+def test_guid_timeout_parameter_over_the_wire(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    c.conn.mav.param_set_send(1, 1, b"GUID_TIMEOUT", 0.5, 9)
+    echo = c.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+    assert echo.param_id == "GUID_TIMEOUT" and echo.param_value == pytest.approx(0.5)
+    _hover(ap, c)
+    c.stream(1.0, vx=2.0)
+    ap.advance(1.5)
+    assert _speed(ap) < 0.3
+    c.close()
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_setpoints_ignored_outside_follow_mode(personality: str) -> None:
+    with FakeAutopilot(personality, clock="stepped") as ap:
+        c = _client(ap)
+        assert c.command(CMD_ARM, 1) == ACCEPTED  # boot mode: STABILIZE / Hold
+        assert ap.takeoff(8.0, teleport=True)
+        c.stream(2.0, vx=3.0)
+        assert _speed(ap) < 0.01
+        assert all(e.detail.startswith("ignored: mode") for e in ap.events if e.kind == "setpoint")
+        c.close()
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_body_ned_is_rotated_by_heading_only(personality: str) -> None:
+    with FakeAutopilot(personality, clock="stepped", start_yaw_rad=math.pi / 2) as ap:
+        c = _client(ap)
+        if personality == "arducopter":
+            _hover(ap, c)
+        else:
+            assert c.command(CMD_ARM, 1) == ACCEPTED
+            assert ap.takeoff(10.0, teleport=True)
+            c.stream(0.5, vx=2.0, vy=1.0)
+            assert c.command(CMD_SET_MODE, 1, 6, 0) == ACCEPTED
+        c.stream(3.0, vx=2.0, vy=1.0)  # forward 2, right 1, heading east: north -1, east 2
+        v = ap.vehicle
+        assert abs(v.pitch_rad) + abs(v.roll_rad) < 0.05  # steady: level
+        assert v.velocity_ned_m_s[0] == pytest.approx(-1.0, abs=0.05)
+        assert v.velocity_ned_m_s[1] == pytest.approx(2.0, abs=0.05)
+        c.close()
+
+
+def test_body_ned_rotation_ignores_tilt_while_accelerating(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c)
+    c.stream(0.3, vy=5.0)  # hard sideways acceleration: the vehicle rolls
+    assert abs(ap.vehicle.roll_rad) > 0.2
+    c.stream(0.1, vx=2.0)  # body forward must still map to pure north (heading 0)
+    first = ap.events[-1]
+    assert first.detail == "flown"
+    c.stream(4.0, vx=2.0)
+    v = ap.vehicle
+    assert v.velocity_ned_m_s[0] == pytest.approx(2.0, abs=0.05)
+    assert abs(v.velocity_ned_m_s[1]) < 0.05
+    c.close()
+
+
+def test_arducopter_faces_travel_when_yaw_and_rate_ignored(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c)
+    c.stream(4.0, vx=0.0, vy=3.0, frame=LOCAL_NED, mask=MASK_VEL_ONLY)  # NED east, no yaw fields
+    assert ap.vehicle.yaw_rad == pytest.approx(math.pi / 2, abs=0.1)
+    c.close()
+
+
+def test_arducopter_stops_on_unsupported_frame_and_nan(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c)
+    c.stream(2.0, vx=3.0)
+    c.setpoint(vx=3.0, frame=12)  # BODY_FRD: not accepted -> stop and hold
+    ap.advance(3.0)
+    assert _speed(ap) < 0.05
+    assert any("unsupported frame" in e.detail for e in ap.events)
+    c.stream(2.0, vx=3.0)
+    c.setpoint(vx=math.nan)
+    ap.advance(3.0)
+    assert _speed(ap) < 0.05
+    assert any("non-finite" in e.detail for e in ap.events)
+    c.close()
+
+
+def test_px4_rejects_offset_frames(px4: FakeAutopilot) -> None:
+    c = _client(px4)
+    c.stream(1.0, vx=1.0, frame=LOCAL_OFFSET_NED)
+    assert c.command(CMD_SET_MODE, 1, 6, 0) == TEMP_REJECTED  # frame 7 is no proof of life
+    c.close()
+
+
+def test_px4_offboard_needs_stream_and_falls_back_to_hold(px4: FakeAutopilot) -> None:
+    ap, c = px4, _client(px4)
+    assert c.command(CMD_ARM, 1) == ACCEPTED
+    assert ap.takeoff(10.0, teleport=True)
+    assert c.command(CMD_SET_MODE, 1, 6, math.nan) == TEMP_REJECTED  # no stream yet
+    c.stream(1.0, rate_hz=2.0, vx=2.0)  # exactly 2 Hz is not > 2 Hz
+    assert c.command(CMD_SET_MODE, 1, 6, 0) == TEMP_REJECTED
+    c.stream(1.0, rate_hz=10.0, vx=2.0)
+    assert c.command(CMD_SET_MODE, 1, 6, 0) == ACCEPTED
+    c.stream(2.0, vx=2.0)
+    assert ap.mode == "OFFBOARD" and _speed(ap) == pytest.approx(2.0, abs=0.05)
+    ap.advance(0.9)
+    assert ap.mode == "OFFBOARD"
+    ap.advance(0.3)  # COM_OF_LOSS_T = 1 s after the last setpoint
+    assert ap.mode == "AUTO.LOITER"
+    ap.advance(2.5)
+    assert _speed(ap) < 0.05
+    modes = [m.custom_mode for m in c.drain() if m.get_type() == "HEARTBEAT"]
+    assert modes[-1] == PX4_HOLD and PX4_OFFBOARD in modes
+    c.stream(1.0, vx=2.0)  # a stream alone does not re-engage OFFBOARD
+    assert ap.mode == "AUTO.LOITER" and _speed(ap) < 0.05
+    c.close()
+
+
+def test_px4_takeoff_to_hold_and_mode_numbers(px4: FakeAutopilot) -> None:
+    ap, c = px4, _client(px4)
+    assert c.command(CMD_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan, math.nan) == TEMP_REJECTED
+    assert c.command(CMD_ARM, 1) == ACCEPTED
+    amsl = ap.home.alt_amsl_m + 4.0
+    assert c.command(CMD_TAKEOFF, math.nan, 0, 0, math.nan, math.nan, math.nan, amsl) == ACCEPTED
+    assert ap.mode == "AUTO.TAKEOFF"
+    ap.advance(5.0)
+    assert ap.mode == "AUTO.LOITER" and ap.vehicle.height_m == pytest.approx(4.0, abs=0.3)
+    assert c.command(CMD_SET_MODE, 129, 4, 6) == ACCEPTED  # MAVSDK-style base mode 129, AUTO.LAND
+    assert ap.mode == "AUTO.LAND"
+    assert c.command(CMD_SET_MODE, 1, 9, 0) == UNSUPPORTED
+    c.close()
+
+
+def test_request_message_and_message_interval(px4: FakeAutopilot) -> None:
+    ap, c = px4, _client(px4)
+    assert c.command(CMD_REQUEST_MESSAGE, 148) == ACCEPTED
+    ver = c.conn.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=2)
+    assert ver is not None and ver.capabilities & 8192  # MAVLink 2
+    assert c.command(CMD_REQUEST_MESSAGE, 242) == ACCEPTED
+    assert c.conn.recv_match(type="HOME_POSITION", blocking=True, timeout=2) is not None
+    assert c.command(CMD_REQUEST_MESSAGE, 9999) == UNSUPPORTED
+    assert c.command(CMD_SET_INTERVAL, 30, 40_000) == ACCEPTED  # ATTITUDE at 25 Hz
+    assert c.command(CMD_SET_INTERVAL, 33, -1) == ACCEPTED  # GLOBAL_POSITION_INT off
+    c.drain()
+    ap.advance(2.0)
+    got = [m.get_type() for m in c.drain()]
+    assert 49 <= got.count("ATTITUDE") <= 51
+    assert got.count("GLOBAL_POSITION_INT") == 0
+    assert 19 <= got.count("LOCAL_POSITION_NED") <= 21
+    assert 2 <= got.count("HEARTBEAT") <= 3
+    c.close()
+
+
+def test_default_rates_and_telemetry_content(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c, alt_m=12.0)
+    c.stream(3.0, vx=3.0, yaw_rate=0.2)
+    msgs = c.drain()
+    lpn = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
+    gpi = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"][-1]
+    att = [m for m in msgs if m.get_type() == "ATTITUDE"][-1]
+    assert lpn.z == pytest.approx(-12.0, abs=0.1)
+    assert math.hypot(lpn.vx, lpn.vy) == pytest.approx(3.0, abs=0.1)
+    assert gpi.relative_alt == pytest.approx(12_000, abs=100)
+    assert math.hypot(gpi.vx, gpi.vy) == pytest.approx(300, abs=10)
+    assert att.yawspeed == pytest.approx(0.2, abs=0.01)
+    assert gpi.hdg == pytest.approx(math.degrees(att.yaw) % 360 * 100, abs=100)
+    ap.advance(5.0)
+    msgs = c.drain()
+    counts = {
+        t: sum(m.get_type() == t for m in msgs) for t in ("HEARTBEAT", "ATTITUDE", "GLOBAL_POSITION_INT")
+    }
+    assert 5 <= counts["HEARTBEAT"] <= 6
+    assert 49 <= counts["ATTITUDE"] <= 51 and 49 <= counts["GLOBAL_POSITION_INT"] <= 51
+    c.close()
+
+
+def test_records_every_received_message(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    c.setpoint(vx=1.5, yaw_rate=0.25, stamp_ms=1234)
+    rec = ap.received_of("SET_POSITION_TARGET_LOCAL_NED")[-1]
+    assert (rec.src_system, rec.src_component) == (1, 191)
+    assert rec.msg_id == 84 and rec.fields["type_mask"] == MASK_VEL_YAWRATE
+    assert rec.fields["coordinate_frame"] == BODY_NED and rec.fields["vx"] == pytest.approx(1.5)
+    assert rec.fields["time_boot_ms"] == 1234 and rec.time_s == ap.time_s
+    assert ap.received[0].msg_type == "HEARTBEAT"
+    c.close()
+
+
+def test_rx_loss_and_reorder_injection(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    ap.inject_loss(1.0, "rx")
+    c.conn.mav.set_position_target_local_ned_send(1, 1, 1, 8, 1479, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0)
+    time.sleep(0.2)
+    assert ap.received_of("SET_POSITION_TARGET_LOCAL_NED") == []
+    ap.clear_faults()
+    ap.inject_reorder(0.5, delay_s=0.05, direction="rx")
+    for i in range(40):
+        c.conn.mav.set_position_target_local_ned_send(i, 1, 1, 8, 1479, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0)
+    time.sleep(0.3)
+    ap.advance(0.1)  # held-back packets are released by the simulation tick
+    stamps = [r.fields["time_boot_ms"] for r in ap.received_of("SET_POSITION_TARGET_LOCAL_NED")]
+    assert sorted(stamps) == list(range(40))
+    assert stamps != sorted(stamps)
+    c.close()
+
+
+def test_tx_loss_and_heartbeat_pause(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    ap.pause_heartbeat()
+    c.drain()
+    ap.advance(3.0)
+    got = [m.get_type() for m in c.drain()]
+    assert "HEARTBEAT" not in got and 29 <= got.count("ATTITUDE") <= 31
+    ap.resume_heartbeat()
+    ap.inject_loss(0.5, "tx")
+    ap.advance(10.0)
+    time.sleep(0.1)
+    n = [m.get_type() for m in c.drain()].count("ATTITUDE")
+    assert 30 < n < 70  # about half of 100
+    c.close()
+
+
+def test_position_estimate_loss_refuses_guided(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    ap.set_position_estimate(False)
+    assert c.command(CMD_SET_MODE, 1, 4) == FAILED
+    texts = [m.text for m in c.before_ack if m.get_type() == "STATUSTEXT"]  # sent just before the ACK
+    assert any("GUIDED" in t for t in texts)
+    ap.set_position_estimate(True)
+    assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
+    c.close()
+
+
+def test_pilot_mode_change_zeroes_velocity(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c)
+    c.stream(2.0, vx=4.0)
+    assert ap.set_mode("brake")
+    ap.advance(3.0)
+    assert _speed(ap) < 0.05
+    c.stream(1.0, vx=4.0)
+    assert _speed(ap) < 0.05
+    c.close()
+
+
+def test_realtime_clock_moves_by_itself() -> None:
+    with FakeAutopilot("arducopter") as ap:
+        c = _client(ap)
+        assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
+        assert c.command(CMD_ARM, 1) == ACCEPTED
+        assert c.command(CMD_TAKEOFF, 0, 0, 0, 0, 0, 0, 2) == ACCEPTED
+        assert ap.wait_until(lambda: ap.vehicle.height_m > 1.9, timeout_s=5.0)
+        with pytest.raises(RuntimeError):
+            ap.advance(0.1)
+        c.close()
