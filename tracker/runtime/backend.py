@@ -12,6 +12,7 @@ from __future__ import annotations
 import abc
 import logging
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -96,12 +97,14 @@ def cpu_has_bf16() -> bool:
     return any(f in flags.split() for f in ("avx512_bf16", "amx_bf16"))
 
 
-def make_backend(name: str, model: Any = None, threads: int = 1, **options: Any) -> InferenceBackend:
+def make_backend(
+    name: str, model: Any = None, threads: int = 1, cache_dir: str | Path | None = None, **options: Any
+) -> InferenceBackend:
     """Build a backend by name (see module doc); ``threads`` = intra-op threads.
 
     ``model`` is the ``torch.nn.Module`` from ``tracker.model.build_model`` (unused by ``pixel``).
-    ``options`` go to the backend's constructor (e.g. ``cache_dir`` for the ONNX backends,
-    ``compile`` for the torch ones).
+    ``cache_dir`` is where the ONNX backends keep exported graphs (others ignore it). ``options``
+    go to the backend's constructor (``compile``, ``channels_last`` for torch; ``spinning`` for ONNX).
     """
     if name not in BACKEND_NAMES:
         raise ValueError(f"unknown backend {name!r}; choose one of {', '.join(BACKEND_NAMES)}")
@@ -123,7 +126,8 @@ def make_backend(name: str, model: Any = None, threads: int = 1, **options: Any)
         return TorchBackend(model, precision=precision, threads=threads, **options)
     from tracker.runtime.onnx_backend import OnnxBackend
 
-    return OnnxBackend(model, precision="int8" if name == "onnx-int8" else "fp32", threads=threads, **options)
+    precision = "int8" if name == "onnx-int8" else "fp32"
+    return OnnxBackend(model, precision=precision, threads=threads, cache_dir=cache_dir, **options)
 
 
 def auto_backend_name() -> str:

@@ -220,7 +220,8 @@ def _resolve(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
     base = data.pop("base", None)
     if base is None:
         return data
-    base_path = _preset_path(base) if "/" not in str(base) else (path.parent / base)
+    text = str(base)
+    base_path = path.parent / text if text.endswith((".yaml", ".yml")) else _preset_path(text)
     return _merge(_resolve(base_path.resolve(), (*seen, path)), data)
 
 
@@ -237,7 +238,7 @@ def tracker_config_from_dict(data: dict[str, Any]) -> TrackerConfig:
 def load_tracker_config(preset_or_path: str | Path = "default") -> TrackerConfig:
     """Load a preset by name (``"uav123"``, ``"follow"``, ...) or a YAML file by path.
 
-    The file's ``base`` key (a preset name, or a path relative to the file) is loaded first and
+    The file's ``base`` key (a preset name, or a ``.yaml`` path relative to the file) is loaded first and
     the file's keys override it; ``name`` defaults to the file's stem.
     """
     text = str(preset_or_path)

@@ -142,6 +142,8 @@ class TSiamTPNTracker:
                 box, dynamic, corrections = restore.box, restore.dynamic, corrections + 1
             else:
                 last_stable = _Stable(box, dynamic)
+        # The initial box may leave the frame; blending with it must not put the output outside.
+        box = clip_box(box, frame.shape[1], frame.shape[0], cfg.crops.clip_margin_px)
         low = cand.confidence < cfg.health.uncertain_conf_th
         low_frames = st.low_frames + 1 if low else 0
         health = TrackState.UNCERTAIN if low else TrackState.TRACKING

@@ -1,0 +1,128 @@
+"""The real network (random init) through every backend: agreement, caching, end-to-end runs.
+
+Random weights make accuracy meaningless, so these tests check plumbing: the ONNX graphs and the
+bf16 / int8 paths compute what eager fp32 torch computes (within stated tolerances), template
+slots are wired in order, and the tracker runs end to end on real network output.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.runtime.scene import Scene
+from tracker.model import build_model, load_model_config
+from tracker.model.builder import CONFIG_DIR
+from tracker.runtime.backend import InferenceBackend, make_backend
+from tracker.runtime.config import load_tracker_config
+from tracker.runtime.tracker import TSiamTPNTracker
+from tracker.types import TrackState
+
+# Largest absolute difference from eager fp32 torch, on probabilities and on ltrb (crop units).
+TOLERANCE = {"onnx": 1e-4, "torch-bf16": 3e-2, "onnx-int8": 3e-2}
+
+
+def informative(cfg_name: str, seed: int = 0) -> torch.nn.Module:
+    """Random init, but with the MPA gates open (γ = 0.5): at γ = 0 no template reaches the head."""
+    torch.manual_seed(seed)
+    model = build_model(load_model_config(CONFIG_DIR / cfg_name)).eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("modulation.gamma"):
+                p.fill_(0.5)
+    return model
+
+
+@pytest.fixture(scope="module")
+def model() -> torch.nn.Module:
+    return informative("tsiamtpn.yaml")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("onnx-cache")
+
+
+@pytest.fixture(scope="module")
+def backends(model: torch.nn.Module, cache: Path) -> dict[str, InferenceBackend]:
+    return {name: make_backend(name, model, 1, cache_dir=cache) for name in ("torch", *TOLERANCE)}
+
+
+def inputs(seed: int) -> tuple[list[np.ndarray], np.ndarray]:
+    rng = np.random.default_rng(seed)
+    crops = [rng.standard_normal((3, 80, 80)).astype(np.float32) for _ in range(5)]
+    return crops, rng.standard_normal((3, 320, 320)).astype(np.float32)
+
+
+@pytest.mark.parametrize("name", sorted(TOLERANCE))
+def test_backend_agrees_with_eager_fp32(backends: dict[str, InferenceBackend], name: str) -> None:
+    crops, search = inputs(1)
+    ref = backends["torch"]
+    ref_score, ref_ltrb = ref.track(search, [ref.encode_template(c) for c in crops])
+    other = backends[name]
+    score, ltrb = other.track(search, [other.encode_template(c) for c in crops])
+    assert score.shape == (400,) and ltrb.shape == (400, 4)
+    assert np.abs(score - ref_score).max() <= TOLERANCE[name]
+    assert np.abs(ltrb - ref_ltrb).max() <= TOLERANCE[name]
+
+
+def test_template_slots_matter_and_are_wired_in_order(backends: dict[str, InferenceBackend]) -> None:
+    crops, search = inputs(2)
+    ref, onnx = backends["torch"], backends["onnx"]
+    ref_feats = [ref.encode_template(c) for c in crops]
+    onnx_feats = [onnx.encode_template(c) for c in crops]
+    swapped = [1, 0, 2, 3, 4]
+    a = ref.track(search, [ref_feats[i] for i in swapped])[0]
+    b = onnx.track(search, [onnx_feats[i] for i in swapped])[0]
+    c = ref.track(search, ref_feats)[0]
+    same, swap = np.abs(a - b).max(), np.abs(a - c).max()
+    assert same <= 1e-5
+    assert swap > 20 * same  # swapping two slots is visible, so a mis-wired graph would be too
+
+
+def test_export_is_cached(model: torch.nn.Module, cache: Path, backends: dict[str, InferenceBackend]) -> None:
+    graph = backends["onnx"].frame_graph  # type: ignore[attr-defined]
+    stamp = graph.stat().st_mtime_ns
+    again = make_backend("onnx", model, 2, cache_dir=cache)
+    assert again.frame_graph == graph and graph.stat().st_mtime_ns == stamp  # type: ignore[attr-defined]
+    assert len(list(cache.iterdir())) == 1
+
+
+@pytest.mark.parametrize("name", ["torch", "onnx-int8"])
+def test_tracker_runs_end_to_end_on_the_network(backends: dict[str, InferenceBackend], name: str) -> None:
+    scene = Scene(width=320, height=240, size_px=36, path=lambda i: (100.0 + 4 * i, 90.0), seed=1)
+    tracker = TSiamTPNTracker(backends[name], load_tracker_config("follow"))
+    tracker.initialize(scene.frame(0), scene.box(0))
+    for i in range(1, 5):
+        r = tracker.track(scene.frame(i))
+        assert r.frame_index == i and r.state in tuple(TrackState)
+        assert 0.0 <= r.confidence <= 1.0
+        b = r.box
+        assert all(math.isfinite(v) for v in b.as_tuple())
+        assert 0.0 <= b.x and b.x + b.w <= 320.0 + 1e-9 and 0.0 <= b.y and b.y + b.h <= 240.0 + 1e-9
+
+
+def test_siamtpn_network_with_its_preset() -> None:
+    model = informative("siamtpn.yaml")
+    backend = make_backend("torch", model, 1)
+    assert backend.num_templates == 1
+    scene = Scene(width=320, height=240, size_px=36, path=lambda i: (100.0 + 4 * i, 90.0), seed=2)
+    tracker = TSiamTPNTracker(backend, load_tracker_config("siamtpn"))
+    tracker.initialize(scene.frame(0), scene.box(0))
+    for i in range(1, 4):
+        r = tracker.track(scene.frame(i))
+        assert 0.0 <= r.confidence <= 1.0 and all(math.isfinite(v) for v in r.box.as_tuple())
+
+
+def test_registry_errors_and_pixel() -> None:
+    with pytest.raises(ValueError, match="unknown backend"):
+        make_backend("tensorrt", None)
+    with pytest.raises(ValueError, match="threads"):
+        make_backend("pixel", None, threads=0)
+    with pytest.raises(ValueError, match="needs a model"):
+        make_backend("onnx", None)
+    assert make_backend("pixel", None).name == "pixel"

@@ -1,0 +1,220 @@
+"""The tracker's machinery, with a scripted backend so every expected number is exact."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tests.runtime.fakes import Peak, ScriptedBackend
+from tracker.model.decode import hanning_window
+from tracker.runtime.config import TrackerConfig, with_overrides
+from tracker.runtime.crops import normalize, sample_crop
+from tracker.runtime.tracker import TSiamTPNTracker
+from tracker.types import Box, TrackState
+
+W, H = 320, 240
+BOX = (100.0, 80.0, 40.0, 40.0)  # search crop side = 200 px; target = 0.2 of the crop
+HANN = hanning_window(20).astype(np.float64)
+
+
+def frame(seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (H, W, 3), dtype=np.uint8)
+
+
+def make(overrides: dict | None = None, num_templates: int = 5) -> tuple[TSiamTPNTracker, ScriptedBackend]:
+    backend = ScriptedBackend(num_templates=num_templates)
+    cfg = with_overrides(TrackerConfig(), overrides or {})
+    tracker = TSiamTPNTracker(backend, cfg)
+    tracker.initialize(frame(), BOX)
+    return tracker, backend
+
+
+def shifted(dx: float = 0.0, dy: float = 0.0, grow: float = 0.0) -> tuple[float, float, float, float]:
+    """The centred target's crop box moved by (dx, dy) crop units and grown by ``grow`` per side."""
+    return (0.4 + dx - grow, 0.4 + dy - grow, 0.6 + dx + grow, 0.6 + dy + grow)
+
+
+def test_centred_answer_keeps_the_box_and_reports_blended_confidence() -> None:
+    tracker, backend = make()
+    backend.push(Peak(score=0.8))
+    r = tracker.track(frame(1))
+    assert r.box.as_tuple() == pytest.approx(BOX, abs=1e-4)
+    assert r.confidence == pytest.approx(0.99 * 0.8 + 0.01 * HANN[210])
+    assert r.state is TrackState.TRACKING and r.frame_index == 1
+
+
+def test_window_breaks_ties_towards_the_centre() -> None:
+    tracker, backend = make({"smoothing": {"enabled": False}})
+    # Every point scores the same; only the Hanning window can choose. The scripted box is taken
+    # from the chosen point, so a far-off choice would move the box by the grid offset.
+    backend.push(Peak(score=0.5, floor=0.5, k=0))
+    r = tracker.track(frame(1))
+    assert r.confidence == pytest.approx(0.99 * 0.5 + 0.01 * HANN.max())
+    assert r.box.as_tuple() == pytest.approx(BOX, abs=1e-4)
+
+
+def test_smoothing_blends_with_the_previous_state() -> None:
+    tracker, backend = make()
+    backend.push(Peak(score=0.9, xyxy=shifted(dx=0.1, grow=0.05)))
+    r = tracker.track(frame(1))
+    # Raw: centre +20 px in x, side 60 px → (110, 70, 60, 60); α = 0.9 against (100, 80, 40, 40).
+    assert r.box.as_tuple() == pytest.approx((109.0, 71.0, 58.0, 58.0))
+    plain, b2 = make({"smoothing": {"enabled": False}})
+    b2.push(Peak(score=0.9, xyxy=shifted(dx=0.1, grow=0.05)))
+    assert plain.track(frame(1)).box.as_tuple() == pytest.approx((110.0, 70.0, 60.0, 60.0))
+
+
+def test_boxes_are_clipped_to_the_frame() -> None:
+    tracker, backend = make({"smoothing": {"enabled": False}})
+    backend.push(Peak(score=0.9, xyxy=(-2.0, 0.4, -1.5, 0.6)))  # far left of the image
+    r = tracker.track(frame(1))
+    assert r.box.x == 0.0 and r.box.w == 10.0  # clip margin
+
+
+def test_correction_restores_last_stable_box_and_templates_once() -> None:
+    over = {
+        "smoothing": {"enabled": False},
+        "correction": {"enabled": True},
+        "update": {"interval_frames": 2},
+    }
+    tracker, backend = make(over)
+    backend.push(Peak(0.9), Peak(0.9))  # frame 2 updates: dynamic slots become (0, 0, 0, 1)
+    tracker.track(frame(1))
+    tracker.track(frame(2))
+    assert backend.feats_seen[-1] == [0] * 5 and len(backend.encoded) == 2
+    jump = shifted(dx=0.5)  # 100 px > 1.5 × 56.6 px diagonal
+    backend.push(Peak(0.5, jump))
+    r3 = tracker.track(frame(3))
+    assert r3.box.as_tuple() == pytest.approx(BOX)
+    backend.push(Peak(0.5))
+    tracker.track(frame(4))
+    # Frame 2's last-stable templates were taken before its update: the new slot is gone.
+    assert backend.feats_seen[-1] == [0] * 5
+    backend.push(Peak(0.5, jump))
+    r5 = tracker.track(frame(5))
+    assert r5.box.x == pytest.approx(BOX[0] + 100.0)  # max_corrections = 1: no second correction
+
+
+def test_unlimited_corrections_and_area_growth() -> None:
+    over = {"smoothing": {"enabled": False}, "correction": {"enabled": True, "max_corrections": None}}
+    tracker, backend = make(over)
+    backend.push(Peak(0.9, shifted(grow=0.1)), Peak(0.9, shifted(grow=0.1)), Peak(0.9, shifted(grow=-0.05)))
+    assert tracker.track(frame(1)).box.as_tuple() == pytest.approx(BOX)  # area ×4 > θ_s
+    assert tracker.track(frame(2)).box.as_tuple() == pytest.approx(BOX)  # again
+    assert tracker.track(frame(3)).box.w == pytest.approx(20.0)  # shrinking is never corrected
+
+
+def test_template_update_interval_threshold_and_slot_shift() -> None:
+    tracker, backend = make({"update": {"interval_frames": 3}})
+    frames = {}
+    for i in range(1, 16):
+        backend.push(Peak(0.7 if i == 9 else 0.9))  # 0.99·0.7 + 0.01·hann < 0.75 → no update at 9
+        frames[i] = frame(i)
+        tracker.track(frames[i])
+    # Updates at frames 3, 6, 12, 15 → features 1..4; the static slot never changes.
+    assert len(backend.encoded) == 5
+    assert backend.feats_seen[-1] == [0, 0, 1, 2, 3]
+    backend.push(Peak(0.9))
+    tracker.track(frame(16))
+    assert backend.feats_seen[-1] == [0, 1, 2, 3, 4]
+    # The new template is cropped from the frame of the update at the tracker's box.
+    assert np.array_equal(backend.encoded[1], normalize(sample_crop(frames[3], BOX, 1.5, 80)[0]))
+
+
+def test_siamtpn_behaviour_with_one_template() -> None:
+    from tracker.runtime.config import load_tracker_config
+
+    backend = ScriptedBackend(num_templates=1)
+    tracker = TSiamTPNTracker(backend, load_tracker_config("siamtpn"))
+    tracker.initialize(frame(), BOX)
+    for i in range(1, 5):
+        backend.push(Peak(0.99, shifted(dx=0.05)))
+        r = tracker.track(frame(i))
+    assert backend.feats_seen[-1] == [0] and len(backend.encoded) == 1
+    assert r.box.x == pytest.approx(BOX[0] + 4 * 10.0)  # no smoothing: full 10 px steps
+
+
+FOLLOW = {
+    "update": {"interval_frames": 1, "conf_th": 0.4},
+    "health": {"uncertain_conf_th": 0.5},
+    "recovery": {
+        "enabled": True,
+        "lost_after_frames": 3,
+        "reacquire_conf_th": 0.6,
+        "widen_factors": [7.5, 10.0],
+        "frames_per_widen": 2,
+        "scan_tiles_per_frame": 2,
+    },
+}
+
+
+def test_uncertain_frames_never_update_templates() -> None:
+    tracker, backend = make({**FOLLOW, "recovery": {"enabled": False}})
+    for i in range(1, 8):
+        backend.push(Peak(0.45))  # above conf_th 0.4 but below the uncertain threshold 0.5
+        assert tracker.track(frame(i)).state is TrackState.UNCERTAIN
+    assert len(backend.encoded) == 1  # recovery off: uncertain for ever, never lost
+
+
+def test_lost_widens_then_scans_with_the_static_template_then_reacquires() -> None:
+    tracker, backend = make(FOLLOW)
+    img = frame(1)
+    backend.push(Peak(0.9, shifted(dx=0.05)))
+    anchor = tracker.track(img).box.as_tuple()  # one confident frame: the anchor
+    assert len(backend.encoded) == 2  # U = 1: it updated
+    states = []
+    for _ in range(3):
+        backend.push(Peak(0.1, shifted(dx=0.3)))  # low scores that drag the box away
+        states.append(tracker.track(img).state)
+    assert states == [TrackState.UNCERTAIN, TrackState.UNCERTAIN, TrackState.LOST]
+    assert tracker.box is not None and tracker.box.as_tuple() == anchor
+    for factor in (7.5, 7.5, 10.0, 10.0):
+        backend.push(Peak(0.45))  # below re-acquire, above conf_th: must not update
+        r = tracker.track(img)
+        assert r.state is TrackState.LOST and r.box.as_tuple() == anchor
+        expect = normalize(sample_crop(img, anchor, factor, 320)[0])
+        assert np.array_equal(backend.searches[-1], expect)
+        assert backend.feats_seen[-1] == [0, 0, 0, 0, 1]  # frozen dynamic templates
+    n_calls = len(backend.searches)
+    backend.push(Peak(0.1), Peak(0.1))
+    assert tracker.track(img).state is TrackState.LOST
+    assert len(backend.searches) == n_calls + 2  # two scan tiles this frame
+    assert backend.feats_seen[-1] == [0] * 5  # static template only
+    assert len(backend.encoded) == 2  # nothing updated while lost
+    backend.push(Peak(0.1), Peak(0.95))
+    r = tracker.track(img)
+    assert r.state is TrackState.TRACKING and r.confidence == pytest.approx(0.95)
+    assert r.box.as_tuple() != anchor
+    backend.push(Peak(0.9))
+    r = tracker.track(img)
+    assert r.state is TrackState.TRACKING and len(backend.encoded) == 3  # updates resume
+
+
+def test_scan_tiles_cover_the_frame_nearest_first() -> None:
+    tracker, _ = make(FOLLOW)
+    tiles = tracker._scan_tiles(np.zeros((600, 1000, 3), np.uint8), (0.0, 0.0, 40.0, 40.0))
+    side = 200
+    xs = sorted({round(x) for x, _ in tiles})
+    ys = sorted({round(y) for _, y in tiles})
+    assert xs[0] == side // 2 and xs[-1] == 1000 - side // 2
+    assert ys[0] == side // 2 and ys[-1] == 600 - side // 2
+    assert max(np.diff(xs)) <= side * 0.75 + 1 and max(np.diff(ys)) <= side * 0.75 + 1
+    assert tiles[0] == (100.0, 100.0)  # the tile nearest the anchor comes first
+
+
+def test_non_finite_network_output_is_a_miss_not_a_box() -> None:
+    tracker, backend = make()
+    backend.push(Peak(0.9, (math.nan, 0.4, 0.6, 0.6)))
+    r = tracker.track(frame(1))
+    assert r.confidence == 0.0 and r.state is TrackState.UNCERTAIN
+    assert r.box.as_tuple() == pytest.approx(BOX)
+    assert all(math.isfinite(v) for v in r.box.as_tuple())
+
+
+def test_reset_and_box_properties() -> None:
+    tracker, _ = make()
+    assert tracker.initialized and tracker.box == Box(*BOX) and tracker.state is TrackState.TRACKING
+    tracker.reset()
+    assert not tracker.initialized and tracker.box is None and tracker.state is None
