@@ -103,7 +103,7 @@ def test_tracker_runs_end_to_end_on_the_network(backends: dict[str, InferenceBac
         assert 0.0 <= r.confidence <= 1.0
         b = r.box
         assert all(math.isfinite(v) for v in b.as_tuple())
-        assert 0.0 <= b.x and b.x + b.w <= 320.0 + 1e-9 and 0.0 <= b.y and b.y + b.h <= 240.0 + 1e-9
+        assert b.x >= 0.0 and b.x + b.w <= 320.0 + 1e-9 and b.y >= 0.0 and b.y + b.h <= 240.0 + 1e-9
 
 
 def test_siamtpn_network_with_its_preset() -> None:
