@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 
@@ -415,3 +417,21 @@ def test_realtime_clock_moves_by_itself() -> None:
         with pytest.raises(RuntimeError):
             ap.advance(0.1)
         c.close()
+
+
+def test_module_runs_standalone_and_sends_to_out_address() -> None:
+    listener = mavutil.mavlink_connection("udpin:127.0.0.1:0")
+    port = listener.port.getsockname()[1]
+    args = ["--personality", "px4", "--port", "0", "--out", f"127.0.0.1:{port}"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_tests.fake_autopilot", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        hb = listener.recv_match(type="HEARTBEAT", blocking=True, timeout=15)
+        assert hb is not None and hb.autopilot == 12 and hb.custom_mode == PX4_HOLD
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5)
+        listener.close()

@@ -161,6 +161,7 @@ class FakeAutopilot:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
         }
 
     # ================================================================ lifecycle
@@ -683,6 +684,11 @@ class FakeAutopilot:
         if int(rec.fields["tc1"]) == 0:
             now_ns = int(self.clock.now_s() * 1e9)
             self._send(self._mav.timesync_encode(now_ns, int(rec.fields["ts1"])))
+
+    def _on_ping(self, msg: Any, rec: ReceivedMessage) -> None:
+        f = rec.fields
+        if f["target_system"] == 0 and f["target_component"] == 0:  # a request, not someone's reply
+            self._send(self._mav.ping_encode(f["time_usec"], f["seq"], rec.src_system, rec.src_component))
 
 
 def _message_name(msg_id: int) -> str | None:
