@@ -193,6 +193,8 @@ class Daemon:
         self.zero_setpoints_sent = 0
         self.setpoints_sent = 0
         self.tickers: list[Callable[[], None]] = []  # run by the streamer every tick (camera component)
+        self.cfg_period_s = 1.0 / streamer.rate_hz
+        self.last_stream_tick_s = -math.inf  # clock time of the streamer's latest tick (sim lockstep)
 
     # -- operator actions (any thread) ------------------------------------------------------------
     def apply_action(self, action: Action) -> tuple[int, str]:
@@ -513,6 +515,7 @@ class Daemon:
                 self._stream_tick(self.clock.now_s())
                 for tick in self.tickers:
                     tick()
+                self.last_stream_tick_s = self.clock.now_s()
                 next_s += period_s
                 now = self.clock.now_s()
                 if next_s < now - period_s:  # fell behind (slow machine): do not burst to catch up

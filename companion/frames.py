@@ -220,14 +220,14 @@ class CaptureThread(threading.Thread):
         self.reconnect_max_s = reconnect_max_s
         self.on_frame = on_frame
         self.stats = CaptureStats()
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
 
     def _open_with_backoff(self) -> bool:
         wait_s = self.reconnect_initial_s
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             try:
                 self.reader.open()
                 return True
@@ -236,7 +236,7 @@ class CaptureThread(threading.Thread):
                     raise
                 log.warning("camera unavailable (%s); retrying in %.1f s", exc, wait_s)
                 self.stats.reconnects += 1
-                self._stop.wait(wait_s)
+                self._halt.wait(wait_s)
                 wait_s = min(wait_s * 2.0, self.reconnect_max_s)
         return False
 
@@ -255,7 +255,7 @@ class CaptureThread(threading.Thread):
             return
         consecutive_bad = 0
         next_t = self.clock.now_s()
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             try:
                 image, truth = self.reader.read()
             except EOFError:
@@ -285,7 +285,7 @@ class CaptureThread(threading.Thread):
                 self.on_frame(frame)
             if self.lockstep:
                 while not self.mailbox.wait_empty(0.1):
-                    if self._stop.is_set():
+                    if self._halt.is_set():
                         return
             self.mailbox.put(frame)
             if self.period_s > 0:

@@ -75,6 +75,7 @@ class PymavlinkLink:
         wait_heartbeat_s: float = 30.0,
         clock: Clock | None = None,
         tlog: TlogWriter | None = None,
+        stream_rates_hz: dict[int, float] | None = None,
     ) -> None:
         self.url = url
         self.baud = baud
@@ -97,6 +98,10 @@ class PymavlinkLink:
         self._threads: list[threading.Thread] = []
         self.sender: Sender | None = None
         self.setpoints_sent = 0
+        # ATTITUDE fast for frame-time alignment, position for velocity and height
+        self.stream_rates_hz = stream_rates_hz if stream_rates_hz is not None else {30: 50.0, 32: 20.0}
+        self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
+        self._offset_outliers = 0
 
     # -- setup -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -106,6 +111,7 @@ class PymavlinkLink:
         hb_thread.start()
         self._threads.append(hb_thread)
         self._wait_vehicle()
+        self._request_streams()
         rx = threading.Thread(target=self._rx_loop, name="mav-rx", daemon=True)
         rx.start()
         self._threads.append(rx)
@@ -136,6 +142,42 @@ class PymavlinkLink:
                 self._on_heartbeat(msg)
                 return
         raise LinkError(f"no vehicle heartbeat on {self.url} within {self.wait_heartbeat_s:.1f} s")
+
+    def _request_streams(self) -> None:
+        assert self.sender is not None
+        for msg_id, hz in self.stream_rates_hz.items():
+            self.sender.send(
+                "command_long_send",
+                self.target_system,
+                self.target_component,
+                mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                0,
+                float(msg_id),
+                1e6 / hz,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+
+    def vehicle_time_s(self, time_boot_ms: int, now_s: float) -> float:
+        """Our clock at the vehicle's ``time_boot_ms``: receive time minus the smallest delay seen.
+
+        The offset is the running minimum of (receive time - vehicle time), which removes link and
+        scheduling delay; a vehicle reboot (time going back by seconds) restarts it.
+        """
+        diff = now_s - time_boot_ms / 1000.0
+        if self._boot_offset_s is None or diff < self._boot_offset_s:
+            self._boot_offset_s = diff
+            self._offset_outliers = 0
+        elif diff - self._boot_offset_s > 1.0:
+            self._offset_outliers += 1
+            if self._offset_outliers >= 5:
+                log.warning("vehicle clock jumped (reboot?): re-syncing")
+                self._boot_offset_s = diff
+                self._offset_outliers = 0
+        return min(now_s, time_boot_ms / 1000.0 + self._boot_offset_s)
 
     # -- threads -----------------------------------------------------------------------------------
     def _heartbeat_loop(self) -> None:
@@ -215,7 +257,7 @@ class PymavlinkLink:
                 self._telemetry = replace(self._telemetry, **values)
 
     def _on_attitude(self, msg: Any) -> None:
-        now = self.clock.now_s()
+        now = self.vehicle_time_s(msg.time_boot_ms, self.clock.now_s())
         self.attitude.add(AttitudeSample(now, msg.roll, msg.pitch, msg.yaw))
         self._update(
             roll_rad=msg.roll,
@@ -233,7 +275,7 @@ class PymavlinkLink:
             vn_m_s=msg.vx,
             ve_m_s=msg.vy,
             vd_m_s=msg.vz,
-            position_t_s=self.clock.now_s(),
+            position_t_s=self.vehicle_time_s(msg.time_boot_ms, self.clock.now_s()),
         )
         with self._state_lock:
             if self._telemetry is not None and not math.isfinite(self._telemetry.height_agl_m):

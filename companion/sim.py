@@ -1,0 +1,262 @@
+"""The daemon against the simulator: fake autopilot + a rendered scene + the real daemon, closed loop.
+
+Everything the daemon sees still comes through its real interfaces: frames through a frame reader,
+the vehicle through MAVLink over loopback UDP. The scene reads the fake autopilot's true pose only to
+render what the camera would see. Two clocks:
+
+* stepped (tests): simulated time moves only in :meth:`SimSession.step`, which then waits for the
+  daemon to process the frame and for the streamer to tick, so results do not depend on machine load;
+* real time (demo, ``companion run``): everything runs freely on a (optionally sped-up) clock.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from companion.app import Running, build
+from companion.config import Config, load_config
+from companion.frames import Frame
+from companion.operator import Action, ActionKind, NormBox
+from sim_tests.fake_autopilot import FakeAutopilot, RealTimeClock, SteppedClock, VehicleSnapshot
+from tracker.types import Box
+
+log = logging.getLogger(__name__)
+
+
+class Scene(Protocol):
+    """What the simulated camera sees: an RGB image and the target's true box (None = not visible)."""
+
+    def render(self, t_s: float, vehicle: VehicleSnapshot) -> tuple[np.ndarray, Box | None]: ...
+
+    def target_position_ned_m(self, t_s: float) -> tuple[float, float, float]: ...
+
+
+class SimCamera:
+    """A frame reader that renders ``scene`` from the fake autopilot's vehicle at the clock's time.
+
+    ``stepped``: each :meth:`trigger` releases one frame (the capture thread runs in lockstep).
+    """
+
+    live = False
+
+    def __init__(self, scene: Scene, autopilot: FakeAutopilot, clock: Any, stepped: bool) -> None:
+        self.scene = scene
+        self.autopilot = autopilot
+        self.clock = clock
+        self.stepped = stepped
+        self._triggers: queue.Queue[bool] = queue.Queue()
+        self.blank = False  # camera fault injection: deliver empty frames
+
+    def open(self) -> None:
+        pass
+
+    def trigger(self) -> None:
+        self._triggers.put(True)
+
+    def end(self) -> None:
+        self._triggers.put(False)
+
+    def read(self) -> tuple[np.ndarray | None, Box | None]:
+        if self.stepped:
+            while True:
+                try:
+                    if not self._triggers.get(timeout=0.5):
+                        raise EOFError("simulation ended")
+                    break
+                except queue.Empty:
+                    continue
+        if self.blank:
+            return None, None
+        return self.scene.render(self.clock.now_s(), self.autopilot.vehicle)
+
+    def close(self) -> None:
+        pass
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class SimOptions:
+    personality: str = "arducopter"
+    tracker: str = "oracle"
+    stepped: bool = True
+    speed: float = 1.0  # real-time clock only
+    fps: float = 25.0
+    takeoff_m: float = 8.0
+    out_dir: Path = Path("runs/sim")
+    video: bool = False
+    operator: bool = False  # serve the CLI endpoint on a free port
+    overrides: list[str] = field(default_factory=list)
+    auto_select: bool = True
+
+
+def sim_config(opts: SimOptions, port: int, base: Config | None = None) -> Config:
+    cfg = base or load_config()
+    operator_url = f"udpin:127.0.0.1:{free_udp_port()}" if opts.operator else ""
+    cfg = load_config(None, opts.overrides) if base is None else cfg
+    control = dict(cfg.control)
+    # frames are rendered at their capture timestamp: no exposure-to-timestamp latency in the sim
+    control["camera"] = {**dict(control.get("camera") or {}), "capture_latency_s": 0.0}
+    return dataclasses.replace(
+        cfg,
+        control=control,
+        camera=dataclasses.replace(cfg.camera, fps=opts.fps, pace="lockstep" if opts.stepped else "realtime"),
+        tracker=dataclasses.replace(cfg.tracker, kind=opts.tracker),
+        mavlink=dataclasses.replace(
+            cfg.mavlink, url=f"udpout:127.0.0.1:{port}", operator_url=operator_url, wait_heartbeat_s=10.0
+        ),
+        output=dataclasses.replace(cfg.output, dir=str(opts.out_dir), video=opts.video),
+    )
+
+
+class SimSession:
+    """Fake autopilot + scene + daemon; use as a context manager."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        opts: SimOptions,
+        base: Config | None = None,
+        on_step: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.scene = scene
+        self.opts = opts
+        self.clock: Any = SteppedClock() if opts.stepped else RealTimeClock(opts.speed)
+        self.autopilot = FakeAutopilot(opts.personality, clock=self.clock)
+        self.camera = SimCamera(scene, self.autopilot, self.clock, opts.stepped)
+        self.records: list[dict[str, Any]] = []
+        self._user_on_step = on_step
+        self._base = base
+        self.running: Running | None = None
+        self._thread: threading.Thread | None = None
+        self.exit_code: int | None = None
+        self.frame_period_s = 1.0 / opts.fps
+
+    @property
+    def daemon(self):  # type: ignore[no-untyped-def]
+        assert self.running is not None
+        return self.running.daemon
+
+    def _on_step(self, record: dict[str, Any]) -> None:
+        self.records.append(record)
+        if self._user_on_step is not None:
+            self._user_on_step(record)
+
+    def __enter__(self) -> SimSession:
+        ap = self.autopilot.start()
+        if not (ap.arm() and ap.takeoff(self.opts.takeoff_m, teleport=True)):
+            raise RuntimeError(f"fake autopilot refused arm/takeoff: {ap.events[-3:]}")
+        cfg = sim_config(self.opts, ap.port, self._base)
+        self.config = cfg
+
+        def first_truth(frame: Frame) -> Box | None:
+            return frame.truth_box
+
+        result: dict[str, Any] = {}
+
+        def connect() -> None:
+            try:
+                result["running"] = build(
+                    cfg,
+                    reader=self.camera,
+                    clock=self.clock,
+                    on_step=self._on_step,
+                    auto_select=first_truth if self.opts.auto_select else None,
+                    image_size=self._image_size(),
+                )
+            except Exception as exc:
+                result["error"] = exc
+
+        # the link waits for a heartbeat, which a stepped autopilot only sends while time advances
+        t = threading.Thread(target=connect, daemon=True)
+        t.start()
+        while t.is_alive():
+            if self.opts.stepped:
+                ap.advance(0.1)
+            t.join(0.01)
+        if "error" in result:
+            ap.stop()
+            raise result["error"]
+        self.running = result["running"]
+        self._thread = threading.Thread(target=self._run, name="daemon-main", daemon=True)
+        self._thread.start()
+        return self
+
+    def _image_size(self) -> tuple[int, int]:
+        img, _ = self.scene.render(0.0, self.autopilot.vehicle)
+        return int(img.shape[1]), int(img.shape[0])
+
+    def _run(self) -> None:
+        assert self.running is not None
+        self.exit_code = self.running.run()
+
+    def step(self, n_frames: int = 1) -> None:
+        """Stepped clock: advance one frame period per frame, then wait for the daemon to catch up."""
+        daemon = self.daemon
+        for _ in range(n_frames):
+            self.autopilot.advance(self.frame_period_s)
+            done = daemon.frames_processed
+            self.camera.trigger()
+            target_s = self.clock.now_s()
+            deadline = time.monotonic() + 10.0
+            while (
+                daemon.frames_processed <= done or daemon.last_stream_tick_s < target_s - daemon.cfg_period_s
+            ):
+                if time.monotonic() > deadline:
+                    raise TimeoutError("daemon did not process the simulated frame within 10 s")
+                if self._thread is not None and not self._thread.is_alive():
+                    raise RuntimeError(f"daemon exited (code {self.exit_code})")
+                time.sleep(0.0005)
+            time.sleep(0.001)  # let the setpoints sent during this step reach the autopilot
+
+    def run_for(self, sim_s: float) -> None:
+        if self.opts.stepped:
+            self.step(max(1, round(sim_s / self.frame_period_s)))
+        else:
+            end = self.clock.now_s() + sim_s
+            while self.clock.now_s() < end:
+                if self._thread is not None and not self._thread.is_alive():
+                    break
+                time.sleep(0.05)
+
+    def select(self, box: Box, width_px: int, height_px: int) -> int:
+        norm = NormBox(
+            box.x / width_px, box.y / height_px, (box.x + box.w) / width_px, (box.y + box.h) / height_px
+        )
+        return self.daemon.apply_action(Action(ActionKind.SELECT, box=norm, tracking_mode=2))[0]
+
+    def __exit__(self, *exc: object) -> None:
+        if self.running is not None:
+            self.daemon.request_stop()
+            if self.opts.stepped:
+                self.camera.end()
+                # the shutdown zero burst sleeps on the clock: keep time moving until the daemon is done
+                deadline = time.monotonic() + 10.0
+                while self._thread is not None and self._thread.is_alive() and time.monotonic() < deadline:
+                    self.autopilot.advance(self.frame_period_s)
+                    self._thread.join(0.005)
+            elif self._thread is not None:
+                self._thread.join(10.0)
+        self.autopilot.stop()
+        if isinstance(self.clock, SteppedClock):
+            self.clock.close()
+
+
+def distance_to_target_m(record_vehicle: dict[str, Any], target_ned: tuple[float, float, float]) -> float:
+    return math.hypot(record_vehicle["north_m"] - target_ned[0], record_vehicle["east_m"] - target_ned[1])
