@@ -50,14 +50,18 @@ def size_range(
     """Range and sigma from the angle a known target size subtends."""
     if angle_rad <= 0.0 or extent_px <= 0.0:
         return None
+    offset_m = 0.0
     if target.axis == "height":
         # looking down, the box height spans the standing height foreshortened plus some depth
         d = max(depression_rad, 0.0)
         extent_m = target.size_m * math.cos(d) + target.depth_m * math.sin(d)
     else:
+        # the widest part of the box is the target's near face (seen from behind); its centre is
+        # half a depth further
         extent_m = target.size_m
+        offset_m = target.depth_m / 2.0
     slant = extent_m / (2.0 * math.tan(angle_rad / 2.0))
-    r = slant * math.cos(depression_rad)
+    r = slant * math.cos(depression_rad) + offset_m
     rel = math.hypot(target.size_rel_sigma, math.sqrt(2.0) * cfg.box_sigma_px / extent_px)
     return r, r * rel
 

@@ -114,10 +114,12 @@ def run_follow(
     noise_px: float = 1.0,
     seed: int = 0,
     settle_s: float = 3.0,
+    hidden_s: tuple[float, float] | None = None,
 ) -> RunResult:
     """Fly the controller behind a target; ``path(t) -> (position NE, heading)``.
 
-    The drone starts at the follow height, follow distance behind the target, facing it."""
+    The drone starts at the follow height, follow distance behind the target, facing it; during
+    ``hidden_s`` the tracker sees nothing."""
     rng = np.random.default_rng(seed)
     ctl = FollowController(cfg)
     model = BearingModel(cfg.camera)
@@ -145,15 +147,19 @@ def run_follow(
             corners = box_corners(pos, heading, shape)
             box = project_box(model, drone.pos_ned_m, drone.attitude(), corners)
             frames += 1
-            visible = box is not None and 0 <= box[0] + box[2] / 2 <= model.camera.width_px and (
-                0 <= box[1] + box[3] / 2 <= model.camera.height_px
+            visible = (
+                box is not None
+                and 0 <= box[0] + box[2] / 2 <= model.camera.width_px
+                and (0 <= box[1] + box[3] / 2 <= model.camera.height_px)
             )
             in_frame += int(visible)
             obs = None
-            if visible and box is not None:
+            occluded = hidden_s is not None and hidden_s[0] <= t < hidden_s[1]
+            if visible and box is not None and not occluded:
                 x, y_, w, h = (v + rng.normal(0.0, noise_px) for v in box)
-                obs = TargetObservation(x, y_, max(w, 1.0), max(h, 1.0), 0.9, t + latency,
-                                        target_class=shape.target_class)
+                obs = TargetObservation(
+                    x, y_, max(w, 1.0), max(h, 1.0), 0.9, t + latency, target_class=shape.target_class
+                )
             pending.append((t + latency + processing_delay_s, obs))
             if t >= settle_s:
                 errs.append(float(np.hypot(*(pos - drone.pos_ned_m[:2]))) - f.follow_distance_m)
@@ -162,8 +168,6 @@ def run_follow(
             ready = [o for (ta, o) in pending if ta <= t]
             pending = [(ta, o) for (ta, o) in pending if ta > t]
             obs = next((o for o in reversed(ready) if o is not None), None)
-            if ready and obs is None:  # the tracker reported the target lost
-                obs = None
             state = VehicleState(t, -drone.pos_ned_m[2], tuple(drone.vel_ned_m_s), True, True)
             sp = ctl.update(obs, state, t)
             sps.append(sp)

@@ -1,0 +1,54 @@
+"""Closed loop in the kinematic world: a walker and a car stay in frame at the follow distance."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from control import ControlConfig, FollowState
+from tests.control.kinematic_world import CAR, PERSON, run_follow
+
+
+def walker(t: float) -> tuple[np.ndarray, float]:
+    """1.5 m/s straight for 10 s, then a 10 m radius turn."""
+    v = 1.5
+    if t < 10.0:
+        return np.array([v * t, 0.0]), 0.0
+    a = (t - 10.0) * v / 10.0
+    return np.array([15.0 + 10.0 * math.sin(a), 10.0 * (1.0 - math.cos(a))]), a
+
+
+def car(t: float) -> tuple[np.ndarray, float]:
+    """From standstill at 2 m/s² to 8 m/s, then a 40 m radius turn."""
+    if t < 4.0:
+        return np.array([t * t, 0.0]), 0.0
+    if t < 12.0:
+        return np.array([16.0 + 8.0 * (t - 4.0), 0.0]), 0.0
+    a = (t - 12.0) * 8.0 / 40.0
+    return np.array([80.0 + 40.0 * math.sin(a), 40.0 * (1.0 - math.cos(a))]), a
+
+
+@pytest.mark.parametrize(("path", "shape"), [(walker, PERSON), (car, CAR)], ids=["walker", "car"])
+def test_follows_in_frame_at_distance(path, shape):
+    cfg = ControlConfig.from_dict({})
+    res = run_follow(path, shape, cfg, 25.0, noise_px=1.5, seed=4, settle_s=0.0)
+    assert res.in_frame_fraction >= 0.99
+    assert res.distance_rms_m <= 1.5
+    states = [s.follow_state for s in res.setpoints[5:]]
+    assert all(s is FollowState.TRACKING for s in states)
+    speeds = [math.hypot(s.vx_m_s, s.vy_m_s) for s in res.setpoints]
+    assert max(speeds) <= cfg.follow.max_horizontal_speed_m_s + 1e-9
+
+
+def test_occlusion_coasts_then_recovers():
+    """The walker is hidden for 1 s: the vehicle coasts on the prediction and picks it up again."""
+    cfg = ControlConfig.from_dict({})
+    hidden = (8.0, 9.0)
+    res = run_follow(walker, PERSON, cfg, 14.0, noise_px=1.0, seed=2, settle_s=0.0, hidden_s=hidden)
+    by_time = {round(s.t_s, 2): s for s in res.setpoints}
+    assert by_time[8.5].follow_state is FollowState.COASTING
+    assert by_time[8.5].vx_m_s > 0.3  # still moving with the target, decelerating
+    assert by_time[13.0].follow_state is FollowState.TRACKING
+    assert np.abs(res.distance_errors_m).max() < 2.5

@@ -1,0 +1,76 @@
+"""Control configuration: defaults file in sync, validation errors name the field and the range."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import yaml
+
+from control import ControlConfig, ControlConfigError, FollowController
+from control.camera import CameraModel
+
+CONFIG_FILE = Path(__file__).resolve().parents[2] / "configs" / "control.yaml"
+
+
+def test_defaults_file_matches_dataclasses():
+    raw = yaml.safe_load(CONFIG_FILE.read_text())
+    assert ControlConfig.from_dict(raw["control"]) == ControlConfig()
+
+
+def test_every_option_is_documented():
+    cfg = ControlConfig()
+    for section in dataclasses.fields(cfg):
+        for f in dataclasses.fields(getattr(cfg, section.name)):
+            assert f.metadata.get("doc"), f"{section.name}.{f.name} has no doc"
+
+
+@pytest.mark.parametrize(
+    ("raw", "message"),
+    [
+        (
+            {"follow": {"follow_distance_m": -1}},
+            "control.follow.follow_distance_m: -1.0 is outside the allowed range",
+        ),
+        ({"follow": {"speed": 3}}, "control.follow.speed: unknown option"),
+        ({"filter": {"gate_sigma": "wide"}}, "control.filter.gate_sigma: expected a number"),
+        ({"filter": {"gate_sigma": float("nan")}}, "control.filter.gate_sigma: expected a finite number"),
+        (
+            {"supervisor": {"reacquire_frames": 2.5}},
+            "control.supervisor.reacquire_frames: expected an integer",
+        ),
+        ({"supervisor": {"give_up_needs_confirm": "yes"}}, "expected true or false"),
+        ({"range": {"prefer_on_disagreement": "coin"}}, "is not one of: filter, ground, size"),
+        ({"range": {"targets": {"bike": {"axis": "diagonal"}}}}, "control.range.targets.bike.axis"),
+        ({"camera": {"dist_coeffs": [0.1, 0.2]}}, "control.camera.dist_coeffs: expected 0, 4, 5, 8"),
+        ({"follow": {"min_height_m": 9.0, "follow_height_m": 8.0}}, "control.follow.min_height_m"),
+        ({"supervisor": {"coast_time_s": 5.0, "give_up_time_s": 2.0}}, "give_up_time_s"),
+        ({"range": {"default_class": "whale"}}, "control.range.default_class"),
+        ({"camera": 3}, "control.camera: expected a mapping"),
+    ],
+)
+def test_validation_errors_name_the_field(raw, message):
+    with pytest.raises(ControlConfigError, match=message.replace("(", r"\(").replace("[", r"\[")):
+        ControlConfig.from_dict(raw)
+
+
+def test_camera_section_gives_defaults_and_control_camera_overrides():
+    daemon_camera = {
+        "source": "sim",
+        "width_px": 640,
+        "height_px": 480,
+        "hfov_deg": 70.0,
+        "mount_pitch_deg": -20.0,
+    }
+    cfg = ControlConfig.from_dict({"camera": {"mount_pitch_deg": -40.0}}, camera=daemon_camera)
+    assert (cfg.camera.width_px, cfg.camera.hfov_deg, cfg.camera.mount_pitch_deg) == (640, 70.0, -40.0)
+    cam = CameraModel(cfg.camera)
+    assert cam.K[0, 2] == 320.0 and cam.fx_px == pytest.approx(320.0 / 0.7002075382, rel=1e-6)
+    FollowController(cfg)  # builds
+
+
+def test_extra_target_classes_extend_the_built_in_ones():
+    cfg = ControlConfig.from_dict({"range": {"targets": {"bike": {"size_m": 1.6}}, "default_class": "bike"}})
+    assert set(cfg.range.targets) == {"person", "car", "bike"}
+    assert cfg.range.targets["bike"].size_m == 1.6

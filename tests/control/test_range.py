@@ -1,0 +1,81 @@
+"""Range from flat-ground intersection and known target size: accuracy, fusion, disagreement gate."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from control.bearing import BearingModel
+from control.config import CameraConfig, RangeConfig, TargetSize
+from control.range import estimate_range
+from tests.control.kinematic_world import CAR, PERSON, box_corners, project_box
+
+CAM = CameraConfig(width_px=1280, height_px=720, hfov_deg=90.0, mount_pitch_deg=-35.0)
+
+
+def _box(model, shape, distance_m, height_m, heading=0.0):
+    drone = np.array([0.0, 0.0, -height_m])
+    box = project_box(model, drone, (0.0, 0.0, 0.0), box_corners(np.array([distance_m, 0.0]), heading, shape))
+    assert box is not None
+    return box
+
+
+@pytest.mark.parametrize("distance_m", [6.0, 10.0, 15.0, 25.0])
+@pytest.mark.parametrize(("shape", "cls"), [(PERSON, "person"), (CAR, "car")])
+def test_both_sources_agree_with_truth(distance_m, shape, cls):
+    model = BearingModel(CAM)
+    cfg = RangeConfig()
+    box = _box(model, shape, distance_m, 8.0)
+    est = estimate_range(model, box, np.eye(3), (0, 0, 0), None, 8.0, cfg.targets[cls], cfg, None)
+    assert est is not None and est.ground_m is not None and est.size_m is not None
+    assert est.ground_m == pytest.approx(distance_m, rel=0.08)
+    assert est.size_m == pytest.approx(distance_m, rel=0.12)
+    assert est.range_m == pytest.approx(distance_m, rel=0.08)
+    assert est.note == ""
+    assert est.sigma_m < min(est.range_m * 0.2, 5.0)
+
+
+def test_size_only_without_height_and_ground_only_near_horizon():
+    model = BearingModel(CAM)
+    cfg = RangeConfig()
+    box = _box(model, PERSON, 12.0, 8.0)
+    est = estimate_range(model, box, np.eye(3), (0, 0, 0), None, None, cfg.targets["person"], cfg, None)
+    assert est is not None and est.ground_m is None
+    assert est.range_m == pytest.approx(12.0, rel=0.12)
+    # nearly level view of a far target: the ground intersection is not trusted
+    level = BearingModel(CameraConfig(width_px=1280, height_px=720, hfov_deg=90.0, mount_pitch_deg=0.0))
+    box = _box(level, PERSON, 150.0, 2.0)
+    est = estimate_range(level, box, np.eye(3), (0, 0, 0), None, 2.0, cfg.targets["person"], cfg, None)
+    assert est is not None and est.ground_m is None and est.size_m is not None
+
+
+def test_disagreement_is_gated():
+    model = BearingModel(CAM)
+    cfg = RangeConfig()
+    box = _box(model, PERSON, 10.0, 8.0)
+    # the box says "person" but it is a child of half the height: size range doubles
+    child = TargetSize(axis="height", size_m=3.4, depth_m=0.4, size_rel_sigma=0.1)
+    est = estimate_range(model, box, np.eye(3), (0, 0, 0), None, 8.0, child, cfg, (10.0, 0.5))
+    assert est is not None and "disagree" in est.note
+    assert est.range_m == pytest.approx(10.0, rel=0.08)  # closer to the filter: the ground range
+    forced = RangeConfig(prefer_on_disagreement="size")
+    est = estimate_range(model, box, np.eye(3), (0, 0, 0), None, 8.0, child, forced, (10.0, 0.5))
+    assert est is not None and est.range_m == pytest.approx(est.size_m)
+
+
+def test_pitched_vehicle_still_ranges_correctly():
+    model = BearingModel(CAM)
+    cfg = RangeConfig()
+    drone = np.array([0.0, 0.0, -8.0])
+    att = (math.radians(4.0), math.radians(-12.0), math.radians(30.0))
+    target = np.array([10.0 * math.cos(math.radians(30)), 10.0 * math.sin(math.radians(30))])
+    box = project_box(model, drone, att, box_corners(target, 0.3, PERSON))
+    assert box is not None
+    from control.rotations import euler_to_matrix
+
+    est = estimate_range(
+        model, box, euler_to_matrix(*att), (0, 0, 0), None, 8.0, cfg.targets["person"], cfg, None
+    )
+    assert est is not None and est.range_m == pytest.approx(10.0, rel=0.08)

@@ -1,0 +1,170 @@
+"""Whatever comes in, every setpoint is finite and within limits, and nothing raises."""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from control import AttitudeSample, ControlConfig, FollowController, Setpoint, TargetObservation, VehicleState
+from tests.control.scene import Scene
+
+CFG = ControlConfig.from_dict({})
+BAD = [math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0, -1.0]
+
+
+def _num(lo: float, hi: float) -> st.SearchStrategy[float]:
+    return st.one_of(st.floats(lo, hi), st.sampled_from(BAD), st.floats(allow_nan=True, allow_infinity=True))
+
+
+def _check(sp: Setpoint) -> None:
+    f = CFG.follow
+    vals = (sp.vx_m_s, sp.vy_m_s, sp.vz_m_s, sp.yaw_rate_rad_s, sp.t_s)
+    assert all(isinstance(v, float) and math.isfinite(v) for v in vals), sp
+    assert math.hypot(sp.vx_m_s, sp.vy_m_s) <= f.max_horizontal_speed_m_s + 1e-9
+    assert -f.max_climb_m_s - 1e-9 <= sp.vz_m_s <= f.max_descent_m_s + 1e-9
+    assert abs(sp.yaw_rate_rad_s) <= math.radians(f.max_yaw_rate_deg_s) + 1e-9
+    if not sp.active:
+        assert sp.is_zero
+
+
+observations = st.builds(
+    TargetObservation,
+    x_px=_num(-100, 1400),
+    y_px=_num(-100, 800),
+    w_px=_num(-10, 2000),
+    h_px=_num(-10, 2000),
+    confidence=_num(0, 1),
+    t_capture_s=_num(-1, 30),
+    tracker_state=st.sampled_from(["tracking", "uncertain", "lost", "???"]),
+    target_class=st.sampled_from([None, "person", "car", "whale"]),
+    gimbal_pitch_rad=st.one_of(st.none(), _num(-1, 1)),
+    image_width_px=st.one_of(st.none(), st.sampled_from([0, -5, 640, 1280, 10**9])),
+    image_height_px=st.one_of(st.none(), st.sampled_from([0, 360, 720, 10**9])),
+)
+attitudes = st.builds(
+    AttitudeSample, t_s=_num(0, 30), roll_rad=_num(-0.5, 0.5), pitch_rad=_num(-0.5, 0.5), yaw_rad=_num(-4, 4)
+)
+vehicles = st.builds(
+    VehicleState,
+    t_s=_num(0, 30),
+    height_agl_m=st.one_of(st.none(), _num(-5, 50)),
+    velocity_ned_m_s=st.one_of(st.none(), st.tuples(_num(-20, 20), _num(-20, 20), _num(-5, 5))),
+    in_follow_mode=st.booleans(),
+    armed=st.booleans(),
+    attitude=st.one_of(st.none(), attitudes),
+)
+steps = st.lists(
+    st.tuples(st.one_of(st.none(), observations), st.one_of(st.none(), vehicles), _num(-1, 30)),
+    min_size=1,
+    max_size=25,
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(steps)
+def test_arbitrary_inputs_give_finite_limited_setpoints(seq):
+    ctl = FollowController(CFG)
+    for obs, veh, now in seq:
+        _check(ctl.update(obs, veh, now))
+    assert isinstance(ctl.telemetry(), dict)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(
+        st.tuples(st.one_of(st.none(), observations), st.sampled_from([0.05, 0.0, -0.5, 0.01, 3.0])),
+        min_size=5,
+        max_size=40,
+    )
+)
+def test_garbage_mixed_into_a_good_track(seq):
+    """A working track with bad boxes and clock glitches mixed in: limits hold throughout."""
+    scene = Scene(CFG)
+    ctl = FollowController(CFG)
+    ctl.operator_confirm()
+    t = 0.0
+    for i in range(20):
+        t = i * 0.05
+        _check(ctl.update(scene.observation(t), scene.vehicle(t), t))
+    for obs, dt in seq:
+        t += dt
+        use = obs if obs is not None else scene.observation(t)
+        _check(ctl.update(use, scene.vehicle(t), t))
+
+
+def _tracking(scene: Scene) -> tuple[FollowController, float]:
+    ctl = FollowController(CFG)
+    ctl.operator_confirm()
+    t = 0.0
+    for i in range(20):
+        t = i * 0.05
+        ctl.update(scene.observation(t), scene.vehicle(t), t)
+    return ctl, t + 0.05
+
+
+def test_unsafe_vehicle_state_gives_zero_with_reason():
+    scene = Scene(CFG, distance_m=20.0)
+    cases = {
+        "height above ground unknown": dict(height_agl_m=None),
+        "height above ground not finite or out of range": dict(height_agl_m=math.nan),
+        "vehicle state is stale": dict(t_s=-5.0),
+        "vehicle state time is not finite": dict(t_s=math.inf),
+    }
+    for why, change in cases.items():
+        ctl, t = _tracking(scene)
+        good = ctl.update(scene.observation(t), scene.vehicle(t), t)
+        assert not good.is_zero  # it was following
+        fields = dict(
+            t_s=t + 0.05,
+            height_agl_m=scene.height_m,
+            velocity_ned_m_s=(0.0, 0.0, 0.0),
+            in_follow_mode=True,
+            armed=True,
+            attitude=scene.attitude(t + 0.05),
+        )
+        fields.update(change)
+        sp = ctl.update(None, VehicleState(**fields), t + 0.05)
+        assert sp.is_zero and sp.active and sp.reason == why
+    ctl, t = _tracking(scene)
+    assert ctl.update(None, None, t).reason == "no vehicle state"
+
+
+def test_bad_observations_are_rejected_with_a_reason():
+    scene = Scene(CFG)
+    ctl, t = _tracking(scene)
+    good = scene.observation(t)
+    bad = {
+        "non-finite": TargetObservation(math.nan, good.y_px, good.w_px, good.h_px, 0.9, t),
+        "far larger": TargetObservation(0.0, 0.0, 1e7, 1e7, 0.9, t),
+        "from the future": TargetObservation(good.x_px, good.y_px, good.w_px, good.h_px, 0.9, t + 5.0),
+        "confidence": TargetObservation(good.x_px, good.y_px, good.w_px, good.h_px, 7.0, t),
+    }
+    for key, obs in bad.items():
+        sp = ctl.update(obs, scene.vehicle(t), t)
+        assert key in sp.reason
+        t += 0.05
+    ctl.update(scene.observation(t), scene.vehicle(t), t)
+    sp = ctl.update(scene.observation(t - 0.2), scene.vehicle(t + 0.05), t + 0.05)
+    assert "went backwards" in sp.reason
+
+
+def test_clock_going_backwards_stops_and_holds():
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t = _tracking(scene)
+    sp = ctl.update(scene.observation(t - 3.0), scene.vehicle(t - 3.0), t - 3.0)
+    assert sp.is_zero and sp.reason == "time went backwards"
+    assert ctl.state.value == "hold"
+
+
+def test_internal_error_is_caught(monkeypatch):
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t = _tracking(scene)
+
+    def boom(*_args, **_kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(ctl._filter, "estimate_at", boom)
+    sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert sp.is_zero and sp.active and "internal error" in sp.reason
