@@ -187,7 +187,8 @@ class FollowConfig:
     )
     follow_angle_deg: float | None = _opt(
         None,
-        "keep this angle from the target's course (180 = behind, clockwise); None = any",
+        "keep this angle from the target's course (180 = behind, 90 = on its right; the "
+        "target's sideways velocity is then fed forward in full); None = any",
         lo=-180.0,
         hi=180.0,
     )

@@ -85,9 +85,10 @@ class FollowController:
         return self._supervisor.state
 
     def reset(self) -> None:
-        """Forget the target (a new one was selected); attitude history and mode latch are kept."""
+        """Forget the target (a new one was selected); the attitude history is kept."""
         self._filter.reset()
         self._supervisor.reset()
+        self._was_in_follow_mode = False  # a new selection is a new engagement, not a take-over
         self._last_obs_t_s = None
         self._last_bearing = None
         self._last_range = None

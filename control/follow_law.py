@@ -84,8 +84,9 @@ def follow_command(
         if cfg.follow_angle_deg is not None and speed >= cfg.follow_angle_min_speed_m_s:
             course = math.atan2(tv[1], tv[0])
             az_wanted = course + math.radians(cfg.follow_angle_deg) + math.pi
-            # moving right of the line of sight turns the azimuth to the target anticlockwise
-            across += cfg.follow_angle_gain_per_s * r * wrap_pi(az - az_wanted)
+            # holding a place beside the target means matching all of its velocity; moving right of
+            # the line of sight turns the azimuth to the target anticlockwise
+            across = t_across + cfg.follow_angle_gain_per_s * r * wrap_pi(az - az_wanted)
         v_h = along * u_los + across * u_right
 
     s = min(max(scale, 0.0), 1.0)

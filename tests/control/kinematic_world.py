@@ -100,6 +100,7 @@ class RunResult:
     distance_rms_m: float
     distance_errors_m: np.ndarray
     setpoints: list[Setpoint]
+    final_offset_ne_m: np.ndarray  # drone minus target at the end
 
 
 def run_follow(
@@ -175,4 +176,5 @@ def run_follow(
         drone.step(sp, dt)
         t += dt
     e = np.array(errs)
-    return RunResult(in_frame / max(frames, 1), float(np.sqrt(np.mean(e**2))) if e.size else math.nan, e, sps)
+    rms = float(np.sqrt(np.mean(e**2))) if e.size else math.nan
+    return RunResult(in_frame / max(frames, 1), rms, e, sps, drone.pos_ned_m[:2] - path(t)[0])

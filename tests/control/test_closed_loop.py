@@ -52,3 +52,13 @@ def test_occlusion_coasts_then_recovers():
     assert by_time[8.5].vx_m_s > 0.3  # still moving with the target, decelerating
     assert by_time[13.0].follow_state is FollowState.TRACKING
     assert np.abs(res.distance_errors_m).max() < 2.5
+
+
+@pytest.mark.parametrize("angle_deg", [90.0, -135.0])
+def test_follow_angle_moves_the_vehicle_around_the_target(angle_deg):
+    cfg = ControlConfig.from_dict({"follow": {"follow_angle_deg": angle_deg}})
+    res = run_follow(lambda t: (np.array([1.5 * t, 0.0]), 0.0), PERSON, cfg, 30.0, noise_px=1.5, settle_s=0.0)
+    assert res.in_frame_fraction >= 0.99
+    bearing = math.degrees(math.atan2(res.final_offset_ne_m[1], res.final_offset_ne_m[0]))
+    assert bearing == pytest.approx(angle_deg, abs=5.0)  # the target walks north: course 0
+    assert float(np.hypot(*res.final_offset_ne_m)) == pytest.approx(cfg.follow.follow_distance_m, abs=1.0)
