@@ -111,3 +111,51 @@ def test_attitude_interpolated_at_exposure_time_beats_nearest_sample():
     assert isinstance(hist.at(5.0), str)  # far beyond the history: refused, not guessed
     assert hist.add(AttitudeSample(0.5, 0.0, 0.0, 0.0)) == "attitude timestamp went backwards"
     assert hist.add(AttitudeSample(2.0, math.nan, 0.0, 0.0)) is not None
+
+
+@pytest.mark.parametrize("latency_s", [0.0, 0.08])
+def test_controller_aligns_attitude_to_exposure_time(latency_s):
+    """The vehicle yaws at 90 deg/s; the bearing uses the attitude at t_capture - latency."""
+    from control import ControlConfig, FollowController, TargetObservation, VehicleState
+
+    cfg = ControlConfig.from_dict({"camera": {"capture_latency_s": latency_s, "mount_pitch_deg": -30.0}})
+    ctl = FollowController(cfg)
+    model = BearingModel(cfg.camera)
+    yaw_rate = math.radians(90.0)
+    drone = np.array([0.0, 0.0, -8.0])
+    target = np.array([9.0, 4.0, 0.0])
+    for i in range(101):
+        ctl.add_attitude(AttitudeSample(i * 0.01, math.radians(3.0), math.radians(-4.0), yaw_rate * i * 0.01))
+    t_exp = 0.537
+    r_ned_body = body_to_ned(math.radians(3.0), math.radians(-4.0), yaw_rate * t_exp)
+    r_ned_cam = r_ned_body @ model.camera_to_body()
+    rel = r_ned_cam.T @ (target - drone)
+    u, v = model.camera.project(rel[None])[0]
+    t_capture = t_exp + latency_s
+    obs = TargetObservation(u - 5, v - 10, 10.0, 20.0, 0.9, t_capture)
+    ctl.update(obs, VehicleState(t_capture, 8.0, (0.0, 0.0, 0.0), True, True), t_capture + 0.02)
+    tel = ctl.telemetry()
+    az, el = az_el(target - drone)
+    assert ang_diff_deg(math.radians(tel["bearing_az_deg"]), az) < 0.2
+    assert abs(tel["bearing_el_deg"] - math.degrees(el)) < 0.2
+    # ignoring the latency would have been off by yaw_rate * latency
+    assert latency_s == 0.0 or math.degrees(yaw_rate * latency_s) > 5.0
+
+
+def test_controller_uses_observation_gimbal_angles():
+    from control import ControlConfig, FollowController, TargetObservation, VehicleState
+
+    cfg = ControlConfig.from_dict({"camera": {"mount_pitch_deg": 0.0}})
+    ctl = FollowController(cfg)
+    model = BearingModel(cfg.camera)
+    ctl.add_attitude(AttitudeSample(0.0, 0.0, 0.0, math.radians(20.0)))
+    g = (0.0, math.radians(-40.0), math.radians(15.0))
+    drone = np.array([0.0, 0.0, -10.0])
+    target = np.array([8.0, 9.0, 0.0])
+    r_ned_cam = body_to_ned(0.0, 0.0, math.radians(20.0)) @ model.camera_to_body(*g)
+    u, v = model.camera.project((r_ned_cam.T @ (target - drone))[None])[0]
+    obs = TargetObservation(u - 5, v - 10, 10.0, 20.0, 0.9, 0.05, gimbal_pitch_rad=g[1], gimbal_yaw_rad=g[2])
+    ctl.update(obs, VehicleState(0.05, 10.0, (0.0, 0.0, 0.0), True, True), 0.06)
+    az, el = az_el(target - drone)
+    assert ang_diff_deg(math.radians(ctl.telemetry()["bearing_az_deg"]), az) < 0.2
+    assert abs(ctl.telemetry()["bearing_el_deg"] - math.degrees(el)) < 0.2

@@ -117,3 +117,31 @@ def test_range_filter_uses_vehicle_closing_speed_as_input():
     assert est.range_rate_m_s == pytest.approx(0.0, abs=0.2)
     # a range 8 sigma off is gated
     assert not kf.update_range(3.01, 20.0, 0.3, 1.5).accepted
+
+
+def test_controller_restarts_filter_after_repeated_confident_rejections():
+    """The tracker jumps to a new place and stays there confidently: after N rejections the filter
+    restarts on it instead of coasting forever."""
+    from control import ControlConfig, FollowController, FollowState, TargetObservation
+    from tests.control.scene import Scene
+
+    cfg = ControlConfig.from_dict({"filter": {"reset_after_rejections": 4}})
+    scene = Scene(cfg)
+    ctl = FollowController(cfg)
+    ctl.operator_confirm()
+    t = 0.0
+    for i in range(20):
+        t = round(i * 0.05, 9)
+        ctl.update(scene.observation(t), scene.vehicle(t), t)
+    good = scene.observation(t)
+    reasons = []
+    for _ in range(11):
+        t = round(t + 0.05, 9)
+        jumped = TargetObservation(good.x_px + 300, good.y_px, good.w_px, good.h_px, 0.9, t)
+        reasons.append(ctl.update(jumped, scene.vehicle(t), t).reason)
+    assert sum(r.startswith("observation rejected: bearing gated") for r in reasons) == 3
+    assert "filter restarted" in reasons[3]
+    # the restarted track still needs the re-acquire streak before following again
+    assert sum(r == "" for r in reasons) == len(reasons) - 3 - (cfg.supervisor.reacquire_frames - 1)
+    assert ctl.state is FollowState.TRACKING
+    assert ctl.telemetry()["bearing_az_deg"] == pytest.approx(ctl.telemetry()["kf_az_deg"], abs=1.0)
