@@ -15,7 +15,7 @@ from tracker.eval.runner import TrackerRun
 
 
 def _pct(x: float) -> float:
-    return round(100.0 * x, 2)
+    return round(100.0 * x, 4)
 
 
 def _summary(a: AggregateScores | SequenceScores) -> dict[str, float]:
