@@ -21,6 +21,7 @@ from companion.link.mavsdk_link import MavsdkLink
 from companion.link.pymavlink_link import PymavlinkLink
 from companion.logs import JsonlLog, VideoLog
 from companion.operator import OperatorContext
+from companion.security import CommandPolicy, SecurityError, SigningSetup, signing_from_config
 from companion.tlog import TlogWriter
 from companion.trackers import FrameTracker, NetworkTracker, OracleTracker
 from control import ControlConfig, FollowController
@@ -47,9 +48,13 @@ def make_tracker(cfg: Config) -> FrameTracker:
     return NetworkTracker(t.weights, t.preset, t.backend, t.threads)
 
 
-def make_link(cfg: Config, clock: Clock, tlog: TlogWriter | None) -> Link:
+def make_link(
+    cfg: Config, clock: Clock, tlog: TlogWriter | None, signing: SigningSetup | None = None
+) -> Link:
     m = cfg.mavlink
     if m.backend == "mavsdk":
+        if signing is not None:
+            raise SecurityError("security.signing_key_file: signing needs mavlink.backend pymavlink")
         return MavsdkLink(
             m.url,
             baud=m.baud,
@@ -68,6 +73,7 @@ def make_link(cfg: Config, clock: Clock, tlog: TlogWriter | None) -> Link:
         wait_heartbeat_s=m.wait_heartbeat_s,
         clock=clock,
         tlog=tlog,
+        signing=signing,
     )
 
 
@@ -109,6 +115,7 @@ def build(
         stack.callback(tlog.close)
     width_px, height_px = image_size or (cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
     ctrl_cfg = control_config(cfg, width_px, height_px)  # validate before touching any device
+    signing = signing_from_config(cfg.security)  # a bad key file stops the start, before any device
     tracker = make_tracker(cfg)
     reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
     mailbox = Mailbox()
@@ -125,7 +132,7 @@ def build(
     )
     stack.callback(capture.join, 2.0)
     stack.callback(capture.stop)
-    link = make_link(cfg, clock, tlog)
+    link = make_link(cfg, clock, tlog, signing)
     link.start()
     stack.callback(link.close)
     jsonl = JsonlLog(out_dir / "frames.jsonl") if cfg.output.jsonl else None
@@ -177,12 +184,15 @@ def build(
             video_uri=m.video_uri,
             default_status_rate_hz=m.status_rate_hz,
             clock=clock,
+            policy=CommandPolicy.from_config(cfg.security),
         )
         if isinstance(link, PymavlinkLink):
             camera.attach(link.make_sender(m.camera_compid))
             link.handlers.append(camera.on_message)
         if m.operator_url:
-            endpoint = OperatorEndpoint(m.operator_url, m.sysid, m.camera_compid, camera.on_message, tlog)
+            endpoint = OperatorEndpoint(
+                m.operator_url, m.sysid, m.camera_compid, camera.on_message, tlog, signing=signing
+            )
             camera.attach(endpoint.sender)
             endpoint.start()
             stack.callback(endpoint.close)

@@ -21,6 +21,7 @@ from companion.clock import Clock, MonotonicClock
 from companion.link.pymavlink_link import Sender
 from companion.operator import (
     ACCEPTED,
+    DENIED,
     MSG_CAMERA_INFORMATION,
     MSG_CAMERA_TRACKING_IMAGE_STATUS,
     MSG_VIDEO_STREAM_INFORMATION,
@@ -30,6 +31,7 @@ from companion.operator import (
     OperatorContext,
     handle_command,
 )
+from companion.security import CommandPolicy
 
 log = logging.getLogger(__name__)
 mavlink = mavutil.mavlink
@@ -72,8 +74,11 @@ class CameraComponent:
         video_uri: str = "",
         default_status_rate_hz: float = 0.0,
         clock: Clock | None = None,
+        policy: CommandPolicy | None = None,
     ) -> None:
         self.ctx = ctx
+        self.policy = policy or CommandPolicy()  # fail closed: only GCS 255 unless configured
+        self.commands_refused = 0
         self.apply_action = apply_action
         self.get_status = get_status
         self.sysid = sysid
@@ -116,7 +121,13 @@ class CameraComponent:
             source_component=msg.get_srcComponent(),
             target_component=msg.target_component,
         )
-        result, action = handle_command(cmd, self.ctx)
+        refusal = self.policy.refusal(cmd, msg.get_signed())
+        if refusal is not None:
+            log.warning("%s", refusal)
+            self.commands_refused += 1
+            result, action = DENIED, None
+        else:
+            result, action = handle_command(cmd, self.ctx)
         if broadcast and result != ACCEPTED:
             return  # a broadcast for some other component: stay quiet
         text = ""

@@ -47,10 +47,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         return run_sim(cfg, install_signals=_install_signals)
     from companion.app import build
     from companion.link.base import LinkError
+    from companion.security import SecurityError
 
     try:
         running = build(cfg)
-    except (LinkError, OSError) as exc:
+    except (LinkError, OSError, SecurityError) as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 1
     _install_signals(running.daemon.request_stop)
@@ -78,14 +79,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from companion.client import OperatorClient, client_url
+    from companion.security import SecurityError, signing_from_config
 
-    url = args.url
-    if url is None:
-        try:
-            url = client_url(load_config(args.config).mavlink.operator_url)
-        except ConfigError as exc:
-            raise SystemExit(f"config error: {exc}") from None
-    client = OperatorClient(url, timeout_s=args.timeout)
+    try:
+        cfg = load_config(args.config)
+        signing = signing_from_config(cfg.security)  # the daemon's key: the CLI signs its commands too
+    except (ConfigError, SecurityError) as exc:
+        raise SystemExit(f"config error: {exc}") from None
+    url = args.url if args.url is not None else client_url(cfg.mavlink.operator_url)
+    client = OperatorClient(url, timeout_s=args.timeout, signing=signing)
     client.connect()
     return client
 

@@ -19,6 +19,7 @@ from companion.operator import (
     MSG_CAMERA_INFORMATION,
     MSG_CAMERA_TRACKING_IMAGE_STATUS,
 )
+from companion.security import SigningSetup
 
 RESULT_NAMES = {
     0: "ACCEPTED",
@@ -53,8 +54,18 @@ class StatusReport:
 
 
 class OperatorClient:
-    def __init__(self, url: str, *, sysid: int = 255, compid: int = 190, timeout_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        sysid: int = 255,
+        compid: int = 190,
+        timeout_s: float = 5.0,
+        signing: SigningSetup | None = None,
+    ) -> None:
         self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+        if signing is not None:  # sign our commands; refuse unsigned replies
+            signing.apply_to_connection(self.conn)
         self.timeout_s = timeout_s
         self.camera_system = 1
         self.camera_component = 100

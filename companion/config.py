@@ -14,6 +14,8 @@ from typing import Any
 
 import yaml
 
+from companion.security import SecurityConfig, SecurityError, security_config_from_dict
+
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
 
@@ -56,7 +58,7 @@ class CameraConfig:
         90.0, "horizontal field of view of the (undistorted) image in degrees", lo=1.0, hi=179.0
     )
     mount_pitch_deg: float = _opt(
-        -20.0, "camera pitch on its mount, degrees (negative = looking down)", lo=-90.0, hi=30.0
+        -35.0, "camera pitch on its mount, degrees (negative = looking down)", lo=-90.0, hi=30.0
     )
     reconnect_initial_s: float = _opt(
         0.5, "first wait before reopening a camera that went away", lo=0.01, hi=60.0
@@ -177,6 +179,7 @@ class Config:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
 
 _SECTIONS: dict[str, type] = {
@@ -241,7 +244,7 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
     """Validate a parsed YAML mapping; unknown sections and options are errors."""
     if not isinstance(raw, dict):
         raise ConfigError(f"config: expected a mapping of sections, got {type(raw).__name__}")
-    allowed = [*_SECTIONS, "control"]
+    allowed = [*_SECTIONS, "control", "security"]
     unknown = sorted(set(raw) - set(allowed))
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(allowed)})")
@@ -249,7 +252,11 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
     if not isinstance(control, dict):
         raise ConfigError("control: expected a mapping")
     sections = {name: _build_section(name, cls, raw.get(name)) for name, cls in _SECTIONS.items()}
-    return Config(control=dict(control), **sections)
+    try:
+        security = security_config_from_dict(raw.get("security"))
+    except SecurityError as exc:
+        raise ConfigError(str(exc)) from None
+    return Config(control=dict(control), security=security, **sections)
 
 
 def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 from companion.link.pymavlink_link import Sender, open_connection
+from companion.security import SigningSetup
 from companion.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
@@ -21,10 +22,14 @@ class OperatorEndpoint:
         compid: int,
         on_message: Callable[[Any, Sender], None],
         tlog: TlogWriter | None = None,
+        signing: SigningSetup | None = None,
     ) -> None:
         self.url = url
         self._conn = open_connection(url, 57600, sysid, compid)
         self.sender = Sender(self._conn, threading.Lock(), sysid, compid, tlog)
+        if signing is not None:
+            signing.apply_to_connection(self._conn)
+            signing.apply_to_encoder(self.sender.mav)
         self._on_message = on_message
         self._tlog = tlog
         self._stop = threading.Event()

@@ -36,7 +36,14 @@ log = logging.getLogger(__name__)
 
 
 class Scene(Protocol):
-    """What the simulated camera sees: an RGB image and the target's true box (None = not visible)."""
+    """What the simulated camera sees: an RGB image and the target's true box (None = not visible).
+
+    ``hfov_deg`` and ``mount_pitch_deg`` describe the simulated camera; the daemon is configured with
+    the same values, as a calibrated camera would be.
+    """
+
+    hfov_deg: float
+    mount_pitch_deg: float
 
     def render(self, t_s: float, vehicle: VehicleSnapshot) -> tuple[np.ndarray, Box | None]: ...
 
@@ -106,7 +113,7 @@ class SimOptions:
     auto_select: bool = True
 
 
-def sim_config(opts: SimOptions, port: int, base: Config | None = None) -> Config:
+def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = None) -> Config:
     cfg = base or load_config()
     operator_url = f"udpin:127.0.0.1:{free_udp_port()}" if opts.operator else ""
     cfg = load_config(None, opts.overrides) if base is None else cfg
@@ -116,7 +123,13 @@ def sim_config(opts: SimOptions, port: int, base: Config | None = None) -> Confi
     return dataclasses.replace(
         cfg,
         control=control,
-        camera=dataclasses.replace(cfg.camera, fps=opts.fps, pace="lockstep" if opts.stepped else "realtime"),
+        camera=dataclasses.replace(
+            cfg.camera,
+            fps=opts.fps,
+            pace="lockstep" if opts.stepped else "realtime",
+            hfov_deg=scene.hfov_deg,
+            mount_pitch_deg=scene.mount_pitch_deg,
+        ),
         tracker=dataclasses.replace(cfg.tracker, kind=opts.tracker),
         mavlink=dataclasses.replace(
             cfg.mavlink, url=f"udpout:127.0.0.1:{port}", operator_url=operator_url, wait_heartbeat_s=10.0
@@ -162,7 +175,7 @@ class SimSession:
         ap = self.autopilot.start()
         if not (ap.arm() and ap.takeoff(self.opts.takeoff_m, teleport=True)):
             raise RuntimeError(f"fake autopilot refused arm/takeoff: {ap.events[-3:]}")
-        cfg = sim_config(self.opts, ap.port, self._base)
+        cfg = sim_config(self.opts, self.scene, ap.port, self._base)
         self.config = cfg
 
         def first_truth(frame: Frame) -> Box | None:

@@ -26,7 +26,7 @@ class BoxScene:
     width_px: int = 320
     height_px: int = 180
     hfov_deg: float = 90.0
-    mount_pitch_deg: float = -20.0
+    mount_pitch_deg: float = -35.0
     size_m: tuple[float, float, float] = (0.5, 0.5, 1.7)  # along north, east, up
     hidden: Callable[[float], bool] = lambda t: False
 

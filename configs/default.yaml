@@ -17,7 +17,7 @@ camera:
   pace: realtime          # realtime (drop what the tracker misses) | lockstep (every frame; replays)
   loop: false             # restart files/folders at their end
   hfov_deg: 90.0          # horizontal field of view; the control camera model defaults to it
-  mount_pitch_deg: -20.0  # camera pitch on its mount (negative = down)
+  mount_pitch_deg: -35.0  # camera pitch on its mount (negative = down)
   reconnect_initial_s: 0.5  # camera gone: first reopen wait, doubling ...
   reconnect_max_s: 8.0      # ... up to this
 

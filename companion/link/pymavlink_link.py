@@ -14,6 +14,7 @@ from pymavlink import mavutil
 import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
 from companion.clock import Clock, MonotonicClock
 from companion.link.base import AttitudeHistory, AttitudeSample, LinkError, Telemetry
+from companion.security import SigningSetup
 from companion.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
@@ -76,8 +77,10 @@ class PymavlinkLink:
         clock: Clock | None = None,
         tlog: TlogWriter | None = None,
         stream_rates_hz: dict[int, float] | None = None,
+        signing: SigningSetup | None = None,
     ) -> None:
         self.url = url
+        self.signing = signing
         self.baud = baud
         self.sysid = sysid
         self.compid = compid
@@ -106,6 +109,8 @@ class PymavlinkLink:
     # -- setup -------------------------------------------------------------------------------------
     def start(self) -> None:
         self._conn = open_connection(self.url, self.baud, self.sysid, self.compid)
+        if self.signing is not None:
+            self.signing.apply_to_connection(self._conn)
         self.sender = self.make_sender(self.compid)
         hb_thread = threading.Thread(target=self._heartbeat_loop, name="mav-heartbeat", daemon=True)
         hb_thread.start()
@@ -126,7 +131,10 @@ class PymavlinkLink:
     def make_sender(self, compid: int) -> Sender:
         if self._conn is None:
             raise LinkError("link not started")
-        return Sender(self._conn, self._lock, self.sysid, compid, self.tlog)
+        sender = Sender(self._conn, self._lock, self.sysid, compid, self.tlog)
+        if self.signing is not None:
+            self.signing.apply_to_encoder(sender.mav)
+        return sender
 
     def _wait_vehicle(self) -> None:
         deadline = self.clock.now_s() + self.wait_heartbeat_s

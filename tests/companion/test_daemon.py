@@ -1,5 +1,5 @@
 """The real daemon against the fake autopilot (stepped clock, loopback UDP): streaming, engagement,
-and every way out of commanding ending in explicit zero velocity."""
+shutdown. Pilot take-over, link loss and target loss are in sim_tests/test_closed_loop.py."""
 
 from __future__ import annotations
 
@@ -9,8 +9,6 @@ from companion.daemon import DaemonState
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from sim_tests.fake_autopilot import ReceivedMessage
-
-HOLD_MODE = {"arducopter": "LOITER", "px4": "AUTO.LOITER"}
 
 
 def walker_scene() -> BoxScene:
@@ -45,40 +43,6 @@ def test_streams_body_velocity_at_20_hz_while_following(session) -> None:
     assert {m.fields["type_mask"] for m in window} == {1479}
     assert any(not is_zero(m) for m in window)
     assert ap.mode == ("GUIDED" if session.opts.personality == "arducopter" else "OFFBOARD")
-
-
-def test_pilot_mode_change_stops_the_stream_with_zero_velocity(session) -> None:
-    ap = session.autopilot
-    assert ap.set_mode(HOLD_MODE[session.opts.personality])
-    t_change = session.clock.now_s()
-    session.run_for(3.0)
-    assert session.daemon.state == DaemonState.PILOT
-    after = setpoints(ap, t_change)
-    last = after[-1]
-    assert is_zero(last)
-    # seen at the next heartbeat (1 Hz), then a 0.5 s zero burst, then silence
-    assert t_change < last.time_s <= t_change + 1.6
-    assert sum(is_zero(m) for m in after) >= 8
-    # no re-engagement when the pilot switches back: that needs a new operator selection
-    # (PX4 refuses OFFBOARD without a stream; ArduCopter accepts GUIDED: nothing may be sent either way)
-    ap.set_mode("GUIDED" if session.opts.personality == "arducopter" else "OFFBOARD")
-    t_quiet = session.clock.now_s()
-    session.run_for(2.0)
-    assert setpoints(ap, t_quiet) == []
-    assert session.daemon.state == DaemonState.PILOT
-
-
-def test_vehicle_heartbeat_loss_stops_commanding_with_zero_velocity(session) -> None:
-    ap = session.autopilot
-    ap.inject_loss(1.0, "tx")  # the vehicle goes silent; our packets still reach it
-    t_loss = session.clock.now_s()
-    session.run_for(4.0)
-    assert session.daemon.state == DaemonState.LINK_LOST
-    after = setpoints(ap, t_loss)
-    zeros = [m for m in after if is_zero(m)]
-    assert zeros and is_zero(after[-1])
-    assert zeros[0].time_s - t_loss <= 3.0  # heartbeat timeout 2 s (+1 s heartbeat period)
-    assert after[-1].time_s < session.clock.now_s() - 1.0  # then the stream stops
 
 
 def test_shutdown_ends_in_zero_velocity(tmp_path) -> None:

@@ -1,0 +1,278 @@
+"""Who may command the drone: GCS system-id authorization and MAVLink 2 message signing.
+
+* ``security:`` config section (validated here, wired by ``companion.config``): the GCS system ids
+  whose tracking/stop commands are obeyed, and the signing key file.
+* :func:`load_signing_key`: the 32-byte secret from a file that must be a regular file of mode 0600
+  owned by us (raw 32 bytes or 64 hex digits).
+* :class:`SigningSetup`: applies the key to a pymavlink connection (receive side: unsigned and badly
+  signed messages are refused by the parser) and to every encoder that sends on it.
+* :class:`CommandPolicy`: the per-command check the camera component runs before acting.
+
+Nothing here takes a file name or a program from the link: the key path comes from the config only.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import stat
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from companion.operator import (
+    MAV_CMD_CAMERA_STOP_TRACKING,
+    MAV_CMD_CAMERA_TRACK_POINT,
+    MAV_CMD_CAMERA_TRACK_RECTANGLE,
+    MAV_CMD_IMAGE_START_CAPTURE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    CommandIn,
+)
+
+log = logging.getLogger(__name__)
+
+SIGNING_KEY_BYTES = 32
+# seconds from the UNIX epoch to the MAVLink signing epoch (2015-01-01), timestamps in 10 µs units
+SIGNING_EPOCH_S = 1_420_070_400
+
+# commands that change what the daemon does (start/stop following, write a file, change a stream)
+CONTROL_COMMANDS = frozenset(
+    {
+        MAV_CMD_CAMERA_TRACK_RECTANGLE,
+        MAV_CMD_CAMERA_TRACK_POINT,
+        MAV_CMD_CAMERA_STOP_TRACKING,
+        MAV_CMD_IMAGE_START_CAPTURE,
+        MAV_CMD_SET_MESSAGE_INTERVAL,
+    }
+)
+
+# vehicle telemetry the link reads; accepted unsigned only when ``unsigned_vehicle_telemetry`` is on
+# (autopilots that do not sign). Commands are never in this set.
+TELEMETRY_MSG_IDS = frozenset(
+    {
+        0,  # HEARTBEAT
+        1,  # SYS_STATUS
+        2,  # SYSTEM_TIME
+        22,  # PARAM_VALUE
+        24,  # GPS_RAW_INT
+        30,  # ATTITUDE
+        32,  # LOCAL_POSITION_NED
+        33,  # GLOBAL_POSITION_INT
+        74,  # VFR_HUD
+        77,  # COMMAND_ACK
+        109,  # RADIO_STATUS
+        111,  # TIMESYNC
+        132,  # DISTANCE_SENSOR
+        147,  # BATTERY_STATUS
+        241,  # VIBRATION
+        242,  # HOME_POSITION
+        244,  # MESSAGE_INTERVAL
+        245,  # EXTENDED_SYS_STATE
+        253,  # STATUSTEXT
+    }
+)
+
+
+class SecurityError(ValueError):
+    """A security setting or the signing key file is unusable; the message names the field."""
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """The ``security:`` section."""
+
+    gcs_sysids: tuple[int, ...] = (255,)  # systems whose control commands are obeyed (1..255)
+    signing_key_file: str = ""  # '' = signing off; else a 0600 file with the 32-byte key
+    unsigned_vehicle_telemetry: bool = False  # signing on: still accept unsigned vehicle telemetry
+
+    @property
+    def signing(self) -> bool:
+        return bool(self.signing_key_file)
+
+
+_FIELDS = {
+    "gcs_sysids": "a list of GCS system ids, each an integer in [1, 255]",
+    "signing_key_file": "a path to the signing key file ('' = signing off)",
+    "unsigned_vehicle_telemetry": "true or false",
+}
+
+
+def security_config_from_dict(raw: Any) -> SecurityConfig:
+    """Validate the ``security:`` mapping; every error names the field and what it accepts."""
+    if raw is None:
+        return SecurityConfig()
+    if not isinstance(raw, dict):
+        raise SecurityError(f"security: expected a mapping, got {type(raw).__name__}")
+    unknown = sorted(set(raw) - set(_FIELDS))
+    if unknown:
+        raise SecurityError(f"security.{unknown[0]}: unknown option (allowed: {', '.join(_FIELDS)})")
+    values: dict[str, Any] = {}
+    if "gcs_sysids" in raw:
+        ids = raw["gcs_sysids"]
+        if isinstance(ids, int) and not isinstance(ids, bool):
+            ids = [ids]
+        if not isinstance(ids, list | tuple) or not ids:
+            raise SecurityError(f"security.gcs_sysids: expected {_FIELDS['gcs_sysids']}, got {ids!r}")
+        for v in ids:
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+                raise SecurityError(
+                    f"security.gcs_sysids: {v!r} is not an integer in the allowed range [1, 255]"
+                )
+        values["gcs_sysids"] = tuple(sorted(set(ids)))
+    if "signing_key_file" in raw:
+        path = raw["signing_key_file"]
+        if path is None:
+            path = ""
+        if not isinstance(path, str):
+            raise SecurityError(
+                f"security.signing_key_file: expected {_FIELDS['signing_key_file']}, got {path!r}"
+            )
+        values["signing_key_file"] = path
+    if "unsigned_vehicle_telemetry" in raw:
+        flag = raw["unsigned_vehicle_telemetry"]
+        if not isinstance(flag, bool):
+            raise SecurityError(f"security.unsigned_vehicle_telemetry: expected true or false, got {flag!r}")
+        values["unsigned_vehicle_telemetry"] = flag
+    return SecurityConfig(**values)
+
+
+def load_signing_key(path: str | Path, field_name: str = "security.signing_key_file") -> bytes:
+    """The 32-byte key from ``path``: a regular file, mode 0600 (no group/other bits), ours.
+
+    Content: exactly 32 raw bytes, or 64 hex digits (surrounding whitespace allowed).
+    """
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except FileNotFoundError:
+        raise SecurityError(f"{field_name}: {p} does not exist") from None
+    except OSError as exc:
+        # O_NOFOLLOW gives ELOOP on a symlink: a link could be swapped to point at another file
+        raise SecurityError(f"{field_name}: cannot open {p} ({exc.strerror}; symlinks are refused)") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise SecurityError(f"{field_name}: {p} is not a regular file")
+        mode = stat.S_IMODE(st.st_mode)
+        if mode & 0o077:
+            raise SecurityError(
+                f"{field_name}: {p} has mode {mode:04o}; it must be 0600 (run: chmod 600 {p})"
+            )
+        if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+            raise SecurityError(f"{field_name}: {p} is owned by uid {st.st_uid}, not by this user")
+        data = os.read(fd, 4096)
+    finally:
+        os.close(fd)
+    if len(data) == SIGNING_KEY_BYTES:
+        key = data
+    else:
+        text = data.strip()
+        try:
+            key = bytes.fromhex(text.decode("ascii")) if len(text) == 2 * SIGNING_KEY_BYTES else b""
+        except (UnicodeDecodeError, ValueError):
+            key = b""
+        if len(key) != SIGNING_KEY_BYTES:
+            raise SecurityError(
+                f"{field_name}: {p} must hold exactly {SIGNING_KEY_BYTES} raw bytes or "
+                f"{2 * SIGNING_KEY_BYTES} hex digits (found {len(data)} bytes)"
+            )
+    if key == bytes(SIGNING_KEY_BYTES):
+        raise SecurityError(f"{field_name}: {p} holds an all-zero key")
+    return key
+
+
+def write_signing_key(path: str | Path, key: bytes) -> None:
+    """Create ``path`` (mode 0600 from the start) holding ``key`` as hex: for set-up and tests."""
+    if len(key) != SIGNING_KEY_BYTES:
+        raise ValueError(f"a signing key has {SIGNING_KEY_BYTES} bytes, got {len(key)}")
+    fd = os.open(Path(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as fh:
+        fh.write(key.hex() + "\n")
+
+
+def signing_timestamp_now() -> int:
+    """MAVLink signing timestamp for the wall clock: 10 µs units since 2015-01-01."""
+    return int(max(time.time() - SIGNING_EPOCH_S, 0.0) * 100_000)
+
+
+@dataclass
+class SigningSetup:
+    """One key for a process: applied to connections (verify incoming) and encoders (sign outgoing)."""
+
+    key: bytes
+    unsigned_vehicle_telemetry: bool = False
+    _next_link_id: int = field(default=1, repr=False)
+    refused: int = field(default=0, repr=False)
+
+    def __post_init__(self) -> None:
+        if len(self.key) != SIGNING_KEY_BYTES:
+            raise ValueError(f"a signing key has {SIGNING_KEY_BYTES} bytes, got {len(self.key)}")
+
+    def allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        """pymavlink's callback for an unsigned (or badly signed) message: telemetry only, if allowed."""
+        ok = self.unsigned_vehicle_telemetry and msg_id in TELEMETRY_MSG_IDS
+        if not ok:
+            self.refused += 1
+            log.debug("refused unsigned/badly signed message id %d", msg_id)
+        return ok
+
+    def _link_id(self) -> int:
+        # each encoder its own link id, so two encoders never share a timestamp stream
+        link_id = self._next_link_id
+        self._next_link_id = link_id % 255 + 1
+        return link_id
+
+    def apply_to_connection(self, conn: Any) -> None:
+        """A ``mavutil`` connection: verify what it receives, sign what its own encoder sends."""
+        conn.setup_signing(
+            self.key,
+            sign_outgoing=True,
+            allow_unsigned_callback=self.allow_unsigned,
+            initial_timestamp=signing_timestamp_now(),
+            link_id=self._link_id(),
+        )
+
+    def apply_to_encoder(self, mav: Any) -> None:
+        """A bare ``MAVLink`` encoder (e.g. ``companion.link.pymavlink_link.Sender.mav``): sign its output."""
+        s = mav.signing
+        s.secret_key = self.key
+        s.sign_outgoing = True
+        s.allow_unsigned_callback = self.allow_unsigned
+        s.link_id = self._link_id()
+        s.timestamp = signing_timestamp_now()
+
+
+def signing_from_config(cfg: SecurityConfig) -> SigningSetup | None:
+    """Load the key named by the config (errors name the field), or None when signing is off."""
+    if not cfg.signing:
+        return None
+    return SigningSetup(load_signing_key(cfg.signing_key_file), cfg.unsigned_vehicle_telemetry)
+
+
+@dataclass(frozen=True)
+class CommandPolicy:
+    """Which received commands the camera component may act on."""
+
+    gcs_sysids: frozenset[int] = frozenset({255})
+    require_signed: bool = False
+
+    @classmethod
+    def from_config(cls, cfg: SecurityConfig) -> CommandPolicy:
+        return cls(frozenset(cfg.gcs_sysids), cfg.signing)
+
+    @classmethod
+    def of(cls, sysids: Iterable[int], require_signed: bool = False) -> CommandPolicy:
+        return cls(frozenset(sysids), require_signed)
+
+    def refusal(self, cmd: CommandIn, signed: bool) -> str | None:
+        """Why ``cmd`` must be refused (DENIED, no action), or None when it may be handled."""
+        if self.require_signed and not signed:
+            return f"unsigned command {cmd.command} from {cmd.source_system}/{cmd.source_component} refused"
+        if cmd.command in CONTROL_COMMANDS and cmd.source_system not in self.gcs_sysids:
+            return (
+                f"command {cmd.command} from system {cmd.source_system} refused: not a GCS in "
+                f"security.gcs_sysids {sorted(self.gcs_sysids)}"
+            )
+        return None

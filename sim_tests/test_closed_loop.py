@@ -1,0 +1,163 @@
+"""Closed loop, both personalities: the real daemon (oracle tracker) flies the fake autopilot over
+loopback UDP after a simulated walker or car; occlusion, loss, link loss and pilot take-over."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pytest
+
+from companion.daemon import DaemonState
+from companion.sim import SimOptions, SimSession
+from companion.sim_scene import BoxScene
+
+FOLLOW_DISTANCE_M = 10.0
+HOLD_MODE = {"arducopter": "LOITER", "px4": "AUTO.LOITER"}
+
+
+@dataclass(frozen=True)
+class Target:
+    """Stands 12 m ahead of the drone until ``start_s``, speeds up at 2 m/s² to ``speed_m_s`` heading
+    north (away), and after 20 m curves 45° to the right on a radius of 40 m."""
+
+    speed_m_s: float
+    size_m: tuple[float, float, float]
+    target_class: str
+    start_s: float = 3.0
+
+    def distance_m(self, t_s: float) -> float:
+        t = max(0.0, t_s - self.start_s)
+        t_ramp = self.speed_m_s / 2.0
+        if t < t_ramp:
+            return t * t
+        return t_ramp * t_ramp + self.speed_m_s * (t - t_ramp)
+
+    def path(self, t_s: float) -> tuple[float, float]:
+        d = self.distance_m(t_s)
+        straight, radius, turn = 20.0, 40.0, math.radians(45.0)
+        if d <= straight:
+            return (12.0 + d, 0.0)
+        arc = min(d - straight, radius * turn)
+        psi = arc / radius
+        n = 12.0 + straight + radius * math.sin(psi)
+        e = radius * (1.0 - math.cos(psi))
+        rest = d - straight - arc
+        return (n + rest * math.cos(psi), e + rest * math.sin(psi))
+
+
+WALKER = Target(1.5, (0.5, 0.5, 1.7), "person")
+CAR = Target(8.0, (1.8, 4.5, 1.5), "car")
+
+
+def session(personality: str, target: Target, tmp_path, hidden=lambda t: False) -> SimSession:
+    scene = BoxScene(path=target.path, size_m=target.size_m, hidden=hidden)
+    overrides = [
+        f"control.range={{default_class: {target.target_class}}}",
+        f"control.follow={{follow_distance_m: {FOLLOW_DISTANCE_M}}}",
+    ]
+    return SimSession(scene, SimOptions(personality=personality, out_dir=tmp_path, overrides=overrides))
+
+
+def follow_errors(s: SimSession, after_s: float) -> tuple[float, list[float]]:
+    """In-frame ratio over the whole flight and distance errors after ``after_s``."""
+    recs = [r for r in s.records if r.get("follow_state") is not None]
+    in_frame = sum(r["truth_box"] is not None for r in recs) / len(recs)
+    errors = []
+    for r in recs:
+        if r["t_capture_s"] < after_s:
+            continue
+        n, e, _ = s.scene.target_position_ned_m(r["t_capture_s"])
+        v = r["vehicle"]
+        errors.append(math.hypot(v["north_m"] - n, v["east_m"] - e) - FOLLOW_DISTANCE_M)
+    return in_frame, errors
+
+
+def setpoints(ap, since_s: float = -1.0):
+    return [m for m in ap.received_of("SET_POSITION_TARGET_LOCAL_NED") if m.time_s >= since_s]
+
+
+def is_zero(m) -> bool:
+    f = m.fields
+    return (f["vx"], f["vy"], f["vz"], f["yaw_rate"]) == (0.0, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+@pytest.mark.parametrize("target", [WALKER, CAR], ids=["walker", "car"])
+def test_follows_walker_and_car(personality: str, target: Target, tmp_path) -> None:
+    with session(personality, target, tmp_path) as s:
+        s.run_for(24.0)
+        assert s.daemon.state == DaemonState.FOLLOWING
+        settle_s = s.records[0]["t_capture_s"] + 8.0
+        in_frame, errors = follow_errors(s, settle_s)
+    rms = math.sqrt(sum(e * e for e in errors) / len(errors))
+    assert in_frame >= 0.99, in_frame
+    assert rms <= 1.5, (rms, max(errors), min(errors))
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_one_second_occlusion_coasts_and_reacquires(personality: str, tmp_path) -> None:
+    t_hide = 10.0
+    with session(personality, WALKER, tmp_path, hidden=lambda t: t_hide <= t < t_hide + 1.0) as s:
+        s.run_for(16.0)
+        states = [(r["t_capture_s"], r["follow_state"]) for r in s.records if r["follow_state"]]
+        speeds = [math.hypot(*s.autopilot.vehicle.velocity_ned_m_s[:2])]
+    during = {st for t, st in states if t_hide < t < t_hide + 1.0}
+    after = [st for t, st in states if t > t_hide + 2.5]
+    assert "coasting" in during and "hold" not in during
+    assert after and all(st == "tracking" for st in after)
+    assert max(speeds) < 4.0  # no runaway: the walker does 1.5 m/s
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_target_gone_for_good_gives_zero_velocity_and_hold(personality: str, tmp_path) -> None:
+    t_gone = 10.0
+    with session(personality, WALKER, tmp_path, hidden=lambda t: t >= t_gone) as s:
+        s.run_for(16.0)
+        ap = s.autopilot
+        hold_t = next(r["t_s"] for r in s.records if r["follow_state"] == "hold")
+        after_hold = setpoints(ap, hold_t + 0.5)
+        first_zero = next(m.time_s for m in setpoints(ap, hold_t) if is_zero(m))
+        speed = math.hypot(*ap.vehicle.velocity_ned_m_s[:2])
+        assert s.daemon.state == DaemonState.FOLLOWING  # still in GUIDED/OFFBOARD, holding
+    assert hold_t - t_gone < 2.5  # coasting time 1.5 s plus the loss timeout
+    assert first_zero - hold_t <= 0.5
+    assert after_hold and all(is_zero(m) for m in after_hold)
+    assert speed < 0.3
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_pilot_mode_change_stops_the_stream_with_zero_velocity(personality: str, tmp_path) -> None:
+    with session(personality, WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        assert ap.set_mode(HOLD_MODE[personality])
+        t_change = s.clock.now_s()
+        s.run_for(3.0)
+        assert s.daemon.state == DaemonState.PILOT
+        after = setpoints(ap, t_change)
+        # seen at the next heartbeat (1 Hz), then a 0.5 s zero burst, then silence
+        assert is_zero(after[-1]) and sum(is_zero(m) for m in after) >= 8
+        assert after[-1].time_s <= t_change + 1.6
+        # no re-engagement when the pilot switches back (PX4 refuses OFFBOARD without a stream anyway)
+        ap.set_mode("GUIDED" if personality == "arducopter" else "OFFBOARD")
+        t_quiet = s.clock.now_s()
+        s.run_for(2.0)
+        assert setpoints(ap, t_quiet) == []
+        assert s.daemon.state == DaemonState.PILOT
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_link_loss_stops_the_stream_with_zero_velocity(personality: str, tmp_path) -> None:
+    with session(personality, WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        ap.inject_loss(1.0, "tx")  # the vehicle goes silent; our packets still reach it
+        t_loss = s.clock.now_s()
+        s.run_for(4.0)
+        assert s.daemon.state == DaemonState.LINK_LOST
+        after = setpoints(ap, t_loss)
+        zeros = [m for m in after if is_zero(m)]
+        assert zeros and is_zero(after[-1])
+        assert zeros[0].time_s - t_loss <= 3.0  # heartbeat timeout 2 s (+ up to 1 s heartbeat period)
+        assert after[-1].time_s < s.clock.now_s() - 1.0  # then the stream stops
