@@ -147,3 +147,12 @@ def test_tsiamtpn_entry_builds_the_runtime_tracker(tmp_path: Path) -> None:
     seq = small_sequence(tmp_path, 3)
     run = run_sequence({"tsiamtpn": trk}, seq)["tsiamtpn"]
     assert run.boxes.shape == (3, 4) and np.isfinite(run.boxes).all()
+
+
+def test_tsiamtpn_entries_pick_their_presets() -> None:
+    opts = TrackerOptions(backend="pixel", preset="dtb70")
+    assert make_tracker("tsiamtpn", opts).config.name == "dtb70"  # type: ignore[attr-defined]
+    assert make_tracker("tsiamtpn", TrackerOptions(backend="pixel")).config.name == "default"  # type: ignore[attr-defined]
+    # the baseline always runs the SiamTPN preset (no smoothing, correction or update)
+    base = make_tracker("siamtpn", opts).config  # type: ignore[attr-defined]
+    assert base.name == "siamtpn" and not base.smoothing.enabled and not base.update.enabled

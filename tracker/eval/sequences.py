@@ -71,14 +71,13 @@ class ImageFrames:
 
 
 class VideoFrames:
-    """Frames of one video file, decoded in order; ``count`` frames from frame ``start`` (0-based)."""
+    """The first ``count`` frames of one video file, decoded in order."""
 
-    def __init__(self, path: Path, count: int, start: int = 0) -> None:
+    def __init__(self, path: Path, count: int) -> None:
         if count <= 0:
             raise ValueError(f"{path}: frame count must be positive, got {count}")
         self.path = path
         self.count = count
-        self.start = start
 
     def __len__(self) -> int:
         return self.count
@@ -88,14 +87,10 @@ class VideoFrames:
         if not cap.isOpened():
             raise OSError(f"cannot open video {self.path}")
         try:
-            # Decode and drop instead of seeking: seeking H.264 by index is not frame-exact.
-            for _ in range(self.start):
-                if not cap.grab():
-                    raise OSError(f"{self.path}: ends before frame {self.start}")
             for i in range(self.count):
                 ok, img = cap.read()
                 if not ok:
-                    raise OSError(f"{self.path}: ends after {self.start + i} frames, expected {self.count}")
+                    raise OSError(f"{self.path}: ends after {i} frames, expected {self.count}")
                 yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         finally:
             cap.release()
