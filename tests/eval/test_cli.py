@@ -78,7 +78,7 @@ def test_eval_unavailable_tracker_exits_2(tmp_path: Path, capsys: pytest.Capture
 
 
 def test_bench_reports_latency_per_tracker(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    argv = ["--tracker", "mil", "--tracker", "tsiamtpn", "--backend", "pixel", "--frames", "6"]
+    argv = ["--tracker", "mil", "tsiamtpn", "--backend", "pixel", "--frames", "6"]
     argv += ["--warmup", "2", "--inits", "2", "--json", str(tmp_path / "b.json"), "--no-progress"]
     args = parse(add_bench_arguments, argv)
     assert run_bench(args) == 0

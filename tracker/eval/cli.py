@@ -1,6 +1,6 @@
 """``tsiamtpn eval`` and ``tsiamtpn bench``: argument sets and entry points for ``tracker.cli``.
 
-Both take several trackers in one run (``--tracker a --tracker b`` or ``--tracker a,b``).
+Both take several trackers in one run: ``--tracker a b``, ``--tracker a --tracker b`` or ``--tracker a,b``.
 """
 
 from __future__ import annotations
@@ -41,9 +41,10 @@ def _tracker_names(values: list[str] | None) -> list[str]:
 def _tracker_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--tracker",
-        action="append",
+        action="extend",
+        nargs="+",
         metavar="NAME",
-        help=f"tracker(s) to run, repeatable or comma separated: {', '.join(TRACKERS)} (default tsiamtpn)",
+        help=f"tracker(s) to run, several allowed: {', '.join(TRACKERS)} (default tsiamtpn)",
     )
     p.add_argument(
         "--peer-models", type=Path, default=None, metavar="DIR", help="folder of the peer ONNX models"
