@@ -36,6 +36,7 @@ class InferenceBackend(abc.ABC):
     template_size: int
     search_size: int
     num_templates: int
+    threads: int = 1
 
     @abc.abstractmethod
     def encode_template(self, crop_norm: np.ndarray) -> Feature:
