@@ -256,7 +256,9 @@ class FollowController:
         if problem == "duplicate":
             return
         if problem:
-            self._reject(obs, problem)
+            # a stale frame is a slow tracker (the target is merely missing); anything else is a
+            # broken input: stop (decelerating within the limits) until the target is re-acquired
+            self._reject(obs, problem, malformed=problem != "observation is stale")
             return
         self._last_obs_t_s = obs.t_capture_s
         t_exp = obs.t_capture_s - self.cfg.camera.capture_latency_s
@@ -275,7 +277,7 @@ class FollowController:
             self._supervisor.on_frame(obs.t_capture_s, False, conf, "tracker lost or low confidence")
             return
         if self._filter.initialized and self._filter.t_s is not None and t_exp <= self._filter.t_s:
-            self._reject(obs, "frame older than the filter state")
+            self._reject(obs, "frame older than the filter state", malformed=True)
             return
         closing = self._closing_speed(t_exp, bearing.azimuth_rad)
         result = self._filter.update_angles(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf, closing)
@@ -348,10 +350,13 @@ class FollowController:
             return "observation timestamp went backwards"
         return None
 
-    def _reject(self, obs: TargetObservation, why: str) -> None:
+    def _reject(self, obs: TargetObservation, why: str, malformed: bool = False) -> None:
         self._note(f"observation rejected: {why}")
-        t = obs.t_capture_s if _finite(obs.t_capture_s) else (self._last_now_s or 0.0)
-        self._supervisor.on_frame(t, False, 0.0, why)
+        if malformed:
+            self._supervisor.on_invalid(f"invalid observation ({why})")
+        else:
+            t = obs.t_capture_s if _finite(obs.t_capture_s) else (self._last_now_s or 0.0)
+            self._supervisor.on_frame(t, False, 0.0, why)
 
     # ------------------------------------------------------------------ helpers
     def _record_velocity(self, vehicle: VehicleState | None, now_s: float) -> None:

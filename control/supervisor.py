@@ -71,6 +71,13 @@ class Supervisor:
             self.confirm_pending = False
             self._go(FollowState.TRACKING, f"target acquired ({how})")
 
+    def on_invalid(self, why: str) -> None:
+        """A malformed input: stop following (HOLD) until the target is re-acquired; loss timing
+        still counts from the last good frame."""
+        self.good_streak = 0
+        if self.state in (FollowState.TRACKING, FollowState.COASTING):
+            self._go(FollowState.HOLD, f"{why}: holding position")
+
     def tick(self, now_s: float) -> FollowState:
         if self.t_last_good_s is None:
             return self.state

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from control import ControlConfig, FollowController, TargetObservation, VehicleState
 from control.attitude import AttitudeHistory
 from control.bearing import BearingModel
 from control.camera import CameraModel
@@ -116,8 +117,6 @@ def test_attitude_interpolated_at_exposure_time_beats_nearest_sample():
 @pytest.mark.parametrize("latency_s", [0.0, 0.08])
 def test_controller_aligns_attitude_to_exposure_time(latency_s):
     """The vehicle yaws at 90 deg/s; the bearing uses the attitude at t_capture - latency."""
-    from control import ControlConfig, FollowController, TargetObservation, VehicleState
-
     cfg = ControlConfig.from_dict({"camera": {"capture_latency_s": latency_s, "mount_pitch_deg": -30.0}})
     ctl = FollowController(cfg)
     model = BearingModel(cfg.camera)
@@ -143,8 +142,6 @@ def test_controller_aligns_attitude_to_exposure_time(latency_s):
 
 
 def test_controller_uses_observation_gimbal_angles():
-    from control import ControlConfig, FollowController, TargetObservation, VehicleState
-
     cfg = ControlConfig.from_dict({"camera": {"mount_pitch_deg": 0.0}})
     ctl = FollowController(cfg)
     model = BearingModel(cfg.camera)

@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from control import ControlConfig, FollowController, FollowState, TargetObservation
 from control.config import FilterConfig
 from control.kalman import BearingRangeFilter
+from tests.control.scene import Scene
 
 
 def _track(kf: BearingRangeFilter, az_rate: float, el_rate: float, n: int, sigma: float, seed: int = 0):
@@ -122,9 +124,6 @@ def test_range_filter_uses_vehicle_closing_speed_as_input():
 def test_controller_restarts_filter_after_repeated_confident_rejections():
     """The tracker jumps to a new place and stays there confidently: after N rejections the filter
     restarts on it instead of coasting forever."""
-    from control import ControlConfig, FollowController, FollowState, TargetObservation
-    from tests.control.scene import Scene
-
     cfg = ControlConfig.from_dict({"filter": {"reset_after_rejections": 4}})
     scene = Scene(cfg)
     ctl = FollowController(cfg)

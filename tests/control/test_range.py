@@ -10,6 +10,7 @@ import pytest
 from control.bearing import BearingModel
 from control.config import CameraConfig, RangeConfig, TargetSize
 from control.range import estimate_range
+from control.rotations import euler_to_matrix
 from tests.control.kinematic_world import CAR, PERSON, box_corners, project_box
 
 CAM = CameraConfig(width_px=1280, height_px=720, hfov_deg=90.0, mount_pitch_deg=-35.0)
@@ -73,8 +74,6 @@ def test_pitched_vehicle_still_ranges_correctly():
     target = np.array([10.0 * math.cos(math.radians(30)), 10.0 * math.sin(math.radians(30))])
     box = project_box(model, drone, att, box_corners(target, 0.3, PERSON))
     assert box is not None
-    from control.rotations import euler_to_matrix
-
     est = estimate_range(
         model, box, euler_to_matrix(*att), (0, 0, 0), None, 8.0, cfg.targets["person"], cfg, None
     )

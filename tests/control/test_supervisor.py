@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
+import math
 
 import pytest
 
@@ -12,14 +14,14 @@ from tests.control.scene import Scene
 TICK = 0.05
 
 
-def _cfg() -> ControlConfig:
+def _cfg(give_up_time_s: float = 4.0) -> ControlConfig:
     return ControlConfig.from_dict(
         {
             "camera": {"capture_latency_s": 0.0},
             "supervisor": {
                 "loss_timeout_s": 0.3,
                 "coast_time_s": 1.0,
-                "give_up_time_s": 4.0,
+                "give_up_time_s": give_up_time_s,
                 "reacquire_frames": 4,
                 "reacquire_confidence": 0.7,
             },
@@ -137,3 +139,29 @@ def test_disarmed_or_not_yet_in_mode_is_inactive():
     # never engaged before: entering the mode is not a take-over, commanding starts
     states = _run(ctl, scene, 0.1, 0.5)
     assert all(sp.active for _, sp in states)
+
+
+def test_malformed_box_stops_within_limits_and_reacquires():
+    cfg = _cfg(give_up_time_s=20.0)
+    scene = Scene(cfg, distance_m=25.0)
+    ctl = FollowController(cfg)
+    states = _run(ctl, scene, 0.0, 3.0)
+    assert states[-1][1].vx_m_s > 2.0  # closing in on the far target
+    bad = scene.observation(3.0)
+    bad = type(bad)(math.inf, bad.y_px, bad.w_px, bad.h_px, 0.9, 3.0)
+    sp = ctl.update(bad, scene.vehicle(3.0), 3.0)
+    assert sp.follow_state is FollowState.HOLD
+    assert sp.reason == "observation rejected: observation has non-finite values"
+    assert ctl.telemetry()["state_reason"].startswith("invalid observation")
+    states = [(3.0, sp), *_run(ctl, scene, 3.05, 7.0, obs=False)]
+    vx = [s.vx_m_s for _, s in states]
+    assert vx[-1] == 0.0  # stopped
+    f = cfg.follow
+    # jerk-limited: any acceleration under way fades out first, then it only slows down
+    assert max(vx) <= vx[0] + f.max_horizontal_accel_m_s2**2 / (2 * f.max_horizontal_jerk_m_s3) + 1e-9
+    assert (
+        max(abs(b - a) / TICK for a, b in itertools.pairwise(vx))
+        <= cfg.follow.max_horizontal_accel_m_s2 + 1e-9
+    )
+    states = _run(ctl, scene, 7.0, 7.5)
+    assert _first(states, FollowState.TRACKING) == pytest.approx(7.0 + 3 * TICK)
