@@ -61,10 +61,13 @@ def test_eval_writes_results_json_and_plots(tmp_path: Path, capsys: pytest.Captu
 def test_eval_several_trackers_get_their_own_folders(tmp_path: Path) -> None:
     make_dataset(tmp_path / "data", n=5)
     out = tmp_path / "out"
+    (tmp_path / "att.json").write_text(json.dumps({"slow": ["LR"], "fast": ["LR", "FM"]}))
     argv = ["--root", str(tmp_path / "data"), "--tracker", "mil,tsiamtpn", "--backend", "pixel"]
+    argv += ["--attributes", str(tmp_path / "att.json")]
     assert run_eval(parse(add_eval_arguments, [*argv, "--results-dir", str(out), "--no-progress"])) == 0
     doc = json.loads((out / "eval.json").read_text())
     assert doc["trackers"] == ["mil", "tsiamtpn"]
+    assert doc["results"]["tsiamtpn"]["attributes"]["LR"]["sequences"] == 2
     assert (out / "mil" / "fast.txt").is_file() and (out / "tsiamtpn" / "fast.txt").is_file()
 
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tracker.eval.readers import detect_format, load_sequences, parse_config_seqs
+from tracker.eval.readers import detect_format, load_sequences, parse_config_seqs, read_attributes
 from tracker.eval.sequences import read_boxes
 
 W, H = 32, 24
@@ -221,3 +221,13 @@ def test_shared_clips_and_train_layouts(shared_dir: Path) -> None:
     assert first.shape == (540, 1024, 3)
     train = load_sequences(shared_dir / "train", names=["Skiing"])
     assert len(train[0]) == 81 and sum(1 for _ in train[0].frames) == 81
+
+
+def test_attribute_files_in_both_shapes(tmp_path: Path) -> None:
+    (tmp_path / "a.json").write_text(json.dumps({"s1": ["SV"], "s2": []}))
+    (tmp_path / "b.json").write_text(json.dumps([{"name": "s1", "attributes": ["OCC", "SV"]}]))
+    (tmp_path / "c.json").write_text(json.dumps({"s1": "SV"}))
+    assert read_attributes(tmp_path / "a.json") == {"s1": ("SV",), "s2": ()}
+    assert read_attributes(tmp_path / "b.json") == {"s1": ("OCC", "SV")}
+    with pytest.raises(ValueError, match="list of codes"):
+        read_attributes(tmp_path / "c.json")

@@ -15,7 +15,7 @@ import cv2
 from tracker.eval.bench import FRAME_H, FRAME_W, bench
 from tracker.eval.metrics import aggregate
 from tracker.eval.plots import save_plots
-from tracker.eval.readers import FORMATS, detect_format, load_sequences
+from tracker.eval.readers import FORMATS, detect_format, load_sequences, read_attributes
 from tracker.eval.report import bench_report, eval_report, eval_tables, format_table, machine_name, write_json
 from tracker.eval.runner import evaluate
 from tracker.eval.trackers import (
@@ -77,6 +77,13 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default="auto", choices=FORMATS, help="dataset layout (default: detect)")
     p.add_argument("--sequence", action="append", metavar="NAME", help="evaluate only these sequences")
     p.add_argument(
+        "--attributes",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help='JSON {"seq": ["SV", ...]} of attribute codes, for layouts that ship none (OTB, DTB70, LaSOT)',
+    )
+    p.add_argument(
         "--results-dir",
         type=Path,
         default=Path("eval-out"),
@@ -105,6 +112,8 @@ def run_eval(args: argparse.Namespace) -> int:
         trackers, sequences, out, per_tracker_dirs=len(trackers) > 1, show_progress=not args.no_progress
     )
     attributes = {s.name: s.attributes for s in sequences if s.attributes}
+    if args.attributes is not None:
+        attributes.update(read_attributes(args.attributes))
     doc = eval_report(runs, attributes, dataset=str(args.root), fmt=fmt)
     json_path: Path = args.json or out / "eval.json"
     write_json(json_path, doc)

@@ -60,19 +60,27 @@ def _subdirs(root: Path) -> list[Path]:
     return sorted(p for p in root.iterdir() if p.is_dir())
 
 
+def read_attributes(path: Path) -> dict[str, tuple[str, ...]]:
+    """Per-sequence attribute codes from JSON: ``{"seq": ["SV", ...]}`` or a list of
+    ``{"name": ..., "attributes": [...]}`` entries (the ``index.json`` of ``../shared``)."""
+    data = json.loads(path.read_text())
+    if isinstance(data, dict):
+        items = list(data.items())
+    elif isinstance(data, list):
+        items = [(e["name"], e.get("attributes") or ()) for e in data if isinstance(e, dict) and "name" in e]
+    else:
+        raise ValueError(f"{path}: expected an object or a list of sequence entries")
+    out = {}
+    for name, codes in items:
+        if isinstance(codes, str) or not all(isinstance(c, str) for c in codes):
+            raise ValueError(f"{path}: attributes of {name!r} must be a list of codes")
+        out[str(name)] = tuple(codes)
+    return out
+
+
 def _index_attributes(root: Path) -> dict[str, tuple[str, ...]]:
-    """Per-sequence attributes from an ``index.json`` list of ``{name, attributes}`` entries."""
     path = root / "index.json"
-    if not path.is_file():
-        return {}
-    entries = json.loads(path.read_text())
-    if not isinstance(entries, list):
-        raise ValueError(f"{path}: expected a list of sequence entries")
-    return {
-        str(e["name"]): tuple(str(a) for a in e.get("attributes") or ())
-        for e in entries
-        if isinstance(e, dict) and "name" in e
-    }
+    return read_attributes(path) if path.is_file() else {}
 
 
 def _flag_attributes(path: Path, names: tuple[str, ...]) -> tuple[str, ...]:
