@@ -102,6 +102,9 @@ def run_eval(args: argparse.Namespace) -> int:
     fmt = detect_format(args.root) if args.format == "auto" else args.format
     names = [n for v in args.sequence for n in v.split(",")] if args.sequence else None
     sequences = load_sequences(args.root, fmt, names)
+    attributes = {s.name: s.attributes for s in sequences if s.attributes}
+    if args.attributes is not None:  # read before the long run, so a bad file fails fast
+        attributes.update(read_attributes(args.attributes))
     try:
         trackers = _build_trackers(args, FORMAT_PRESETS.get(fmt))
     except TrackerUnavailableError as exc:
@@ -111,9 +114,6 @@ def run_eval(args: argparse.Namespace) -> int:
     runs = evaluate(
         trackers, sequences, out, per_tracker_dirs=len(trackers) > 1, show_progress=not args.no_progress
     )
-    attributes = {s.name: s.attributes for s in sequences if s.attributes}
-    if args.attributes is not None:
-        attributes.update(read_attributes(args.attributes))
     doc = eval_report(runs, attributes, dataset=str(args.root), fmt=fmt)
     json_path: Path = args.json or out / "eval.json"
     write_json(json_path, doc)
