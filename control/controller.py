@@ -20,7 +20,7 @@ import numpy as np
 from control.attitude import AttitudeHistory
 from control.bearing import Bearing, BearingModel
 from control.config import ControlConfig
-from control.follow_law import FollowCommand, follow_command, vertical_speed
+from control.follow_law import FollowCommand, follow_command
 from control.kalman import BearingRangeFilter, Estimate
 from control.limits import ScalarLimiter, VectorLimiter
 from control.range import RangeEstimate, estimate_range
@@ -235,7 +235,8 @@ class FollowController:
             want_vd = cmd.vd_m_s
         else:
             want_h, want_yaw = np.zeros(2), 0.0
-            want_vd = min(vertical_speed(veh.height_agl_m, cfg), 0.0)  # hold, but never below the floor
+            # zero velocity, except that a vehicle below the floor climbs back above it
+            want_vd = -cfg.floor_climb_m_s if veh.height_agl_m <= cfg.min_height_m else 0.0
             reason = reason or self._supervisor.reason
         self._last_command = cmd
 

@@ -25,7 +25,6 @@ class Supervisor:
         self.t_last_good_s: float | None = None
         self.good_streak = 0
         self.confirm_pending = False
-        self.events: list[tuple[FollowState, str]] = []
 
     def reset(self) -> None:
         self.state = FollowState.ACQUIRING
@@ -37,8 +36,6 @@ class Supervisor:
     def _go(self, state: FollowState, reason: str) -> None:
         if state is not self.state:
             log.info("follow state %s -> %s: %s", self.state.value, state.value, reason)
-            self.events.append((state, reason))
-            del self.events[:-32]
         self.state = state
         self.reason = reason
 
