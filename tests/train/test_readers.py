@@ -1,0 +1,115 @@
+"""Every reader parses a fixture in its layout, with the dataset's visibility rule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.train import fixtures
+from tracker.train.frame_cache import cached_frame_count, decode_video
+from tracker.train.readers import (
+    got10k_class,
+    read_coco,
+    read_detection_images,
+    read_got10k,
+    read_lasot,
+    read_local_images,
+    read_local_videos,
+    read_trackingnet,
+)
+from tracker.train.sequences import load_rgb, parse_box_lines
+
+
+def test_lasot(tmp_path):
+    ds = read_lasot(fixtures.write_lasot(tmp_path))
+    assert len(ds) == 1
+    seq = ds.sequence(0)
+    assert seq.name == "cat-1" and len(seq) == 12
+    assert seq.frames[0].endswith("cat-1/img/00000001.jpg")
+    assert list(np.flatnonzero(~seq.visible)) == [3, 5]
+    assert load_rgb(seq.frames[11]).shape == (96, 128, 3)
+
+
+def test_lasot_split_list(tmp_path):
+    fixtures.write_lasot(tmp_path)
+    assert len(read_lasot(tmp_path, include=["dog-2"])) == 0
+    assert len(read_lasot(tmp_path, exclude=["cat-1"])) == 0
+
+
+def test_got10k(tmp_path):
+    ds = read_got10k(fixtures.write_got10k(tmp_path))
+    assert len(ds) == 2
+    seq = ds.sequence(1)
+    assert seq.name == "GOT-10k_Train_000002"
+    assert list(np.flatnonzero(~seq.visible)) == [2, 4]
+    assert seq.frames[9].endswith("GOT-10k_Train_000002/00000010.jpg")
+    assert got10k_class(tmp_path / seq.name) == "square"
+
+
+def test_got10k_split_indices(tmp_path):
+    fixtures.write_got10k(tmp_path)
+    ds = read_got10k(tmp_path, split_indices=[1])
+    assert [ds.sequence(0).name] == ["GOT-10k_Train_000002"]
+    with pytest.raises(ValueError, match="out of range"):
+        read_got10k(tmp_path, split_indices=[5])
+
+
+def test_trackingnet_zero_based(tmp_path):
+    ds = read_trackingnet(fixtures.write_trackingnet(tmp_path), chunks=[0])
+    seq = ds.sequence(0)
+    assert seq.frames[0].endswith("TRAIN_0/frames/vidA/0.jpg")
+    assert len(seq) == 8 and list(np.flatnonzero(~seq.visible)) == [1]
+
+
+def test_coco_skips_crowd(tmp_path):
+    ds = read_coco(fixtures.write_coco(tmp_path))
+    assert len(ds) == 2
+    seq = ds.sequence(1)
+    assert seq.is_image and len(seq) == 1
+    assert seq.box(0) == (13.0, 10.0, 21.0, 17.0)
+    assert seq.frames[0].endswith("images/train2017/000000000002.jpg")
+
+
+def test_local_video_decoded_once(tmp_path):
+    boxes = fixtures.write_local_video(tmp_path / "train")
+    cache = tmp_path / "cache"
+    ds = read_local_videos(tmp_path / "train", cache)
+    seq = ds.sequence(0)
+    assert len(seq) == 24 and cached_frame_count(cache / "clipA") == 24
+    assert not seq.visible[6] and seq.visible.sum() == 23
+    np.testing.assert_allclose(seq.boxes_px[0], boxes[0])
+    img = load_rgb(seq.frames[0])
+    x, y, w, h = (int(v) for v in boxes[0])
+    # the square is bright orange inside its box, dark outside (lossy video, so loose bounds)
+    assert img[y + h // 2, x + w // 2, 0] > 180 and img[2, 2].max() < 150
+    mtime = (cache / "clipA" / "000001.jpg").stat().st_mtime_ns
+    assert decode_video(tmp_path / "train" / "clipA" / "video.mp4", cache / "clipA") == 24
+    assert (cache / "clipA" / "000001.jpg").stat().st_mtime_ns == mtime  # not decoded again
+
+
+def test_local_video_frame_count_mismatch(tmp_path):
+    fixtures.write_local_video(tmp_path / "train")
+    gt = tmp_path / "train" / "clipA" / "groundtruth.txt"
+    gt.write_text(gt.read_text() + "1,1,5,5\n")
+    with pytest.raises(ValueError, match="24 decoded frames but 25"):
+        read_local_videos(tmp_path / "train", tmp_path / "cache")
+
+
+def test_local_images(tmp_path):
+    ds = read_local_images(fixtures.write_local_images(tmp_path), exclude=["seqB"])
+    assert len(ds) == 1 and len(ds.sequence(0)) == 30
+    assert ds.sequence(0).frames[0].endswith("seqA/img/000001.jpg")
+
+
+def test_detection_images(tmp_path):
+    ds = read_detection_images(fixtures.write_detection(tmp_path))
+    assert len(ds) == 2  # the 1×1 box is dropped
+    assert ds.sequence(1).box(0) == (50.0, 40.0, 30.0, 12.0)
+    assert ds.sequence(0).frames[0] == ds.sequence(1).frames[0]
+
+
+def test_box_lines_formats():
+    arr = parse_box_lines("1,2,3,4\n5\t6\t7\t8\nNaN,NaN,NaN,NaN\n\n")
+    assert arr.shape == (3, 4) and np.isnan(arr[2]).all() and arr[1, 3] == 8
+    with pytest.raises(ValueError, match=":2: expected 4 values"):
+        parse_box_lines("1,2,3,4\n1,2\n")

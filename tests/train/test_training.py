@@ -1,0 +1,199 @@
+"""The training loop on a tiny model and synthetic data: it learns, overfits, and resumes exactly."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from tests.train import fixtures
+from tracker.train.config import TrainConfigError, load_train_config, train_config_from_dict
+from tracker.train.data import EPOCH_STRIDE, collate
+from tracker.train.trainer import CHECKPOINT, Trainer
+
+TINY_MODEL = {
+    "name": "tiny",
+    "dim": 24,
+    "heads": 2,
+    "ffn_ratio": 2,
+    "template_size": 32,
+    "search_size": 64,
+    "backbone": {"name": "shufflenet_v2", "pretrained": None, "frozen_bn": True},
+    "tpn": {"blocks": 1},
+    "fusion": {"kind": "concat", "num_templates": 3},
+    "head": {"cls_out": 1, "hidden": 16},
+}
+
+
+def _config(tmp_path: Path, **over) -> dict:
+    model = tmp_path / "tiny.yaml"
+    model.write_text(yaml.safe_dump(TINY_MODEL))
+    data_root = tmp_path / "data"
+    if not data_root.exists():
+        fixtures.write_local_images(data_root, names=("seqA", "seqB", "seqC"), n=30)
+    cfg = {
+        "name": "test",
+        "model": str(model),
+        "epochs": 2,
+        "samples_per_epoch": 12,
+        "data": {
+            "sampler": "trident_pro",
+            "max_gap": 10,
+            "datasets": [{"kind": "local_img", "root": str(data_root), "exclude": ["seqC"]}],
+            "forbidden_roots": [str(tmp_path / "clips")],
+        },
+        "val": {
+            "datasets": [{"kind": "local_img", "root": str(data_root), "include": ["seqC"]}],
+            "samples": 4,
+            "every_epochs": 1,
+            "batch_size": 4,
+        },
+        "phases": [
+            {
+                "start_epoch": 0,
+                "template_size": 32,
+                "search_size": 64,
+                "batch_size": 4,
+                "freeze_backbone": True,
+            }
+        ],
+        "optim": {"lr": 1e-3},
+        "runtime": {"device": "cpu", "amp": "none", "threads": 1, "num_workers": 0, "channels_last": False},
+        "output": {"dir": str(tmp_path / "out"), "log_every_steps": 1},
+    }
+    cfg.update(over)
+    return cfg
+
+
+def _trainer(tmp_path: Path, out: str = "out", resume: bool = False, **over) -> Trainer:
+    return Trainer(train_config_from_dict(_config(tmp_path, **over)), out_dir=tmp_path / out, resume=resume)
+
+
+def _eval_loss(tr: Trainer, batch) -> float:
+    from tracker.train.labels import build_labels
+    from tracker.train.losses import tracking_loss
+
+    tr.model.eval()
+    with torch.no_grad():
+        cls, ltrb = tr.model(batch["templates"], batch["search"])
+        loss = tracking_loss(cls, ltrb, build_labels(batch["search_box"], cls.shape[-1]), tr.weights)
+    return loss.total.item()
+
+
+def _fixed_batch(tr: Trainer, n: int = 4):
+    return collate([tr.samples[i] for i in range(n)])
+
+
+def test_one_step_lowers_the_loss(tmp_path):
+    torch.manual_seed(0)
+    tr = _trainer(tmp_path)
+    tr._apply_phase(tr.cfg.phase_at(0))
+    batch = _fixed_batch(tr)
+    before = _eval_loss(tr, batch)
+    tr._train_mode()
+    tr.train_step(batch)
+    assert _eval_loss(tr, batch) < before
+
+
+def test_fifty_steps_overfit_a_batch(tmp_path):
+    torch.manual_seed(0)
+    tr = _trainer(tmp_path, optim={"lr": 1e-2, "grad_clip": 1.0})
+    tr._apply_phase(tr.cfg.phase_at(0))
+    batch = _fixed_batch(tr)
+    tr._train_mode()
+    losses = [tr.train_step(batch).total.item() for _ in range(50)]
+    assert losses[-1] < 0.5 * losses[0], losses[::10]
+
+
+def test_resumed_run_reproduces_the_loss_curve(tmp_path):
+    full = _trainer(tmp_path, out="full").run()
+    assert len(full) == 6  # 2 epochs × 12 samples / batch 4
+    first = _trainer(tmp_path, out="split")
+    part = first.run(max_steps=4)  # stops mid-epoch 1
+    first.save_checkpoint()
+    rest = _trainer(tmp_path, out="split", resume=True).run()
+    assert part + rest == pytest.approx(full, rel=1e-5)
+    rows = (tmp_path / "split" / "train.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 6  # the CSV continues without duplicate steps
+    assert (tmp_path / "split" / "val.csv").read_text().count("\n") == 1 + 2
+
+
+def test_sigterm_checkpoints_and_resume_continues(tmp_path, monkeypatch):
+    tr = _trainer(tmp_path)
+    real_step = tr.train_step
+    calls = []
+
+    def step_then_signal(batch):
+        out = real_step(batch)
+        calls.append(1)
+        if len(calls) == 2:
+            signal.raise_signal(signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(tr, "train_step", step_then_signal)
+    losses = tr.run()
+    assert len(losses) == 2 and (tmp_path / "out" / CHECKPOINT).is_file()
+    again = _trainer(tmp_path, resume=True)
+    assert again.global_step == 2 and again.step_in_epoch == 2
+    assert len(again.run()) == 4
+
+
+def test_curriculum_phase_changes_crop_size_and_freezing(tmp_path):
+    tr = _trainer(
+        tmp_path,
+        phases=[
+            {
+                "start_epoch": 0,
+                "template_size": 32,
+                "search_size": 48,
+                "batch_size": 4,
+                "freeze_backbone": True,
+            },
+            {"start_epoch": 1, "template_size": 32, "search_size": 64, "batch_size": 6},
+        ],
+    )
+    assert tr.samples[0].search.shape[-1] == 48
+    assert tr.samples[EPOCH_STRIDE].search.shape[-1] == 64
+    tr._apply_phase(tr.cfg.phase_at(0))
+    assert not any(p.requires_grad for p in tr.model.backbone.parameters())
+    tr._apply_phase(tr.cfg.phase_at(1))
+    stem = tr.model.backbone.frozen_prefixes()
+    for name, p in tr.model.backbone.named_parameters():
+        assert p.requires_grad == (not name.startswith(stem))
+    groups = {g["name"]: g["lr"] for g in tr.optimizer.param_groups}
+    assert groups["backbone"] == pytest.approx(0.1 * groups["head"])
+    assert len(tr.run()) == 3 + 2  # 12/4 steps, then ceil(12/6)
+
+
+def test_shared_templates_batch(tmp_path):
+    tr = _trainer(tmp_path, data={**_config(tmp_path)["data"], "searches_per_template": 2})
+    item = tr.samples[0]
+    assert item.templates.shape[0] == 3 and item.search.shape[0] == 2
+    assert len(tr.run(max_steps=2)) == 2
+
+
+def test_forbidden_root_is_refused(tmp_path):
+    cfg = _config(tmp_path)
+    cfg["data"]["forbidden_roots"] = [str(tmp_path / "data")]
+    with pytest.raises(ValueError, match="forbidden"):
+        Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
+
+
+def test_config_errors_name_the_field(tmp_path):
+    cfg = _config(tmp_path)
+    cfg["optim"] = {"lr": "fast"}
+    with pytest.raises(TrainConfigError, match="optim.lr"):
+        train_config_from_dict(cfg)
+    cfg = _config(tmp_path)
+    cfg["phases"] = [{"start_epoch": 1}]
+    with pytest.raises(TrainConfigError, match="phases"):
+        train_config_from_dict(cfg)
+
+
+@pytest.mark.parametrize("preset", ["local", "paper", "got10k-only"])
+def test_presets_load(preset):
+    cfg = load_train_config(Path(__file__).resolve().parents[2] / "configs" / "train" / f"{preset}.yaml")
+    assert cfg.data.datasets and cfg.epochs >= 1

@@ -1,0 +1,3 @@
+from tracker.train.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,259 @@
+"""Typed training configuration, loaded from YAML (``configs/train/<preset>.yaml``).
+
+Relative paths are taken from the working directory; a path starting with ``{shared}`` is resolved
+against ``$TSIAMTPN_SHARED`` or ``../shared`` beside the repository.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+DatasetKind = Literal["lasot", "got10k", "trackingnet", "coco", "local_video", "local_img", "local_det"]
+SamplerName = Literal["trident_pro", "causal"]
+AmpMode = Literal["none", "bf16", "fp16"]
+
+
+class TrainConfigError(ValueError):
+    """A training configuration value is missing, unknown or out of range."""
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """One training source. ``include``/``exclude`` are sequence names; ``split_file`` a GOT-10k
+    index file; ``cache`` the frame cache of ``local_video``; ``chunks`` TrackingNet's TRAIN_k."""
+
+    kind: DatasetKind
+    root: str
+    ratio: float = 1.0
+    include: list[str] | None = None
+    exclude: list[str] = field(default_factory=list)
+    split_file: str | None = None
+    cache: str = "runs/cache"
+    chunks: list[int] = field(default_factory=lambda: list(range(12)))
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    datasets: list[DatasetConfig]
+    sampler: SamplerName = "trident_pro"
+    max_gap: int = 150
+    searches_per_template: int = 1
+    forbidden_roots: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class ValConfig:
+    """Held-out validation: ``samples`` fixed draws every ``every_epochs`` epochs (0 = never)."""
+
+    datasets: list[DatasetConfig] = field(default_factory=list)
+    samples: int = 256
+    every_epochs: int = 1
+    batch_size: int = 16
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    template_factor: float = 1.5
+    search_factor: float = 5.0
+    scale_jitter: float = 0.25
+    center_jitter: float = 4.5
+    gray_prob: float = 0.05
+    frame_flip_prob: float = 0.5
+    crop_flip_prob: float = 0.5
+    brightness_jitter: float = 0.2
+
+
+@dataclass(frozen=True)
+class PhaseConfig:
+    """One stage of a curriculum, active from epoch ``start_epoch`` (0-based) on."""
+
+    start_epoch: int = 0
+    template_size: int = 80
+    search_size: int = 320
+    batch_size: int = 64
+    freeze_backbone: bool = False
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 1e-4
+    backbone_lr_scale: float = 0.1
+    weight_decay: float = 1e-5
+    lr_drop_epoch: int = 180
+    lr_drop_gamma: float = 0.1
+    grad_clip: float = 0.1
+    cls_weight: float = 5.0
+    giou_weight: float = 2.0
+    l1_weight: float = 2.0
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """``device``: auto | cpu | cuda; ``threads``: torch intra-op threads (0 = leave as is)."""
+
+    device: str = "auto"
+    amp: AmpMode = "bf16"
+    threads: int = 0
+    channels_last: bool = True
+    compile: bool = False
+    num_workers: int = 2
+    seed: int = 40
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    dir: str = "runs/train"
+    checkpoint_minutes: float = 10.0
+    log_every_steps: int = 10
+    keep_every_epochs: int = 0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    name: str
+    model: str
+    data: DataConfig
+    epochs: int = 300
+    samples_per_epoch: int = 60_000
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    phases: list[PhaseConfig] = field(default_factory=lambda: [PhaseConfig()])
+    val: ValConfig = field(default_factory=ValConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self) -> None:
+        checks = [
+            ("epochs", self.epochs >= 1, "≥ 1"),
+            ("samples_per_epoch", self.samples_per_epoch >= 1, "≥ 1"),
+            ("phases", bool(self.phases) and self.phases[0].start_epoch == 0, "a list starting at epoch 0"),
+            (
+                "phases",
+                all(a.start_epoch < b.start_epoch for a, b in zip(self.phases, self.phases[1:])),
+                "in increasing start_epoch order",
+            ),
+            ("phases.batch_size", all(p.batch_size >= 1 for p in self.phases), "≥ 1"),
+            (
+                "phases.*_size",
+                all(p.template_size % 16 == 0 and p.search_size % 16 == 0 for p in self.phases),
+                "multiples of 16",
+            ),
+            ("data.datasets", bool(self.data.datasets), "non-empty"),
+            ("data.max_gap", self.data.max_gap >= 1, "≥ 1"),
+            ("data.searches_per_template", self.data.searches_per_template >= 1, "≥ 1"),
+            (
+                "phases.batch_size",
+                all(p.batch_size % self.data.searches_per_template == 0 for p in self.phases),
+                "a multiple of data.searches_per_template",
+            ),
+            ("optim.lr", self.optim.lr > 0, "> 0"),
+            ("optim.grad_clip", self.optim.grad_clip > 0, "> 0"),
+            ("output.checkpoint_minutes", self.output.checkpoint_minutes > 0, "> 0"),
+        ]
+        for name, ok, allowed in checks:
+            if not ok:
+                raise TrainConfigError(f"train config: {name} must be {allowed}")
+
+    def phase_at(self, epoch: int) -> PhaseConfig:
+        """The curriculum phase active in ``epoch``."""
+        active = self.phases[0]
+        for p in self.phases:
+            if p.start_epoch <= epoch:
+                active = p
+        return active
+
+
+def shared_root() -> Path:
+    return Path(os.environ.get("TSIAMTPN_SHARED", REPO_ROOT.parent / "shared"))
+
+
+def resolve_path(value: str) -> Path:
+    """``{shared}/x`` → the shared data folder; anything else as given (relative to the cwd)."""
+    if value.startswith("{shared}"):
+        return shared_root() / value[len("{shared}") :].lstrip("/")
+    return Path(value)
+
+
+def _convert(hint: Any, value: Any, where: str) -> Any:
+    origin = get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, where)  # type: ignore[arg-type]
+    if origin is Literal:
+        if value not in get_args(hint):
+            raise TrainConfigError(
+                f"train config: {where} must be one of {list(get_args(hint))}, got {value!r}"
+            )
+        return value
+    if origin is list:
+        if not isinstance(value, list):
+            raise TrainConfigError(f"train config: {where} must be a list, got {value!r}")
+        (item,) = get_args(hint)
+        return [_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value)]
+    args = get_args(hint)
+    if args and type(None) in args:  # Optional[X]
+        if value is None:
+            return None
+        inner = next(a for a in args if a is not type(None))
+        return _convert(inner, value, where)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise TrainConfigError(f"train config: {where} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise TrainConfigError(f"train config: {where} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise TrainConfigError(f"train config: {where} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise TrainConfigError(f"train config: {where} must be a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise TrainConfigError(f"train config: {where or 'top level'} must be a mapping")
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise TrainConfigError(f"train config: {where or 'top level'}: unknown field(s) {unknown}")
+    missing = [
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.name not in data
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        raise TrainConfigError(f"train config: {where or 'top level'}: missing field(s) {missing}")
+    kwargs = {k: _convert(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    cfg: TrainConfig = _build(TrainConfig, data, "")
+    return cfg
+
+
+def load_train_config(path: str | Path) -> TrainConfig:
+    with open(path) as f:
+        data = yaml.safe_load(f)
+    return train_config_from_dict(data)
+
+
+def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,215 @@
+"""Training data as a map-style torch dataset keyed by global sample index.
+
+Sample ``(epoch, k)`` is drawn with ``numpy.random.default_rng([seed, epoch, k])``: the data are a
+pure function of the index, so workers, ranks and resumed runs all see the same samples without
+carrying sampler state.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from tracker.train.config import AugmentConfig, DatasetConfig, TrainConfig, resolve_path
+from tracker.train.processing import CropSpec, InvalidSampleError, make_sample
+from tracker.train.readers import (
+    read_coco,
+    read_detection_images,
+    read_got10k,
+    read_lasot,
+    read_local_images,
+    read_local_videos,
+    read_split_indices,
+    read_trackingnet,
+)
+from tracker.train.sampling import DatasetMix, FrameSampler, build_sampler
+from tracker.train.sequences import TrackingDataset, TrainSequence, load_bgr
+
+log = logging.getLogger(__name__)
+
+EPOCH_STRIDE = 1 << 32  # global index = epoch · EPOCH_STRIDE + k
+VAL_EPOCH = (1 << 20) - 1  # the fixed validation draws live in their own "epoch"
+MAX_REDRAWS = 100
+
+
+def check_not_forbidden(root: Path, forbidden: Sequence[str]) -> None:
+    """Refuse a dataset root inside a forbidden folder (the evaluation clips are never trained on)."""
+    r = root.resolve()
+    for f in forbidden:
+        fr = resolve_path(f).resolve()
+        if r == fr or fr in r.parents:
+            raise ValueError(f"dataset root {root} lies in the forbidden folder {fr}")
+
+
+def open_dataset(cfg: DatasetConfig, forbidden: Sequence[str] = ()) -> TrackingDataset:
+    """Read one configured dataset."""
+    root = resolve_path(cfg.root)
+    check_not_forbidden(root, forbidden)
+    if not root.is_dir():
+        raise FileNotFoundError(f"dataset {cfg.kind}: no folder {root}")
+    if cfg.kind == "lasot":
+        return read_lasot(root, cfg.include, cfg.exclude)
+    if cfg.kind == "got10k":
+        split = read_split_indices(resolve_path(cfg.split_file)) if cfg.split_file else None
+        return read_got10k(root, split, cfg.exclude)
+    if cfg.kind == "trackingnet":
+        return read_trackingnet(root, cfg.chunks, cfg.exclude)
+    if cfg.kind == "coco":
+        return read_coco(root)
+    if cfg.kind == "local_video":
+        return read_local_videos(root, resolve_path(cfg.cache), cfg.include, cfg.exclude)
+    if cfg.kind == "local_img":
+        return read_local_images(root, cfg.include, cfg.exclude)
+    if cfg.kind == "local_det":
+        return read_detection_images(root)
+    raise ValueError(f"unknown dataset kind {cfg.kind!r}")
+
+
+def crop_spec(aug: AugmentConfig, template_size: int, search_size: int) -> CropSpec:
+    return CropSpec(
+        template_size=template_size,
+        search_size=search_size,
+        template_factor=aug.template_factor,
+        search_factor=aug.search_factor,
+        scale_jitter=aug.scale_jitter,
+        center_jitter=aug.center_jitter,
+        gray_prob=aug.gray_prob,
+        frame_flip_prob=aug.frame_flip_prob,
+        crop_flip_prob=aug.crop_flip_prob,
+        brightness_jitter=aug.brightness_jitter,
+    )
+
+
+@dataclass(frozen=True)
+class SampleArrays:
+    templates: np.ndarray
+    search: np.ndarray
+    search_box: np.ndarray
+
+
+class TrackingSamples(Dataset):
+    """``dataset[epoch · EPOCH_STRIDE + k]`` → one processed sample (crop sizes of that epoch's phase).
+
+    Each item holds ``templates`` (T, 3, St, St), ``search`` (Ns, 3, Ss, Ss) and ``search_box``
+    (Ns, 4), Ns = searches per template draw.
+    """
+
+    def __init__(
+        self,
+        mix: DatasetMix,
+        sampler: FrameSampler,
+        cfg: TrainConfig,
+        brightness: bool = True,
+        fixed_sizes: tuple[int, int] | None = None,
+    ) -> None:
+        self.mix = mix
+        self.sampler = sampler
+        self.cfg = cfg
+        self.brightness = brightness
+        self.fixed_sizes = fixed_sizes
+
+    def spec_for(self, epoch: int) -> CropSpec:
+        if self.fixed_sizes is not None:
+            t, s = self.fixed_sizes
+        else:
+            phase = self.cfg.phase_at(epoch)
+            t, s = phase.template_size, phase.search_size
+        return crop_spec(self.cfg.augment, t, s)
+
+    def __len__(self) -> int:  # map-style datasets need one; indices are drawn by our own sampler
+        return EPOCH_STRIDE * self.cfg.epochs
+
+    def __getitem__(self, index: int) -> SampleArrays:
+        epoch, k = divmod(int(index), EPOCH_STRIDE)
+        rng = np.random.default_rng([self.cfg.runtime.seed, epoch, k])
+        spec = self.spec_for(epoch)
+        min_visible = 2 * (self.sampler.num_templates + 1)
+        last_error: Exception | None = None
+        for _ in range(MAX_REDRAWS):
+            seq = self.mix.pick(rng, min_visible)
+            draw = self.sampler.draw(rng, seq)
+            if draw is None:
+                continue
+            try:
+                s = make_sample(
+                    rng,
+                    _loader(seq),
+                    seq.box,
+                    draw.template_ids,
+                    draw.search_ids,
+                    spec,
+                    brightness=self.brightness,
+                )
+            except (InvalidSampleError, OSError, ValueError) as exc:
+                last_error = exc
+                continue
+            return SampleArrays(s.templates, s.search, s.search_box)
+        raise RuntimeError(f"sample {index}: no valid draw in {MAX_REDRAWS} tries (last: {last_error})")
+
+
+def _loader(seq: TrainSequence):  # type: ignore[no-untyped-def]
+    return lambda i: load_bgr(seq.frames[i])
+
+
+def collate(items: list[SampleArrays]) -> dict[str, torch.Tensor]:
+    """Stack items: templates (B, T, 3, St, St), search (B·Ns, 3, Ss, Ss), search_box (B·Ns, 4)."""
+    return {
+        "templates": torch.from_numpy(np.stack([it.templates for it in items])),
+        "search": torch.from_numpy(np.concatenate([it.search for it in items])),
+        "search_box": torch.from_numpy(np.concatenate([it.search_box for it in items])),
+    }
+
+
+class EpochBatches(Sampler[list[int]]):
+    """Batches of global indices for one epoch and one rank, from ``start_step`` on.
+
+    Step ``j`` of the epoch covers items ``[j·B·W, (j+1)·B·W)``; rank ``r`` takes the slice
+    ``[r·B, (r+1)·B)`` of it (B = items per rank and step, W = world size).
+    """
+
+    def __init__(self, epoch: int, steps: int, items_per_rank: int, rank: int, world: int, start_step: int):
+        self.epoch = epoch
+        self.steps = steps
+        self.items = items_per_rank
+        self.rank = rank
+        self.world = world
+        self.start_step = start_step
+
+    def __len__(self) -> int:
+        return max(self.steps - self.start_step, 0)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        base = self.epoch * EPOCH_STRIDE
+        for j in range(self.start_step, self.steps):
+            first = (j * self.world + self.rank) * self.items
+            yield [base + first + i for i in range(self.items)]
+
+
+def build_mix(datasets: Sequence[DatasetConfig], forbidden: Sequence[str]) -> DatasetMix:
+    opened = [open_dataset(d, forbidden) for d in datasets]
+    for d, ds in zip(datasets, opened):
+        log.info("dataset %s (%s): %d sequences, ratio %g", ds.name, d.root, len(ds), d.ratio)
+    return DatasetMix(opened, [d.ratio for d in datasets])
+
+
+def build_samples(cfg: TrainConfig, num_templates: int) -> TrackingSamples:
+    mix = build_mix(cfg.data.datasets, cfg.data.forbidden_roots)
+    sampler = build_sampler(cfg.data.sampler, num_templates, cfg.data.max_gap, cfg.data.searches_per_template)
+    return TrackingSamples(mix, sampler, cfg)
+
+
+def build_val_samples(
+    cfg: TrainConfig, num_templates: int, template_size: int, search_size: int
+) -> TrackingSamples | None:
+    if not cfg.val.datasets or cfg.val.samples <= 0:
+        return None
+    mix = build_mix(cfg.val.datasets, cfg.data.forbidden_roots)
+    sampler = build_sampler(cfg.data.sampler, num_templates, cfg.data.max_gap, 1)
+    # Validation (spec §9.5): crop jitter and flips as in training, no brightness jitter.
+    return TrackingSamples(mix, sampler, cfg, brightness=False, fixed_sizes=(template_size, search_size))

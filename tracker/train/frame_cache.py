@@ -1,0 +1,86 @@
+"""Decode each training video once into a folder of JPEG frames (``<cache>/<seq>/%06d.jpg``).
+
+Sampling reads a handful of frames per sample from all over a sequence; seeking in H.264 for each of
+them would cost far more than the training step, so the videos are decoded once up front.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import cv2
+from tqdm import tqdm
+
+log = logging.getLogger(__name__)
+
+DONE_MARKER = ".complete"
+JPEG_QUALITY = 95
+
+
+def frame_path(cache_dir: Path, index: int) -> Path:
+    """Path of 0-based frame ``index`` in a sequence's cache folder."""
+    return cache_dir / f"{index + 1:06d}.jpg"
+
+
+def cached_frame_count(cache_dir: Path) -> int | None:
+    """Number of frames of a completed cache folder, or None when it is missing or partial."""
+    marker = cache_dir / DONE_MARKER
+    if not marker.is_file():
+        return None
+    return int(marker.read_text().strip())
+
+
+def decode_video(video: Path, cache_dir: Path) -> int:
+    """Decode ``video`` into ``cache_dir`` unless a complete cache is there; returns the frame count."""
+    done = cached_frame_count(cache_dir)
+    if done is not None:
+        return done
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    cap = cv2.VideoCapture(str(video))
+    if not cap.isOpened():
+        raise OSError(f"cannot open video {video}")
+    n = 0
+    try:
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if not cv2.imwrite(
+                str(frame_path(cache_dir, n)), frame, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+            ):
+                raise OSError(f"cannot write frame {n} of {video} to {cache_dir}")
+            n += 1
+    finally:
+        cap.release()
+    if n == 0:
+        raise OSError(f"no frame decoded from {video}")
+    # The marker is written last so that an interrupted decode is redone, not trusted.
+    (cache_dir / DONE_MARKER).write_text(f"{n}\n")
+    return n
+
+
+def build_cache(root: Path, cache_root: Path) -> dict[str, int]:
+    """Decode every ``<root>/<seq>/video.mp4``; returns frames per sequence name."""
+    videos = sorted(root.glob("*/video.mp4"))
+    counts: dict[str, int] = {}
+    for video in tqdm(videos, desc="decode videos", unit="video"):
+        name = video.parent.name
+        counts[name] = decode_video(video, cache_root / name)
+    log.info("frame cache %s: %d sequences, %d frames", cache_root, len(counts), sum(counts.values()))
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Decode training videos into a JPEG frame cache.")
+    parser.add_argument("root", type=Path, help="folder of <seq>/video.mp4")
+    parser.add_argument("cache", type=Path, help="cache folder (e.g. runs/cache)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO)
+    build_cache(args.root, args.cache)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

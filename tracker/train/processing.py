@@ -1,0 +1,161 @@
+"""Crops and augmentation of one training sample (spec §9.4)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from tracker.runtime.crops import IMAGENET_MEAN, IMAGENET_STD, box_to_crop, sample_crop
+
+Box = tuple[float, float, float, float]
+
+
+class InvalidSampleError(ValueError):
+    """The draw cannot make a valid sample (the caller redraws)."""
+
+
+@dataclass(frozen=True)
+class CropSpec:
+    """Crop sizes, context factors and augmentation strengths."""
+
+    template_size: int = 80
+    search_size: int = 320
+    template_factor: float = 1.5
+    search_factor: float = 5.0
+    scale_jitter: float = 0.25
+    center_jitter: float = 4.5
+    gray_prob: float = 0.05
+    frame_flip_prob: float = 0.5
+    crop_flip_prob: float = 0.5
+    brightness_jitter: float = 0.2  # factor drawn in U(1 − j, 1 + j)
+    feature_stride: int = 16
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """One processed sample: normalised crops and the search GT in normalised crop coordinates.
+
+    ``templates`` (T, 3, St, St) float32, ``search`` (Ns, 3, Ss, Ss) float32, ``search_box``
+    (Ns, 4) float32 x, y, w, h in [0, 1] units of the search crop.
+    """
+
+    templates: np.ndarray
+    search: np.ndarray
+    search_box: np.ndarray
+
+
+def jitter_box(rng: np.random.Generator, box: Box, scale_jitter: float, center_jitter: float) -> Box:
+    """Scale jitter ``wh·exp(N(0,1)·s)`` per side, then centre jitter ``sqrt(w'h')·c·(U − 0.5)``."""
+    x, y, w, h = box
+    w2, h2 = (float(v) for v in np.array([w, h]) * np.exp(rng.standard_normal(2) * scale_jitter))
+    max_offset = math.sqrt(w2 * h2) * center_jitter
+    cx, cy = (float(v) for v in np.array([x + 0.5 * w, y + 0.5 * h]) + max_offset * (rng.random(2) - 0.5))
+    return (cx - 0.5 * w2, cy - 0.5 * h2, w2, h2)
+
+
+def _to_gray_bgr(image: np.ndarray) -> np.ndarray:
+    """BGR crop → gray replicated to 3 channels."""
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return np.repeat(gray[:, :, None], 3, axis=2)
+
+
+def _mostly_padding(mask: np.ndarray, stride: int) -> bool:
+    """True when the crop is all padding, or all padding at feature resolution (S // stride)."""
+    if mask.all():
+        return True
+    n = max(mask.shape[0] // stride, 1)
+    small = cv2.resize(mask.astype(np.uint8), (n, n), interpolation=cv2.INTER_NEAREST)
+    return bool(small.all())
+
+
+def _crop(
+    image: np.ndarray, crop_box: Box, gt_box: Box, factor: float, size: int, stride: int
+) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        crop, win, mask = sample_crop(image, crop_box, factor, size)
+    except ValueError as exc:
+        raise InvalidSampleError(str(exc)) from exc
+    if _mostly_padding(mask, stride):
+        raise InvalidSampleError("crop is all padding")
+    return crop, box_to_crop(gt_box, win)
+
+
+def _finish(
+    rng: np.random.Generator,
+    crop: np.ndarray,
+    box_norm: np.ndarray,
+    spec: CropSpec,
+    bright: bool,
+    flip_all: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-crop roll: brightness, independent flip (XOR the sample's joint flip), normalisation."""
+    x = crop.astype(np.float32) * (1.0 / 255.0)
+    if bright and spec.brightness_jitter > 0:
+        factor = rng.uniform(1.0 - spec.brightness_jitter, 1.0 + spec.brightness_jitter)
+        x = np.clip(x * np.float32(factor), 0.0, 1.0)
+    box = box_norm.copy()
+    if (rng.random() < spec.crop_flip_prob) != flip_all:
+        x = x[:, ::-1]
+        box[0] = 1.0 - box[0] - box[2]
+    return _normalize_unit(x), box
+
+
+def _normalize_unit(x: np.ndarray) -> np.ndarray:
+    """Float RGB in [0, 1] (H×W×3) → ImageNet-normalised 3×H×W float32 (as ``crops.normalize``)."""
+    y = (x - IMAGENET_MEAN) / IMAGENET_STD
+    return np.ascontiguousarray(y.transpose(2, 0, 1), dtype=np.float32)
+
+
+def make_sample(
+    rng: np.random.Generator,
+    load: Callable[[int], np.ndarray],
+    boxes: Callable[[int], Box],
+    template_ids: tuple[int, ...],
+    search_ids: tuple[int, ...],
+    spec: CropSpec,
+    brightness: bool = True,
+) -> Sample:
+    """Crop and augment one sample; raises ``InvalidSampleError`` (or an I/O error) for a redraw.
+
+    ``load(i)`` gives frame ``i`` as BGR uint8 (OpenCV's order), ``boxes(i)`` its GT box. Templates
+    are GT-centred crops (no jitter); the search crop is taken around a jittered box.
+
+    Colour conversion, grayscale and the joint flip act on the crops, not the full frames: cropping
+    commutes with them (up to sub-pixel rounding of the window), and the crops are far smaller.
+    """
+    ids = sorted(set(template_ids) | set(search_ids))
+    frames = {i: load(i) for i in ids}
+    gts = {i: boxes(i) for i in ids}
+    for i, b in gts.items():
+        if not (all(math.isfinite(v) for v in b) and b[2] > 0 and b[3] > 0):
+            raise InvalidSampleError(f"frame {i} has no usable box {b}")
+    gray = rng.random() < spec.gray_prob
+    flip_all = rng.random() < spec.frame_flip_prob
+
+    def colour(crop: np.ndarray) -> np.ndarray:
+        return _to_gray_bgr(crop) if gray else cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
+
+    templates = []
+    for i in template_ids:
+        crop, box_n = _crop(
+            frames[i], gts[i], gts[i], spec.template_factor, spec.template_size, spec.feature_stride
+        )
+        templates.append(_finish(rng, colour(crop), box_n, spec, brightness, flip_all)[0])
+    searches, search_boxes = [], []
+    for i in search_ids:
+        crop_box = jitter_box(rng, gts[i], spec.scale_jitter, spec.center_jitter)
+        crop, box_n = _crop(
+            frames[i], crop_box, gts[i], spec.search_factor, spec.search_size, spec.feature_stride
+        )
+        img, box_n = _finish(rng, colour(crop), box_n, spec, brightness, flip_all)
+        searches.append(img)
+        search_boxes.append(box_n)
+    return Sample(
+        templates=np.stack(templates),
+        search=np.stack(searches),
+        search_box=np.asarray(search_boxes, dtype=np.float32),
+    )

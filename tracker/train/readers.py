@@ -1,0 +1,282 @@
+"""Dataset readers (spec §9.5): LaSOT, GOT-10k, TrackingNet, COCO 2017 and the local layouts.
+
+Local layouts (``../shared/train``): ``<seq>/video.mp4`` + ``groundtruth.txt`` (frames from the decoded
+cache, see ``frame_cache``), ``<seq>/img/*.jpg`` + ``groundtruth.txt``, and
+``det/<source>/<image>.jpg`` + ``.txt`` detection images (``x,y,w,h,class`` per object; each object
+is a one-frame sample, like COCO).
+"""
+
+from __future__ import annotations
+
+import configparser
+import json
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tracker.train.frame_cache import cached_frame_count, decode_video
+from tracker.train.sequences import (
+    ListDataset,
+    PatternFrames,
+    TrainSequence,
+    parse_box_lines,
+    read_boxes,
+    valid_boxes,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _read_flags(path: Path) -> np.ndarray:
+    """0/1 flags written either one per line or as one comma-separated line."""
+    text = path.read_text().replace(",", " ").split()
+    return np.asarray([int(float(v)) for v in text], dtype=np.int64)
+
+
+def _check_len(name: str, what: str, values: np.ndarray, n: int) -> None:
+    if len(values) != n:
+        raise ValueError(f"{name}: {what} has {len(values)} entries for {n} ground-truth lines")
+
+
+def _keep(name: str, include: set[str] | None, exclude: set[str]) -> bool:
+    return (include is None or name in include) and name not in exclude
+
+
+# ---------------------------------------------------------------- LaSOT
+
+
+def read_lasot(root: Path, include: Iterable[str] | None = None, exclude: Iterable[str] = ()) -> ListDataset:
+    """LaSOT: ``root/<class>/<class>-<id>/img/%08d.jpg`` + ``groundtruth.txt`` + occlusion flags.
+
+    ``include`` is the split list (sequence names such as ``airplane-2``); all sequences when None.
+    Visible = not fully occluded, not out of view, and a positive-size box.
+    """
+    inc = set(include) if include is not None else None
+    exc = set(exclude)
+    seqs: list[TrainSequence] = []
+    for gt in sorted(root.glob("*/*/groundtruth.txt")):
+        seq_dir = gt.parent
+        if not _keep(seq_dir.name, inc, exc):
+            continue
+        boxes = read_boxes(gt)
+        n = len(boxes)
+        occ = _read_flags(seq_dir / "full_occlusion.txt")
+        oov = _read_flags(seq_dir / "out_of_view.txt")
+        _check_len(seq_dir.name, "full_occlusion.txt", occ, n)
+        _check_len(seq_dir.name, "out_of_view.txt", oov, n)
+        visible = (occ == 0) & (oov == 0) & valid_boxes(boxes)
+        frames = PatternFrames(str(seq_dir / "img" / "{:08d}.jpg"), n, first=1)
+        seqs.append(TrainSequence(seq_dir.name, frames, boxes, visible))
+    return ListDataset("lasot", seqs)
+
+
+# ---------------------------------------------------------------- GOT-10k
+
+
+def read_got10k(
+    root: Path, split_indices: Iterable[int] | None = None, exclude: Iterable[str] = ()
+) -> ListDataset:
+    """GOT-10k train: ``root/list.txt`` names, ``<name>/%08d.jpg``, ``groundtruth.txt``, labels.
+
+    ``root`` is the ``train`` folder. ``split_indices`` are 0-based indices into ``list.txt`` (the
+    ``vottrain`` / ``votval`` split files); all sequences when None. Visible = not absent, cover > 0
+    and a positive-size box.
+    """
+    names = [n.strip() for n in (root / "list.txt").read_text().splitlines() if n.strip()]
+    if split_indices is not None:
+        idx = list(split_indices)
+        bad = [i for i in idx if not 0 <= i < len(names)]
+        if bad:
+            raise ValueError(f"GOT-10k split indices out of range 0..{len(names) - 1}: {bad[:5]}")
+        names = [names[i] for i in idx]
+    exc = set(exclude)
+    seqs: list[TrainSequence] = []
+    for name in names:
+        if name in exc:
+            continue
+        seq_dir = root / name
+        boxes = read_boxes(seq_dir / "groundtruth.txt")
+        n = len(boxes)
+        absent = _read_flags(seq_dir / "absence.label")
+        cover = _read_flags(seq_dir / "cover.label")
+        _check_len(name, "absence.label", absent, n)
+        _check_len(name, "cover.label", cover, n)
+        visible = (absent == 0) & (cover > 0) & valid_boxes(boxes)
+        frames = PatternFrames(str(seq_dir / "{:08d}.jpg"), n, first=1)
+        seqs.append(TrainSequence(name, frames, boxes, visible))
+    return ListDataset("got10k", seqs)
+
+
+def got10k_class(seq_dir: Path) -> str | None:
+    """The ``object_class`` of a GOT-10k sequence from its ``meta_info.ini``, if present."""
+    ini = seq_dir / "meta_info.ini"
+    if not ini.is_file():
+        return None
+    parser = configparser.ConfigParser()
+    parser.read_string(ini.read_text())
+    for section in parser.sections():
+        if "object_class" in parser[section]:
+            return parser[section]["object_class"].strip()
+    return None
+
+
+def read_split_indices(path: Path) -> list[int]:
+    """A split file of one integer per line (e.g. pytracking-style ``got10k_vot_train_split.txt``)."""
+    return [int(v) for v in path.read_text().split()]
+
+
+# ---------------------------------------------------------------- TrackingNet
+
+
+def read_trackingnet(
+    root: Path, chunks: Iterable[int] = range(12), exclude: Iterable[str] = ()
+) -> ListDataset:
+    """TrackingNet: ``TRAIN_k/anno/<vid>.txt`` + ``TRAIN_k/frames/<vid>/<i>.jpg`` (0-based).
+
+    Visible = a positive-size box.
+    """
+    exc = set(exclude)
+    seqs: list[TrainSequence] = []
+    for k in chunks:
+        chunk = root / f"TRAIN_{k}"
+        for anno in sorted((chunk / "anno").glob("*.txt")):
+            vid = anno.stem
+            if vid in exc:
+                continue
+            boxes = read_boxes(anno)
+            frames = PatternFrames(str(chunk / "frames" / vid / "{}.jpg"), len(boxes), first=0)
+            seqs.append(TrainSequence(vid, frames, boxes, valid_boxes(boxes)))
+    return ListDataset("trackingnet", seqs)
+
+
+# ---------------------------------------------------------------- COCO 2017
+
+
+@dataclass(frozen=True, eq=False)
+class ImageBoxDataset:
+    """Still images with boxes; every box is a one-frame sequence (COCO, detection images)."""
+
+    name: str
+    image_paths: list[str]
+    image_index: np.ndarray
+    boxes_px: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.image_index)
+
+    def sequence(self, index: int) -> TrainSequence:
+        box = self.boxes_px[index : index + 1]
+        path = self.image_paths[int(self.image_index[index])]
+        return TrainSequence(f"{self.name}:{index}", [path], box, valid_boxes(box), is_image=True)
+
+
+def read_coco(root: Path, split: str = "train2017") -> ImageBoxDataset:
+    """COCO 2017: ``annotations/instances_<split>.json`` + images under ``images/<split>/`` or ``<split>/``.
+
+    Every non-crowd annotation with a positive-size box becomes a one-frame sample. The JSON is read
+    with the standard library; pycocotools is not needed for boxes.
+    """
+    ann_file = root / "annotations" / f"instances_{split}.json"
+    data = json.loads(ann_file.read_text())
+    img_dir = root / "images" / split
+    if not img_dir.is_dir():
+        img_dir = root / split
+    id_to_slot: dict[int, int] = {}
+    paths: list[str] = []
+    for img in data["images"]:
+        id_to_slot[int(img["id"])] = len(paths)
+        paths.append(str(img_dir / img["file_name"]))
+    slots: list[int] = []
+    boxes: list[list[float]] = []
+    for ann in data["annotations"]:
+        x, y, w, h = (float(v) for v in ann["bbox"])
+        if ann.get("iscrowd", 0) or w <= 0 or h <= 0:
+            continue
+        slots.append(id_to_slot[int(ann["image_id"])])
+        boxes.append([x, y, w, h])
+    return ImageBoxDataset(
+        "coco",
+        paths,
+        np.asarray(slots, dtype=np.int64),
+        np.asarray(boxes, dtype=np.float64).reshape(-1, 4),
+    )
+
+
+# ---------------------------------------------------------------- local layouts (../shared/train)
+
+
+def read_local_videos(
+    root: Path,
+    cache_root: Path,
+    include: Iterable[str] | None = None,
+    exclude: Iterable[str] = (),
+    decode_missing: bool = True,
+) -> ListDataset:
+    """``<seq>/video.mp4`` + ``groundtruth.txt``; frames come from ``cache_root/<seq>/%06d.jpg``.
+
+    A missing cache is decoded once (``decode_missing``); a frame count that disagrees with the
+    ground truth is an error. Visible = a finite, positive-size box (``NaN`` lines = absent).
+    """
+    inc = set(include) if include is not None else None
+    exc = set(exclude)
+    seqs: list[TrainSequence] = []
+    for video in sorted(root.glob("*/video.mp4")):
+        name = video.parent.name
+        if not _keep(name, inc, exc):
+            continue
+        boxes = read_boxes(video.parent / "groundtruth.txt")
+        cache_dir = cache_root / name
+        count = cached_frame_count(cache_dir)
+        if count is None:
+            if not decode_missing:
+                raise FileNotFoundError(f"no frame cache for {name} in {cache_root}")
+            count = decode_video(video, cache_dir)
+        if count != len(boxes):
+            raise ValueError(f"{name}: {count} decoded frames but {len(boxes)} ground-truth lines")
+        frames = PatternFrames(str(cache_dir / "{:06d}.jpg"), count, first=1)
+        seqs.append(TrainSequence(name, frames, boxes, valid_boxes(boxes)))
+    return ListDataset("local-video", seqs)
+
+
+def read_local_images(
+    root: Path, include: Iterable[str] | None = None, exclude: Iterable[str] = ()
+) -> ListDataset:
+    """``<seq>/img/*.jpg`` + ``<seq>/groundtruth.txt`` (frames in name order)."""
+    inc = set(include) if include is not None else None
+    exc = set(exclude)
+    seqs: list[TrainSequence] = []
+    for gt in sorted(root.glob("*/groundtruth.txt")):
+        seq_dir = gt.parent
+        if not (seq_dir / "img").is_dir() or not _keep(seq_dir.name, inc, exc):
+            continue
+        frames = sorted(str(p) for p in (seq_dir / "img").glob("*.jpg"))
+        boxes = read_boxes(gt)
+        if len(frames) != len(boxes):
+            raise ValueError(f"{seq_dir.name}: {len(frames)} images but {len(boxes)} ground-truth lines")
+        seqs.append(TrainSequence(seq_dir.name, frames, boxes, valid_boxes(boxes)))
+    return ListDataset("local-img", seqs)
+
+
+def read_detection_images(root: Path, min_side_px: float = 2.0) -> ImageBoxDataset:
+    """``<root>/<source>/<image>.jpg`` + ``<image>.txt`` with ``x,y,w,h,class`` per object.
+
+    Boxes with a side under ``min_side_px`` are dropped: they cannot make a template crop.
+    """
+    paths: list[str] = []
+    slots: list[int] = []
+    boxes: list[np.ndarray] = []
+    for label in sorted(root.glob("*/*.txt")):
+        image = label.with_suffix(".jpg")
+        if not image.is_file():
+            raise FileNotFoundError(f"{label}: no image {image.name} beside it")
+        b = parse_box_lines(label.read_text(), str(label))
+        keep = valid_boxes(b) & (b[:, 2] >= min_side_px) & (b[:, 3] >= min_side_px)
+        b = b[keep]
+        slots.extend([len(paths)] * len(b))
+        paths.append(str(image))
+        boxes.append(b)
+    all_boxes = np.concatenate(boxes) if boxes else np.zeros((0, 4))
+    return ImageBoxDataset("local-det", paths, np.asarray(slots, dtype=np.int64), all_boxes)

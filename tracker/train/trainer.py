@@ -1,0 +1,551 @@
+"""The training loop (spec §9.6): AdamW, StepLR, gradient clipping, AMP, DDP, checkpoints, resume.
+
+A resumed run continues the same loss curve: checkpoints hold model, optimizer, scheduler, the torch
+RNG (dropout) and the position in the epoch; the data are a function of the sample index
+(``tracker.train.data``), so no other sampler state exists.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import math
+import os
+import signal
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import torch
+import torch.distributed as dist
+import yaml
+from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from tracker.model import ModelConfig, build_model, model_config_from_dict
+from tracker.model.decode import foreground_score, ltrb_to_xyxy
+from tracker.train.config import PhaseConfig, TrainConfig, config_to_dict, resolve_path
+from tracker.train.data import (
+    EPOCH_STRIDE,
+    VAL_EPOCH,
+    EpochBatches,
+    TrackingSamples,
+    build_samples,
+    build_val_samples,
+    collate,
+)
+from tracker.train.labels import build_labels
+from tracker.train.losses import LossTerms, LossWeights, tracking_loss
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT = "last.pt"
+BEST = "best.pt"
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def model_config_for(cfg: TrainConfig) -> ModelConfig:
+    """The model config file named by the training config, with ``model_overrides`` applied."""
+    with open(resolve_path(cfg.model)) as f:
+        data = yaml.safe_load(f) or {}
+    return model_config_from_dict(_merge(data, cfg.model_overrides))
+
+
+class TrainForward(nn.Module):
+    """Training forward with template features shared by ``k`` consecutive search crops.
+
+    templates (B, T, 3, St, St), search (B·k, 3, Ss, Ss) → (cls, ltrb) for the B·k searches. With
+    k = 1 this is the model's own forward. One module, so DDP sees a single forward call.
+    """
+
+    def __init__(self, model: nn.Module, k: int, channels_last: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.k = k
+        self.channels_last = channels_last
+
+    def forward(self, templates: Tensor, search: Tensor) -> tuple[Tensor, Tensor]:
+        b, t = templates.shape[:2]
+        z_in = templates.flatten(0, 1)
+        if self.channels_last:
+            z_in = z_in.contiguous(memory_format=torch.channels_last)
+            search = search.contiguous(memory_format=torch.channels_last)
+        z = self.model.features(z_in)
+        z = z.view(b, t, *z.shape[1:])
+        if self.k > 1:
+            z = z.repeat_interleave(self.k, dim=0)
+        return self.model.track(search, list(z.unbind(1)))
+
+
+@dataclasses.dataclass(frozen=True)
+class StepRecord:
+    """Scalars of one optimisation step."""
+
+    step: int
+    epoch: int
+    samples: int
+    loss: float
+    cls: float
+    giou: float
+    l1: float
+    lr: float
+
+
+class CsvLog:
+    """Append-only CSV of scalars; on resume rows past the restored step are dropped."""
+
+    def __init__(self, path: Path, fields: list[str], keep_upto_step: int | None) -> None:
+        self.path = path
+        self.fields = fields
+        rows: list[dict[str, str]] = []
+        if keep_upto_step is not None and path.is_file():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= keep_upto_step]
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields)
+            w.writeheader()
+            w.writerows(rows)
+
+    def write(self, row: dict[str, Any]) -> None:
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.fields).writerow(row)
+
+
+def _tensorboard(out_dir: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out_dir / "tb"))
+
+
+class Trainer:
+    """Train a model from a :class:`TrainConfig`; outputs (checkpoints, CSV) go to ``out_dir``."""
+
+    def __init__(self, cfg: TrainConfig, out_dir: Path | None = None, resume: bool = False) -> None:
+        self.cfg = cfg
+        self.out_dir = Path(out_dir) if out_dir is not None else resolve_path(cfg.output.dir)
+        self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+        self.device = self._setup_device()
+        self.rank = dist.get_rank() if self.distributed else 0
+        self.world = dist.get_world_size() if self.distributed else 1
+        self.is_main = self.rank == 0
+        rt = cfg.runtime
+        if rt.threads > 0:
+            torch.set_num_threads(rt.threads)
+        torch.manual_seed(rt.seed + self.rank)
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = True
+
+        self.model_cfg = model_config_for(cfg)
+        model = build_model(self.model_cfg)
+        if rt.channels_last:
+            model = model.to(memory_format=torch.channels_last)
+        self.model = model.to(self.device)
+        self.optimizer = torch.optim.AdamW(
+            self._param_groups(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay
+        )
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=cfg.optim.lr_drop_epoch, gamma=cfg.optim.lr_drop_gamma
+        )
+        self.amp_dtype = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[rt.amp]
+        if self.amp_dtype is torch.float16 and self.device.type != "cuda":
+            raise ValueError("fp16 autocast needs CUDA; use amp: bf16 on CPUs")
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp_dtype is torch.float16)
+        self.weights = LossWeights(cfg.optim.cls_weight, cfg.optim.giou_weight, cfg.optim.l1_weight)
+
+        self.epoch = 0
+        self.step_in_epoch = 0
+        self.global_step = 0
+        self.samples_seen = 0
+        self.train_seconds = 0.0
+        self.best_val_iou = -math.inf
+        self._phase: PhaseConfig | None = None
+        self._forward: nn.Module | None = None
+        self._stop_signal: int | None = None
+
+        k = cfg.data.searches_per_template
+        self.samples: TrackingSamples = build_samples(cfg, self.model_cfg.fusion.num_templates)
+        self.val_samples = build_val_samples(
+            cfg, self.model_cfg.fusion.num_templates, self.model_cfg.template_size, self.model_cfg.search_size
+        )
+        self.k = k
+        if self.is_main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            with open(self.out_dir / "config.yaml", "w") as f:
+                yaml.safe_dump(config_to_dict(cfg), f, sort_keys=False)
+        restored = self.load_checkpoint(self.out_dir / CHECKPOINT) if resume else False
+        keep = self.global_step if restored else None
+        self.train_csv: CsvLog | None = None
+        self.val_csv: CsvLog | None = None
+        self.tb = None
+        if self.is_main:
+            self.train_csv = CsvLog(
+                self.out_dir / "train.csv",
+                [*(f.name for f in dataclasses.fields(StepRecord)), "samples_per_s", "train_s"],
+                keep,
+            )
+            self.val_csv = CsvLog(
+                self.out_dir / "val.csv", ["step", "epoch", "samples", "loss", "iou", "sr50"], keep
+            )
+            self.tb = _tensorboard(self.out_dir)
+
+    # ------------------------------------------------------------------ setup
+
+    def _setup_device(self) -> torch.device:
+        want = self.cfg.runtime.device
+        if self.distributed:
+            local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+            use_cuda = want != "cpu" and torch.cuda.is_available()
+            if not dist.is_initialized():
+                dist.init_process_group("nccl" if use_cuda else "gloo")
+            if use_cuda:
+                torch.cuda.set_device(local_rank)
+                return torch.device("cuda", local_rank)
+            return torch.device("cpu")
+        if want == "auto":
+            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return torch.device(want)
+
+    def _param_groups(self) -> list[dict[str, Any]]:
+        frozen = self.model.backbone.frozen_prefixes()
+        backbone, rest = [], []
+        for name, p in self.model.named_parameters():
+            if name.startswith("backbone."):
+                if not name[len("backbone.") :].startswith(frozen):
+                    backbone.append(p)
+            else:
+                rest.append(p)
+        lr = self.cfg.optim.lr
+        return [
+            {"params": rest, "lr": lr, "name": "head"},
+            {"params": backbone, "lr": lr * self.cfg.optim.backbone_lr_scale, "name": "backbone"},
+        ]
+
+    def _apply_phase(self, phase: PhaseConfig) -> None:
+        """Freeze or unfreeze the backbone (conv1 / stem always frozen) and rebuild the wrapper."""
+        if self._phase is not None and self._phase == phase and self._forward is not None:
+            return
+        frozen = self.model.backbone.frozen_prefixes()
+        for name, p in self.model.backbone.named_parameters():
+            p.requires_grad_(not phase.freeze_backbone and not name.startswith(frozen))
+        fwd: nn.Module = TrainForward(self.model, self.k, self.cfg.runtime.channels_last)
+        if self.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            fwd = DistributedDataParallel(fwd, device_ids=ids)
+        if self.cfg.runtime.compile:
+            fwd = torch.compile(fwd)  # type: ignore[assignment]
+        self._forward = fwd
+        self._phase = phase
+        if self.is_main:
+            log.info(
+                "phase from epoch %d: template %d, search %d, batch %d, backbone %s",
+                phase.start_epoch,
+                phase.template_size,
+                phase.search_size,
+                phase.batch_size,
+                "frozen" if phase.freeze_backbone else "trained",
+            )
+
+    def _train_mode(self) -> None:
+        self.model.train()
+        if self._phase is not None and self._phase.freeze_backbone:
+            self.model.backbone.eval()  # a frozen backbone keeps its BN statistics
+
+    def _autocast(self) -> Any:
+        return torch.autocast(
+            self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None
+        )
+
+    # ------------------------------------------------------------------ steps
+
+    def _to_device(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        nb = self.device.type == "cuda"
+        return {k: v.to(self.device, non_blocking=nb) for k, v in batch.items()}
+
+    def train_step(self, batch: dict[str, Tensor]) -> LossTerms:
+        assert self._forward is not None
+        b = self._to_device(batch)
+        with self._autocast():
+            cls, ltrb = self._forward(b["templates"], b["search"])
+        labels = build_labels(b["search_box"].float(), cls.shape[-1])
+        terms = tracking_loss(cls, ltrb, labels, self.weights)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(terms.total).backward()
+        self.scaler.unscale_(self.optimizer)
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        return terms
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float] | None:
+        """Mean loss, mean IoU of the top-scoring box and its success rate at IoU 0.5."""
+        if self.val_samples is None:
+            return None
+        self.model.eval()
+        n, bs = self.cfg.val.samples, self.cfg.val.batch_size
+        fwd = TrainForward(self.model, 1, self.cfg.runtime.channels_last)
+        tot_loss, ious = 0.0, []
+        base = VAL_EPOCH * EPOCH_STRIDE
+        for start in range(self.rank * bs, n, bs * self.world):
+            items = [self.val_samples[base + i] for i in range(start, min(start + bs, n))]
+            b = self._to_device(collate(items))
+            with self._autocast():
+                cls, ltrb = fwd(b["templates"], b["search"])
+            labels = build_labels(b["search_box"].float(), cls.shape[-1])
+            terms = tracking_loss(cls, ltrb, labels, self.weights)
+            tot_loss += terms.total.item() * len(items)
+            score = foreground_score(cls.float())
+            boxes = ltrb_to_xyxy(ltrb.float())
+            top = boxes[torch.arange(len(items)), score.argmax(dim=1)]
+            ious.append(_iou(top, labels.gt_xyxy))
+        iou = torch.cat(ious) if ious else torch.zeros(0)
+        stats = torch.tensor([tot_loss, float(iou.sum()), float((iou > 0.5).sum()), float(len(iou))])
+        if self.distributed:
+            stats = stats.to(self.device)
+            dist.all_reduce(stats)
+            stats = stats.cpu()
+        count = max(float(stats[3]), 1.0)
+        self._train_mode()
+        return {
+            "loss": float(stats[0]) / count,
+            "iou": float(stats[1]) / count,
+            "sr50": float(stats[2]) / count,
+        }
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def _state(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "epoch": self.epoch,
+            "step_in_epoch": self.step_in_epoch,
+            "global_step": self.global_step,
+            "samples_seen": self.samples_seen,
+            "train_seconds": self.train_seconds,
+            "best_val_iou": self.best_val_iou,
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "config": config_to_dict(self.cfg),
+            "model_config": dataclasses.asdict(self.model_cfg),
+        }
+
+    def save_checkpoint(self, name: str = CHECKPOINT) -> Path | None:
+        path = self.out_dir / name
+        if self.distributed:
+            # Each rank keeps its own dropout RNG; only rank 0 writes the shared state.
+            rng_dir = self.out_dir / "rng"
+            rng_dir.mkdir(parents=True, exist_ok=True)
+            torch.save({"torch_rng": torch.get_rng_state()}, rng_dir / f"rank{self.rank}.pt")
+        if not self.is_main:
+            return None
+        tmp = path.with_suffix(".tmp")
+        torch.save(self._state(), tmp)
+        os.replace(tmp, path)  # atomic: a crash mid-write never leaves a broken checkpoint
+        log.info(
+            "checkpoint %s (epoch %d, step %d, %d samples)",
+            path,
+            self.epoch,
+            self.global_step,
+            self.samples_seen,
+        )
+        return path
+
+    def load_checkpoint(self, path: Path) -> bool:
+        if not path.is_file():
+            log.info("no checkpoint at %s: starting fresh", path)
+            return False
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.epoch = int(state["epoch"])
+        self.step_in_epoch = int(state["step_in_epoch"])
+        self.global_step = int(state["global_step"])
+        self.samples_seen = int(state["samples_seen"])
+        self.train_seconds = float(state["train_seconds"])
+        self.best_val_iou = float(state["best_val_iou"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+        if state["cuda_rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
+        rank_rng = self.out_dir / "rng" / f"rank{self.rank}.pt"
+        if self.distributed and rank_rng.is_file():
+            torch.set_rng_state(torch.load(rank_rng, weights_only=False)["torch_rng"])
+        if state.get("config") != config_to_dict(self.cfg):
+            log.warning("resuming %s with a changed training config", path)
+        log.info(
+            "resumed %s: epoch %d, step %d, %d samples", path, self.epoch, self.global_step, self.samples_seen
+        )
+        return True
+
+    # ------------------------------------------------------------------ loop
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self._stop_signal = signum
+
+    def _steps_in_epoch(self, phase: PhaseConfig) -> int:
+        return math.ceil(self.cfg.samples_per_epoch / (phase.batch_size * self.world))
+
+    def _total_samples(self) -> int:
+        return self.cfg.epochs * self.cfg.samples_per_epoch
+
+    def run(self, max_steps: int | None = None) -> list[float]:
+        """Train until the last epoch, ``max_steps`` more steps, or SIGTERM/SIGINT (checkpointed).
+
+        Returns the total loss of every step taken in this call.
+        """
+        cfg = self.cfg
+        old_handlers = {}
+        if _in_main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                old_handlers[sig] = signal.signal(sig, self._on_signal)
+        losses: list[float] = []
+        last_ckpt = time.monotonic()
+        bar = tqdm(
+            total=self._total_samples(),
+            initial=min(self.samples_seen, self._total_samples()),
+            unit="sample",
+            disable=not self.is_main,
+            mininterval=5.0,
+            dynamic_ncols=True,
+        )
+        try:
+            while self.epoch < cfg.epochs:
+                phase = cfg.phase_at(self.epoch)
+                self._apply_phase(phase)
+                self._train_mode()
+                steps = self._steps_in_epoch(phase)
+                batches = EpochBatches(
+                    self.epoch, steps, phase.batch_size // self.k, self.rank, self.world, self.step_in_epoch
+                )
+                loader = DataLoader(
+                    self.samples,
+                    batch_sampler=batches,
+                    num_workers=cfg.runtime.num_workers,
+                    collate_fn=collate,
+                    pin_memory=self.device.type == "cuda",
+                    generator=torch.Generator().manual_seed(cfg.runtime.seed + self.epoch),
+                    prefetch_factor=4 if cfg.runtime.num_workers > 0 else None,
+                )
+                window_t, window_n = time.monotonic(), 0
+                for batch in loader:
+                    t0 = time.monotonic()
+                    terms = self.train_step(batch)
+                    loss = terms.total.item()
+                    if not math.isfinite(loss):
+                        raise FloatingPointError(f"non-finite loss {loss} at step {self.global_step}")
+                    losses.append(loss)
+                    n = phase.batch_size * self.world
+                    self.step_in_epoch += 1
+                    self.global_step += 1
+                    self.samples_seen += n
+                    self.train_seconds += time.monotonic() - t0
+                    window_n += n
+                    bar.update(n)
+                    if self.global_step % cfg.output.log_every_steps == 0 or self.step_in_epoch == steps:
+                        rate = window_n / max(time.monotonic() - window_t, 1e-9)
+                        self._log_step(terms, rate)
+                        bar.set_postfix(loss=f"{loss:.3f}", sps=f"{rate:.2f}", ep=self.epoch)
+                        window_t, window_n = time.monotonic(), 0
+                    due = time.monotonic() - last_ckpt > cfg.output.checkpoint_minutes * 60
+                    if self._stop_signal is not None or due:
+                        self.save_checkpoint()
+                        last_ckpt = time.monotonic()
+                    if self._stop_signal is not None:
+                        log.info("signal %d: checkpointed, stopping", self._stop_signal)
+                        return losses
+                    if max_steps is not None and len(losses) >= max_steps:
+                        return losses
+                self._end_epoch()
+                last_ckpt = time.monotonic()
+            return losses
+        finally:
+            bar.close()
+            for sig, h in old_handlers.items():
+                signal.signal(sig, h)
+
+    def _end_epoch(self) -> None:
+        cfg = self.cfg
+        self.scheduler.step()
+        finished = self.epoch
+        self.epoch += 1
+        self.step_in_epoch = 0
+        every = cfg.val.every_epochs
+        val = self.validate() if every > 0 and (finished + 1) % every == 0 else None
+        if val is not None and self.is_main:
+            log.info(
+                "val after epoch %d: loss %.4f, IoU %.4f, SR50 %.3f",
+                finished,
+                val["loss"],
+                val["iou"],
+                val["sr50"],
+            )
+            assert self.val_csv is not None
+            self.val_csv.write(
+                {"step": self.global_step, "epoch": finished, "samples": self.samples_seen, **val}
+            )
+            if self.tb is not None:
+                for k, v in val.items():
+                    self.tb.add_scalar(f"val/{k}", v, self.samples_seen)
+        improved = val is not None and val["iou"] > self.best_val_iou
+        if improved:
+            self.best_val_iou = val["iou"]  # type: ignore[index]
+        self.save_checkpoint()
+        if improved:
+            self.save_checkpoint(BEST)
+        keep = cfg.output.keep_every_epochs
+        if keep > 0 and self.epoch % keep == 0:
+            self.save_checkpoint(f"epoch{self.epoch:04d}.pt")
+
+    def _log_step(self, terms: LossTerms, rate: float) -> None:
+        if not self.is_main or self.train_csv is None:
+            return
+        rec = StepRecord(
+            step=self.global_step,
+            epoch=self.epoch,
+            samples=self.samples_seen,
+            loss=terms.total.item(),
+            cls=terms.cls.item(),
+            giou=terms.giou.item(),
+            l1=terms.l1.item(),
+            lr=float(self.optimizer.param_groups[0]["lr"]),
+        )
+        row = {
+            **dataclasses.asdict(rec),
+            "samples_per_s": round(rate, 3),
+            "train_s": round(self.train_seconds, 1),
+        }
+        self.train_csv.write(row)
+        if self.tb is not None:
+            for k in ("loss", "cls", "giou", "l1", "lr"):
+                self.tb.add_scalar(f"train/{k}", row[k], self.samples_seen)
+
+
+def _iou(a: Tensor, b: Tensor) -> Tensor:
+    lt = torch.maximum(a[:, :2], b[:, :2])
+    rb = torch.minimum(a[:, 2:], b[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(dim=1)
+    area_a = (a[:, 2:] - a[:, :2]).clamp(min=0).prod(dim=1)
+    area_b = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(dim=1)
+    return inter / (area_a + area_b - inter).clamp(min=1e-7)
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
