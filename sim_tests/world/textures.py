@@ -8,6 +8,7 @@ period ``extent_m`` in both directions.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -117,6 +118,19 @@ def _dashes(img: np.ndarray, spec: GroundSpec, centre_px: float, vertical: bool)
         img[np.ix_(cols, on)] = (225, 225, 215)
 
 
+def _off_road(spec: GroundSpec) -> Callable[[tuple[int, int]], bool]:
+    """Predicate: texture pixel (col, row) is clear of roads and footpaths (with a 1 m verge)."""
+    n, half, res = spec.size_px, spec.extent_m / 2.0, spec.res_m_px
+    cols = [((e + half) / res, spec.road_width_m / 2 + 1.0) for e in spec.roads_east_m]
+    cols += [((e + half) / res, spec.footpath_width_m / 2 + 1.0) for e in spec.footpaths_east_m]
+    rows = [((half - nn) / res, spec.road_width_m / 2 + 1.0) for nn in spec.roads_north_m]
+
+    def near(x: float, bands: list[tuple[float, float]]) -> bool:
+        return any(abs((x - c + n / 2) % n - n / 2) < m / res for c, m in bands)
+
+    return lambda p: not near(p[0], cols) and not near(p[1], rows)
+
+
 def _generate(spec: GroundSpec) -> np.ndarray:
     rng = np.random.default_rng(spec.seed)
     n = spec.size_px
@@ -139,8 +153,11 @@ def _generate(spec: GroundSpec) -> np.ndarray:
         r = (half - north) / spec.res_m_px
         _paint_strip(out, r, spec.road_width_m / spec.res_m_px, ASPHALT, False)
         _dashes(out, spec, r, vertical=False)
+    clear = _off_road(spec)
     for _ in range(spec.bushes):
         centre = (int(rng.integers(n)), int(rng.integers(n)))
+        if not clear(centre):
+            continue
         radius = max(2, round(rng.uniform(0.4, 1.8) / spec.res_m_px))
         g = rng.uniform(0.55, 0.8)
         bush = (int(40 * g), int(85 * g), int(30 * g))
@@ -149,6 +166,8 @@ def _generate(spec: GroundSpec) -> np.ndarray:
                 cv2.circle(out, (centre[0] + dx, centre[1] + dy), radius, bush, -1, cv2.LINE_AA)
     for _ in range(spec.stones):
         centre = (int(rng.integers(n)), int(rng.integers(n)))
+        if not clear(centre):
+            continue
         axes = (max(1, round(rng.uniform(0.05, 0.25) / spec.res_m_px)), max(1, round(0.08 / spec.res_m_px)))
         v = int(rng.uniform(140, 200))
         cv2.ellipse(out, centre, axes, float(rng.uniform(0, 180)), 0, 360, (v, v, v - 10), -1, cv2.LINE_AA)

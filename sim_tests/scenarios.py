@@ -1,0 +1,219 @@
+"""Ready scenarios for closed-loop tests and the demo: walker, car, 1 s occlusion, target gone, look-alike.
+
+Each :class:`Scenario` carries the world, the camera rig, where the drone starts (behind the target,
+facing it) and the nominal follow geometry. Occlusion times are those an ideal follower (holding
+``follow_distance_m`` behind and ``follow_height_m`` above the target) would see; a real closed loop
+lags a little, so tests should allow some slack. World time 0 = scenario start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sim_tests.world import (
+    Actor,
+    CameraRig,
+    GroundSpec,
+    Intrinsics,
+    Prop,
+    SpeedChange,
+    Stop,
+    Straight,
+    TargetPath,
+    Turn,
+    World,
+    car,
+    person,
+    slab,
+    tree,
+)
+
+CAMERA = CameraRig(Intrinsics.from_hfov(1280, 720, 80.0), mount_pitch_deg=-35.0)
+FOOTPATH_EAST_M = -14.0  # the default ground's footpath
+RIGHT_LANE_EAST_M = 1.75  # north-bound lane of the default ground's road
+DEFAULT_GROUND = GroundSpec()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop set-up. ``target_class`` is "person" or "car"; ``occlusions_s`` lists (start,
+    end) world times when the target is fully hidden for an ideal follower; ``gone_after_s`` is when
+    the target leaves the world for good (None = never)."""
+
+    name: str
+    description: str
+    world: World
+    rig: CameraRig
+    drone_start_ned_m: tuple[float, float, float]
+    drone_start_yaw_rad: float
+    duration_s: float
+    target_class: str
+    target_speed_m_s: float
+    follow_distance_m: float
+    follow_height_m: float
+    occlusions_s: tuple[tuple[float, float], ...] = ()
+    gone_after_s: float | None = None
+
+    def scaled(self, factor: float) -> Scenario:
+        """The same scenario rendered at ``factor`` times the camera resolution."""
+        return dataclasses.replace(self, rig=self.rig.scaled(factor))
+
+
+def _behind(path: TargetPath, distance_m: float, height_m: float) -> tuple[float, float, float]:
+    st = path.state_at(0.0)
+    return (
+        st.north_m - distance_m * math.cos(st.heading_rad),
+        st.east_m - distance_m * math.sin(st.heading_rad),
+        -height_m,
+    )
+
+
+def walker(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
+    """A person walking 1.5 m/s along a footpath, stopping, turning left and jogging."""
+    path = TargetPath(
+        (10.0, FOOTPATH_EAST_M),
+        0.0,
+        1.5,
+        [
+            Straight(10.0),
+            Stop(2.0),
+            Straight(5.0),
+            Turn(4.0, -22.5),
+            Straight(6.0),
+            SpeedChange(2.0, 2.5),
+            Straight(5.0),
+        ],
+    )
+    world = World(Actor(person(), path), props=(Prop(tree(), 30.0, FOOTPATH_EAST_M + 9.0),), ground=ground)
+    return Scenario(
+        "walker",
+        walker.__doc__ or "",
+        world,
+        CAMERA,
+        _behind(path, 10.0, 8.0),
+        0.0,
+        path.duration_s,
+        "person",
+        1.5,
+        10.0,
+        8.0,
+    )
+
+
+CAR_SEGMENTS = (
+    Straight(6.0),
+    SpeedChange(3.0, 12.0),
+    Straight(4.0),
+    SpeedChange(3.0, 5.0),
+    Turn(6.0, 15.0),
+    SpeedChange(3.0, 8.0),
+    Straight(4.0),
+    SpeedChange(2.0, 0.0),
+    Stop(3.0),
+    SpeedChange(3.0, 8.0),
+    Straight(4.0),
+)
+CAR_TURN_END = 5  # index of the segment after the right turn
+
+
+def car_chase(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
+    """A car at 8 m/s in the right lane, speeding up, braking, turning right into the cross road,
+    stopping, going on."""
+    # Start where the right turn ends in the east-bound lane of the next cross road ahead.
+    probe = TargetPath((0.0, RIGHT_LANE_EAST_M), 0.0, 8.0, list(CAR_SEGMENTS[:CAR_TURN_END]))
+    turn_north_m = probe.state_at(probe.duration_s).north_m
+    road_north_m = ground.roads_north_m[0] + ground.extent_m * math.ceil(
+        (turn_north_m - ground.roads_north_m[0]) / ground.extent_m
+    )
+    start_north_m = road_north_m - RIGHT_LANE_EAST_M - turn_north_m
+    path = TargetPath((start_north_m, RIGHT_LANE_EAST_M), 0.0, 8.0, list(CAR_SEGMENTS))
+    world = World(Actor(car(), path), ground=ground)
+    return Scenario(
+        "car",
+        car_chase.__doc__ or "",
+        world,
+        CAMERA,
+        _behind(path, 18.0, 12.0),
+        0.0,
+        path.duration_s,
+        "car",
+        8.0,
+        18.0,
+        12.0,
+    )
+
+
+OCCLUDER_NORTH_M = 27.0
+
+
+def walker_occluded(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
+    """A person walking 1.5 m/s straight under a footbridge: fully hidden for about 1 s."""
+    path = TargetPath((10.0, FOOTPATH_EAST_M), 0.0, 1.5, [Straight(30.0)])
+    bridge = Prop(slab(2.3, 6.0, 2.4, 0.5), OCCLUDER_NORTH_M, FOOTPATH_EAST_M)
+    world = World(Actor(person(), path), props=(bridge,), ground=ground)
+    return Scenario(
+        "walker_occluded",
+        walker_occluded.__doc__ or "",
+        world,
+        CAMERA,
+        _behind(path, 10.0, 8.0),
+        0.0,
+        path.duration_s,
+        "person",
+        1.5,
+        10.0,
+        8.0,
+        occlusions_s=((12.5, 13.5),),  # measured with the ideal follower (see the scenario tests)
+    )
+
+
+def walker_gone(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
+    """A person walking 1.5 m/s who vanishes for good after 10 s."""
+    path = TargetPath((10.0, FOOTPATH_EAST_M), 0.0, 1.5, [Straight(25.0)])
+    world = World(Actor(person(), path, hidden=((10.0, math.inf),)), ground=ground)
+    return Scenario(
+        "walker_gone",
+        walker_gone.__doc__ or "",
+        world,
+        CAMERA,
+        _behind(path, 10.0, 8.0),
+        0.0,
+        path.duration_s,
+        "person",
+        1.5,
+        10.0,
+        8.0,
+        gone_after_s=10.0,
+    )
+
+
+def walker_with_lookalike(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
+    """A person walking north while a look-alike in the same clothes walks south 1.5 m beside them."""
+    path = TargetPath((10.0, FOOTPATH_EAST_M), 0.0, 1.5, [Straight(25.0)])
+    twin = Actor(person(), TargetPath((40.0, FOOTPATH_EAST_M + 1.5), 180.0, 1.5, [Straight(25.0)]))
+    world = World(Actor(person(), path), distractors=(twin,), ground=ground)
+    return Scenario(
+        "walker_lookalike",
+        walker_with_lookalike.__doc__ or "",
+        world,
+        CAMERA,
+        _behind(path, 10.0, 8.0),
+        0.0,
+        path.duration_s,
+        "person",
+        1.5,
+        10.0,
+        8.0,
+    )
+
+
+SCENARIOS: dict[str, Callable[..., Scenario]] = {
+    "walker": walker,
+    "car": car_chase,
+    "walker_occluded": walker_occluded,
+    "walker_gone": walker_gone,
+    "walker_lookalike": walker_with_lookalike,
+}

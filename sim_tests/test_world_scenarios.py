@@ -1,0 +1,109 @@
+"""Scenarios seen by an ideal follower, and the vehicle camera on the fake autopilot's clock."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from sim_tests.fake_autopilot import FakeAutopilot
+from sim_tests.scenarios import SCENARIOS, Scenario
+from sim_tests.world import DronePose, GroundSpec, TruthState
+from sim_tests.world.source import VehicleCamera
+
+GROUND = GroundSpec(extent_m=160.0, res_m_px=0.2, seed=1, bushes=40, stones=50)
+
+
+def _ideal_pose(sc: Scenario, t_s: float) -> DronePose:
+    st = sc.world.target.path.state_at(t_s)
+    d = sc.follow_distance_m
+    return DronePose(
+        (
+            st.north_m - d * math.cos(st.heading_rad),
+            st.east_m - d * math.sin(st.heading_rad),
+            -sc.follow_height_m,
+        ),
+        yaw_rad=st.heading_rad,
+    )
+
+
+def _fly(sc: Scenario, rate_hz: float, t0: float = 0.0, t1: float | None = None) -> list:
+    end = sc.duration_s if t1 is None else t1
+    times = np.arange(t0, end, 1.0 / rate_hz)
+    return [sc.world.render(float(t), _ideal_pose(sc, float(t)), sc.rig) for t in times]
+
+
+@pytest.mark.parametrize("name", ["walker", "car"])
+def test_target_stays_in_view_of_an_ideal_follower(name: str) -> None:
+    sc = SCENARIOS[name](GROUND).scaled(0.25)
+    frames = _fly(sc, 4.0)
+    states = [f.truth.state for f in frames]
+    assert states.count(TruthState.VISIBLE) == len(states)
+    heights = np.array([f.truth.box.h for f in frames])
+    size_m = 1.7 if sc.target_class == "person" else 1.5
+    slant = math.hypot(sc.follow_distance_m, sc.follow_height_m)
+    # height of an upright target seen from above is roughly its size plus its depth foreshortened
+    assert np.median(heights) > sc.rig.intrinsics.fy_px * size_m / slant * 0.8
+    speeds = [f.truth.speed_m_s for f in frames]
+    assert max(speeds) >= sc.target_speed_m_s and min(speeds) == 0.0  # it speeds up and stops
+
+
+def test_occlusion_lasts_about_one_second() -> None:
+    sc = SCENARIOS["walker_occluded"](GROUND).scaled(0.25)
+    (start, end) = sc.occlusions_s[0]
+    frames = _fly(sc, 30.0, start - 3.0, end + 3.0)
+    hidden = [f.t_s for f in frames if f.truth.state is TruthState.OCCLUDED]
+    assert 0.8 <= len(hidden) / 30.0 <= 1.3
+    assert start - 0.3 <= hidden[0] and hidden[-1] <= end + 0.3
+    assert frames[0].truth.state is TruthState.VISIBLE and frames[-1].truth.state is TruthState.VISIBLE
+    assert all(f.truth.box is None for f in frames if f.truth.state is TruthState.OCCLUDED)
+
+
+def test_target_gone_for_good() -> None:
+    sc = SCENARIOS["walker_gone"](GROUND).scaled(0.25)
+    frames = _fly(sc, 2.0)
+    for f in frames:
+        if f.t_s < sc.gone_after_s:
+            assert f.truth.state is TruthState.VISIBLE
+        else:
+            assert f.truth.state is TruthState.GONE and f.truth.box is None
+
+
+def test_lookalike_passes_close_to_the_target() -> None:
+    sc = SCENARIOS["walker_lookalike"](GROUND).scaled(0.25)
+    frames = _fly(sc, 4.0)
+    seen = [f for f in frames if f.distractors[0].visible]
+    assert len(seen) >= 8
+    gaps = [abs(f.distractors[0].box.cx - f.truth.box.cx) for f in seen if f.truth.visible]
+    assert min(gaps) < 3.0 * frames[0].truth.box.w  # side by side in the image when they pass
+
+
+def test_vehicle_camera_on_the_stepped_autopilot_clock() -> None:
+    sc = SCENARIOS["walker"](GROUND).scaled(0.25)
+    with FakeAutopilot("px4", clock="stepped", start_position_ned_m=sc.drone_start_ned_m) as ap:
+        assert ap.arm() and ap.takeoff(sc.follow_height_m, teleport=True)
+        cam = VehicleCamera.on_autopilot(ap, sc.world, sc.rig, fps=10.0)
+        cam.open()
+        got: list = []
+
+        def capture() -> None:
+            for _ in range(5):
+                image, box = cam.read()
+                got.append((cam.last.t_s, image.shape, box))
+
+        reader = threading.Thread(target=capture)
+        reader.start()
+        for _ in range(200):
+            if not reader.is_alive():
+                break
+            ap.advance(0.02)
+            reader.join(timeout=0.01)
+        ap.clock.close()
+        reader.join(timeout=2.0)
+    assert len(got) == 5
+    times = [t for t, _, _ in got]
+    np.testing.assert_allclose(np.diff(times), 0.1, atol=0.021)
+    assert all(shape == (180, 320, 3) for _, shape, _ in got)
+    assert all(box is not None for _, _, box in got)

@@ -1,0 +1,97 @@
+"""A live camera on a simulated vehicle: renders the world from the vehicle's pose at the camera rate.
+
+:class:`VehicleCamera` has the shape of ``companion.frames.FrameReader`` (``open``, ``read`` ->
+``(image_rgb, truth_box)``, ``close``, ``live``) without importing it, so the daemon can use it as a
+frame source in closed-loop tests and the demo.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+
+from sim_tests.world.camera import CameraRig, DronePose
+from sim_tests.world.render import RenderedFrame, World
+from tracker.types import Box
+
+log = logging.getLogger(__name__)
+
+
+class _Clock(Protocol):
+    def now_s(self) -> float: ...
+
+    def sleep(self, duration_s: float) -> None: ...
+
+
+class VehicleCamera:
+    """Frames of ``world`` as seen from ``vehicle()`` (anything with NED position and Euler angles).
+
+    ``read`` waits on ``clock`` until the next frame is due (``fps``), so with a stepped clock it
+    returns only as the simulation advances. World time is ``clock.now_s() - start_s`` (start_s
+    defaults to the clock at :meth:`open`). ``last`` keeps the newest :class:`RenderedFrame`.
+    """
+
+    live = True
+
+    def __init__(
+        self,
+        world: World,
+        rig: CameraRig,
+        vehicle: Callable[[], Any],
+        clock: _Clock,
+        fps: float = 30.0,
+        start_s: float | None = None,
+    ) -> None:
+        if not fps > 0:
+            raise ValueError(f"fps must be > 0, got {fps}")
+        self.world = world
+        self.rig = rig
+        self.vehicle = vehicle
+        self.clock = clock
+        self.period_s = 1.0 / fps
+        self.start_s = start_s
+        self.last: RenderedFrame | None = None
+        self.frames = 0
+        self._next_s: float | None = None
+
+    @classmethod
+    def on_autopilot(cls, autopilot: Any, world: World, rig: CameraRig, fps: float = 30.0) -> VehicleCamera:
+        """Camera on a ``FakeAutopilot``'s vehicle, on its clock."""
+        return cls(world, rig, lambda: autopilot.vehicle, autopilot.clock, fps)
+
+    def open(self) -> None:
+        now = self.clock.now_s()
+        if self.start_s is None:
+            self.start_s = now
+        self._next_s = now
+
+    def render_now(self) -> RenderedFrame:
+        """Render at the current clock time without waiting."""
+        if self.start_s is None:
+            self.open()
+        t = self.clock.now_s()
+        frame = self.world.render(
+            t - float(self.start_s or 0.0), DronePose.from_vehicle(self.vehicle()), self.rig
+        )
+        self.last = frame
+        self.frames += 1
+        return frame
+
+    def read(self) -> tuple[np.ndarray | None, Box | None]:
+        if self._next_s is None:
+            self.open()
+        assert self._next_s is not None
+        wait = self._next_s - self.clock.now_s()
+        if wait > 0:
+            self.clock.sleep(wait)
+        now = self.clock.now_s()
+        # Keep the cadence; if rendering fell behind, drop the missed frames instead of bursting.
+        self._next_s = max(self._next_s + self.period_s, now + self.period_s / 2)
+        frame = self.render_now()
+        return frame.image_rgb, frame.truth.box
+
+    def close(self) -> None:
+        self._next_s = None
