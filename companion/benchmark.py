@@ -49,7 +49,7 @@ def run_latency_benchmark(
             tracker_name = s.running.tracker.name if s.running else tracker
             processed = s.daemon.frames_processed
             tracker_s = s.daemon.tracker_time_s
-        lat = [r["latency_ms"] for r in s.records[warmup_frames:] if r.get("latency_ms") is not None]
+        lat = [r["latency_ms"] for r in list(s.records)[warmup_frames:] if r.get("latency_ms") is not None]
     return {
         "tracker": tracker_name,
         "frame_size": f"{width_px}x{height_px}",

@@ -42,7 +42,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
     if cfg.camera.source == "sim" or cfg.mavlink.url == "sim":
-        from companion.sim import run_sim
+        from companion.demo import run_sim
 
         return run_sim(cfg, install_signals=_install_signals)
     from companion.app import build
@@ -59,7 +59,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from companion.sim import DemoOptions, run_demo
+    from companion.demo import DemoOptions, run_demo
 
     summary = run_demo(
         DemoOptions(
@@ -69,6 +69,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             tracker=args.tracker,
             speed=args.speed,
             scenario=args.scenario,
+            stepped=args.stepped,
             video=not args.no_video,
         )
     )
@@ -192,9 +193,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def cmd_soak(args: argparse.Namespace) -> int:
-    from companion.sim import run_soak
+    from companion.demo import run_soak
 
-    result = run_soak(minutes=args.minutes, speed=args.speed, out_dir=Path(args.out))
+    result = run_soak(minutes=args.minutes, speed=args.speed, out_dir=Path(args.out), tracker=args.tracker)
     print(json.dumps(result, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
@@ -225,6 +226,7 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--tracker", default="tsiamtpn", choices=("tsiamtpn", "oracle"))
     d.add_argument("--scenario", default="walker", choices=("walker", "car"))
     d.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    d.add_argument("--stepped", action="store_true", help="lock-step simulated time (slower, deterministic)")
     d.add_argument("--no-video", action="store_true")
     d.set_defaults(func=cmd_demo)
 
@@ -269,6 +271,7 @@ def parser() -> argparse.ArgumentParser:
     so.add_argument("--minutes", type=float, default=30.0, help="simulated minutes")
     so.add_argument("--speed", type=float, default=4.0)
     so.add_argument("--out", default="runs/soak")
+    so.add_argument("--tracker", default="oracle", choices=("tsiamtpn", "oracle"))
     so.add_argument("--json")
     so.set_defaults(func=cmd_soak)
 

@@ -167,7 +167,9 @@ class DaemonConfig:
     )
     duration_s: float = _opt(0.0, "stop after this many seconds (0 = run until signalled)", lo=0.0, hi=1e7)
     auto_select: bool = _opt(
-        False, "select the target at start without an operator (simulator only: the world's ground-truth box)"
+        True,
+        "simulator only (ignored with a real camera): select the target from the simulated world's "
+        "ground truth at start, as an operator would",
     )
 
 

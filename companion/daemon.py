@@ -15,7 +15,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -33,6 +33,7 @@ from companion.frames import Frame, Mailbox
 from companion.link.base import Link, Telemetry
 from companion.logs import JsonlLog, VideoLog, annotate, draw_grid
 from companion.operator import ACCEPTED, FAILED, TEMPORARILY_REJECTED, Action, ActionKind, NormBox
+from companion.security.vision import Pose, VisionGuard
 from companion.trackers import FrameTracker, result_is_sane
 from control.types import AttitudeSample, FollowState, Setpoint, TargetObservation, VehicleState
 from tracker.types import Box
@@ -181,6 +182,8 @@ class Daemon:
         self.on_step = on_step
         self.rates = Rates()
         self.latencies_ms: deque[float] = deque(maxlen=100_000)
+        self.vision = VisionGuard()
+        self.vision_fault = ""  # why the camera/tracker cannot be steered by now ('' = fine)
         self._lock = threading.Lock()
         self._s = _Shared()
         self._tracking = False
@@ -353,11 +356,13 @@ class Daemon:
         """Camera watchdog: without a frame for ``frame_timeout_s`` the control law gets no observation."""
         now = self.clock.now_s()
         last = self._last_frame
-        if last is not None and now - last.t_capture_s < self.frame_timeout_s:
+        if last is not None and now - last.t_arrival_s < self.frame_timeout_s:
             return
         if self._tracking:
             sp = self.controller.update(None, self._vehicle_state(now), now)
-            self._publish(sp, now)
+            self._publish(
+                self._hold(sp, f"camera silent for {now - (last.t_arrival_s if last else now):.2f} s"), now
+            )
 
     def _apply_selection(self, frame: Frame) -> None:
         with self._lock:
@@ -389,6 +394,27 @@ class Daemon:
             )
         log.info("tracking %s with %s", box, self.tracker.name)
 
+    def _frame_fault(self, frame: Frame) -> str:
+        """Why ``frame`` must not steer the vehicle (black, frozen), or ''."""
+        tel = self.link.telemetry()
+        pose = None
+        if tel is not None:
+            pose = Pose(tel.north_m, tel.east_m, tel.down_m, tel.roll_rad, tel.pitch_rad, tel.yaw_rad)
+        return self.vision.check(frame.image_rgb, frame.t_capture_s, pose) or ""
+
+    def _note_fault(self, fault: str) -> None:
+        """Log a camera/tracker fault once when it starts and once when it clears."""
+        if fault and not self.vision_fault:
+            log.warning("holding (zero velocity): %s", fault)
+        elif self.vision_fault and not fault:
+            log.info("camera/tracker fault cleared (%s)", self.vision_fault)
+        self.vision_fault = fault
+
+    def _hold(self, sp: Setpoint, why: str) -> Setpoint:
+        """``sp`` with zero velocity: a sensor fault is not a lost target, so no coasting on the estimate."""
+        self._note_fault(why)
+        return replace(sp, vx_m_s=0.0, vy_m_s=0.0, vz_m_s=0.0, yaw_rate_rad_s=0.0, reason=why)
+
     def _step(self, frame: Frame) -> None:
         self._last_frame = frame
         h, w = frame.image_rgb.shape[:2]
@@ -401,11 +427,17 @@ class Daemon:
             "truth_box": frame.truth_box.as_tuple() if frame.truth_box else None,
         }
         observation: TargetObservation | None = None
-        if self._tracking:
+        fault = self._frame_fault(frame) if self._tracking else ""
+        if self._tracking and not fault:
             t0 = time.perf_counter()
-            result = self.tracker.track(frame)
+            try:
+                result = self.tracker.track(frame)
+            except Exception as exc:  # a tracker failure is a sensor fault: hold, keep running
+                fault = f"tracker error: {type(exc).__name__}: {exc}"
             self.tracker_time_s += time.perf_counter() - t0
-            if result_is_sane(result, w, h):
+            if fault:
+                record.update(tracker_state="error")
+            elif result_is_sane(result, w, h):
                 b = result.box
                 observation = TargetObservation(
                     b.x,
@@ -430,10 +462,15 @@ class Daemon:
         now = self.clock.now_s()
         vehicle = self._vehicle_state(now)
         sp = self.controller.update(observation, vehicle, now) if self._tracking else None
+        if self._tracking:
+            self._note_fault(fault)
+        if sp is not None and fault:
+            sp = self._hold(sp, fault)
+            record["vision_fault"] = fault
         made_s = self.clock.now_s()
         if sp is not None:
             self._publish(sp, made_s)
-            latency_ms = (made_s - frame.t_capture_s) * 1000.0 / getattr(self.clock, "speed", 1.0)
+            latency_ms = (made_s - frame.t_arrival_s) * 1000.0 / getattr(self.clock, "speed", 1.0)
             self.latencies_ms.append(latency_ms)
             record["latency_ms"] = latency_ms
         self.frames_processed += 1

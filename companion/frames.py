@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,8 +23,10 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
 @dataclass(frozen=True)
 class Frame:
-    """One captured RGB image; ``t_capture_s`` is the daemon clock at capture.
+    """One captured RGB image.
 
+    ``t_capture_s`` is the daemon clock at capture (the exposure time when the source knows it, else
+    when the read returned); ``t_read_s`` is when the read returned, where latency is measured from.
     ``truth_box`` is only set by simulated sources (the world's ground truth, None when the target is
     not visible) and is read only by the oracle tracker and the logs.
     """
@@ -32,14 +35,29 @@ class Frame:
     t_capture_s: float
     index: int
     truth_box: Box | None = None
+    t_read_s: float = math.nan
+
+    @property
+    def t_arrival_s(self) -> float:
+        return self.t_read_s if math.isfinite(self.t_read_s) else self.t_capture_s
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    """What a reader returns: the RGB image (None = failed/empty read), the simulator's truth box,
+    and the exposure time when the source knows it (None = stamp at capture)."""
+
+    image: np.ndarray | None
+    truth_box: Box | None = None
+    exposure_t_s: float | None = None
 
 
 class FrameReader(Protocol):
-    """A source of raw images. ``read`` returns None for a failed/empty read; raises EOFError at the end."""
+    """A source of raw images; ``read`` raises EOFError at the end of a file or folder."""
 
     def open(self) -> None: ...
 
-    def read(self) -> tuple[np.ndarray | None, Box | None]: ...
+    def read(self) -> RawFrame: ...
 
     def close(self) -> None: ...
 
@@ -87,17 +105,17 @@ class OpenCVReader:
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height_px)
         self._cap = cap
 
-    def read(self) -> tuple[np.ndarray | None, Box | None]:
+    def read(self) -> RawFrame:
         if self._cap is None:
             raise OSError("source not open")
         ok, bgr = self._cap.read()
         if not ok:
             if not self._live:
                 raise EOFError(self.spec)
-            return None, None
+            return RawFrame(None)
         if not valid_image(bgr):
-            return None, None
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None
+            return RawFrame(None)
+        return RawFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
 
     def close(self) -> None:
         if self._cap is not None:
@@ -122,7 +140,7 @@ class ImageFolderReader:
         self._files = files
         self._next = 0
 
-    def read(self) -> tuple[np.ndarray | None, Box | None]:
+    def read(self) -> RawFrame:
         if self._next >= len(self._files):
             raise EOFError(str(self.folder))
         path = self._files[self._next]
@@ -130,8 +148,8 @@ class ImageFolderReader:
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if not valid_image(bgr):
             log.warning("unreadable image %s", path)
-            return None, None
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None
+            return RawFrame(None)
+        return RawFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
 
     def close(self) -> None:
         self._files = []
@@ -257,7 +275,7 @@ class CaptureThread(threading.Thread):
         next_t = self.clock.now_s()
         while not self._halt.is_set():
             try:
-                image, truth = self.reader.read()
+                raw = self.reader.read()
             except EOFError:
                 if not self.loop:
                     log.info("frame source ended after %d frames", self.stats.captured)
@@ -265,7 +283,8 @@ class CaptureThread(threading.Thread):
                 self.reader.close()
                 self.reader.open()
                 continue
-            t_capture_s = self.clock.now_s()
+            t_read_s = self.clock.now_s()
+            image = raw.image
             if image is None or not valid_image(image):
                 self.stats.bad += 1
                 consecutive_bad += 1
@@ -277,8 +296,13 @@ class CaptureThread(threading.Thread):
                         return
                 continue
             consecutive_bad = 0
+            t_capture_s = raw.exposure_t_s if raw.exposure_t_s is not None else t_read_s
             frame = Frame(
-                image_rgb=image, t_capture_s=t_capture_s, index=self.stats.captured, truth_box=truth
+                image_rgb=image,
+                t_capture_s=t_capture_s,
+                index=self.stats.captured,
+                truth_box=raw.truth_box,
+                t_read_s=t_read_s,
             )
             self.stats.captured += 1
             if self.on_frame is not None:

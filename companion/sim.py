@@ -18,6 +18,7 @@ import queue
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ import numpy as np
 
 from companion.app import Running, build
 from companion.config import Config, load_config
-from companion.frames import Frame
+from companion.frames import Frame, RawFrame
 from companion.operator import Action, ActionKind, NormBox
 from sim_tests.fake_autopilot import FakeAutopilot, RealTimeClock, SteppedClock, VehicleSnapshot
 from tracker.types import Box
@@ -75,7 +76,7 @@ class SimCamera:
     def end(self) -> None:
         self._triggers.put(False)
 
-    def read(self) -> tuple[np.ndarray | None, Box | None]:
+    def read(self) -> RawFrame:
         if self.stepped:
             while True:
                 try:
@@ -85,8 +86,11 @@ class SimCamera:
                 except queue.Empty:
                     continue
         if self.blank:
-            return None, None
-        return self.scene.render(self.clock.now_s(), self.autopilot.vehicle)
+            return RawFrame(None)
+        vehicle = self.autopilot.vehicle
+        # exposure = the pose's time: rendering takes a while, as a real camera's readout does
+        image, truth = self.scene.render(vehicle.t_s, vehicle)
+        return RawFrame(image, truth, vehicle.t_s)
 
     def close(self) -> None:
         pass
@@ -108,14 +112,14 @@ class SimOptions:
     takeoff_m: float = 8.0
     out_dir: Path = Path("runs/sim")
     video: bool = False
-    operator: bool = False  # serve the CLI endpoint on a free port
+    operator_url: str = ""  # serve the CLI endpoint here ('' = none)
+    records_limit: int = 0  # keep only the newest records in memory (0 = all)
     overrides: list[str] = field(default_factory=list)
     auto_select: bool = True
 
 
 def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = None) -> Config:
     cfg = base or load_config()
-    operator_url = f"udpin:127.0.0.1:{free_udp_port()}" if opts.operator else ""
     cfg = load_config(None, opts.overrides) if base is None else cfg
     control = dict(cfg.control)
     # frames are rendered at their capture timestamp: no exposure-to-timestamp latency in the sim
@@ -132,7 +136,7 @@ def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = 
         ),
         tracker=dataclasses.replace(cfg.tracker, kind=opts.tracker),
         mavlink=dataclasses.replace(
-            cfg.mavlink, url=f"udpout:127.0.0.1:{port}", operator_url=operator_url, wait_heartbeat_s=10.0
+            cfg.mavlink, url=f"udpout:127.0.0.1:{port}", operator_url=opts.operator_url, wait_heartbeat_s=10.0
         ),
         output=dataclasses.replace(cfg.output, dir=str(opts.out_dir), video=opts.video),
     )
@@ -153,7 +157,7 @@ class SimSession:
         self.clock: Any = SteppedClock() if opts.stepped else RealTimeClock(opts.speed)
         self.autopilot = FakeAutopilot(opts.personality, clock=self.clock)
         self.camera = SimCamera(scene, self.autopilot, self.clock, opts.stepped)
-        self.records: list[dict[str, Any]] = []
+        self.records: deque[dict[str, Any]] = deque(maxlen=opts.records_limit or None)
         self._user_on_step = on_step
         self._base = base
         self.running: Running | None = None

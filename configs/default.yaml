@@ -72,4 +72,4 @@ output:
 daemon:
   frame_timeout_s: 0.5    # camera silent this long -> the control law gets no observation
   duration_s: 0.0         # stop after this long (0 = until SIGINT/SIGTERM)
-  auto_select: false      # simulator only: select the target from ground truth at start
+  auto_select: true       # simulator only (ignored with a real camera): select the target at start

@@ -1,0 +1,100 @@
+"""Simulator-only: scenes built on ``sim_tests.world`` (textured ground, person/car, props)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim_tests.fake_autopilot import VehicleSnapshot
+from sim_tests.world import (
+    Actor,
+    CameraRig,
+    DronePose,
+    Intrinsics,
+    Prop,
+    Stop,
+    Straight,
+    TargetPath,
+    Turn,
+    World,
+    car,
+    person,
+    tree,
+)
+from tracker.types import Box
+
+
+class WorldScene:
+    """Renders ``world`` through ``rig`` from the fake autopilot's vehicle pose."""
+
+    def __init__(self, world: World, rig: CameraRig) -> None:
+        self.world = world
+        self.rig = rig
+        self.hfov_deg = rig.intrinsics.hfov_deg
+        self.mount_pitch_deg = rig.mount_pitch_deg
+        self.last_truth_state = ""
+
+    def render(self, t_s: float, vehicle: VehicleSnapshot) -> tuple[np.ndarray, Box | None]:
+        frame = self.world.render(t_s, DronePose.from_vehicle(vehicle), self.rig)
+        self.last_truth_state = frame.truth.state.value
+        return frame.image_rgb, frame.truth.box
+
+    def target_position_ned_m(self, t_s: float) -> tuple[float, float, float]:
+        p = self.world.target.placement(t_s)
+        return (p.north_m, p.east_m, 0.0)
+
+
+def demo_scene(
+    kind: str = "walker",
+    width_px: int = 1280,
+    height_px: int = 720,
+    hidden: tuple[tuple[float, float], ...] = (),
+) -> WorldScene:
+    """About a minute of a person walking (or a car driving) a loop with turns and a stop, 12 m ahead
+    of the drone at the start, with trees near the path."""
+    if kind == "car":
+        path = TargetPath(
+            (12.0, 0.0),
+            heading_deg=0.0,
+            speed_m_s=0.0,
+            start_time_s=3.0,
+            segments=[
+                Straight(4.0, speed_m_s=8.0),
+                Straight(6.0),
+                Turn(9.0, rate_deg_s=10.0),
+                Straight(10.0),
+                Turn(9.0, rate_deg_s=-10.0),
+                Straight(30.0),
+            ],
+        )
+        body = car()
+    else:
+        path = TargetPath(
+            (12.0, 0.0),
+            heading_deg=0.0,
+            speed_m_s=1.5,
+            start_time_s=3.0,
+            segments=[
+                Straight(15.0),
+                Turn(6.0, rate_deg_s=15.0),
+                Straight(10.0),
+                Stop(4.0),
+                Straight(8.0),
+                Turn(6.0, rate_deg_s=-15.0),
+                Straight(30.0),
+            ],
+        )
+        body = person()
+    props = (Prop(tree(), 30.0, -9.0), Prop(tree(), 45.0, 10.0), Prop(tree(), 20.0, 14.0))
+    world = World(Actor(body, path, hidden=hidden), props=props)
+    rig = CameraRig(Intrinsics.from_hfov(width_px, height_px, 80.0), mount_pitch_deg=-35.0)
+    return WorldScene(world, rig)
+
+
+def loop_scene(duration_s: float, width_px: int = 640, height_px: int = 360) -> WorldScene:
+    """A person walking an oval (20 m legs, 180° turns) for ``duration_s``: the soak's endless target."""
+    lap = [Straight(14.0), Turn(12.0, rate_deg_s=15.0), Straight(14.0), Turn(12.0, rate_deg_s=15.0)]
+    laps = int(duration_s // 52.0) + 1
+    path = TargetPath((12.0, 0.0), heading_deg=0.0, speed_m_s=1.5, start_time_s=3.0, segments=lap * laps)
+    world = World(Actor(person(), path))
+    rig = CameraRig(Intrinsics.from_hfov(width_px, height_px, 80.0), mount_pitch_deg=-35.0)
+    return WorldScene(world, rig)
