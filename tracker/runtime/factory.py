@@ -1,0 +1,30 @@
+"""One call from names to a ready tracker: preset + backend + threads (+ optional weights file)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from tracker.runtime.backend import make_backend
+from tracker.runtime.config import TrackerConfig, load_tracker_config
+from tracker.runtime.tracker import TSiamTPNTracker
+
+log = logging.getLogger(__name__)
+
+
+def build_tracker(
+    preset: str | Path | TrackerConfig = "follow",
+    backend: str = "auto",
+    threads: int = 1,
+    weights: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+) -> TSiamTPNTracker:
+    """A :class:`TSiamTPNTracker` on ``backend``; the network comes from ``weights`` (safetensors
+    with its config inside) or the shipped default model. The ``pixel`` backend loads no network."""
+    cfg = preset if isinstance(preset, TrackerConfig) else load_tracker_config(preset)
+    model = None
+    if backend != "pixel":
+        from tracker.model.weights import load_default_model, load_model
+
+        model = load_model(weights)[0] if weights is not None else load_default_model()[0]
+    return TSiamTPNTracker(make_backend(backend, model, threads, cache_dir=cache_dir), cfg)
