@@ -34,6 +34,8 @@ _MAX_HEIGHT_M = 10_000.0
 _MAX_VEHICLE_SPEED_M_S = 100.0
 _MAX_BOX_SCALE = 4.0  # a box larger than this many frames is nonsense
 _MAX_SIGMA_FOR_YAW_RAD = math.radians(45.0)  # bearing too uncertain to steer by
+_LEAVING_FRAME = "box centre outside the image"
+_MISSING_TARGET = frozenset({"observation is stale", _LEAVING_FRAME})
 
 
 @dataclass(frozen=True)
@@ -257,9 +259,9 @@ class FollowController:
         if problem == "duplicate":
             return
         if problem:
-            # a stale frame is a slow tracker (the target is merely missing); anything else is a
-            # broken input: stop (decelerating within the limits) until the target is re-acquired
-            self._reject(obs, problem, malformed=problem != "observation is stale")
+            # a stale frame (slow tracker) or a target leaving the frame is merely a missing target;
+            # anything else is a broken input: stop, decelerating within the limits, until re-acquired
+            self._reject(obs, problem, malformed=problem not in _MISSING_TARGET)
             return
         self._last_obs_t_s = obs.t_capture_s
         t_exp = obs.t_capture_s - self.cfg.camera.capture_latency_s
@@ -340,8 +342,10 @@ class FollowController:
             return "box has no area"
         if obs.w_px > _MAX_BOX_SCALE * width or obs.h_px > _MAX_BOX_SCALE * height:
             return "box far larger than the image"
+        if not (-width <= obs.cx_px <= 2 * width and -height <= obs.cy_px <= 2 * height):
+            return "box centre far outside the image"
         if not (0.0 <= obs.cx_px <= width and 0.0 <= obs.cy_px <= height):
-            return "box centre outside the image"
+            return _LEAVING_FRAME
         sup = self.cfg.supervisor
         if obs.t_capture_s > now_s + sup.max_future_s:
             return "observation from the future"

@@ -38,9 +38,9 @@ class Drone:
     vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
     yaw_rate_rad_s: float = 0.0
     accel_ned_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    tau_v_s: float = 0.35
+    tau_v_s: float = 0.4
     tau_yaw_s: float = 0.15
-    max_accel_m_s2: float = 6.0
+    max_accel_m_s2: float = 5.0
 
     def step(self, sp: Setpoint | None, dt: float) -> None:
         if sp is None or not sp.active:

@@ -165,3 +165,14 @@ def test_malformed_box_stops_within_limits_and_reacquires():
     )
     states = _run(ctl, scene, 7.0, 7.5)
     assert _first(states, FollowState.TRACKING) == pytest.approx(7.0 + 3 * TICK)
+
+
+def test_box_leaving_the_frame_coasts_but_a_wild_box_holds():
+    cfg = _cfg()
+    scene = Scene(cfg)
+    for dx, state in ((scene.model.camera.width_px * 0.6, FollowState.COASTING), (5000.0, FollowState.HOLD)):
+        ctl = FollowController(cfg)
+        _run(ctl, scene, 0.0, 1.0)
+        o = scene.observation(1.0)
+        off = type(o)(o.x_px + dx, o.y_px, o.w_px, o.h_px, 0.9, 1.0)
+        assert ctl.update(off, scene.vehicle(1.0), 1.0).follow_state is state
