@@ -14,7 +14,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from sim_tests.fake_autopilot import FakeAutopilot
+from sim_tests.fake_autopilot import FakeAutopilot, RealTimeClock
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 CMD_SET_MODE, CMD_ARM, CMD_TAKEOFF = 176, 400, 22
@@ -360,8 +360,11 @@ def test_rx_loss_and_reorder_injection(arducopter: FakeAutopilot) -> None:
     ap.inject_reorder(0.5, delay_s=0.05, direction="rx")
     for i in range(40):
         c.conn.mav.set_position_target_local_ned_send(i, 1, 1, 8, 1479, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0)
-    time.sleep(0.3)
-    ap.advance(0.1)  # held-back packets are released by the simulation tick
+    for _ in range(50):  # held-back packets are released by the simulation tick
+        ap.advance(0.1)
+        if len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED")) == 40:
+            break
+        time.sleep(0.05)
     stamps = [r.fields["time_boot_ms"] for r in ap.received_of("SET_POSITION_TARGET_LOCAL_NED")]
     assert sorted(stamps) == list(range(40))
     assert stamps != sorted(stamps)
@@ -435,3 +438,34 @@ def test_module_runs_standalone_and_sends_to_out_address() -> None:
         proc.terminate()
         proc.wait(timeout=5)
         listener.close()
+
+
+def test_arducopter_routes_between_gcs_and_camera() -> None:
+    """A GCS (255/190) addresses the companion's camera (1/100) through the autopilot (notes §1.7)."""
+    with FakeAutopilot("arducopter", clock="stepped") as ap:
+        cam = mavutil.mavlink_connection(f"udpout:127.0.0.1:{ap.port}", source_system=1, source_component=100)
+        gcs = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{ap.port}", source_system=255, source_component=190
+        )
+        cam.mav.heartbeat_send(30, 8, 0, 0, 4)  # MAV_TYPE_CAMERA
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 4)
+        ap.wait_received("HEARTBEAT", count=2)
+        gcs.mav.command_long_send(1, 100, 2005, 0, 0.4, 0.4, 0.6, 0.6, 0, 0, 0)  # TRACK_RECTANGLE
+        ap.wait_received("COMMAND_LONG")
+        got = cam.recv_match(type="COMMAND_LONG", blocking=True, timeout=2)
+        assert got is not None and got.command == 2005 and got.get_srcSystem() == 255
+        cam.mav.heartbeat_send(30, 8, 0, 0, 4)  # next 1 Hz heartbeat: now the GCS link is known
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=2, condition="HEARTBEAT.type == 30")
+        assert hb is not None and hb.get_srcComponent() == 100
+        assert not [m for m in ap.sent if m.msg_type == "COMMAND_ACK"]  # not for the autopilot: no ACK
+        cam.close()
+        gcs.close()
+
+
+def test_scaled_clock_runs_faster_than_real_time() -> None:
+    with FakeAutopilot("px4", clock=RealTimeClock(speed=4.0)) as ap:
+        wall0, sim0 = time.monotonic(), ap.time_s
+        assert ap.arm() and ap.takeoff(5.0)
+        assert ap.wait_until(lambda: ap.mode == "AUTO.LOITER", timeout_s=5.0)
+        assert ap.time_s - sim0 > 3.0 * (time.monotonic() - wall0)
+        assert ap.vehicle.height_m == pytest.approx(5.0, abs=0.3)

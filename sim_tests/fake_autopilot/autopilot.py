@@ -102,6 +102,7 @@ class FakeAutopilot:
         vehicle_params: VehicleParams | None = None,
         params: dict[str, float] | None = None,
         record_limit: int = 200_000,
+        forwarding: bool | None = None,
     ) -> None:
         self.personality = get_personality(personality) if isinstance(personality, str) else personality
         if clock == "realtime":
@@ -117,6 +118,9 @@ class FakeAutopilot:
             raise ValueError(f"tick_hz must be > 0, got {tick_hz}")
         self.tick_s = 1.0 / tick_hz
         self.sysid, self.compid = int(sysid), int(compid)
+        # ArduPilot routes between its links by default; PX4 only where MAV_x_FORWARD is set.
+        self.forwarding = self.personality.name == "arducopter" if forwarding is None else forwarding
+        self._routes: dict[tuple[int, int], Address] = {}
         self._lock = threading.RLock()
         self._rng = random.Random(seed)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -457,15 +461,17 @@ class FakeAutopilot:
         self._mav.send(msg)
 
     def _transmit(self, data: bytes) -> None:
-        now = self.clock.now_s()
         for addr in self._peers:
-            delay = self._delay_for("tx")
-            if delay is None:
-                continue
-            if delay > 0:
-                self._hold_back(now + delay, "tx", data, addr)
-            else:
-                self._sendto(data, addr)
+            self._send_with_faults(data, addr)
+
+    def _send_with_faults(self, data: bytes, addr: Address) -> None:
+        delay = self._delay_for("tx")
+        if delay is None:
+            return
+        if delay > 0:
+            self._hold_back(self.clock.now_s() + delay, "tx", data, addr)
+        else:
+            self._sendto(data, addr)
 
     def _sendto(self, data: bytes, addr: Address) -> None:
         try:
@@ -517,9 +523,30 @@ class FakeAutopilot:
                 now, name, msg.get_msgId(), fields, msg.get_srcSystem(), msg.get_srcComponent(), addr
             )
             self._received.append(rec)
+            self._routes[(rec.src_system, rec.src_component)] = addr
+            if self.forwarding and len(self._peers) > 1:
+                self._route(msg, rec)
             handler = self._handlers.get(name)
             if handler is not None:
                 handler(msg, rec)
+
+    def _route(self, msg: Any, rec: ReceivedMessage) -> None:
+        """Forward like ArduPilot's MAVLink routing (notes §1.7): targeted messages to the link where
+        the target was seen, broadcasts to every other link."""
+        ts = int(rec.fields.get("target_system", 0))
+        tc = int(rec.fields.get("target_component", 0))
+        if ts == self.sysid and tc == self.compid:
+            return
+        if ts == 0:
+            links = set(self._peers)
+        elif tc == 0:
+            links = {a for (sys_id, _), a in self._routes.items() if sys_id == ts}
+        else:
+            link = self._routes.get((ts, tc))
+            links = {link} if link is not None else set()
+        buf = bytes(msg.get_msgbuf())
+        for addr in links - {rec.peer}:
+            self._send_with_faults(buf, addr)
 
     def _event(self, kind: str, detail: str) -> None:
         self._events.append(AutopilotEvent(self.clock.now_s(), kind, detail))

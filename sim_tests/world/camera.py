@@ -72,8 +72,9 @@ class DronePose:
     def from_vehicle(cls, vehicle: object) -> DronePose:
         """From anything with ``position_ned_m``, ``roll_rad``, ``pitch_rad``, ``yaw_rad`` (e.g. the
         fake autopilot's ``VehicleSnapshot``)."""
+        n, e, d = (float(v) for v in vehicle.position_ned_m)  # type: ignore[attr-defined]
         return cls(
-            tuple(float(v) for v in vehicle.position_ned_m),  # type: ignore[attr-defined]
+            (n, e, d),
             float(vehicle.roll_rad),  # type: ignore[attr-defined]
             float(vehicle.pitch_rad),  # type: ignore[attr-defined]
             float(vehicle.yaw_rad),  # type: ignore[attr-defined]
