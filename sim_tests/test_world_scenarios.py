@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from sim_tests.fake_autopilot import FakeAutopilot
+from sim_tests.fake_autopilot import FakeAutopilot, SteppedClock
 from sim_tests.scenarios import SCENARIOS, Scenario
 from sim_tests.world import DronePose, GroundSpec, TruthState
 from sim_tests.world.source import VehicleCamera
@@ -107,3 +107,21 @@ def test_vehicle_camera_on_the_stepped_autopilot_clock() -> None:
     np.testing.assert_allclose(np.diff(times), 0.1, atol=0.021)
     assert all(shape == (180, 320, 3) for _, shape, _ in got)
     assert all(box is not None for _, _, box in got)
+
+
+def test_vehicle_camera_latency_shows_the_past() -> None:
+    sc = SCENARIOS["walker"](GROUND).scaled(0.25)
+    clock = SteppedClock()
+
+    def vehicle() -> DronePose:  # flies north at 1 m/s
+        return DronePose((clock.now_s(), -14.0, -8.0))
+
+    cam = VehicleCamera(sc.world, sc.rig, vehicle, clock, fps=10.0, latency_s=0.2)
+    cam.open()
+    for _ in range(6):
+        frame = cam.render_now()
+        clock.advance(0.1)
+    assert frame.t_s == pytest.approx(0.5 - 0.2)
+    assert frame.camera.centre_ned_m[0] == pytest.approx(0.3)
+    with pytest.raises(ValueError):
+        VehicleCamera(sc.world, sc.rig, vehicle, clock, latency_s=-1.0)

@@ -7,7 +7,7 @@ frame source in closed-loop tests and the demo.
 
 from __future__ import annotations
 
-import logging
+from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -16,8 +16,6 @@ import numpy as np
 from sim_tests.world.camera import CameraRig, DronePose
 from sim_tests.world.render import RenderedFrame, World
 from tracker.types import Box
-
-log = logging.getLogger(__name__)
 
 
 class _Clock(Protocol):
@@ -31,7 +29,10 @@ class VehicleCamera:
 
     ``read`` waits on ``clock`` until the next frame is due (``fps``), so with a stepped clock it
     returns only as the simulation advances. World time is ``clock.now_s() - start_s`` (start_s
-    defaults to the clock at :meth:`open`). ``last`` keeps the newest :class:`RenderedFrame`.
+    defaults to the clock at :meth:`open`). ``latency_s`` > 0 makes each image show the world and the
+    vehicle pose that much earlier than the moment ``read`` returns (a camera pipeline's delay; the
+    pose is the newest sample at least that old, sampled once per frame). ``last`` keeps the newest
+    :class:`RenderedFrame`; rendering is not thread-safe, so one camera per thread.
     """
 
     live = True
@@ -44,9 +45,14 @@ class VehicleCamera:
         clock: _Clock,
         fps: float = 30.0,
         start_s: float | None = None,
+        latency_s: float = 0.0,
     ) -> None:
         if not fps > 0:
             raise ValueError(f"fps must be > 0, got {fps}")
+        if not latency_s >= 0:
+            raise ValueError(f"latency must be >= 0, got {latency_s}")
+        self.latency_s = latency_s
+        self._history: deque[tuple[float, DronePose]] = deque(maxlen=max(2, round(latency_s * fps) + 2))
         self.world = world
         self.rig = rig
         self.vehicle = vehicle
@@ -69,13 +75,17 @@ class VehicleCamera:
         self._next_s = now
 
     def render_now(self) -> RenderedFrame:
-        """Render at the current clock time without waiting."""
+        """Render at the current clock time (minus the latency) without waiting."""
         if self.start_s is None:
             self.open()
-        t = self.clock.now_s()
-        frame = self.world.render(
-            t - float(self.start_s or 0.0), DronePose.from_vehicle(self.vehicle()), self.rig
-        )
+        now = self.clock.now_s()
+        self._history.append((now, DronePose.from_vehicle(self.vehicle())))
+        t, pose = self._history[0]  # oldest kept sample when none is old enough yet
+        for sample_t, sample in reversed(self._history):
+            if sample_t <= now - self.latency_s + 1e-9:
+                t, pose = sample_t, sample
+                break
+        frame = self.world.render(t - float(self.start_s or 0.0), pose, self.rig)
         self.last = frame
         self.frames += 1
         return frame
