@@ -12,7 +12,9 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
+from sim_tests.fake_autopilot import FakeAutopilot
 from sim_tests.world import (
     Actor,
     CameraRig,
@@ -208,6 +210,21 @@ def walker_with_lookalike(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
         10.0,
         8.0,
     )
+
+
+def hovering_autopilot(scenario: Scenario, personality: str = "arducopter", **kwargs: Any) -> FakeAutopilot:
+    """A fake autopilot (not started yet) armed and hovering at the scenario's start, facing the
+    target, in its hold mode (LOITER / AUTO.LOITER). ``kwargs`` go to :class:`FakeAutopilot`
+    (``clock="stepped"``, ``port``, ...)."""
+    n, e, d = scenario.drone_start_ned_m
+    ap = FakeAutopilot(
+        personality, start_position_ned_m=(n, e, 0.0), start_yaw_rad=scenario.drone_start_yaw_rad, **kwargs
+    )
+    if not (ap.set_mode(ap.personality.hold_mode) and ap.arm() and ap.takeoff(-d, teleport=True)):
+        raise RuntimeError(
+            f"could not put the {personality} fake in the air: mode {ap.mode}, armed {ap.armed}"
+        )
+    return ap
 
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {

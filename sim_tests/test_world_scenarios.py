@@ -8,8 +8,8 @@ import threading
 import numpy as np
 import pytest
 
-from sim_tests.fake_autopilot import FakeAutopilot, SteppedClock
-from sim_tests.scenarios import SCENARIOS, Scenario
+from sim_tests.fake_autopilot import SteppedClock
+from sim_tests.scenarios import SCENARIOS, Scenario, hovering_autopilot
 from sim_tests.world import DronePose, GroundSpec, TruthState
 from sim_tests.world.source import VehicleCamera
 
@@ -82,8 +82,9 @@ def test_lookalike_passes_close_to_the_target() -> None:
 
 def test_vehicle_camera_on_the_stepped_autopilot_clock() -> None:
     sc = SCENARIOS["walker"](GROUND).scaled(0.25)
-    with FakeAutopilot("px4", clock="stepped", start_position_ned_m=sc.drone_start_ned_m) as ap:
-        assert ap.arm() and ap.takeoff(sc.follow_height_m, teleport=True)
+    with hovering_autopilot(sc, "px4", clock="stepped") as ap:
+        assert ap.mode == "AUTO.LOITER" and ap.armed
+        assert ap.vehicle.position_ned_m == pytest.approx(sc.drone_start_ned_m)
         cam = VehicleCamera.on_autopilot(ap, sc.world, sc.rig, fps=10.0)
         cam.open()
         got: list = []
@@ -125,3 +126,11 @@ def test_vehicle_camera_latency_shows_the_past() -> None:
     assert frame.camera.centre_ned_m[0] == pytest.approx(0.3)
     with pytest.raises(ValueError):
         VehicleCamera(sc.world, sc.rig, vehicle, clock, latency_s=-1.0)
+
+
+def test_hovering_autopilot_for_arducopter_holds_position() -> None:
+    sc = SCENARIOS["car"](GROUND)
+    with hovering_autopilot(sc, "arducopter", clock="stepped") as ap:
+        ap.advance(2.0)
+        assert ap.mode == "LOITER" and ap.armed
+        assert ap.vehicle.position_ned_m == pytest.approx(sc.drone_start_ned_m, abs=1e-3)
