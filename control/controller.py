@@ -35,6 +35,7 @@ _MAX_VEHICLE_SPEED_M_S = 100.0
 _MAX_BOX_SCALE = 4.0  # a box larger than this many frames is nonsense
 _MAX_SIGMA_FOR_YAW_RAD = math.radians(45.0)  # bearing too uncertain to steer by
 _LEAVING_FRAME = "box centre outside the image"
+_BORDER_PX = 1.0  # a box edge this close to the image border is cut by it
 _MISSING_TARGET = frozenset({"observation is stale", _LEAVING_FRAME})
 
 
@@ -283,7 +284,9 @@ class FollowController:
             self._reject(obs, "frame older than the filter state", malformed=True)
             return
         closing = self._closing_speed(t_exp, bearing.azimuth_rad)
-        result = self._filter.update_angles(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf, closing)
+        result = self._filter.update_angles(
+            t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf, closing, self._border_scale(obs)
+        )
         if not result.accepted:
             if (
                 self._filter.rejections_in_row >= self.cfg.filter.reset_after_rejections
@@ -354,6 +357,17 @@ class FollowController:
         if self._last_obs_t_s is not None and obs.t_capture_s < self._last_obs_t_s:
             return "observation timestamp went backwards"
         return None
+
+    def _border_scale(self, obs: TargetObservation) -> tuple[float, float]:
+        """Noise scale of (azimuth, elevation) for a box cut by the image border: its centre is no
+        longer the target's centre along that axis."""
+        width = obs.image_width_px or self._model.camera.width_px
+        height = obs.image_height_px or self._model.camera.height_px
+        b = _BORDER_PX
+        cut_x = obs.x_px <= b or obs.x_px + obs.w_px >= width - b
+        cut_y = obs.y_px <= b or obs.y_px + obs.h_px >= height - b
+        k = self.cfg.filter.border_sigma_scale
+        return (k if cut_x else 1.0, k if cut_y else 1.0)
 
     def _reject(self, obs: TargetObservation, why: str, malformed: bool = False) -> None:
         self._note(f"observation rejected: {why}")

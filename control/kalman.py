@@ -78,10 +78,12 @@ class BearingRangeFilter:
         self.t_s = None
         self.rejections_in_row = 0
 
-    def _angle_r(self, elevation_rad: float, confidence: float) -> np.ndarray:
+    def _angle_r(
+        self, elevation_rad: float, confidence: float, scale: tuple[float, float] = (1.0, 1.0)
+    ) -> np.ndarray:
         sigma = math.radians(self._cfg.angle_sigma_deg) / max(confidence, self._cfg.min_confidence_scale)
         sigma_az = sigma / max(math.cos(elevation_rad), _MIN_COS_EL)
-        return np.diag([sigma_az**2, sigma**2])
+        return np.diag([(sigma_az * scale[0]) ** 2, (sigma * scale[1]) ** 2])
 
     def start(self, t_s: float, azimuth_rad: float, elevation_rad: float, confidence: float) -> None:
         """(Re)start the angle filter on one measurement; the range filter restarts on its next one."""
@@ -125,14 +127,16 @@ class BearingRangeFilter:
         elevation_rad: float,
         confidence: float,
         closing_speed_m_s: float = 0.0,
+        sigma_scale: tuple[float, float] = (1.0, 1.0),
     ) -> UpdateResult:
-        """Predict to ``t_s`` and fuse one bearing, unless the innovation gate rejects it."""
+        """Predict to ``t_s`` and fuse one bearing, unless the innovation gate rejects it;
+        ``sigma_scale`` widens the azimuth / elevation noise (a box cut by the image border)."""
         if self._angles is None:
             self.start(t_s, azimuth_rad, elevation_rad, confidence)
             return UpdateResult(True, 0.0, "filter started")
         self.predict_to(t_s, closing_speed_m_s)
         kf = self._angles
-        r = self._angle_r(elevation_rad, confidence)
+        r = self._angle_r(elevation_rad, confidence, sigma_scale)
         z = np.array([kf.x[0] + wrap_pi(azimuth_rad - kf.x[0]), elevation_rad])
         y = z - kf.H @ kf.x
         s = kf.H @ kf.P @ kf.H.T + r

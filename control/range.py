@@ -11,6 +11,8 @@ from control.bearing import BearingModel, bearing_of
 from control.config import RangeConfig, TargetSize
 from control.rotations import Matrix
 
+_BORDER_PX = 1.0
+
 
 @dataclass(frozen=True)
 class RangeEstimate:
@@ -89,15 +91,25 @@ def estimate_range(
     rays = model.rays_ned(pts, r_ned_body, gimbal, image_size)
     depression_centre = -bearing_of(rays[0]).elevation_rad
     depression_bottom = -bearing_of(rays[1]).elevation_rad
-    fy = model.camera.fy_px
-    if image_size is not None:
-        fy *= image_size[1] / model.camera.height_px
+    width, height = image_size or (model.camera.width_px, model.camera.height_px)
+    fy = model.camera.fy_px * height / model.camera.height_px
+    # a box cut by the image border no longer shows the target's ground contact or full size
+    cut_bottom = y + h >= height - _BORDER_PX
+    cut_size = (
+        (y <= _BORDER_PX or cut_bottom)
+        if target.axis == "height"
+        else (x <= _BORDER_PX or x + w >= width - _BORDER_PX)
+    )
     ground = (
         ground_range(depression_bottom, height_agl_m, target.depth_m, fy, cfg)
-        if height_agl_m is not None
+        if height_agl_m is not None and not cut_bottom
         else None
     )
-    size = size_range(_angle_between(rays[2], rays[3]), extent_px, depression_centre, target, cfg)
+    size = (
+        None
+        if cut_size
+        else size_range(_angle_between(rays[2], rays[3]), extent_px, depression_centre, target, cfg)
+    )
     cands = [c for c in (ground, size) if c is not None and 0.0 < c[0] <= cfg.max_range_m]
     ground = ground if ground in cands else None
     size = size if size in cands else None

@@ -81,9 +81,14 @@ def box_corners(centre_ne: np.ndarray, heading_rad: float, shape: TargetShape) -
 
 
 def project_box(
-    model: BearingModel, drone_pos: np.ndarray, att: tuple[float, float, float], corners: np.ndarray
+    model: BearingModel,
+    drone_pos: np.ndarray,
+    att: tuple[float, float, float],
+    corners: np.ndarray,
+    clip: bool = False,
 ) -> tuple[float, float, float, float] | None:
-    """Pixel box (x, y, w, h) around projected corners, or None if any corner is behind the camera."""
+    """Pixel box (x, y, w, h) around projected corners (optionally clipped to the image), or None if
+    any corner is behind the camera or nothing is visible."""
     r_ned_cam = euler_to_matrix(*att) @ model.camera_to_body()
     rel = (corners - drone_pos) @ r_ned_cam  # rows: camera-frame coordinates
     if np.any(rel[:, 2] <= 0.1):
@@ -91,6 +96,12 @@ def project_box(
     px = model.camera.project(rel)
     x0, y0 = px.min(axis=0)
     x1, y1 = px.max(axis=0)
+    if clip:  # what a tracker reports: the visible part
+        w, h = model.camera.width_px, model.camera.height_px
+        x0, x1 = min(max(x0, 0.0), w), min(max(x1, 0.0), w)
+        y0, y1 = min(max(y0, 0.0), h), min(max(y1, 0.0), h)
+        if x1 - x0 < 1.0 or y1 - y0 < 1.0:
+            return None
     return float(x0), float(y0), float(x1 - x0), float(y1 - y0)
 
 
@@ -146,12 +157,14 @@ def run_follow(
         if t >= next_frame:
             pos, heading = path(t)
             corners = box_corners(pos, heading, shape)
-            box = project_box(model, drone.pos_ned_m, drone.attitude(), corners)
+            full = project_box(model, drone.pos_ned_m, drone.attitude(), corners)
+            box = project_box(model, drone.pos_ned_m, drone.attitude(), corners, clip=True)
             frames += 1
+            # in frame: the centre of the target's whole (unclipped) box is inside the image
             visible = (
-                box is not None
-                and 0 <= box[0] + box[2] / 2 <= model.camera.width_px
-                and (0 <= box[1] + box[3] / 2 <= model.camera.height_px)
+                full is not None
+                and 0 <= full[0] + full[2] / 2 <= model.camera.width_px
+                and (0 <= full[1] + full[3] / 2 <= model.camera.height_px)
             )
             in_frame += int(visible)
             obs = None

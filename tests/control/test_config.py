@@ -10,13 +10,15 @@ import yaml
 
 from control import ControlConfig, ControlConfigError, FollowController
 from control.camera import CameraModel
+from control.config import defaults_yaml
 
 CONFIG_FILE = Path(__file__).resolve().parents[2] / "configs" / "control.yaml"
 
 
 def test_defaults_file_matches_dataclasses():
-    raw = yaml.safe_load(CONFIG_FILE.read_text())
-    assert ControlConfig.from_dict(raw["control"]) == ControlConfig()
+    text = CONFIG_FILE.read_text()
+    assert text == defaults_yaml(), "regenerate with: python -m control > configs/control.yaml"
+    assert ControlConfig.from_dict(yaml.safe_load(text)["control"]) == ControlConfig()
 
 
 def test_every_option_is_documented():

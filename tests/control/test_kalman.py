@@ -144,3 +144,14 @@ def test_controller_restarts_filter_after_repeated_confident_rejections():
     assert sum(r == "" for r in reasons) == len(reasons) - 3 - (cfg.supervisor.reacquire_frames - 1)
     assert ctl.state is FollowState.TRACKING
     assert ctl.telemetry()["bearing_az_deg"] == pytest.approx(ctl.telemetry()["kf_az_deg"], abs=1.0)
+
+
+def test_sigma_scale_trusts_a_cut_axis_less():
+    moved = []
+    for scale in ((1.0, 1.0), (1.0, 5.0)):
+        kf = BearingRangeFilter(FilterConfig())
+        _track(kf, 0.0, 0.0, 60, 0.0)
+        before = kf.estimate_at(2.0)
+        kf.update_angles(2.0, before.azimuth_rad, before.elevation_rad + math.radians(1.0), 1.0, 0.0, scale)
+        moved.append(kf.estimate_at(2.0).elevation_rad - before.elevation_rad)
+    assert 0 < moved[1] < moved[0] / 4

@@ -23,7 +23,7 @@ def _box(model, shape, distance_m, height_m, heading=0.0):
     return box
 
 
-@pytest.mark.parametrize("distance_m", [6.0, 10.0, 15.0, 25.0])
+@pytest.mark.parametrize("distance_m", [8.0, 10.0, 15.0, 25.0])
 @pytest.mark.parametrize(("shape", "cls"), [(PERSON, "person"), (CAR, "car")])
 def test_both_sources_agree_with_truth(distance_m, shape, cls):
     model = BearingModel(CAM)
@@ -78,3 +78,17 @@ def test_pitched_vehicle_still_ranges_correctly():
         model, box, euler_to_matrix(*att), (0, 0, 0), None, 8.0, cfg.targets["person"], cfg, None
     )
     assert est is not None and est.range_m == pytest.approx(10.0, rel=0.08)
+
+
+def test_box_cut_by_the_image_border_gives_no_ground_or_size_range():
+    model = BearingModel(CAM)
+    cfg = RangeConfig()
+    box = _box(model, PERSON, 10.0, 8.0)
+    x, y, w, _ = box
+    cut_bottom = (x, y, w, CAM.height_px - y)  # the feet are below the image
+    est = estimate_range(model, cut_bottom, np.eye(3), (0, 0, 0), None, 8.0, cfg.targets["person"], cfg, None)
+    assert est is None
+    car = _box(model, CAR, 10.0, 8.0)
+    cut_side = (0.0, car[1], car[0] + car[2], car[3])  # width cut at the left border
+    est = estimate_range(model, cut_side, np.eye(3), (0, 0, 0), None, 8.0, cfg.targets["car"], cfg, None)
+    assert est is not None and est.size_m is None and est.ground_m is not None
