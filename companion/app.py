@@ -104,6 +104,7 @@ def build(
     auto_select: Callable[[Frame], Box | None] | None = None,
     on_step: Callable[[dict[str, Any]], None] | None = None,
     image_size: tuple[int, int] | None = None,
+    tracker: FrameTracker | None = None,
 ) -> Running:
     """Wire the parts; the link is connected (waits for the vehicle) before this returns."""
     clock = clock or MonotonicClock()
@@ -116,7 +117,7 @@ def build(
     width_px, height_px = image_size or (cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
     ctrl_cfg = control_config(cfg, width_px, height_px)  # validate before touching any device
     signing = signing_from_config(cfg.security)  # a bad key file stops the start, before any device
-    tracker = make_tracker(cfg)
+    tracker = tracker or make_tracker(cfg)
     reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
     mailbox = Mailbox()
     paced = not reader.live and cfg.camera.pace == "realtime"

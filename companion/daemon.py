@@ -557,6 +557,8 @@ class Daemon:
                 now = self.clock.now_s()
                 if next_s < now - period_s:  # fell behind (slow machine): do not burst to catch up
                     next_s = now
+                elif next_s > now + period_s:  # the clock went back: do not stall the stream
+                    next_s = now + period_s
                 self.clock.sleep(next_s - now)
         except Exception:
             log.exception("streamer failed")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import threading
 from pathlib import Path
@@ -10,6 +11,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 def _clean(value: Any) -> Any:
@@ -29,16 +32,25 @@ class JsonlLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = self.path.open("w", encoding="utf-8")
         self._lock = threading.Lock()
+        self.failed = False
 
     def write(self, record: dict[str, Any]) -> None:
         line = json.dumps(_clean(record), separators=(",", ":"))
         with self._lock:
-            if not self._f.closed:
+            if self._f.closed or self.failed:
+                return
+            try:
                 self._f.write(line + "\n")
+            except OSError as exc:  # e.g. disk full: the log stops, the daemon does not
+                self.failed = True
+                log.error("frame log %s disabled: %s", self.path, exc)
 
     def close(self) -> None:
         with self._lock:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as exc:
+                log.error("frame log %s: close failed: %s", self.path, exc)
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:

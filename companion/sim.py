@@ -26,11 +26,18 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from companion.app import Running, build
+from companion.app import Running, build, make_tracker
 from companion.config import Config, load_config
 from companion.frames import Frame, RawFrame
 from companion.operator import Action, ActionKind, NormBox
-from sim_tests.fake_autopilot import FakeAutopilot, RealTimeClock, SteppedClock, VehicleSnapshot
+from companion.trackers import FrameTracker
+from sim_tests.fake_autopilot import (
+    FakeAutopilot,
+    RealTimeClock,
+    SteppedClock,
+    VehicleParams,
+    VehicleSnapshot,
+)
 from tracker.types import Box
 
 log = logging.getLogger(__name__)
@@ -40,15 +47,14 @@ class Scene(Protocol):
     """What the simulated camera sees: an RGB image and the target's true box (None = not visible).
 
     ``hfov_deg`` and ``mount_pitch_deg`` describe the simulated camera; the daemon is configured with
-    the same values, as a calibrated camera would be.
+    the same values, as a calibrated camera would be. ``image_size`` is (width, height) in pixels.
     """
 
     hfov_deg: float
     mount_pitch_deg: float
+    image_size: tuple[int, int]
 
     def render(self, t_s: float, vehicle: VehicleSnapshot) -> tuple[np.ndarray, Box | None]: ...
-
-    def target_position_ned_m(self, t_s: float) -> tuple[float, float, float]: ...
 
 
 class SimCamera:
@@ -114,6 +120,7 @@ class SimOptions:
     video: bool = False
     operator_url: str = ""  # serve the CLI endpoint here ('' = none)
     records_limit: int = 0  # keep only the newest records in memory (0 = all)
+    vehicle_params: VehicleParams | None = None  # airframe response (None = the fake's default)
     overrides: list[str] = field(default_factory=list)
     auto_select: bool = True
 
@@ -151,11 +158,14 @@ class SimSession:
         opts: SimOptions,
         base: Config | None = None,
         on_step: Callable[[dict[str, Any]], None] | None = None,
+        tracker: FrameTracker | None = None,
     ) -> None:
         self.scene = scene
         self.opts = opts
+        # the tracker is built before the simulated clock starts: loading a network takes seconds
+        self.tracker = tracker or make_tracker(sim_config(opts, scene, 0, base))
         self.clock: Any = SteppedClock() if opts.stepped else RealTimeClock(opts.speed)
-        self.autopilot = FakeAutopilot(opts.personality, clock=self.clock)
+        self.autopilot = FakeAutopilot(opts.personality, clock=self.clock, vehicle_params=opts.vehicle_params)
         self.camera = SimCamera(scene, self.autopilot, self.clock, opts.stepped)
         self.records: deque[dict[str, Any]] = deque(maxlen=opts.records_limit or None)
         self._user_on_step = on_step
@@ -195,7 +205,8 @@ class SimSession:
                     clock=self.clock,
                     on_step=self._on_step,
                     auto_select=first_truth if self.opts.auto_select else None,
-                    image_size=self._image_size(),
+                    image_size=self.scene.image_size,
+                    tracker=self.tracker,
                 )
             except Exception as exc:
                 result["error"] = exc
@@ -214,10 +225,6 @@ class SimSession:
         self._thread = threading.Thread(target=self._run, name="daemon-main", daemon=True)
         self._thread.start()
         return self
-
-    def _image_size(self) -> tuple[int, int]:
-        img, _ = self.scene.render(0.0, self.autopilot.vehicle)
-        return int(img.shape[1]), int(img.shape[0])
 
     def _run(self) -> None:
         assert self.running is not None

@@ -38,6 +38,7 @@ class BoxScene:
             mount_pitch_deg=self.mount_pitch_deg,
         )
         self._camera = CameraModel(cam)
+        self.image_size = (self.width_px, self.height_px)
         self._r_body_cam = euler_to_matrix(0.0, math.radians(self.mount_pitch_deg), 0.0) @ CAMERA_TO_BODY_AXES
 
     def target_position_ned_m(self, t_s: float) -> tuple[float, float, float]:

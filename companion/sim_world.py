@@ -31,6 +31,7 @@ class WorldScene:
         self.rig = rig
         self.hfov_deg = rig.intrinsics.hfov_deg
         self.mount_pitch_deg = rig.mount_pitch_deg
+        self.image_size = (rig.intrinsics.width_px, rig.intrinsics.height_px)
         self.last_truth_state = ""
 
     def render(self, t_s: float, vehicle: VehicleSnapshot) -> tuple[np.ndarray, Box | None]:

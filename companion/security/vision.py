@@ -2,8 +2,9 @@
 lost target: the daemon then holds (zero velocity) instead of coasting on the last estimate.
 
 A frozen camera re-delivers the same buffer. A live sensor never yields two bit-identical frames
-(noise), but a rendered simulator does whenever nothing moves, so "frozen" needs the vehicle to have
-moved or turned while the picture stayed exactly the same.
+(noise), but a rendered simulator does whenever its picture does not change, so "frozen" needs a
+textured picture that stayed exactly the same while the vehicle moved or turned. Low-texture views
+are not checked (documented limitation).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ class VisionGuardConfig:
     dark_mean_max: float = 8.0  # mean grey level at or below this and flat: a black frame
     bright_mean_min: float = 247.0  # at or above this and flat: a saturated/blank frame
     flat_std_max: float = 2.0  # grey-level spread below this counts as flat
+    textured_std_min: float = 8.0  # frozen-camera check only on pictures with at least this spread
     frozen_after_s: float = 0.3  # identical frames for this long (with motion) = frozen camera
     frozen_turn_rad: float = math.radians(0.5)  # attitude change that must show in the picture
     frozen_move_m: float = 0.1  # position change that must show in the picture
@@ -66,8 +68,10 @@ class VisionGuard:
         self._digest = b""
         self._run_start_s = math.nan
         self._run_pose: Pose | None = None
+        self._last: np.ndarray | None = None
 
     def reset(self) -> None:
+        self._last = None
         self._digest = b""
         self._run_start_s = math.nan
         self._run_pose = None
@@ -82,8 +86,14 @@ class VisionGuard:
             return f"black frame (mean grey {mean:.1f})"
         if std < cfg.flat_std_max and mean >= cfg.bright_mean_min:
             return f"blank saturated frame (mean grey {mean:.1f})"
+        if std < cfg.textured_std_min:
+            # a low-texture view (fog, sky, a flat rendered scene) can look the same from anywhere
+            self.reset()
+            return None
         digest = hashlib.blake2b(sample.tobytes(), digest_size=16).digest()
-        if digest != self._digest or not math.isfinite(self._run_start_s):
+        same = digest == self._digest and self._last is not None and np.array_equal(image_rgb, self._last)
+        self._last = image_rgb
+        if not same or not math.isfinite(self._run_start_s):
             self._digest, self._run_start_s, self._run_pose = digest, t_s, pose
             return None
         same_for_s = t_s - self._run_start_s
