@@ -469,3 +469,15 @@ def test_scaled_clock_runs_faster_than_real_time() -> None:
         assert ap.wait_until(lambda: ap.mode == "AUTO.LOITER", timeout_s=5.0)
         assert ap.time_s - sim0 > 3.0 * (time.monotonic() - wall0)
         assert ap.vehicle.height_m == pytest.approx(5.0, abs=0.3)
+
+
+def test_setpoint_problems_reports_bad_setpoints(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    c.setpoint(vx=2.0, yaw_rate=0.3)
+    c.setpoint(vx=math.nan, mask=MASK_VEL_ONLY | 1024 | 2048)  # NaN in a used field
+    c.setpoint(xyz=(math.nan, 0.0, 0.0))  # NaN in an ignored field: fine
+    c.setpoint(vx=9.0, vy=9.0)
+    problems = ap.setpoint_problems(max_horizontal_m_s=10.0, max_vertical_m_s=3.0, max_yaw_rate_rad_s=1.0)
+    assert len(problems) == 2
+    assert "non-finite ['vx']" in problems[0] and "over limit" in problems[1]
+    c.close()

@@ -276,6 +276,36 @@ class FakeAutopilot:
             raise TimeoutError(f"{len(matching())}/{count} {msg_type} within {timeout_s} s; got types {seen}")
         return matching()
 
+    def setpoint_problems(
+        self,
+        max_horizontal_m_s: float = math.inf,
+        max_vertical_m_s: float = math.inf,
+        max_yaw_rate_rad_s: float = math.inf,
+    ) -> list[str]:
+        """Every received SET_POSITION_TARGET_LOCAL_NED with a non-finite value in a field its
+        type_mask uses, or a velocity / yaw rate beyond the given limits (empty list = all good)."""
+        problems = []
+        for r in self.received_of("SET_POSITION_TARGET_LOCAL_NED"):
+            f, mask = r.fields, int(r.fields["type_mask"])
+            used = [
+                n
+                for bit, n in enumerate(("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz"))
+                if not mask >> bit & 1
+            ]
+            used += [n for bit, n in ((10, "yaw"), (11, "yaw_rate")) if not mask >> bit & 1]
+            bad = [n for n in used if not math.isfinite(float(f[n]))]
+            if bad:
+                problems.append(f"t={r.time_s:.2f} non-finite {bad}")
+                continue
+            vh = math.hypot(float(f["vx"]), float(f["vy"])) if "vx" in used and "vy" in used else 0.0
+            vz = abs(float(f["vz"])) if "vz" in used else 0.0
+            rate = abs(float(f["yaw_rate"])) if "yaw_rate" in used else 0.0
+            if vh > max_horizontal_m_s or vz > max_vertical_m_s or rate > max_yaw_rate_rad_s:
+                problems.append(
+                    f"t={r.time_s:.2f} over limit: v_xy {vh:.2f} v_z {vz:.2f} yaw_rate {rate:.2f}"
+                )
+        return problems
+
     # ================================================================ test helpers
     def set_mode(self, mode: str) -> bool:
         """Switch mode as if commanded (same rules as DO_SET_MODE): e.g. a pilot taking over."""
