@@ -126,3 +126,15 @@ def test_registry_errors_and_pixel() -> None:
     with pytest.raises(ValueError, match="needs a model"):
         make_backend("onnx", None)
     assert make_backend("pixel", None).name == "pixel"
+
+
+def test_speed_rewrites_apply_to_the_exported_graphs(backends: dict[str, InferenceBackend]) -> None:
+    import onnx
+
+    for name in ("onnx", "onnx-int8"):
+        graph = onnx.load(str(backends[name].frame_graph))  # type: ignore[attr-defined]
+        ops = [n.op_type for n in graph.graph.node]
+        assert ops.count("MultiHeadAttention") == 11  # 2 TPN blocks × 5 + the fusion block
+        assert "ConvTranspose" not in ops and "Softmax" not in ops
+    int8_ops = {n.op_type for n in onnx.load(str(backends["onnx-int8"].frame_graph)).graph.node}  # type: ignore[attr-defined]
+    assert "DynamicQuantizeLinear" in int8_ops or "MatMulInteger" in int8_ops

@@ -1,8 +1,9 @@
 """ONNX Runtime backend: fp32, or int8 by dynamic quantisation of the per-frame graph.
 
 The network is exported through ``tracker.model.export.export_onnx`` (a template graph and a
-per-frame graph that takes the cached template features as inputs), rewritten for speed (1×1
-``ConvTranspose`` → ``Conv``, same arithmetic) and, for int8, quantised with
+per-frame graph that takes the cached template features as inputs), rewritten for speed
+(``onnx_rewrite``: 1×1 ``ConvTranspose`` → ``Conv``, attention → ``MultiHeadAttention``; same
+arithmetic) and, for int8, quantised with
 ``onnxruntime.quantization.quantize_dynamic`` on the MatMul weights only: ORT's integer
 convolution (``ConvInteger``) measured several times slower than its fp32 convolution on these
 CPUs, so convolutions stay fp32. The template graph always stays fp32; it runs only at
@@ -22,9 +23,9 @@ from typing import Any
 import numpy as np
 import onnx
 import onnxruntime as ort
-from onnx import numpy_helper
 
 from tracker.runtime.backend import InferenceBackend, foreground_probability, ltrb_rows
+from tracker.runtime.onnx_rewrite import fuse_attention, rewrite_pointwise_deconv
 
 log = logging.getLogger(__name__)
 
@@ -45,75 +46,60 @@ def model_key(model: Any) -> str:
 
 
 def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path, Path]:
-    """Template and per-frame fp32 graphs for ``model``, exported once and cached."""
+    """Template graph and speed-rewritten per-frame graph for ``model`` (fp32), exported once.
+
+    Also leaves ``frame.base.onnx`` (deconvolutions rewritten, attention not yet fused) beside
+    them: int8 quantisation starts from it, since the quantiser cannot type the fused node.
+    """
     from tracker.model.export import export_onnx
 
     out = Path(cache_dir or DEFAULT_CACHE) / model_key(model)
-    tpath, fpath = out / "template.onnx", out / "frame.fast.onnx"
-    if tpath.is_file() and fpath.is_file():
-        return tpath, fpath
+    tpath, base, fast = out / "template.onnx", out / "frame.base.onnx", out / "frame.fast.onnx"
+    if tpath.is_file() and base.is_file() and fast.is_file():
+        return tpath, fast
     log.info("exporting ONNX graphs to %s", out)
     # A private folder, then atomic renames: concurrent exporters of one model cannot clash.
     tmp = out / f"raw-{os.getpid()}"
     raw_t, raw_f = export_onnx(model.eval(), tmp)
     graph = onnx.load(str(raw_f))
     rewrite_pointwise_deconv(graph)
-    onnx.save(graph, str(raw_f))
+    onnx.save(graph, str(tmp / base.name))
+    fuse_attention(graph)
+    onnx.save(graph, str(tmp / fast.name))
     os.replace(raw_t, tpath)
-    os.replace(raw_f, fpath)
+    os.replace(tmp / base.name, base)
+    os.replace(tmp / fast.name, fast)
+    raw_f.unlink()
     tmp.rmdir()
-    return tpath, fpath
+    return tpath, fast
 
 
-def rewrite_pointwise_deconv(model: onnx.ModelProto) -> int:
-    """Replace each 1×1, stride-1, unpadded ``ConvTranspose`` by the equal ``Conv``; returns the count.
-
-    ConvTranspose's weight is (in, out, 1, 1); the same map as a Conv needs (out, in, 1, 1). ORT
-    runs Conv through its blocked kernels, ConvTranspose through a slower generic path.
-    """
-    inits = {t.name: t for t in model.graph.initializer}
-    count = 0
-    for node in model.graph.node:
-        if node.op_type != "ConvTranspose" or node.input[1] not in inits:
-            continue
-        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
-        w = numpy_helper.to_array(inits[node.input[1]])
-        plain = (
-            w.shape[2:] == (1, 1)
-            and all(s == 1 for s in attrs.get("strides", [1, 1]))
-            and not any(attrs.get("pads", [0, 0, 0, 0]))
-            and attrs.get("group", 1) == 1
-            and not any(attrs.get("output_padding", [0, 0]))
-            and all(d == 1 for d in attrs.get("dilations", [1, 1]))
-        )
-        if not plain:
-            continue
-        name = f"{node.input[1]}__as_conv"
-        model.graph.initializer.append(
-            numpy_helper.from_array(np.ascontiguousarray(w.transpose(1, 0, 2, 3)), name)
-        )
-        node.op_type = "Conv"
-        node.input[1] = name
-        del node.attribute[:]
-        node.attribute.append(onnx.helper.make_attribute("kernel_shape", [1, 1]))
-        count += 1
-    used = {i for n in model.graph.node for i in n.input}
-    keep = [t for t in model.graph.initializer if t.name in used]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(keep)
-    return count
-
-
-def quantized_frame_graph(fp32_path: Path) -> Path:
-    """int8 version of the per-frame graph (dynamic quantisation of MatMul weights), cached beside it."""
+def quantized_frame_graph(fast_path: Path) -> Path:
+    """int8 per-frame graph (dynamic quantisation of MatMul weights, then attention fusion),
+    cached beside the fp32 one."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    qpath = fp32_path.with_name(fp32_path.stem + ".int8.onnx")
-    if not qpath.is_file():
-        log.info("quantising %s to int8", fp32_path.name)
-        tmp = qpath.with_suffix(f".{os.getpid()}.onnx")
-        quantize_dynamic(fp32_path, tmp, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"])
-        os.replace(tmp, qpath)
+    qpath = fast_path.with_name("frame.fast.int8.onnx")
+    if qpath.is_file():
+        return qpath
+    log.info("quantising %s to int8", fast_path.parent)
+    tmp = qpath.with_suffix(f".{os.getpid()}.onnx")
+    # The quantiser logs every skipped tensor at INFO on the root logger; keep that out of logs.
+    previous = logging.root.manager.disable
+    logging.disable(logging.INFO)
+    try:
+        quantize_dynamic(
+            fast_path.with_name("frame.base.onnx"),
+            tmp,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["MatMul"],
+        )
+    finally:
+        logging.disable(previous)
+    graph = onnx.load(str(tmp))
+    fuse_attention(graph)
+    onnx.save(graph, str(tmp))
+    os.replace(tmp, qpath)
     return qpath
 
 
