@@ -122,6 +122,7 @@ class FakeAutopilot:
         self.forwarding = self.personality.name == "arducopter" if forwarding is None else forwarding
         self._routes: dict[tuple[int, int], Address] = {}
         self._lock = threading.RLock()
+        self._rx_cond = threading.Condition(self._lock)
         self._rng = random.Random(seed)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((host, port))
@@ -269,12 +270,19 @@ class FakeAutopilot:
         Raises TimeoutError with what did arrive otherwise."""
 
         def matching() -> list[ReceivedMessage]:
-            return [m for m in self.received_of(msg_type) if where is None or where(m)]
+            return [m for m in self._received if m.msg_type == msg_type and (where is None or where(m))]
 
-        if not self.wait_until(lambda: len(matching()) >= count, timeout_s):
-            seen = sorted({m.msg_type for m in self.received})
-            raise TimeoutError(f"{len(matching())}/{count} {msg_type} within {timeout_s} s; got types {seen}")
-        return matching()
+        deadline = time.monotonic() + timeout_s
+        with self._rx_cond:  # woken by the receive thread on every message
+            while len(found := matching()) < count:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    seen = sorted({m.msg_type for m in self._received})
+                    raise TimeoutError(
+                        f"{len(found)}/{count} {msg_type} within {timeout_s} s; got types {seen}"
+                    )
+                self._rx_cond.wait(left)
+            return found
 
     def setpoint_problems(
         self,
@@ -553,6 +561,7 @@ class FakeAutopilot:
                 now, name, msg.get_msgId(), fields, msg.get_srcSystem(), msg.get_srcComponent(), addr
             )
             self._received.append(rec)
+            self._rx_cond.notify_all()
             self._routes[(rec.src_system, rec.src_component)] = addr
             if self.forwarding and len(self._peers) > 1:
                 self._route(msg, rec)
