@@ -93,10 +93,22 @@ def padding_mask(win: CropWindow, width: int, height: int) -> np.ndarray:
     return small.astype(bool)
 
 
+def _normalize_formula(crop: np.ndarray) -> np.ndarray:
+    x = crop.astype(np.float32) * (1.0 / 255.0)
+    return (x - IMAGENET_MEAN) / IMAGENET_STD
+
+
+# The formula applied to every uint8 value: a table lookup gives bit-identical output ~10× faster
+# (it runs on every search crop, 3 ms of arithmetic per frame otherwise).
+_NORMALIZE_LUT = _normalize_formula(np.arange(256, dtype=np.uint8)[:, None]).reshape(1, 256, 3)
+
+
 def normalize(crop: np.ndarray) -> np.ndarray:
     """uint8 H×W×3 RGB → float32 3×H×W, ImageNet-normalised."""
-    x = crop.astype(np.float32) * (1.0 / 255.0)
-    x = (x - IMAGENET_MEAN) / IMAGENET_STD
+    if crop.dtype == np.uint8 and crop.ndim == 3 and crop.shape[2] == 3:
+        x = cv2.LUT(crop, _NORMALIZE_LUT)
+    else:
+        x = _normalize_formula(crop)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
