@@ -60,6 +60,14 @@ def sample_crop(
     (out_size×out_size bool, True = padding). The mask keeps the reference implementation's
     right/bottom pad of one pixel more than needed.
     """
+    crop, win = crop_image(image, box, factor, out_size)
+    return crop, win, padding_mask(win, image.shape[1], image.shape[0])
+
+
+def crop_image(
+    image: np.ndarray, box: tuple[float, float, float, float], factor: float, out_size: int
+) -> tuple[np.ndarray, CropWindow]:
+    """:func:`sample_crop` without the padding mask (the tracker never needs it)."""
     win = crop_window(box, factor, out_size)
     s = win.resize_factor
     # dst pixel u samples src x = (u + 0.5)/s - 0.5 + x1: cv2.resize's bilinear convention.
@@ -74,8 +82,7 @@ def sample_crop(
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=(0, 0, 0),
     )
-    mask = padding_mask(win, image.shape[1], image.shape[0])
-    return crop, win, mask
+    return crop, win
 
 
 def padding_mask(win: CropWindow, width: int, height: int) -> np.ndarray:

@@ -25,7 +25,7 @@ import numpy as np
 from tracker.model.decode import grid_centers, hanning_window
 from tracker.runtime.backend import Feature, InferenceBackend
 from tracker.runtime.config import TrackerConfig
-from tracker.runtime.crops import clip_box, crop_window, map_back, normalize, sample_crop
+from tracker.runtime.crops import clip_box, crop_image, crop_window, map_back, normalize
 from tracker.types import Box, TrackResult, TrackState
 
 log = logging.getLogger(__name__)
@@ -229,14 +229,14 @@ class TSiamTPNTracker:
 
     # ----------------------------------------------------------------- network plumbing
     def _template(self, frame: np.ndarray, box: BoxT) -> _Slot:
-        crop, _, _ = sample_crop(frame, box, self.config.crops.template_factor, self.backend.template_size)
+        crop, _ = crop_image(frame, box, self.config.crops.template_factor, self.backend.template_size)
         return _Slot(crop=crop, feat=self.backend.encode_template(normalize(crop)))
 
     def _search(
         self, frame: np.ndarray, around: BoxT, factor: float, feats: list[Feature], hanning: float
     ) -> _Candidate:
         """Run the network on the crop around ``around``; the best box in image pixels, clipped."""
-        crop, win, _ = sample_crop(frame, around, factor, self.backend.search_size)
+        crop, win = crop_image(frame, around, factor, self.backend.search_size)
         score, ltrb = self.backend.track(normalize(crop), feats)
         score = np.asarray(score, dtype=np.float64)
         ltrb = np.asarray(ltrb, dtype=np.float64)
