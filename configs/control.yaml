@@ -29,7 +29,7 @@ control:
     min_confidence_scale: 0.1  # measurement noise is divided by max(confidence, this) [0.01, 1.0]
     border_sigma_scale: 5.0  # bearing noise multiplier along an axis where the box is cut by the image border [1.0, 100.0]
     gate_sigma: 4.0  # innovation gate: a measurement more than this many sigmas (Mahalanobis) away is rejected [1.0, 100.0]
-    reset_after_rejections: 8  # this many rejected but confident measurements in a row restart the filter on the newest [1, 1000]
+    reset_after_rejections: 8  # this many rejected (but confident) bearings, or ranges, in a row restart that filter on the newest [1, 1000]
   range:
     default_class: person  # target class when the observation names none
     # known sizes per class: {name: {axis, size_m, depth_m, size_rel_sigma}}

@@ -111,7 +111,7 @@ class FilterConfig:
     )
     reset_after_rejections: int = _opt(
         8,
-        "this many rejected but confident measurements in a row restart the filter on the newest",
+        "this many rejected (but confident) bearings, or ranges, in a row restart that filter on the newest",
         lo=1,
         hi=1000,
     )

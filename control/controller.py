@@ -78,6 +78,7 @@ class FollowController:
         self._last_estimate: Estimate | None = None
         self._last_command: FollowCommand | None = None
         self._obs_note = ""
+        self._attitude_problem: str | None = None
         # (t_s, north, east) of the vehicle's velocity (or our command when it is unknown), for the
         # range filter's known closing-speed input
         self._velocity_history: deque[tuple[float, float, float]] = deque(maxlen=256)
@@ -104,8 +105,10 @@ class FollowController:
     def add_attitude(self, sample: AttitudeSample) -> None:
         """Record an attitude sample (the daemon may feed every ATTITUDE message here)."""
         problem = self._attitude.add(sample)
-        if problem:
-            self._note(f"attitude sample refused: {problem}")
+        if problem != self._attitude_problem:  # log changes only: samples come at up to 50 Hz
+            if problem:
+                log.warning("control: attitude sample refused: %s", problem)
+            self._attitude_problem = problem
 
     def update(
         self, observation: TargetObservation | None, vehicle: VehicleState | None, now_s: float

@@ -63,6 +63,7 @@ class BearingRangeFilter:
         self._range: KalmanFilter | None = None
         self.t_s: float | None = None
         self.rejections_in_row = 0
+        self._range_rejections = 0
 
     @property
     def initialized(self) -> bool:
@@ -77,6 +78,7 @@ class BearingRangeFilter:
         self._range = None
         self.t_s = None
         self.rejections_in_row = 0
+        self._range_rejections = 0
 
     def _angle_r(
         self, elevation_rad: float, confidence: float, scale: tuple[float, float] = (1.0, 1.0)
@@ -98,6 +100,7 @@ class BearingRangeFilter:
         self._range = None
         self.t_s = t_s
         self.rejections_in_row = 0
+        self._range_rejections = 0
 
     def predict_to(self, t_s: float, closing_speed_m_s: float = 0.0) -> None:
         """Advance both filters to ``t_s`` (no-op for times at or before the filter's);
@@ -156,7 +159,9 @@ class BearingRangeFilter:
             return UpdateResult(False, 0.0, "range before bearing")
         self.predict_to(t_s, closing_speed_m_s)
         r = np.array([[max(sigma_m, 1e-3) ** 2]])
-        if self._range is None:
+        restart = self._range_rejections >= self._cfg.reset_after_rejections
+        if self._range is None or restart:
+            self._range_rejections = 0
             kf = KalmanFilter(dim_x=2, dim_z=1)
             # a new target is assumed to keep its distance at first (it moves with the vehicle)
             kf.x = np.array([range_m, closing_speed_m_s])
@@ -164,13 +169,15 @@ class BearingRangeFilter:
             kf.H = np.array([[1.0, 0.0]])
             kf.R = r
             self._range = kf
-            return UpdateResult(True, 0.0, "range started")
+            return UpdateResult(True, 0.0, "range filter restarted" if restart else "range started")
         kf = self._range
         y = range_m - float(kf.x[0])
         s = float((kf.H @ kf.P @ kf.H.T)[0, 0] + r[0, 0])
         d = abs(y) / math.sqrt(s)
         if d > self._cfg.gate_sigma:
+            self._range_rejections += 1
             return UpdateResult(False, d, f"range gated ({d:.1f} sigma)")
+        self._range_rejections = 0
         kf.update(np.array([range_m]), R=r)
         return UpdateResult(True, d)
 

@@ -155,3 +155,14 @@ def test_sigma_scale_trusts_a_cut_axis_less():
         kf.update_angles(2.0, before.azimuth_rad, before.elevation_rad + math.radians(1.0), 1.0, 0.0, scale)
         moved.append(kf.estimate_at(2.0).elevation_rad - before.elevation_rad)
     assert 0 < moved[1] < moved[0] / 4
+
+
+def test_range_filter_restarts_after_repeated_rejections():
+    kf = BearingRangeFilter(FilterConfig(reset_after_rejections=3))
+    kf.update_angles(0.0, 0.0, -0.6, 1.0)
+    for i in range(30):
+        kf.update_range(i / 30, 10.0, 0.3)
+    results = [kf.update_range(1.0 + i / 30, 25.0, 0.3) for i in range(4)]
+    assert [r.accepted for r in results] == [False, False, False, True]
+    assert results[3].reason == "range filter restarted"
+    assert kf.predicted_range()[0] == pytest.approx(25.0)
