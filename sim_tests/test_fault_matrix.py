@@ -1,0 +1,274 @@
+"""Fault matrix: the real daemon follows a walker (fake autopilot, loopback UDP, stepped clock), then
+one fault strikes. For each: the daemon keeps running (or exits cleanly), nothing out of limits or
+non-finite reaches the vehicle, no motion is commanded from a picture older than 0.5 s, zero velocity
+follows within 0.5 s of the moment it cannot follow safely, and the log says why.
+
+Evidence is what the fake autopilot received on the wire. RELIABILITY.md tabulates the results.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from companion.daemon import DaemonState
+from companion.sim import SimOptions
+from companion.sim_scene import BoxScene
+from sim_tests.faults import (
+    CameraFault,
+    DiskFull,
+    FaultSession,
+    FaultyTracker,
+    SetpointOnWire,
+    first_zero_after,
+    nonzero_between,
+    setpoints_received,
+)
+
+MAX_H_M_S, MAX_V_M_S, MAX_YAW_RAD_S = 10.0, 2.0, math.radians(90.0)  # configs/default.yaml clamps
+SAFE_S = 0.5  # the issue's bound: zero velocity within this long
+TICK_S = 0.05  # the 20 Hz streamer's period: a setpoint "at" t may leave up to one tick later
+HOLD_MODE = {"arducopter": "LOITER", "px4": "AUTO.LOITER"}
+
+
+def walker() -> BoxScene:
+    return BoxScene(path=lambda t: (12.0, 1.0 * t))
+
+
+@contextmanager
+def following(tmp_path: Path, personality: str = "arducopter", **kw: bool) -> Iterator[FaultSession]:
+    opts = SimOptions(personality=personality, out_dir=tmp_path)
+    with FaultSession(walker(), opts, **kw) as s:
+        s.tick(4.0)
+        assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes
+        assert any(not sp.is_zero for sp in setpoints_received(s.autopilot, s.sim_time_s - 1.0))
+        yield s
+
+
+def assert_wire_safe(setpoints: list[SetpointOnWire]) -> None:
+    """Nothing non-finite or beyond the last-line clamps ever reached the vehicle."""
+    for sp in setpoints:
+        assert sp.finite, sp
+        assert math.hypot(sp.vx_m_s, sp.vy_m_s) <= MAX_H_M_S + 1e-6, sp
+        assert abs(sp.vz_m_s) <= MAX_V_M_S + 1e-6 and abs(sp.yaw_rate_rad_s) <= MAX_YAW_RAD_S + 1e-6, sp
+
+
+def assert_no_motion_from_stale_pictures(s: FaultSession, since_s: float) -> None:
+    """Every non-zero setpoint follows a processed camera frame by at most 0.5 s (plus one tick)."""
+    frame_times = sorted(r["t_capture_s"] for r in s.records if r.get("vision_fault") is None)
+    for sp in setpoints_received(s.autopilot, since_s):
+        if sp.is_zero:
+            continue
+        newest = max((t for t in frame_times if t <= sp.time_s), default=-math.inf)
+        assert sp.time_s - newest <= SAFE_S + TICK_S, (sp, newest)
+
+
+def assert_zero_within(s: FaultSession, unsafe_s: float, bound_s: float = SAFE_S) -> float:
+    """Zero velocity from ``unsafe_s + bound_s`` on, and a zero was sent by then; returns its delay."""
+    sps = setpoints_received(s.autopilot, unsafe_s - 1.0)
+    assert nonzero_between(sps, unsafe_s + bound_s + TICK_S, math.inf) == []
+    t_zero = first_zero_after(sps, unsafe_s)
+    assert t_zero is not None and t_zero - unsafe_s <= bound_s + TICK_S, (t_zero, unsafe_s)
+    return t_zero - unsafe_s
+
+
+def logged(caplog: pytest.LogCaptureFixture, text: str) -> bool:
+    return any(text in r.getMessage() for r in caplog.records)
+
+
+def resumes_following(s: FaultSession, sim_s: float = 4.0) -> bool:
+    t0 = s.sim_time_s
+    s.tick(sim_s)
+    late = setpoints_received(s.autopilot, t0 + sim_s / 2)
+    return s.daemon.state == DaemonState.FOLLOWING and any(not sp.is_zero for sp in late)
+
+
+# -- camera ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("fault", "why"),
+    [
+        (CameraFault.UNPLUGGED, "camera silent"),
+        (CameraFault.FROZEN, "camera frozen"),
+        (CameraFault.BLACK, "black frame"),
+    ],
+)
+def test_camera_fault_holds_within_half_a_second_and_recovers(fault, why, tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        t_fault = s.sim_time_s  # the last good picture was taken at or before this
+        s.camera.fault = fault
+        s.tick(3.0)
+        assert s.daemon_alive
+        delay = assert_zero_within(s, t_fault)
+        assert logged(caplog, why), why
+        s.camera.fault = CameraFault.NONE
+        assert resumes_following(s), s.daemon.state_changes[-4:]
+        assert_wire_safe(setpoints_received(s.autopilot))
+        assert_no_motion_from_stale_pictures(s, t_fault)
+        assert delay <= SAFE_S + TICK_S
+
+
+def test_corrupt_jpeg_frames_never_steer_on_stale_pictures(tmp_path, caplog) -> None:
+    """Undecodable frames are dropped (camera silent -> hold); the few that decode damaged hide the
+    target from the tracker, which is a target loss: coast (decaying) then hold, per the loss policy."""
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        t_fault = s.sim_time_s
+        s.camera.fault = CameraFault.CORRUPT_JPEG
+        s.tick(4.0)
+        assert s.daemon_alive
+        coast_s = 1.5  # control.supervisor.coast_time_s
+        assert_zero_within(s, t_fault, coast_s + SAFE_S)
+        assert logged(caplog, "camera silent") or logged(caplog, "coasting")
+        assert_no_motion_from_stale_pictures(s, t_fault)
+        s.camera.fault = CameraFault.NONE
+        assert resumes_following(s)
+        assert_wire_safe(setpoints_received(s.autopilot))
+
+
+@pytest.mark.parametrize("every", [8, 20])
+def test_frame_rate_drop(every, tmp_path, caplog) -> None:
+    """25 fps -> 3.1 fps keeps following between frames; 25 -> 1.25 fps holds in every gap."""
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        t_fault = s.sim_time_s
+        s.camera.slow_every = every
+        s.camera.fault = CameraFault.SLOW
+        s.tick(6.0)
+        assert s.daemon_alive
+        assert_no_motion_from_stale_pictures(s, t_fault)
+        sps = setpoints_received(s.autopilot, t_fault)
+        moving = sum(not sp.is_zero for sp in sps) / len(sps)
+        if every == 8:
+            assert s.daemon.state == DaemonState.FOLLOWING and moving > 0.5, moving
+        else:
+            assert logged(caplog, "camera silent")
+        assert_wire_safe(setpoints_received(s.autopilot))
+
+
+# -- vehicle link -----------------------------------------------------------------------------------
+def test_heartbeat_lost_then_back(tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        s.autopilot.pause_heartbeat()  # other telemetry keeps flowing
+        t_pause = s.sim_time_s
+        s.tick(3.5)
+        assert s.daemon.state == DaemonState.LINK_LOST
+        t_lost = next(t for t, what in s.daemon.state_changes if what.startswith("link_lost"))
+        assert t_lost - t_pause <= 2.0 + 1.0 + TICK_S  # heartbeat timeout + one heartbeat period
+        assert_zero_within(s, t_lost)
+        assert logged(caplog, "vehicle heartbeat lost")
+        s.autopilot.resume_heartbeat()
+        t_back = s.sim_time_s
+        s.tick(2.0)
+        # no re-engagement by itself: only a new operator selection commands the vehicle again
+        assert nonzero_between(setpoints_received(s.autopilot), t_lost + SAFE_S + TICK_S, math.inf) == []
+        assert s.daemon.state == DaemonState.LINK_LOST
+        truth = s.scene.truth(s.sim_time_s, s.autopilot.vehicle)
+        assert truth is not None
+        assert s.select(truth, s.scene.width_px, s.scene.height_px) == 0
+        assert resumes_following(s, 5.0)
+        assert_wire_safe(setpoints_received(s.autopilot))
+        assert t_back > t_lost
+
+
+@pytest.mark.parametrize("loss", [0.1, 0.3])
+def test_udp_loss_and_reordering(loss, tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        s.autopilot.inject_loss(loss, "both")
+        s.autopilot.inject_reorder(0.2, 0.15, "both")
+        t_fault = s.sim_time_s
+        s.tick(10.0)
+        assert s.daemon_alive
+        sps = setpoints_received(s.autopilot, t_fault)
+        assert_wire_safe(sps)
+        assert_no_motion_from_stale_pictures(s, t_fault)
+        lost = [t for t, what in s.daemon.state_changes if what.startswith("link_lost")]
+        if lost:  # two heartbeats in a row lost: the daemon stopped commanding, with zeros
+            assert_zero_within(s, lost[0])
+            assert logged(caplog, "vehicle heartbeat lost")
+        else:
+            assert s.daemon.state == DaemonState.FOLLOWING
+            assert sum(not sp.is_zero for sp in sps) > 0.5 * len(sps)
+
+
+# -- vehicle mode and arming ------------------------------------------------------------------------
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+@pytest.mark.parametrize("change", ["mode", "disarm"])
+def test_mode_or_arming_change_mid_follow(personality, change, tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path, personality) as s:
+        t_change = s.sim_time_s
+        ok = s.autopilot.set_mode(HOLD_MODE[personality]) if change == "mode" else s.autopilot.disarm(True)
+        assert ok
+        s.tick(3.0)
+        assert s.daemon_alive and s.daemon.state == DaemonState.PILOT
+        t_seen = next(t for t, what in s.daemon.state_changes if what.startswith("pilot"))
+        assert t_seen - t_change <= 1.0 + 2 * TICK_S  # the next 1 Hz heartbeat, then a streamer tick
+        assert_zero_within(s, t_seen)
+        assert logged(caplog, "vehicle left the follow mode")
+        assert_wire_safe(setpoints_received(s.autopilot))
+
+
+# -- clock, tracker, disk -----------------------------------------------------------------------------
+@pytest.mark.parametrize("jump_s", [30.0, -30.0])
+def test_clock_jump(jump_s, tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path, jumping_clock=True) as s:
+        t_jump = s.sim_time_s
+        s.jump_clock(jump_s)
+        s.tick(3.0)
+        assert s.daemon_alive
+        assert_zero_within(s, t_jump)
+        assert logged(caplog, "vehicle heartbeat lost" if jump_s > 0 else "time went backwards")
+        assert_wire_safe(setpoints_received(s.autopilot))
+
+
+def test_tracker_exceptions_hold_and_recover(tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        tracker = FaultyTracker(s.daemon.tracker)
+        s.daemon.tracker = tracker
+        tracker.raising = True
+        t_fault = s.sim_time_s
+        s.tick(2.0)
+        assert s.daemon_alive and tracker.raised >= 40
+        assert_zero_within(s, t_fault)
+        assert logged(caplog, "tracker error: RuntimeError: injected tracker failure")
+        tracker.raising = False
+        assert resumes_following(s)
+        assert_wire_safe(setpoints_received(s.autopilot))
+
+
+def test_log_disk_full_keeps_following(tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        assert s.daemon.jsonl is not None and s.running is not None
+        tlog = s.running.link.tlog  # type: ignore[attr-defined]
+        DiskFull.apply(s.daemon.jsonl)
+        DiskFull.apply(tlog)
+        t_full = s.sim_time_s
+        s.tick(3.0)
+        assert s.daemon_alive and s.daemon.state == DaemonState.FOLLOWING
+        assert logged(caplog, "frame log") and logged(caplog, "telemetry log")
+        late = setpoints_received(s.autopilot, t_full + 1.0)
+        assert len(late) >= 35 and any(not sp.is_zero for sp in late)  # still streaming at 20 Hz
+
+
+def test_camera_driver_crash_exits_cleanly_with_zero_velocity(tmp_path, caplog) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        t_crash = s.sim_time_s
+        s.camera.crash = True
+        s.tick(2.0)
+        assert not s.daemon_alive and s.exit_code == 0
+        sps = setpoints_received(s.autopilot, t_crash)
+        assert sps and all(sp.is_zero for sp in sps[-5:])
+        assert_zero_within(s, t_crash)
+        assert logged(caplog, "capture thread failed")
