@@ -304,6 +304,7 @@ def test_request_message_and_message_interval(px4: FakeAutopilot) -> None:
     assert c.command(CMD_REQUEST_MESSAGE, 9999) == UNSUPPORTED
     assert c.command(CMD_SET_INTERVAL, 30, 40_000) == ACCEPTED  # ATTITUDE at 25 Hz
     assert c.command(CMD_SET_INTERVAL, 33, -1) == ACCEPTED  # GLOBAL_POSITION_INT off
+    assert c.command(CMD_SET_INTERVAL, 132, 100_000) == ACCEPTED  # DISTANCE_SENSOR (off by default) at 10 Hz
     c.drain()
     ap.advance(2.0)
     got = [m.get_type() for m in c.drain()]
@@ -311,14 +312,18 @@ def test_request_message_and_message_interval(px4: FakeAutopilot) -> None:
     assert got.count("GLOBAL_POSITION_INT") == 0
     assert 19 <= got.count("LOCAL_POSITION_NED") <= 21
     assert 2 <= got.count("HEARTBEAT") <= 3
+    assert 19 <= got.count("DISTANCE_SENSOR") <= 21
     c.close()
 
 
 def test_default_rates_and_telemetry_content(arducopter: FakeAutopilot) -> None:
     ap, c = arducopter, _client(arducopter)
     _hover(ap, c, alt_m=12.0)
+    assert c.command(CMD_SET_INTERVAL, 132, 200_000) == ACCEPTED  # rangefinder on
     c.stream(3.0, vx=3.0, yaw_rate=0.2)
     msgs = c.drain()
+    rangefinder = [m for m in msgs if m.get_type() == "DISTANCE_SENSOR"][-1]
+    assert rangefinder.current_distance == pytest.approx(1200, abs=5) and rangefinder.orientation == 25
     lpn = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
     gpi = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"][-1]
     att = [m for m in msgs if m.get_type() == "ATTITUDE"][-1]

@@ -26,13 +26,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m sim_tests.fake_autopilot", description=__doc__)
     ap.add_argument("--personality", choices=["arducopter", "px4"], default="arducopter")
     ap.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    ap.add_argument("--port", type=int, default=14555, help="UDP port to bind (0 = any free port)")
+    ap.add_argument("--port", type=int, default=14555, help="UDP port to bind (default 14555; 0 = any free port)")
     ap.add_argument(
         "--out",
         type=_address,
         action="append",
         help="HOST:PORT to send telemetry to from the start (repeatable; default: the SITL port "
-        "14550 for arducopter, 14540 for px4; 'none' is not needed: clients that send are learned)",
+        "14550 for arducopter, 14540 for px4); clients that send to us are answered in any case",
     )
     ap.add_argument("--no-out", action="store_true", help="send only to clients that have sent to us")
     ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")

@@ -132,6 +132,7 @@ ARDUCOPTER = Personality(
         "EXTENDED_SYS_STATE": 0.0,
         "HOME_POSITION": 0.0,
         "ATTITUDE_QUATERNION": 0.0,
+        "DISTANCE_SENSOR": 0.0,
     },
     home_lat_lon_alt=(-35.363261, 149.165230, 584.0),  # ArduPilot SITL's default home
     version=(4 << 24) | (6 << 16) | (0 << 8) | 255,
@@ -174,6 +175,7 @@ PX4 = Personality(
         "VFR_HUD": 4.0,
         "EXTENDED_SYS_STATE": 1.0,
         "HOME_POSITION": 0.5,
+        "DISTANCE_SENSOR": 0.0,
     },
     home_lat_lon_alt=(47.397742, 8.545594, 488.0),  # PX4 SITL's default home
     version=(1 << 24) | (15 << 16) | (0 << 8) | 255,

@@ -22,6 +22,7 @@ CAP_BASE = (
     1 | 2 | 4 | 8 | 128 | 256 | 8192
 )  # mission/param float+int, COMMAND_INT, local+global setpoints, MAVLink 2
 CAP_PARAM_C_CAST, CAP_PARAM_BYTEWISE = 131072, 4096
+RANGEFINDER_MIN_CM, RANGEFINDER_MAX_CM, ORIENTATION_DOWN = 20, 4000, 25
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,7 @@ class TelemetryBuilder:
             "EXTENDED_SYS_STATE": self.extended_sys_state,
             "HOME_POSITION": self.home_position,
             "AUTOPILOT_VERSION": self.autopilot_version,
+            "DISTANCE_SENSOR": self.distance_sensor,
         }
 
     @property
@@ -185,6 +187,15 @@ class TelemetryBuilder:
             0.0,
             0.0,
             boot_ms * 1000,
+        )
+
+    def distance_sensor(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+        """A downward rangefinder (0.2-40 m) reading the slant range along the tilted body z axis."""
+        tilt = math.cos(s.roll_rad) * math.cos(s.pitch_rad)
+        slant_cm = round(100 * s.height_m / max(tilt, 0.1))
+        reading = min(max(slant_cm, RANGEFINDER_MIN_CM), RANGEFINDER_MAX_CM + 1)  # max+1 = out of range
+        return self.mav.distance_sensor_encode(
+            boot_ms, RANGEFINDER_MIN_CM, RANGEFINDER_MAX_CM, reading, 0, 0, ORIENTATION_DOWN, 0
         )
 
     def autopilot_version(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
