@@ -1,0 +1,131 @@
+"""Frame sources, the one-slot mailbox and the capture thread (bad frames, end of file, reconnects)."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import cv2
+import numpy as np
+
+from companion.frames import (
+    CaptureThread,
+    Frame,
+    ImageFolderReader,
+    Mailbox,
+    OpenCVReader,
+    RawFrame,
+    make_reader,
+)
+
+
+def frame(i: int) -> Frame:
+    return Frame(np.zeros((32, 32, 3), np.uint8), float(i), i)
+
+
+def test_mailbox_keeps_only_the_newest_frame() -> None:
+    box = Mailbox()
+    for i in range(3):
+        box.put(frame(i))
+    got = box.get(0.01)
+    assert got is not None and got.index == 2
+    assert box.dropped == 2
+    assert box.get(0.01) is None
+    box.close()
+    assert box.get(1.0) is None and box.closed
+
+
+def write_images(folder, n: int) -> None:
+    folder.mkdir()
+    for i in range(n):
+        img = np.full((48, 64, 3), 20 * i, np.uint8)
+        cv2.imwrite(str(folder / f"{i:04d}.png"), img)
+
+
+def test_folder_in_lockstep_skips_and_counts_corrupt_files(tmp_path) -> None:
+    folder = tmp_path / "img"
+    write_images(folder, 5)
+    (folder / "0002b.jpg").write_bytes(b"not a jpeg")
+    assert isinstance(make_reader(str(folder)), ImageFolderReader)
+    box = Mailbox()
+    cap = CaptureThread(make_reader(str(folder)), box, lockstep=True)
+    cap.start()
+    got = []
+    while (f := box.get(1.0)) is not None:
+        got.append(f)
+    cap.join(2.0)
+    assert [f.index for f in got] == [0, 1, 2, 3, 4]
+    assert cap.stats.bad == 1 and cap.stats.ended
+    assert all(a.t_capture_s <= b.t_capture_s for a, b in itertools.pairwise(got))
+    assert got[3].image_rgb[0, 0, 0] == 60  # RGB, in order, the corrupt one skipped
+
+
+def test_video_file_is_read_to_its_end(tmp_path) -> None:
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for i in range(6):
+        writer.write(np.full((48, 64, 3), 30 * i, np.uint8))
+    writer.release()
+    reader = make_reader(str(path))
+    assert isinstance(reader, OpenCVReader) and not reader.live
+    box = Mailbox()
+    cap = CaptureThread(reader, box, lockstep=True)
+    cap.start()
+    n = 0
+    while box.get(1.0) is not None:
+        n += 1
+    cap.join(2.0)
+    assert n == 6 and cap.stats.ended
+
+
+def test_missing_camera_is_retried_with_backoff_until_stopped() -> None:
+    reader = OpenCVReader("/dev/video-does-not-exist")
+    assert reader.live
+    cap = CaptureThread(reader, Mailbox(), reconnect_initial_s=0.01, reconnect_max_s=0.04)
+    cap.start()
+    time.sleep(0.5)
+    assert cap.is_alive() and cap.stats.reconnects >= 4
+    cap.stop()
+    cap.join(2.0)
+    assert not cap.is_alive()
+
+
+class FlakyCamera:
+    """A live camera that returns empty reads for a while, then drops out, then comes back."""
+
+    live = True
+
+    def __init__(self) -> None:
+        self.reads = 0
+        self.opens = 0
+
+    def open(self) -> None:
+        self.opens += 1
+        if self.opens == 2:
+            raise OSError("unplugged")
+
+    def read(self) -> RawFrame:
+        self.reads += 1
+        if self.reads > 200:
+            raise EOFError("test over")
+        if self.reads % 4 == 0:
+            return RawFrame(np.zeros((0, 0, 3), np.uint8))  # empty frame
+        if 40 <= self.reads < 75:
+            return RawFrame(None)  # the camera stopped delivering
+        return RawFrame(np.zeros((24, 24, 3), np.uint8))
+
+    def close(self) -> None:
+        pass
+
+
+def test_empty_frames_counted_and_silent_camera_reopened() -> None:
+    cam = FlakyCamera()
+    box = Mailbox()
+    cap = CaptureThread(cam, box, lockstep=True, reconnect_initial_s=0.01)
+    cap.start()
+    while box.get(1.0) is not None:
+        pass
+    cap.join(2.0)
+    assert cap.stats.bad >= 35 + 40
+    assert cam.opens >= 3 and cap.stats.reconnects >= 1  # reopened after 30 bad reads; one open failed
+    assert cap.stats.captured > 100

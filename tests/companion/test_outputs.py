@@ -1,0 +1,58 @@
+"""Run outputs: the per-frame JSONL, the annotated video, the .tlog, and ``companion report`` plots."""
+
+from __future__ import annotations
+
+import cv2
+from pymavlink import mavutil
+
+from companion.cli import main
+from companion.logs import read_jsonl
+from companion.sim import SimOptions, SimSession
+from companion.sim_scene import BoxScene
+
+
+def test_jsonl_video_tlog_and_report(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    scene = BoxScene(path=lambda t: (12.0, 1.0 * t))
+    with SimSession(scene, SimOptions(out_dir=out, video=True)) as s:
+        s.run_for(4.0)
+        frames = s.daemon.frames_processed
+    recs = read_jsonl(out / "frames.jsonl")
+    assert len(recs) == frames >= 90
+    last = recs[-1]
+    for key in (
+        "t_capture_s",
+        "box",
+        "confidence",
+        "daemon_state",
+        "follow_state",
+        "setpoint",
+        "sent",
+        "brg_deg",
+        "range_m",
+        "vehicle",
+        "control",
+    ):
+        assert key in last, key
+    assert last["daemon_state"] == "following" and last["follow_state"] == "tracking"
+
+    video = cv2.VideoCapture(str(out / "annotated.mp4"))
+    n = 0
+    while video.read()[0]:
+        n += 1
+    assert n == frames
+
+    tlog = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
+    kinds: dict[tuple[str, int], int] = {}
+    while (m := tlog.recv_match()) is not None:
+        key = (m.get_type(), m.get_srcComponent())
+        kinds[key] = kinds.get(key, 0) + 1
+    assert kinds[("HEARTBEAT", 191)] >= 1 and kinds[("HEARTBEAT", 1)] >= 1  # ours and the vehicle's
+    assert kinds[("SET_POSITION_TARGET_LOCAL_NED", 191)] >= 40
+    assert kinds[("ATTITUDE", 1)] >= 40
+
+    assert main(["report", str(out / "frames.jsonl")]) == 0
+    for name in ("setpoints.png", "tracking.png", "latency.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.shape[0] > 200, name
+    assert "setpoints.png" in capsys.readouterr().out
