@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -485,4 +486,16 @@ def test_setpoint_problems_reports_bad_setpoints(arducopter: FakeAutopilot) -> N
     problems = ap.setpoint_problems(max_horizontal_m_s=10.0, max_vertical_m_s=3.0, max_yaw_rate_rad_s=1.0)
     assert len(problems) == 2
     assert "non-finite ['vx']" in problems[0] and "over limit" in problems[1]
+    c.close()
+
+
+def test_garbage_packets_do_not_break_the_link(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for n in (1, 7, 300):
+        junk.sendto(os.urandom(n), ap.address)
+    junk.sendto(b"\xfd\x09\x00\x00" + os.urandom(20), ap.address)  # a MAVLink 2 start, bad CRC
+    junk.close()
+    time.sleep(0.1)
+    assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
     c.close()

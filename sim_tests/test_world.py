@@ -234,3 +234,11 @@ def test_render_time_full_hd_720p() -> None:
     assert frame.image_rgb.shape == (720, 1280, 3) and frame.truth.visible
     # ~10 ms on an idle core; the bound is loose because the test machine's 2 cores are shared
     assert float(np.median(times)) < 0.1
+
+
+def test_non_finite_pose_is_a_clear_error() -> None:
+    world = World(_standing(10.0, 0.0), ground=SMALL_GROUND)
+    with pytest.raises(ValueError, match="non-finite"):
+        world.render(0.0, DronePose((math.nan, 0.0, -5.0)), LEVEL)
+    with pytest.raises(ValueError, match="non-finite"):
+        world.render(math.inf, _eye_level(), LEVEL)

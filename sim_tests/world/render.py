@@ -156,6 +156,20 @@ class World:
         gimbal_pitch_deg: float = 0.0,
         gimbal_yaw_deg: float = 0.0,
     ) -> RenderedFrame:
+        values = (
+            t_s,
+            *drone.position_ned_m,
+            drone.roll_rad,
+            drone.pitch_rad,
+            drone.yaw_rad,
+            gimbal_pitch_deg,
+            gimbal_yaw_deg,
+        )
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(
+                f"cannot render a non-finite pose/time: t={t_s} {drone} "
+                f"gimbal {gimbal_pitch_deg}, {gimbal_yaw_deg}"
+            )
         cam = rig.pose(drone, gimbal_pitch_deg, gimbal_yaw_deg)
         k = cam.intrinsics
         img = self._ground(cam)
