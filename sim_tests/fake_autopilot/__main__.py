@@ -26,7 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m sim_tests.fake_autopilot", description=__doc__)
     ap.add_argument("--personality", choices=["arducopter", "px4"], default="arducopter")
     ap.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    ap.add_argument("--port", type=int, default=14555, help="UDP port to bind (default 14555; 0 = any free port)")
+    ap.add_argument(
+        "--port", type=int, default=14555, help="UDP port to bind (default 14555; 0 = any free port)"
+    )
     ap.add_argument(
         "--out",
         type=_address,
