@@ -3,6 +3,9 @@
 Each limiter keeps the last output and its rate. Per tick it picks the acceleration that would
 reach the target without overshoot under the jerk limit, moves the acceleration toward it by at
 most ``jerk * dt``, caps it, and integrates; it lands on the target once that fits every limit.
+Speed bounds are hard: when momentum would carry the output past one (a new target arriving while
+still accelerating toward the bound), the tick that lands on the bound brakes harder than the jerk
+limit.
 """
 
 from __future__ import annotations
