@@ -8,6 +8,7 @@ import pytest
 from companion.daemon import DaemonState
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
+from companion.trackers import OracleTracker
 from sim_tests.fake_autopilot import ReceivedMessage
 
 
@@ -68,3 +69,29 @@ def test_px4_prestreams_zero_setpoints_before_asking_for_offboard(tmp_path) -> N
         before = setpoints(ap)
         before = [m for m in before if m.time_s < first_request_s]
         assert len(before) >= 15 and all(is_zero(m) for m in before)  # about 1 s at 20 Hz
+
+
+class BrokenTracker(OracleTracker):
+    """The oracle until frame ``fail_at``, then an exception (a crashing network)."""
+
+    def __init__(self, fail_at: int) -> None:
+        super().__init__()
+        self.fail_at = fail_at
+
+    def track(self, frame):  # type: ignore[no-untyped-def]
+        if frame.index >= self.fail_at:
+            raise RuntimeError("inference failed")
+        return super().track(frame)
+
+
+def test_tracker_error_holds_with_zero_velocity(tmp_path) -> None:
+    opts = SimOptions(personality="arducopter", out_dir=tmp_path)
+    session = SimSession(walker_scene(), opts, tracker=BrokenTracker(fail_at=150))
+    with session:
+        session.run_for(7.0)  # frame 150 is at about 7 s
+        t_fail = next(r["t_s"] for r in session.records if r.get("tracker_state") == "error")
+        session.run_for(2.0)
+        assert session.daemon.state == DaemonState.FOLLOWING  # still in charge, holding
+        after = setpoints(session.autopilot, t_fail + 0.1)
+    assert len(after) >= 30 and all(is_zero(m) for m in after)
+    assert session.exit_code == 0
