@@ -1,11 +1,12 @@
 # The project's default model, trained on ../shared/train only (never on ../shared/clips).
-# MobileNetV2 ImageNet backbone, frozen while the rest learns; a curriculum at 256/64 crops first
-# (7.2 vs 4.3 samples/s at 320/80 on 2 cores, batch 8, bf16), then 320/80 as used at run time.
+# MobileNetV2 ImageNet backbone, frozen (the data are far too few to fine-tune it); a curriculum at
+# 256/64 crops first (7.2 vs 4.3 samples/s at 320/80 on 2 idle cores, batch 8, bf16), then 320/80 as
+# used at run time. The schedule is sized for the ~2.5 h this session's shared CPUs allow.
 name: local-mnv2
 model: configs/tsiamtpn.yaml
 model_overrides:
   backbone: {name: mobilenet_v2, pretrained: imagenet}
-epochs: 60
+epochs: 20
 samples_per_epoch: 2000
 data:
   sampler: trident_pro
@@ -29,17 +30,16 @@ val:
       cache: runs/cache
       include: [person9, S1001, BMX3, Bolt]
   samples: 256
-  every_epochs: 3
+  every_epochs: 2
   batch_size: 16
 phases:
   - {start_epoch: 0, template_size: 64, search_size: 256, batch_size: 16, freeze_backbone: true}
-  - {start_epoch: 12, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: true}
-  - {start_epoch: 40, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: false}
+  - {start_epoch: 6, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: true}
 optim:
   lr: 2.0e-4
   backbone_lr_scale: 0.1
   weight_decay: 1.0e-5
-  lr_drop_epoch: 50
+  lr_drop_epoch: 8
   lr_drop_gamma: 0.1
   grad_clip: 0.1
 runtime:

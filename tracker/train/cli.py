@@ -34,7 +34,7 @@ def run_train(args: argparse.Namespace) -> int:
         return 2
     trainer = Trainer(cfg, out_dir=args.out, resume=args.resume)
     losses = trainer.run(max_steps=args.max_steps)
-    if losses:
+    if losses and trainer.is_main:
         log.info(
             "%d steps this run, last loss %.4f; %d samples in total",
             len(losses),

@@ -169,6 +169,7 @@ class Trainer:
         self.global_step = 0
         self.samples_seen = 0
         self.train_seconds = 0.0
+        self.wall_seconds = 0.0
         self.best_val_iou = -math.inf
         self._phase: PhaseConfig | None = None
         self._forward: nn.Module | None = None
@@ -182,6 +183,8 @@ class Trainer:
         self.k = k
         if self.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
+            # `kill -TERM $(cat <out>/train.pid)` checkpoints and stops the run.
+            (self.out_dir / "train.pid").write_text(f"{os.getpid()}\n")
             with open(self.out_dir / "config.yaml", "w") as f:
                 yaml.safe_dump(config_to_dict(cfg), f, sort_keys=False)
         restored = self.load_checkpoint(self.out_dir / CHECKPOINT) if resume else False
@@ -337,6 +340,7 @@ class Trainer:
             "global_step": self.global_step,
             "samples_seen": self.samples_seen,
             "train_seconds": self.train_seconds,
+            "wall_seconds": self.wall_seconds,
             "best_val_iou": self.best_val_iou,
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
@@ -373,12 +377,16 @@ class Trainer:
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        # The schedule is the config's: a preset edited between runs moves the LR drop of a resumed run.
+        self.scheduler.step_size = self.cfg.optim.lr_drop_epoch
+        self.scheduler.gamma = self.cfg.optim.lr_drop_gamma
         self.scaler.load_state_dict(state["scaler"])
         self.epoch = int(state["epoch"])
         self.step_in_epoch = int(state["step_in_epoch"])
         self.global_step = int(state["global_step"])
         self.samples_seen = int(state["samples_seen"])
         self.train_seconds = float(state["train_seconds"])
+        self.wall_seconds = float(state.get("wall_seconds", state["train_seconds"]))
         self.best_val_iou = float(state["best_val_iou"])
         torch.set_rng_state(state["torch_rng"].cpu())
         if state["cuda_rng"] and torch.cuda.is_available():
@@ -402,7 +410,11 @@ class Trainer:
         return math.ceil(self.cfg.samples_per_epoch / (phase.batch_size * self.world))
 
     def _total_samples(self) -> int:
-        return self.cfg.epochs * self.cfg.samples_per_epoch
+        """Samples of the whole schedule (steps round each epoch up to whole batches)."""
+        return sum(
+            self._steps_in_epoch(p) * p.batch_size * self.world
+            for p in (self.cfg.phase_at(e) for e in range(self.cfg.epochs))
+        )
 
     def run(self, max_steps: int | None = None) -> list[float]:
         """Train until the last epoch, ``max_steps`` more steps, or SIGTERM/SIGINT (checkpointed).
@@ -416,6 +428,7 @@ class Trainer:
                 old_handlers[sig] = signal.signal(sig, self._on_signal)
         losses: list[float] = []
         last_ckpt = time.monotonic()
+        wall_mark = time.monotonic()
         bar = tqdm(
             total=self._total_samples(),
             initial=min(self.samples_seen, self._total_samples()),
@@ -454,7 +467,10 @@ class Trainer:
                     self.step_in_epoch += 1
                     self.global_step += 1
                     self.samples_seen += n
-                    self.train_seconds += time.monotonic() - t0
+                    now = time.monotonic()
+                    self.train_seconds += now - t0  # the step alone
+                    self.wall_seconds += now - wall_mark  # with data waits, validation, checkpoints
+                    wall_mark = now
                     window_n += n
                     bar.update(n)
                     if self.global_step % cfg.output.log_every_steps == 0 or self.step_in_epoch == steps:

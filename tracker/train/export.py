@@ -1,0 +1,187 @@
+"""Export a training checkpoint to shipped weights (fp16 safetensors) and write its model card.
+
+    python -m tracker.train.export runs/local-mnv2/best.pt --name tsiamtpn-mnv2-local \
+        [--eval-table eval.md] [--notes notes.md]
+
+The card records data, samples seen, wall time, hardware, throughput, held-out validation and the
+SHA-256 that ``tracker.model.weights.load_default_model`` checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import platform
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tracker.model import build_model, model_config_from_dict
+from tracker.model.weights import WEIGHTS_DIR, save_weights
+
+log = logging.getLogger(__name__)
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def load_checkpoint_model(path: Path) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The model of a training checkpoint (its own config, no ImageNet reload) and the raw state."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    mcfg = dict(state["model_config"])
+    mcfg["backbone"] = {**mcfg["backbone"], "pretrained": None}
+    model = build_model(model_config_from_dict(mcfg))
+    model.load_state_dict(state["model"])
+    return model.eval(), state
+
+
+def _phase_rates(rows: list[dict[str, str]], cfg: dict[str, Any]) -> list[str]:
+    """Median logged samples/s per curriculum phase."""
+    out = []
+    phases = cfg["phases"]
+    for i, ph in enumerate(phases):
+        end = phases[i + 1]["start_epoch"] if i + 1 < len(phases) else 10**9
+        rates = sorted(float(r["samples_per_s"]) for r in rows if ph["start_epoch"] <= int(r["epoch"]) < end)
+        if rates:
+            out.append(
+                f"| {ph['start_epoch']} | {ph['template_size']}/{ph['search_size']} | {ph['batch_size']} | "
+                f"{'frozen' if ph['freeze_backbone'] else 'trained'} | {rates[len(rates) // 2]:.2f} |"
+            )
+    return out
+
+
+def model_card(
+    name: str,
+    sha256: str,
+    size_bytes: int,
+    ckpt: Path,
+    state: dict[str, Any],
+    n_params: int,
+    eval_table: str | None,
+    notes: str | None,
+) -> str:
+    cfg = state["config"]
+    mcfg = state["model_config"]
+    run_dir = ckpt.parent
+    train_rows = _read_csv(run_dir / "train.csv")
+    val_rows = _read_csv(run_dir / "val.csv")
+    threads = cfg["runtime"]["threads"] or torch.get_num_threads()
+    datasets = "\n".join(
+        f"  - `{d['kind']}` `{d['root']}` ratio {d['ratio']}"
+        + (f", excluding {', '.join(d['exclude'])}" if d["exclude"] else "")
+        for d in cfg["data"]["datasets"]
+    )
+    held_out = ", ".join(n for d in cfg["val"]["datasets"] for n in (d["include"] or [])) or "none"
+    lines = [
+        f"# {name}",
+        "",
+        f"T-SiamTPN ({mcfg['fusion']['kind']} fusion, {mcfg['fusion']['num_templates']} templates, "
+        f"{mcfg['tpn']['blocks']} TPN blocks) with a `{mcfg['backbone']['name']}` backbone, "
+        f"{n_params:,} parameters, crops {mcfg['template_size']}/{mcfg['search_size']}.",
+        "",
+        f"- File: `{name}.safetensors`, fp16, {size_bytes / 1e6:.1f} MB",
+        f"- SHA-256: {sha256}",
+        f"- Checkpoint: `{ckpt}` (epoch {state['epoch']}, step {state['global_step']})",
+        "",
+        "## Training",
+        "",
+        f"- Preset: `{cfg['name']}`; sampler `{cfg['data']['sampler']}` (gap {cfg['data']['max_gap']}); "
+        f"AdamW lr {cfg['optim']['lr']:g} (backbone ×{cfg['optim']['backbone_lr_scale']:g}), "
+        f"weight decay {cfg['optim']['weight_decay']:g}, grad clip {cfg['optim']['grad_clip']:g}, "
+        f"AMP {cfg['runtime']['amp']}.",
+        "- Data (never `../shared/clips`, the evaluation set):",
+        datasets,
+        f"- Held out for validation: {held_out}",
+        f"- Samples seen: {state['samples_seen']:,}",
+        f"- Wall time: {state.get('wall_seconds', state['train_seconds']) / 3600:.2f} h "
+        f"({state['train_seconds'] / 3600:.2f} h in optimisation steps)",
+        f"- Hardware: {cpu_name()}, {threads} torch threads + {cfg['runtime']['num_workers']} data "
+        "worker(s), "
+        "shared with other jobs (load average 5–10 on 2 cores during the run), no GPU",
+        "",
+        "Throughput (median of logged windows, samples/s):",
+        "",
+        "| from epoch | template/search | batch | backbone | samples/s |",
+        "| ---: | --- | ---: | --- | ---: |",
+        *_phase_rates(train_rows, cfg),
+        "",
+        "## Held-out validation (training-sequence hold-out, crops as in training)",
+        "",
+        "| epoch | samples | loss | mean IoU of top box | IoU > 0.5 |",
+        "| ---: | ---: | ---: | ---: | ---: |",
+        *(
+            f"| {r['epoch']} | {int(r['samples']):,} | {float(r['loss']):.3f} | {float(r['iou']):.3f} | "
+            f"{float(r['sr50']):.3f} |"
+            for r in val_rows
+        ),
+        "",
+        "## Evaluation on `../shared/clips`",
+        "",
+        eval_table.strip() if eval_table else "Not measured for this file yet.",
+        "",
+    ]
+    if notes:
+        lines += ["## Notes", "", notes.strip(), ""]
+    return "\n".join(lines)
+
+
+def export(
+    ckpt: Path,
+    name: str,
+    out_dir: Path = WEIGHTS_DIR,
+    eval_table: str | None = None,
+    notes: str | None = None,
+) -> tuple[Path, str]:
+    """Write ``<out_dir>/<name>.safetensors`` (fp16) and ``<name>.md``; returns (path, SHA-256)."""
+    model, state = load_checkpoint_model(ckpt)
+    path = out_dir / f"{name}.safetensors"
+    sha = save_weights(
+        model,  # type: ignore[arg-type]
+        path,
+        dtype=torch.float16,
+        extra={"samples_seen": str(state["samples_seen"]), "checkpoint": str(ckpt)},
+    )
+    n_params = sum(p.numel() for p in model.parameters())
+    card = model_card(name, sha, path.stat().st_size, ckpt, state, n_params, eval_table, notes)
+    path.with_suffix(".md").write_text(card, encoding="utf-8")
+    log.info("wrote %s (%.1f MB, SHA-256 %s) and its card", path, path.stat().st_size / 1e6, sha)
+    return path, sha
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Export a training checkpoint to fp16 safetensors + card.")
+    parser.add_argument("checkpoint", type=Path, help="e.g. runs/local-mnv2/best.pt")
+    parser.add_argument("--name", required=True, help="weights name, e.g. tsiamtpn-mnv2-local")
+    parser.add_argument("--out-dir", type=Path, default=WEIGHTS_DIR)
+    parser.add_argument("--eval-table", type=Path, default=None, help="markdown table for the card")
+    parser.add_argument("--notes", type=Path, default=None, help="markdown notes for the card")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO)
+    export(
+        args.checkpoint,
+        args.name,
+        args.out_dir,
+        args.eval_table.read_text() if args.eval_table else None,
+        args.notes.read_text() if args.notes else None,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
