@@ -27,7 +27,11 @@ PX4_HOLD = (4 << 16) | (3 << 24)
 
 
 class Client:
-    """A companion computer (sysid 1, compid 191) talking to the fake over UDP."""
+    """A companion computer (sysid 1, compid 191) talking to the fake over UDP.
+
+    Everything it receives goes to ``inbox`` as the simulation runs (so a stepped burst cannot
+    overflow the socket buffer); ``drain()`` hands the inbox over.
+    """
 
     def __init__(self, ap: FakeAutopilot) -> None:
         self.ap = ap
@@ -36,28 +40,36 @@ class Client:
         )
         self.conn.mav.heartbeat_send(18, 8, 0, 0, 4)
         self.ap.wait_received("HEARTBEAT")
-        self.before_ack: list = []
+        self.inbox: list = []
 
     def close(self) -> None:
         self.conn.close()
 
-    def drain(self) -> list:
-        out = []
+    def _pull(self) -> None:
         while (m := self.conn.recv_match(blocking=False)) is not None:
-            out.append(m)
+            self.inbox.append(m)
+
+    def drain(self) -> list:
+        self._pull()
+        out, self.inbox = self.inbox, []
         return out
+
+    def run(self, seconds: float) -> None:
+        """Advance the stepped simulation, collecting what arrives."""
+        for _ in range(round(seconds / 0.25)):
+            self.ap.advance(0.25)
+            self._pull()
 
     def command(self, command: int, *params: float) -> int:
         """COMMAND_LONG; returns the ACK result after checking it is addressed to us."""
-        self.drain()
+        self._pull()
         p = [*params] + [0.0] * (7 - len(params))
         self.conn.mav.command_long_send(1, 1, command, 0, *p)
         deadline = time.monotonic() + 3.0
-        self.before_ack = []
         while time.monotonic() < deadline:
             ack = self.conn.recv_match(blocking=True, timeout=0.5)
             if ack is not None and ack.get_type() != "COMMAND_ACK":
-                self.before_ack.append(ack)
+                self.inbox.append(ack)
             elif ack is not None and ack.command == command:
                 assert (ack.target_system, ack.target_component) == (1, 191)
                 return int(ack.result)
@@ -86,6 +98,7 @@ class Client:
         for _ in range(round(seconds * rate_hz)):
             self.setpoint(**kw)
             self.ap.advance(1.0 / rate_hz)
+            self._pull()
 
 
 @pytest.fixture
@@ -122,8 +135,8 @@ def test_arducopter_guided_arm_takeoff_and_acks(arducopter: FakeAutopilot) -> No
     assert c.command(CMD_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == FAILED  # not armed
     assert c.command(CMD_SET_MODE, 1, 99) == UNSUPPORTED  # no such mode
     assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
-    ap.advance(1.1)
-    hb = c.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+    c.run(1.25)
+    hb = [m for m in c.drain() if m.get_type() == "HEARTBEAT"][-1]
     assert hb.custom_mode == 4 and hb.autopilot == 3 and hb.type == 2
     assert c.command(CMD_ARM, 1) == ACCEPTED
     assert c.command(CMD_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == ACCEPTED
@@ -132,7 +145,7 @@ def test_arducopter_guided_arm_takeoff_and_acks(arducopter: FakeAutopilot) -> No
     assert v.height_m == pytest.approx(5.0, abs=0.3)
     assert v.ground_speed_m_s < 0.1
     c.drain()
-    ap.advance(1.1)
+    c.run(1.25)
     hb = [m for m in c.drain() if m.get_type() == "HEARTBEAT"][-1]
     assert hb.base_mode & 128  # armed flag
     assert c.command(CMD_SET_MODE, 1, 9) == ACCEPTED  # LAND
@@ -267,11 +280,11 @@ def test_px4_offboard_needs_stream_and_falls_back_to_hold(px4: FakeAutopilot) ->
     assert c.command(CMD_SET_MODE, 1, 6, 0) == ACCEPTED
     c.stream(2.0, vx=2.0)
     assert ap.mode == "OFFBOARD" and _speed(ap) == pytest.approx(2.0, abs=0.05)
-    ap.advance(0.9)
+    c.run(0.75)  # the last setpoint is now 0.85 s old
     assert ap.mode == "OFFBOARD"
-    ap.advance(0.3)  # COM_OF_LOSS_T = 1 s after the last setpoint
+    c.run(0.25)  # COM_OF_LOSS_T = 1 s after the last setpoint
     assert ap.mode == "AUTO.LOITER"
-    ap.advance(2.5)
+    c.run(2.5)
     assert _speed(ap) < 0.05
     modes = [m.custom_mode for m in c.drain() if m.get_type() == "HEARTBEAT"]
     assert modes[-1] == PX4_HOLD and PX4_OFFBOARD in modes
@@ -296,7 +309,7 @@ def test_px4_takeoff_to_hold_and_mode_numbers(px4: FakeAutopilot) -> None:
 
 
 def test_request_message_and_message_interval(px4: FakeAutopilot) -> None:
-    ap, c = px4, _client(px4)
+    c = _client(px4)
     assert c.command(CMD_REQUEST_MESSAGE, 148) == ACCEPTED
     ver = c.conn.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=2)
     assert ver is not None and ver.capabilities & 8192  # MAVLink 2
@@ -307,7 +320,7 @@ def test_request_message_and_message_interval(px4: FakeAutopilot) -> None:
     assert c.command(CMD_SET_INTERVAL, 33, -1) == ACCEPTED  # GLOBAL_POSITION_INT off
     assert c.command(CMD_SET_INTERVAL, 132, 100_000) == ACCEPTED  # DISTANCE_SENSOR (off by default) at 10 Hz
     c.drain()
-    ap.advance(2.0)
+    c.run(2.0)
     got = [m.get_type() for m in c.drain()]
     assert 49 <= got.count("ATTITUDE") <= 51
     assert got.count("GLOBAL_POSITION_INT") == 0
@@ -334,7 +347,7 @@ def test_default_rates_and_telemetry_content(arducopter: FakeAutopilot) -> None:
     assert math.hypot(gpi.vx, gpi.vy) == pytest.approx(300, abs=10)
     assert att.yawspeed == pytest.approx(0.2, abs=0.01)
     assert gpi.hdg == pytest.approx(math.degrees(att.yaw) % 360 * 100, abs=100)
-    ap.advance(5.0)
+    c.run(5.0)
     msgs = c.drain()
     counts = {
         t: sum(m.get_type() == t for m in msgs) for t in ("HEARTBEAT", "ATTITUDE", "GLOBAL_POSITION_INT")
@@ -381,13 +394,12 @@ def test_tx_loss_and_heartbeat_pause(arducopter: FakeAutopilot) -> None:
     ap, c = arducopter, _client(arducopter)
     ap.pause_heartbeat()
     c.drain()
-    ap.advance(3.0)
+    c.run(3.0)
     got = [m.get_type() for m in c.drain()]
     assert "HEARTBEAT" not in got and 29 <= got.count("ATTITUDE") <= 31
     ap.resume_heartbeat()
     ap.inject_loss(0.5, "tx")
-    ap.advance(10.0)
-    time.sleep(0.1)
+    c.run(10.0)
     n = [m.get_type() for m in c.drain()].count("ATTITUDE")
     assert 30 < n < 70  # about half of 100
     c.close()
@@ -397,7 +409,7 @@ def test_position_estimate_loss_refuses_guided(arducopter: FakeAutopilot) -> Non
     ap, c = arducopter, _client(arducopter)
     ap.set_position_estimate(False)
     assert c.command(CMD_SET_MODE, 1, 4) == FAILED
-    texts = [m.text for m in c.before_ack if m.get_type() == "STATUSTEXT"]  # sent just before the ACK
+    texts = [m.text for m in c.drain() if m.get_type() == "STATUSTEXT"]  # sent just before the ACK
     assert any("GUIDED" in t for t in texts)
     ap.set_position_estimate(True)
     assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sim_tests.fake_autopilot import FakeAutopilot
 from sim_tests.fake_autopilot.flight import ACCEPTED, TEMPORARILY_REJECTED, FlightLogic
 from sim_tests.fake_autopilot.personality import ARDUCOPTER, PX4
 from sim_tests.fake_autopilot.setpoints import decode_setpoint
@@ -126,3 +127,15 @@ def test_px4_stream_check_needs_more_than_two_hertz() -> None:
     for i in range(4):
         logic.on_setpoint(sp, 3.0 + i * 0.3)  # 3.3 Hz
     assert logic.set_mode("OFFBOARD", 4.0)[0] == ACCEPTED
+
+
+def test_stepped_advance_carries_partial_ticks() -> None:
+    ap = FakeAutopilot("arducopter", clock="stepped")
+    try:
+        for _ in range(8):
+            ap.advance(0.25)  # 12.5 ticks each
+        assert ap.time_s == pytest.approx(2.0, abs=1e-9)
+        with pytest.raises(ValueError):
+            ap.advance(-1.0)
+    finally:
+        ap.stop()

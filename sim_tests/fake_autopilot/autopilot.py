@@ -155,6 +155,7 @@ class FakeAutopilot:
         self._reorder = {"rx": (0.0, 0.0), "tx": (0.0, 0.0)}
         self._latency_s = {"rx": 0.0, "tx": 0.0}
         self._heartbeat_paused = False
+        self._advance_carry_s = 0.0
         self._running = threading.Event()
         self._threads: list[threading.Thread] = []
         self._handlers: dict[str, Callable[[Any, ReceivedMessage], None]] = {
@@ -415,10 +416,15 @@ class FakeAutopilot:
             self._send(self._mav.statustext_encode(severity, text.encode()[:50]))
 
     def advance(self, duration_s: float) -> None:
-        """Stepped clock only: run the simulation ``duration_s`` seconds in ticks, right now."""
+        """Stepped clock only: run the simulation ``duration_s`` seconds, right now, in whole ticks
+        (a remainder shorter than a tick is carried over to the next call)."""
         if not isinstance(self.clock, SteppedClock):
             raise RuntimeError("advance() needs clock='stepped'; a real-time clock moves by itself")
-        n = round(duration_s / self.tick_s)
+        if not duration_s >= 0:
+            raise ValueError(f"cannot advance by {duration_s} s")
+        self._advance_carry_s += duration_s
+        n = math.floor(self._advance_carry_s / self.tick_s + 1e-9)
+        self._advance_carry_s = max(0.0, self._advance_carry_s - n * self.tick_s)
         for _ in range(n):
             self.clock.advance(self.tick_s)
             with self._lock:
