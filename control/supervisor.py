@@ -14,7 +14,8 @@ class Supervisor:
     """State machine driven by frame outcomes (``on_frame``) and time (``tick``).
 
     Loss times count from the capture time of the last good frame. A good frame has a confidence at
-    or above ``min_confidence`` and passed the filter's gate; re-acquiring needs
+    or above ``min_confidence`` and passed the filter's gate (once lost, only frames at
+    ``reacquire_confidence`` count); re-acquiring needs
     ``reacquire_frames`` good frames in a row at ``reacquire_confidence`` or an operator confirm.
     """
 
@@ -56,8 +57,11 @@ class Supervisor:
             if self.state is FollowState.TRACKING:
                 self._go(FollowState.COASTING, f"target lost ({why or 'bad frame'}): coasting")
             return
-        self.t_last_good_s = t_s
-        self.good_streak = self.good_streak + 1 if confidence >= self._cfg.reacquire_confidence else 0
+        confident = confidence >= self._cfg.reacquire_confidence
+        if confident or self.state in (FollowState.TRACKING, FollowState.DISENGAGED):
+            # once lost, only frames that count toward re-acquiring restart the loss clock
+            self.t_last_good_s = t_s
+        self.good_streak = self.good_streak + 1 if confident else 0
         if self.state in (FollowState.TRACKING, FollowState.DISENGAGED):
             return
         enough = self.good_streak >= self._cfg.reacquire_frames

@@ -176,3 +176,14 @@ def test_box_leaving_the_frame_coasts_but_a_wild_box_holds():
         o = scene.observation(1.0)
         off = type(o)(o.x_px + dx, o.y_px, o.w_px, o.h_px, 0.9, 1.0)
         assert ctl.update(off, scene.vehicle(1.0), 1.0).follow_state is state
+
+
+def test_middling_confidence_keeps_filtering_but_does_not_extend_coasting():
+    cfg = _cfg()
+    scene = Scene(cfg)
+    ctl = FollowController(cfg)
+    _run(ctl, scene, 0.0, 1.0)
+    ctl.update(scene.observation(1.0, 0.9, "lost"), scene.vehicle(1.0), 1.0)
+    # 0.5 is above min_confidence (filter updates) but below reacquire_confidence (0.7)
+    states = _run(ctl, scene, 1.05, 3.0, conf=0.5)
+    assert _first(states, FollowState.HOLD) == pytest.approx(0.95 + cfg.supervisor.coast_time_s, abs=1e-6)
