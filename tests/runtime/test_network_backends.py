@@ -136,5 +136,7 @@ def test_speed_rewrites_apply_to_the_exported_graphs(backends: dict[str, Inferen
         ops = [n.op_type for n in graph.graph.node]
         assert ops.count("MultiHeadAttention") == 11  # 2 TPN blocks × 5 + the fusion block
         assert "ConvTranspose" not in ops and "Softmax" not in ops
+        # MPA's five mix convs became token-space MatMuls (quantised ones in the int8 graph).
+        assert sum("__matmul" in n.name for n in graph.graph.node) >= 5
     int8_ops = {n.op_type for n in onnx.load(str(backends["onnx-int8"].frame_graph)).graph.node}  # type: ignore[attr-defined]
     assert "DynamicQuantizeLinear" in int8_ops or "MatMulInteger" in int8_ops

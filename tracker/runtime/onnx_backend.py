@@ -2,8 +2,8 @@
 
 The network is exported through ``tracker.model.export.export_onnx`` (a template graph and a
 per-frame graph that takes the cached template features as inputs), rewritten for speed
-(``onnx_rewrite``: 1×1 ``ConvTranspose`` → ``Conv``, attention → ``MultiHeadAttention``; same
-arithmetic) and, for int8, quantised with
+(``onnx_rewrite``: 1×1 ``ConvTranspose`` → token-space ``MatMul``, attention →
+``MultiHeadAttention``; same arithmetic) and, for int8, quantised with
 ``onnxruntime.quantization.quantize_dynamic`` on the MatMul weights only: ORT's integer
 convolution (``ConvInteger``) measured several times slower than its fp32 convolution on these
 CPUs, so convolutions stay fp32. The template graph always stays fp32; it runs only at
@@ -25,7 +25,7 @@ import onnx
 import onnxruntime as ort
 
 from tracker.runtime.backend import InferenceBackend, foreground_probability, ltrb_rows
-from tracker.runtime.onnx_rewrite import fuse_attention, rewrite_pointwise_deconv
+from tracker.runtime.onnx_rewrite import fuse_attention, pointwise_conv_as_matmul, rewrite_pointwise_deconv
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +63,7 @@ def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path
     raw_t, raw_f = export_onnx(model.eval(), tmp)
     graph = onnx.load(str(raw_f))
     rewrite_pointwise_deconv(graph)
+    pointwise_conv_as_matmul(graph)
     onnx.save(graph, str(tmp / base.name))
     fuse_attention(graph)
     onnx.save(graph, str(tmp / fast.name))
@@ -84,9 +85,10 @@ def quantized_frame_graph(fast_path: Path) -> Path:
         return qpath
     log.info("quantising %s to int8", fast_path.parent)
     tmp = qpath.with_suffix(f".{os.getpid()}.onnx")
-    # The quantiser logs every skipped tensor at INFO on the root logger; keep that out of logs.
+    # The quantiser logs every skipped tensor (INFO) and a pre-processing hint (WARNING) on the
+    # root logger; keep them out of the logs.
     previous = logging.root.manager.disable
-    logging.disable(logging.INFO)
+    logging.disable(logging.WARNING)
     try:
         quantize_dynamic(
             fast_path.with_name("frame.base.onnx"),

@@ -1,6 +1,7 @@
 """Speed rewrites of the exported per-frame graph; each keeps the arithmetic of the original.
 
 - 1×1, stride-1 ``ConvTranspose`` → ``Conv`` (ORT's blocked Conv kernels are several times faster).
+- a 1×1 ``Conv`` over concatenated token maps → a token-space ``MatMul`` (quantisable).
 - Scaled-dot-product attention, as the TorchScript exporter writes it (head split by
   Reshape/Transpose, both operands scaled by d^-1/4, MatMul, Softmax, MatMul, head merge), →
   one ``com.microsoft.MultiHeadAttention`` node, whose CPU kernel does the head split, both
@@ -50,6 +51,60 @@ def rewrite_pointwise_deconv(model: onnx.ModelProto) -> int:
         node.attribute.append(helper.make_attribute("kernel_shape", [1, 1]))
         count += 1
     prune(model)
+    return count
+
+
+def pointwise_conv_as_matmul(model: onnx.ModelProto) -> int:
+    """Move 1×1 convs over concatenated token maps into token space, as MatMul; returns the count.
+
+    MPA's ``mix`` conv sees ``Concat(map(x), map(a))`` where each map is tokens → Transpose →
+    Reshape. The same numbers come from ``Concat(x, a) · Wᵀ + b`` on the tokens, turned back into
+    a map; as a MatMul with a constant weight, int8 dynamic quantisation covers it too.
+    """
+    g = _Graph(model)
+    count = 0
+    for conv in [n for n in model.graph.node if n.op_type == "Conv" and len(n.input) >= 2]:
+        w = g.const(conv.input[1])
+        attrs = {a.name: helper.get_attribute_value(a) for a in conv.attribute}
+        if w is None or w.shape[2:] != (1, 1) or attrs.get("group", 1) != 1 or any(attrs.get("pads", [0])):
+            continue
+        cat = g.op(conv.input[0], "Concat")
+        if cat is None or helper.get_attribute_value(cat.attribute[0]) != 1:
+            continue
+        tokens, shape = [], None
+        for i in cat.input:
+            r = g.op(i, "Reshape")
+            t = g.op(r.input[0], "Transpose") if r is not None else None
+            if r is None or g.perm(t) != [0, 2, 1] or t is None:
+                break
+            tokens.append(t.input[0])
+            shape = g.const(r.input[1])
+        if len(tokens) != len(cat.input) or shape is None or shape.shape != (4,):
+            continue
+        tag = conv.name.replace("/", "_").strip("_")
+        wt, out_shape = f"{tag}__wt", f"{tag}__shape"
+        model.graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(w[:, :, 0, 0].T), wt))
+        new_shape = shape.astype(np.int64).copy()
+        new_shape[1] = w.shape[0]
+        model.graph.initializer.append(numpy_helper.from_array(new_shape, out_shape))
+        y = f"{tag}__tok"
+        nodes = [
+            helper.make_node("Concat", tokens, [f"{tag}__cat"], axis=2, name=f"{tag}__cat"),
+            helper.make_node("MatMul", [f"{tag}__cat", wt], [y], name=f"{tag}__matmul"),
+        ]
+        if len(conv.input) > 2 and conv.input[2]:
+            nodes.append(helper.make_node("Add", [y, conv.input[2]], [f"{tag}__bias"], name=f"{tag}__add"))
+            y = f"{tag}__bias"
+        nodes += [
+            helper.make_node("Transpose", [y], [f"{tag}__t"], perm=[0, 2, 1], name=f"{tag}__transpose"),
+            helper.make_node("Reshape", [f"{tag}__t", out_shape], [conv.output[0]], name=f"{tag}__reshape"),
+        ]
+        model.graph.node.remove(conv)
+        model.graph.node.extend(nodes)
+        count += 1
+    if count:
+        _topological_sort(model)
+        prune(model)
     return count
 
 
