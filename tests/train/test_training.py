@@ -193,7 +193,27 @@ def test_config_errors_name_the_field(tmp_path):
         train_config_from_dict(cfg)
 
 
-@pytest.mark.parametrize("preset", ["local", "paper", "got10k-only"])
+@pytest.mark.parametrize("preset", ["local", "local-shufflenet", "paper", "got10k-only"])
 def test_presets_load(preset):
     cfg = load_train_config(Path(__file__).resolve().parents[2] / "configs" / "train" / f"{preset}.yaml")
     assert cfg.data.datasets and cfg.epochs >= 1
+
+
+def test_resume_takes_the_schedule_from_the_config(tmp_path):
+    tr = _trainer(tmp_path)
+    tr.save_checkpoint()
+    again = _trainer(tmp_path, resume=True, optim={"lr": 1e-3, "lr_drop_epoch": 1, "lr_drop_gamma": 0.5})
+    assert again.scheduler.step_size == 1 and again.scheduler.gamma == 0.5
+
+
+def test_distillation_lowers_its_loss_and_loads_as_a_backbone(tmp_path):
+    from tracker.model.backbones import build_backbone
+    from tracker.train.distill import distil
+
+    cfg = train_config_from_dict(_config(tmp_path))
+    out = tmp_path / "student.pth"
+    torch.manual_seed(0)
+    losses = distil(cfg, out, steps=12, batch_size=4, crop_size=64, lr=3e-3)
+    assert sum(losses[-3:]) < sum(losses[:3])
+    backbone = build_backbone("shufflenet_v2", True, str(out))
+    assert torch.equal(backbone.state_dict()["conv1.0.weight"], torch.load(out)["conv1.0.weight"])
