@@ -146,7 +146,9 @@ class FakeAutopilot:
         self._boot_s = self.clock.now_s()
         self._t_phys = self._boot_s
         self._next_due = {name: self._t_phys for name in self._interval_s}
+        self._record_limit = record_limit
         self._received: deque[ReceivedMessage] = deque(maxlen=record_limit)
+        self._received_by_type: dict[str, deque[ReceivedMessage]] = {}  # O(1) lookups in long runs
         self._sent: deque[SentMessage] = deque(maxlen=record_limit)
         self._events: deque[AutopilotEvent] = deque(maxlen=record_limit)
         self._delayed: list[tuple[float, int, str, bytes, Address]] = []
@@ -233,7 +235,7 @@ class FakeAutopilot:
 
     def received_of(self, msg_type: str) -> list[ReceivedMessage]:
         with self._lock:
-            return [m for m in self._received if m.msg_type == msg_type]
+            return list(self._received_by_type.get(msg_type, ()))
 
     @property
     def sent(self) -> list[SentMessage]:
@@ -248,6 +250,7 @@ class FakeAutopilot:
     def clear_records(self) -> None:
         with self._lock:
             self._received.clear()
+            self._received_by_type.clear()
             self._sent.clear()
             self._events.clear()
 
@@ -271,7 +274,7 @@ class FakeAutopilot:
         Raises TimeoutError with what did arrive otherwise."""
 
         def matching() -> list[ReceivedMessage]:
-            return [m for m in self._received if m.msg_type == msg_type and (where is None or where(m))]
+            return [m for m in self._received_by_type.get(msg_type, ()) if where is None or where(m)]
 
         deadline = time.monotonic() + timeout_s
         with self._rx_cond:  # woken by the receive thread on every message
@@ -567,6 +570,7 @@ class FakeAutopilot:
                 now, name, msg.get_msgId(), fields, msg.get_srcSystem(), msg.get_srcComponent(), addr
             )
             self._received.append(rec)
+            self._received_by_type.setdefault(name, deque(maxlen=self._record_limit)).append(rec)
             self._rx_cond.notify_all()
             self._routes[(rec.src_system, rec.src_component)] = addr
             if self.forwarding and len(self._peers) > 1:

@@ -76,7 +76,7 @@ class RenderedFrame:
     camera: CameraPose
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Face:
     depth_m: float
     pts_px: np.ndarray  # (k, 2) float
