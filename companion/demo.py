@@ -41,7 +41,9 @@ class DemoOptions:
     video: bool = True
 
 
-def summarize(session: SimSession, follow_distance_m: float, wall_s: float) -> dict[str, Any]:
+def summarize(
+    session: SimSession, scene: WorldScene, follow_distance_m: float, wall_s: float
+) -> dict[str, Any]:
     """The numbers the demo prints: target in frame, follow-distance error, tracker rate, states."""
     recs = [r for r in session.records if r.get("follow_state") is not None]
     if not recs:
@@ -53,7 +55,7 @@ def summarize(session: SimSession, follow_distance_m: float, wall_s: float) -> d
         v = r.get("vehicle")
         if r["t_capture_s"] < t_sel + SETTLE_S or v is None:
             continue
-        n, e, _ = session.scene.target_position_ned_m(r["t_capture_s"])
+        n, e, _ = scene.target_position_ned_m(r["t_capture_s"])
         errors.append(math.hypot(v["north_m"] - n, v["east_m"] - e) - follow_distance_m)
     lat = [r["latency_ms"] for r in recs if r.get("latency_ms") is not None]
     d = session.daemon
@@ -127,7 +129,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     with SimSession(scene, sim) as session:
         follow_m = session.config.control.get("follow", {}).get("follow_distance_m", 10.0)
         wall_s = _run(session, opts.duration_s, "demo")
-    summary = summarize(session, float(follow_m), wall_s)
+    summary = summarize(session, scene, float(follow_m), wall_s)
     summary["outputs"] = sorted(str(p) for p in out.iterdir() if p.is_file())
     if (out / "frames.jsonl").is_file():
         summary["outputs"] += [str(p) for p in render_report(out / "frames.jsonl", out)]

@@ -146,7 +146,7 @@ class ImageFolderReader:
         path = self._files[self._next]
         self._next += 1
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if not valid_image(bgr):
+        if bgr is None or not valid_image(bgr):
             log.warning("unreadable image %s", path)
             return RawFrame(None)
         return RawFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))

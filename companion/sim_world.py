@@ -20,6 +20,7 @@ from sim_tests.world import (
     person,
     tree,
 )
+from sim_tests.world.paths import Segment
 from tracker.types import Box
 
 
@@ -93,7 +94,12 @@ def demo_scene(
 
 def loop_scene(duration_s: float, width_px: int = 640, height_px: int = 360) -> WorldScene:
     """A person walking an oval (20 m legs, 180° turns) for ``duration_s``: the soak's endless target."""
-    lap = [Straight(14.0), Turn(12.0, rate_deg_s=15.0), Straight(14.0), Turn(12.0, rate_deg_s=15.0)]
+    lap: list[Segment] = [
+        Straight(14.0),
+        Turn(12.0, rate_deg_s=15.0),
+        Straight(14.0),
+        Turn(12.0, rate_deg_s=15.0),
+    ]
     laps = int(duration_s // 52.0) + 1
     path = TargetPath((12.0, 0.0), heading_deg=0.0, speed_m_s=1.5, start_time_s=3.0, segments=lap * laps)
     world = World(Actor(person(), path))

@@ -259,7 +259,7 @@ class PymavlinkLink:
                     self._telemetry, heartbeat_t_s=now, autopilot=autopilot, mode=mode, armed=armed
                 )
 
-    def _update(self, **values: float) -> None:
+    def _update(self, **values: Any) -> None:
         with self._state_lock:
             if self._telemetry is not None:
                 self._telemetry = replace(self._telemetry, **values)
