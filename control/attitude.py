@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +26,7 @@ class _Entry:
 def attitude_sample_problem(sample: AttitudeSample) -> str | None:
     """Why a sample is unusable, or None when it is fine."""
     values = (sample.t_s, sample.roll_rad, sample.pitch_rad, sample.yaw_rad)
-    if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+    if not all(isinstance(v, numbers.Real) and math.isfinite(float(v)) for v in values):
         return "attitude sample is not finite"
     if (
         abs(sample.roll_rad) > math.pi

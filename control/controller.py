@@ -11,6 +11,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+import numbers
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -119,7 +120,7 @@ class FollowController:
         except Exception as exc:  # the control loop must never die: stop and say why
             log.exception("control update failed")
             self._reset_limiters()
-            t = now_s if isinstance(now_s, int | float) and math.isfinite(now_s) else 0.0
+            t = float(now_s) if _finite(now_s) else 0.0
             active = self._was_in_follow_mode and self.state is not FollowState.DISENGAGED
             return self._emit(self._zero(t, active, f"internal error: {type(exc).__name__}: {exc}"))
 
@@ -275,7 +276,9 @@ class FollowController:
             return
         gimbal = (obs.gimbal_roll_rad or 0.0, obs.gimbal_pitch_rad or 0.0, obs.gimbal_yaw_rad or 0.0)
         size = (
-            (obs.image_width_px, obs.image_height_px) if obs.image_width_px and obs.image_height_px else None
+            (int(obs.image_width_px), int(obs.image_height_px))
+            if obs.image_width_px and obs.image_height_px
+            else None
         )
         bearing = self._model.bearing(obs.cx_px, obs.cy_px, r_ned_body, gimbal, size)
         self._last_bearing = bearing
@@ -341,7 +344,10 @@ class FollowController:
         width = obs.image_width_px or self._model.camera.width_px
         height = obs.image_height_px or self._model.camera.height_px
         if not (
-            isinstance(width, int) and isinstance(height, int) and 0 < width <= 65536 and 0 < height <= 65536
+            isinstance(width, numbers.Integral)
+            and isinstance(height, numbers.Integral)
+            and 0 < width <= 65536
+            and 0 < height <= 65536
         ):
             return "image size out of range"
         if obs.w_px <= 0.0 or obs.h_px <= 0.0:
@@ -483,7 +489,8 @@ class FollowController:
 
 
 def _finite(v: object) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    """A real number (numpy scalars included, bools not) that is finite."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))
 
 
 __all__ = ["FollowController"]

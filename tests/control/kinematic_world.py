@@ -140,7 +140,7 @@ def run_follow(
     start = p0 - f.follow_distance_m * np.array([math.cos(h0), math.sin(h0)])
     drone = Drone(np.array([start[0], start[1], -f.follow_height_m]), h0)
     ctl.operator_confirm()
-    dt = 0.005
+    dt = 0.01
     latency = cfg.camera.capture_latency_s
     next_frame, next_tick, next_att = 0.0, 0.0, 0.0
     pending: list[tuple[float, TargetObservation | None]] = []

@@ -47,10 +47,12 @@ def test_occlusion_coasts_then_recovers():
     cfg = ControlConfig.from_dict({})
     hidden = (8.0, 9.0)
     res = run_follow(walker, PERSON, cfg, 14.0, noise_px=1.0, seed=2, settle_s=0.0, hidden_s=hidden)
-    by_time = {round(s.t_s, 2): s for s in res.setpoints}
-    assert by_time[8.5].follow_state is FollowState.COASTING
-    assert by_time[8.5].vx_m_s > 0.3  # still moving with the target, decelerating
-    assert by_time[13.0].follow_state is FollowState.TRACKING
+    def at(t: float):
+        return min(res.setpoints, key=lambda s: abs(s.t_s - t))
+
+    assert at(8.5).follow_state is FollowState.COASTING
+    assert at(8.5).vx_m_s > 0.3  # still moving with the target, decelerating
+    assert at(13.0).follow_state is FollowState.TRACKING
     assert np.abs(res.distance_errors_m).max() < 2.5
 
 

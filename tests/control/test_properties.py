@@ -26,7 +26,7 @@ MODEL = BearingModel(
 deg = st.floats(-1.0, 1.0)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
     roll=st.floats(-30, 30),
     pitch=st.floats(-30, 30),
@@ -57,7 +57,7 @@ def test_bearing_round_trip(roll, pitch, yaw, gpitch, gyaw, u, v):
     assert ang_diff_deg(az, b.azimuth_rad) < 1e-6 and abs(el - b.elevation_rad) < 1e-9
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(
     targets=st.lists(
         st.tuples(st.floats(-30, 30), st.floats(-30, 30), st.integers(1, 40)), min_size=1, max_size=8

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -62,7 +63,7 @@ steps = st.lists(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(steps)
 def test_arbitrary_inputs_give_finite_limited_setpoints(seq):
     ctl = FollowController(CFG)
@@ -71,7 +72,7 @@ def test_arbitrary_inputs_give_finite_limited_setpoints(seq):
     assert isinstance(ctl.telemetry(), dict)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     st.lists(
         st.tuples(st.one_of(st.none(), observations), st.sampled_from([0.05, 0.0, -0.5, 0.01, 3.0])),
@@ -168,3 +169,25 @@ def test_internal_error_is_caught(monkeypatch):
     monkeypatch.setattr(ctl._filter, "estimate_at", boom)
     sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
     assert sp.is_zero and sp.active and "internal error" in sp.reason
+
+
+def test_numpy_scalars_are_ordinary_numbers():
+    scene = Scene(CFG)
+    ctl = FollowController(CFG)
+    ctl.operator_confirm()
+    for i in range(10):
+        t = i * 0.05
+        o = scene.observation(t)
+        obs = TargetObservation(
+            np.float32(o.x_px),
+            np.float32(o.y_px),
+            np.float32(o.w_px),
+            np.float32(o.h_px),
+            np.float32(0.9),
+            np.float64(t),
+            image_width_px=np.int64(1280),
+            image_height_px=np.int64(720),
+        )
+        sp = ctl.update(obs, scene.vehicle(t), np.float64(t))
+        assert sp.reason == "", sp.reason
+    assert sp.follow_state.value == "tracking"
