@@ -47,6 +47,7 @@ def test_occlusion_coasts_then_recovers():
     cfg = ControlConfig.from_dict({})
     hidden = (8.0, 9.0)
     res = run_follow(walker, PERSON, cfg, 14.0, noise_px=1.0, seed=2, settle_s=0.0, hidden_s=hidden)
+
     def at(t: float):
         return min(res.setpoints, key=lambda s: abs(s.t_s - t))
 
