@@ -13,10 +13,12 @@ Nothing here takes a file name or a program from the link: the key path comes fr
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import stat
 import time
+import types
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +38,7 @@ log = logging.getLogger(__name__)
 SIGNING_KEY_BYTES = 32
 # seconds from the UNIX epoch to the MAVLink signing epoch (2015-01-01), timestamps in 10 µs units
 SIGNING_EPOCH_S = 1_420_070_400
+NEW_STREAM_MAX_AGE = 60 * 100_000  # a new stream's first timestamp may lag ours by one minute
 
 # commands that change what the daemon does (start/stop following, write a file, change a stream)
 CONTROL_COMMANDS = frozenset(
@@ -197,6 +200,29 @@ def signing_timestamp_now() -> int:
     return int(max(time.time() - SIGNING_EPOCH_S, 0.0) * 100_000)
 
 
+def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """MAVLink 2 signature check where only a *valid* signature advances a stream's timestamp.
+
+    pymavlink records the timestamp before comparing the signature, so one forged packet with a
+    far-future timestamp would make every later genuine packet of that stream look like a replay.
+    """
+    s = mav.signing
+    link_id = msgbuf[-13]
+    t_low, t_high = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+    timestamp = t_low + (t_high << 32)
+    if hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+        return False
+    stream = (link_id, src_system, src_component)
+    last = s.stream_timestamps.get(stream)
+    if last is not None and timestamp <= last:
+        return False  # a replay (or reordering) of this stream
+    if last is None and timestamp + NEW_STREAM_MAX_AGE < s.timestamp:
+        return False  # a "new" stream from long ago: a recorded session played back
+    s.stream_timestamps[stream] = timestamp
+    s.timestamp = max(s.timestamp, timestamp)
+    return True
+
+
 @dataclass
 class SigningSetup:
     """One key for a process: applied to connections (verify incoming) and encoders (sign outgoing)."""
@@ -233,6 +259,7 @@ class SigningSetup:
             initial_timestamp=signing_timestamp_now(),
             link_id=self._link_id(),
         )
+        conn.mav.check_signature = types.MethodType(_check_signature, conn.mav)
 
     def apply_to_encoder(self, mav: Any) -> None:
         """A bare ``MAVLink`` encoder (e.g. ``companion.link.pymavlink_link.Sender.mav``): sign its output."""
@@ -242,6 +269,7 @@ class SigningSetup:
         s.allow_unsigned_callback = self.allow_unsigned
         s.link_id = self._link_id()
         s.timestamp = signing_timestamp_now()
+        mav.check_signature = types.MethodType(_check_signature, mav)
 
 
 def signing_from_config(cfg: SecurityConfig) -> SigningSetup | None:

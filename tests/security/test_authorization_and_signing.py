@@ -1,0 +1,248 @@
+"""Who may command the drone, over real pymavlink endpoints on loopback UDP: only configured GCS
+system ids start/stop tracking; with signing on, unsigned, wrongly signed and replayed commands are
+refused (no ACK, no action), the CLI client signs its commands, and the daemon signs what it sends."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import pytest
+from pymavlink import mavutil
+
+import companion.link  # noqa: F401  (MAVLink 2)
+from companion.camera_component import CameraComponent, TrackingStatus
+from companion.client import ClientError, OperatorClient
+from companion.endpoint import OperatorEndpoint
+from companion.operator import (
+    ACCEPTED,
+    DENIED,
+    MAV_CMD_CAMERA_STOP_TRACKING,
+    MAV_CMD_CAMERA_TRACK_POINT,
+    MAV_CMD_CAMERA_TRACK_RECTANGLE,
+    MAV_CMD_IMAGE_START_CAPTURE,
+    MAV_CMD_REQUEST_MESSAGE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    Action,
+    ActionKind,
+    CommandIn,
+    OperatorContext,
+)
+from companion.security import CommandPolicy, SigningSetup
+
+mavlink = mavutil.mavlink
+KEY = bytes(range(1, 33))
+OTHER_KEY = bytes(range(101, 133))
+PARAMS7 = (0.4, 0.4, 0.6, 0.6, 0.0, 0.0, 0.0)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# -- the policy itself ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "command",
+    [
+        MAV_CMD_CAMERA_TRACK_RECTANGLE,
+        MAV_CMD_CAMERA_TRACK_POINT,
+        MAV_CMD_CAMERA_STOP_TRACKING,
+        MAV_CMD_IMAGE_START_CAPTURE,
+        MAV_CMD_SET_MESSAGE_INTERVAL,
+    ],
+)
+def test_control_commands_only_from_configured_gcs(command) -> None:
+    policy = CommandPolicy.of([255, 42])
+    for sysid in (255, 42):
+        assert policy.refusal(CommandIn(command, PARAMS7, source_system=sysid), signed=False) is None
+    for sysid in (1, 2, 41, 43, 254):
+        why = policy.refusal(CommandIn(command, PARAMS7, source_system=sysid), signed=False)
+        assert why is not None and f"from system {sysid}" in why and "security.gcs_sysids" in why
+
+
+def test_read_only_requests_from_anyone_but_signed_when_signing() -> None:
+    cmd = CommandIn(MAV_CMD_REQUEST_MESSAGE, (259.0, 0, 0, 0, 0, 0, 0), source_system=7)
+    assert CommandPolicy.of([255]).refusal(cmd, signed=False) is None
+    strict = CommandPolicy.of([255], require_signed=True)
+    assert "unsigned command" in (strict.refusal(cmd, signed=False) or "")
+    track = CommandIn(MAV_CMD_CAMERA_TRACK_RECTANGLE, PARAMS7, source_system=255)
+    assert strict.refusal(track, signed=True) is None
+    assert strict.refusal(track, signed=False) is not None
+
+
+# -- the parser-level signing policy --------------------------------------------------------------
+def _encoder(sysid: int, compid: int, key: bytes | None) -> Any:
+    mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    if key is not None:
+        SigningSetup(key).apply_to_encoder(mav)
+    return mav
+
+
+def _decode(parser: Any, data: bytes) -> Any:
+    try:
+        msgs = parser.parse_buffer(data) or []
+    except mavlink.MAVError:
+        return None
+    return next((m for m in msgs if m.get_type() != "BAD_DATA"), None)
+
+
+def _heartbeat(mav: Any) -> bytes:
+    return bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mav))
+
+
+def _command(mav: Any, command: int = MAV_CMD_CAMERA_TRACK_RECTANGLE) -> bytes:
+    params = PARAMS7 if command == MAV_CMD_CAMERA_TRACK_RECTANGLE else (0.0,) * 7
+    return bytes(mavlink.MAVLink_command_long_message(1, 100, command, 0, *params).pack(mav))
+
+
+@pytest.mark.parametrize("telemetry_ok", [False, True])
+def test_parser_refuses_unsigned_commands_and_accepts_unsigned_telemetry_only_if_allowed(telemetry_ok):
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = False
+    SigningSetup(KEY, unsigned_vehicle_telemetry=telemetry_ok).apply_to_encoder(parser)
+    unsigned = _encoder(1, 1, None)
+    assert (_decode(parser, _heartbeat(unsigned)) is not None) is telemetry_ok
+    assert _decode(parser, _command(_encoder(255, 190, None))) is None
+    assert _decode(parser, _command(_encoder(255, 191, OTHER_KEY))) is None  # wrong key
+    good = _decode(parser, _command(_encoder(255, 192, KEY)))
+    assert good is not None and good.get_signed()
+
+
+def test_parser_refuses_a_replayed_signed_command() -> None:
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = False
+    SigningSetup(KEY).apply_to_encoder(parser)
+    sender = _encoder(255, 190, KEY)
+    packet = _command(sender)
+    assert _decode(parser, packet) is not None
+    assert _decode(parser, packet) is None  # same timestamp again: a replay
+    assert _decode(parser, _command(sender)) is not None  # the sender's next one is fine
+
+
+# -- over UDP: the camera component on an operator endpoint ---------------------------------------
+@contextmanager
+def camera_endpoint(
+    policy: CommandPolicy, signing: SigningSetup | None
+) -> Iterator[tuple[int, list[Action]]]:
+    actions: list[Action] = []
+
+    def apply(action: Action) -> tuple[int, str]:
+        actions.append(action)
+        return ACCEPTED, "ok"
+
+    ctx = OperatorContext(camera_compid=100, image_width_px=640, image_height_px=360)
+    cam = CameraComponent(ctx, apply, TrackingStatus, sysid=1, hfov_deg=90.0, policy=policy)
+    port = free_port()
+    endpoint = OperatorEndpoint(f"udpin:127.0.0.1:{port}", 1, 100, cam.on_message, signing=signing)
+    cam.attach(endpoint.sender)
+    endpoint.start()
+    stop = threading.Event()
+
+    def ticker() -> None:
+        while not stop.is_set():
+            cam.tick()
+            time.sleep(0.02)
+
+    t = threading.Thread(target=ticker, daemon=True)
+    t.start()
+    try:
+        yield port, actions
+    finally:
+        stop.set()
+        t.join()
+        endpoint.close()
+
+
+def _client(port: int, sysid: int = 255, key: bytes | None = None, timeout_s: float = 1.5) -> OperatorClient:
+    signing = SigningSetup(key) if key is not None else None
+    return OperatorClient(f"udpout:127.0.0.1:{port}", sysid=sysid, timeout_s=timeout_s, signing=signing)
+
+
+def test_only_configured_gcs_may_track_or_stop_over_udp() -> None:
+    with camera_endpoint(CommandPolicy.of([255]), None) as (port, actions):
+        intruder = _client(port, sysid=42)
+        try:
+            intruder.connect()
+            assert intruder.track_rectangle(0.4, 0.4, 0.6, 0.6) == DENIED
+            assert intruder.track_point(0.5, 0.5) == DENIED
+            assert intruder.stop() == DENIED
+            assert intruder.camera_resolution() == (640, 360)  # read-only requests still answered
+        finally:
+            intruder.close()
+        assert actions == []
+        gcs = _client(port, sysid=255)
+        try:
+            gcs.connect()
+            assert gcs.track_rectangle(0.4, 0.4, 0.6, 0.6) == ACCEPTED
+            assert gcs.stop() == ACCEPTED
+        finally:
+            gcs.close()
+        assert [a.kind for a in actions] == [ActionKind.SELECT, ActionKind.STOP]
+
+
+def test_signed_cli_commands_accepted_unsigned_and_wrong_key_refused() -> None:
+    setup = SigningSetup(KEY)
+    with camera_endpoint(CommandPolicy.of([255], require_signed=True), setup) as (port, actions):
+        signed = _client(port, key=KEY)
+        try:
+            signed.connect()  # the camera's heartbeats are signed, or this client would not see them
+            assert signed.track_rectangle(0.4, 0.4, 0.6, 0.6) == ACCEPTED
+        finally:
+            signed.close()
+        assert [a.kind for a in actions] == [ActionKind.SELECT]
+        refused_before = setup.refused
+        for key in (None, OTHER_KEY):
+            client = _client(port, key=key)
+            try:
+                # the endpoint drops these commands unparsed: no ACK comes back, nothing happens
+                with pytest.raises(ClientError, match="no COMMAND_ACK"):
+                    client.command(MAV_CMD_CAMERA_STOP_TRACKING, 0.0)
+            finally:
+                client.close()
+        assert [a.kind for a in actions] == [ActionKind.SELECT]
+        assert setup.refused >= refused_before + 2
+
+
+def test_replayed_signed_packet_over_udp_is_refused() -> None:
+    with camera_endpoint(CommandPolicy.of([255], require_signed=True), SigningSetup(KEY)) as (port, actions):
+        packet = _command(_encoder(255, 190, KEY), MAV_CMD_CAMERA_STOP_TRACKING)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(packet, ("127.0.0.1", port))
+            deadline = time.monotonic() + 3.0
+            while not actions and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert [a.kind for a in actions] == [ActionKind.STOP]
+            for _ in range(3):
+                sock.sendto(packet, ("127.0.0.1", port))
+            time.sleep(0.5)
+        assert len(actions) == 1
+
+
+def test_a_forged_future_timestamp_cannot_lock_out_the_genuine_stream() -> None:
+    """pymavlink alone stores a packet's timestamp before checking its signature: one forged packet
+    dated far ahead makes the genuine sender's next packets look like replays. Ours does not."""
+    genuine = _encoder(255, 190, KEY)
+    forger = _encoder(255, 190, OTHER_KEY)
+    genuine.signing.link_id = forger.signing.link_id = 5
+    forger.signing.timestamp = genuine.signing.timestamp + 10**9  # about 3 hours ahead
+    first, forged, second = _command(genuine), _command(forger), _command(genuine)
+
+    plain = mavlink.MAVLink(None)
+    plain.robust_parsing = False
+    plain.signing.secret_key = KEY  # pymavlink's own check
+    assert _decode(plain, first) is not None
+    assert _decode(plain, forged) is None
+    assert _decode(plain, second) is None  # locked out: the weakness exists
+
+    ours = mavlink.MAVLink(None)
+    ours.robust_parsing = False
+    SigningSetup(KEY).apply_to_encoder(ours)
+    assert _decode(ours, first) is not None
+    assert _decode(ours, forged) is None
+    assert _decode(ours, second) is not None

@@ -1,0 +1,100 @@
+"""Model files: weights load from safetensors only (a pickle is refused without being executed) and
+their SHA-256 must match the model card (``tracker.model.weights``)."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+import torch
+
+import tracker.model.weights as weights
+from tracker.model import ModelConfig, build_model
+from tracker.model.weights import card_sha256, load_default_model, load_model, save_weights
+
+
+class _Payload:
+    """Unpickling this writes a marker file: the proof that a loader executed pickle code."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):  # type: ignore[no-untyped-def]
+        return (open, (self.marker, "w"))
+
+
+@pytest.fixture(scope="module")
+def small_model():  # type: ignore[no-untyped-def]
+    torch.manual_seed(0)
+    return build_model(ModelConfig()).eval()
+
+
+def _ship(folder, model, *, card: str | None = None, tamper: bool = False):  # type: ignore[no-untyped-def]
+    """tracker/weights layout in ``folder``: DEFAULT, m.safetensors and its card m.md."""
+    path = folder / "m.safetensors"
+    digest = save_weights(model, path)
+    (folder / "DEFAULT").write_text("m\n")
+    (folder / "m.md").write_text(card if card is not None else f"# m\n\nSHA-256: {digest}\n")
+    if tamper:
+        data = bytearray(path.read_bytes())
+        data[-100] ^= 0x01  # one bit of one weight
+        path.write_bytes(bytes(data))
+    return path, digest
+
+
+@pytest.mark.parametrize("suffix", [".pt", ".pth", ".safetensors"])
+def test_pickle_offered_as_weights_is_refused_and_not_executed(tmp_path, suffix) -> None:
+    live = tmp_path / "live"
+    pickle.loads(pickle.dumps(_Payload(str(live)))).close()
+    assert live.exists()  # the payload works: unpickling it runs code
+    marker = tmp_path / "pwned"
+    path = tmp_path / f"evil{suffix}"
+    torch.save({"state": _Payload(str(marker))}, path)  # a torch checkpoint is a zip of pickles
+    with pytest.raises(Exception) as info:
+        load_model(path)
+    assert not isinstance(info.value, AssertionError)
+    assert not marker.exists()
+    raw = tmp_path / f"raw{suffix}"
+    raw.write_bytes(pickle.dumps(_Payload(str(marker))))
+    with pytest.raises(Exception):  # noqa: B017 (any refusal will do; what matters is no execution)
+        load_model(raw)
+    assert not marker.exists()
+
+
+def test_tampered_weights_fail_the_card_sha(tmp_path, monkeypatch, small_model) -> None:
+    path, digest = _ship(tmp_path, small_model, tamper=True)
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(ValueError, match=f"does not match the expected {digest}"):
+        load_default_model()
+    with pytest.raises(ValueError, match="SHA-256"):
+        load_model(path, digest)
+
+
+def test_card_without_sha_is_refused(tmp_path, monkeypatch, small_model) -> None:
+    _ship(tmp_path, small_model, card="# m\n\nno checksum here\n")
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(ValueError, match="has no 'SHA-256: <hex>' line"):
+        load_default_model()
+    with pytest.raises(ValueError):
+        card_sha256(tmp_path / "m.md")
+
+
+def test_intact_weights_with_matching_card_load(tmp_path, monkeypatch, small_model) -> None:
+    _, digest = _ship(tmp_path, small_model)
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path)
+    model, _ = load_default_model()
+    assert card_sha256(tmp_path / "m.md") == digest
+    ref = {k: v.to(torch.float16) for k, v in small_model.state_dict().items() if v.is_floating_point()}
+    loaded = model.state_dict()
+    assert all(torch.equal(loaded[k].to(torch.float16), v) for k, v in ref.items())
+
+
+def test_a_card_cannot_vouch_for_a_different_file(tmp_path, monkeypatch, small_model) -> None:
+    """Swapping in other (validly formatted) weights without updating the card is caught."""
+    _ship(tmp_path, small_model)
+    torch.manual_seed(1)
+    other = build_model(ModelConfig()).eval()
+    save_weights(other, tmp_path / "m.safetensors")
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(ValueError, match="does not match"):
+        load_default_model()
