@@ -136,7 +136,10 @@ def test_speed_rewrites_apply_to_the_exported_graphs(backends: dict[str, Inferen
         ops = [n.op_type for n in graph.graph.node]
         assert ops.count("MultiHeadAttention") == 11  # 2 TPN blocks × 5 + the fusion block
         assert "ConvTranspose" not in ops and "Softmax" not in ops
-        # MPA's five mix convs became token-space MatMuls (quantised ones in the int8 graph).
-        assert sum("__matmul" in n.name for n in graph.graph.node) >= 5
+        # MPA's 5 mix convs, the 3 bottlenecks and 3 of the pooling convs (those on 20×20 search
+        # maps; the template-side ones are not in this graph) became token-space MatMuls.
+        converted = {n.name.split("__matmul")[0] for n in graph.graph.node if "__matmul" in n.name}
+        assert len(converted) == 16
+        assert "Shape" not in ops
     int8_ops = {n.op_type for n in onnx.load(str(backends["onnx-int8"].frame_graph)).graph.node}  # type: ignore[attr-defined]
     assert "DynamicQuantizeLinear" in int8_ops or "MatMulInteger" in int8_ops

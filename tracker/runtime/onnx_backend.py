@@ -2,8 +2,8 @@
 
 The network is exported through ``tracker.model.export.export_onnx`` (a template graph and a
 per-frame graph that takes the cached template features as inputs), rewritten for speed
-(``onnx_rewrite``: 1×1 ``ConvTranspose`` → token-space ``MatMul``, attention →
-``MultiHeadAttention``; same arithmetic) and, for int8, quantised with
+(``onnx_rewrite``: 1×1 convolutions that feed or come from token layouts → token-space
+``MatMul``, attention → ``MultiHeadAttention``; same arithmetic) and, for int8, quantised with
 ``onnxruntime.quantization.quantize_dynamic`` on the MatMul weights only: ORT's integer
 convolution (``ConvInteger``) measured several times slower than its fp32 convolution on these
 CPUs, so convolutions stay fp32. The template graph always stays fp32; it runs only at
@@ -25,7 +25,13 @@ import onnx
 import onnxruntime as ort
 
 from tracker.runtime.backend import InferenceBackend, foreground_probability, ltrb_rows
-from tracker.runtime.onnx_rewrite import fuse_attention, pointwise_conv_as_matmul, rewrite_pointwise_deconv
+from tracker.runtime.onnx_rewrite import (
+    bottleneck_conv_as_matmul,
+    fold_static_shapes,
+    fuse_attention,
+    pointwise_conv_as_matmul,
+    rewrite_pointwise_deconv,
+)
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +70,8 @@ def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path
     graph = onnx.load(str(raw_f))
     rewrite_pointwise_deconv(graph)
     pointwise_conv_as_matmul(graph)
+    fold_static_shapes(graph)
+    bottleneck_conv_as_matmul(graph)
     onnx.save(graph, str(tmp / base.name))
     fuse_attention(graph)
     onnx.save(graph, str(tmp / fast.name))

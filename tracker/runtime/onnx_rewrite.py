@@ -1,7 +1,8 @@
 """Speed rewrites of the exported per-frame graph; each keeps the arithmetic of the original.
 
 - 1×1, stride-1 ``ConvTranspose`` → ``Conv`` (ORT's blocked Conv kernels are several times faster).
-- a 1×1 ``Conv`` over concatenated token maps → a token-space ``MatMul`` (quantisable).
+- a 1×1 ``Conv`` over concatenated token maps, or one whose output is only flattened to tokens
+  (the TPN bottlenecks) → a token-space ``MatMul`` (quantisable).
 - Scaled-dot-product attention, as the TorchScript exporter writes it (head split by
   Reshape/Transpose, both operands scaled by d^-1/4, MatMul, Softmax, MatMul, head merge), →
   one ``com.microsoft.MultiHeadAttention`` node, whose CPU kernel does the head split, both
@@ -100,6 +101,117 @@ def pointwise_conv_as_matmul(model: onnx.ModelProto) -> int:
             helper.make_node("Reshape", [f"{tag}__t", out_shape], [conv.output[0]], name=f"{tag}__reshape"),
         ]
         model.graph.node.remove(conv)
+        model.graph.node.extend(nodes)
+        count += 1
+    if count:
+        _topological_sort(model)
+        prune(model)
+    return count
+
+
+def fold_static_shapes(model: onnx.ModelProto) -> int:
+    """Replace ``Shape`` nodes of statically shaped tensors by constants; returns the count.
+
+    The exporter computes reshape targets from ``Shape`` at run time; once folded, a tensor's
+    only consumers are real ones, which the rewrites below rely on.
+    """
+    inferred = onnx.shape_inference.infer_shapes(model)
+    dims: dict[str, list[int]] = {}
+    for vi in [*inferred.graph.value_info, *inferred.graph.input, *inferred.graph.output]:
+        known = [d.dim_value if d.HasField("dim_value") else -1 for d in vi.type.tensor_type.shape.dim]
+        if known and all(d > 0 for d in known):
+            dims[vi.name] = known
+    count = 0
+    for node in [n for n in model.graph.node if n.op_type == "Shape"]:
+        shape = dims.get(node.input[0])
+        if shape is None:
+            continue
+        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        start, end = attrs.get("start", 0), attrs.get("end", len(shape))
+        value = np.array(shape[start:end], dtype=np.int64)
+        model.graph.initializer.append(numpy_helper.from_array(value, node.output[0]))
+        model.graph.node.remove(node)
+        count += 1
+    if count:
+        _fold_shape_arithmetic(model)
+        prune(model)
+    return count
+
+
+_SHAPE_OPS = {"Concat", "Slice", "Gather", "Unsqueeze", "Squeeze", "Cast", "Mul", "Div", "Add", "Sub", "Sqrt"}
+
+
+def _fold_shape_arithmetic(model: onnx.ModelProto) -> None:
+    """Evaluate small nodes whose inputs are all constant (the exporter's shape arithmetic)."""
+    from onnx.reference import ReferenceEvaluator
+
+    changed = True
+    while changed:
+        changed = False
+        g = _Graph(model)
+        for node in list(model.graph.node):
+            if node.op_type not in _SHAPE_OPS or node.domain not in ("", "ai.onnx"):
+                continue
+            values = [g.const(i) for i in node.input]
+            if any(v is None or v.size > 64 for v in values):
+                continue
+            names = [f"in{k}" for k in range(len(values))]
+            single = helper.make_node(node.op_type, names, list(node.output))
+            single.attribute.extend(node.attribute)
+            ev = ReferenceEvaluator(single)
+            outs = ev.run(None, dict(zip(names, values)))
+            for name, out in zip(node.output, outs):
+                model.graph.initializer.append(numpy_helper.from_array(np.asarray(out), name))
+            model.graph.node.remove(node)
+            changed = True
+
+
+def bottleneck_conv_as_matmul(model: onnx.ModelProto) -> int:
+    """A 1×1 conv whose output is only flattened to tokens → tokens of its input · Wᵀ + b.
+
+    ``Conv → Reshape (b, C, HW) → Transpose (0, 2, 1)`` becomes ``Reshape (b, Cin, HW) →
+    Transpose (0, 2, 1) → MatMul → Add``: the same numbers, as a quantisable MatMul. Run
+    :func:`fold_static_shapes` first so that shape queries do not count as consumers.
+    """
+    inferred = onnx.shape_inference.infer_shapes(model)
+    dims = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim] for vi in inferred.graph.value_info}
+    g = _Graph(model)
+    count = 0
+    for conv in [n for n in model.graph.node if n.op_type == "Conv" and len(n.input) >= 2]:
+        w = g.const(conv.input[1])
+        attrs = {a.name: helper.get_attribute_value(a) for a in conv.attribute}
+        in_shape = dims.get(conv.input[0], [])
+        if w is None or w.shape[2:] != (1, 1) or attrs.get("group", 1) != 1 or any(attrs.get("pads", [0])):
+            continue
+        if any(s != 1 for s in attrs.get("strides", [1, 1])) or len(in_shape) != 4 or min(in_shape) <= 0:
+            continue
+        flat = g.only_consumer(conv.output[0], "Reshape")
+        tr = g.only_consumer(flat.output[0], "Transpose") if flat is not None else None
+        target = g.const(flat.input[1]) if flat is not None else None
+        if tr is None or g.perm(tr) != [0, 2, 1] or target is None or len(target) != 3:
+            continue
+        tag = conv.name.replace("/", "_").strip("_")
+        b_, c_in, h, w_ = in_shape
+        shape_name, wt = f"{tag}__in_shape", f"{tag}__wt"
+        model.graph.initializer.append(
+            numpy_helper.from_array(np.array([b_, c_in, h * w_], np.int64), shape_name)
+        )
+        model.graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(w[:, :, 0, 0].T), wt))
+        y = f"{tag}__tok"
+        nodes = [
+            helper.make_node("Reshape", [conv.input[0], shape_name], [f"{tag}__flat"], name=f"{tag}__flat"),
+            helper.make_node("Transpose", [f"{tag}__flat"], [f"{tag}__t"], perm=[0, 2, 1], name=f"{tag}__t"),
+        ]
+        has_bias = len(conv.input) > 2 and bool(conv.input[2])
+        nodes.append(
+            helper.make_node(
+                "MatMul", [f"{tag}__t", wt], [y if has_bias else tr.output[0]], name=f"{tag}__matmul"
+            )
+        )
+        if has_bias:
+            nodes.append(helper.make_node("Add", [y, conv.input[2]], [tr.output[0]], name=f"{tag}__add"))
+        for n in (conv, flat, tr):
+            model.graph.node.remove(n)
         model.graph.node.extend(nodes)
         count += 1
     if count:
