@@ -8,16 +8,23 @@ lags a little, so tests should allow some slack. World time 0 = scenario start.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
+
+import cv2
+from tqdm import tqdm
 
 from sim_tests.fake_autopilot import FakeAutopilot
 from sim_tests.world import (
     Actor,
     CameraRig,
+    DronePose,
     GroundSpec,
     Intrinsics,
     Prop,
@@ -32,6 +39,8 @@ from sim_tests.world import (
     slab,
     tree,
 )
+
+log = logging.getLogger(__name__)
 
 CAMERA = CameraRig(Intrinsics.from_hfov(1280, 720, 80.0), mount_pitch_deg=-35.0)
 FOOTPATH_EAST_M = -14.0  # the default ground's footpath
@@ -62,6 +71,20 @@ class Scenario:
     def scaled(self, factor: float) -> Scenario:
         """The same scenario rendered at ``factor`` times the camera resolution."""
         return dataclasses.replace(self, rig=self.rig.scaled(factor))
+
+    def ideal_drone_pose(self, t_s: float) -> DronePose:
+        """Where an ideal follower would be: ``follow_distance_m`` behind the target along its
+        heading, ``follow_height_m`` up, facing the same way, level."""
+        st = self.world.target.path.state_at(t_s)
+        d = self.follow_distance_m
+        return DronePose(
+            (
+                st.north_m - d * math.cos(st.heading_rad),
+                st.east_m - d * math.sin(st.heading_rad),
+                -self.follow_height_m,
+            ),
+            yaw_rad=st.heading_rad,
+        )
 
 
 def _behind(path: TargetPath, distance_m: float, height_m: float) -> tuple[float, float, float]:
@@ -234,3 +257,62 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "walker_gone": walker_gone,
     "walker_lookalike": walker_with_lookalike,
 }
+
+
+def _preview(name: str, out: Path, fps: float, scale: float, seconds: float | None) -> int:
+    """Render a scenario seen by the ideal follower to a video, truth box drawn (yellow = visible)."""
+    sc = SCENARIOS[name]().scaled(scale)
+    k = sc.rig.intrinsics
+    writer = cv2.VideoWriter(str(out), cv2.VideoWriter.fourcc(*"mp4v"), fps, (k.width_px, k.height_px))
+    if not writer.isOpened():
+        raise OSError(f"cannot write video {out}")
+    n = round((sc.duration_s if seconds is None else seconds) * fps)
+    try:
+        for i in tqdm(range(n), desc=name, unit="frame"):
+            frame = sc.world.render(i / fps, sc.ideal_drone_pose(i / fps), sc.rig)
+            img = cv2.cvtColor(frame.image_rgb, cv2.COLOR_RGB2BGR)
+            box = frame.truth.box
+            if box is not None:
+                colour = (0, 255, 255) if frame.truth.state == "visible" else (0, 165, 255)
+                cv2.rectangle(
+                    img, (round(box.x), round(box.y)), (round(box.x + box.w), round(box.y + box.h)), colour, 1
+                )
+            cv2.putText(
+                img,
+                f"{frame.t_s:5.1f} s {frame.truth.state}",
+                (8, 20),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.5,
+                (255, 255, 255),
+                1,
+            )
+            writer.write(img)
+    finally:
+        writer.release()
+    log.info("wrote %d frames of %s to %s", n, name, out)
+    return n
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m sim_tests.scenarios", description="List or preview the scenarios."
+    )
+    ap.add_argument(
+        "scenario", nargs="?", choices=sorted(SCENARIOS), help="scenario to render (none: list them)"
+    )
+    ap.add_argument("--out", type=Path, default=Path("scenario.mp4"))
+    ap.add_argument("--fps", type=float, default=15.0)
+    ap.add_argument("--scale", type=float, default=0.5, help="fraction of the 1280x720 camera resolution")
+    ap.add_argument("--seconds", type=float, default=None, help="render only the first N seconds")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.scenario is None:
+        for name, make in SCENARIOS.items():
+            log.info("%-18s %s", name, (make.__doc__ or "").strip().splitlines()[0])
+        return 0
+    _preview(args.scenario, args.out, args.fps, args.scale, args.seconds)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -5,34 +5,22 @@ from __future__ import annotations
 import math
 import threading
 
+import cv2
 import numpy as np
 import pytest
 
 from sim_tests.fake_autopilot import SteppedClock
-from sim_tests.scenarios import SCENARIOS, Scenario, hovering_autopilot
+from sim_tests.scenarios import SCENARIOS, Scenario, hovering_autopilot, main
 from sim_tests.world import DronePose, GroundSpec, TruthState
 from sim_tests.world.source import VehicleCamera
 
 GROUND = GroundSpec(extent_m=160.0, res_m_px=0.2, seed=1, bushes=40, stones=50)
 
 
-def _ideal_pose(sc: Scenario, t_s: float) -> DronePose:
-    st = sc.world.target.path.state_at(t_s)
-    d = sc.follow_distance_m
-    return DronePose(
-        (
-            st.north_m - d * math.cos(st.heading_rad),
-            st.east_m - d * math.sin(st.heading_rad),
-            -sc.follow_height_m,
-        ),
-        yaw_rad=st.heading_rad,
-    )
-
-
 def _fly(sc: Scenario, rate_hz: float, t0: float = 0.0, t1: float | None = None) -> list:
     end = sc.duration_s if t1 is None else t1
     times = np.arange(t0, end, 1.0 / rate_hz)
-    return [sc.world.render(float(t), _ideal_pose(sc, float(t)), sc.rig) for t in times]
+    return [sc.world.render(float(t), sc.ideal_drone_pose(float(t)), sc.rig) for t in times]
 
 
 @pytest.mark.parametrize("name", ["walker", "car"])
@@ -134,3 +122,15 @@ def test_hovering_autopilot_for_arducopter_holds_position() -> None:
         ap.advance(2.0)
         assert ap.mode == "LOITER" and ap.armed
         assert ap.vehicle.position_ned_m == pytest.approx(sc.drone_start_ned_m, abs=1e-3)
+
+
+def test_preview_cli_writes_a_video(tmp_path) -> None:
+    out = tmp_path / "walker.mp4"
+    assert main(["walker_gone", "--out", str(out), "--seconds", "1", "--fps", "5", "--scale", "0.25"]) == 0
+    cap = cv2.VideoCapture(str(out))
+    frames = 0
+    while cap.read()[0]:
+        frames += 1
+    cap.release()
+    assert frames == 5
+    assert main([]) == 0  # lists the scenarios
