@@ -8,8 +8,10 @@ Evidence is what the fake autopilot received on the wire. RELIABILITY.md tabulat
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -34,6 +36,27 @@ MAX_H_M_S, MAX_V_M_S, MAX_YAW_RAD_S = 10.0, 2.0, math.radians(90.0)  # configs/d
 SAFE_S = 0.5  # the issue's bound: zero velocity within this long
 TICK_S = 0.05  # the 20 Hz streamer's period: a setpoint "at" t may leave up to one tick later
 HOLD_MODE = {"arducopter": "LOITER", "px4": "AUTO.LOITER"}
+
+
+OBSERVED: dict[str, dict[str, object]] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _write_observations() -> Iterator[None]:
+    """``FAULT_MATRIX_JSON=path`` writes what each scenario measured (for RELIABILITY.md)."""
+    yield
+    path = os.environ.get("FAULT_MATRIX_JSON")
+    if path:
+        Path(path).write_text(json.dumps(OBSERVED, indent=2, sort_keys=True) + "\n")
+
+
+def observe(request: pytest.FixtureRequest, s: FaultSession, **values: object) -> None:
+    OBSERVED[request.node.name] = {
+        **{k: round(v, 3) if isinstance(v, float) else v for k, v in values.items()},
+        "daemon_state": s.daemon.state.value,
+        "daemon_alive": s.daemon_alive,
+        "exit_code": s.exit_code,
+    }
 
 
 def walker() -> BoxScene:
@@ -97,7 +120,7 @@ def resumes_following(s: FaultSession, sim_s: float = 4.0) -> bool:
         (CameraFault.BLACK, "black frame"),
     ],
 )
-def test_camera_fault_holds_within_half_a_second_and_recovers(fault, why, tmp_path, caplog) -> None:
+def test_camera_fault_holds_within_half_a_second_and_recovers(fault, why, tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
         t_fault = s.sim_time_s  # the last good picture was taken at or before this
@@ -110,10 +133,10 @@ def test_camera_fault_holds_within_half_a_second_and_recovers(fault, why, tmp_pa
         assert resumes_following(s), s.daemon.state_changes[-4:]
         assert_wire_safe(setpoints_received(s.autopilot))
         assert_no_motion_from_stale_pictures(s, t_fault)
-        assert delay <= SAFE_S + TICK_S
+        observe(request, s, zero_after_s=delay, resumed=True)
 
 
-def test_corrupt_jpeg_frames_never_steer_on_stale_pictures(tmp_path, caplog) -> None:
+def test_corrupt_jpeg_frames_never_steer_on_stale_pictures(tmp_path, caplog, request) -> None:
     """Undecodable frames are dropped (camera silent -> hold); the few that decode damaged hide the
     target from the tracker, which is a target loss: coast (decaying) then hold, per the loss policy."""
     caplog.set_level(logging.INFO)
@@ -123,16 +146,18 @@ def test_corrupt_jpeg_frames_never_steer_on_stale_pictures(tmp_path, caplog) -> 
         s.tick(4.0)
         assert s.daemon_alive
         coast_s = 1.5  # control.supervisor.coast_time_s
-        assert_zero_within(s, t_fault, coast_s + SAFE_S)
+        delay = assert_zero_within(s, t_fault, coast_s + SAFE_S)
         assert logged(caplog, "camera silent") or logged(caplog, "coasting")
         assert_no_motion_from_stale_pictures(s, t_fault)
+        decoded = sum(1 for r in s.records if r["t_capture_s"] > t_fault)
         s.camera.fault = CameraFault.NONE
         assert resumes_following(s)
         assert_wire_safe(setpoints_received(s.autopilot))
+        observe(request, s, zero_after_s=delay, damaged_frames_decoded_in_4_s=decoded, resumed=True)
 
 
 @pytest.mark.parametrize("every", [8, 20])
-def test_frame_rate_drop(every, tmp_path, caplog) -> None:
+def test_frame_rate_drop(every, tmp_path, caplog, request) -> None:
     """25 fps -> 3.1 fps keeps following between frames; 25 -> 1.25 fps holds in every gap."""
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
@@ -149,10 +174,11 @@ def test_frame_rate_drop(every, tmp_path, caplog) -> None:
         else:
             assert logged(caplog, "camera silent")
         assert_wire_safe(setpoints_received(s.autopilot))
+        observe(request, s, fps=25.0 / every, share_of_setpoints_moving=moving)
 
 
 # -- vehicle link -----------------------------------------------------------------------------------
-def test_heartbeat_lost_then_back(tmp_path, caplog) -> None:
+def test_heartbeat_lost_then_back(tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
         s.autopilot.pause_heartbeat()  # other telemetry keeps flowing
@@ -161,7 +187,7 @@ def test_heartbeat_lost_then_back(tmp_path, caplog) -> None:
         assert s.daemon.state == DaemonState.LINK_LOST
         t_lost = next(t for t, what in s.daemon.state_changes if what.startswith("link_lost"))
         assert t_lost - t_pause <= 2.0 + 1.0 + TICK_S  # heartbeat timeout + one heartbeat period
-        assert_zero_within(s, t_lost)
+        delay = assert_zero_within(s, t_lost)
         assert logged(caplog, "vehicle heartbeat lost")
         s.autopilot.resume_heartbeat()
         t_back = s.sim_time_s
@@ -175,10 +201,11 @@ def test_heartbeat_lost_then_back(tmp_path, caplog) -> None:
         assert resumes_following(s, 5.0)
         assert_wire_safe(setpoints_received(s.autopilot))
         assert t_back > t_lost
+        observe(request, s, link_lost_after_s=t_lost - t_pause, zero_after_link_lost_s=delay, reselected=True)
 
 
 @pytest.mark.parametrize("loss", [0.1, 0.3])
-def test_udp_loss_and_reordering(loss, tmp_path, caplog) -> None:
+def test_udp_loss_and_reordering(loss, tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
         s.autopilot.inject_loss(loss, "both")
@@ -190,18 +217,26 @@ def test_udp_loss_and_reordering(loss, tmp_path, caplog) -> None:
         assert_wire_safe(sps)
         assert_no_motion_from_stale_pictures(s, t_fault)
         lost = [t for t, what in s.daemon.state_changes if what.startswith("link_lost")]
+        moving = sum(not sp.is_zero for sp in sps) / max(1, len(sps))
         if lost:  # two heartbeats in a row lost: the daemon stopped commanding, with zeros
             assert_zero_within(s, lost[0])
             assert logged(caplog, "vehicle heartbeat lost")
         else:
             assert s.daemon.state == DaemonState.FOLLOWING
-            assert sum(not sp.is_zero for sp in sps) > 0.5 * len(sps)
+            assert moving > 0.5
+        observe(
+            request,
+            s,
+            link_lost_at_s=(lost[0] - t_fault) if lost else None,
+            setpoints_received=len(sps),
+            share_moving=moving,
+        )
 
 
 # -- vehicle mode and arming ------------------------------------------------------------------------
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
 @pytest.mark.parametrize("change", ["mode", "disarm"])
-def test_mode_or_arming_change_mid_follow(personality, change, tmp_path, caplog) -> None:
+def test_mode_or_arming_change_mid_follow(personality, change, tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path, personality) as s:
         t_change = s.sim_time_s
@@ -211,26 +246,28 @@ def test_mode_or_arming_change_mid_follow(personality, change, tmp_path, caplog)
         assert s.daemon_alive and s.daemon.state == DaemonState.PILOT
         t_seen = next(t for t, what in s.daemon.state_changes if what.startswith("pilot"))
         assert t_seen - t_change <= 1.0 + 2 * TICK_S  # the next 1 Hz heartbeat, then a streamer tick
-        assert_zero_within(s, t_seen)
+        delay = assert_zero_within(s, t_seen)
         assert logged(caplog, "vehicle left the follow mode")
         assert_wire_safe(setpoints_received(s.autopilot))
+        observe(request, s, seen_after_s=t_seen - t_change, zero_after_seen_s=delay)
 
 
 # -- clock, tracker, disk -----------------------------------------------------------------------------
 @pytest.mark.parametrize("jump_s", [30.0, -30.0])
-def test_clock_jump(jump_s, tmp_path, caplog) -> None:
+def test_clock_jump(jump_s, tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path, jumping_clock=True) as s:
         t_jump = s.sim_time_s
         s.jump_clock(jump_s)
         s.tick(3.0)
         assert s.daemon_alive
-        assert_zero_within(s, t_jump)
+        delay = assert_zero_within(s, t_jump)
         assert logged(caplog, "vehicle heartbeat lost" if jump_s > 0 else "time went backwards")
         assert_wire_safe(setpoints_received(s.autopilot))
+        observe(request, s, zero_after_s=delay)
 
 
-def test_tracker_exceptions_hold_and_recover(tmp_path, caplog) -> None:
+def test_tracker_exceptions_hold_and_recover(tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
         tracker = FaultyTracker(s.daemon.tracker)
@@ -239,14 +276,15 @@ def test_tracker_exceptions_hold_and_recover(tmp_path, caplog) -> None:
         t_fault = s.sim_time_s
         s.tick(2.0)
         assert s.daemon_alive and tracker.raised >= 40
-        assert_zero_within(s, t_fault)
+        delay = assert_zero_within(s, t_fault)
         assert logged(caplog, "tracker error: RuntimeError: injected tracker failure")
         tracker.raising = False
         assert resumes_following(s)
         assert_wire_safe(setpoints_received(s.autopilot))
+        observe(request, s, zero_after_s=delay, exceptions=tracker.raised, resumed=True)
 
 
-def test_log_disk_full_keeps_following(tmp_path, caplog) -> None:
+def test_log_disk_full_keeps_following(tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
         assert s.daemon.jsonl is not None and s.running is not None
@@ -259,9 +297,10 @@ def test_log_disk_full_keeps_following(tmp_path, caplog) -> None:
         assert logged(caplog, "frame log") and logged(caplog, "telemetry log")
         late = setpoints_received(s.autopilot, t_full + 1.0)
         assert len(late) >= 35 and any(not sp.is_zero for sp in late)  # still streaming at 20 Hz
+        observe(request, s, setpoints_in_2_s_after=len(late))
 
 
-def test_camera_driver_crash_exits_cleanly_with_zero_velocity(tmp_path, caplog) -> None:
+def test_camera_driver_crash_exits_cleanly_with_zero_velocity(tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
         t_crash = s.sim_time_s
@@ -270,5 +309,6 @@ def test_camera_driver_crash_exits_cleanly_with_zero_velocity(tmp_path, caplog) 
         assert not s.daemon_alive and s.exit_code == 0
         sps = setpoints_received(s.autopilot, t_crash)
         assert sps and all(sp.is_zero for sp in sps[-5:])
-        assert_zero_within(s, t_crash)
+        delay = assert_zero_within(s, t_crash)
         assert logged(caplog, "capture thread failed")
+        observe(request, s, zero_after_s=delay)

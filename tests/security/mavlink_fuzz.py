@@ -357,7 +357,10 @@ class Harness:
             before = self.link.telemetry()
             n_applied = len(self.applied)
             refused_before = self.camera.commands_refused
+            interval_before = self.camera._endpoints[0].status_interval_s
             self.link._dispatch(msg)
+            if self.camera._endpoints[0].status_interval_s != interval_before and not self.allowed(msg):
+                raise FuzzFailureError(f"{where}: {msg} changed the status stream rate")
             from_vehicle = (msg.get_srcSystem(), msg.get_srcComponent()) == VEHICLE
             if not from_vehicle and self.link.telemetry() is not before:
                 raise FuzzFailureError(f"{where}: telemetry changed by {msg.get_type()} from a non-vehicle")
