@@ -511,3 +511,17 @@ def test_garbage_packets_do_not_break_the_link(arducopter: FakeAutopilot) -> Non
     time.sleep(0.1)
     assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
     c.close()
+
+
+def test_latency_injection_delays_in_simulated_time(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    ap.inject_latency(0.3, "rx")
+    c.conn.mav.set_position_target_local_ned_send(7, 1, 1, 8, 1479, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0)
+    time.sleep(0.2)
+    assert ap.received_of("SET_POSITION_TARGET_LOCAL_NED") == []
+    ap.advance(0.2)
+    assert ap.received_of("SET_POSITION_TARGET_LOCAL_NED") == []
+    ap.advance(0.12)
+    rec = ap.wait_received("SET_POSITION_TARGET_LOCAL_NED", timeout_s=1.0)[0]
+    assert rec.time_s == pytest.approx(0.3, abs=0.021)
+    c.close()
