@@ -49,7 +49,11 @@ def run_latency_benchmark(
             tracker_name = s.running.tracker.name if s.running else tracker
             processed = s.daemon.frames_processed
             tracker_s = s.daemon.tracker_time_s
-        lat = [r["latency_ms"] for r in list(s.records)[warmup_frames:] if r.get("latency_ms") is not None]
+        timed = [r for r in list(s.records)[warmup_frames:] if r.get("latency_ms") is not None]
+        lat = [r["latency_ms"] for r in timed]
+        by_state: dict[str, list[float]] = {}
+        for r in timed:
+            by_state.setdefault(str(r.get("tracker_state")), []).append(r["latency_ms"])
     return {
         "tracker": tracker_name,
         "frame_size": f"{width_px}x{height_px}",
@@ -59,6 +63,8 @@ def run_latency_benchmark(
         "latency_ms_p95": round(percentile(lat, 95), 1),
         "latency_ms_max": round(max(lat), 1) if lat else math.nan,
         "tracker_ms_mean": round(1000 * tracker_s / max(processed, 1), 1),
+        "latency_ms_p95_by_tracker_state": {k: round(percentile(v, 95), 1) for k, v in by_state.items()},
+        "frames_by_tracker_state": {k: len(v) for k, v in by_state.items()},
         "frames_captured": captured,
         "frames_dropped_stale": dropped,
         "cpu": platform.processor() or platform.machine(),

@@ -74,7 +74,8 @@ class StreamerConfig:
     px4_prestream_s: float = 1.0
     stop_burst_s: float = 0.5
     request_mode: bool = True
-    mode_retry_s: float = 1.0
+    mode_retry_s: float = 1.5  # > the 1 s heartbeat period, so a granted switch shows before a retry
+    max_mode_requests: int = 3  # then give up (refused, or the pilot keeps switching away)
     max_horizontal_m_s: float = 10.0
     max_vertical_m_s: float = 2.0
     max_yaw_rate_rad_s: float = math.radians(60.0)
@@ -136,6 +137,7 @@ class _Shared:
     setpoint_made_s: float = -math.inf
     engaged_s: float = math.inf  # when the current selection was made (for the PX4 pre-stream)
     last_mode_request_s: float = -math.inf
+    mode_requests: int = 0
     burst_until_s: float = -math.inf
     was_in_follow_mode: bool = False
     last_sent: tuple[float, float, float, float] = ZERO
@@ -388,6 +390,7 @@ class Daemon:
             self._s.last_box = box
             self._s.engaged_s = self.clock.now_s()
             self._s.last_mode_request_s = -math.inf
+            self._s.mode_requests = 0
             self._s.was_in_follow_mode = False
             self._set_state_locked(
                 DaemonState.ENGAGING, f"target selected at {[round(v) for v in box.as_tuple()]}"
@@ -616,6 +619,14 @@ class Daemon:
         want_request = (
             self.cfg.request_mode and tel.armed and now_s - s.last_mode_request_s >= self.cfg.mode_retry_s
         )
+        if want_request and s.mode_requests >= self.cfg.max_mode_requests:
+            # never fight the pilot or a refusing autopilot: stop and wait for a new selection
+            self._stop_commanding_locked(
+                DaemonState.IDLE, f"vehicle stayed in {tel.mode} after {s.mode_requests} mode requests"
+            )
+            return None, False
+        if want_request and (tel.autopilot != "px4" or now_s - s.engaged_s >= self.cfg.px4_prestream_s):
+            s.mode_requests += 1
         if tel.autopilot == "px4":
             # PX4 refuses OFFBOARD unless setpoints already stream: pre-stream zeros
             ready = now_s - s.engaged_s >= self.cfg.px4_prestream_s

@@ -95,3 +95,15 @@ def test_tracker_error_holds_with_zero_velocity(tmp_path) -> None:
         after = setpoints(session.autopilot, t_fail + 0.1)
     assert len(after) >= 30 and all(is_zero(m) for m in after)
     assert session.exit_code == 0
+
+
+def test_refused_mode_switch_gives_up_instead_of_fighting(tmp_path) -> None:
+    with SimSession(walker_scene(), SimOptions(personality="arducopter", out_dir=tmp_path)) as session:
+        # airborne, no frame processed yet (stepped clock): now ArduCopter refuses GUIDED
+        session.autopilot.set_position_estimate(False)
+        session.run_for(7.0)
+        ap = session.autopilot
+        requests = [m for m in ap.received_of("COMMAND_LONG") if m.fields["command"] == 176]
+        assert session.daemon.state == DaemonState.IDLE, session.daemon.state_changes
+        assert len(requests) == 3 and ap.mode != "GUIDED"
+        assert all(is_zero(m) for m in setpoints(ap))  # never in GUIDED: only the zero stop burst
