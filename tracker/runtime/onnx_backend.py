@@ -36,15 +36,16 @@ from tracker.runtime.onnx_rewrite import (
 log = logging.getLogger(__name__)
 
 DEFAULT_CACHE = Path(os.environ.get("TSIAMTPN_CACHE", Path.home() / ".cache" / "tsiamtpn")) / "onnx"
+# Part of the cache key: bump it whenever the export or rewrite pipeline changes its output.
+GRAPH_VERSION = 4
 
 
 def model_key(model: Any) -> str:
-    """Hash of a model's weights, buffers and config: names the cached export."""
+    """Hash of a model's weights, buffers, config and the export pipeline: names the cached export."""
     import torch
 
     h = hashlib.sha256()
-    h.update(repr(model.cfg).encode())
-    h.update(torch.__version__.encode())
+    h.update(f"{GRAPH_VERSION}|{model.cfg!r}|{torch.__version__}|{ort.__version__}".encode())
     for name, tensor in model.state_dict().items():
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
