@@ -2,8 +2,10 @@
 
 ``python -m tracker.runtime.latency --backends torch,onnx-int8 --threads 1,2`` builds every
 (backend, threads) pair once, then times them in interleaved rounds, so a busy spell on a shared
-machine hits all of them alike. It prints one row per pair (median and p90 in ms, FPS) and the
-machine's load average before and after, since on a shared box that decides what the figures mean.
+machine hits all of them alike. It prints one row per pair (wall median and p90 in ms, the
+process CPU time per network call, FPS of ``track``) and the load average before and after,
+since on a shared box that decides what the wall figures mean. With one thread (and no ORT
+spinning) the CPU time is close to what the call takes on an idle core.
 The tracker-level benchmark on 1280×720 frames is ``tsiamtpn bench`` (tracker/eval/bench.py).
 """
 
@@ -34,6 +36,7 @@ class Latency:
     threads: int
     network_ms_p50: float
     network_ms_p90: float
+    network_cpu_ms_p50: float  # process CPU time per call, all threads: robust to other load
     track_ms_p50: float
     track_ms_p90: float
 
@@ -69,6 +72,7 @@ def measure(
     search = rng.standard_normal((3, 320, 320)).astype(np.float32)
     template = rng.standard_normal((3, 80, 80)).astype(np.float32)
     net: dict[tuple[str, int], list[float]] = {k: [] for k in backends}
+    cpu: dict[tuple[str, int], list[float]] = {k: [] for k in backends}
     trk: dict[tuple[str, int], list[float]] = {k: [] for k in backends}
     trackers, feats = {}, {}
     for key, b in backends.items():
@@ -81,9 +85,10 @@ def measure(
         for key, b in backends.items():
             _apply_threads(b)
             for _ in range(per_round):
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 b.track(search, feats[key])
                 net[key].append(time.perf_counter() - t)
+                cpu[key].append(time.process_time() - c)
             for j in range(per_round):
                 f = frames[(r * per_round + j) % len(frames)]
                 t = time.perf_counter()
@@ -98,6 +103,7 @@ def measure(
                 threads=key[1],
                 network_ms_p50=float(np.median(n)),
                 network_ms_p90=float(np.percentile(n, 90)),
+                network_cpu_ms_p50=float(np.median(cpu[key]) * 1e3),
                 track_ms_p50=float(np.median(k)),
                 track_ms_p90=float(np.percentile(k, 90)),
             )
@@ -121,6 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=10)
     p.add_argument("--per-round", type=int, default=5)
     p.add_argument("--cache-dir", default=None, help="ONNX export cache")
+    p.add_argument("--no-spin", action="store_true", help="ONNX Runtime workers sleep instead of spinning")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if args.model_config:
@@ -133,7 +140,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         model = load_default_model()[0]
     threads = [int(t) for t in args.threads.split(",")]
     backends = {
-        (name, t): make_backend(name, model, t, cache_dir=args.cache_dir)
+        (name, t): make_backend(
+            name,
+            model,
+            t,
+            cache_dir=args.cache_dir,
+            **({"spinning": False} if args.no_spin and "onnx" in name else {}),
+        )
         for name in args.backends.split(",")
         for t in threads
     }
@@ -142,12 +155,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     load_after = os.getloadavg()
     print(f"cpus={os.cpu_count()} load before={load_before[0]:.2f} after={load_after[0]:.2f}")
     print(
-        f"{'backend':12s} {'thr':>3s} {'net p50':>8s} {'net p90':>8s} "
+        f"{'backend':12s} {'thr':>3s} {'net p50':>8s} {'net p90':>8s} {'net cpu':>8s} "
         f"{'track p50':>9s} {'track p90':>9s} {'FPS':>6s}"
     )
     for r in results:
         print(
             f"{r.backend:12s} {r.threads:3d} {r.network_ms_p50:8.1f} {r.network_ms_p90:8.1f} "
+            f"{r.network_cpu_ms_p50:8.1f} "
             f"{r.track_ms_p50:9.1f} {r.track_ms_p90:9.1f} {r.track_fps:6.1f}"
         )
     return 0
