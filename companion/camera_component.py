@@ -88,7 +88,6 @@ class CameraComponent:
         self.clock = clock or MonotonicClock()
         self._endpoints: list[_Endpoint] = []
         self._lock = threading.Lock()
-        self.commands_handled = 0
         self._images = 0
 
     def attach(self, sender: Sender) -> None:
@@ -133,7 +132,6 @@ class CameraComponent:
         text = ""
         if result == ACCEPTED and action is not None:
             result, text = self._act(action, sender)
-        self.commands_handled += 1
         sender.send("command_ack_send", cmd.command, result, 0, 0, cmd.source_system, cmd.source_component)
         if action is not None and action.kind == ActionKind.SNAPSHOT:
             if result == ACCEPTED:

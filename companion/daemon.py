@@ -139,15 +139,12 @@ class _Shared:
     last_mode_request_s: float = -math.inf
     mode_requests: int = 0
     burst_until_s: float = -math.inf
-    was_in_follow_mode: bool = False
     last_sent: tuple[float, float, float, float] = ZERO
     last_box: Box | None = None
     last_confidence: float = 0.0
     follow_state: str = ""
     frame_size: tuple[int, int] = (0, 0)
     diagnostics: dict[str, float] = field(default_factory=dict)
-    snapshot_request: bool = False
-    snapshot_path: str = ""
     state_changes: list[tuple[float, str]] = field(default_factory=list)
 
 
@@ -226,17 +223,11 @@ class Daemon:
         return FAILED, "unknown action"
 
     def save_snapshot(self, frame: Frame) -> str:
+        """The frame with a pixel grid as a JPEG in the output folder; its absolute path ('' = failed)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path = self.out_dir / f"snapshot-{frame.index:06d}.jpg"
         ok = cv2.imwrite(str(path), cv2.cvtColor(draw_grid(frame.image_rgb), cv2.COLOR_RGB2BGR))
-        with self._lock:
-            self._s.snapshot_path = str(path.resolve()) if ok else ""
-            return self._s.snapshot_path
-
-    @property
-    def snapshot_path(self) -> str:
-        with self._lock:
-            return self._s.snapshot_path
+        return str(path.resolve()) if ok else ""
 
     def request_stop(self) -> None:
         with self._lock:
@@ -391,7 +382,6 @@ class Daemon:
             self._s.engaged_s = self.clock.now_s()
             self._s.last_mode_request_s = -math.inf
             self._s.mode_requests = 0
-            self._s.was_in_follow_mode = False
             self._set_state_locked(
                 DaemonState.ENGAGING, f"target selected at {[round(v) for v in box.as_tuple()]}"
             )

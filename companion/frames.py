@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -225,7 +224,6 @@ class CaptureThread(threading.Thread):
         loop: bool = False,
         reconnect_initial_s: float = 0.5,
         reconnect_max_s: float = 8.0,
-        on_frame: Callable[[Frame], None] | None = None,
     ) -> None:
         super().__init__(name="capture", daemon=True)
         self.reader = reader
@@ -236,7 +234,6 @@ class CaptureThread(threading.Thread):
         self.loop = loop
         self.reconnect_initial_s = reconnect_initial_s
         self.reconnect_max_s = reconnect_max_s
-        self.on_frame = on_frame
         self.stats = CaptureStats()
         self._halt = threading.Event()
 
@@ -305,8 +302,6 @@ class CaptureThread(threading.Thread):
                 t_read_s=t_read_s,
             )
             self.stats.captured += 1
-            if self.on_frame is not None:
-                self.on_frame(frame)
             if self.lockstep:
                 while not self.mailbox.wait_empty(0.1):
                     if self._halt.is_set():

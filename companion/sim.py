@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import queue
 import socket
 import threading
@@ -126,10 +125,9 @@ class SimOptions:
 
 
 def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = None) -> Config:
-    cfg = base or load_config()
-    cfg = load_config(None, opts.overrides) if base is None else cfg
+    cfg = base if base is not None else load_config(None, opts.overrides)
     control = dict(cfg.control)
-    # frames are rendered at their capture timestamp: no exposure-to-timestamp latency in the sim
+    # frames carry their exposure time (the rendered pose's): no exposure-to-timestamp latency to add
     control["camera"] = {**dict(control.get("camera") or {}), "capture_latency_s": 0.0}
     return dataclasses.replace(
         cfg,
@@ -280,7 +278,3 @@ class SimSession:
         self.autopilot.stop()
         if isinstance(self.clock, SteppedClock):
             self.clock.close()
-
-
-def distance_to_target_m(record_vehicle: dict[str, Any], target_ned: tuple[float, float, float]) -> float:
-    return math.hypot(record_vehicle["north_m"] - target_ned[0], record_vehicle["east_m"] - target_ned[1])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import bisect
 import math
 import threading
 from collections import deque
@@ -69,30 +68,6 @@ class AttitudeHistory:
         """Samples received after ``t_s``, oldest first."""
         with self._lock:
             return [s for s in self._samples if s.t_s > t_s]
-
-    def at(self, t_s: float) -> AttitudeSample | None:
-        """Linear interpolation (yaw on the circle); clamped to the oldest/newest sample."""
-        with self._lock:
-            samples = list(self._samples)
-        if not samples:
-            return None
-        times = [s.t_s for s in samples]
-        i = bisect.bisect_left(times, t_s)
-        if i <= 0:
-            return samples[0]
-        if i >= len(samples):
-            return samples[-1]
-        a, b = samples[i - 1], samples[i]
-        span = b.t_s - a.t_s
-        w = 0.0 if span <= 0 else (t_s - a.t_s) / span
-        dyaw = math.atan2(math.sin(b.yaw_rad - a.yaw_rad), math.cos(b.yaw_rad - a.yaw_rad))
-        yaw = a.yaw_rad + w * dyaw
-        return AttitudeSample(
-            t_s=t_s,
-            roll_rad=a.roll_rad + w * (b.roll_rad - a.roll_rad),
-            pitch_rad=a.pitch_rad + w * (b.pitch_rad - a.pitch_rad),
-            yaw_rad=math.atan2(math.sin(yaw), math.cos(yaw)),
-        )
 
 
 class Link(Protocol):

@@ -92,7 +92,6 @@ class PymavlinkLink:
         self.target_system = 1
         self.target_component = 1
         self.handlers: list[Handler] = []
-        self.acks: dict[int, int] = {}
         self._conn: Any = None
         self._lock = threading.Lock()
         self._state_lock = threading.Lock()
@@ -239,8 +238,6 @@ class PymavlinkLink:
                 self._update(height_agl_m=msg.relative_alt / 1000.0)
             elif kind == "DISTANCE_SENSOR" and msg.current_distance > 0:
                 self._update(height_agl_m=msg.current_distance / 100.0)
-            elif kind == "COMMAND_ACK":
-                self.acks[msg.command] = msg.result
         assert self.sender is not None
         for handler in self.handlers:
             handler(msg, self.sender)
@@ -329,7 +326,6 @@ class PymavlinkLink:
         assert self.sender is not None
         # custom mode flag, then PX4 main mode OFFBOARD (6) or ArduCopter GUIDED (4)
         params = (1.0, 6.0, 0.0) if autopilot == "px4" else (1.0, 4.0, 0.0)
-        self.acks.pop(mavlink.MAV_CMD_DO_SET_MODE, None)
         self.sender.send(
             "command_long_send",
             self.target_system,
