@@ -146,8 +146,8 @@ class FlightLogic:
         elif mode == self.p.rtl_mode:
             self.task = "rtl"
             self._rtl_phase = "climb"
-        elif mode == self.p.takeoff_mode:
-            self._begin_takeoff(self.params["MIS_TAKEOFF_ALT"])
+        elif mode == self.p.takeoff_mode and self.model.on_ground:
+            self._begin_takeoff(self.params["MIS_TAKEOFF_ALT"])  # climbs once armed
         else:
             self.hold_here()
 

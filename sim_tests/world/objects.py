@@ -63,11 +63,17 @@ class Body:
 def person(
     shirt_rgb: RGB = (200, 40, 40), trousers_rgb: RGB = (40, 50, 90), skin_rgb: RGB = (205, 160, 130)
 ) -> Body:
+    """Two legs, torso, two arms and a head: 0.5 m across the arms, 1.7 m tall."""
+    r, g, b = shirt_rgb
+    sleeve = (int(r * 0.85), int(g * 0.85), int(b * 0.85))
     return Body(
         "person",
         (
-            BoxPart((0.26, 0.40, 0.82), trousers_rgb),
-            BoxPart((0.30, 0.50, 0.62), shirt_rgb, bottom_m=0.82),
+            BoxPart((0.20, 0.15, 0.84), trousers_rgb, centre_xy_m=(0.0, -0.09)),
+            BoxPart((0.20, 0.15, 0.84), trousers_rgb, centre_xy_m=(0.0, 0.09)),
+            BoxPart((0.28, 0.34, 0.60), shirt_rgb, bottom_m=0.84),
+            BoxPart((0.14, 0.08, 0.58), sleeve, bottom_m=0.86, centre_xy_m=(0.0, -0.21)),
+            BoxPart((0.14, 0.08, 0.58), sleeve, bottom_m=0.86, centre_xy_m=(0.0, 0.21)),
             BoxPart((0.22, 0.20, 0.26), skin_rgb, bottom_m=1.44, top_rgb=(50, 35, 25)),
         ),
     )
