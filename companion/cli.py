@@ -45,6 +45,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         from companion.demo import run_sim
 
         return run_sim(cfg, install_signals=_install_signals)
+    if cfg.tracker.kind == "oracle":
+        print(
+            "config error: tracker.kind: 'oracle' reads simulator ground truth; it only runs with "
+            "camera.source: sim",
+            file=sys.stderr,
+        )
+        return 2
     from companion.app import build
     from companion.link.base import LinkError
     from companion.security import SecurityError

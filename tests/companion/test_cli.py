@@ -87,3 +87,10 @@ def test_cli_without_daemon_is_a_clear_error(capsys) -> None:
     code = main(["status", "--url", f"udpout:127.0.0.1:{free_udp_port()}", "--timeout", "1"])
     assert code == 1
     assert "no camera component heartbeat" in capsys.readouterr().err
+
+
+def test_run_refuses_bad_config_and_the_oracle_on_a_real_camera(capsys) -> None:
+    assert main(["run", "mavlink.backend=dronekit"]) == 2
+    assert "mavlink.backend: 'dronekit' is not one of" in capsys.readouterr().err
+    assert main(["run", "camera.source=0", "mavlink.url=udpin:127.0.0.1:9", "tracker.kind=oracle"]) == 2
+    assert "only runs with camera.source: sim" in capsys.readouterr().err
