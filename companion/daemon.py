@@ -372,7 +372,14 @@ class Daemon:
         norm, mode = pending
         h, w = frame.image_rgb.shape[:2]
         box = Box(*norm.to_pixels(w, h))
-        self.tracker.initialize(frame, box)
+        try:
+            self.tracker.initialize(frame, box)
+        except Exception as exc:  # a bad selection must not take the daemon down
+            log.error("cannot track the selected box %s: %s", box, exc)
+            self._tracking = False
+            with self._lock:
+                self._stop_commanding_locked(DaemonState.IDLE, f"selection refused by the tracker: {exc}")
+            return
         self.controller.reset()
         self.controller.operator_confirm()  # the operator's box is the target: acquire on the first frame
         self._tracking = True
