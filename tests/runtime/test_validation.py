@@ -96,3 +96,14 @@ def test_backend_rejects_wrong_template_count() -> None:
         backend.track(np.zeros((3, 320, 320), np.float32), [0, 0])
     with pytest.raises(ValueError, match="float32"):
         backend.encode_template(np.zeros((3, 80, 80), np.float64))
+
+
+def test_strided_views_track_like_contiguous_frames() -> None:
+    """A BGR→RGB view (negative stride) is a valid frame and gives the same result as a copy."""
+    a, b = TSiamTPNTracker(ScriptedBackend()), TSiamTPNTracker(ScriptedBackend())
+    bgr = frame(7)
+    view = bgr[:, :, ::-1]
+    a.initialize(view, BOX)
+    b.initialize(np.ascontiguousarray(view), BOX)
+    assert a.track(frame(8)[:, :, ::-1]) == b.track(np.ascontiguousarray(frame(8)[:, :, ::-1]))
+    assert np.array_equal(a.backend.encoded[0], b.backend.encoded[0])  # type: ignore[attr-defined]
