@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from dataclasses import dataclass
 
 import pytest
@@ -22,7 +23,7 @@ AFTER_STOP = {"arducopter": "BRAKE", "px4": "AUTO.LOITER"}  # what MAVSDK 4.1 as
 class FlightLog:
     height_after_takeoff_m: float
     mode_in_offboard: str
-    setpoints_in_2s: int
+    setpoint_rate_hz: float
     vehicle_in_offboard: VehicleSnapshot
     mode_after_stop: str
 
@@ -47,12 +48,12 @@ async def _fly(ap: FakeAutopilot) -> FlightLog:
         await asyncio.sleep(0.4)  # MAVSDK streams at 20 Hz from the first set_*: PX4 wants a live stream
         await offboard.start()
         mode_in = ap.mode
-        n0 = len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED"))
+        n0, t0 = len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED")), time.monotonic()
         await asyncio.sleep(2.0)
-        n = len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED")) - n0
+        rate = (len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED")) - n0) / (time.monotonic() - t0)
         vehicle = ap.vehicle
         await offboard.stop()
-        return FlightLog(height, mode_in, n, vehicle, ap.mode)
+        return FlightLog(height, mode_in, rate, vehicle, ap.mode)
 
 
 @pytest.mark.slow
@@ -63,7 +64,7 @@ def test_mavsdk_flies_offboard_velocity_body(personality: str) -> None:
         assert log.height_after_takeoff_m > 2.3
         assert log.mode_in_offboard == FOLLOW_MODE[personality]
         assert log.mode_after_stop == AFTER_STOP[personality]
-        assert 30 <= log.setpoints_in_2s <= 50  # MAVSDK re-sends at 20 Hz
+        assert 15.0 <= log.setpoint_rate_hz <= 25.0  # MAVSDK re-sends at 20 Hz
         sp = ap.received_of("SET_POSITION_TARGET_LOCAL_NED")[-1]
         assert (sp.src_system, sp.src_component) == (1, 191)
         assert sp.fields["coordinate_frame"] == 8 and sp.fields["type_mask"] == 1479
