@@ -143,3 +143,17 @@ def test_speed_rewrites_apply_to_the_exported_graphs(backends: dict[str, Inferen
         assert "Shape" not in ops
     int8_ops = {n.op_type for n in onnx.load(str(backends["onnx-int8"].frame_graph)).graph.node}  # type: ignore[attr-defined]
     assert "DynamicQuantizeLinear" in int8_ops or "MatMulInteger" in int8_ops
+
+
+def test_export_cache_keeps_the_newest_four(tmp_path: Path) -> None:
+    import os
+
+    from tracker.runtime.onnx_backend import _prune_cache
+
+    for k in range(6):
+        d = tmp_path / f"key{k}"
+        d.mkdir()
+        (d / "frame.fast.onnx").write_bytes(b"x")
+        os.utime(d, (1000 + k, 1000 + k))
+    _prune_cache(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["key2", "key3", "key4", "key5"]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -81,7 +82,15 @@ def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path
     os.replace(tmp / fast.name, fast)
     raw_f.unlink()
     tmp.rmdir()
+    _prune_cache(out.parent)
     return tpath, fast
+
+
+def _prune_cache(root: Path, keep: int = 4) -> None:
+    """Keep the ``keep`` newest exports: untrained networks get a new key every process."""
+    dirs = sorted((d for d in root.iterdir() if d.is_dir()), key=lambda d: d.stat().st_mtime, reverse=True)
+    for old in dirs[keep:]:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def quantized_frame_graph(fast_path: Path) -> Path:
