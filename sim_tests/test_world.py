@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sim_tests.world import (
     Actor,
@@ -242,3 +244,30 @@ def test_non_finite_pose_is_a_clear_error() -> None:
         world.render(0.0, DronePose((math.nan, 0.0, -5.0)), LEVEL)
     with pytest.raises(ValueError, match="non-finite"):
         world.render(math.inf, _eye_level(), LEVEL)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    north=st.floats(-30, 30),
+    east=st.floats(-30, 30),
+    height=st.floats(0.5, 60),
+    roll=st.floats(-0.6, 0.6),
+    pitch=st.floats(-0.6, 0.6),
+    yaw=st.floats(-math.pi, math.pi),
+    mount=st.floats(-90, 20),
+)
+def test_truth_is_consistent_from_any_pose(
+    north: float, east: float, height: float, roll: float, pitch: float, yaw: float, mount: float
+) -> None:
+    world = World(_standing(0.0, 0.0, car()), props=(Prop(wall(), 3.0, 3.0),), ground=SMALL_GROUND)
+    rig = CameraRig(K.scaled(0.25), mount_pitch_deg=mount)
+    frame = world.render(0.0, DronePose((north, east, -height), roll, pitch, yaw), rig)
+    t = frame.truth
+    assert frame.image_rgb.shape == (90, 160, 3)
+    assert 0.0 <= t.visible_fraction <= 1.0 and 0.0 <= t.in_frame_fraction <= 1.0 + 1e-6
+    if t.box is not None:
+        assert t.state in (TruthState.VISIBLE, TruthState.PARTIAL)
+        assert t.box.x >= 0.0 and t.box.x + t.box.w <= 160.0 + 1e-6
+        assert t.box.y >= 0.0 and t.box.y + t.box.h <= 90.0 + 1e-6
+    else:
+        assert t.state in (TruthState.OCCLUDED, TruthState.OUT_OF_FRAME, TruthState.TOO_SMALL)
