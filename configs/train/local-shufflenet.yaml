@@ -44,6 +44,9 @@ optim:
   lr_drop_epoch: 8
   lr_drop_gamma: 0.1
   grad_clip: 0.1
+  # The MPA gates γ start at 0 and move ~lr per step: at 2e-4 they reached only 0.015 after 375
+  # steps, so hardly any template information reached the head. 25× opens them within ~100 steps.
+  gate_lr_scale: 25.0
 runtime:
   device: auto
   amp: bf16

@@ -90,6 +90,8 @@ class OptimConfig:
     lr_drop_epoch: int = 180
     lr_drop_gamma: float = 0.1
     grad_clip: float = 0.1
+    # LR multiplier of the MPA gates γ (init 0): 1 is the paper; short schedules open them faster.
+    gate_lr_scale: float = 1.0
     cls_weight: float = 5.0
     giou_weight: float = 2.0
     l1_weight: float = 2.0

@@ -221,19 +221,43 @@ class Trainer:
         return torch.device(want)
 
     def _param_groups(self) -> list[dict[str, Any]]:
+        """Backbone at ``backbone_lr_scale`` (stem excluded: frozen), MPA gates γ at ``gate_lr_scale``
+        (no weight decay), the rest at the base LR. Each group records its parameter names."""
         frozen = self.model.backbone.frozen_prefixes()
-        backbone, rest = [], []
+        groups: dict[str, list[tuple[str, nn.Parameter]]] = {"head": [], "backbone": [], "gates": []}
         for name, p in self.model.named_parameters():
             if name.startswith("backbone."):
                 if not name[len("backbone.") :].startswith(frozen):
-                    backbone.append(p)
+                    groups["backbone"].append((name, p))
+            elif name.endswith("modulation.gamma"):
+                groups["gates"].append((name, p))
             else:
-                rest.append(p)
-        lr = self.cfg.optim.lr
+                groups["head"].append((name, p))
+        o = self.cfg.optim
+        scale = {"head": 1.0, "backbone": o.backbone_lr_scale, "gates": o.gate_lr_scale}
         return [
-            {"params": rest, "lr": lr, "name": "head"},
-            {"params": backbone, "lr": lr * self.cfg.optim.backbone_lr_scale, "name": "backbone"},
+            {
+                "params": [p for _, p in members],
+                "param_names": [n for n, _ in members],
+                "lr": o.lr * scale[key],
+                "name": key,
+                **({"weight_decay": 0.0} if key == "gates" else {}),
+            }
+            for key, members in groups.items()
+            if members
         ]
+
+    def _load_optimizer(self, saved: dict[str, Any]) -> None:
+        """Load optimizer state; after a change of parameter grouping start the moments afresh."""
+        names = [g.get("param_names") for g in saved["param_groups"]]
+        if names == [g["param_names"] for g in self.optimizer.param_groups]:
+            self.optimizer.load_state_dict(saved)
+            return
+        log.warning("parameter groups changed since the checkpoint: AdamW moments start afresh")
+        drops = self.scheduler.last_epoch // self.cfg.optim.lr_drop_epoch
+        for g in self.optimizer.param_groups:
+            g["initial_lr"] = g["lr"]
+            g["lr"] = g["lr"] * self.cfg.optim.lr_drop_gamma**drops
 
     def _apply_phase(self, phase: PhaseConfig) -> None:
         """Freeze or unfreeze the backbone (conv1 / stem always frozen) and rebuild the wrapper."""
@@ -375,11 +399,12 @@ class Trainer:
             return False
         state = torch.load(path, map_location=self.device, weights_only=False)
         self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         # The schedule is the config's: a preset edited between runs moves the LR drop of a resumed run.
         self.scheduler.step_size = self.cfg.optim.lr_drop_epoch
         self.scheduler.gamma = self.cfg.optim.lr_drop_gamma
+        self._load_optimizer(state["optimizer"])
+        self.scheduler.base_lrs = [g["initial_lr"] for g in self.optimizer.param_groups]
         self.scaler.load_state_dict(state["scaler"])
         self.epoch = int(state["epoch"])
         self.step_in_epoch = int(state["step_in_epoch"])
