@@ -139,3 +139,44 @@ def test_stepped_advance_carries_partial_ticks() -> None:
             ap.advance(-1.0)
     finally:
         ap.stop()
+
+
+wild = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e6, 1e6))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    personality=st.sampled_from([ARDUCOPTER, PX4]),
+    frame=st.sampled_from([1, 7, 8, 9, 12, 0]),
+    mask=st.integers(0, 4095),
+    values=st.lists(wild, min_size=11, max_size=11),
+)
+def test_any_setpoint_leaves_the_vehicle_finite_and_within_limits(personality, frame, mask, values) -> None:
+    m = _airborne()
+    logic = FlightLogic(personality, m, dict(personality.params))
+    logic.enter_mode(personality.follow_mode, 0.0)
+    logic.armed = True
+    names = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate")
+    sp = {"coordinate_frame": frame, "type_mask": mask, **dict(zip(names, values))}
+    for i in range(50):
+        if i % 5 == 0:
+            logic.on_setpoint(sp, i * DT)
+        m.step(DT, logic.tick(i * DT), logic.speed_limits(), motors_on=True)
+    s = m.snapshot()
+    limits = logic.speed_limits()
+    assert all(
+        math.isfinite(v) for v in (*s.position_ned_m, *s.velocity_ned_m_s, s.yaw_rad, s.yaw_rate_rad_s)
+    )
+    assert s.ground_speed_m_s <= limits.max_xy_m_s + 1e-6
+    assert -limits.max_up_m_s - 1e-6 <= s.velocity_ned_m_s[2] <= limits.max_down_m_s + 1e-6
+
+
+def test_absurd_finite_targets_are_clamped() -> None:
+    m = _airborne()
+    m.step(
+        DT,
+        Guidance(velocity_ned_m_s=(1e308, 1e308, 0.0), position_ned_m=(1e308, 1e308, math.nan)),
+        FAST,
+        True,
+    )
+    assert all(math.isfinite(v) for v in m.vel) and math.hypot(m.vel[0], m.vel[1]) > 0.0

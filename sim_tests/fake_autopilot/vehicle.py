@@ -149,7 +149,9 @@ class MulticopterModel:
         cmd = np.array(guidance.velocity_ned_m_s, dtype=float)
         target = np.array(guidance.position_ned_m, dtype=float)
         controlled = np.isfinite(target)
-        cmd[controlled] += self.params.position_gain_1_s * (target[controlled] - self.pos[controlled])
+        with np.errstate(over="ignore", invalid="ignore"):  # absurd targets are clamped just below
+            cmd[controlled] += self.params.position_gain_1_s * (target[controlled] - self.pos[controlled])
+        cmd = np.nan_to_num(np.clip(cmd, -1e6, 1e6))
         cmd[:2] = _clip_norm(cmd[:2], limits.max_xy_m_s)
         cmd[2] = float(np.clip(cmd[2], -limits.max_up_m_s, limits.max_down_m_s))
         return cmd
