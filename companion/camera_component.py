@@ -122,8 +122,10 @@ class CameraComponent:
         )
         refusal = self.policy.refusal(cmd, msg.get_signed())
         if refusal is not None:
-            log.warning("%s", refusal)
             self.commands_refused += 1
+            # the first ones, then one in a thousand: a flood must not fill the log
+            if self.commands_refused <= 20 or self.commands_refused % 1000 == 0:
+                log.warning("%s (%d refused so far)", refusal, self.commands_refused)
             result, action = DENIED, None
         else:
             result, action = handle_command(cmd, self.ctx)

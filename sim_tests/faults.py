@@ -161,6 +161,8 @@ class DiskFull:
 class FaultSession(SimSession):
     """A ``SimSession`` whose camera can fail, driven by :meth:`tick` (which works without frames)."""
 
+    camera: FaultyCamera
+
     def __init__(
         self,
         scene: Scene,
@@ -229,6 +231,10 @@ class FaultSession(SimSession):
             # let this step's setpoints reach the autopilot, and the link's receive thread keep up
             # with the vehicle's telemetry (it is not in the lock-step): at most MAX_SPEED x real time
             time.sleep(max(0.001, self.frame_period_s / MAX_SPEED - (time.monotonic() - wall0)))
+
+    def __enter__(self) -> FaultSession:
+        super().__enter__()
+        return self
 
     def __exit__(self, *exc: object) -> None:
         super().__exit__(*exc)

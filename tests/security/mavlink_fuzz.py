@@ -195,7 +195,7 @@ class Generator:
         if r < 0.25:  # ArduCopter armed in GUIDED: lets the daemon reach FOLLOWING now and then
             return mavlink.MAVLink_heartbeat_message(2, 3, 128 | 1, 4, 4, 3)
         cls = self.rng.choice(self.hot) if self.rng.random() < 0.7 else self.rng.choice(self.classes)
-        args = []
+        args: list[Any] = []
         for name, kind, n in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths):
             if kind == "char":
                 size = n or 1
@@ -331,7 +331,9 @@ class Harness:
         """A control output with arbitrary values: the streamer's guard must clamp or zero it."""
         values = [self.rng.choice(SPECIAL_FLOATS) * self.rng.uniform(-50, 50) for _ in range(4)]
         state = self.rng.choice(list(FollowState))
-        self.daemon._publish(Setpoint(self.clock.now_s(), *values, state, True, "fuzz"), self.clock.now_s())
+        vx, vy, vz, yaw_rate = values
+        sp = Setpoint(self.clock.now_s(), vx, vy, vz, yaw_rate, state, True, "fuzz")
+        self.daemon._publish(sp, self.clock.now_s())
 
     def check_wire(self, report: FuzzReport, where: str) -> None:
         for m in self.out.parse_buffer(self.sink.take()) or []:
