@@ -4,8 +4,8 @@
 (backend, threads) pair once, then times them in interleaved rounds, so a busy spell on a shared
 machine hits all of them alike. It prints one row per pair (wall median and p90 in ms, the
 process CPU time per network call, FPS of ``track``) and the load average before and after,
-since on a shared box that decides what the wall figures mean. With one thread (and no ORT
-spinning) the CPU time is close to what the call takes on an idle core.
+since on a shared box that decides what the wall figures mean. With one thread the CPU time is
+close to what the call takes on an idle core.
 The tracker-level benchmark on 1280×720 frames is ``tsiamtpn bench`` (tracker/eval/bench.py).
 """
 
@@ -127,7 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=10)
     p.add_argument("--per-round", type=int, default=5)
     p.add_argument("--cache-dir", default=None, help="ONNX export cache")
-    p.add_argument("--no-spin", action="store_true", help="ONNX Runtime workers sleep instead of spinning")
+    p.add_argument("--spin", action="store_true", help="let ONNX Runtime workers spin between ops")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if args.model_config:
@@ -145,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             model,
             t,
             cache_dir=args.cache_dir,
-            **({"spinning": False} if args.no_spin and "onnx" in name else {}),
+            **({"spinning": True} if args.spin and "onnx" in name else {}),
         )
         for name in args.backends.split(",")
         for t in threads

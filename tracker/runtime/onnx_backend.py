@@ -129,7 +129,8 @@ def make_session(path: Path, threads: int, spinning: bool) -> ort.InferenceSessi
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # Spinning workers answer faster but burn a core between runs; callers on a busy box may opt out.
+    # Spinning workers burn the core they wait on. With 2 threads on a busy 2-core box that doubled
+    # the median latency (75 → 170 ms measured), so they sleep unless asked to spin.
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     so.log_severity_level = 3
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
@@ -144,7 +145,7 @@ class OnnxBackend(InferenceBackend):
         precision: str = "fp32",
         threads: int = 1,
         cache_dir: str | Path | None = None,
-        spinning: bool = True,
+        spinning: bool = False,
     ) -> None:
         if precision not in ("fp32", "int8"):
             raise ValueError(f"ONNX backend precision must be 'fp32' or 'int8', got {precision!r}")
