@@ -30,16 +30,16 @@ val:
       cache: runs/cache
       include: [person9, S1001, BMX3, Bolt]
   samples: 256
-  every_epochs: 2
+  every_epochs: 1
   batch_size: 16
 phases:
   - {start_epoch: 0, template_size: 64, search_size: 256, batch_size: 16, freeze_backbone: true}
-  - {start_epoch: 6, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: true}
+  - {start_epoch: 5, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: true}
 optim:
   lr: 2.0e-4
   backbone_lr_scale: 0.1
   weight_decay: 1.0e-5
-  lr_drop_epoch: 8
+  lr_drop_epoch: 6
   lr_drop_gamma: 0.1
   grad_clip: 0.1
   # The MPA gates γ start at 0 and move ~lr per step: at 2e-4 they reached only 0.015 after 375

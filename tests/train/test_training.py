@@ -138,7 +138,7 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path, monkeypatch):
     assert len(losses) == 2 and (tmp_path / "out" / CHECKPOINT).is_file()
     again = _trainer(tmp_path, resume=True)
     assert again.global_step == 2 and again.step_in_epoch == 2
-    assert len(again.run()) == 4
+    assert len(again.run(max_steps=1)) == 1 and again.global_step == 3
 
 
 def test_curriculum_phase_changes_crop_size_and_freezing(tmp_path):

@@ -42,7 +42,9 @@ class TridentProSampler:
 
     The static template t0 and the search frame s are independent uniform visible frames; each
     dynamic template is uniform in ``[s − gap, s)`` when t0 < s, else in ``[s, s + gap)``, and may be
-    an invisible frame. Slots: [t0, d1..dM].
+    an invisible frame. Slots: [t0, d1..dM]. With ``num_search`` > 1 (template crops shared by
+    several searches) the extra search frames are further uniform visible frames, and the dynamic
+    templates are placed relative to the first one only.
     """
 
     gaps: tuple[int, ...] = (150, 150, 150, 150)
