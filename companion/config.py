@@ -14,7 +14,12 @@ from typing import Any
 
 import yaml
 
-from companion.security import SecurityConfig, SecurityError, security_config_from_dict
+from companion.security import (
+    SecurityConfig,
+    SecurityError,
+    describe_security_options,
+    security_config_from_dict,
+)
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
@@ -298,4 +303,4 @@ def describe_options() -> list[tuple[str, Any, str]]:
             choices = f.metadata.get("choices")
             doc = f.metadata["doc"] + (f" [{' | '.join(map(str, choices))}]" if choices else "")
             rows.append((f"{name}.{f.name}", f.default, doc))
-    return rows
+    return rows + describe_security_options()

@@ -73,3 +73,10 @@ daemon:
   frame_timeout_s: 0.5    # camera silent this long -> the control law gets no observation
   duration_s: 0.0         # stop after this long (0 = until SIGINT/SIGTERM)
   auto_select: true       # simulator only (ignored with a real camera): select the target at start
+
+# Who may command the drone (RELIABILITY.md): track/stop only from these GCS system ids; with a
+# signing key every command must be MAVLink 2 signed with it, and everything we send is signed.
+security:
+  gcs_sysids: [255]       # QGC / Mission Planner / the companion CLI default to 255
+  signing_key_file: ""    # 32-byte key, mode 0600 ('' = signing off)
+  unsigned_vehicle_telemetry: false  # signing on: also accept unsigned telemetry (autopilot not signing)

@@ -102,6 +102,19 @@ _FIELDS = {
 }
 
 
+_DOCS = {
+    "gcs_sysids": "GCS system ids whose track/stop/capture/stream-rate commands are obeyed (each 1..255)",
+    "signing_key_file": "MAVLink 2 signing key file, mode 0600, 32 raw bytes or 64 hex digits ('' = off)",
+    "unsigned_vehicle_telemetry": "with signing on, still accept unsigned vehicle telemetry (never commands)",
+}
+
+
+def describe_security_options() -> list[tuple[str, Any, str]]:
+    """(dotted name, default, doc) of the ``security:`` options, for ``companion options``."""
+    defaults = SecurityConfig()
+    return [(f"security.{name}", getattr(defaults, name), doc) for name, doc in _DOCS.items()]
+
+
 def security_config_from_dict(raw: Any) -> SecurityConfig:
     """Validate the ``security:`` mapping; every error names the field and what it accepts."""
     if raw is None:

@@ -246,3 +246,32 @@ def test_a_forged_future_timestamp_cannot_lock_out_the_genuine_stream() -> None:
     assert _decode(ours, first) is not None
     assert _decode(ours, forged) is None
     assert _decode(ours, second) is not None
+
+
+def test_the_cli_signs_with_the_key_named_in_its_config(tmp_path, capsys) -> None:
+    from companion.cli import main
+    from companion.security import write_signing_key
+
+    key_file = tmp_path / "signing.key"
+    write_signing_key(key_file, KEY)
+    signed_cfg = tmp_path / "signed.yaml"
+    signed_cfg.write_text(f"security:\n  signing_key_file: {key_file}\n")
+    bad_key = tmp_path / "open.key"
+    write_signing_key(bad_key, OTHER_KEY)
+    bad_key.chmod(0o644)
+    open_cfg = tmp_path / "open.yaml"
+    open_cfg.write_text(f"security:\n  signing_key_file: {bad_key}\n")
+    policy = CommandPolicy.of([255], require_signed=True)
+    with camera_endpoint(policy, SigningSetup(KEY)) as (port, actions):
+        url = f"udpout:127.0.0.1:{port}"
+        args = ["track", "--url", url, "--norm", "--box", "0.4,0.4,0.2,0.2", "--timeout", "2"]
+        assert main([*args, "--config", str(signed_cfg)]) == 0
+        assert "ACCEPTED" in capsys.readouterr().out
+        assert [a.kind for a in actions] == [ActionKind.SELECT]
+        # without the key the unsigned command is dropped unanswered: a clear error, nothing happens
+        assert main(["stop", "--url", url, "--timeout", "2"]) == 1
+        assert "no COMMAND_ACK" in capsys.readouterr().err
+        # a key file others can read is refused before anything is sent
+        with pytest.raises(SystemExit, match="mode 0644; it must be 0600"):
+            main(["stop", "--url", url, "--config", str(open_cfg)])
+        assert [a.kind for a in actions] == [ActionKind.SELECT]

@@ -135,3 +135,11 @@ def test_a_bad_override_applies_nothing() -> None:
     # the input mapping and the config built from it are untouched
     assert raw == {"mavlink": {"setpoint_rate_hz": 20.0}, "security": {"gcs_sysids": [255]}}
     assert good.security.gcs_sysids == (255,) and good.mavlink.setpoint_rate_hz == 20.0
+
+
+def test_security_options_are_listed() -> None:
+    from companion.config import describe_options
+
+    names = {name for name, _, _ in describe_options()}
+    for option in ("gcs_sysids", "signing_key_file", "unsigned_vehicle_telemetry"):
+        assert f"security.{option}" in names
