@@ -217,3 +217,15 @@ def test_distillation_lowers_its_loss_and_loads_as_a_backbone(tmp_path):
     assert sum(losses[-3:]) < sum(losses[:3])
     backbone = build_backbone("shufflenet_v2", True, str(out))
     assert torch.equal(backbone.state_dict()["conv1.0.weight"], torch.load(out)["conv1.0.weight"])
+
+
+def test_cli_rejects_a_bad_config(tmp_path):
+    import argparse
+
+    from tracker.train.cli import add_train_arguments, run_train
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**_config(tmp_path), "epochz": 3}))
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    assert run_train(parser.parse_args(["--config", str(bad)])) == 2

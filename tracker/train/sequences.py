@@ -47,24 +47,25 @@ class PatternFrames(SequenceABC[str]):
     """Frame paths from a format pattern: frame ``i`` is ``pattern.format(i + first)``."""
 
     pattern: str
-    count: int
+    length: int
     first: int = 0
 
     def __len__(self) -> int:
-        return self.count
+        return self.length
 
-    def __getitem__(self, index):  # type: ignore[override]
+    def __getitem__(self, index):  # type: ignore[no-untyped-def, override]
         if isinstance(index, slice):
-            return [self[i] for i in range(*index.indices(self.count))]
-        if not -self.count <= index < self.count:
+            return [self[i] for i in range(*index.indices(self.length))]
+        if not -self.length <= index < self.length:
             raise IndexError(index)
-        return self.pattern.format(index % self.count + self.first)
+        return self.pattern.format(index % self.length + self.first)
 
 
 class TrackingDataset(Protocol):
     """What the samplers need from a dataset: a name, a sequence count and random access."""
 
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def __len__(self) -> int: ...
 

@@ -26,7 +26,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from tracker.model import ModelConfig, build_model, model_config_from_dict
+from tracker.model import ModelConfig, TSiamTPN, build_model, model_config_from_dict
 from tracker.model.decode import foreground_score, ltrb_to_xyxy
 from tracker.train.config import PhaseConfig, TrainConfig, config_to_dict, resolve_path
 from tracker.train.data import (
@@ -68,7 +68,7 @@ class TrainForward(nn.Module):
     k = 1 this is the model's own forward. One module, so DDP sees a single forward call.
     """
 
-    def __init__(self, model: nn.Module, k: int, channels_last: bool) -> None:
+    def __init__(self, model: TSiamTPN, k: int, channels_last: bool) -> None:
         super().__init__()
         self.model = model
         self.k = k
@@ -150,7 +150,7 @@ class Trainer:
         self.model_cfg = model_config_for(cfg)
         model = build_model(self.model_cfg)
         if rt.channels_last:
-            model = model.to(memory_format=torch.channels_last)
+            model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.model = model.to(self.device)
         self.optimizer = torch.optim.AdamW(
             self._param_groups(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay
