@@ -229,3 +229,23 @@ def test_cli_rejects_a_bad_config(tmp_path):
     parser = argparse.ArgumentParser()
     add_train_arguments(parser)
     assert run_train(parser.parse_args(["--config", str(bad)])) == 2
+
+
+def test_export_writes_weights_and_card_that_load(tmp_path):
+    from tracker.model.weights import card_sha256, load_model
+    from tracker.train.export import export
+
+    tr = _trainer(tmp_path)
+    tr.run(max_steps=1)
+    ckpt = tr.save_checkpoint()
+    path, sha = export(ckpt, "tiny-test", out_dir=tmp_path / "weights")
+    card = path.with_suffix(".md").read_text()
+    assert card_sha256(path.with_suffix(".md")) == sha and "Samples seen: 4" in card
+    model, cfg = load_model(path, sha)
+    assert cfg.dim == 24 and cfg.backbone.pretrained is None
+    batch = _fixed_batch(tr, 2)
+    tr.model.eval()
+    with torch.no_grad():
+        want = tr.model(batch["templates"], batch["search"])[1]
+        got = model(batch["templates"], batch["search"])[1]
+    assert torch.allclose(want, got, atol=2e-2, rtol=2e-2)  # fp16 weights

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import logging
-import platform
 from pathlib import Path
 from typing import Any
 
@@ -20,18 +19,9 @@ import torch
 
 from tracker.model import build_model, model_config_from_dict
 from tracker.model.weights import WEIGHTS_DIR, save_weights
+from tracker.train.hardware import describe_hardware
 
 log = logging.getLogger(__name__)
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _read_csv(path: Path) -> list[dict[str, str]]:
@@ -111,9 +101,8 @@ def model_card(
         f"- Samples seen: {state['samples_seen']:,}",
         f"- Wall time: {state.get('wall_seconds', state['train_seconds']) / 3600:.2f} h "
         f"({state['train_seconds'] / 3600:.2f} h in optimisation steps)",
-        f"- Hardware: {cpu_name()}, {threads} torch threads + {cfg['runtime']['num_workers']} data "
-        "worker(s), "
-        "shared with other jobs (load average 5–10 on 2 cores during the run), no GPU",
+        f"- Hardware: {state.get('hardware') or describe_hardware(torch.device('cpu'))}; {threads} torch "
+        f"threads + {cfg['runtime']['num_workers']} data worker(s)",
         "",
         "Throughput (median of logged windows, samples/s):",
         "",

@@ -38,6 +38,7 @@ from tracker.train.data import (
     build_val_samples,
     collate,
 )
+from tracker.train.hardware import describe_hardware
 from tracker.train.labels import build_labels
 from tracker.train.losses import LossTerms, LossWeights, tracking_loss
 
@@ -370,6 +371,7 @@ class Trainer:
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "config": config_to_dict(self.cfg),
             "model_config": dataclasses.asdict(self.model_cfg),
+            "hardware": describe_hardware(self.device, self.world),
         }
 
     def save_checkpoint(self, name: str = CHECKPOINT) -> Path | None:
