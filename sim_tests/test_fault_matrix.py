@@ -271,6 +271,23 @@ def test_clock_jump(jump_s, tmp_path, caplog, request) -> None:
         observe(request, s, zero_after_s=delay)
 
 
+def test_vehicle_clock_reset_resyncs_and_keeps_following(tmp_path, caplog, request) -> None:
+    """The autopilot's time_boot_ms restarts at 0 (a reboot in the air, or a wrapped counter)."""
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        t_reset = s.sim_time_s
+        s.autopilot._boot_s = s.sim_time_s  # no public hook for this in the fake autopilot
+        s.tick(3.0)
+        assert s.daemon_alive and s.daemon.state == DaemonState.FOLLOWING
+        assert logged(caplog, "vehicle clock jumped")
+        sps = setpoints_received(s.autopilot, t_reset)
+        assert_wire_safe(sps)
+        assert_no_motion_from_stale_pictures(s, t_reset)
+        assert sum(not sp.is_zero for sp in sps[-20:]) >= 15  # following again after the re-sync
+        zeros = [round(sp.time_s - t_reset, 2) for sp in sps if sp.is_zero]
+        observe(request, s, zero_setpoints_at_s=zeros)
+
+
 def test_tracker_exceptions_hold_and_recover(tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
