@@ -35,10 +35,18 @@ def run_latency_benchmark(
     tracker: str = "tsiamtpn",
     fps: float = 30.0,
     warmup_frames: int = 10,
+    overrides: list[str] | None = None,
 ) -> dict[str, Any]:
     scene = BoxScene(path=lambda t: (12.0, 1.0 * t), width_px=width_px, height_px=height_px)
     with tempfile.TemporaryDirectory() as tmp:
-        opts = SimOptions(tracker=tracker, stepped=False, speed=1.0, fps=fps, out_dir=Path(tmp))
+        opts = SimOptions(
+            tracker=tracker,
+            stepped=False,
+            speed=1.0,
+            fps=fps,
+            out_dir=Path(tmp),
+            overrides=list(overrides or []),
+        )
         with SimSession(scene, opts) as s:
             while s.daemon.frames_processed < frames + warmup_frames:
                 s.run_for(0.5)
@@ -58,6 +66,7 @@ def run_latency_benchmark(
         "tracker": tracker_name,
         "frame_size": f"{width_px}x{height_px}",
         "capture_fps": fps,
+        "overrides": list(overrides or []),
         "frames_timed": len(lat),
         "latency_ms_p50": round(percentile(lat, 50), 1),
         "latency_ms_p95": round(percentile(lat, 95), 1),

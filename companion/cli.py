@@ -191,7 +191,11 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     from companion.benchmark import run_latency_benchmark
 
     result = run_latency_benchmark(
-        frames=args.frames, width_px=args.width, height_px=args.height, tracker=args.tracker
+        frames=args.frames,
+        width_px=args.width,
+        height_px=args.height,
+        tracker=args.tracker,
+        overrides=args.overrides,
     )
     print(json.dumps(result, indent=2))
     if args.json:
@@ -272,6 +276,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--height", type=int, default=720)
     b.add_argument("--tracker", default="tsiamtpn", choices=("tsiamtpn", "oracle"))
     b.add_argument("--json")
+    b.add_argument("overrides", nargs="*", help="section.option=value, e.g. tracker.threads=2")
     b.set_defaults(func=cmd_benchmark)
 
     so = sub.add_parser("soak", help="long simulated flight: memory and latency must not grow")

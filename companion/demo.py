@@ -177,7 +177,15 @@ def run_soak(
     duration_s = minutes * 60.0
     scene: WorldScene = loop_scene(duration_s + 10.0)
     # only recent per-frame records stay in memory, so the soak itself does not grow
-    sim = SimOptions(tracker=tracker, stepped=False, speed=speed, out_dir=out_dir, records_limit=2000)
+    # and the fake autopilot's message records (test instrumentation, same process) stay small
+    sim = SimOptions(
+        tracker=tracker,
+        stepped=False,
+        speed=speed,
+        out_dir=out_dir,
+        records_limit=2000,
+        autopilot_record_limit=2000,
+    )
     samples: list[tuple[float, float]] = []
     with SimSession(scene, sim, base=_soak_config(out_dir)) as session:
         t0 = time.monotonic()

@@ -120,6 +120,7 @@ class SimOptions:
     operator_url: str = ""  # serve the CLI endpoint here ('' = none)
     records_limit: int = 0  # keep only the newest records in memory (0 = all)
     vehicle_params: VehicleParams | None = None  # airframe response (None = the fake's default)
+    autopilot_record_limit: int = 200_000  # messages the fake autopilot keeps for assertions
     overrides: list[str] = field(default_factory=list)
     auto_select: bool = True
 
@@ -163,7 +164,12 @@ class SimSession:
         # the tracker is built before the simulated clock starts: loading a network takes seconds
         self.tracker = tracker or make_tracker(sim_config(opts, scene, 0, base))
         self.clock: Any = SteppedClock() if opts.stepped else RealTimeClock(opts.speed)
-        self.autopilot = FakeAutopilot(opts.personality, clock=self.clock, vehicle_params=opts.vehicle_params)
+        self.autopilot = FakeAutopilot(
+            opts.personality,
+            clock=self.clock,
+            vehicle_params=opts.vehicle_params,
+            record_limit=opts.autopilot_record_limit,
+        )
         self.camera = SimCamera(scene, self.autopilot, self.clock, opts.stepped)
         self.records: deque[dict[str, Any]] = deque(maxlen=opts.records_limit or None)
         self._user_on_step = on_step
