@@ -22,6 +22,11 @@ class FrozenBatchNorm2d(nn.Module):
     ``y = x·w/sqrt(rv+eps) + (b − rm·w/sqrt(rv+eps))``.
     """
 
+    weight: Tensor
+    bias: Tensor
+    running_mean: Tensor
+    running_var: Tensor
+
     def __init__(self, num_features: int, eps: float = 1e-5) -> None:
         super().__init__()
         self.eps = eps
@@ -165,9 +170,10 @@ class ShuffleNetV2X1(Backbone):
             if isinstance(m, nn.Conv2d):
                 nn.init.normal_(m.weight, 0.0, 1.0 / m.weight.shape[1])
             elif isinstance(m, (nn.BatchNorm2d, FrozenBatchNorm2d)):
-                m.weight.data.fill_(1.0)  # type: ignore[operator]
-                m.bias.data.fill_(1e-4)  # type: ignore[operator]
-                m.running_mean.data.zero_()  # type: ignore[operator]
+                with torch.no_grad():
+                    m.weight.fill_(1.0)  # type: ignore[union-attr,operator]
+                    m.bias.fill_(1e-4)  # type: ignore[union-attr,operator]
+                    m.running_mean.zero_()  # type: ignore[union-attr,operator]
 
     def frozen_prefixes(self) -> tuple[str, ...]:
         return ("conv1.",)
