@@ -87,18 +87,18 @@ class Rates:
 
     window_s: float = 2.0
     _times: dict[str, deque[float]] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)  # ticked and read from different threads
 
     def tick(self, name: str, t_s: float) -> None:
-        q = self._times.setdefault(name, deque())
-        q.append(t_s)
-        while q and q[0] < t_s - self.window_s:
-            q.popleft()
+        with self._lock:
+            q = self._times.setdefault(name, deque())
+            q.append(t_s)
+            while q and q[0] < t_s - self.window_s:
+                q.popleft()
 
     def hz(self, name: str, now_s: float) -> float:
-        q = self._times.get(name)
-        if not q:
-            return 0.0
-        recent = [t for t in q if t >= now_s - self.window_s]
+        with self._lock:
+            recent = [t for t in self._times.get(name, ()) if t >= now_s - self.window_s]
         return len(recent) / self.window_s
 
 
