@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
 
 from tracker.model import build_model, model_config_from_dict
 from tracker.model.weights import WEIGHTS_DIR, save_weights
@@ -69,6 +70,9 @@ def model_card(
     cfg = state["config"]
     mcfg = state["model_config"]
     run_dir = ckpt.parent
+    # The run's current config: its phases are the ones the logged throughput rows ran under.
+    run_yaml = run_dir / "config.yaml"
+    run_cfg = yaml.safe_load(run_yaml.read_text()) if run_yaml.is_file() else cfg
     train_rows = _read_csv(run_dir / "train.csv")
     val_rows = _read_csv(run_dir / "val.csv")
     threads = cfg["runtime"]["threads"] or torch.get_num_threads()
@@ -87,7 +91,7 @@ def model_card(
         "",
         f"- File: `{name}.safetensors`, fp16, {size_bytes / 1e6:.1f} MB",
         f"- SHA-256: {sha256}",
-        f"- Checkpoint: `{ckpt}` (epoch {state['epoch']}, step {state['global_step']})",
+        f"- Checkpoint: `{ckpt}` (after {state['epoch']} epochs, step {state['global_step']})",
         "",
         "## Training",
         "",
@@ -99,18 +103,23 @@ def model_card(
         datasets,
         f"- Held out for validation: {held_out}",
         f"- Samples seen: {state['samples_seen']:,}",
-        f"- Wall time: {state.get('wall_seconds', state['train_seconds']) / 3600:.2f} h "
-        f"({state['train_seconds'] / 3600:.2f} h in optimisation steps)",
+        (
+            f"- Wall time: {state['wall_seconds'] / 3600:.2f} h "
+            f"({state['train_seconds'] / 3600:.2f} h in optimisation steps)"
+            if "wall_seconds" in state
+            else f"- Time in optimisation steps: {state['train_seconds'] / 3600:.2f} h "
+            "(wall clock not recorded by the code version that wrote this checkpoint)"
+        ),
         f"- Hardware: {state.get('hardware') or describe_hardware(torch.device('cpu'))}; {threads} torch "
         f"threads + {cfg['runtime']['num_workers']} data worker(s)",
         "",
-        "Throughput (median of logged windows, samples/s):",
+        "Throughput of the whole run (median of logged windows, samples/s):",
         "",
         "| from epoch | template/search | batch | backbone | samples/s |",
         "| ---: | --- | ---: | --- | ---: |",
-        *_phase_rates(train_rows, cfg),
+        *_phase_rates(train_rows, run_cfg),
         "",
-        "## Held-out validation (training-sequence hold-out, crops as in training)",
+        "## Held-out validation of the whole run (held-out training sequences, crops as in training)",
         "",
         "| epoch | samples | loss | mean IoU of top box | IoU > 0.5 |",
         "| ---: | ---: | ---: | ---: | ---: |",
