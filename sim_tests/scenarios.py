@@ -96,6 +96,24 @@ def _behind(path: TargetPath, distance_m: float, height_m: float) -> tuple[float
     )
 
 
+def _walker_scenario(name: str, doc: str | None, path: TargetPath, world: World, **extra: Any) -> Scenario:
+    """A person scenario followed from 10 m behind at 8 m height, from the path's start to its end."""
+    return Scenario(
+        name,
+        doc or "",
+        world,
+        CAMERA,
+        _behind(path, 10.0, 8.0),
+        0.0,
+        path.duration_s,
+        "person",
+        1.5,
+        10.0,
+        8.0,
+        **extra,
+    )
+
+
 def walker(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
     """A person walking 1.5 m/s along a footpath, stopping, turning left and jogging."""
     path = TargetPath(
@@ -113,19 +131,7 @@ def walker(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
         ],
     )
     world = World(Actor(person(), path), props=(Prop(tree(), 30.0, FOOTPATH_EAST_M + 9.0),), ground=ground)
-    return Scenario(
-        "walker",
-        walker.__doc__ or "",
-        world,
-        CAMERA,
-        _behind(path, 10.0, 8.0),
-        0.0,
-        path.duration_s,
-        "person",
-        1.5,
-        10.0,
-        8.0,
-    )
+    return _walker_scenario("walker", walker.__doc__, path, world)
 
 
 CAR_SEGMENTS = (
@@ -179,40 +185,16 @@ def walker_occluded(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
     path = TargetPath((10.0, FOOTPATH_EAST_M), 0.0, 1.5, [Straight(30.0)])
     bridge = Prop(slab(2.3, 6.0, 2.4, 0.5), OCCLUDER_NORTH_M, FOOTPATH_EAST_M)
     world = World(Actor(person(), path), props=(bridge,), ground=ground)
-    return Scenario(
-        "walker_occluded",
-        walker_occluded.__doc__ or "",
-        world,
-        CAMERA,
-        _behind(path, 10.0, 8.0),
-        0.0,
-        path.duration_s,
-        "person",
-        1.5,
-        10.0,
-        8.0,
-        occlusions_s=((12.5, 13.5),),  # measured with the ideal follower (see the scenario tests)
-    )
+    # The occlusion window was measured with the ideal follower (see the scenario tests).
+    hidden = ((12.5, 13.5),)
+    return _walker_scenario("walker_occluded", walker_occluded.__doc__, path, world, occlusions_s=hidden)
 
 
 def walker_gone(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
     """A person walking 1.5 m/s who vanishes for good after 10 s."""
     path = TargetPath((10.0, FOOTPATH_EAST_M), 0.0, 1.5, [Straight(25.0)])
     world = World(Actor(person(), path, hidden=((10.0, math.inf),)), ground=ground)
-    return Scenario(
-        "walker_gone",
-        walker_gone.__doc__ or "",
-        world,
-        CAMERA,
-        _behind(path, 10.0, 8.0),
-        0.0,
-        path.duration_s,
-        "person",
-        1.5,
-        10.0,
-        8.0,
-        gone_after_s=10.0,
-    )
+    return _walker_scenario("walker_gone", walker_gone.__doc__, path, world, gone_after_s=10.0)
 
 
 def walker_with_lookalike(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
@@ -220,19 +202,7 @@ def walker_with_lookalike(ground: GroundSpec = DEFAULT_GROUND) -> Scenario:
     path = TargetPath((10.0, FOOTPATH_EAST_M), 0.0, 1.5, [Straight(25.0)])
     twin = Actor(person(), TargetPath((40.0, FOOTPATH_EAST_M + 1.5), 180.0, 1.5, [Straight(25.0)]))
     world = World(Actor(person(), path), distractors=(twin,), ground=ground)
-    return Scenario(
-        "walker_lookalike",
-        walker_with_lookalike.__doc__ or "",
-        world,
-        CAMERA,
-        _behind(path, 10.0, 8.0),
-        0.0,
-        path.duration_s,
-        "person",
-        1.5,
-        10.0,
-        8.0,
-    )
+    return _walker_scenario("walker_lookalike", walker_with_lookalike.__doc__, path, world)
 
 
 def hovering_autopilot(scenario: Scenario, personality: str = "arducopter", **kwargs: Any) -> FakeAutopilot:
