@@ -1,6 +1,10 @@
-# Fine-tune of the `local` run (start from its best.pt, copied to <out>/last.pt, then --resume):
-# 320/80 crops only, the LR kept at 2e-4 (no drop), and the MPA gates γ at 100× the LR, because in the
-# `local` run they stayed at 0.01–0.05 and the template hardly reached the head.
+# Fine-tune of the `local` run: copy runs/local-mnv2/best.pt to runs/local-mnv2-ft/last.pt, then
+#   tsiamtpn train --config configs/train/local-ft.yaml --resume
+# (a resumed run takes its learning rates and schedule from this file). 320/80 crops only, the LR kept
+# at 2e-4 (no drop), and the MPA gates γ at 100× the LR, because in the `local` run they stayed at
+# 0.01–0.05 and the template hardly reached the head. Measured 2026-12-13: held-out IoU 0.385 at 14k
+# samples (best of both runs), but 35.6 AUC / 48.7 P@20 on the dev clips (follow preset), below the
+# shipped tsiamtpn-mnv2-local (40.6 / 63.4): not shipped.
 name: local-mnv2-ft
 model: configs/tsiamtpn.yaml
 model_overrides:

@@ -251,14 +251,17 @@ class Trainer:
     def _load_optimizer(self, saved: dict[str, Any]) -> None:
         """Load optimizer state; after a change of parameter grouping start the moments afresh."""
         names = [g.get("param_names") for g in saved["param_groups"]]
+        # The learning rates are the config's, like the schedule: a fine-tune preset resumed from
+        # another run's checkpoint gets its own LRs (identical values when the config is unchanged).
+        base = {g["name"]: g["lr"] for g in self._param_groups()}
         if names == [g["param_names"] for g in self.optimizer.param_groups]:
             self.optimizer.load_state_dict(saved)
-            return
-        log.warning("parameter groups changed since the checkpoint: AdamW moments start afresh")
+        else:
+            log.warning("parameter groups changed since the checkpoint: AdamW moments start afresh")
         drops = self.scheduler.last_epoch // self.cfg.optim.lr_drop_epoch
         for g in self.optimizer.param_groups:
-            g["initial_lr"] = g["lr"]
-            g["lr"] = g["lr"] * self.cfg.optim.lr_drop_gamma**drops
+            g["initial_lr"] = base[g["name"]]
+            g["lr"] = base[g["name"]] * self.cfg.optim.lr_drop_gamma**drops
 
     def _apply_phase(self, phase: PhaseConfig) -> None:
         """Freeze or unfreeze the backbone (conv1 / stem always frozen) and rebuild the wrapper."""
