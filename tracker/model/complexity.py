@@ -46,8 +46,8 @@ def _module_macs(module: nn.Module, inputs: tuple[Any, ...], output: Any) -> int
     return 0
 
 
-def count_macs(model: TSiamTPN, fn: Any, *args: Any) -> dict[str, int]:
-    """Run ``fn(*args)`` under hooks; returns MACs per top-level part and ``total``."""
+def count_macs(model: TSiamTPN, fn: Any, *args: Any) -> tuple[dict[str, int], Any]:
+    """Run ``fn(*args)`` under hooks; returns MACs per top-level part and ``total``, and fn's output."""
     totals: dict[str, int] = defaultdict(int)
     handles = []
     for part in PARTS:
@@ -59,13 +59,13 @@ def count_macs(model: TSiamTPN, fn: Any, *args: Any) -> dict[str, int]:
             handles.append(m.register_forward_hook(hook))
     try:
         with torch.no_grad():
-            fn(*args)
+            output = fn(*args)
     finally:
         for h in handles:
             h.remove()
     result = {part: totals.get(part, 0) for part in PARTS}
     result["total"] = sum(result.values())
-    return result
+    return result, output
 
 
 def model_info(
@@ -78,12 +78,8 @@ def model_info(
     model = model.eval()
     z = torch.zeros(1, 3, tz, tz)
     x = torch.zeros(1, 3, sx, sx)
-    with torch.no_grad():
-        feat = model.encode_template(z)
-        feats = [feat] * cfg.fusion.num_templates
-        cls, ltrb = model.track(x, feats)
-    per_template = count_macs(model, model.encode_template, z)
-    per_frame = count_macs(model, model.track, x, feats)
+    per_template, feat = count_macs(model, model.encode_template, z)
+    per_frame, (cls, ltrb) = count_macs(model, model.track, x, [feat] * cfg.fusion.num_templates)
     params = parameter_counts(model)
     return {
         "name": cfg.name,
