@@ -4,8 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
-from tracker.train.processing import CropSpec, InvalidSampleError, jitter_box, make_sample
+from tracker.train.labels import build_labels
+from tracker.train.processing import (
+    CropSpec,
+    InvalidSampleError,
+    jitter_box,
+    make_absent_search,
+    make_sample,
+    random_crop_box,
+)
 from tracker.train.sampling import CausalSampler, DatasetMix, TridentProSampler, build_sampler
 from tracker.train.sequences import ListDataset, PatternFrames, TrainSequence
 
@@ -155,3 +164,26 @@ def test_make_sample_rejects_missing_box_and_all_padding():
     far = (5000.0, 5000.0, 10.0, 10.0)
     with pytest.raises(InvalidSampleError, match="padding"):
         make_sample(rng, lambda i: frame, lambda i: far, (0,), (0,), spec)
+
+
+def test_absent_search_has_no_positive_label():
+    frame = np.zeros((400, 600, 3), np.uint8)
+    frame[180:220, 280:320] = 255
+    target = (280.0, 180.0, 40.0, 40.0)
+    spec = CropSpec(template_size=32, search_size=64, gray_prob=0.0, brightness_jitter=0.0)
+    rng = np.random.default_rng(0)
+    far = (20.0, 20.0, 40.0, 40.0)  # a crop of 5× the size around the corner misses the target's centre
+    img, box = make_absent_search(rng, frame, far, target, spec)
+    assert img.shape == (3, 64, 64) and not box.any()
+    labels = build_labels(torch.from_numpy(box[None]), 8)
+    assert labels.cls.sum() == 0 and not labels.reg_mask.any()
+    with pytest.raises(InvalidSampleError, match="holds the target"):
+        make_absent_search(rng, frame, target, target, spec)
+
+
+def test_random_crop_boxes_cover_the_frame():
+    rng = np.random.default_rng(1)
+    boxes = np.array([random_crop_box(rng, (100, 200, 3), (0.0, 0.0, 10.0, 20.0), 0.0) for _ in range(500)])
+    cx = boxes[:, 0] + boxes[:, 2] / 2
+    assert np.allclose(boxes[:, 2:], (10.0, 20.0))
+    assert cx.min() < 20 and cx.max() > 180

@@ -249,3 +249,34 @@ def test_export_writes_weights_and_card_that_load(tmp_path):
         want = tr.model(batch["templates"], batch["search"])[1]
         got = model(batch["templates"], batch["search"])[1]
     assert torch.allclose(want, got, atol=2e-2, rtol=2e-2)  # fp16 weights
+
+
+def test_negative_samples_share_and_labels(tmp_path):
+    tr = _trainer(tmp_path, data={**_config(tmp_path)["data"], "negative_prob": 0.5})
+    boxes = [tr.samples[i].search_box[0] for i in range(60)]
+    absent = sum(not b.any() for b in boxes)
+    assert 15 <= absent <= 45  # ~30 of 60
+    assert tr.val_samples is not None and all(tr.val_samples[i].search_box[0].any() for i in range(10))
+    batch = _fixed_batch(tr, 8)
+    tr._apply_phase(tr.cfg.phase_at(0))
+    tr._train_mode()
+    assert torch.isfinite(tr.train_step(batch).total)
+
+
+def test_init_loads_weights_and_opens_the_fusion_gate(tmp_path):
+    first = _trainer(tmp_path, out="first")
+    first.run(max_steps=1)
+    first.save_checkpoint()
+    second = _trainer(
+        tmp_path, out="second", init={"checkpoint": str(tmp_path / "first" / CHECKPOINT), "fusion_gate": 0.5}
+    )
+    a, b = first.model.state_dict(), second.model.state_dict()
+    assert float(b["fusion.block.modulation.gamma"]) == 0.5
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.endswith("fusion.block.modulation.gamma"))
+    assert second.global_step == 0  # weights only: the schedule starts afresh
+
+
+def test_validation_reports_template_reliance(tmp_path):
+    val = _trainer(tmp_path).validate()
+    assert val is not None and set(val) == {"loss", "iou", "sr50", "iou_swapped"}
+    assert 0.0 <= val["iou_swapped"] <= 1.0

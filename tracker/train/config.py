@@ -47,6 +47,10 @@ class DataConfig:
     max_gap: int = 150
     searches_per_template: int = 1
     forbidden_roots: list[str] = field(default_factory=list)
+    # Share of search crops without the target (another sequence's target, or a random place of the
+    # frame), labelled all background. Not in the spec (0): with few sequences the network otherwise
+    # learns to box the salient object near the crop centre and ignores its templates.
+    negative_prob: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -98,6 +102,20 @@ class OptimConfig:
 
 
 @dataclass(frozen=True)
+class InitConfig:
+    """Where a fresh run starts (a resumed run takes everything from its checkpoint).
+
+    ``checkpoint``: a training checkpoint whose model weights are loaded (strictly; optimizer and
+    schedule start afresh). ``fusion_gate``: the initial γ of the template–search fusion's MPA gate;
+    ``None`` keeps the spec's 0. At 0 the template reaches the head only as γ grows, which on a short
+    schedule it hardly does.
+    """
+
+    checkpoint: str | None = None
+    fusion_gate: float | None = None
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     """``device``: auto | cpu | cuda; ``threads``: torch intra-op threads (0 = leave as is)."""
 
@@ -130,6 +148,7 @@ class TrainConfig:
     val: ValConfig = field(default_factory=ValConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    init: InitConfig = field(default_factory=InitConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
@@ -152,6 +171,7 @@ class TrainConfig:
             ("data.datasets", bool(self.data.datasets), "non-empty"),
             ("data.max_gap", self.data.max_gap >= 1, "≥ 1"),
             ("data.searches_per_template", self.data.searches_per_template >= 1, "≥ 1"),
+            ("data.negative_prob", 0.0 <= self.data.negative_prob < 1.0, "in [0, 1)"),
             (
                 "phases.batch_size",
                 all(p.batch_size % self.data.searches_per_template == 0 for p in self.phases),

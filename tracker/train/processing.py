@@ -159,3 +159,44 @@ def make_sample(
         search=np.stack(searches),
         search_box=np.asarray(search_boxes, dtype=np.float32),
     )
+
+
+EMPTY_BOX = np.zeros(4, dtype=np.float32)
+
+
+def random_crop_box(
+    rng: np.random.Generator, image_shape: tuple[int, ...], like: Box, scale_jitter: float
+) -> Box:
+    """A box of ``like``'s jittered size centred uniformly in the image."""
+    h, w = image_shape[:2]
+    _, _, bw, bh = jitter_box(rng, like, scale_jitter, 0.0)
+    cx, cy = rng.uniform(0, w), rng.uniform(0, h)
+    return (cx - 0.5 * bw, cy - 0.5 * bh, bw, bh)
+
+
+def make_absent_search(
+    rng: np.random.Generator,
+    image: np.ndarray,
+    crop_box: Box,
+    target_box: Box | None,
+    spec: CropSpec,
+    brightness: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A search crop around ``crop_box`` in which the sample's target is absent → (3×S×S, empty box).
+
+    ``target_box`` is the target's box when ``image`` is its own frame (the crop must not hold the
+    target's centre), ``None`` for another sequence's frame. The empty box (0, 0, 0, 0) has no grid
+    point inside it, so its cls label is all background and the box losses skip it.
+    """
+    crop, win, mask = sample_crop(image, crop_box, spec.search_factor, spec.search_size)
+    if _mostly_padding(mask, spec.feature_stride):
+        raise InvalidSampleError("crop is all padding")
+    if target_box is not None:
+        x, y, w, h = box_to_crop(target_box, win)
+        cx, cy = x + 0.5 * w, y + 0.5 * h
+        if -0.1 < cx < 1.1 and -0.1 < cy < 1.1:
+            raise InvalidSampleError("the random crop holds the target")
+    gray = rng.random() < spec.gray_prob
+    img = _to_gray_bgr(crop) if gray else cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
+    x_n, _ = _finish(rng, img, EMPTY_BOX, spec, brightness, False)
+    return x_n, EMPTY_BOX.copy()

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from tracker.model import ModelConfig, TSiamTPN, build_model, model_config_from_dict
 from tracker.model.decode import foreground_score, ltrb_to_xyxy
-from tracker.train.config import PhaseConfig, TrainConfig, config_to_dict, resolve_path
+from tracker.train.config import InitConfig, PhaseConfig, TrainConfig, config_to_dict, resolve_path
 from tracker.train.data import (
     EPOCH_STRIDE,
     VAL_EPOCH,
@@ -39,7 +39,7 @@ from tracker.train.data import (
     collate,
 )
 from tracker.train.hardware import describe_hardware
-from tracker.train.labels import build_labels
+from tracker.train.labels import GridLabels, build_labels
 from tracker.train.losses import LossTerms, LossWeights, tracking_loss
 
 log = logging.getLogger(__name__)
@@ -189,6 +189,8 @@ class Trainer:
             with open(self.out_dir / "config.yaml", "w") as f:
                 yaml.safe_dump(config_to_dict(cfg), f, sort_keys=False)
         restored = self.load_checkpoint(self.out_dir / CHECKPOINT) if resume else False
+        if not restored:
+            self._initialise(cfg.init)
         keep = self.global_step if restored else None
         self.train_csv: CsvLog | None = None
         self.val_csv: CsvLog | None = None
@@ -200,7 +202,9 @@ class Trainer:
                 keep,
             )
             self.val_csv = CsvLog(
-                self.out_dir / "val.csv", ["step", "epoch", "samples", "loss", "iou", "sr50"], keep
+                self.out_dir / "val.csv",
+                ["step", "epoch", "samples", "loss", "iou", "sr50", "iou_swapped"],
+                keep,
             )
             self.tb = _tensorboard(self.out_dir)
 
@@ -321,28 +325,47 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> dict[str, float] | None:
-        """Mean loss, mean IoU of the top-scoring box and its success rate at IoU 0.5."""
+        """Mean loss, mean IoU of the top-scoring box, its success rate at IoU 0.5, and the mean IoU
+        with every sample's templates swapped for another's (``iou_swapped``): the gap between the
+        two is how much the network relies on its templates rather than on saliency."""
         if self.val_samples is None:
             return None
         self.model.eval()
         n, bs = self.cfg.val.samples, self.cfg.val.batch_size
         fwd = TrainForward(self.model, 1, self.cfg.runtime.channels_last)
-        tot_loss, ious = 0.0, []
+        tot_loss, ious, swapped = 0.0, [], []
         base = VAL_EPOCH * EPOCH_STRIDE
+
+        def top_iou(templates: Tensor, search: Tensor, labels: GridLabels) -> tuple[Tensor, Tensor, Tensor]:
+            with self._autocast():
+                cls, ltrb = fwd(templates, search)
+            score = foreground_score(cls.float())
+            boxes = ltrb_to_xyxy(ltrb.float())
+            top = boxes[torch.arange(len(search)), score.argmax(dim=1)]
+            return _iou(top, labels.gt_xyxy), cls, ltrb
+
         for start in range(self.rank * bs, n, bs * self.world):
             items = [self.val_samples[base + i] for i in range(start, min(start + bs, n))]
             b = self._to_device(collate(items))
-            with self._autocast():
-                cls, ltrb = fwd(b["templates"], b["search"])
-            labels = build_labels(b["search_box"].float(), cls.shape[-1])
+            labels = build_labels(b["search_box"].float(), self.model_cfg.search_size // 16)
+            iou, cls, ltrb = top_iou(b["templates"], b["search"], labels)
             terms = tracking_loss(cls, ltrb, labels, self.weights)
             tot_loss += terms.total.item() * len(items)
-            score = foreground_score(cls.float())
-            boxes = ltrb_to_xyxy(ltrb.float())
-            top = boxes[torch.arange(len(items)), score.argmax(dim=1)]
-            ious.append(_iou(top, labels.gt_xyxy))
+            ious.append(iou)
+            if len(items) > 1:
+                swapped.append(top_iou(b["templates"].roll(1, 0), b["search"], labels)[0])
         iou = torch.cat(ious) if ious else torch.zeros(0)
-        stats = torch.tensor([tot_loss, float(iou.sum()), float((iou > 0.5).sum()), float(len(iou))])
+        iou_sw = torch.cat(swapped) if swapped else torch.zeros(0)
+        stats = torch.tensor(
+            [
+                tot_loss,
+                float(iou.sum()),
+                float((iou > 0.5).sum()),
+                float(len(iou)),
+                float(iou_sw.sum()),
+                float(len(iou_sw)),
+            ]
+        )
         if self.distributed:
             stats = stats.to(self.device)
             dist.all_reduce(stats)
@@ -353,6 +376,7 @@ class Trainer:
             "loss": float(stats[0]) / count,
             "iou": float(stats[1]) / count,
             "sr50": float(stats[2]) / count,
+            "iou_swapped": float(stats[4]) / max(float(stats[5]), 1.0),
         }
 
     # ------------------------------------------------------------------ checkpoints
@@ -397,6 +421,22 @@ class Trainer:
             self.samples_seen,
         )
         return path
+
+    def _initialise(self, init: InitConfig) -> None:
+        """A fresh run's starting weights: an earlier checkpoint's model, and the fusion gate γ."""
+        if init.checkpoint:
+            path = resolve_path(init.checkpoint)
+            state = torch.load(path, map_location=self.device, weights_only=False)
+            self.model.load_state_dict(state.get("model", state))
+            log.info("model weights from %s", path)
+        modulation = getattr(self.model.fusion, "block", None)
+        modulation = getattr(modulation, "modulation", None)
+        if init.fusion_gate is not None:
+            if modulation is None:
+                raise ValueError("init.fusion_gate needs a fusion with an MPA gate (T-SiamTPN)")
+            with torch.no_grad():
+                modulation.gamma.fill_(init.fusion_gate)
+            log.info("fusion gate γ set to %g", init.fusion_gate)
 
     def load_checkpoint(self, path: Path) -> bool:
         if not path.is_file():
@@ -535,11 +575,12 @@ class Trainer:
         val = self.validate() if every > 0 and (finished + 1) % every == 0 else None
         if val is not None and self.is_main:
             log.info(
-                "val after epoch %d: loss %.4f, IoU %.4f, SR50 %.3f",
+                "val after epoch %d: loss %.4f, IoU %.4f, SR50 %.3f, IoU with swapped templates %.4f",
                 finished,
                 val["loss"],
                 val["iou"],
                 val["sr50"],
+                val["iou_swapped"],
             )
             assert self.val_csv is not None
             self.val_csv.write(
