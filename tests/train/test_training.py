@@ -280,3 +280,20 @@ def test_validation_reports_template_reliance(tmp_path):
     val = _trainer(tmp_path).validate()
     assert val is not None and set(val) == {"loss", "iou", "sr50", "iou_swapped"}
     assert 0.0 <= val["iou_swapped"] <= 1.0
+
+
+def test_partial_init_takes_only_matching_tensors(tmp_path):
+    first = _trainer(tmp_path, out="first")
+    first.save_checkpoint()
+    other = {**TINY_MODEL, "backbone": {"name": "mobilenet_v2", "pretrained": None, "frozen_bn": True}}
+    model = tmp_path / "mnv2.yaml"
+    model.write_text(yaml.safe_dump(other))
+    init = {"checkpoint": str(tmp_path / "first" / CHECKPOINT), "partial": True}
+    second = _trainer(tmp_path, out="second", model=str(model), init=init)
+    a, b = first.model.state_dict(), second.model.state_dict()
+    shared = [k for k in b if k.startswith(("tpn.", "fusion.", "head."))]
+    assert shared and all(torch.equal(a[k], b[k]) for k in shared)
+    fresh = [k for k in b if k.startswith(("backbone.", "bottleneck."))]
+    assert any(k not in a or a[k].shape != b[k].shape for k in fresh)
+    with pytest.raises(RuntimeError):  # a strict load of another backbone fails loudly
+        _trainer(tmp_path, out="third", model=str(model), init={**init, "partial": False})

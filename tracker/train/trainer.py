@@ -426,8 +426,16 @@ class Trainer:
         """A fresh run's starting weights: an earlier checkpoint's model, and the fusion gate γ."""
         if init.checkpoint:
             path = resolve_path(init.checkpoint)
-            state = torch.load(path, map_location=self.device, weights_only=False)
-            self.model.load_state_dict(state.get("model", state))
+            saved = torch.load(path, map_location=self.device, weights_only=False)
+            saved = saved.get("model", saved)
+            if init.partial:
+                own = self.model.state_dict()
+                saved = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
+                fresh = [k for k in own if k not in saved]
+                log.info("from %s: %d tensors taken, %d keep their init", path, len(saved), len(fresh))
+                own.update(saved)
+                saved = own
+            self.model.load_state_dict(saved)
             log.info("model weights from %s", path)
         modulation = getattr(self.model.fusion, "block", None)
         modulation = getattr(modulation, "modulation", None)
