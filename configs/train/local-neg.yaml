@@ -2,8 +2,9 @@
 # `local-ft` checkpoints scored the same held-out IoU with every sample's templates swapped for
 # another sample's (0.390 vs 0.389): they box the salient object near the crop centre and ignore the
 # templates. Two changes make the templates matter:
-#   - data.negative_prob: 30 % of the search crops show no target (another sequence's target, or a
-#     random place of the frame), labelled all background, so only the templates tell "ours" apart;
+#   - data.distractor_prob: 30 % of the search crops are centred away from the target (on another
+#     sequence's target, a look-alike of the same image, a random place), labelled with the target's
+#     box if still in the crop, else all background, so only the templates tell "ours" apart;
 #   - init.fusion_gate: the fusion's MPA gate γ starts open (0.5) instead of the spec's 0.
 # It starts from the `local-ft` weights (runs/local-mnv2-ft/best.pt: train `local`, then `local-ft`
 # first). Validation logs `iou_swapped`, the held-out IoU with swapped templates: the gap to `iou` is
@@ -18,7 +19,7 @@ data:
   sampler: trident_pro
   max_gap: 150
   searches_per_template: 1
-  negative_prob: 0.3
+  distractor_prob: 0.3
   forbidden_roots: ["{shared}/clips"]
   datasets:
     - kind: local_video

@@ -11,8 +11,8 @@ from tracker.train.processing import (
     CropSpec,
     InvalidSampleError,
     jitter_box,
-    make_absent_search,
     make_sample,
+    make_search_at,
     random_crop_box,
 )
 from tracker.train.sampling import CausalSampler, DatasetMix, TridentProSampler, build_sampler
@@ -166,19 +166,38 @@ def test_make_sample_rejects_missing_box_and_all_padding():
         make_sample(rng, lambda i: frame, lambda i: far, (0,), (0,), spec)
 
 
-def test_absent_search_has_no_positive_label():
+def test_search_at_labels_the_target_only_when_its_centre_is_in_the_crop():
     frame = np.zeros((400, 600, 3), np.uint8)
     frame[180:220, 280:320] = 255
     target = (280.0, 180.0, 40.0, 40.0)
-    spec = CropSpec(template_size=32, search_size=64, gray_prob=0.0, brightness_jitter=0.0)
+    spec = CropSpec(
+        template_size=32, search_size=64, gray_prob=0.0, brightness_jitter=0.0, crop_flip_prob=0.0
+    )
     rng = np.random.default_rng(0)
     far = (20.0, 20.0, 40.0, 40.0)  # a crop of 5× the size around the corner misses the target's centre
-    img, box = make_absent_search(rng, frame, far, target, spec)
+    img, box = make_search_at(rng, frame, far, target, spec)
     assert img.shape == (3, 64, 64) and not box.any()
     labels = build_labels(torch.from_numpy(box[None]), 8)
     assert labels.cls.sum() == 0 and not labels.reg_mask.any()
-    with pytest.raises(InvalidSampleError, match="holds the target"):
-        make_absent_search(rng, frame, target, target, spec)
+    assert not make_search_at(rng, frame, target, None, spec)[1].any()  # another sequence's frame
+    near = (330.0, 180.0, 40.0, 40.0)  # a look-alike 50 px to the right: the target stays in the crop
+    _, box = make_search_at(rng, frame, near, target, spec)
+    assert box[2] == pytest.approx(0.2, abs=0.01) and box[0] + box[2] / 2 == pytest.approx(0.25, abs=0.02)
+
+
+def test_image_boxes_know_their_look_alikes(tmp_path):
+    from tests.train.fixtures import write_detection
+    from tracker.train.readers import read_detection_images
+
+    root = write_detection(tmp_path)
+    (root / "SRC" / "img2.jpg").write_bytes((root / "SRC" / "img1.jpg").read_bytes())
+    (root / "SRC" / "img2.txt").write_text("5,5,10,10,car\n30,30,12,12,car\n60,60,9,9,car\n")
+    ds = read_detection_images(root)
+    assert len(ds) == 5
+    for i in range(len(ds)):
+        seq = ds.sequence(i)
+        same = ds.boxes_px[(ds.image_index == ds.image_index[i]) & (np.arange(len(ds)) != i)]
+        assert seq.others_px is not None and np.array_equal(np.sort(seq.others_px, 0), np.sort(same, 0))
 
 
 def test_random_crop_boxes_cover_the_frame():

@@ -252,7 +252,7 @@ def test_export_writes_weights_and_card_that_load(tmp_path):
 
 
 def test_negative_samples_share_and_labels(tmp_path):
-    tr = _trainer(tmp_path, data={**_config(tmp_path)["data"], "negative_prob": 0.5})
+    tr = _trainer(tmp_path, data={**_config(tmp_path)["data"], "distractor_prob": 0.5})
     boxes = [tr.samples[i].search_box[0] for i in range(60)]
     absent = sum(not b.any() for b in boxes)
     assert 15 <= absent <= 45  # ~30 of 60

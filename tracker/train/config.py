@@ -47,10 +47,11 @@ class DataConfig:
     max_gap: int = 150
     searches_per_template: int = 1
     forbidden_roots: list[str] = field(default_factory=list)
-    # Share of search crops without the target (another sequence's target, or a random place of the
-    # frame), labelled all background. Not in the spec (0): with few sequences the network otherwise
+    # Share of search crops centred away from the target (on another sequence's target, a look-alike
+    # of the same still image, or a random place; labelled with the target's box if it is still in
+    # the crop, else all background). Not in the spec (0): with few sequences the network otherwise
     # learns to box the salient object near the crop centre and ignores its templates.
-    negative_prob: float = 0.0
+    distractor_prob: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -174,7 +175,7 @@ class TrainConfig:
             ("data.datasets", bool(self.data.datasets), "non-empty"),
             ("data.max_gap", self.data.max_gap >= 1, "≥ 1"),
             ("data.searches_per_template", self.data.searches_per_template >= 1, "≥ 1"),
-            ("data.negative_prob", 0.0 <= self.data.negative_prob < 1.0, "in [0, 1)"),
+            ("data.distractor_prob", 0.0 <= self.data.distractor_prob < 1.0, "in [0, 1)"),
             (
                 "phases.batch_size",
                 all(p.batch_size % self.data.searches_per_template == 0 for p in self.phases),

@@ -21,8 +21,8 @@ from tracker.train.processing import (
     CropSpec,
     InvalidSampleError,
     jitter_box,
-    make_absent_search,
     make_sample,
+    make_search_at,
     random_crop_box,
 )
 from tracker.train.readers import (
@@ -114,14 +114,14 @@ class TrackingSamples(Dataset):
         cfg: TrainConfig,
         brightness: bool = True,
         fixed_sizes: tuple[int, int] | None = None,
-        negative_prob: float = 0.0,
+        distractor_prob: float = 0.0,
     ) -> None:
         self.mix = mix
         self.sampler = sampler
         self.cfg = cfg
         self.brightness = brightness
         self.fixed_sizes = fixed_sizes
-        self.negative_prob = negative_prob
+        self.distractor_prob = distractor_prob
 
     def spec_for(self, epoch: int) -> CropSpec:
         if self.fixed_sizes is not None:
@@ -159,10 +159,10 @@ class TrackingSamples(Dataset):
                 last_error = exc
                 continue
             search, search_box = s.search, s.search_box
-            if self.negative_prob > 0:
+            if self.distractor_prob > 0:
                 search, search_box = search.copy(), search_box.copy()
                 for j, sid in enumerate(draw.search_ids):
-                    if rng.random() < self.negative_prob:
+                    if rng.random() < self.distractor_prob:
                         search[j], search_box[j] = self._absent_search(rng, seq, sid, spec, min_visible)
             return SampleArrays(s.templates, search, search_box)
         raise RuntimeError(f"sample {index}: no valid draw in {MAX_REDRAWS} tries (last: {last_error})")
@@ -170,28 +170,35 @@ class TrackingSamples(Dataset):
     def _absent_search(
         self, rng: np.random.Generator, seq: TrainSequence, search_id: int, spec: CropSpec, min_visible: int
     ) -> tuple[np.ndarray, np.ndarray]:
-        """A search crop without the target: half the time centred on another sequence's target (a
-        salient object that is not ours, so only the templates tell them apart), else a random place
-        of the search frame."""
+        """A search crop centred away from the target, in one of three ways (equally often):
+        on another sequence's target (a salient object that is not ours: only the templates tell
+        them apart); on another object of the same still image (a look-alike, e.g. the next car of
+        a parking lot; other sequences' targets where the image has none or for videos); on a random
+        place of the search frame. The label follows the target: its box when its centre lies in the
+        crop, else empty."""
         last_error: Exception | None = None
         for _ in range(MAX_REDRAWS):
+            kind = int(rng.integers(3))
             try:
-                if rng.random() < 0.5:
-                    other = self.mix.pick(rng, min_visible)
-                    ids = np.flatnonzero(other.visible)
-                    if other.name == seq.name or len(ids) == 0:
-                        continue
-                    i = int(rng.choice(ids))
-                    crop_box = jitter_box(rng, other.box(i), spec.scale_jitter, spec.center_jitter)
-                    return make_absent_search(
-                        rng, load_bgr(other.frames[i]), crop_box, None, spec, self.brightness
-                    )
-                image = load_bgr(seq.frames[search_id])
-                crop_box = random_crop_box(rng, image.shape, seq.box(search_id), spec.scale_jitter)
-                return make_absent_search(rng, image, crop_box, seq.box(search_id), spec, self.brightness)
+                if kind == 1 and seq.others_px is not None and len(seq.others_px):
+                    other_box = tuple(float(v) for v in seq.others_px[int(rng.integers(len(seq.others_px)))])
+                    crop_box = jitter_box(rng, other_box, spec.scale_jitter, 0.0)  # type: ignore[arg-type]
+                    image = load_bgr(seq.frames[search_id])
+                    return make_search_at(rng, image, crop_box, seq.box(search_id), spec, self.brightness)
+                if kind == 2:
+                    image = load_bgr(seq.frames[search_id])
+                    crop_box = random_crop_box(rng, image.shape, seq.box(search_id), spec.scale_jitter)
+                    return make_search_at(rng, image, crop_box, seq.box(search_id), spec, self.brightness)
+                other = self.mix.pick(rng, min_visible)
+                ids = np.flatnonzero(other.visible)
+                if other.name == seq.name or len(ids) == 0:
+                    continue
+                i = int(rng.choice(ids))
+                crop_box = jitter_box(rng, other.box(i), spec.scale_jitter, spec.center_jitter)
+                return make_search_at(rng, load_bgr(other.frames[i]), crop_box, None, spec, self.brightness)
             except (InvalidSampleError, OSError, ValueError) as exc:
                 last_error = exc
-        raise RuntimeError(f"no absent-target search crop in {MAX_REDRAWS} tries (last: {last_error})")
+        raise RuntimeError(f"no target-off-centre search crop in {MAX_REDRAWS} tries (last: {last_error})")
 
 
 def _loader(seq: TrainSequence):  # type: ignore[no-untyped-def]
@@ -242,7 +249,7 @@ def build_mix(datasets: Sequence[DatasetConfig], forbidden: Sequence[str]) -> Da
 def build_samples(cfg: TrainConfig, num_templates: int) -> TrackingSamples:
     mix = build_mix(cfg.data.datasets, cfg.data.forbidden_roots)
     sampler = build_sampler(cfg.data.sampler, num_templates, cfg.data.max_gap, cfg.data.searches_per_template)
-    return TrackingSamples(mix, sampler, cfg, negative_prob=cfg.data.negative_prob)
+    return TrackingSamples(mix, sampler, cfg, distractor_prob=cfg.data.distractor_prob)
 
 
 def build_val_samples(

@@ -174,7 +174,7 @@ def random_crop_box(
     return (cx - 0.5 * bw, cy - 0.5 * bh, bw, bh)
 
 
-def make_absent_search(
+def make_search_at(
     rng: np.random.Generator,
     image: np.ndarray,
     crop_box: Box,
@@ -182,21 +182,22 @@ def make_absent_search(
     spec: CropSpec,
     brightness: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A search crop around ``crop_box`` in which the sample's target is absent → (3×S×S, empty box).
+    """A search crop around any ``crop_box`` of ``image`` → (3×S×S, target box in the crop).
 
-    ``target_box`` is the target's box when ``image`` is its own frame (the crop must not hold the
-    target's centre), ``None`` for another sequence's frame. The empty box (0, 0, 0, 0) has no grid
-    point inside it, so its cls label is all background and the box losses skip it.
+    The label is the target's box when its centre lies in the crop; otherwise, or with no
+    ``target_box`` (``image`` is another sequence's frame), it is the empty box (0, 0, 0, 0), which
+    has no grid point inside it: the cls label is all background and the box losses skip it.
     """
     crop, win, mask = sample_crop(image, crop_box, spec.search_factor, spec.search_size)
     if _mostly_padding(mask, spec.feature_stride):
         raise InvalidSampleError("crop is all padding")
+    box = EMPTY_BOX
     if target_box is not None:
-        x, y, w, h = box_to_crop(target_box, win)
-        cx, cy = x + 0.5 * w, y + 0.5 * h
-        if -0.1 < cx < 1.1 and -0.1 < cy < 1.1:
-            raise InvalidSampleError("the random crop holds the target")
+        inside = box_to_crop(target_box, win).astype(np.float32)
+        cx, cy = inside[0] + 0.5 * inside[2], inside[1] + 0.5 * inside[3]
+        if 0.0 < cx < 1.0 and 0.0 < cy < 1.0:
+            box = inside
     gray = rng.random() < spec.gray_prob
     img = _to_gray_bgr(crop) if gray else cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
-    x_n, _ = _finish(rng, img, EMPTY_BOX, spec, brightness, False)
-    return x_n, EMPTY_BOX.copy()
+    x_n, box = _finish(rng, img, box, spec, brightness, False)
+    return x_n, box if box[2] > 0 else EMPTY_BOX.copy()

@@ -164,13 +164,28 @@ class ImageBoxDataset:
     image_index: np.ndarray
     boxes_px: np.ndarray
 
+    def __post_init__(self) -> None:
+        order = np.argsort(self.image_index, kind="stable")
+        starts = np.searchsorted(self.image_index[order], np.arange(len(self.image_paths) + 1))
+        object.__setattr__(self, "_order", order)
+        object.__setattr__(self, "_starts", starts)
+
     def __len__(self) -> int:
         return len(self.image_index)
 
     def sequence(self, index: int) -> TrainSequence:
         box = self.boxes_px[index : index + 1]
-        path = self.image_paths[int(self.image_index[index])]
-        return TrainSequence(f"{self.name}:{index}", [path], box, valid_boxes(box), is_image=True)
+        slot = int(self.image_index[index])
+        same = self._order[self._starts[slot] : self._starts[slot + 1]]  # type: ignore[attr-defined]
+        others = self.boxes_px[same[same != index]]
+        return TrainSequence(
+            f"{self.name}:{index}",
+            [self.image_paths[slot]],
+            box,
+            valid_boxes(box),
+            is_image=True,
+            others_px=others,
+        )
 
 
 def read_coco(root: Path, split: str = "train2017") -> ImageBoxDataset:

@@ -17,7 +17,8 @@ class TrainSequence:
     """One annotated sequence (or, with ``is_image``, one box of a still image).
 
     ``boxes_px`` is (N, 4) float64 x, y, w, h in image pixels (NaN where unknown); ``visible`` is (N,)
-    bool: the dataset's own visibility rule applied per frame.
+    bool: the dataset's own visibility rule applied per frame. ``others_px``: for a box of a still
+    image, the image's other boxes.
     """
 
     name: str
@@ -25,6 +26,8 @@ class TrainSequence:
     boxes_px: np.ndarray
     visible: np.ndarray
     is_image: bool = False
+    # Still images: the other objects' boxes (K, 4) in the same image, look-alikes to crop around.
+    others_px: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.boxes_px.shape != (len(self.frames), 4):
