@@ -47,8 +47,9 @@ class NetworkTracker:
             model, _ = load_model(weights)
             self.weights_name = weights
         self.backend_name = backend
+        cfg = load_tracker_config(preset)
         self._tracker = TSiamTPNTracker(
-            make_backend(backend, model, threads=threads), load_tracker_config(preset)
+            make_backend(backend, model, threads=threads, input_sizes=cfg.network.sizes), cfg
         )
         self.name = f"tsiamtpn ({self.weights_name}, preset {preset}, backend {backend})"
 

@@ -1,6 +1,7 @@
 # T-SiamTPN tracker defaults: the reference code's settings (spec §8.2). Every key is here; the
 # per-benchmark presets beside this file override only what differs (`base: default`).
-# Frames are RGB uint8 H×W×3; the network's input sizes (80 / 320 px) come from the model config.
+# Frames are RGB uint8 H×W×3; the network's input sizes (80 / 320 px) come from the model config
+# unless `network` sets them.
 hanning_factor: 0.01          # score = (1 − h)·p + h·hanning
 crops:
   template_factor: 1.5        # template crop side = ceil(sqrt(w·h)·factor), resized to 80 px
@@ -28,3 +29,6 @@ recovery:                     # lost / re-acquire, beyond the paper (see follow.
   frames_per_widen: 5
   scan_tiles_per_frame: 2     # then a coarse whole-frame scan with the static template
   scan_overlap: 0.25
+network:                      # crop resolutions fed to the network
+  template_size: null         # null: the model's own (80); set both or neither, multiples of 16
+  search_size: null           # null: the model's own (320); per-frame cost grows with its square

@@ -83,6 +83,9 @@ def test_file_with_relative_base_and_overrides(tmp_path: Path) -> None:
         ("recovery: {widen_factors: [4.0]}", "recovery.widen_factors"),
         ("correction: {theta_s: 0.5}", "correction.theta_s"),
         ("crops: 3", "crops"),
+        ("network: {search_size: 256}", "network"),
+        ("network: {template_size: 40, search_size: 256}", "network.template_size"),
+        ("network: {template_size: 64, search_size: 250}", "network.search_size"),
     ],
 )
 def test_bad_values_name_the_field(tmp_path: Path, text: str, field: str) -> None:

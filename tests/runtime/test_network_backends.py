@@ -18,7 +18,7 @@ from tests.runtime.scene import Scene
 from tracker.model import build_model, load_model_config
 from tracker.model.builder import CONFIG_DIR
 from tracker.runtime.backend import InferenceBackend, make_backend
-from tracker.runtime.config import load_tracker_config
+from tracker.runtime.config import load_tracker_config, with_overrides
 from tracker.runtime.tracker import TSiamTPNTracker
 from tracker.types import TrackState
 
@@ -157,3 +157,20 @@ def test_export_cache_keeps_the_newest_four(tmp_path: Path) -> None:
         os.utime(d, (1000 + k, 1000 + k))
     _prune_cache(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["key2", "key3", "key4", "key5"]
+
+
+def test_smaller_input_sizes_share_the_weights_and_track(model: torch.nn.Module, cache: Path) -> None:
+    small = make_backend("onnx", model, 1, cache_dir=cache, input_sizes=(64, 256))
+    assert (small.template_size, small.search_size) == (64, 256)
+    assert (model.cfg.template_size, model.cfg.search_size) == (80, 320)  # the shared model is untouched
+    feat = small.encode_template(np.zeros((3, 64, 64), np.float32))
+    assert feat.shape[-2:] == (4, 4)
+    cfg = with_overrides(
+        load_tracker_config("follow"), {"network": {"template_size": 64, "search_size": 256}}
+    )
+    assert cfg.network.sizes == (64, 256)
+    tracker = TSiamTPNTracker(small, cfg)
+    scene = Scene(width=320, height=240, size_px=36, path=lambda i: (100.0 + 4 * i, 90.0), seed=1)
+    tracker.initialize(scene.frame(0), scene.box(0))
+    r = tracker.track(scene.frame(1))
+    assert 0.0 <= r.confidence <= 1.0 and all(math.isfinite(v) for v in r.box.as_tuple())

@@ -191,8 +191,9 @@ def _tsiamtpn(baseline: bool) -> Callable[[TrackerOptions], Tracker]:
         preset = "siamtpn" if baseline else (options.preset or "default")
         weights = options.siamtpn_weights if baseline else options.weights
         model = None if options.backend == "pixel" else _load_network(weights, baseline)
-        backend = make_backend(options.backend, model, threads=options.threads)
-        return TSiamTPNTracker(backend, load_tracker_config(preset))
+        cfg = load_tracker_config(preset)
+        backend = make_backend(options.backend, model, threads=options.threads, input_sizes=cfg.network.sizes)
+        return TSiamTPNTracker(backend, cfg)
 
     return build
 

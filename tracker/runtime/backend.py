@@ -10,6 +10,8 @@ grid point. Names for :func:`make_backend`: ``torch`` (fp32 eager), ``torch-bf16
 from __future__ import annotations
 
 import abc
+import copy
+import dataclasses
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -98,12 +100,31 @@ def cpu_has_bf16() -> bool:
     return any(f in flags.split() for f in ("avx512_bf16", "amx_bf16"))
 
 
+def at_input_sizes(model: Any, template_size: int, search_size: int) -> Any:
+    """The same network (shared weights) fed ``template_size`` / ``search_size`` crops.
+
+    The network is fully convolutional and its attention has no positional table, so only the
+    crop resolution changes; the model's config records it (the ONNX export cache is keyed by it).
+    """
+    if (model.cfg.template_size, model.cfg.search_size) == (template_size, search_size):
+        return model
+    resized = copy.copy(model)
+    resized.cfg = dataclasses.replace(model.cfg, template_size=template_size, search_size=search_size)
+    return resized
+
+
 def make_backend(
-    name: str, model: Any = None, threads: int = 1, cache_dir: str | Path | None = None, **options: Any
+    name: str,
+    model: Any = None,
+    threads: int = 1,
+    cache_dir: str | Path | None = None,
+    input_sizes: tuple[int, int] | None = None,
+    **options: Any,
 ) -> InferenceBackend:
     """Build a backend by name (see module doc); ``threads`` = intra-op threads.
 
-    ``model`` is the ``torch.nn.Module`` from ``tracker.model.build_model`` (unused by ``pixel``).
+    ``model`` is the ``torch.nn.Module`` from ``tracker.model.build_model`` (unused by ``pixel``),
+    run at ``input_sizes`` (template, search) when given (a tracker config's ``network.sizes``).
     ``cache_dir`` is where the ONNX backends keep exported graphs (others ignore it). ``options``
     go to the backend's constructor (``compile``, ``channels_last`` for torch; ``spinning`` for ONNX).
     """
@@ -120,6 +141,8 @@ def make_backend(
         return PixelCorrelationBackend(**options)
     if model is None:
         raise ValueError(f"backend {name!r} needs a model")
+    if input_sizes is not None:
+        model = at_input_sizes(model, *input_sizes)
     if name in ("torch", "torch-bf16"):
         from tracker.runtime.torch_backend import TorchBackend
 

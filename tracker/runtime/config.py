@@ -2,7 +2,7 @@
 
 ``configs/tracker/default.yaml`` holds every key. A preset (``uav123.yaml``, ``follow.yaml``, ...)
 names ``base: default`` and overrides only what differs; :func:`load_tracker_config` merges them.
-The network's input sizes come from the model, not from here.
+The network's input sizes come from the model unless the ``network`` section sets them.
 """
 
 from __future__ import annotations
@@ -108,6 +108,25 @@ class RecoveryConfig:
 
 
 @dataclass(frozen=True)
+class NetworkInputConfig:
+    """Crop resolutions fed to the network; ``None`` keeps the model's own (80 / 320 px).
+
+    Smaller crops trade accuracy for speed: the per-frame cost grows with ``search_size``². Set both
+    or neither; the crop factors (image context) stay as they are.
+    """
+
+    template_size: int | None = None
+    search_size: int | None = None
+
+    @property
+    def sizes(self) -> tuple[int, int] | None:
+        """(template, search) when set, else None."""
+        if self.template_size is None or self.search_size is None:
+            return None
+        return (self.template_size, self.search_size)
+
+
+@dataclass(frozen=True)
 class TrackerConfig:
     """Everything the tracker's behaviour depends on; ``name`` is the preset it came from."""
 
@@ -119,9 +138,11 @@ class TrackerConfig:
     update: UpdateConfig = field(default_factory=UpdateConfig)
     health: HealthConfig = field(default_factory=HealthConfig)
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    network: NetworkInputConfig = field(default_factory=NetworkInputConfig)
 
     def __post_init__(self) -> None:
         rec = self.recovery
+        net = self.network
         checks = [
             ("hanning_factor", 0.0 <= self.hanning_factor <= 1.0, "in [0, 1]"),
             ("crops.template_factor", self.crops.template_factor > 0, "> 0"),
@@ -148,6 +169,21 @@ class TrackerConfig:
             ("recovery.frames_per_widen", rec.frames_per_widen >= 1, "≥ 1"),
             ("recovery.scan_tiles_per_frame", rec.scan_tiles_per_frame >= 1, "≥ 1"),
             ("recovery.scan_overlap", 0.0 <= rec.scan_overlap < 1.0, "in [0, 1)"),
+            (
+                "network",
+                (net.template_size is None) == (net.search_size is None),
+                "template_size and search_size both set or both null",
+            ),
+            (
+                "network.template_size",
+                net.template_size is None or (net.template_size >= 32 and net.template_size % 16 == 0),
+                "null or a multiple of 16, ≥ 32",
+            ),
+            (
+                "network.search_size",
+                net.search_size is None or (net.search_size >= 64 and net.search_size % 16 == 0),
+                "null or a multiple of 16, ≥ 64",
+            ),
         ]
         for name, ok, allowed in checks:
             if not ok:

@@ -27,4 +27,6 @@ def build_tracker(
         from tracker.model.weights import load_default_model, load_model
 
         model = load_model(weights)[0] if weights is not None else load_default_model()[0]
-    return TSiamTPNTracker(make_backend(backend, model, threads, cache_dir=cache_dir), cfg)
+    return TSiamTPNTracker(
+        make_backend(backend, model, threads, cache_dir=cache_dir, input_sizes=cfg.network.sizes), cfg
+    )
