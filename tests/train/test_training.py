@@ -193,7 +193,10 @@ def test_config_errors_name_the_field(tmp_path):
         train_config_from_dict(cfg)
 
 
-@pytest.mark.parametrize("preset", ["local", "local-shufflenet", "paper", "got10k-only"])
+@pytest.mark.parametrize(
+    "preset",
+    ["local", "local-ft", "local-neg", "local-shufflenet", "local-shufflenet-neg", "paper", "got10k-only"],
+)
 def test_presets_load(preset):
     cfg = load_train_config(Path(__file__).resolve().parents[2] / "configs" / "train" / f"{preset}.yaml")
     assert cfg.data.datasets and cfg.epochs >= 1
