@@ -78,6 +78,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             scenario=args.scenario,
             stepped=args.stepped,
             video=not args.no_video,
+            overrides=list(args.overrides),
         )
     )
     if args.json:
@@ -239,6 +240,7 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     d.add_argument("--stepped", action="store_true", help="lock-step simulated time (slower, deterministic)")
     d.add_argument("--no-video", action="store_true")
+    d.add_argument("overrides", nargs="*", help="daemon config overrides, e.g. tracker.weights=FILE")
     d.set_defaults(func=cmd_demo)
 
     def operator(name: str, help_text: str) -> argparse.ArgumentParser:

@@ -12,7 +12,7 @@ import math
 import resource
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ class DemoOptions:
     speed: float = 1.0
     stepped: bool = False
     video: bool = True
+    overrides: list[str] = field(default_factory=list)  # daemon config, "section.option=value"
 
 
 def summarize(
@@ -117,6 +118,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     scene = demo_scene(opts.scenario)
     overrides = [] if opts.scenario == "walker" else ["control.range={default_class: car}"]
+    overrides += opts.overrides
     sim = SimOptions(
         personality=opts.personality,
         tracker=opts.tracker,

@@ -233,7 +233,7 @@ class SupervisorConfig:
     """Lost-target state machine timing and thresholds."""
 
     min_confidence: float = _opt(0.3, "frames below this confidence count as missing", lo=0.0, hi=1.0)
-    reacquire_confidence: float = _opt(0.6, "confidence needed by the re-acquire frames", lo=0.0, hi=1.0)
+    reacquire_confidence: float = _opt(0.45, "confidence needed by the re-acquire frames", lo=0.0, hi=1.0)
     reacquire_frames: int = _opt(5, "consecutive confident frames needed to (re-)acquire", lo=1, hi=1000)
     loss_timeout_s: float = _opt(
         0.3, "no good frame for this long while TRACKING starts COASTING", lo=0.01, hi=10.0

@@ -10,6 +10,7 @@ another clip, ground truth NaN) must lead to COASTING/HOLD, not to commands towa
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -20,7 +21,7 @@ from companion.frames import Frame
 from companion.sim import SimOptions, SimSession
 from companion.trackers import FrameTracker, NetworkTracker
 from sim_tests.fake_autopilot import VehicleParams
-from tracker.eval.metrics import score_sequence
+from tracker.eval.metrics import aggregate, score_sequence
 from tracker.eval.readers import read_clips
 from tracker.types import Box
 
@@ -141,3 +142,38 @@ def test_network_in_the_daemon_tracks_as_offline(shared_dir: Path, tmp_path: Pat
     s_online = score_sequence("online", np.asarray(daemon_boxes), seq.gt[:n]).success_auc
     s_offline = score_sequence("offline", np.asarray(boxes), seq.gt[:n]).success_auc
     assert abs(s_online - s_offline) < 0.01
+
+
+def model_card_auc(preset: str) -> tuple[str, float]:
+    """The shipped default model's success AUC with ``preset`` from its card's evaluation table."""
+    from tracker.model.weights import default_model_path
+
+    path = default_model_path()
+    assert path is not None, "no shipped default model"
+    card = path.with_suffix(".md").read_text()
+    row = re.search(rf"^\| \*\*{re.escape(path.stem)}\*\* \(`{preset}`[^|]*\| *([0-9.]+) *\|", card, re.M)
+    assert row, f"{path.with_suffix('.md').name} has no evaluation row for the `{preset}` preset"
+    return path.stem, float(row.group(1))
+
+
+@pytest.mark.shared
+def test_replayed_clips_score_what_the_model_card_says(shared_dir: Path, tmp_path: Path) -> None:
+    """Every dev clip through the daemon (default model, the daemon's `follow` preset, one thread):
+    the success AUC is the model card's, so the card describes what flies."""
+    name, card_auc = model_card_auc("follow")
+    root = shared_dir / "clips"
+    if not root.is_dir():
+        pytest.skip(f"recorded clips not found at {root}")
+    network = NetworkTracker(preset="follow", threads=1)
+    scores = []
+    for seq in read_clips(root):
+        network.reset()
+        session = replay(ClipScene(seq.frames.paths, seq.gt), tmp_path / seq.name, tracker=network)
+        online = {r["frame"]: r["box"] for r in session.records if r.get("box") is not None}
+        boxes = [seq.gt[0]]  # the toolkit's protocol: the first line is the initial box
+        for i in range(1, len(seq.gt)):
+            assert i in online, f"{seq.name}: the daemon reported no box for frame {i}"
+            boxes.append(online[i])
+        scores.append(score_sequence(seq.name, np.asarray(boxes), seq.gt))
+    auc = 100.0 * aggregate(scores).success_auc
+    assert abs(auc - card_auc) <= 1.0, f"daemon {auc:.1f} AUC vs {card_auc:.1f} in the card of {name}"

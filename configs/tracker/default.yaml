@@ -3,6 +3,7 @@
 # Frames are RGB uint8 H×W×3; the network's input sizes (80 / 320 px) come from the model config
 # unless `network` sets them.
 hanning_factor: 0.01          # score = (1 − h)·p + h·hanning
+shape_penalty: 0.0            # beyond the paper: rank by p·exp(−k·(size·aspect change − 1)); 0 = off
 crops:
   template_factor: 1.5        # template crop side = ceil(sqrt(w·h)·factor), resized to 80 px
   search_factor: 5.0          # search crop, resized to 320 px

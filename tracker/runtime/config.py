@@ -132,6 +132,9 @@ class TrackerConfig:
 
     name: str = "default"
     hanning_factor: float = 0.01
+    # Beyond the paper (0 = off): rank candidates by score × exp(−k·(size change · aspect change − 1))
+    # against the previous box, so a look-alike of another shape does not win on its score alone.
+    shape_penalty: float = 0.0
     crops: CropConfig = field(default_factory=CropConfig)
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
@@ -145,6 +148,7 @@ class TrackerConfig:
         net = self.network
         checks = [
             ("hanning_factor", 0.0 <= self.hanning_factor <= 1.0, "in [0, 1]"),
+            ("shape_penalty", 0.0 <= self.shape_penalty <= 10.0, "in [0, 10]"),
             ("crops.template_factor", self.crops.template_factor > 0, "> 0"),
             ("crops.search_factor", self.crops.search_factor > 0, "> 0"),
             ("crops.clip_margin_px", self.crops.clip_margin_px >= 0, "≥ 0"),

@@ -247,13 +247,31 @@ class TSiamTPNTracker:
             log.warning("backend %s returned non-finite output; frame treated as a miss", self.backend.name)
             return _Candidate(around, 0.0)
         blended = (1.0 - hanning) * np.clip(score, 0.0, 1.0) + hanning * self._hann
-        k = int(np.argmax(blended))
+        ranked = blended
+        if self.config.shape_penalty > 0:
+            ref = (around[2] / win.size, around[3] / win.size)
+            pen = shape_change_penalty(ltrb, ref, self.config.shape_penalty)
+            ranked = (1.0 - hanning) * np.clip(score, 0.0, 1.0) * pen + hanning * self._hann
+        k = int(np.argmax(ranked))
         g = self._grid[k]
         xyxy = np.concatenate([g - ltrb[k, :2], g + ltrb[k, 2:]])
         centre = (around[0] + around[2] / 2, around[1] + around[3] / 2)
         box = map_back(xyxy, win, centre)
         h, w = frame.shape[:2]
         return _Candidate(clip_box(box, w, h, self.config.crops.clip_margin_px), float(blended[k]))
+
+
+def shape_change_penalty(ltrb: np.ndarray, ref_wh: tuple[float, float], k: float) -> np.ndarray:
+    """``exp(−k·(size change · aspect change − 1))`` per grid point, each change ≥ 1 (SiamRPN's
+    scale penalty): a box that keeps the reference's size and aspect gets 1, a look-alike of another
+    shape less. ``ltrb`` (N, 4) and ``ref_wh`` in the same (crop) units."""
+    w = np.maximum(ltrb[:, 0] + ltrb[:, 2], 1e-6)
+    h = np.maximum(ltrb[:, 1] + ltrb[:, 3], 1e-6)
+    rw, rh = max(ref_wh[0], 1e-6), max(ref_wh[1], 1e-6)
+    size = np.sqrt(w * h) / math.sqrt(rw * rh)
+    aspect = (w / h) / (rw / rh)
+    change = np.maximum(size, 1.0 / size) * np.maximum(aspect, 1.0 / aspect)
+    return np.exp(-k * (change - 1.0))
 
 
 def _blend(new: BoxT, prev: BoxT, alpha: float) -> BoxT:
