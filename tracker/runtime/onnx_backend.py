@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CACHE = Path(os.environ.get("TSIAMTPN_CACHE", Path.home() / ".cache" / "tsiamtpn")) / "onnx"
 # Part of the cache key: bump it whenever the export or rewrite pipeline changes its output.
-GRAPH_VERSION = 4
+GRAPH_VERSION = 5
 
 
 def model_key(model: Any) -> str:
@@ -94,8 +94,8 @@ def _prune_cache(root: Path, keep: int = 4) -> None:
 
 
 def quantized_frame_graph(fast_path: Path) -> Path:
-    """int8 per-frame graph (dynamic quantisation of MatMul weights, then attention fusion),
-    cached beside the fp32 one."""
+    """int8 per-frame graph (dynamic per-channel quantisation of the MatMul weights outside the
+    fusion block, then attention fusion), cached beside the fp32 one."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     qpath = fast_path.with_name("frame.fast.int8.onnx")
@@ -107,12 +107,19 @@ def quantized_frame_graph(fast_path: Path) -> Path:
     # root logger; keep them out of the logs.
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)
+    base = fast_path.with_name("frame.base.onnx")
+    # The template–search fusion stays fp32 and weights get one scale per output channel: measured
+    # on real clip crops, the largest score error against fp32 fell from 0.24 to 0.14 at the same
+    # speed (tracker/runtime/README.md).
+    fusion = [n.name for n in onnx.load(str(base)).graph.node if n.op_type == "MatMul" and "fusion" in n.name]
     try:
         quantize_dynamic(
-            fast_path.with_name("frame.base.onnx"),
+            base,
             tmp,
             weight_type=QuantType.QInt8,
             op_types_to_quantize=["MatMul"],
+            per_channel=True,
+            nodes_to_exclude=fusion,
         )
     finally:
         logging.disable(previous)
