@@ -1,10 +1,10 @@
 # Follow-me drone use: the paper's temporal machinery plus lost / re-acquire. The recovery
 # thresholds are starting points, not yet tuned on data.
 base: default
-# A stronger motion prior than the paper's 0.01: with the shipped tsiamtpn-mnv2-local weights it
-# measured 40.6 AUC / 63.6 P@20 on ../shared/clips (dev set) against 35.6 / 54.9 at 0.01
-# (BENCHMARKS.md). The under-trained network uses its templates weakly, so position matters more.
-hanning_factor: 0.2
+# A stronger motion prior than the paper's 0.01. With the shipped tsiamtpn-mnv2-local-v2 weights,
+# chosen on the held-out training sequences (person9, S1001, BMX3, Bolt): 36.2 AUC at 0.1 vs 35.9 at
+# 0.2; on the dev clips 41.1 vs 39.7 (BENCHMARKS.md).
+hanning_factor: 0.1
 smoothing:
   enabled: true
 correction:

@@ -10,7 +10,7 @@ name: local-shufflenet-neg
 model: configs/tsiamtpn.yaml
 model_overrides:
   backbone: {name: shufflenet_v2, pretrained: runs/distill/shufflenet_v2_distilled.pth}
-epochs: 8
+epochs: 6
 samples_per_epoch: 2000
 data:
   sampler: trident_pro
@@ -40,7 +40,7 @@ val:
 phases:
   - {start_epoch: 0, template_size: 64, search_size: 256, batch_size: 16, freeze_backbone: true}
   - {start_epoch: 1, template_size: 64, search_size: 256, batch_size: 16, freeze_backbone: false}
-  - {start_epoch: 6, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: false}
+  - {start_epoch: 4, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: false}
 init:
   checkpoint: runs/local-mnv2-neg/best.pt
   partial: true
@@ -48,7 +48,7 @@ optim:
   lr: 2.0e-4
   backbone_lr_scale: 0.1
   weight_decay: 1.0e-5
-  lr_drop_epoch: 7
+  lr_drop_epoch: 5
   lr_drop_gamma: 0.1
   grad_clip: 0.1
   gate_lr_scale: 25.0

@@ -31,6 +31,7 @@ PRESETS = (
     "lasot",
     "otb100",
     "follow",
+    "follow-fast",
     "siamtpn",
 )
 

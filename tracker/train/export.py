@@ -121,11 +121,11 @@ def model_card(
         "",
         "## Held-out validation of the whole run (held-out training sequences, crops as in training)",
         "",
-        "| epoch | samples | loss | mean IoU of top box | IoU > 0.5 |",
-        "| ---: | ---: | ---: | ---: | ---: |",
+        "| epoch | samples | loss | mean IoU of top box | IoU > 0.5 | mean IoU, templates swapped |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: |",
         *(
             f"| {r['epoch']} | {int(r['samples']):,} | {float(r['loss']):.3f} | {float(r['iou']):.3f} | "
-            f"{float(r['sr50']):.3f} |"
+            f"{float(r['sr50']):.3f} | {_cell(r.get('iou_swapped'))} |"
             for r in val_rows
         ),
         "",
@@ -137,6 +137,11 @@ def model_card(
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     return "\n".join(lines)
+
+
+def _cell(value: str | None) -> str:
+    """A CSV value as a table cell: 3 decimals, or "–" where the run did not log it."""
+    return f"{float(value):.3f}" if value else "–"
 
 
 def export(
