@@ -1,0 +1,19 @@
+"""The demo's closed loop with the shipped T-SiamTPN model (not the oracle): the real network must keep
+the rendered walker in frame and the drone at its follow distance. Stepped clock, so the result does
+not depend on machine load."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from companion.demo import DemoOptions, run_demo
+from tracker.model.weights import default_model_path
+
+
+def test_demo_follows_the_walker_with_the_shipped_model(tmp_path: Path) -> None:
+    assert default_model_path() is not None, "no shipped default model"
+    summary = run_demo(DemoOptions(out_dir=tmp_path, duration_s=30.0, stepped=True, video=False))
+    assert summary["completed"] and summary["tracker"].startswith("tsiamtpn")
+    assert summary["in_frame_ratio"] >= 0.99, summary
+    assert summary["distance_rms_m"] <= 1.5, summary
+    assert not any("give_up" in s for s in summary["state_changes"]), summary["state_changes"]
