@@ -1,5 +1,5 @@
-# Longer continuation of `local-neg` from the shipped model's checkpoint (epoch 8 of local-neg, kept
-# as runs/local-mnv2-neg/epoch8.pt), started at the end of the 2026-12-13 session for the next one:
+# Longer continuation of `local-neg` from the shipped model (epoch 8 of local-neg), started at the
+# end of the 2026-12-13 session for the next one (that run began from the same checkpoint in fp32):
 # 320/80 crops only, more off-target crops (40 %) and detection images, and the backbone trained at
 # 0.1× the LR (frozen in every earlier run). Resume with `tsiamtpn train --config <this> --resume`.
 name: local-mnv2-neg-long
@@ -36,7 +36,7 @@ val:
 phases:
   - {start_epoch: 0, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: false}
 init:
-  checkpoint: runs/local-mnv2-neg/epoch8.pt
+  checkpoint: tracker/weights/tsiamtpn-mnv2-local-v2.safetensors
 optim:
   lr: 1.0e-4
   backbone_lr_scale: 0.1

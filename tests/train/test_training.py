@@ -300,3 +300,17 @@ def test_partial_init_takes_only_matching_tensors(tmp_path):
     assert any(k not in a or a[k].shape != b[k].shape for k in fresh)
     with pytest.raises(RuntimeError):  # a strict load of another backbone fails loudly
         _trainer(tmp_path, out="third", model=str(model), init={**init, "partial": False})
+
+
+def test_init_from_shipped_safetensors(tmp_path):
+    from tracker.model.weights import save_weights
+
+    first = _trainer(tmp_path, out="first")
+    with torch.no_grad():  # weights unlike any fresh init (both runs seed their init alike)
+        for p in first.model.parameters():
+            p.add_(0.5)
+    weights = tmp_path / "w.safetensors"
+    save_weights(first.model, weights, dtype=torch.float16)
+    second = _trainer(tmp_path, out="second", init={"checkpoint": str(weights)})
+    a, b = first.model.state_dict(), second.model.state_dict()
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-2) for k in a)

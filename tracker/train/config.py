@@ -106,12 +106,12 @@ class OptimConfig:
 class InitConfig:
     """Where a fresh run starts (a resumed run takes everything from its checkpoint).
 
-    ``checkpoint``: a training checkpoint whose model weights are loaded (strictly; optimizer and
-    schedule start afresh). With ``partial`` only the tensors whose name and shape match are taken
-    (e.g. TPN, fusion and head of a MobileNetV2 model for a ShuffleNetV2 one); the rest keep their
-    fresh init. ``fusion_gate``: the initial γ of the template–search fusion's MPA gate; ``None``
-    keeps the spec's 0. At 0 the template reaches the head only as γ grows, which on a short schedule
-    it hardly does.
+    ``checkpoint``: a training checkpoint (or shipped ``.safetensors`` weights) whose model weights
+    are loaded (strictly; optimizer and schedule start afresh). With ``partial`` only the tensors
+    whose name and shape match are taken (e.g. TPN, fusion and head of a MobileNetV2 model for a
+    ShuffleNetV2 one); the rest keep their fresh init. ``fusion_gate``: the initial γ of the
+    template–search fusion's MPA gate; ``None`` keeps the spec's 0. At 0 the template reaches the
+    head only as γ grows, which on a short schedule it hardly does.
     """
 
     checkpoint: str | None = None

@@ -426,8 +426,13 @@ class Trainer:
         """A fresh run's starting weights: an earlier checkpoint's model, and the fusion gate γ."""
         if init.checkpoint:
             path = resolve_path(init.checkpoint)
-            saved = torch.load(path, map_location=self.device, weights_only=False)
-            saved = saved.get("model", saved)
+            if path.suffix == ".safetensors":  # shipped weights (fp16): through the model loader
+                from tracker.model.weights import load_model
+
+                saved = {k: v.float() for k, v in load_model(path)[0].state_dict().items()}
+            else:
+                saved = torch.load(path, map_location=self.device, weights_only=False)
+                saved = saved.get("model", saved)
             if init.partial:
                 own = self.model.state_dict()
                 saved = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
