@@ -35,9 +35,8 @@ class NetworkTracker:
         self, weights: str = "default", preset: str = "follow", backend: str = "auto", threads: int = 1
     ) -> None:
         from tracker.model.weights import default_model_path, load_default_model, load_model
-        from tracker.runtime.backend import make_backend
         from tracker.runtime.config import load_tracker_config
-        from tracker.runtime.tracker import TSiamTPNTracker
+        from tracker.runtime.factory import tracker_on
 
         if weights == "default":
             model, _ = load_default_model()
@@ -47,10 +46,7 @@ class NetworkTracker:
             model, _ = load_model(weights)
             self.weights_name = weights
         self.backend_name = backend
-        cfg = load_tracker_config(preset)
-        self._tracker = TSiamTPNTracker(
-            make_backend(backend, model, threads=threads, input_sizes=cfg.network.sizes), cfg
-        )
+        self._tracker = tracker_on(model, load_tracker_config(preset), backend, threads)
         self.name = f"tsiamtpn ({self.weights_name}, preset {preset}, backend {backend})"
 
     def initialize(self, frame: Frame, box: Box) -> None:

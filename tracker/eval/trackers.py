@@ -183,17 +183,14 @@ def _tsiamtpn(baseline: bool) -> Callable[[TrackerOptions], Tracker]:
 
     def build(options: TrackerOptions) -> Tracker:
         try:
-            from tracker.runtime.backend import make_backend
             from tracker.runtime.config import load_tracker_config
-            from tracker.runtime.tracker import TSiamTPNTracker
+            from tracker.runtime.factory import tracker_on
         except ImportError as exc:
             raise TrackerUnavailableError(f"the T-SiamTPN runtime is not available: {exc}") from exc
         preset = "siamtpn" if baseline else (options.preset or "default")
         weights = options.siamtpn_weights if baseline else options.weights
         model = None if options.backend == "pixel" else _load_network(weights, baseline)
-        cfg = load_tracker_config(preset)
-        backend = make_backend(options.backend, model, threads=options.threads, input_sizes=cfg.network.sizes)
-        return TSiamTPNTracker(backend, cfg)
+        return tracker_on(model, load_tracker_config(preset), options.backend, options.threads)
 
     return build
 

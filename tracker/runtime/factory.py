@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 from tracker.runtime.backend import make_backend
 from tracker.runtime.config import TrackerConfig, load_tracker_config
@@ -27,6 +28,18 @@ def build_tracker(
         from tracker.model.weights import load_default_model, load_model
 
         model = load_model(weights)[0] if weights is not None else load_default_model()[0]
+    return tracker_on(model, cfg, backend, threads, cache_dir)
+
+
+def tracker_on(
+    model: Any,
+    cfg: TrackerConfig,
+    backend: str = "auto",
+    threads: int = 1,
+    cache_dir: str | Path | None = None,
+) -> TSiamTPNTracker:
+    """A :class:`TSiamTPNTracker` running ``model`` (``None`` for ``pixel``) on ``backend`` with
+    ``cfg``, at the crop sizes its ``network`` section sets."""
     return TSiamTPNTracker(
         make_backend(backend, model, threads, cache_dir=cache_dir, input_sizes=cfg.network.sizes), cfg
     )
