@@ -8,7 +8,7 @@ carrying sampler state.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -145,10 +145,11 @@ class TrackingSamples(Dataset):
             draw = self.sampler.draw(rng, seq)
             if draw is None:
                 continue
+            load = _frame_loader(seq)
             try:
                 s = make_sample(
                     rng,
-                    _loader(seq),
+                    load,
                     seq.box,
                     draw.template_ids,
                     draw.search_ids,
@@ -163,32 +164,42 @@ class TrackingSamples(Dataset):
                 search, search_box = search.copy(), search_box.copy()
                 for j, sid in enumerate(draw.search_ids):
                     if rng.random() < self.distractor_prob:
-                        search[j], search_box[j] = self._absent_search(rng, seq, sid, spec, min_visible)
+                        search[j], search_box[j] = self._off_target_search(
+                            rng, seq, load, sid, spec, min_visible
+                        )
             return SampleArrays(s.templates, search, search_box)
         raise RuntimeError(f"sample {index}: no valid draw in {MAX_REDRAWS} tries (last: {last_error})")
 
-    def _absent_search(
-        self, rng: np.random.Generator, seq: TrainSequence, search_id: int, spec: CropSpec, min_visible: int
+    def _off_target_search(
+        self,
+        rng: np.random.Generator,
+        seq: TrainSequence,
+        load: Callable[[int], np.ndarray],
+        search_id: int,
+        spec: CropSpec,
+        min_visible: int,
     ) -> tuple[np.ndarray, np.ndarray]:
         """A search crop centred away from the target, in one of three ways (equally often):
         on another sequence's target (a salient object that is not ours: only the templates tell
         them apart); on another object of the same still image (a look-alike, e.g. the next car of
         a parking lot; other sequences' targets where the image has none or for videos); on a random
         place of the search frame. The label follows the target: its box when its centre lies in the
-        crop, else empty."""
+        crop, else empty. ``load`` is the sample's frame loader (frames already decoded are reused)."""
         last_error: Exception | None = None
+        look_alikes = seq.others_px if seq.others_px is not None else np.zeros((0, 4))
         for _ in range(MAX_REDRAWS):
             kind = int(rng.integers(3))
             try:
-                if kind == 1 and seq.others_px is not None and len(seq.others_px):
-                    other_box = tuple(float(v) for v in seq.others_px[int(rng.integers(len(seq.others_px)))])
-                    crop_box = jitter_box(rng, other_box, spec.scale_jitter, 0.0)  # type: ignore[arg-type]
-                    image = load_bgr(seq.frames[search_id])
-                    return make_search_at(rng, image, crop_box, seq.box(search_id), spec, self.brightness)
-                if kind == 2:
-                    image = load_bgr(seq.frames[search_id])
-                    crop_box = random_crop_box(rng, image.shape, seq.box(search_id), spec.scale_jitter)
-                    return make_search_at(rng, image, crop_box, seq.box(search_id), spec, self.brightness)
+                if kind == 2 or (kind == 1 and len(look_alikes)):
+                    target = seq.box(search_id)
+                    if kind == 1:
+                        other_box = tuple(float(v) for v in look_alikes[int(rng.integers(len(look_alikes)))])
+                        crop_box = jitter_box(rng, other_box, spec.scale_jitter, 0.0)  # type: ignore[arg-type]
+                        image = load(search_id)
+                    else:
+                        image = load(search_id)
+                        crop_box = random_crop_box(rng, image.shape, target, spec.scale_jitter)
+                    return make_search_at(rng, image, crop_box, target, spec, self.brightness)
                 other = self.mix.pick(rng, min_visible)
                 ids = np.flatnonzero(other.visible)
                 if other.name == seq.name or len(ids) == 0:
@@ -201,8 +212,17 @@ class TrackingSamples(Dataset):
         raise RuntimeError(f"no target-off-centre search crop in {MAX_REDRAWS} tries (last: {last_error})")
 
 
-def _loader(seq: TrainSequence):  # type: ignore[no-untyped-def]
-    return lambda i: load_bgr(seq.frames[i])
+def _frame_loader(seq: TrainSequence) -> Callable[[int], np.ndarray]:
+    """Frame ``i`` of ``seq`` as BGR, each decoded once per sample (the off-target crops reuse the
+    search frame the sample already decoded)."""
+    frames: dict[int, np.ndarray] = {}
+
+    def load(i: int) -> np.ndarray:
+        if i not in frames:
+            frames[i] = load_bgr(seq.frames[i])
+        return frames[i]
+
+    return load
 
 
 def collate(items: list[SampleArrays]) -> dict[str, torch.Tensor]:
