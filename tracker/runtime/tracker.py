@@ -246,12 +246,13 @@ class TSiamTPNTracker:
             # Never let a non-finite network output become a box; treat the frame as a miss.
             log.warning("backend %s returned non-finite output; frame treated as a miss", self.backend.name)
             return _Candidate(around, 0.0)
-        blended = (1.0 - hanning) * np.clip(score, 0.0, 1.0) + hanning * self._hann
+        p = np.clip(score, 0.0, 1.0)
+        blended = (1.0 - hanning) * p + hanning * self._hann
         ranked = blended
         if self.config.shape_penalty > 0:
             ref = (around[2] / win.size, around[3] / win.size)
             pen = shape_change_penalty(ltrb, ref, self.config.shape_penalty)
-            ranked = (1.0 - hanning) * np.clip(score, 0.0, 1.0) * pen + hanning * self._hann
+            ranked = (1.0 - hanning) * p * pen + hanning * self._hann
         k = int(np.argmax(ranked))
         g = self._grid[k]
         xyxy = np.concatenate([g - ltrb[k, :2], g + ltrb[k, 2:]])

@@ -436,15 +436,14 @@ class Trainer:
             if init.partial:
                 own = self.model.state_dict()
                 saved = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
-                fresh = [k for k in own if k not in saved]
-                log.info("from %s: %d tensors taken, %d keep their init", path, len(saved), len(fresh))
-                own.update(saved)
-                saved = own
+                log.info(
+                    "from %s: %d tensors taken, %d keep their init", path, len(saved), len(own) - len(saved)
+                )
+                saved = {**own, **saved}
             self.model.load_state_dict(saved)
             log.info("model weights from %s", path)
-        modulation = getattr(self.model.fusion, "block", None)
-        modulation = getattr(modulation, "modulation", None)
         if init.fusion_gate is not None:
+            modulation = getattr(getattr(self.model.fusion, "block", None), "modulation", None)
             if modulation is None:
                 raise ValueError("init.fusion_gate needs a fusion with an MPA gate (T-SiamTPN)")
             with torch.no_grad():
