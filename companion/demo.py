@@ -58,7 +58,8 @@ def summarize(
             continue
         n, e, _ = scene.target_position_ned_m(r["t_capture_s"])
         errors.append(math.hypot(v["north_m"] - n, v["east_m"] - e) - follow_distance_m)
-    lat = [r["latency_ms"] for r in recs if r.get("latency_ms") is not None]
+    # Stepped time stands still while the tracker runs: latencies there are 0 by construction.
+    lat = [] if session.opts.stepped else [r["latency_ms"] for r in recs if r.get("latency_ms") is not None]
     d = session.daemon
     frames = d.frames_processed
     states = [text for _, text in d.state_changes]
@@ -94,7 +95,12 @@ def print_summary(summary: dict[str, Any]) -> None:
         f"(goal {summary.get('follow_distance_m')} m, after {SETTLE_S:.0f} s)",
         f"tracker rate:       {summary.get('tracker_fps')} frames/s, "
         f"{summary.get('tracker_ms_mean')} ms/frame",
-        f"capture->setpoint:  p50 {summary.get('latency_ms_p50')} ms, p95 {summary.get('latency_ms_p95')} ms",
+        "capture->setpoint:  "
+        + (
+            f"p50 {summary['latency_ms_p50']} ms, p95 {summary['latency_ms_p95']} ms"
+            if summary.get("latency_ms_p50") is not None
+            else "not measured (stepped time stands still while the tracker runs)"
+        ),
         "state changes:",
         *[f"  {s}" for s in summary.get("state_changes", [])],
     ]

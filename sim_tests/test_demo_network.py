@@ -17,3 +17,5 @@ def test_demo_follows_the_walker_with_the_shipped_model(tmp_path: Path) -> None:
     assert summary["in_frame_ratio"] >= 0.99, summary
     assert summary["distance_rms_m"] <= 1.5, summary
     assert not any("give_up" in s for s in summary["state_changes"]), summary["state_changes"]
+    # Stepped time stands still while the tracker runs, so no latency figure is claimed.
+    assert summary["latency_ms_p50"] is None and summary["latency_ms_p95"] is None, summary

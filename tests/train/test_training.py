@@ -254,6 +254,24 @@ def test_export_writes_weights_and_card_that_load(tmp_path):
     assert torch.allclose(want, got, atol=2e-2, rtol=2e-2)  # fp16 weights
 
 
+def test_export_records_the_crop_sizes_of_the_last_trained_phase(tmp_path):
+    from tracker.model.weights import load_model
+    from tracker.train.export import export
+
+    phases = [
+        {"start_epoch": 0, "template_size": 32, "search_size": 64, "batch_size": 4, "freeze_backbone": True},
+        {"start_epoch": 1, "template_size": 48, "search_size": 96, "batch_size": 4, "freeze_backbone": True},
+    ]
+    no_val = {**_config(tmp_path)["val"], "every_epochs": 9}
+    tr = _trainer(tmp_path, phases=phases, samples_per_epoch=4, val=no_val)
+    tr.run(max_steps=1)
+    first = export(tr.save_checkpoint(), "after-first", out_dir=tmp_path / "w")[0]
+    assert (load_model(first)[1].template_size, load_model(first)[1].search_size) == (32, 64)
+    tr.run()
+    second = export(tr.save_checkpoint(), "after-second", out_dir=tmp_path / "w")[0]
+    assert (load_model(second)[1].template_size, load_model(second)[1].search_size) == (48, 96)
+
+
 def test_negative_samples_share_and_labels(tmp_path):
     tr = _trainer(tmp_path, data={**_config(tmp_path)["data"], "distractor_prob": 0.5})
     boxes = [tr.samples[i].search_box[0] for i in range(60)]

@@ -32,11 +32,28 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def trained_crop_sizes(state: dict[str, Any]) -> tuple[int, int] | None:
+    """(template, search) crop sizes of the curriculum phase the checkpoint's last epoch ran in."""
+    phases = state.get("config", {}).get("phases") or []
+    last_epoch = max(int(state["epoch"]) - 1, 0)
+    active = [p for p in phases if p["start_epoch"] <= last_epoch]
+    if not active:
+        return None
+    phase = max(active, key=lambda p: p["start_epoch"])
+    return int(phase["template_size"]), int(phase["search_size"])
+
+
 def load_checkpoint_model(path: Path) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """The model of a training checkpoint (its own config, no ImageNet reload) and the raw state."""
+    """The model of a training checkpoint (its own config, no ImageNet reload) and the raw state.
+
+    The model config records the crop sizes the weights were last trained at (the run-time
+    default for them), which a curriculum may have changed from the model file's."""
     state = torch.load(path, map_location="cpu", weights_only=False)
     mcfg = dict(state["model_config"])
     mcfg["backbone"] = {**mcfg["backbone"], "pretrained": None}
+    sizes = trained_crop_sizes(state)
+    if sizes is not None:
+        mcfg["template_size"], mcfg["search_size"] = sizes
     model = build_model(model_config_from_dict(mcfg))
     model.load_state_dict(state["model"])
     return model.eval(), state
