@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from typing import Any, Literal
 
 import yaml
+
+from tracker.config_schema import build_dataclass
 
 BackboneName = Literal["shufflenet_v2", "mobilenet_v2"]
 FusionKind = Literal["concat", "mean", "sum", "tokens", "xcorr"]
@@ -111,37 +113,9 @@ class ModelConfig:
         return self.search_size // 16
 
 
-def _build(cls: type, data: Any, where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where or 'model config'}: expected a mapping, got {type(data).__name__}")
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(f"{where or 'model config'}: unknown field(s) {unknown}; allowed: {sorted(names)}")
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        path = f"{where}.{key}" if where else key
-        hint = hints[key]
-        if dataclasses.is_dataclass(hint):
-            kwargs[key] = _build(hint, value, path)  # type: ignore[arg-type]
-            continue
-        if get_origin(hint) is Literal and value not in get_args(hint):
-            raise ConfigError(f"model config: {path} must be one of {list(get_args(hint))}, got {value!r}")
-        if hint is int and (not isinstance(value, int) or isinstance(value, bool)):
-            raise ConfigError(f"model config: {path} must be an integer, got {value!r}")
-        if hint is float and (not isinstance(value, (int, float)) or isinstance(value, bool)):
-            raise ConfigError(f"model config: {path} must be a number, got {value!r}")
-        if hint is bool and not isinstance(value, bool):
-            raise ConfigError(f"model config: {path} must be true or false, got {value!r}")
-        kwargs[key] = float(value) if hint is float else value
-    return cls(**kwargs)
-
-
 def model_config_from_dict(data: dict[str, Any]) -> ModelConfig:
     """Build and validate a :class:`ModelConfig`; errors name the offending field."""
-    cfg: ModelConfig = _build(ModelConfig, data, "")
-    return cfg
+    return build_dataclass(ModelConfig, data, "model config", ConfigError)
 
 
 def load_model_config(path: str | Path) -> ModelConfig:

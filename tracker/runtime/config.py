@@ -8,12 +8,13 @@ The network's input sizes come from the model unless the ``network`` section set
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any
 
 import yaml
+
+from tracker.config_schema import build_dataclass
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PRESET_DIR = REPO_ROOT / "configs" / "tracker"
@@ -195,49 +196,6 @@ class TrackerConfig:
                 raise TrackerConfigError(f"tracker config {self.name!r}: {name} must be {allowed}")
 
 
-def _convert(hint: Any, value: Any, path: str) -> Any:
-    """Check one YAML value against its field type and convert it (lists → tuples, ints → floats)."""
-    if dataclasses.is_dataclass(hint):
-        return _build(hint, value, path)  # type: ignore[arg-type]
-    if hint == int | None:
-        return None if value is None else _convert(int, value, path)
-    if hint == tuple[float, ...]:
-        if not isinstance(value, list | tuple):
-            raise TrackerConfigError(f"tracker config: {path} must be a list of numbers, got {value!r}")
-        return tuple(_convert(float, v, path) for v in value)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise TrackerConfigError(f"tracker config: {path} must be true or false, got {value!r}")
-        return value
-    if hint is int:
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise TrackerConfigError(f"tracker config: {path} must be an integer, got {value!r}")
-        return value
-    if hint is float:
-        if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
-            raise TrackerConfigError(f"tracker config: {path} must be a finite number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise TrackerConfigError(f"tracker config: {path} must be a string, got {value!r}")
-        return value
-    raise TypeError(f"unsupported config field type {hint!r} at {path}")
-
-
-def _build(cls: type, data: Any, where: str) -> Any:
-    if not isinstance(data, dict):
-        raise TrackerConfigError(f"tracker config: {where or '<root>'} must be a mapping")
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise TrackerConfigError(
-            f"tracker config: unknown key(s) {unknown} in {where or '<root>'}; allowed: {sorted(names)}"
-        )
-    kwargs = {k: _convert(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
-    return cls(**kwargs)
-
-
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in over.items():
@@ -272,7 +230,7 @@ def _preset_path(name: str) -> Path:
 
 def tracker_config_from_dict(data: dict[str, Any]) -> TrackerConfig:
     """Build and validate a :class:`TrackerConfig` from a (merged) mapping."""
-    cfg: TrackerConfig = _build(TrackerConfig, data, "")
+    cfg = build_dataclass(TrackerConfig, data, "tracker config", TrackerConfigError)
     return cfg
 
 

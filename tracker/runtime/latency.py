@@ -17,6 +17,7 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -139,14 +140,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         model = load_default_model()[0]
     threads = [int(t) for t in args.threads.split(",")]
+    spin: dict[str, Any] = {"spinning": True} if args.spin else {}
     backends = {
-        (name, t): make_backend(
-            name,
-            model,
-            t,
-            cache_dir=args.cache_dir,
-            **({"spinning": True} if args.spin and "onnx" in name else {}),
-        )
+        (name, t): make_backend(name, model, t, cache_dir=args.cache_dir, **(spin if "onnx" in name else {}))
         for name in args.backends.split(",")
         for t in threads
     }

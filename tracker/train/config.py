@@ -10,9 +10,11 @@ import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from typing import Any, Literal
 
 import yaml
+
+from tracker.config_schema import build_dataclass
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -209,70 +211,8 @@ def resolve_path(value: str) -> Path:
     return Path(value)
 
 
-def _convert(hint: Any, value: Any, where: str) -> Any:
-    origin = get_origin(hint)
-    if dataclasses.is_dataclass(hint):
-        return _build(hint, value, where)  # type: ignore[arg-type]
-    if origin is Literal:
-        if value not in get_args(hint):
-            raise TrainConfigError(
-                f"train config: {where} must be one of {list(get_args(hint))}, got {value!r}"
-            )
-        return value
-    if origin is list:
-        if not isinstance(value, list):
-            raise TrainConfigError(f"train config: {where} must be a list, got {value!r}")
-        (item,) = get_args(hint)
-        return [_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value)]
-    args = get_args(hint)
-    if args and type(None) in args:  # Optional[X]
-        if value is None:
-            return None
-        inner = next(a for a in args if a is not type(None))
-        return _convert(inner, value, where)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise TrainConfigError(f"train config: {where} must be true or false, got {value!r}")
-        return value
-    if hint is int:
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise TrainConfigError(f"train config: {where} must be an integer, got {value!r}")
-        return value
-    if hint is float:
-        if not isinstance(value, (int, float)) or isinstance(value, bool):
-            raise TrainConfigError(f"train config: {where} must be a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise TrainConfigError(f"train config: {where} must be a string, got {value!r}")
-        return value
-    return value
-
-
-def _build(cls: type, data: Any, where: str) -> Any:
-    if not isinstance(data, dict):
-        raise TrainConfigError(f"train config: {where or 'top level'} must be a mapping")
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise TrainConfigError(f"train config: {where or 'top level'}: unknown field(s) {unknown}")
-    missing = [
-        f.name
-        for f in dataclasses.fields(cls)
-        if f.name not in data
-        and f.default is dataclasses.MISSING
-        and f.default_factory is dataclasses.MISSING
-    ]
-    if missing:
-        raise TrainConfigError(f"train config: {where or 'top level'}: missing field(s) {missing}")
-    kwargs = {k: _convert(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
-    return cls(**kwargs)
-
-
 def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    cfg: TrainConfig = _build(TrainConfig, data, "")
-    return cfg
+    return build_dataclass(TrainConfig, data, "train config", TrainConfigError)
 
 
 def load_train_config(path: str | Path) -> TrainConfig:

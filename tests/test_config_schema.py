@@ -1,0 +1,66 @@
+"""The one typed-config builder behind the model, tracker and training configs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import pytest
+
+from tracker.config_schema import build_dataclass
+
+
+class SchemaError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Inner:
+    size: int = 8
+    kind: Literal["a", "b"] = "a"
+
+
+@dataclass(frozen=True)
+class Outer:
+    name: str
+    rate: float = 1.0
+    limit: int | None = None
+    factors: tuple[float, ...] = (1.0,)
+    inners: list[Inner] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+    flag: bool = False
+    inner: Inner = field(default_factory=Inner)
+
+
+def _build(data: Any) -> Outer:
+    return build_dataclass(Outer, data, "demo config", SchemaError)
+
+
+def test_values_are_converted_to_their_field_types():
+    cfg = _build({"name": "x", "rate": 2, "factors": [1, 2.5], "inners": [{"size": 3}], "extra": {"k": 1}})
+    assert cfg.rate == 2.0 and isinstance(cfg.rate, float)
+    assert cfg.factors == (1.0, 2.5) and cfg.inners == [Inner(size=3)] and cfg.extra == {"k": 1}
+    assert cfg.limit is None and _build({"name": "x", "limit": 4}).limit == 4
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({}, r"top level lacks required field\(s\) \['name'\]"),
+        ({"name": "x", "nmae": 1}, r"unknown field\(s\) \['nmae'\]; allowed: \['extra'"),
+        ({"name": "x", "rate": float("nan")}, "rate must be a finite number"),
+        ({"name": "x", "rate": True}, "rate must be a finite number"),
+        ({"name": "x", "limit": 2.5}, "limit must be an integer"),
+        ({"name": "x", "flag": "yes"}, "flag must be true or false"),
+        ({"name": "x", "factors": 3}, "factors must be a list"),
+        ({"name": "x", "inners": [{"kind": "c"}]}, r"inners\[0\]\.kind must be one of \['a', 'b'\]"),
+        ({"name": "x", "inner": [1]}, "inner must be a mapping"),
+        ({"name": "x", "extra": [1]}, "extra must be a mapping"),
+        ({"name": 3}, "name must be a string"),
+        ([1], "top level must be a mapping"),
+    ],
+)
+def test_bad_values_are_named_in_the_error(data, message):
+    with pytest.raises(SchemaError, match=message) as err:
+        _build(data)
+    assert str(err.value).startswith("demo config: ")

@@ -1,0 +1,91 @@
+"""Typed dataclass configs from YAML mappings, with errors that name the field and what it allows.
+
+One builder for the model, tracker and training configs: each passes its own label (the first
+words of every message) and exception class.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
+
+T = TypeVar("T")
+
+
+def build_dataclass(cls: type[T], data: Any, label: str, error: type[Exception]) -> T:
+    """``cls`` built from the mapping ``data``, every value checked against its field's type.
+
+    Supported field types: nested dataclasses, ``Literal``, ``list[X]``, ``tuple[X, ...]``,
+    ``X | None``, ``bool``, ``int``, ``float`` (finite; ints accepted), ``str`` and ``dict``
+    (taken as given). Unknown keys and missing required fields are errors."""
+    return _Builder(label, error).build(cls, data, "")  # type: ignore[no-any-return]
+
+
+class _Builder:
+    def __init__(self, label: str, error: type[Exception]) -> None:
+        self.label = label
+        self.error = error
+
+    def fail(self, where: str, text: str) -> Exception:
+        return self.error(f"{self.label}: {where or 'top level'} {text}")
+
+    def build(self, cls: type, data: Any, where: str) -> Any:
+        if not isinstance(data, dict):
+            raise self.fail(where, f"must be a mapping, got {data!r}")
+        fields = dataclasses.fields(cls)
+        names = sorted(f.name for f in fields)
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise self.fail(where, f"has unknown field(s) {unknown}; allowed: {names}")
+        missing = [
+            f.name
+            for f in fields
+            if f.name not in data
+            and f.default is dataclasses.MISSING
+            and f.default_factory is dataclasses.MISSING
+        ]
+        if missing:
+            raise self.fail(where, f"lacks required field(s) {missing}")
+        hints = get_type_hints(cls)
+        return cls(**{k: self.convert(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()})
+
+    def convert(self, hint: Any, value: Any, where: str) -> Any:
+        origin, args = get_origin(hint), get_args(hint)
+        if dataclasses.is_dataclass(hint):
+            return self.build(hint, value, where)  # type: ignore[arg-type]
+        if origin is Literal:
+            if value not in args:
+                raise self.fail(where, f"must be one of {list(args)}, got {value!r}")
+            return value
+        if args and type(None) in args:
+            if value is None:
+                return None
+            (inner,) = (a for a in args if a is not type(None))
+            return self.convert(inner, value, where)
+        if origin in (list, tuple):
+            if not isinstance(value, list | tuple):
+                raise self.fail(where, f"must be a list, got {value!r}")
+            items = [self.convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
+            return items if origin is list else tuple(items)
+        if hint is bool:
+            if not isinstance(value, bool):
+                raise self.fail(where, f"must be true or false, got {value!r}")
+            return value
+        if hint is int:
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise self.fail(where, f"must be an integer, got {value!r}")
+            return value
+        if hint is float:
+            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+                raise self.fail(where, f"must be a finite number, got {value!r}")
+            return float(value)
+        if hint is str:
+            if not isinstance(value, str):
+                raise self.fail(where, f"must be a string, got {value!r}")
+            return value
+        if origin is dict or hint is dict:
+            if not isinstance(value, dict):
+                raise self.fail(where, f"must be a mapping, got {value!r}")
+            return value
+        raise TypeError(f"unsupported config field type {hint!r} at {where}")
