@@ -71,6 +71,19 @@ def test_eval_several_trackers_get_their_own_folders(tmp_path: Path) -> None:
     assert (out / "mil" / "fast.txt").is_file() and (out / "tsiamtpn" / "fast.txt").is_file()
 
 
+def test_eval_tre_scores_every_segment(tmp_path: Path) -> None:
+    make_dataset(tmp_path / "data", n=40)
+    out = tmp_path / "out"
+    argv = ["--root", str(tmp_path / "data"), "--tracker", "mil", "--results-dir", str(out), "--no-progress"]
+    assert run_eval(parse(add_eval_arguments, [*argv, "--tre", "2"])) == 0
+    doc = json.loads((out / "eval.json").read_text())
+    assert doc["tre_segments"] == 2
+    assert set(doc["sequences"]) == {"slow@1", "slow@21", "fast@1", "fast@21"}
+    assert len((out / "slow@21.txt").read_text().splitlines()) == 20
+    assert set(doc["results"]["mil"]["attributes"]) == {"FM"}  # fast's attribute follows its segments
+    assert doc["results"]["mil"]["attributes"]["FM"]["sequences"] == 2
+
+
 def test_eval_unavailable_tracker_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     make_dataset(tmp_path / "data", n=3)
     args = parse(add_eval_arguments, ["--root", str(tmp_path / "data"), "--tracker", "vittrack"])

@@ -18,6 +18,7 @@ from tracker.eval.plots import save_plots
 from tracker.eval.readers import FORMATS, detect_format, load_sequences, read_attributes
 from tracker.eval.report import bench_report, eval_report, eval_tables, format_table, machine_name, write_json
 from tracker.eval.runner import evaluate
+from tracker.eval.sequences import temporal_segments
 from tracker.eval.trackers import (
     FORMAT_PRESETS,
     TRACKERS,
@@ -93,6 +94,14 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--json", type=Path, default=None, metavar="FILE", help="JSON report (default OUT/eval.json)"
     )
+    p.add_argument(
+        "--tre",
+        type=int,
+        default=1,
+        metavar="K",
+        help="temporal robustness (OTB TRE): run each sequence from K evenly spaced start frames and "
+        "average over all segments (default 1: one pass from frame 1)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _tracker_arguments(p)
 
@@ -101,10 +110,16 @@ def run_eval(args: argparse.Namespace) -> int:
     """Run ``tsiamtpn eval``; returns the exit status."""
     fmt = detect_format(args.root) if args.format == "auto" else args.format
     names = [n for v in args.sequence for n in v.split(",")] if args.sequence else None
+    if args.tre < 1:
+        raise ValueError(f"--tre must be >= 1, got {args.tre}")
     sequences = load_sequences(args.root, fmt, names)
     attributes = {s.name: s.attributes for s in sequences if s.attributes}
     if args.attributes is not None:  # read before the long run, so a bad file fails fast
         attributes.update(read_attributes(args.attributes))
+    if args.tre > 1:
+        segments = [(s.name, seg) for s in sequences for seg in temporal_segments(s, args.tre)]
+        attributes = {seg.name: attributes[base] for base, seg in segments if base in attributes}
+        sequences = [seg for _, seg in segments]
     try:
         trackers = _build_trackers(args, FORMAT_PRESETS.get(fmt))
     except TrackerUnavailableError as exc:
@@ -114,7 +129,7 @@ def run_eval(args: argparse.Namespace) -> int:
     runs = evaluate(
         trackers, sequences, out, per_tracker_dirs=len(trackers) > 1, show_progress=not args.no_progress
     )
-    doc = eval_report(runs, attributes, dataset=str(args.root), fmt=fmt)
+    doc = eval_report(runs, attributes, dataset=str(args.root), fmt=fmt, tre_segments=args.tre)
     json_path: Path = args.json or out / "eval.json"
     write_json(json_path, doc)
     plots = save_plots(

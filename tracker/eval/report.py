@@ -73,9 +73,11 @@ def eval_report(
     attributes: Mapping[str, Sequence[str]],
     dataset: str,
     fmt: str,
+    tre_segments: int = 1,
 ) -> dict[str, Any]:
     """The ``--json`` document: one entry per tracker under ``results``; the first tracker's
-    ``overall`` and ``sequences`` are repeated at top level."""
+    ``overall`` and ``sequences`` are repeated at top level. With ``tre_segments`` > 1 the
+    sequences are TRE segments (``<name>@<first frame>``)."""
     results = {name: tracker_report(run, attributes) for name, run in runs.items()}
     first = next(iter(results.values()))
     return {
@@ -85,6 +87,7 @@ def eval_report(
         "machine": machine_name(),
         "units": "scores in percent; fps = frames per second of tracker time (decoding excluded)",
         "pooling": "mean over sequences of per-sequence curves; absent-target frames excluded",
+        "tre_segments": tre_segments,
         "trackers": list(results),
         "overall": first["overall"],
         "sequences": first["sequences"],

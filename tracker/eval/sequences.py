@@ -113,12 +113,33 @@ def video_frame_count(path: Path) -> int:
         cap.release()
 
 
+class SkipFrames:
+    """The frames of ``source`` from index ``start`` on (earlier ones are decoded and dropped)."""
+
+    def __init__(self, source: ImageFrames | VideoFrames | SkipFrames, start: int) -> None:
+        if not 0 <= start < len(source):
+            raise ValueError(f"start {start} outside 0..{len(source) - 1}")
+        self.source = source
+        self.start = start
+
+    def __len__(self) -> int:
+        return len(self.source) - self.start
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        if isinstance(self.source, ImageFrames):  # images: no need to decode the skipped ones
+            yield from ImageFrames(self.source.paths[self.start :])
+            return
+        for i, frame in enumerate(self.source):
+            if i >= self.start:
+                yield frame
+
+
 @dataclass(frozen=True, eq=False)
 class Sequence:
     """One tracking sequence. ``gt`` is (N, 4) x,y,w,h with NaN rows where the target is absent."""
 
     name: str
-    frames: ImageFrames | VideoFrames
+    frames: ImageFrames | VideoFrames | SkipFrames
     gt: np.ndarray
     attributes: tuple[str, ...] = field(default=())
 
@@ -148,3 +169,28 @@ def match_frames(name: str, images: list[Path], gt: np.ndarray) -> list[Path]:
     if len(images) > len(gt):
         log.info("%s: using the first %d of %d images (annotated range)", name, len(gt), len(images))
     return images[: len(gt)]
+
+
+def temporal_segments(seq: Sequence, count: int, min_frames: int = 20) -> list[Sequence]:
+    """OTB's temporal robustness evaluation (TRE): ``seq`` from ``count`` evenly spaced start
+    frames to its end, each start moved on to the next frame where the target is visible.
+
+    Named ``<name>@<first frame, 1-based>``; segments shorter than ``min_frames`` are left out
+    (the full sequence, from frame 1, always stays). Averaging scores over segments makes one
+    early drift weigh less than in a single pass."""
+    if count < 1:
+        raise ValueError(f"segment count must be >= 1, got {count}")
+    n = len(seq)
+    visible = np.isfinite(seq.gt).all(axis=1) & (seq.gt[:, 2] > 0) & (seq.gt[:, 3] > 0)
+    out: list[Sequence] = []
+    for k in range(count):
+        start = round(k * n / count)
+        later = np.flatnonzero(visible[start:])
+        if not later.size:
+            continue
+        start += int(later[0])
+        if out and (n - start < min_frames or out[-1].name.endswith(f"@{start + 1}")):
+            continue
+        frames = seq.frames if start == 0 else SkipFrames(seq.frames, start)
+        out.append(Sequence(f"{seq.name}@{start + 1}", frames, seq.gt[start:], seq.attributes))
+    return out
