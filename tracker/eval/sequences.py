@@ -182,15 +182,22 @@ def temporal_segments(seq: Sequence, count: int, min_frames: int = 20) -> list[S
         raise ValueError(f"segment count must be >= 1, got {count}")
     n = len(seq)
     visible = np.isfinite(seq.gt).all(axis=1) & (seq.gt[:, 2] > 0) & (seq.gt[:, 3] > 0)
-    out: list[Sequence] = []
+    starts: list[int] = []
     for k in range(count):
-        start = round(k * n / count)
-        later = np.flatnonzero(visible[start:])
+        first = round(k * n / count)
+        later = np.flatnonzero(visible[first:])
         if not later.size:
             continue
-        start += int(later[0])
-        if out and (n - start < min_frames or out[-1].name.endswith(f"@{start + 1}")):
+        start = first + int(later[0])
+        if starts and (n - start < min_frames or start == starts[-1]):
             continue
-        frames = seq.frames if start == 0 else SkipFrames(seq.frames, start)
-        out.append(Sequence(f"{seq.name}@{start + 1}", frames, seq.gt[start:], seq.attributes))
-    return out
+        starts.append(start)
+    return [
+        Sequence(
+            f"{seq.name}@{start + 1}",
+            seq.frames if start == 0 else SkipFrames(seq.frames, start),
+            seq.gt[start:],
+            seq.attributes,
+        )
+        for start in starts
+    ]
