@@ -8,7 +8,7 @@ name: local-mnv2-neg-256
 model: configs/tsiamtpn.yaml
 model_overrides:
   backbone: {name: mobilenet_v2, pretrained: imagenet}
-epochs: 20
+epochs: 16
 samples_per_epoch: 2000
 data:
   sampler: trident_pro
@@ -43,7 +43,7 @@ optim:
   lr: 1.0e-4
   backbone_lr_scale: 0.1
   weight_decay: 1.0e-5
-  lr_drop_epoch: 14
+  lr_drop_epoch: 12
   lr_drop_gamma: 0.1
   grad_clip: 0.1
   gate_lr_scale: 25.0

@@ -141,6 +141,47 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path, monkeypatch):
     assert len(again.run(max_steps=1)) == 1 and again.global_step == 3
 
 
+def test_sigterm_to_the_process_group_still_checkpoints(tmp_path, monkeypatch):
+    import os
+    import subprocess
+    import time
+
+    runtime = {**_config(tmp_path)["runtime"], "num_workers": 1}
+    tr = _trainer(tmp_path, runtime=runtime)
+    real_step = tr.train_step
+    calls = []
+
+    def children() -> list[int]:
+        me = os.getpid()
+        found = []
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    stat = Path(f"/proc/{entry}/stat").read_text()
+                except OSError:
+                    continue
+                if int(stat.rsplit(")", 1)[1].split()[1]) == me:
+                    found.append(int(entry))
+        return found
+
+    def step_then_signal_everyone(batch):
+        out = real_step(batch)
+        calls.append(1)
+        if len(calls) == 2:
+            workers = children()
+            assert workers, "expected a data worker process"
+            # From another process, as a group signal would come (torch's workers exit quietly
+            # when their parent sends it).
+            subprocess.run(["kill", "-TERM", *map(str, workers)], check=True)
+            time.sleep(0.5)  # a worker that does not ignore the signal is gone by now
+            signal.raise_signal(signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(tr, "train_step", step_then_signal_everyone)
+    losses = tr.run()
+    assert len(losses) == 2 and (tmp_path / "out" / CHECKPOINT).is_file()
+
+
 def test_curriculum_phase_changes_crop_size_and_freezing(tmp_path):
     tr = _trainer(
         tmp_path,

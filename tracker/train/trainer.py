@@ -130,6 +130,14 @@ def _tensorboard(out_dir: Path) -> Any:
     return SummaryWriter(str(out_dir / "tb"))
 
 
+def _ignore_stop_signals(_worker_id: int) -> None:
+    """Data workers leave SIGTERM/SIGINT to the main process: a signal to the whole process group
+    (``kill -- -PGID``, Ctrl-C, a service stop) must reach the checkpoint, not kill a worker and
+    with it the run."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class Trainer:
     """Train a model from a :class:`TrainConfig`; outputs (checkpoints, CSV) go to ``out_dir``."""
 
@@ -536,6 +544,7 @@ class Trainer:
                     pin_memory=self.device.type == "cuda",
                     generator=torch.Generator().manual_seed(cfg.runtime.seed + self.epoch),
                     prefetch_factor=4 if cfg.runtime.num_workers > 0 else None,
+                    worker_init_fn=_ignore_stop_signals,
                 )
                 window_t, window_n = time.monotonic(), 0
                 for batch in loader:
