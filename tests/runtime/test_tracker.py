@@ -45,6 +45,21 @@ def test_centred_answer_keeps_the_box_and_reports_blended_confidence() -> None:
     assert r.state is TrackState.TRACKING and r.frame_index == 1
 
 
+def test_box_scale_multiplies_the_predicted_extents_about_the_grid_point() -> None:
+    backend = ScriptedBackend()
+    tracker = TSiamTPNTracker(
+        backend, with_overrides(TrackerConfig(), {"smoothing": {"enabled": False}}), 1.25
+    )
+    tracker.initialize(frame(), BOX)
+    backend.push(Peak(score=0.8))
+    box = tracker.track(frame(1)).box.as_tuple()
+    assert box[2:] == pytest.approx((50.0, 50.0), abs=1e-4)  # 40 px × 1.25
+    # The extents grow about grid point 210, 5 px right of and below the true centre (120, 100),
+    # so the centre moves a quarter of that the other way.
+    centre = (box[0] + box[2] / 2, box[1] + box[3] / 2)
+    assert centre == pytest.approx((120.0 - 1.25, 100.0 - 1.25), abs=1e-4)
+
+
 def test_window_breaks_ties_towards_the_centre() -> None:
     tracker, backend = make({"smoothing": {"enabled": False}})
     # Every point scores the same; only the Hanning window can choose. The scripted box is taken

@@ -74,12 +74,16 @@ class TSiamTPNTracker:
     """``initialize(frame, box)`` once, then ``track(frame)`` per frame.
 
     With the ``siamtpn`` preset and a SiamTPN network (one template, xcorr, softmax) it behaves as
-    the SiamTPN baseline: no smoothing, correction or update.
+    the SiamTPN baseline: no smoothing, correction or update. ``box_scale`` multiplies the
+    network's box extents (see ``factory.tracker_on``).
     """
 
-    def __init__(self, backend: InferenceBackend, config: TrackerConfig | None = None) -> None:
+    def __init__(
+        self, backend: InferenceBackend, config: TrackerConfig | None = None, box_scale: float = 1.0
+    ) -> None:
         self.backend = backend
         self.config = config or TrackerConfig()
+        self.box_scale = box_scale
         n = backend.search_size // 16
         self._grid = np.asarray(grid_centers(n), dtype=np.float64)
         self._hann = np.asarray(hanning_window(n), dtype=np.float64)
@@ -239,7 +243,7 @@ class TSiamTPNTracker:
         crop, win = crop_image(frame, around, factor, self.backend.search_size)
         score, ltrb = self.backend.track(normalize(crop), feats)
         score = np.asarray(score, dtype=np.float64)
-        ltrb = np.asarray(ltrb, dtype=np.float64)
+        ltrb = np.asarray(ltrb, dtype=np.float64) * self.box_scale
         if score.shape != self._hann.shape or ltrb.shape != (*self._hann.shape, 4):
             raise RuntimeError(f"backend {self.backend.name} returned score {score.shape}, ltrb {ltrb.shape}")
         if not (np.isfinite(score).all() and np.isfinite(ltrb).all()):
