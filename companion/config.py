@@ -86,7 +86,11 @@ class TrackerConfig:
         "auto", "inference backend", choices=("auto", "torch", "torch-bf16", "onnx", "onnx-int8", "pixel")
     )
     threads: int = _opt(
-        1, "inference threads (the companion has few cores: leave one for the rest)", lo=1, hi=64
+        2,
+        "inference threads (2 on the 2-core dev machines: same capture-to-setpoint p95 as 1 with "
+        "the `follow` preset, 37 vs 63 ms with 64/256 crops; BENCHMARKS.md)",
+        lo=1,
+        hi=64,
     )
     oracle_noise_px: float = _opt(
         0.0, "oracle only: Gaussian noise (std, pixels) on box corners", lo=0.0, hi=200.0

@@ -26,7 +26,7 @@ tracker:
   weights: default        # 'default' = tracker/weights/DEFAULT, or a .safetensors path
   preset: follow          # tracker preset (configs/tracker/*.yaml) or a YAML path
   backend: auto           # auto | torch | torch-bf16 | onnx | onnx-int8 | pixel
-  threads: 1              # inference threads
+  threads: 2              # inference threads (2 beat 1 on the 2-core dev machines, BENCHMARKS.md)
   oracle_noise_px: 0.0    # oracle only: box corner noise (std, px)
   oracle_dropout: 0.0     # oracle only: probability of a "lost" frame
   oracle_seed: 0          # oracle only: random seed
