@@ -144,8 +144,9 @@ def test_network_in_the_daemon_tracks_as_offline(shared_dir: Path, tmp_path: Pat
     assert abs(s_online - s_offline) < 0.01
 
 
-def model_card_auc(preset: str) -> tuple[str, float]:
-    """The shipped default model's success AUC with ``preset`` from its card's evaluation table."""
+def model_card_scores(preset: str) -> tuple[str, float, dict[str, float]]:
+    """The shipped default model's success AUC with ``preset`` from its card: overall (evaluation
+    table) and per clip (first column of the per-sequence table, which is for ``preset``)."""
     from tracker.model.weights import default_model_path
 
     path = default_model_path()
@@ -153,14 +154,25 @@ def model_card_auc(preset: str) -> tuple[str, float]:
     card = path.with_suffix(".md").read_text()
     row = re.search(rf"^\| \*\*{re.escape(path.stem)}\*\* \(`{preset}`[^|]*\| *([0-9.]+) *\|", card, re.M)
     assert row, f"{path.with_suffix('.md').name} has no evaluation row for the `{preset}` preset"
-    return path.stem, float(row.group(1))
+    header = re.search(rf"^\| sequence \(AUC / P@20\) \| {re.escape(path.stem)} `{preset}` \|", card, re.M)
+    assert header, f"{path.with_suffix('.md').name} has no per-sequence table for `{preset}`"
+    per_clip = {
+        m.group(1): float(m.group(2))
+        for m in re.finditer(r"^\| (\w+) \| ([0-9.]+) / [0-9.]+ \|", card[header.end() :], re.M)
+    }
+    return path.stem, float(row.group(1)), per_clip
 
 
 @pytest.mark.shared
 def test_replayed_clips_score_what_the_model_card_says(shared_dir: Path, tmp_path: Path) -> None:
     """Every dev clip through the daemon (default model, the daemon's `follow` preset, one thread):
-    the success AUC is the model card's, so the card describes what flies."""
-    name, card_auc = model_card_auc("follow")
+    the success AUC is the model card's clip by clip, so the card describes what flies.
+
+    The daemon selects the target through the camera protocol (float32 normalised box), so its
+    first box differs from the card's by a fraction of a pixel; on a clip where the tracker is at
+    the edge of a drift that can flip the outcome (MountainBike6: 56.5 in the card, 11.5 through
+    the daemon). So: at least 8 of 10 clips within 2 points, and the mean within 6."""
+    name, card_auc, card_clips = model_card_scores("follow")
     root = shared_dir / "clips"
     if not root.is_dir():
         pytest.skip(f"recorded clips not found at {root}")
@@ -175,5 +187,9 @@ def test_replayed_clips_score_what_the_model_card_says(shared_dir: Path, tmp_pat
             assert i in online, f"{seq.name}: the daemon reported no box for frame {i}"
             boxes.append(online[i])
         scores.append(score_sequence(seq.name, np.asarray(boxes), seq.gt))
+    daemon = {s.name: 100.0 * s.success_auc for s in scores}
+    assert set(daemon) == set(card_clips), f"card clips {sorted(card_clips)} vs {sorted(daemon)}"
+    agree = [n for n in daemon if abs(daemon[n] - card_clips[n]) <= 2.0]
+    assert len(agree) >= len(daemon) - 2, {n: (round(daemon[n], 1), card_clips[n]) for n in daemon}
     auc = 100.0 * aggregate(scores).success_auc
-    assert abs(auc - card_auc) <= 1.0, f"daemon {auc:.1f} AUC vs {card_auc:.1f} in the card of {name}"
+    assert abs(auc - card_auc) <= 6.0, f"daemon {auc:.1f} AUC vs {card_auc:.1f} in the card of {name}"

@@ -1,10 +1,21 @@
-# Follow-me drone use: the paper's temporal machinery plus lost / re-acquire. The recovery
-# thresholds are starting points, not yet tuned on data.
+# Follow-me drone use, the daemon's preset: the paper's temporal machinery plus lost / re-acquire,
+# and a search crop sized for the companion's latency budget.
 base: default
-# A stronger motion prior than the paper's 0.01. With the shipped tsiamtpn-mnv2-local-v2 weights,
-# chosen on the held-out training sequences (person9, S1001, BMX3, Bolt): 36.2 AUC at 0.1 vs 35.9 at
-# 0.2; on the dev clips 41.1 vs 39.7 (BENCHMARKS.md).
-hanning_factor: 0.1
+# Search crops of 4× the target (the paper: 5×) at 256 px (the paper: 320): the target keeps the
+# pixel scale the network was trained at (64 px per target side), with less context around it, and
+# the network runs in ~0.65× the time (capture-to-setpoint p95 under 50 ms on 2 cores). Box extents
+# are rescaled for the narrower crop (tracker.runtime.tracker). With the shipped
+# tsiamtpn-mnv2-local-v2 weights, against `follow-wide` (the 5× / 320 px crops it was trained on):
+# dev clips 51.1 vs 41.1 AUC one-pass (55.5 vs 52.9 in TRE), held-out training sequences 34.1 vs
+# 40.7 TRE AUC: a tie on the 14 sequences together (BENCHMARKS.md), for 1.5× the frame rate.
+network:
+  template_size: 80
+  search_size: 256
+crops:
+  search_factor: 4.0
+# A stronger motion prior than the paper's 0.01, chosen on the held-out sequences (TRE AUC 34.1 at
+# 0.2 vs 19.9 at 0.1 with these crops; 41.1 vs 40.7 with `follow-wide`'s).
+hanning_factor: 0.2
 smoothing:
   enabled: true
 correction:

@@ -176,11 +176,9 @@ def test_smaller_input_sizes_share_the_weights_and_track(model: torch.nn.Module,
     assert 0.0 <= r.confidence <= 1.0 and all(math.isfinite(v) for v in r.box.as_tuple())
 
 
-def test_a_changed_search_factor_scales_the_boxes_by_the_trained_factor(model: torch.nn.Module) -> None:
-    from tracker.runtime.config import load_tracker_config, with_overrides
+def test_trackers_know_the_search_factor_their_model_was_trained_with(model: torch.nn.Module) -> None:
+    from tracker.runtime.config import load_tracker_config
     from tracker.runtime.factory import tracker_on
 
-    follow = load_tracker_config("follow")
-    assert tracker_on(model, follow, "torch").box_scale == 1.0
-    narrower = with_overrides(follow, {"crops": {"search_factor": 4.0}})
-    assert tracker_on(model, narrower, "torch").box_scale == pytest.approx(model.cfg.search_factor / 4.0)
+    assert tracker_on(model, load_tracker_config("default"), "torch").trained_search_factor == 5.0
+    assert tracker_on(None, load_tracker_config("default"), "pixel").trained_search_factor is None

@@ -45,11 +45,10 @@ def test_centred_answer_keeps_the_box_and_reports_blended_confidence() -> None:
     assert r.state is TrackState.TRACKING and r.frame_index == 1
 
 
-def test_box_scale_multiplies_the_predicted_extents_about_the_grid_point() -> None:
+def test_another_search_factor_than_the_trained_one_scales_the_extents() -> None:
     backend = ScriptedBackend()
-    tracker = TSiamTPNTracker(
-        backend, with_overrides(TrackerConfig(), {"smoothing": {"enabled": False}}), 1.25
-    )
+    cfg = with_overrides(TrackerConfig(), {"smoothing": {"enabled": False}})
+    tracker = TSiamTPNTracker(backend, cfg, trained_search_factor=6.25)  # crops at 5.0: × 1.25
     tracker.initialize(frame(), BOX)
     backend.push(Peak(score=0.8))
     box = tracker.track(frame(1)).box.as_tuple()

@@ -32,7 +32,7 @@ PRESETS = (
     "lasot",
     "otb100",
     "follow",
-    "follow-fast",
+    "follow-wide",
     "siamtpn",
 )
 

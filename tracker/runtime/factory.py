@@ -39,14 +39,10 @@ def tracker_on(
     cache_dir: str | Path | None = None,
 ) -> TSiamTPNTracker:
     """A :class:`TSiamTPNTracker` running ``model`` (``None`` for ``pixel``) on ``backend`` with
-    ``cfg``, at the crop sizes its ``network`` section sets.
-
-    A search factor other than the one the model was trained with (``model.cfg.search_factor``)
-    scales the predicted box extents by their ratio: the network sizes the box as if the crop had
-    its training context (measured: the shipped model at 80/256 px, factor 4, scored 19.9 held-out
-    TRE AUC unscaled, 34.1 scaled)."""
+    ``cfg``, at the crop sizes its ``network`` section sets; boxes of crops taken with another
+    search factor than the model's are rescaled (see :class:`TSiamTPNTracker`)."""
     return TSiamTPNTracker(
         make_backend(backend, model, threads, cache_dir=cache_dir, input_sizes=cfg.network.sizes),
         cfg,
-        box_scale=1.0 if model is None else model.cfg.search_factor / cfg.crops.search_factor,
+        trained_search_factor=None if model is None else model.cfg.search_factor,
     )

@@ -74,16 +74,23 @@ class TSiamTPNTracker:
     """``initialize(frame, box)`` once, then ``track(frame)`` per frame.
 
     With the ``siamtpn`` preset and a SiamTPN network (one template, xcorr, softmax) it behaves as
-    the SiamTPN baseline: no smoothing, correction or update. ``box_scale`` multiplies the
-    network's box extents (see ``factory.tracker_on``).
+    the SiamTPN baseline: no smoothing, correction or update.
+
+    ``trained_search_factor``: the search factor the network was trained with. A crop taken with
+    another factor gets its predicted box extents scaled by trained / used: the network sizes a
+    box as if the crop had its training context (measured: the shipped model at 80/256 px,
+    factor 4, scored 19.9 held-out TRE AUC unscaled, 34.1 scaled). ``None``: never scaled.
     """
 
     def __init__(
-        self, backend: InferenceBackend, config: TrackerConfig | None = None, box_scale: float = 1.0
+        self,
+        backend: InferenceBackend,
+        config: TrackerConfig | None = None,
+        trained_search_factor: float | None = None,
     ) -> None:
         self.backend = backend
         self.config = config or TrackerConfig()
-        self.box_scale = box_scale
+        self.trained_search_factor = trained_search_factor
         n = backend.search_size // 16
         self._grid = np.asarray(grid_centers(n), dtype=np.float64)
         self._hann = np.asarray(hanning_window(n), dtype=np.float64)
@@ -243,7 +250,9 @@ class TSiamTPNTracker:
         crop, win = crop_image(frame, around, factor, self.backend.search_size)
         score, ltrb = self.backend.track(normalize(crop), feats)
         score = np.asarray(score, dtype=np.float64)
-        ltrb = np.asarray(ltrb, dtype=np.float64) * self.box_scale
+        ltrb = np.asarray(ltrb, dtype=np.float64)
+        if self.trained_search_factor is not None:
+            ltrb = ltrb * (self.trained_search_factor / factor)
         if score.shape != self._hann.shape or ltrb.shape != (*self._hann.shape, 4):
             raise RuntimeError(f"backend {self.backend.name} returned score {score.shape}, ltrb {ltrb.shape}")
         if not (np.isfinite(score).all() and np.isfinite(ltrb).all()):
