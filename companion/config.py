@@ -87,8 +87,8 @@ class TrackerConfig:
     )
     threads: int = _opt(
         2,
-        "inference threads (2 on the 2-core dev machines: same capture-to-setpoint p95 as 1 with "
-        "the `follow` preset, 37 vs 63 ms with 64/256 crops; BENCHMARKS.md)",
+        "inference threads (on the 2-core dev machines the `follow` preset's capture-to-setpoint "
+        "p95 was 47 ms (median of 7 runs) with 2, 69 ms with 1; BENCHMARKS.md)",
         lo=1,
         hi=64,
     )
