@@ -11,8 +11,7 @@ import math
 
 from tests.runtime.scene import Scene, iou
 from tracker.runtime.config import load_tracker_config, with_overrides
-from tracker.runtime.pixel_backend import PixelCorrelationBackend
-from tracker.runtime.tracker import TSiamTPNTracker
+from tracker.runtime.factory import tracker_on
 from tracker.types import TrackResult, TrackState
 
 # NCC of the target against this background stays below ~0.45; the target itself scores ~0.99.
@@ -23,7 +22,7 @@ FOLLOW = with_overrides(
 
 
 def run(scene: Scene, frames: int) -> list[TrackResult]:
-    tracker = TSiamTPNTracker(PixelCorrelationBackend(), FOLLOW)
+    tracker = tracker_on(None, FOLLOW, "pixel")
     tracker.initialize(scene.frame(0), scene.box(0))
     return [tracker.track(scene.frame(i)) for i in range(1, frames)]
 

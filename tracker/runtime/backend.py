@@ -138,6 +138,8 @@ def make_backend(
     if name == "pixel":
         from tracker.runtime.pixel_backend import PixelCorrelationBackend
 
+        if input_sizes is not None:
+            options = {"template_size": input_sizes[0], "search_size": input_sizes[1], **options}
         return PixelCorrelationBackend(**options)
     if model is None:
         raise ValueError(f"backend {name!r} needs a model")

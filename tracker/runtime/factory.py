@@ -41,8 +41,14 @@ def tracker_on(
     """A :class:`TSiamTPNTracker` running ``model`` (``None`` for ``pixel``) on ``backend`` with
     ``cfg``, at the crop sizes its ``network`` section sets; boxes of crops taken with another
     search factor than the model's are rescaled (see :class:`TSiamTPNTracker`)."""
+    # The pixel backend has no training context of its own: it matches at the crops' geometry.
+    geometry = (
+        {"template_factor": cfg.crops.template_factor, "search_factor": cfg.crops.search_factor}
+        if backend == "pixel"
+        else {}
+    )
     return TSiamTPNTracker(
-        make_backend(backend, model, threads, cache_dir=cache_dir, input_sizes=cfg.network.sizes),
+        make_backend(backend, model, threads, cache_dir=cache_dir, input_sizes=cfg.network.sizes, **geometry),
         cfg,
         trained_search_factor=None if model is None else model.cfg.search_factor,
     )
