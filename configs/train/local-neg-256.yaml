@@ -1,9 +1,10 @@
-# `local-neg-long` at the crops of the `follow-fast` preset (64/256): a model trained at the size it
-# runs at, for the daemon's latency target (issue 5: capture-to-setpoint p95 <= 50 ms needs a tracker
-# call under the 33 ms camera period; 320/80 takes ~37 ms on 2 threads, 256/64 ~25 ms). Starts from
-# the shipped model (trained at 320/80), backbone trained at 0.1x the LR, 40 % off-target crops.
-# Compare checkpoints by held-out tracking AUC with `--preset follow-fast` against the shipped model
-# with `--preset follow`. Resume with `tsiamtpn train --config <this> --resume`.
+# `local-neg-long` at 64/256 crops (5x search): a model trained at a cheaper size for the daemon's
+# latency target (issue 5). Starts from the shipped model (trained at 80/320), backbone trained at
+# 0.1x the LR, 40 % off-target crops; exports carry 64/256 as their input size. Outcome
+# (2026-12-13, BENCHMARKS.md): held-out TRE AUC 37.0 at epoch 4, then 32.3 / 33.2 / 26.8 at epochs
+# 6 / 8 / 10, below the shipped model with the `follow` crops (80/256 at 4x); not shipped. Compare
+# checkpoints with `tsiamtpn eval --root ../shared/train --sequence person9 --sequence S1001
+# --sequence BMX3 --sequence Bolt --tre 4`. Resume with `tsiamtpn train --config <this> --resume`.
 name: local-mnv2-neg-256
 model: configs/tsiamtpn.yaml
 model_overrides:
