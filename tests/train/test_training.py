@@ -142,7 +142,7 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path, monkeypatch):
 
 
 def test_sigterm_to_the_process_group_still_checkpoints(tmp_path, monkeypatch):
-    import os
+    import multiprocessing
     import subprocess
     import time
 
@@ -151,24 +151,11 @@ def test_sigterm_to_the_process_group_still_checkpoints(tmp_path, monkeypatch):
     real_step = tr.train_step
     calls = []
 
-    def children() -> list[int]:
-        me = os.getpid()
-        found = []
-        for entry in os.listdir("/proc"):
-            if entry.isdigit():
-                try:
-                    stat = Path(f"/proc/{entry}/stat").read_text()
-                except OSError:
-                    continue
-                if int(stat.rsplit(")", 1)[1].split()[1]) == me:
-                    found.append(int(entry))
-        return found
-
     def step_then_signal_everyone(batch):
         out = real_step(batch)
         calls.append(1)
         if len(calls) == 2:
-            workers = children()
+            workers = [p.pid for p in multiprocessing.active_children()]
             assert workers, "expected a data worker process"
             # From another process, as a group signal would come (torch's workers exit quietly
             # when their parent sends it).

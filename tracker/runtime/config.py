@@ -230,8 +230,7 @@ def _preset_path(name: str) -> Path:
 
 def tracker_config_from_dict(data: dict[str, Any]) -> TrackerConfig:
     """Build and validate a :class:`TrackerConfig` from a (merged) mapping."""
-    cfg = build_dataclass(TrackerConfig, data, "tracker config", TrackerConfigError)
-    return cfg
+    return build_dataclass(TrackerConfig, data, "tracker config", TrackerConfigError)
 
 
 def load_tracker_config(preset_or_path: str | Path = "default") -> TrackerConfig:

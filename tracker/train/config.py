@@ -193,11 +193,16 @@ class TrainConfig:
 
     def phase_at(self, epoch: int) -> PhaseConfig:
         """The curriculum phase active in ``epoch``."""
-        active = self.phases[0]
-        for p in self.phases:
-            if p.start_epoch <= epoch:
-                active = p
-        return active
+        return active_phase(self.phases, epoch)
+
+
+def active_phase(phases: list[PhaseConfig], epoch: int) -> PhaseConfig:
+    """The phase of ``phases`` active in ``epoch``: the last one started by then (else the first)."""
+    active = phases[0]
+    for p in phases:
+        if p.start_epoch <= epoch:
+            active = p
+    return active
 
 
 def shared_root() -> Path:

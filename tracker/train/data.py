@@ -191,13 +191,11 @@ class TrackingSamples(Dataset):
             kind = int(rng.integers(3))
             try:
                 if kind == 2 or (kind == 1 and len(look_alikes)):
-                    target = seq.box(search_id)
+                    target, image = seq.box(search_id), load(search_id)
                     if kind == 1:
                         other_box = tuple(float(v) for v in look_alikes[int(rng.integers(len(look_alikes)))])
                         crop_box = jitter_box(rng, other_box, spec.scale_jitter, 0.0)  # type: ignore[arg-type]
-                        image = load(search_id)
                     else:
-                        image = load(search_id)
                         crop_box = random_crop_box(rng, image.shape, target, spec.scale_jitter)
                     return make_search_at(rng, image, crop_box, target, spec, self.brightness)
                 other = self.mix.pick(rng, min_visible)

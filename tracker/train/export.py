@@ -20,6 +20,7 @@ import yaml
 
 from tracker.model import build_model, model_config_from_dict
 from tracker.model.weights import WEIGHTS_DIR, save_weights
+from tracker.train.config import PhaseConfig, active_phase
 from tracker.train.hardware import describe_hardware
 
 log = logging.getLogger(__name__)
@@ -34,13 +35,11 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 
 def trained_crop_sizes(state: dict[str, Any]) -> tuple[int, int] | None:
     """(template, search) crop sizes of the curriculum phase the checkpoint's last epoch ran in."""
-    phases = state.get("config", {}).get("phases") or []
-    last_epoch = max(int(state["epoch"]) - 1, 0)
-    active = [p for p in phases if p["start_epoch"] <= last_epoch]
-    if not active:
+    phases = [PhaseConfig(**p) for p in state.get("config", {}).get("phases") or []]
+    if not phases:
         return None
-    phase = max(active, key=lambda p: p["start_epoch"])
-    return int(phase["template_size"]), int(phase["search_size"])
+    phase = active_phase(phases, max(int(state["epoch"]) - 1, 0))
+    return phase.template_size, phase.search_size
 
 
 def load_checkpoint_model(path: Path) -> tuple[torch.nn.Module, dict[str, Any]]:
