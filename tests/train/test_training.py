@@ -223,7 +223,7 @@ def test_config_errors_name_the_field(tmp_path):
 
 @pytest.mark.parametrize(
     "preset",
-    ["local", "local-ft", "local-neg", "local-shufflenet", "local-shufflenet-neg", "paper", "got10k-only"],
+    ["local", "local-ft", "local-neg", "local-neg-sf4", "local-shufflenet", "local-shufflenet-neg", "paper", "got10k-only"],
 )
 def test_presets_load(preset):
     cfg = load_train_config(Path(__file__).resolve().parents[2] / "configs" / "train" / f"{preset}.yaml")
@@ -298,6 +298,18 @@ def test_export_records_the_crop_sizes_of_the_last_trained_phase(tmp_path):
     tr.run()
     second = export(tr.save_checkpoint(), "after-second", out_dir=tmp_path / "w")[0]
     assert (load_model(second)[1].template_size, load_model(second)[1].search_size) == (48, 96)
+
+
+def test_export_records_the_crop_factors_the_samples_were_cut_with(tmp_path):
+    from tracker.model.weights import load_model
+    from tracker.train.export import export
+
+    tr = _trainer(tmp_path, augment={"search_factor": 4.0, "template_factor": 1.25})
+    tr.run(max_steps=1)
+    cfg = load_model(export(tr.save_checkpoint(), "sf4", out_dir=tmp_path / "w")[0])[1]
+    assert (cfg.search_factor, cfg.template_factor) == (4.0, 1.25)
+    with pytest.raises(TrainConfigError, match="model_overrides"):
+        train_config_from_dict(_config(tmp_path, model_overrides={"search_factor": 4.0}))
 
 
 def test_negative_samples_share_and_labels(tmp_path):

@@ -183,6 +183,11 @@ class TrainConfig:
                 all(p.batch_size % self.data.searches_per_template == 0 for p in self.phases),
                 "a multiple of data.searches_per_template",
             ),
+            (
+                "model_overrides",
+                not {"template_factor", "search_factor"} & set(self.model_overrides),
+                "free of crop factors (set augment.template_factor / augment.search_factor)",
+            ),
             ("optim.lr", self.optim.lr > 0, "> 0"),
             ("optim.grad_clip", self.optim.grad_clip > 0, "> 0"),
             ("output.checkpoint_minutes", self.output.checkpoint_minutes > 0, "> 0"),

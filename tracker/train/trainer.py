@@ -56,10 +56,16 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 
 def model_config_for(cfg: TrainConfig) -> ModelConfig:
-    """The model config file named by the training config, with ``model_overrides`` applied."""
+    """The model config file named by the training config, with ``model_overrides`` applied.
+
+    The crop factors are the ones the samples are cut with (``augment``): they travel with the
+    weights, and the runtime rescales boxes when it crops with another factor.
+    """
     with open(resolve_path(cfg.model)) as f:
         data = yaml.safe_load(f) or {}
-    return model_config_from_dict(_merge(data, cfg.model_overrides))
+    aug = cfg.augment
+    crop_factors = {"template_factor": aug.template_factor, "search_factor": aug.search_factor}
+    return model_config_from_dict(_merge(_merge(data, cfg.model_overrides), crop_factors))
 
 
 class TrainForward(nn.Module):
