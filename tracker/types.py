@@ -40,8 +40,8 @@ class TrackResult:
     """One tracked frame.
 
     ``box`` is in pixels of the frame passed to ``track``; ``confidence`` in [0, 1] is the
-    window-blended score of the chosen grid point; ``frame_index`` counts tracked frames (1 = first
-    frame after ``initialize``).
+    network's score at the grid point the window-blended score chose; ``frame_index`` counts
+    tracked frames (1 = first frame after ``initialize``).
     """
 
     box: Box

@@ -19,7 +19,7 @@ correction:                   # paper Alg. 2
 update:                       # paper Alg. 3
   enabled: true
   interval_frames: 150        # U
-  conf_th: 0.75               # strict >, on the window-blended score
+  conf_th: 0.75               # strict >, on the confidence (the network's score at the chosen point)
 health:
   uncertain_conf_th: 0.3      # conf below this → state "uncertain"
 recovery:                     # lost / re-acquire, beyond the paper (see follow.yaml)

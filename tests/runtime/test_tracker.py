@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from tests.runtime.fakes import Peak, ScriptedBackend
-from tracker.model.decode import hanning_window
 from tracker.runtime.config import TrackerConfig, with_overrides
 from tracker.runtime.crops import normalize, sample_crop
 from tracker.runtime.tracker import TSiamTPNTracker
@@ -16,7 +15,6 @@ from tracker.types import Box, TrackState
 
 W, H = 320, 240
 BOX = (100.0, 80.0, 40.0, 40.0)  # search crop side = 200 px; target = 0.2 of the crop
-HANN = hanning_window(20).astype(np.float64)
 
 
 def frame(seed: int = 0) -> np.ndarray:
@@ -36,12 +34,12 @@ def shifted(dx: float = 0.0, dy: float = 0.0, grow: float = 0.0) -> tuple[float,
     return (0.4 + dx - grow, 0.4 + dy - grow, 0.6 + dx + grow, 0.6 + dy + grow)
 
 
-def test_centred_answer_keeps_the_box_and_reports_blended_confidence() -> None:
+def test_centred_answer_keeps_the_box_and_reports_the_network_confidence() -> None:
     tracker, backend = make()
     backend.push(Peak(score=0.8))
     r = tracker.track(frame(1))
     assert r.box.as_tuple() == pytest.approx(BOX, abs=1e-4)
-    assert r.confidence == pytest.approx(0.99 * 0.8 + 0.01 * HANN[210])
+    assert r.confidence == pytest.approx(0.8)  # not the blend 0.99·0.8 + 0.01·hanning
     assert r.state is TrackState.TRACKING and r.frame_index == 1
 
 
@@ -65,8 +63,18 @@ def test_window_breaks_ties_towards_the_centre() -> None:
     # from the chosen point, so a far-off choice would move the box by the grid offset.
     backend.push(Peak(score=0.5, floor=0.5, k=0))
     r = tracker.track(frame(1))
-    assert r.confidence == pytest.approx(0.99 * 0.5 + 0.01 * HANN.max())
+    assert r.confidence == pytest.approx(0.5)
     assert r.box.as_tuple() == pytest.approx(BOX, abs=1e-4)
+
+
+def test_a_strong_window_does_not_hide_a_lost_target() -> None:
+    # Nothing scores anywhere; a window of weight 0.9 would blend the centre to ~0.9.
+    tracker, backend = make({"hanning_factor": 0.9, "recovery": {"enabled": True, "lost_after_frames": 3}})
+    for _ in range(3):
+        backend.push(Peak(score=0.0))
+    results = [tracker.track(frame(i + 1)) for i in range(3)]
+    assert [r.confidence for r in results] == [0.0, 0.0, 0.0]
+    assert [r.state for r in results] == [TrackState.UNCERTAIN, TrackState.UNCERTAIN, TrackState.LOST]
 
 
 def test_smoothing_blends_with_the_previous_state() -> None:

@@ -125,7 +125,7 @@ class TSiamTPNTracker:
         self._state = _State(box=b, static=static, dynamic=dynamic, last_stable=_Stable(b, dynamic), anchor=b)
 
     def track(self, frame: np.ndarray) -> TrackResult:
-        """Track one frame; returns the box, the window-blended confidence and the health state."""
+        """Track one frame; returns the box, the network's confidence in it and the health state."""
         if self._state is None:
             raise ValueError("track() called before initialize()")
         _check_frame(frame)
@@ -304,7 +304,10 @@ class TSiamTPNTracker:
         centre = (around[0] + around[2] / 2, around[1] + around[3] / 2)
         box = map_back(xyxy, win, centre)
         h, w = frame.shape[:2]
-        return _Candidate(clip_box(box, w, h, self.config.crops.clip_margin_px), float(blended[k]))
+        # The window chooses among candidates but is no evidence the target is there: the
+        # confidence is the network's own score, so health and updates mean the same at any
+        # window weight (with a strong window the blend alone would keep a lost target "tracking").
+        return _Candidate(clip_box(box, w, h, self.config.crops.clip_margin_px), float(p[k]))
 
 
 def shape_change_penalty(ltrb: np.ndarray, ref_wh: tuple[float, float], k: float) -> np.ndarray:
