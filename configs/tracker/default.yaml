@@ -30,10 +30,6 @@ recovery:                     # lost / re-acquire, beyond the paper (see follow.
   frames_per_widen: 5
   scan_tiles_per_frame: 2     # then a coarse whole-frame scan with the static template
   scan_overlap: 0.25
-motion:                       # constant-velocity search prior, beyond the paper
-  enabled: false
-  gain: 1.0                   # search centre = last box centre + gain × velocity (px/frame)
-  smoothing: 0.5              # velocity ← s·newest displacement + (1 − s)·velocity
 network:                      # crop resolutions fed to the network
   template_size: null         # null: the model's own (80); set both or neither, multiples of 16
   search_size: null           # null: the model's own (320); per-frame cost grows with its square

@@ -88,38 +88,6 @@ def test_smoothing_blends_with_the_previous_state() -> None:
     assert plain.track(frame(1)).box.as_tuple() == pytest.approx((110.0, 70.0, 60.0, 60.0))
 
 
-def test_motion_prior_searches_ahead_and_fades_on_uncertain_frames() -> None:
-    moving = {"smoothing": {"enabled": False}, "motion": {"enabled": True, "gain": 1.0, "smoothing": 0.5}}
-    tracker, backend = make(moving)
-    still, still_backend = make({"smoothing": {"enabled": False}})
-    peaks = [Peak(score=0.9, xyxy=shifted(dx=0.1)), Peak(score=0.9), Peak(score=0.1), Peak(score=0.9)]
-    for p in peaks:
-        backend.push(p)
-        still_backend.push(p)
-    # Frame 1: the target moved 20 px, velocity 0.5 × 20 = 10 px/frame. Each later centred answer
-    # lands where the crop was centred: 10 px further on, then 10 (an uncertain frame: the
-    # estimate halves), then 5.
-    xs = [tracker.track(frame(i + 1)).box.x for i in range(4)]
-    assert xs == pytest.approx([120.0, 130.0, 140.0, 145.0], abs=1e-4)
-    assert [still.track(frame(i + 1)).box.x for i in range(4)] == pytest.approx([120.0] * 4, abs=1e-4)
-
-
-def test_motion_prior_is_zeroed_by_a_correction() -> None:
-    tracker, backend = make(
-        {
-            "smoothing": {"enabled": False},
-            "correction": {"enabled": True},
-            "motion": {"enabled": True, "smoothing": 0.5},
-        }
-    )
-    backend.push(Peak(score=0.9, xyxy=shifted(dx=0.1)))  # +20 px: velocity 10 px/frame
-    backend.push(Peak(score=0.9, xyxy=shifted(dx=0.45)))  # +90 px beyond the prior: a jump
-    backend.push(Peak(score=0.9))
-    assert tracker.track(frame(1)).box.x == pytest.approx(120.0, abs=1e-4)
-    assert tracker.track(frame(2)).box.x == pytest.approx(120.0, abs=1e-4)  # restored
-    assert tracker.track(frame(3)).box.x == pytest.approx(120.0, abs=1e-4)  # no velocity left (else 125)
-
-
 def test_boxes_are_clipped_to_the_frame() -> None:
     tracker, backend = make({"smoothing": {"enabled": False}})
     backend.push(Peak(score=0.9, xyxy=(-2.0, 0.4, -1.5, 0.6)))  # far left of the image

@@ -110,21 +110,6 @@ class RecoveryConfig:
 
 
 @dataclass(frozen=True)
-class MotionConfig:
-    """Constant-velocity search prior, beyond the paper (off in the benchmark presets).
-
-    The search crop (and its Hanning window) is centred on the last box moved by ``gain`` × the
-    estimated per-frame velocity of the box centre; the estimate is an exponential average
-    (weight ``smoothing`` on the newest displacement) over confident frames, and is zeroed by a
-    correction, a lost target or a re-acquisition. A narrow crop then keeps a fast target in view.
-    """
-
-    enabled: bool = False
-    gain: float = 1.0
-    smoothing: float = 0.5
-
-
-@dataclass(frozen=True)
 class NetworkInputConfig:
     """Crop resolutions fed to the network; ``None`` keeps the model's own (80 / 320 px).
 
@@ -158,7 +143,6 @@ class TrackerConfig:
     update: UpdateConfig = field(default_factory=UpdateConfig)
     health: HealthConfig = field(default_factory=HealthConfig)
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
-    motion: MotionConfig = field(default_factory=MotionConfig)
     network: NetworkInputConfig = field(default_factory=NetworkInputConfig)
 
     def __post_init__(self) -> None:
@@ -191,8 +175,6 @@ class TrackerConfig:
             ("recovery.frames_per_widen", rec.frames_per_widen >= 1, "≥ 1"),
             ("recovery.scan_tiles_per_frame", rec.scan_tiles_per_frame >= 1, "≥ 1"),
             ("recovery.scan_overlap", 0.0 <= rec.scan_overlap < 1.0, "in [0, 1)"),
-            ("motion.gain", 0.0 <= self.motion.gain <= 2.0, "in [0, 2]"),
-            ("motion.smoothing", 0.0 < self.motion.smoothing <= 1.0, "in (0, 1]"),
             (
                 "network",
                 (net.template_size is None) == (net.search_size is None),

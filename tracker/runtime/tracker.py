@@ -4,8 +4,7 @@ Frames are RGB uint8 arrays H×W×3 (convert OpenCV's BGR before calling). Boxes
 pixels of the frame. Per frame the tracker crops the search region around its state, runs the
 backend, blends the score with a Hanning window, decodes and maps the best box back to the image,
 clips it, then smooths (Alg. 1), corrects (Alg. 2) and updates the dynamic templates (Alg. 3) as the
-config says. With ``motion.enabled`` the search is centred where the box's recent velocity
-puts it. With ``recovery.enabled`` a run of low-confidence frames turns the state to ``lost``:
+config says. With ``recovery.enabled`` a run of low-confidence frames turns the state to ``lost``:
 the dynamic templates are frozen and the search widens until the target is found again.
 
 Every call validates its input before touching any state, so a rejected call (``ValueError``)
@@ -63,7 +62,6 @@ class _State:
     anchor: BoxT | None = None  # last confident box: where a lost search is centred
     lost_frames: int = 0
     scan_cursor: int = 0
-    velocity: tuple[float, float] = (0.0, 0.0)  # box centre, pixels per frame (motion prior)
 
 
 @dataclass(frozen=True)
@@ -141,21 +139,18 @@ class TSiamTPNTracker:
     def _step(self, frame: np.ndarray, st: _State) -> tuple[_State, float]:
         cfg = self.config
         feats = [st.static.feat, *(s.feat for s in st.dynamic)]
-        last = st.box
-        prev = self._predicted(st, frame.shape[1], frame.shape[0])
-        cand = self._search(frame, prev, cfg.crops.search_factor, feats, cfg.hanning_factor)
+        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor)
+        prev = st.box
         box = cand.box
         if cfg.smoothing.enabled:
             box = _blend(box, prev, cfg.smoothing.alpha)
         dynamic, last_stable, corrections = st.dynamic, st.last_stable, st.corrections
-        corrected = False
         c = cfg.correction
         if c.enabled and (c.max_corrections is None or corrections < c.max_corrections):
             if _jumped(box, prev, c.theta_d, c.theta_s):
                 restore = last_stable or _Stable(prev, dynamic)
                 log.debug("frame %d: box correction, back to %s", st.frame_index, restore.box)
                 box, dynamic, corrections = restore.box, restore.dynamic, corrections + 1
-                corrected = True
             else:
                 last_stable = _Stable(box, dynamic)
         # The initial box may leave the frame; blending with it must not put the output outside.
@@ -170,7 +165,6 @@ class TSiamTPNTracker:
             last_stable=last_stable,
             corrections=corrections,
             low_frames=low_frames,
-            velocity=self._velocity(st.velocity, last, box, low, corrected),
         )
         if health is TrackState.TRACKING:
             st = dataclasses.replace(st, anchor=box)
@@ -179,34 +173,8 @@ class TSiamTPNTracker:
         elif cfg.recovery.enabled and low_frames >= cfg.recovery.lost_after_frames:
             log.info("frame %d: target lost after %d uncertain frames", st.frame_index, low_frames)
             health = TrackState.LOST
-            st = dataclasses.replace(
-                st, box=st.anchor or box, lost_frames=0, scan_cursor=0, velocity=(0.0, 0.0)
-            )
+            st = dataclasses.replace(st, box=st.anchor or box, lost_frames=0, scan_cursor=0)
         return dataclasses.replace(st, health=health), cand.confidence
-
-    def _predicted(self, st: _State, width: int, height: int) -> BoxT:
-        """The last box moved by the motion prior, its centre kept on the frame; the last box when off."""
-        m = self.config.motion
-        if not m.enabled:
-            return st.box
-        x, y, w, h = st.box
-        cx = min(max(x + w / 2 + m.gain * st.velocity[0], 0.0), float(width))
-        cy = min(max(y + h / 2 + m.gain * st.velocity[1], 0.0), float(height))
-        return (cx - w / 2, cy - h / 2, w, h)
-
-    def _velocity(
-        self, velocity: tuple[float, float], last: BoxT, box: BoxT, low: bool, corrected: bool
-    ) -> tuple[float, float]:
-        """The centre velocity after this frame: averaged over confident frames, fading when not."""
-        m = self.config.motion
-        if not m.enabled or corrected:
-            return (0.0, 0.0)
-        keep = 1.0 - m.smoothing
-        if low:
-            return (keep * velocity[0], keep * velocity[1])
-        dx = box[0] + box[2] / 2 - last[0] - last[2] / 2
-        dy = box[1] + box[3] / 2 - last[1] - last[3] / 2
-        return (m.smoothing * dx + keep * velocity[0], m.smoothing * dy + keep * velocity[1])
 
     def _update_due(self, frame_index: int, conf: float) -> bool:
         u = self.config.update
