@@ -304,6 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         if args.verbose:
             raise
+        if isinstance(exc, ConfigError):
+            print(f"config error: {exc}", file=sys.stderr)
+            return 2
         if exc.__class__.__name__ == "ClientError":
             print(f"error: {exc}", file=sys.stderr)
             return 1

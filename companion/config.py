@@ -6,6 +6,7 @@ fails at start with a message that names the field and what it accepts.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -271,19 +272,22 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
 
 
 def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply ``section.option=value`` strings (value parsed as YAML) to a raw mapping."""
-    out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+    """Apply ``section.option=value`` strings (value parsed as YAML) to a copy of a raw mapping.
+
+    Nested sections take a longer path: ``control.supervisor.min_confidence=0.2``.
+    """
+    out = copy.deepcopy(raw)
     for item in overrides:
         key, sep, text = item.partition("=")
         parts = key.strip().split(".")
-        if not sep or len(parts) != 2 or not all(parts):
+        if not sep or len(parts) < 2 or not all(parts):
             raise ConfigError(f"override {item!r}: expected section.option=value")
-        section, option = parts
-        value = yaml.safe_load(text) if text.strip() else ""
-        out.setdefault(section, {})
-        if not isinstance(out[section], dict):
-            raise ConfigError(f"{section}: expected a mapping")
-        out[section][option] = value
+        node = out
+        for depth, name in enumerate(parts[:-1]):
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r}: {'.'.join(parts[: depth + 1])} is not a section")
+        node[parts[-1]] = yaml.safe_load(text) if text.strip() else ""
     return out
 
 

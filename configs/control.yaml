@@ -72,8 +72,8 @@ control:
     max_yaw_jerk_deg_s3: 1000.0  # limit on the yaw jerk [0.1, 100000.0]
     max_tick_s: 0.5  # a gap between ticks longer than this restarts the limiters from the last output [0.01, 10.0]
   supervisor:
-    min_confidence: 0.3  # frames below this confidence count as missing [0.0, 1.0]
-    reacquire_confidence: 0.45  # confidence needed by the re-acquire frames [0.0, 1.0]
+    min_confidence: 0.1  # frames below this confidence count as missing [0.0, 1.0]
+    reacquire_confidence: 0.3  # confidence needed by the re-acquire frames [0.0, 1.0]
     reacquire_frames: 5  # consecutive confident frames needed to (re-)acquire [1, 1000]
     loss_timeout_s: 0.3  # no good frame for this long while TRACKING starts COASTING [0.01, 10.0]
     coast_time_s: 1.5  # COASTING lasts this long after the last good frame, then HOLD [0.0, 30.0]

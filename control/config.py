@@ -232,8 +232,12 @@ class FollowConfig:
 class SupervisorConfig:
     """Lost-target state machine timing and thresholds."""
 
-    min_confidence: float = _opt(0.3, "frames below this confidence count as missing", lo=0.0, hi=1.0)
-    reacquire_confidence: float = _opt(0.45, "confidence needed by the re-acquire frames", lo=0.0, hi=1.0)
+    # Matched to the shipped tracker's calibration (its `follow` preset calls frames uncertain
+    # below 0.1): its score hardly separates on- from off-target frames, so a higher bar only
+    # made the follow coast on good frames (stepped demo: 23 % of frames coasting at 0.3 / 0.45,
+    # 0.6 % at 0.1 / 0.3); the filter's gate and the tracker's lost state do the rejecting.
+    min_confidence: float = _opt(0.1, "frames below this confidence count as missing", lo=0.0, hi=1.0)
+    reacquire_confidence: float = _opt(0.3, "confidence needed by the re-acquire frames", lo=0.0, hi=1.0)
     reacquire_frames: int = _opt(5, "consecutive confident frames needed to (re-)acquire", lo=1, hi=1000)
     loss_timeout_s: float = _opt(
         0.3, "no good frame for this long while TRACKING starts COASTING", lo=0.01, hi=10.0

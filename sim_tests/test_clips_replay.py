@@ -170,8 +170,9 @@ def test_replayed_clips_score_what_the_model_card_says(shared_dir: Path, tmp_pat
 
     The daemon selects the target through the camera protocol (float32 normalised box), so its
     first box differs from the card's by a fraction of a pixel; on a clip where the tracker is at
-    the edge of a drift that can flip the outcome (MountainBike6: 56.5 in the card, 11.5 through
-    the daemon). So: at least 8 of 10 clips within 2 points, and the mean within 6."""
+    the edge of a drift that can flip the outcome (measured with an earlier `follow` window:
+    MountainBike6 56.5 in the card, 11.5 through the daemon). So: at least 8 of 10 clips within
+    2 points, and the mean within 6."""
     name, card_auc, card_clips = model_card_scores("follow")
     root = shared_dir / "clips"
     if not root.is_dir():

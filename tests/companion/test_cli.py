@@ -94,3 +94,9 @@ def test_run_refuses_bad_config_and_the_oracle_on_a_real_camera(capsys) -> None:
     assert "mavlink.backend: 'dronekit' is not one of" in capsys.readouterr().err
     assert main(["run", "camera.source=0", "mavlink.url=udpin:127.0.0.1:9", "tracker.kind=oracle"]) == 2
     assert "only runs with camera.source: sim" in capsys.readouterr().err
+
+
+def test_every_command_reports_a_bad_override_without_a_traceback(capsys) -> None:
+    for command in (["demo", "--stepped", "--no-video"], ["benchmark"]):
+        assert main([*command, "camera=1"]) == 2
+        assert "config error: override 'camera=1'" in capsys.readouterr().err

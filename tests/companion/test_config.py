@@ -51,6 +51,14 @@ def test_overrides_parse_yaml_values_and_reject_bad_keys(tmp_path) -> None:
     assert cfg.daemon.duration_s == 12.0
     with pytest.raises(ConfigError, match="expected section.option=value"):
         load_config(None, ["camera=0"])
+    nested = load_config(
+        None, ["control.supervisor.min_confidence=0.2", "control.follow.follow_distance_m=12"]
+    )
+    assert nested.control["supervisor"]["min_confidence"] == 0.2
+    assert nested.control["follow"] == {"follow_distance_m": 12, "follow_height_m": 8.0}  # siblings kept
+    assert "supervisor" not in load_config(None, []).control  # the shipped mapping is not changed
+    with pytest.raises(ConfigError, match="camera.source is not a section"):
+        load_config(None, ["camera.source.x=1"])
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"

@@ -223,7 +223,16 @@ def test_config_errors_name_the_field(tmp_path):
 
 @pytest.mark.parametrize(
     "preset",
-    ["local", "local-ft", "local-neg", "local-neg-sf4", "local-shufflenet", "local-shufflenet-neg", "paper", "got10k-only"],
+    [
+        "local",
+        "local-ft",
+        "local-neg",
+        "local-neg-sf4",
+        "local-shufflenet",
+        "local-shufflenet-neg",
+        "paper",
+        "got10k-only",
+    ],
 )
 def test_presets_load(preset):
     cfg = load_train_config(Path(__file__).resolve().parents[2] / "configs" / "train" / f"{preset}.yaml")
