@@ -661,9 +661,10 @@ class Daemon:
         self._streamer_done.wait(timeout=2.0)
         tel = self.link.telemetry()
         if was_commanding or (tel is not None and tel.in_follow_mode):
+            # A fixed count at the stream rate, not "until the time is up": a starved process
+            # (or a simulated clock run ahead) must still send the whole burst.
             period_s = 1.0 / self.cfg.rate_hz
-            end_s = self.clock.now_s() + self.cfg.stop_burst_s
-            while self.clock.now_s() < end_s:
+            for _ in range(max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))):
                 self._send(ZERO, self.clock.now_s())
                 self.clock.sleep(period_s)
         log.info(
