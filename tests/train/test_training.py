@@ -121,8 +121,8 @@ def test_resumed_run_reproduces_the_loss_curve(tmp_path):
     assert (tmp_path / "split" / "val.csv").read_text().count("\n") == 1 + 2
 
 
-def test_sigterm_checkpoints_and_resume_continues(tmp_path, monkeypatch):
-    tr = _trainer(tmp_path)
+def _sigterm_after_second_step(tr: Trainer, monkeypatch, before=lambda: None) -> None:
+    """Make ``tr`` raise SIGTERM in itself right after its second training step (``before`` first)."""
     real_step = tr.train_step
     calls = []
 
@@ -130,10 +130,16 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path, monkeypatch):
         out = real_step(batch)
         calls.append(1)
         if len(calls) == 2:
+            before()
             signal.raise_signal(signal.SIGTERM)
         return out
 
     monkeypatch.setattr(tr, "train_step", step_then_signal)
+
+
+def test_sigterm_checkpoints_and_resume_continues(tmp_path, monkeypatch):
+    tr = _trainer(tmp_path)
+    _sigterm_after_second_step(tr, monkeypatch)
     losses = tr.run()
     assert len(losses) == 2 and (tmp_path / "out" / CHECKPOINT).is_file()
     again = _trainer(tmp_path, resume=True)
@@ -148,23 +154,16 @@ def test_sigterm_to_the_process_group_still_checkpoints(tmp_path, monkeypatch):
 
     runtime = {**_config(tmp_path)["runtime"], "num_workers": 1}
     tr = _trainer(tmp_path, runtime=runtime)
-    real_step = tr.train_step
-    calls = []
 
-    def step_then_signal_everyone(batch):
-        out = real_step(batch)
-        calls.append(1)
-        if len(calls) == 2:
-            workers = [p.pid for p in multiprocessing.active_children()]
-            assert workers, "expected a data worker process"
-            # From another process, as a group signal would come (torch's workers exit quietly
-            # when their parent sends it).
-            subprocess.run(["kill", "-TERM", *map(str, workers)], check=True)
-            time.sleep(0.5)  # a worker that does not ignore the signal is gone by now
-            signal.raise_signal(signal.SIGTERM)
-        return out
+    def signal_the_workers() -> None:
+        workers = [p.pid for p in multiprocessing.active_children()]
+        assert workers, "expected a data worker process"
+        # From another process, as a group signal would come (torch's workers exit quietly
+        # when their parent sends it).
+        subprocess.run(["kill", "-TERM", *map(str, workers)], check=True)
+        time.sleep(0.5)  # a worker that does not ignore the signal is gone by now
 
-    monkeypatch.setattr(tr, "train_step", step_then_signal_everyone)
+    _sigterm_after_second_step(tr, monkeypatch, before=signal_the_workers)
     losses = tr.run()
     assert len(losses) == 2 and (tmp_path / "out" / CHECKPOINT).is_file()
 

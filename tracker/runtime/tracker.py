@@ -260,12 +260,11 @@ class TSiamTPNTracker:
             log.warning("backend %s returned non-finite output; frame treated as a miss", self.backend.name)
             return _Candidate(around, 0.0)
         p = np.clip(score, 0.0, 1.0)
-        blended = (1.0 - hanning) * p + hanning * self._hann
-        ranked = blended
+        ranked = (1.0 - hanning) * p
         if self.config.shape_penalty > 0:
             ref = (around[2] / win.size, around[3] / win.size)
-            pen = shape_change_penalty(ltrb, ref, self.config.shape_penalty)
-            ranked = (1.0 - hanning) * p * pen + hanning * self._hann
+            ranked = ranked * shape_change_penalty(ltrb, ref, self.config.shape_penalty)
+        ranked = ranked + hanning * self._hann
         k = int(np.argmax(ranked))
         g = self._grid[k]
         xyxy = np.concatenate([g - ltrb[k, :2], g + ltrb[k, 2:]])
