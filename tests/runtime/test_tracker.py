@@ -10,7 +10,7 @@ import pytest
 from tests.runtime.fakes import Peak, ScriptedBackend
 from tracker.runtime.config import TrackerConfig, with_overrides
 from tracker.runtime.crops import normalize, sample_crop
-from tracker.runtime.tracker import TSiamTPNTracker
+from tracker.runtime.tracker import TSiamTPNTracker, shape_change_penalty
 from tracker.types import Box, TrackState
 
 W, H = 320, 240
@@ -75,6 +75,39 @@ def test_a_strong_window_does_not_hide_a_lost_target() -> None:
     results = [tracker.track(frame(i + 1)) for i in range(3)]
     assert [r.confidence for r in results] == [0.0, 0.0, 0.0]
     assert [r.state for r in results] == [TrackState.UNCERTAIN, TrackState.UNCERTAIN, TrackState.LOST]
+
+
+def test_shape_change_penalty_values() -> None:
+    ltrb = np.array([[0.1, 0.1, 0.1, 0.1], [0.2, 0.2, 0.2, 0.2], [0.2, 0.05, 0.2, 0.05]])
+    penalty = shape_change_penalty(ltrb, (0.2, 0.2), 0.5)
+    # Same box: 1. Twice the side: size change 2, aspect 1 → exp(−0.5). A 0.4 × 0.1 box: size 1,
+    # aspect change 4 → exp(−1.5).
+    np.testing.assert_allclose(penalty, [1.0, math.exp(-0.5), math.exp(-1.5)])
+    np.testing.assert_allclose(shape_change_penalty(ltrb, (0.2, 0.2), 0.0), [1.0, 1.0, 1.0])
+
+
+def test_shape_penalty_prefers_the_candidate_shaped_like_the_target() -> None:
+    # Two points score the same: the first in row order predicts a box 2.5× as wide and 0.4× as
+    # tall as the target (a look-alike of another shape), the second one the target's own shape.
+    n = 20
+    score = np.zeros(n * n)
+    wide, same = 5 * n + 5, 14 * n + 14
+    score[wide] = score[same] = 0.8
+    ltrb = np.tile([0.1, 0.1, 0.1, 0.1], (n * n, 1))  # 0.2 of the crop = the 40 px target
+    ltrb[wide] = [0.25, 0.04, 0.25, 0.04]
+
+    def answer(search_norm: np.ndarray, feats: object) -> tuple[np.ndarray, np.ndarray]:
+        return score, ltrb
+
+    widths = {}
+    for k in (0.0, 0.5):
+        tracker, backend = make({"smoothing": {"enabled": False}, "hanning_factor": 0.0, "shape_penalty": k})
+        backend.track = answer  # type: ignore[method-assign]
+        r = tracker.track(frame(1))
+        widths[k] = r.box.w
+        assert r.confidence == pytest.approx(0.8)
+    assert widths[0.0] == pytest.approx(100.0)  # the wide box, 0.5 of the 200 px crop
+    assert widths[0.5] == pytest.approx(40.0)
 
 
 def test_smoothing_blends_with_the_previous_state() -> None:

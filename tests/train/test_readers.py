@@ -9,6 +9,7 @@ from tests.train import fixtures
 from tracker.train.frame_cache import cached_frame_count, decode_video
 from tracker.train.readers import (
     got10k_class,
+    random_box_views,
     read_coco,
     read_detection_images,
     read_got10k,
@@ -93,6 +94,63 @@ def test_local_video_frame_count_mismatch(tmp_path):
     gt.write_text(gt.read_text() + "1,1,5,5\n")
     with pytest.raises(ValueError, match="24 decoded frames but 25"):
         read_local_videos(tmp_path / "train", tmp_path / "cache")
+
+
+def test_random_box_views_on_local_video_frames(tmp_path):
+    fixtures.write_local_video(tmp_path / "train")
+    fixtures.write_local_video(tmp_path / "train", name="clipB", n=20, nan_at=None)
+    videos = read_local_videos(tmp_path / "train", tmp_path / "cache")
+    views = random_box_views(videos)
+    assert len(views) == (24 + 20) * views.boxes_per_frame
+    w_img, h_img = load_rgb(videos.sequence(0).frames[0]).shape[1::-1]
+    sides, aspects = [], []
+    for k in range(0, len(views), 7):
+        seq = views.sequence(k)
+        assert seq.is_image and len(seq) == 1 and bool(seq.visible[0])
+        # frame k // boxes_per_frame of the two clips in order; no box depends on the target's
+        assert seq.frames[0] == (
+            videos.sequence(0).frames[k // 16] if k < 24 * 16 else videos.sequence(1).frames[k // 16 - 24]
+        )
+        x, y, w, h = seq.box(0)
+        assert x >= 0 and y >= 0 and x + w <= w_img + 1e-9 and y + h <= h_img + 1e-9
+        sides.append(np.sqrt(w * h))
+        aspects.append(w / h)
+    assert min(sides) >= views.min_side_px - 1e-6
+    assert max(sides) <= views.max_side_frac * min(w_img, h_img) + 1e-6
+    assert min(aspects) >= 1 / 3.0 - 1e-9 and max(aspects) <= 3.0 + 1e-9
+    assert max(sides) > 1.5 * min(sides) and max(aspects) > 2 * min(aspects)  # they do vary
+    assert views.sequence(5).box(0) == views.sequence(5).box(0)  # the same index, the same box
+    assert views.sequence(5).box(0) != views.sequence(6).box(0)
+
+
+def test_random_box_views_as_a_configured_dataset_make_samples(tmp_path):
+    from tracker.train.config import DatasetConfig
+    from tracker.train.data import open_dataset
+    from tracker.train.processing import CropSpec, make_sample
+    from tracker.train.sampling import TridentProSampler
+    from tracker.train.sequences import load_bgr
+
+    fixtures.write_local_video(tmp_path / "train")
+    cfg = DatasetConfig(kind="local_video_boxes", root=str(tmp_path / "train"), cache=str(tmp_path / "cache"))
+    views = open_dataset(cfg)
+    assert len(views) == 24 * 16
+    seq = views.sequence(100)
+    draw = TridentProSampler().draw(np.random.default_rng(0), seq)
+    assert draw is not None and set(draw.template_ids) | set(draw.search_ids) == {0}
+    spec = CropSpec(template_size=64, search_size=128, crop_flip_prob=0.0, frame_flip_prob=0.0)
+    sample = make_sample(
+        np.random.default_rng(0),
+        lambda i: load_bgr(seq.frames[i]),
+        seq.box,
+        draw.template_ids,
+        draw.search_ids,
+        spec,
+    )
+    assert sample.templates.shape == (5, 3, 64, 64) and sample.search.shape == (1, 3, 128, 128)
+    # The label is the random box, sized by the crop: sqrt(w·h) of it is 1/5 of the search crop
+    # up to the scale jitter.
+    side = float(np.sqrt(sample.search_box[0, 2] * sample.search_box[0, 3]))
+    assert 0.2 * np.exp(-1.0) < side < 0.2 * np.exp(1.0)
 
 
 def test_local_images(tmp_path):

@@ -18,7 +18,9 @@ from tracker.config_schema import build_dataclass
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
-DatasetKind = Literal["lasot", "got10k", "trackingnet", "coco", "local_video", "local_img", "local_det"]
+DatasetKind = Literal[
+    "lasot", "got10k", "trackingnet", "coco", "local_video", "local_img", "local_det", "local_video_boxes"
+]
 SamplerName = Literal["trident_pro", "causal"]
 AmpMode = Literal["none", "bf16", "fp16"]
 
@@ -30,7 +32,9 @@ class TrainConfigError(ValueError):
 @dataclass(frozen=True)
 class DatasetConfig:
     """One training source. ``include``/``exclude`` are sequence names; ``split_file`` a GOT-10k
-    index file; ``cache`` the frame cache of ``local_video``; ``chunks`` TrackingNet's TRAIN_k."""
+    index file; ``cache`` the frame cache of ``local_video``; ``chunks`` TrackingNet's TRAIN_k.
+    ``local_video_boxes``: the ``local_video`` frames with random boxes instead of the targets
+    (``tracker.train.readers.RandomBoxViews``)."""
 
     kind: DatasetKind
     root: str

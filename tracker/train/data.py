@@ -26,6 +26,7 @@ from tracker.train.processing import (
     random_crop_box,
 )
 from tracker.train.readers import (
+    random_box_views,
     read_coco,
     read_detection_images,
     read_got10k,
@@ -71,6 +72,8 @@ def open_dataset(cfg: DatasetConfig, forbidden: Sequence[str] = ()) -> TrackingD
         return read_coco(root)
     if cfg.kind == "local_video":
         return read_local_videos(root, resolve_path(cfg.cache), cfg.include, cfg.exclude)
+    if cfg.kind == "local_video_boxes":
+        return random_box_views(read_local_videos(root, resolve_path(cfg.cache), cfg.include, cfg.exclude))
     if cfg.kind == "local_img":
         return read_local_images(root, cfg.include, cfg.exclude)
     if cfg.kind == "local_det":
