@@ -9,6 +9,7 @@ import torch
 
 from tracker.train.labels import build_labels, centerness
 from tracker.train.losses import LossWeights, giou, tracking_loss
+from tracker.train.trainer import on_off_target_scores
 
 
 def test_centerness_hand_values():
@@ -105,3 +106,18 @@ def test_loss_without_inside_points_is_finite():
     assert labels.reg_mask.sum() == 0
     t = tracking_loss(torch.zeros(1, 1, 4, 4), torch.rand(1, 4, 4, 4), labels, LossWeights())
     assert torch.isfinite(t.total) and t.giou.item() == 0.0 and t.l1.item() == 0.0
+
+
+def test_on_and_off_target_scores():
+    # 4 × 4 grid; sample 0 has a target over the centre 2 × 2 points, sample 1 none.
+    boxes = torch.tensor([[0.25, 0.25, 0.5, 0.5], [0.0, 0.0, 0.0, 0.0]])
+    labels = build_labels(boxes, 4)
+    score = torch.zeros(2, 16)
+    score[0, 5] = 0.7  # (1, 1): inside the box, positive
+    score[0, 0] = 0.4  # (0, 0): outside the box
+    score[0, 15] = 0.2
+    score[1, 3] = 0.9
+    on, off = on_off_target_scores(score, labels)
+    assert labels.cls[0, 5] == 1 and not labels.reg_mask[0, 0]
+    assert on[0] == pytest.approx(0.7) and off[0] == pytest.approx(0.4)
+    assert math.isnan(float(on[1])) and off[1] == pytest.approx(0.9)  # no target: nothing is on it

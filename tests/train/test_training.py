@@ -347,8 +347,8 @@ def test_init_loads_weights_and_opens_the_fusion_gate(tmp_path):
 
 def test_validation_reports_template_reliance(tmp_path):
     val = _trainer(tmp_path).validate()
-    assert val is not None and set(val) == {"loss", "iou", "sr50", "iou_swapped"}
-    assert 0.0 <= val["iou_swapped"] <= 1.0
+    assert val is not None and set(val) == {"loss", "iou", "sr50", "iou_swapped", "score_on", "score_off"}
+    assert all(0.0 <= val[k] <= 1.0 for k in ("iou_swapped", "score_on", "score_off"))
 
 
 def test_partial_init_takes_only_matching_tensors(tmp_path):
