@@ -1,4 +1,4 @@
-"""``tsiamtpn``: the tracker's command line (info, eval, bench, train, export)."""
+"""``tsiamtpn``: the tracker's command line (info, eval, bench, probe, train, export)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,12 @@ logger = logging.getLogger("tsiamtpn")
 _DELEGATED = {
     "eval": ("tracker.eval.cli", "add_eval_arguments", "run_eval", "evaluate trackers on a dataset folder"),
     "bench": ("tracker.eval.cli", "add_bench_arguments", "run_bench", "tracker-only latency and FPS"),
+    "probe": (
+        "tracker.eval.cli",
+        "add_probe_arguments",
+        "run_probe",
+        "how the network scores targets on their own frames",
+    ),
     "train": ("tracker.train.cli", "add_train_arguments", "run_train", "train the network"),
 }
 

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import cv2
+from tqdm import tqdm
 
 from tracker.eval.bench import FRAME_H, FRAME_W, bench
 from tracker.eval.metrics import aggregate
@@ -165,4 +166,45 @@ def run_bench(args: argparse.Namespace) -> int:
     print(format_table(["tracker", "p50 ms", "p95 ms", "FPS", "init p50 ms", "init p95 ms"], rows))
     if args.json is not None:
         write_json(args.json, bench_report(results, args.backend, args.threads))
+    return 0
+
+
+def add_probe_arguments(p: argparse.ArgumentParser) -> None:
+    """``tsiamtpn probe``: the self-match probe (tracker.eval.probe) on a dataset folder."""
+    p.add_argument("--root", type=Path, required=True, metavar="DIR", help="dataset folder")
+    p.add_argument("--format", default="auto", choices=FORMATS, help="dataset layout (default: detect)")
+    p.add_argument("--sequence", action="append", metavar="NAME", help="probe only these sequences")
+    p.add_argument("--weights", type=Path, default=None, help="T-SiamTPN safetensors (default: shipped)")
+    p.add_argument(
+        "--preset", default="follow-wide", help="tracker preset for crops and sizes (default follow-wide)"
+    )
+    p.add_argument("--backend", default="torch", help="inference backend (default torch, fp32)")
+    p.add_argument("--every", type=int, default=15, help="a template every N frames (default 15)")
+    p.add_argument("--gaps", default="0,3,10", help="frames from template to search (default 0,3,10)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="JSON report")
+
+
+def run_probe(args: argparse.Namespace) -> int:
+    """Run ``tsiamtpn probe``; prints per sequence the mean score and the share above 0.5 per gap."""
+    from tracker.eval.probe import self_match, summary_rows
+    from tracker.runtime.factory import build_tracker
+
+    gaps = [int(g) for g in args.gaps.split(",") if g.strip()]
+    fmt = detect_format(args.root) if args.format == "auto" else args.format
+    names = [n for v in args.sequence for n in v.split(",")] if args.sequence else None
+    tracker = build_tracker(args.preset, backend=args.backend, weights=args.weights)
+    results = [
+        self_match(tracker.backend, tracker.config, seq, every=args.every, gaps=gaps)
+        for seq in tqdm(load_sequences(args.root, fmt, names), desc="probe", unit="seq")
+    ]
+    rows = summary_rows(results)
+    header = ["sequence", *(f"gap {g}: mean / >0.5 (n)" for g in gaps)]
+    print(" | ".join(header))
+    for row in rows:
+        cells = [
+            f"{row[f'gap{g}_mean']:.3f} / {row[f'gap{g}_above']:.2f} ({row[f'gap{g}_count']})" for g in gaps
+        ]
+        print(" | ".join([str(row["sequence"]), *cells]))
+    if args.json is not None:
+        write_json(args.json, {"root": str(args.root), "preset": args.preset, "gaps": gaps, "rows": rows})
     return 0

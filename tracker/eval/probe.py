@@ -1,0 +1,103 @@
+"""Self-match probe: how the network scores a target against its own template.
+
+Every ``every`` frames the target's template is cut from frame t at its ground-truth box, and the
+network scores the search crop around the ground truth of frame t + gap (gap 0: the very frame the
+template came from). The probe's value is the best score at a grid point inside the target's box.
+A network that matches its templates scores near 1 wherever the target is visible; one that learnt
+what its training targets look like scores them near 1 and unseen targets low, whatever the
+template says (the shipped model: 0.95 on its training sequences, 0.62 on held-out ones at gap 0).
+It needs no tracking run, so it takes a minute where a TRE evaluation takes several.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence as SequenceABC
+from dataclasses import dataclass
+
+import numpy as np
+
+from tracker.eval.sequences import Sequence
+from tracker.runtime.backend import Feature, InferenceBackend
+from tracker.runtime.config import TrackerConfig
+from tracker.runtime.crops import crop_image, normalize
+
+
+@dataclass(frozen=True)
+class SelfMatch:
+    """Probe scores of one sequence, per gap: one value per probed frame pair."""
+
+    sequence: str
+    scores: dict[int, np.ndarray]
+
+
+def self_match(
+    backend: InferenceBackend,
+    config: TrackerConfig,
+    sequence: Sequence,
+    every: int = 15,
+    gaps: SequenceABC[int] = (0, 3, 10),
+) -> SelfMatch:
+    """Probe ``sequence`` (see the module doc); frames where the target is absent are skipped."""
+    if every < 1:
+        raise ValueError(f"every must be ≥ 1, got {every}")
+    if not gaps or min(gaps) < 0:
+        raise ValueError(f"gaps must be non-negative, got {list(gaps)}")
+    gt = sequence.gt
+    visible = np.isfinite(gt).all(axis=1) & (gt[:, 2] > 0) & (gt[:, 3] > 0)
+    reach = max(gaps)
+    templates: deque[tuple[int, Feature]] = deque()
+    scores: dict[int, list[float]] = {g: [] for g in gaps}
+    n = backend.search_size // 16
+    for j, frame in enumerate(sequence.frames):
+        if j % every == 0 and visible[j]:
+            crop, _ = crop_image(frame, _box(gt[j]), config.crops.template_factor, backend.template_size)
+            templates.append((j, backend.encode_template(normalize(crop))))
+        while templates and templates[0][0] < j - reach:
+            templates.popleft()
+        if not visible[j]:
+            continue
+        box = _box(gt[j])
+        search = None
+        for t, feat in templates:
+            if j - t not in scores:
+                continue
+            if search is None:
+                crop, _ = crop_image(frame, box, config.crops.search_factor, backend.search_size)
+                search = normalize(crop)
+            score, _ = backend.track(search, [feat] * backend.num_templates)
+            inside = np.asarray(score, dtype=np.float64)[_inside_box(n, box, config.crops.search_factor)]
+            scores[j - t].append(float(inside.max()))
+    return SelfMatch(sequence.name, {g: np.asarray(v) for g, v in scores.items()})
+
+
+def summary_rows(results: list[SelfMatch], threshold: float = 0.5) -> list[dict[str, object]]:
+    """One row per sequence and one for all: per gap the mean score and the share above ``threshold``."""
+    rows: list[dict[str, object]] = []
+    gaps = sorted({g for r in results for g in r.scores})
+    for name, parts in [*((r.sequence, [r]) for r in results), ("all", results)]:
+        row: dict[str, object] = {"sequence": name}
+        for g in gaps:
+            values = np.concatenate([r.scores[g] for r in parts if g in r.scores] or [np.zeros(0)])
+            row[f"gap{g}_mean"] = float(values.mean()) if values.size else float("nan")
+            row[f"gap{g}_above"] = float((values > threshold).mean()) if values.size else float("nan")
+            row[f"gap{g}_count"] = int(values.size)
+        rows.append(row)
+    return rows
+
+
+def _inside_box(n: int, box: tuple[float, float, float, float], factor: float) -> np.ndarray:
+    """(n·n,) mask of the grid points inside ``box`` in a crop centred on it at ``factor``; the
+    four central points when none is (a box narrower than a grid step)."""
+    side = np.sqrt(box[2] * box[3])
+    half_w, half_h = 0.5 * box[2] / side / factor, 0.5 * box[3] / side / factor  # crop units
+    c = (np.arange(n) + 0.5) / n - 0.5
+    mask = (np.abs(c)[:, None] <= half_h) & (np.abs(c)[None, :] <= half_w)
+    if not mask.any():
+        mask[(n - 1) // 2 : n // 2 + 1, (n - 1) // 2 : n // 2 + 1] = True
+    return mask.reshape(-1)
+
+
+def _box(row: np.ndarray) -> tuple[float, float, float, float]:
+    x, y, w, h = (float(v) for v in row)
+    return (x, y, w, h)
