@@ -39,6 +39,7 @@ def test_a_matching_backend_scores_its_own_frame_and_near_frames_high() -> None:
     assert len(result.scores[0]) == 4 and len(result.scores[3]) == 4  # templates at 0, 10, 20, 30
     assert result.scores[0].min() > 0.95
     assert result.scores[3].min() > 0.8
+    assert (result.off[0] < result.scores[0]).all()  # the background matches less well
 
 
 def test_a_box_off_the_target_scores_low() -> None:
@@ -63,10 +64,17 @@ def test_bad_arguments() -> None:
 
 
 def test_summary_rows_per_sequence_and_overall() -> None:
-    a = SelfMatch("a", {0: np.array([0.9, 0.2]), 3: np.array([0.6])})
-    b = SelfMatch("b", {0: np.array([0.7, 0.8]), 3: np.zeros(0)})
+    a = SelfMatch(
+        "a", {0: np.array([0.9, 0.2]), 3: np.array([0.6])}, {0: np.array([0.5, 0.4]), 3: np.array([0.1])}
+    )
+    b = SelfMatch(
+        "b", {0: np.array([0.7, 0.8]), 3: np.zeros(0)}, {0: np.array([0.1, np.nan]), 3: np.zeros(0)}
+    )
     rows = {r["sequence"]: r for r in summary_rows([a, b])}
     assert rows["a"]["gap0_mean"] == pytest.approx(0.55) and rows["a"]["gap0_above"] == pytest.approx(0.5)
+    assert rows["a"]["gap0_off_mean"] == pytest.approx(0.45) and rows["a"]["gap0_wins"] == pytest.approx(0.5)
+    assert rows["b"]["gap0_off_mean"] == pytest.approx(0.1)  # a crop with no point away from the box
+    assert rows["b"]["gap0_wins"] == pytest.approx(1.0)  # ... is not counted as a loss
     assert rows["all"]["gap0_mean"] == pytest.approx(0.65) and rows["all"]["gap0_above"] == pytest.approx(
         0.75
     )
@@ -93,7 +101,7 @@ def test_probe_command_prints_and_writes_json(tmp_path: Path, capsys: pytest.Cap
     )
     assert run_probe(args) == 0
     out = capsys.readouterr().out
-    assert "gap 0: mean" in out and "slow" in out and "fast" in out and "all" in out
+    assert "gap 0: on" in out and "slow" in out and "fast" in out and "all" in out
     doc = json.loads(report.read_text())
     rows = {r["sequence"]: r for r in doc["rows"]}
     # frames 0, 2, 4, 6 give templates (3 is absent: no pair ends there); the square matches itself

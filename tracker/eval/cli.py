@@ -198,11 +198,13 @@ def run_probe(args: argparse.Namespace) -> int:
         for seq in tqdm(load_sequences(args.root, fmt, names), desc="probe", unit="seq")
     ]
     rows = summary_rows(results)
-    header = ["sequence", *(f"gap {g}: mean / >0.5 (n)" for g in gaps)]
+    header = ["sequence", *(f"gap {g}: on / >0.5 / off / on>off (n)" for g in gaps)]
     print(" | ".join(header))
     for row in rows:
         cells = [
-            f"{row[f'gap{g}_mean']:.3f} / {row[f'gap{g}_above']:.2f} ({row[f'gap{g}_count']})" for g in gaps
+            f"{row[f'gap{g}_mean']:.3f} / {row[f'gap{g}_above']:.2f} / {row[f'gap{g}_off_mean']:.3f} / "
+            f"{row[f'gap{g}_wins']:.2f} ({row[f'gap{g}_count']})"
+            for g in gaps
         ]
         print(" | ".join([str(row["sequence"]), *cells]))
     if args.json is not None:

@@ -2,7 +2,8 @@
 
 Every ``every`` frames the target's template is cut from frame t at its ground-truth box, and the
 network scores the search crop around the ground truth of frame t + gap (gap 0: the very frame the
-template came from). The probe's value is the best score at a grid point inside the target's box.
+template came from). The probe reads the best score at a grid point inside the target's box (on)
+and the best one away from it, beyond twice the box (off: other objects, background).
 A network that matches its templates scores near 1 wherever the target is visible; one that learnt
 what its training targets look like scores them near 1 and unseen targets low, whatever the
 template says (the shipped model: 0.95 on its training sequences, 0.62 on held-out ones at gap 0).
@@ -25,10 +26,11 @@ from tracker.runtime.crops import crop_image, normalize
 
 @dataclass(frozen=True)
 class SelfMatch:
-    """Probe scores of one sequence, per gap: one value per probed frame pair."""
+    """Probe scores of one sequence, per gap: one value per probed frame pair, on and off the target."""
 
     sequence: str
     scores: dict[int, np.ndarray]
+    off: dict[int, np.ndarray]
 
 
 def self_match(
@@ -48,6 +50,7 @@ def self_match(
     reach = max(gaps)
     templates: deque[tuple[int, Feature]] = deque()
     scores: dict[int, list[float]] = {g: [] for g in gaps}
+    off: dict[int, list[float]] = {g: [] for g in gaps}
     n = backend.search_size // 16
     for j, frame in enumerate(sequence.frames):
         if j % every == 0 and visible[j]:
@@ -66,21 +69,35 @@ def self_match(
                 crop, _ = crop_image(frame, box, config.crops.search_factor, backend.search_size)
                 search = normalize(crop)
             score, _ = backend.track(search, [feat] * backend.num_templates)
-            inside = np.asarray(score, dtype=np.float64)[_inside_box(n, box, config.crops.search_factor)]
-            scores[j - t].append(float(inside.max()))
-    return SelfMatch(sequence.name, {g: np.asarray(v) for g, v in scores.items()})
+            p = np.asarray(score, dtype=np.float64)
+            factor = config.crops.search_factor
+            scores[j - t].append(float(p[_inside_box(n, box, factor)].max()))
+            away = ~_inside_box(n, box, factor / 2.0)
+            off[j - t].append(float(p[away].max()) if away.any() else float("nan"))
+    return SelfMatch(
+        sequence.name,
+        {g: np.asarray(v) for g, v in scores.items()},
+        {g: np.asarray(v) for g, v in off.items()},
+    )
 
 
 def summary_rows(results: list[SelfMatch], threshold: float = 0.5) -> list[dict[str, object]]:
-    """One row per sequence and one for all: per gap the mean score and the share above ``threshold``."""
+    """One row per sequence and one for all: per gap the mean score on the target, the share of it
+    above ``threshold``, the mean score off the target and the share of pairs where on beats off."""
     rows: list[dict[str, object]] = []
     gaps = sorted({g for r in results for g in r.scores})
     for name, parts in [*((r.sequence, [r]) for r in results), ("all", results)]:
         row: dict[str, object] = {"sequence": name}
         for g in gaps:
             values = np.concatenate([r.scores[g] for r in parts if g in r.scores] or [np.zeros(0)])
+            away = np.concatenate([r.off[g] for r in parts if g in r.off] or [np.zeros(0)])
             row[f"gap{g}_mean"] = float(values.mean()) if values.size else float("nan")
             row[f"gap{g}_above"] = float((values > threshold).mean()) if values.size else float("nan")
+            row[f"gap{g}_off_mean"] = float(np.nanmean(away)) if np.isfinite(away).any() else float("nan")
+            paired = np.isfinite(away)
+            row[f"gap{g}_wins"] = (
+                float((values[paired] > away[paired]).mean()) if paired.any() else float("nan")
+            )
             row[f"gap{g}_count"] = int(values.size)
         rows.append(row)
     return rows
