@@ -107,10 +107,16 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     _tracker_arguments(p)
 
 
-def run_eval(args: argparse.Namespace) -> int:
-    """Run ``tsiamtpn eval``; returns the exit status."""
+def _selection(args: argparse.Namespace) -> tuple[str, list[str] | None]:
+    """The dataset layout (``--format``, detected when auto) and the ``--sequence`` names (None: all)."""
     fmt = detect_format(args.root) if args.format == "auto" else args.format
     names = [n for v in args.sequence for n in v.split(",")] if args.sequence else None
+    return fmt, names
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Run ``tsiamtpn eval``; returns the exit status."""
+    fmt, names = _selection(args)
     if args.tre < 1:
         raise ValueError(f"--tre must be >= 1, got {args.tre}")
     sequences = load_sequences(args.root, fmt, names)
@@ -190,8 +196,7 @@ def run_probe(args: argparse.Namespace) -> int:
     from tracker.runtime.factory import build_tracker
 
     gaps = [int(g) for g in args.gaps.split(",") if g.strip()]
-    fmt = detect_format(args.root) if args.format == "auto" else args.format
-    names = [n for v in args.sequence for n in v.split(",")] if args.sequence else None
+    fmt, names = _selection(args)
     tracker = build_tracker(args.preset, backend=args.backend, weights=args.weights)
     results = [
         self_match(tracker.backend, tracker.config, seq, every=args.every, gaps=gaps)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tracker.eval.metrics import present_mask
 from tracker.eval.sequences import Sequence
 from tracker.runtime.backend import Feature, InferenceBackend
 from tracker.runtime.config import TrackerConfig
@@ -46,12 +47,13 @@ def self_match(
     if not gaps or min(gaps) < 0:
         raise ValueError(f"gaps must be non-negative, got {list(gaps)}")
     gt = sequence.gt
-    visible = np.isfinite(gt).all(axis=1) & (gt[:, 2] > 0) & (gt[:, 3] > 0)
+    visible = present_mask(gt)
     reach = max(gaps)
     templates: deque[tuple[int, Feature]] = deque()
     scores: dict[int, list[float]] = {g: [] for g in gaps}
     off: dict[int, list[float]] = {g: [] for g in gaps}
     n = backend.search_size // 16
+    factor = config.crops.search_factor
     for j, frame in enumerate(sequence.frames):
         if j % every == 0 and visible[j]:
             crop, _ = crop_image(frame, _box(gt[j]), config.crops.template_factor, backend.template_size)
@@ -60,19 +62,18 @@ def self_match(
             templates.popleft()
         if not visible[j]:
             continue
+        pairs = [(t, feat) for t, feat in templates if j - t in scores]
+        if not pairs:
+            continue
         box = _box(gt[j])
-        search = None
-        for t, feat in templates:
-            if j - t not in scores:
-                continue
-            if search is None:
-                crop, _ = crop_image(frame, box, config.crops.search_factor, backend.search_size)
-                search = normalize(crop)
+        crop, _ = crop_image(frame, box, factor, backend.search_size)
+        search = normalize(crop)
+        inside = _inside_box(n, box, factor)
+        away = ~_inside_box(n, box, factor / 2.0)
+        for t, feat in pairs:
             score, _ = backend.track(search, [feat] * backend.num_templates)
             p = np.asarray(score, dtype=np.float64)
-            factor = config.crops.search_factor
-            scores[j - t].append(float(p[_inside_box(n, box, factor)].max()))
-            away = ~_inside_box(n, box, factor / 2.0)
+            scores[j - t].append(float(p[inside].max()))
             off[j - t].append(float(p[away].max()) if away.any() else float("nan"))
     return SelfMatch(
         sequence.name,

@@ -14,6 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tracker.eval.metrics import present_mask
+
 log = logging.getLogger(__name__)
 
 _SEPARATORS = re.compile(r"[,\s;]+")
@@ -181,7 +183,7 @@ def temporal_segments(seq: Sequence, count: int, min_frames: int = 20) -> list[S
     if count < 1:
         raise ValueError(f"segment count must be >= 1, got {count}")
     n = len(seq)
-    visible = np.isfinite(seq.gt).all(axis=1) & (seq.gt[:, 2] > 0) & (seq.gt[:, 3] > 0)
+    visible = present_mask(seq.gt)
     starts: list[int] = []
     for k in range(count):
         first = round(k * n / count)

@@ -276,7 +276,7 @@ def random_box_views(videos: ListDataset) -> RandomBoxViews:
         if len(seq) == 0:
             continue
         first = load_bgr(seq.frames[0])
-        frames.extend(seq.frames[j] for j in range(len(seq)))
+        frames.extend(seq.frames)
         sizes.extend([(first.shape[1], first.shape[0])] * len(seq))
     return RandomBoxViews("random-boxes", frames, np.asarray(sizes, dtype=np.float64).reshape(-1, 2))
 

@@ -371,20 +371,23 @@ class Trainer:
         on_scores, off_scores = [], []
         base = VAL_EPOCH * EPOCH_STRIDE
 
-        def top_iou(templates: Tensor, search: Tensor, labels: GridLabels) -> tuple[Tensor, Tensor, Tensor]:
+        def top_iou(
+            templates: Tensor, search: Tensor, labels: GridLabels
+        ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+            """IoU of the top-scoring box, the head's outputs and the foreground score."""
             with self._autocast():
                 cls, ltrb = fwd(templates, search)
             score = foreground_score(cls.float())
             boxes = ltrb_to_xyxy(ltrb.float())
             top = boxes[torch.arange(len(search)), score.argmax(dim=1)]
-            return _iou(top, labels.gt_xyxy), cls, ltrb
+            return _iou(top, labels.gt_xyxy), cls, ltrb, score
 
         for start in range(self.rank * bs, n, bs * self.world):
             items = [self.val_samples[base + i] for i in range(start, min(start + bs, n))]
             b = self._to_device(collate(items))
             labels = build_labels(b["search_box"].float(), self.model_cfg.search_size // 16)
-            iou, cls, ltrb = top_iou(b["templates"], b["search"], labels)
-            on, off = on_off_target_scores(foreground_score(cls.float()), labels)
+            iou, cls, ltrb, score = top_iou(b["templates"], b["search"], labels)
+            on, off = on_off_target_scores(score, labels)
             on_scores.append(on)
             off_scores.append(off)
             terms = tracking_loss(cls, ltrb, labels, self.weights)
