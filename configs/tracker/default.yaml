@@ -30,6 +30,10 @@ recovery:                     # lost / re-acquire, beyond the paper (see follow.
   frames_per_widen: 5
   scan_tiles_per_frame: 2     # then a coarse whole-frame scan with the static template
   scan_overlap: 0.25
+size_calibration:             # beyond the paper: scale boxes by given / network's first-frame box
+  enabled: false
+  strength: 1.0               # exponent on the gain (0 = no effect)
+  max_gain: 1.5               # per axis, either way
 network:                      # crop resolutions fed to the network
   template_size: null         # null: the model's own (80); set both or neither, multiples of 16
   search_size: null           # null: the model's own (320); per-frame cost grows with its square

@@ -21,6 +21,7 @@ from tracker.eval.metrics import (
     per_attribute,
     present_mask,
     score_sequence,
+    size_bias,
 )
 
 NAN4 = [math.nan] * 4
@@ -110,6 +111,20 @@ def test_sequence_mean_differs_from_frame_pooling() -> None:
     assert pooled.precision_20 == pytest.approx(0.9)
     assert mean.success_auc == pytest.approx(0.5 * 20 / 21)
     assert mean.sequences == 2 and mean.frames_counted == 10
+
+
+def test_size_bias_is_the_median_log_area_ratio_on_target() -> None:
+    gt = np.tile([100.0, 100.0, 40.0, 40.0], (5, 1))
+    pred = gt.copy()
+    pred[0, 2:] = [36.0, 36.0]  # 0.81 of the area, IoU 0.81
+    pred[1, 2:] = [32.0, 32.0]  # 0.64
+    pred[2, 2:] = [32.0, 32.0]
+    pred[3] = [400.0, 400.0, 10.0, 10.0]  # off target: not counted, however small
+    pred[4] = [400.0, 400.0, 10.0, 10.0]
+    assert size_bias(pred, gt) == pytest.approx(math.log(0.64))
+    assert score_sequence("s", pred, gt).size_bias == pytest.approx(math.log(0.64))
+    assert math.isnan(size_bias(pred[3:], gt[3:]))
+    assert size_bias(gt, gt) == 0.0
 
 
 def test_per_attribute_groups_sequences() -> None:

@@ -273,3 +273,55 @@ def test_reset_and_box_properties() -> None:
     assert tracker.initialized and tracker.box == Box(*BOX) and tracker.state is TrackState.TRACKING
     tracker.reset()
     assert not tracker.initialized and tracker.box is None and tracker.state is None
+
+
+def calibrated(peak_xyxy: tuple[float, ...], overrides: dict | None = None) -> TSiamTPNTracker:
+    """A tracker with size calibration on, whose network boxes ``peak_xyxy`` in every crop."""
+    backend = ScriptedBackend()
+    backend.default = Peak(score=0.9, xyxy=peak_xyxy)
+    cal = {"enabled": True, **(overrides or {})}
+    cfg = with_overrides(TrackerConfig(), {"smoothing": {"enabled": False}, "size_calibration": cal})
+    tracker = TSiamTPNTracker(backend, cfg)
+    tracker.initialize(frame(), BOX)
+    return tracker
+
+
+def test_size_calibration_turns_the_network_box_into_the_given_one() -> None:
+    # The network boxes 0.16 of every crop: 32 px in the 200 px crop of the 40 px target. The
+    # calibration crops sized by 0.8× / 1.25× the target answer 25.6 / 40 px, the five others
+    # 32 px, so the median gain is 40 / 32 = 1.25 and later frames come out 40 px again.
+    small = (0.42, 0.42, 0.58, 0.58)
+    uncalibrated, backend = make({"smoothing": {"enabled": False}})
+    backend.default = Peak(score=0.9, xyxy=small)
+    assert uncalibrated.track(frame(1)).box.w == pytest.approx(32.0)
+    box = calibrated(small).track(frame(1)).box.as_tuple()
+    assert box == pytest.approx(BOX, abs=1e-4)  # width and height × 1.25 about the same centre
+
+
+def test_size_calibration_is_limited_and_weighted_by_its_strength() -> None:
+    tiny = (0.45, 0.45, 0.55, 0.55)  # 20 px: a gain of 2 would restore 40
+    assert calibrated(tiny).track(frame(1)).box.w == pytest.approx(20.0 * 1.5)  # max_gain 1.5
+    assert calibrated(tiny, {"max_gain": 4.0, "strength": 0.5}).track(frame(1)).box.w == pytest.approx(
+        20.0 * math.sqrt(2.0)
+    )
+
+
+def test_size_calibration_is_skipped_when_the_network_misses_the_target() -> None:
+    # The network's box lies in the crop's corner, outside the target: its size says nothing.
+    corner = (0.02, 0.02, 0.1, 0.1)
+    tracker = calibrated(corner)
+    assert tracker._state is not None and tracker._state.size_gain == (1.0, 1.0)
+
+
+def test_size_calibration_costs_no_network_run_when_off() -> None:
+    _, backend = make()
+    assert backend.searches == []  # initialize encodes the template only
+    on = calibrated((0.4, 0.4, 0.6, 0.6))
+    assert isinstance(on.backend, ScriptedBackend) and len(on.backend.searches) == 7
+    assert on._state is not None and on._state.size_gain == pytest.approx((1.0, 1.0))
+
+
+@pytest.mark.parametrize("bad", [{"strength": 1.5}, {"strength": -0.1}, {"max_gain": 0.9}])
+def test_size_calibration_config_is_validated(bad: dict) -> None:
+    with pytest.raises(ValueError, match="size_calibration"):
+        with_overrides(TrackerConfig(), {"size_calibration": bad})

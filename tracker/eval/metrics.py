@@ -84,6 +84,9 @@ class SequenceScores:
     precision_curve: np.ndarray  # over CENTER_THRESHOLDS_PX
     norm_precision_curve: np.ndarray  # over NORM_THRESHOLDS
     mean_iou: float
+    # Median log(predicted area / true area) over frames on target (IoU > ON_TARGET_IOU): a box
+    # convention the tracker keeps apart from the annotation's (0 = none; NaN: never on target).
+    size_bias: float = float("nan")
 
     @property
     def success_auc(self) -> float:
@@ -96,6 +99,17 @@ class SequenceScores:
     @property
     def norm_precision(self) -> float:
         return float(np.mean(self.norm_precision_curve))
+
+
+ON_TARGET_IOU = 0.3
+
+
+def size_bias(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Median log area ratio of predicted to true boxes on the frames with IoU > ON_TARGET_IOU."""
+    on = iou(pred, gt) > ON_TARGET_IOU
+    if not on.any():
+        return float("nan")
+    return float(np.median(np.log((pred[on, 2] * pred[on, 3]) / (gt[on, 2] * gt[on, 3]))))
 
 
 def score_sequence(name: str, pred: np.ndarray, gt: np.ndarray) -> SequenceScores:
@@ -119,6 +133,7 @@ def score_sequence(name: str, pred: np.ndarray, gt: np.ndarray) -> SequenceScore
         precision_curve=(err[None, :] <= CENTER_THRESHOLDS_PX[:, None]).mean(axis=1),
         norm_precision_curve=(nerr[None, :] <= NORM_THRESHOLDS[:, None]).mean(axis=1),
         mean_iou=float(ious.mean()),
+        size_bias=size_bias(p, g),
     )
 
 

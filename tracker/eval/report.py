@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import math
 import platform
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -41,11 +42,13 @@ def tracker_report(run: TrackerRun, attributes: Mapping[str, Sequence[str]]) -> 
     """``overall`` (mean of per-sequence curves, fps over all frames), ``sequences`` and
     ``attributes`` (per-attribute means, only when attributes are known)."""
     overall = aggregate(run.scores)
+    biases = [abs(s.size_bias) for s in run.scores if not math.isnan(s.size_bias)]
     seqs = {}
     for r, s in zip(run.runs, run.scores):
         seqs[s.name] = {
             **_summary(s),
             "mean_iou": round(s.mean_iou, 4),
+            "size_bias": None if math.isnan(s.size_bias) else round(s.size_bias, 4),
             "frames": len(r.boxes),
             "frames_counted": s.frames_counted,
             "lost_frames": r.lost_frames,
@@ -55,6 +58,7 @@ def tracker_report(run: TrackerRun, attributes: Mapping[str, Sequence[str]]) -> 
         "overall": {
             **_summary(overall),
             "fps": round(run.fps, 2),
+            "mean_abs_size_bias": round(sum(biases) / len(biases), 4) if biases else None,
             "sequences": overall.sequences,
             "frames_counted": overall.frames_counted,
         },

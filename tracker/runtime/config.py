@@ -110,6 +110,22 @@ class RecoveryConfig:
 
 
 @dataclass(frozen=True)
+class SizeCalibrationConfig:
+    """Per-target box-size calibration, beyond the paper (off in the benchmark presets).
+
+    At ``initialize`` the network boxes the target in its own first frame; the ratio of the given
+    box's width and height to the network's (``strength`` its exponent, each gain at most
+    ``max_gain`` either way) then scales every later box. The operator's box convention (tight or
+    loose, with or without a rider's bike) replaces the one the network learnt from its training
+    annotations. Skipped (gain 1) when the first-frame box's centre misses the given box.
+    """
+
+    enabled: bool = False
+    strength: float = 1.0
+    max_gain: float = 1.5
+
+
+@dataclass(frozen=True)
 class NetworkInputConfig:
     """Crop resolutions fed to the network; ``None`` keeps the model's own (80 / 320 px).
 
@@ -143,6 +159,7 @@ class TrackerConfig:
     update: UpdateConfig = field(default_factory=UpdateConfig)
     health: HealthConfig = field(default_factory=HealthConfig)
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    size_calibration: SizeCalibrationConfig = field(default_factory=SizeCalibrationConfig)
     network: NetworkInputConfig = field(default_factory=NetworkInputConfig)
 
     def __post_init__(self) -> None:
@@ -175,6 +192,8 @@ class TrackerConfig:
             ("recovery.frames_per_widen", rec.frames_per_widen >= 1, "≥ 1"),
             ("recovery.scan_tiles_per_frame", rec.scan_tiles_per_frame >= 1, "≥ 1"),
             ("recovery.scan_overlap", 0.0 <= rec.scan_overlap < 1.0, "in [0, 1)"),
+            ("size_calibration.strength", 0.0 <= self.size_calibration.strength <= 1.0, "in [0, 1]"),
+            ("size_calibration.max_gain", 1.0 <= self.size_calibration.max_gain <= 4.0, "in [1, 4]"),
             (
                 "network",
                 (net.template_size is None) == (net.search_size is None),

@@ -17,6 +17,7 @@ import hashlib
 import logging
 import os
 import shutil
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -102,12 +103,16 @@ def quantized_frame_graph(fast_path: Path) -> Path:
     if qpath.is_file():
         return qpath
     log.info("quantising %s to int8", fast_path.parent)
-    tmp = qpath.with_suffix(f".{os.getpid()}.onnx")
+    # The quantiser writes an intermediate ``<input>-inferred.onnx`` beside its input and deletes
+    # it: each process quantises a private copy, so concurrent first runs of one model cannot clash.
+    work = Path(tempfile.mkdtemp(prefix=f"quant-{os.getpid()}-", dir=fast_path.parent))
+    base = work / "frame.base.onnx"
+    shutil.copyfile(fast_path.with_name("frame.base.onnx"), base)
+    tmp = work / qpath.name
     # The quantiser logs every skipped tensor (INFO) and a pre-processing hint (WARNING) on the
     # root logger; keep them out of the logs.
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)
-    base = fast_path.with_name("frame.base.onnx")
     # The template–search fusion stays fp32 and weights get one scale per output channel: measured
     # on real clip crops, the largest score error against fp32 fell from 0.24 to 0.14 at the same
     # speed (tracker/runtime/README.md).
@@ -121,12 +126,13 @@ def quantized_frame_graph(fast_path: Path) -> Path:
             per_channel=True,
             nodes_to_exclude=fusion,
         )
+        graph = onnx.load(str(tmp))
+        fuse_attention(graph)
+        onnx.save(graph, str(tmp))
+        os.replace(tmp, qpath)
     finally:
         logging.disable(previous)
-    graph = onnx.load(str(tmp))
-    fuse_attention(graph)
-    onnx.save(graph, str(tmp))
-    os.replace(tmp, qpath)
+        shutil.rmtree(work, ignore_errors=True)
     return qpath
 
 

@@ -33,6 +33,19 @@ log = logging.getLogger(__name__)
 BoxT = tuple[float, float, float, float]
 
 
+# Search crops the size calibration boxes the target in: (centre shift in target widths / heights,
+# scale of the box the crop is sized by), as tracking takes them after small position and size errors.
+_CALIBRATION_CROPS = (
+    (0.0, 0.0, 1.0),
+    (0.2, 0.0, 1.0),
+    (-0.2, 0.0, 1.0),
+    (0.0, 0.2, 1.0),
+    (0.0, -0.2, 1.0),
+    (0.0, 0.0, 0.8),
+    (0.0, 0.0, 1.25),
+)
+
+
 @dataclass(frozen=True)
 class _Slot:
     """One template: its crop (kept so a correction can restore it) and its cached feature."""
@@ -62,6 +75,7 @@ class _State:
     anchor: BoxT | None = None  # last confident box: where a lost search is centred
     lost_frames: int = 0
     scan_cursor: int = 0
+    size_gain: tuple[float, float] = (1.0, 1.0)  # width, height: given box / network's, at initialize
 
 
 @dataclass(frozen=True)
@@ -120,7 +134,10 @@ class TSiamTPNTracker:
         b = _check_box(box, frame.shape[1], frame.shape[0])
         static = self._template(frame, b)
         dynamic = tuple(static for _ in range(self.backend.num_templates - 1))
-        self._state = _State(box=b, static=static, dynamic=dynamic, last_stable=_Stable(b, dynamic), anchor=b)
+        gain = self._size_gain(frame, b, [static.feat] * self.backend.num_templates)
+        self._state = _State(
+            box=b, static=static, dynamic=dynamic, last_stable=_Stable(b, dynamic), anchor=b, size_gain=gain
+        )
 
     def track(self, frame: np.ndarray) -> TrackResult:
         """Track one frame; returns the box, the network's confidence in it and the health state."""
@@ -139,7 +156,7 @@ class TSiamTPNTracker:
     def _step(self, frame: np.ndarray, st: _State) -> tuple[_State, float]:
         cfg = self.config
         feats = [st.static.feat, *(s.feat for s in st.dynamic)]
-        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor)
+        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor, st.size_gain)
         prev = st.box
         box = cand.box
         if cfg.smoothing.enabled:
@@ -176,6 +193,37 @@ class TSiamTPNTracker:
             st = dataclasses.replace(st, box=st.anchor or box, lost_frames=0, scan_cursor=0)
         return dataclasses.replace(st, health=health), cand.confidence
 
+    def _size_gain(self, frame: np.ndarray, box: BoxT, feats: list[Feature]) -> tuple[float, float]:
+        """Width and height gains that turn the network's boxes of the first frame into the given
+        one: the median over search crops around the target shifted and rescaled as tracking
+        would take them (one crop's answer is noisy), from those whose box centre lies in the target."""
+        cal = self.config.size_calibration
+        if not cal.enabled:
+            return (1.0, 1.0)
+        x, y, w, h = box
+        ratios = []
+        for dx, dy, s in _CALIBRATION_CROPS:
+            cw, ch = w * s, h * s
+            around = (x + w / 2 + dx * w - cw / 2, y + h / 2 + dy * h - ch / 2, cw, ch)
+            found = self._search(
+                frame, around, self.config.crops.search_factor, feats, self.config.hanning_factor
+            ).box
+            cx, cy = found[0] + found[2] / 2, found[1] + found[3] / 2
+            if x <= cx <= x + w and y <= cy <= y + h:
+                ratios.append((math.log(w / found[2]), math.log(h / found[3])))
+        if len(ratios) * 2 <= len(_CALIBRATION_CROPS):
+            log.info(
+                "size calibration skipped: the network boxed the target in %d of %d crops",
+                len(ratios),
+                len(_CALIBRATION_CROPS),
+            )
+            return (1.0, 1.0)
+        median = np.median(np.asarray(ratios), axis=0) * cal.strength
+        limit = math.log(cal.max_gain)
+        gw, gh = (math.exp(float(np.clip(m, -limit, limit))) for m in median)
+        log.debug("size calibration: width ×%.2f, height ×%.2f from %d crops", gw, gh, len(ratios))
+        return (gw, gh)
+
     def _update_due(self, frame_index: int, conf: float) -> bool:
         u = self.config.update
         return (
@@ -194,7 +242,9 @@ class TSiamTPNTracker:
         cursor = st.scan_cursor
         if stage < len(rec.widen_factors):
             feats = [st.static.feat, *(s.feat for s in st.dynamic)]
-            best = self._search(frame, anchor, rec.widen_factors[stage], feats, self.config.hanning_factor)
+            best = self._search(
+                frame, anchor, rec.widen_factors[stage], feats, self.config.hanning_factor, st.size_gain
+            )
         else:
             static_only = [st.static.feat] * self.backend.num_templates
             tiles = self._scan_tiles(frame, anchor)
@@ -203,7 +253,9 @@ class TSiamTPNTracker:
                 centre = tiles[(cursor + k) % len(tiles)]
                 tile_box = (centre[0] - anchor[2] / 2, centre[1] - anchor[3] / 2, anchor[2], anchor[3])
                 # Position in a tile says nothing about the target, so no window prior here.
-                cand = self._search(frame, tile_box, self.config.crops.search_factor, static_only, 0.0)
+                cand = self._search(
+                    frame, tile_box, self.config.crops.search_factor, static_only, 0.0, st.size_gain
+                )
                 if cand.confidence > best.confidence:
                     best = cand
             cursor = (cursor + rec.scan_tiles_per_frame) % len(tiles)
@@ -244,9 +296,17 @@ class TSiamTPNTracker:
         return _Slot(crop=crop, feat=self.backend.encode_template(normalize(crop)))
 
     def _search(
-        self, frame: np.ndarray, around: BoxT, factor: float, feats: list[Feature], hanning: float
+        self,
+        frame: np.ndarray,
+        around: BoxT,
+        factor: float,
+        feats: list[Feature],
+        hanning: float,
+        size_gain: tuple[float, float] = (1.0, 1.0),
     ) -> _Candidate:
-        """Run the network on the crop around ``around``; the best box in image pixels, clipped."""
+        """Run the network on the crop around ``around``; the best box in image pixels, clipped.
+
+        ``size_gain`` scales every candidate's width and height about its centre."""
         crop, win = crop_image(frame, around, factor, self.backend.search_size)
         score, ltrb = self.backend.track(normalize(crop), feats)
         score = np.asarray(score, dtype=np.float64)
@@ -259,6 +319,8 @@ class TSiamTPNTracker:
             # Never let a non-finite network output become a box; treat the frame as a miss.
             log.warning("backend %s returned non-finite output; frame treated as a miss", self.backend.name)
             return _Candidate(around, 0.0)
+        if size_gain != (1.0, 1.0):
+            ltrb = _scale_extents(ltrb, size_gain)
         p = np.clip(score, 0.0, 1.0)
         ranked = (1.0 - hanning) * p
         if self.config.shape_penalty > 0:
@@ -288,6 +350,17 @@ def shape_change_penalty(ltrb: np.ndarray, ref_wh: tuple[float, float], k: float
     aspect = (w / h) / (rw / rh)
     change = np.maximum(size, 1.0 / size) * np.maximum(aspect, 1.0 / aspect)
     return np.exp(-k * (change - 1.0))
+
+
+def _scale_extents(ltrb: np.ndarray, gain: tuple[float, float]) -> np.ndarray:
+    """(N, 4) left/top/right/bottom distances with each box's width and height scaled by ``gain``
+    about the box's own centre (not the grid point it was predicted from)."""
+    out = np.empty_like(ltrb)
+    for axis, g in enumerate(gain):
+        lo, hi = ltrb[:, axis], ltrb[:, axis + 2]
+        half, shift = (lo + hi) / 2 * g, (hi - lo) / 2
+        out[:, axis], out[:, axis + 2] = half - shift, half + shift
+    return out
 
 
 def _blend(new: BoxT, prev: BoxT, alpha: float) -> BoxT:
