@@ -30,7 +30,7 @@ recovery:                     # lost / re-acquire, beyond the paper (see follow.
   frames_per_widen: 5
   scan_tiles_per_frame: 2     # then a coarse whole-frame scan with the static template
   scan_overlap: 0.25
-size_calibration:             # beyond the paper: scale boxes by given / network's first-frame box
+size_calibration:             # beyond the paper: reported boxes × given / network's first-frame box
   enabled: false
   strength: 1.0               # exponent on the gain (0 = no effect)
   max_gain: 1.5               # per axis, either way

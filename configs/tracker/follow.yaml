@@ -37,8 +37,9 @@ recovery:
 # The shipped model's boxes are biased per target: the median log area ratio to the ground truth
 # while on target ranged -0.54 to +0.51 across held-out and dev-clip segments (BMX3's rider and
 # bag boxed ~0.65× too small, Couple and Bolt ~1.4× too large), which caps IoU and would read as a
-# range change to the follow law. Calibrating to the operator's first box (median of 7 first-frame
-# crops, tracker.runtime.tracker) against without: dev clips one-pass 52.8 / 78.0 vs 50.7 / 74.2
-# (AUC / P@20), TRE 58.5 vs 57.4; held-out one-pass 48.2 vs 46.6, TRE 48.7 vs 49.4 (BENCHMARKS.md).
+# range change to the follow law. Reported boxes are scaled to the operator's first box (median of
+# 7 first-frame crops; the search itself is unchanged). Against without, AUC: dev clips one-pass
+# 52.4 vs 50.7, TRE 58.6 vs 57.4; held-out one-pass 47.7 vs 46.6, TRE 53.1 vs 49.4; centre
+# precision unchanged by construction (BENCHMARKS.md).
 size_calibration:
   enabled: true

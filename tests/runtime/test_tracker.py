@@ -298,6 +298,25 @@ def test_size_calibration_turns_the_network_box_into_the_given_one() -> None:
     assert box == pytest.approx(BOX, abs=1e-4)  # width and height × 1.25 about the same centre
 
 
+def test_size_calibration_scales_the_reported_box_but_never_steers_the_search() -> None:
+    small = (0.42, 0.42, 0.58, 0.58)
+    plain, plain_backend = make({"smoothing": {"enabled": False}})
+    plain_backend.default = Peak(score=0.9, xyxy=small)
+    tracker = calibrated(small)
+    assert tracker.box is not None and tracker.box.as_tuple() == pytest.approx(BOX)  # the given box
+    assert isinstance(tracker.backend, ScriptedBackend)
+    for i in range(1, 4):
+        a, b = plain.track(frame(i)).box, tracker.track(frame(i)).box
+        assert (b.x + b.w / 2, b.y + b.h / 2) == pytest.approx((a.x + a.w / 2, a.y + a.h / 2))
+        assert (b.w, b.h) == pytest.approx((a.w * 1.25, a.h * 1.25))
+        assert tracker.box == b
+    # The same search crops, frame by frame, after the 7 calibration crops of initialize.
+    calibration_crops = len(tracker.backend.searches) - len(plain_backend.searches)
+    assert calibration_crops == 7
+    for x, y in zip(plain_backend.searches, tracker.backend.searches[calibration_crops:], strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_size_calibration_is_limited_and_weighted_by_its_strength() -> None:
     tiny = (0.45, 0.45, 0.55, 0.55)  # 20 px: a gain of 2 would restore 40
     assert calibrated(tiny).track(frame(1)).box.w == pytest.approx(20.0 * 1.5)  # max_gain 1.5

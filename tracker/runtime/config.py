@@ -115,9 +115,11 @@ class SizeCalibrationConfig:
 
     At ``initialize`` the network boxes the target in its own first frame; the ratio of the given
     box's width and height to the network's (``strength`` its exponent, each gain at most
-    ``max_gain`` either way) then scales every later box. The operator's box convention (tight or
-    loose, with or without a rider's bike) replaces the one the network learnt from its training
-    annotations. Skipped (gain 1) when the first-frame box's centre misses the given box.
+    ``max_gain`` either way) then scales every reported box about its centre. The operator's box
+    convention (tight or loose, a rider with or without the bike) replaces the one the network
+    learnt from its training annotations. Only the reported boxes change: the search state stays
+    in the network's convention, so the track follows the same path as without calibration.
+    Skipped (gains 1) unless most first-frame crops box the target.
     """
 
     enabled: bool = False

@@ -75,7 +75,10 @@ class _State:
     anchor: BoxT | None = None  # last confident box: where a lost search is centred
     lost_frames: int = 0
     scan_cursor: int = 0
-    size_gain: tuple[float, float] = (1.0, 1.0)  # width, height: given box / network's, at initialize
+    # Width and height gains from the network's box convention (the state's) to the operator's:
+    # reported boxes are the state's scaled by them, so the calibration never steers the search.
+    size_gain: tuple[float, float] = (1.0, 1.0)
+    reported: BoxT | None = None  # the box last returned by track(), in the operator's convention
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,9 @@ class TSiamTPNTracker:
 
     @property
     def box(self) -> Box | None:
-        return None if self._state is None else Box(*self._state.box)
+        if self._state is None:
+            return None
+        return Box(*(self._state.reported or self._state.box))
 
     def reset(self) -> None:
         """Forget the target; ``track`` needs a new ``initialize``."""
@@ -135,6 +140,8 @@ class TSiamTPNTracker:
         static = self._template(frame, b)
         dynamic = tuple(static for _ in range(self.backend.num_templates - 1))
         gain = self._size_gain(frame, b, [static.feat] * self.backend.num_templates)
+        # The state starts at the given box, as without calibration: the search follows exactly the
+        # same path, and only the reported boxes are scaled.
         self._state = _State(
             box=b, static=static, dynamic=dynamic, last_stable=_Stable(b, dynamic), anchor=b, size_gain=gain
         )
@@ -149,14 +156,18 @@ class TSiamTPNTracker:
             st, conf = self._recover(frame, st)
         else:
             st, conf = self._step(frame, st)
-        self._state = st
-        return TrackResult(box=Box(*st.box), confidence=conf, state=st.health, frame_index=st.frame_index)
+        reported = st.box
+        if st.size_gain != (1.0, 1.0):
+            h, w = frame.shape[:2]
+            reported = clip_box(_scaled(st.box, st.size_gain), w, h, self.config.crops.clip_margin_px)
+        self._state = st = dataclasses.replace(st, reported=reported)
+        return TrackResult(box=Box(*reported), confidence=conf, state=st.health, frame_index=st.frame_index)
 
     # ----------------------------------------------------------------- per-frame logic
     def _step(self, frame: np.ndarray, st: _State) -> tuple[_State, float]:
         cfg = self.config
         feats = [st.static.feat, *(s.feat for s in st.dynamic)]
-        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor, st.size_gain)
+        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor)
         prev = st.box
         box = cand.box
         if cfg.smoothing.enabled:
@@ -242,9 +253,7 @@ class TSiamTPNTracker:
         cursor = st.scan_cursor
         if stage < len(rec.widen_factors):
             feats = [st.static.feat, *(s.feat for s in st.dynamic)]
-            best = self._search(
-                frame, anchor, rec.widen_factors[stage], feats, self.config.hanning_factor, st.size_gain
-            )
+            best = self._search(frame, anchor, rec.widen_factors[stage], feats, self.config.hanning_factor)
         else:
             static_only = [st.static.feat] * self.backend.num_templates
             tiles = self._scan_tiles(frame, anchor)
@@ -253,9 +262,7 @@ class TSiamTPNTracker:
                 centre = tiles[(cursor + k) % len(tiles)]
                 tile_box = (centre[0] - anchor[2] / 2, centre[1] - anchor[3] / 2, anchor[2], anchor[3])
                 # Position in a tile says nothing about the target, so no window prior here.
-                cand = self._search(
-                    frame, tile_box, self.config.crops.search_factor, static_only, 0.0, st.size_gain
-                )
+                cand = self._search(frame, tile_box, self.config.crops.search_factor, static_only, 0.0)
                 if cand.confidence > best.confidence:
                     best = cand
             cursor = (cursor + rec.scan_tiles_per_frame) % len(tiles)
@@ -302,11 +309,8 @@ class TSiamTPNTracker:
         factor: float,
         feats: list[Feature],
         hanning: float,
-        size_gain: tuple[float, float] = (1.0, 1.0),
     ) -> _Candidate:
-        """Run the network on the crop around ``around``; the best box in image pixels, clipped.
-
-        ``size_gain`` scales every candidate's width and height about its centre."""
+        """Run the network on the crop around ``around``; the best box in image pixels, clipped."""
         crop, win = crop_image(frame, around, factor, self.backend.search_size)
         score, ltrb = self.backend.track(normalize(crop), feats)
         score = np.asarray(score, dtype=np.float64)
@@ -319,8 +323,6 @@ class TSiamTPNTracker:
             # Never let a non-finite network output become a box; treat the frame as a miss.
             log.warning("backend %s returned non-finite output; frame treated as a miss", self.backend.name)
             return _Candidate(around, 0.0)
-        if size_gain != (1.0, 1.0):
-            ltrb = _scale_extents(ltrb, size_gain)
         p = np.clip(score, 0.0, 1.0)
         ranked = (1.0 - hanning) * p
         if self.config.shape_penalty > 0:
@@ -352,15 +354,11 @@ def shape_change_penalty(ltrb: np.ndarray, ref_wh: tuple[float, float], k: float
     return np.exp(-k * (change - 1.0))
 
 
-def _scale_extents(ltrb: np.ndarray, gain: tuple[float, float]) -> np.ndarray:
-    """(N, 4) left/top/right/bottom distances with each box's width and height scaled by ``gain``
-    about the box's own centre (not the grid point it was predicted from)."""
-    out = np.empty_like(ltrb)
-    for axis, g in enumerate(gain):
-        lo, hi = ltrb[:, axis], ltrb[:, axis + 2]
-        half, shift = (lo + hi) / 2 * g, (hi - lo) / 2
-        out[:, axis], out[:, axis + 2] = half - shift, half + shift
-    return out
+def _scaled(box: BoxT, gain: tuple[float, float]) -> BoxT:
+    """``box`` with its width and height multiplied by ``gain``, about the same centre."""
+    x, y, w, h = box
+    gw, gh = w * gain[0], h * gain[1]
+    return (x + (w - gw) / 2, y + (h - gh) / 2, gw, gh)
 
 
 def _blend(new: BoxT, prev: BoxT, alpha: float) -> BoxT:
