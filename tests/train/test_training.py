@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import itertools
 import signal
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
 
 from tests.train import fixtures
+from tracker.runtime.crops import IMAGENET_MEAN, IMAGENET_STD
 from tracker.train.config import TrainConfigError, load_train_config, train_config_from_dict
 from tracker.train.data import EPOCH_STRIDE, collate
+from tracker.train.processing import permute_channels
 from tracker.train.trainer import CHECKPOINT, Trainer
 
 TINY_MODEL = {
@@ -380,3 +384,37 @@ def test_init_from_shipped_safetensors(tmp_path):
     second = _trainer(tmp_path, out="second", init={"checkpoint": str(weights)})
     a, b = first.model.state_dict(), second.model.state_dict()
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-2) for k in a)
+
+
+def test_permute_channels_moves_colours_exactly():
+    rgb = np.zeros((1, 3, 2, 2), dtype=np.float32)
+    rgb[0, 0] = 1.0  # pure red
+    crops = (rgb - IMAGENET_MEAN[:, None, None]) / IMAGENET_STD[:, None, None]
+    out = (
+        permute_channels(crops, np.array([2, 0, 1])) * IMAGENET_STD[:, None, None]
+        + IMAGENET_MEAN[:, None, None]
+    )
+    np.testing.assert_allclose(out[0, :, 0, 0], [0.0, 1.0, 0.0], atol=1e-6)  # red is now in green
+    np.testing.assert_allclose(permute_channels(crops, np.arange(3)), crops, atol=1e-6)
+
+
+def test_channel_shuffle_permutes_every_crop_of_a_sample_alike(tmp_path):
+    data = {**_config(tmp_path)["data"], "distractor_prob": 0.5}
+    plain = _trainer(tmp_path, out="plain", data=data)
+    shuffled = _trainer(tmp_path, out="shuffled", data=data, augment={"channel_shuffle_prob": 1.0})
+    orders = [np.array(p) for p in itertools.permutations(range(3))]
+    moved = 0
+    for i in range(12):
+        a, b = plain.samples[i], shuffled.samples[i]
+        np.testing.assert_array_equal(a.search_box, b.search_box)  # same draws up to the permutation
+        match = [
+            o
+            for o in orders
+            if np.allclose(permute_channels(a.templates, o), b.templates, atol=1e-5)
+            and np.allclose(permute_channels(a.search, o), b.search, atol=1e-5)
+        ]
+        assert match, f"sample {i}: templates and search were not permuted alike"
+        moved += not (match[0] == np.arange(3)).all()
+    assert moved >= 6  # 5 of the 6 orders move the colours
+    assert plain.val_samples is not None and shuffled.val_samples is not None
+    np.testing.assert_array_equal(plain.val_samples[0].search, shuffled.val_samples[0].search)

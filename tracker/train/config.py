@@ -80,6 +80,10 @@ class AugmentConfig:
     frame_flip_prob: float = 0.5
     crop_flip_prob: float = 0.5
     brightness_jitter: float = 0.2
+    # The same random permutation of the colour channels on every crop of a sample (templates and
+    # searches, off-target ones too): a red car may come out blue, so the network must match the
+    # template rather than remember its training targets' colours. 0 = off (no random draw).
+    channel_shuffle_prob: float = 0.0
 
 
 @dataclass(frozen=True)

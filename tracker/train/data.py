@@ -23,6 +23,7 @@ from tracker.train.processing import (
     jitter_box,
     make_sample,
     make_search_at,
+    permute_channels,
     random_crop_box,
 )
 from tracker.train.readers import (
@@ -162,7 +163,7 @@ class TrackingSamples(Dataset):
             except (InvalidSampleError, OSError, ValueError) as exc:
                 last_error = exc
                 continue
-            search, search_box = s.search, s.search_box
+            templates, search, search_box = s.templates, s.search, s.search_box
             if self.distractor_prob > 0:
                 search, search_box = search.copy(), search_box.copy()
                 for j, sid in enumerate(draw.search_ids):
@@ -170,7 +171,12 @@ class TrackingSamples(Dataset):
                         search[j], search_box[j] = self._off_target_search(
                             rng, seq, load, sid, spec, min_visible
                         )
-            return SampleArrays(s.templates, search, search_box)
+            shuffle = self.cfg.augment.channel_shuffle_prob
+            # Photometric augmentation (`brightness`) is off for validation; so is this.
+            if shuffle > 0 and self.brightness and rng.random() < shuffle:
+                order = rng.permutation(3)
+                templates, search = permute_channels(templates, order), permute_channels(search, order)
+            return SampleArrays(templates, search, search_box)
         raise RuntimeError(f"sample {index}: no valid draw in {MAX_REDRAWS} tries (last: {last_error})")
 
     def _off_target_search(

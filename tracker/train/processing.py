@@ -164,6 +164,15 @@ def make_sample(
 EMPTY_BOX = np.zeros(4, dtype=np.float32)
 
 
+def permute_channels(crops: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """Normalised crops (..., 3, H, W) with their RGB channels in ``order``: undone normalisation,
+    permuted, normalised again (the ImageNet mean and std differ per channel)."""
+    mean = IMAGENET_MEAN[:, None, None]
+    std = IMAGENET_STD[:, None, None]
+    rgb = crops * std + mean
+    return ((rgb[..., order, :, :] - mean) / std).astype(np.float32)
+
+
 def random_crop_box(
     rng: np.random.Generator, image_shape: tuple[int, ...], like: Box, scale_jitter: float
 ) -> Box:

@@ -1,0 +1,61 @@
+# Fine-tune of the shipped model (tsiamtpn-mnv2-local-v2) with the colour channels of each sample
+# permuted alike on half the samples (augment.channel_shuffle_prob): the model knows its training
+# targets by sight (self-match probe 0.95 on them, 0.62 on held-out ones), so colour is made an
+# unreliable cue and the templates the reliable one. The local-neg recipe otherwise, at the
+# training crops (80/320), backbone frozen, a quarter of local-neg's learning rate.
+name: local-mnv2-neg-cs
+model: configs/tsiamtpn.yaml
+model_overrides:
+  backbone: {name: mobilenet_v2, pretrained: imagenet}
+epochs: 6
+samples_per_epoch: 2000
+data:
+  sampler: trident_pro
+  max_gap: 150
+  searches_per_template: 1
+  distractor_prob: 0.3
+  forbidden_roots: ["{shared}/clips"]
+  datasets:
+    - kind: local_video
+      root: "{shared}/train"
+      cache: runs/cache
+      ratio: 1.0
+      exclude: [person9, S1001, BMX3, Bolt]
+    - kind: local_det
+      root: "{shared}/train/det"
+      ratio: 0.1
+augment:
+  channel_shuffle_prob: 0.5
+val:
+  datasets:
+    - kind: local_video
+      root: "{shared}/train"
+      cache: runs/cache
+      include: [person9, S1001, BMX3, Bolt]
+  samples: 256
+  every_epochs: 1
+  batch_size: 16
+phases:
+  - {start_epoch: 0, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: true}
+init:
+  checkpoint: tracker/weights/tsiamtpn-mnv2-local-v2.safetensors
+optim:
+  lr: 5.0e-5
+  backbone_lr_scale: 0.1
+  weight_decay: 1.0e-5
+  lr_drop_epoch: 100
+  lr_drop_gamma: 0.1
+  grad_clip: 0.1
+  gate_lr_scale: 25.0
+runtime:
+  device: auto
+  amp: bf16
+  threads: 2
+  channels_last: true
+  compile: false
+  num_workers: 1
+  seed: 44
+output:
+  dir: runs/local-mnv2-neg-cs
+  checkpoint_minutes: 10
+  log_every_steps: 10
