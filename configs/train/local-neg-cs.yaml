@@ -58,4 +58,5 @@ runtime:
 output:
   dir: runs/local-mnv2-neg-cs
   checkpoint_minutes: 10
+  keep_every_epochs: 1
   log_every_steps: 10
