@@ -182,3 +182,30 @@ def test_trackers_know_the_search_factor_their_model_was_trained_with(model: tor
 
     assert tracker_on(model, load_tracker_config("default"), "torch").trained_search_factor == 5.0
     assert tracker_on(None, load_tracker_config("default"), "pixel").trained_search_factor is None
+
+
+def test_concurrent_int8_quantisation_of_one_model_does_not_clash(
+    backends: dict[str, InferenceBackend], tmp_path: Path
+) -> None:
+    # Two daemons or evaluations starting on one new model quantise the same cached graph at once;
+    # the quantiser's intermediate files must not collide (it once failed with a missing
+    # "frame.base-inferred.onnx" that the other run had deleted).
+    import shutil
+    from concurrent.futures import ThreadPoolExecutor
+
+    import onnxruntime as ort
+
+    from tracker.runtime.onnx_backend import quantized_frame_graph
+
+    fast = Path(backends["onnx"].frame_graph)  # type: ignore[attr-defined]
+    for name in ("frame.base.onnx", "frame.fast.onnx"):
+        shutil.copyfile(fast.with_name(name), tmp_path / name)
+    with ThreadPoolExecutor(2) as pool:
+        paths = list(pool.map(quantized_frame_graph, [tmp_path / "frame.fast.onnx"] * 2))
+    assert paths[0] == paths[1] == tmp_path / "frame.fast.int8.onnx"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "frame.base.onnx",
+        "frame.fast.int8.onnx",
+        "frame.fast.onnx",
+    ]
+    ort.InferenceSession(str(paths[0]), providers=["CPUExecutionProvider"])
