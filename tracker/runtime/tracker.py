@@ -5,7 +5,9 @@ pixels of the frame. Per frame the tracker crops the search region around its st
 backend, blends the score with a Hanning window, decodes and maps the best box back to the image,
 clips it, then smooths (Alg. 1), corrects (Alg. 2) and updates the dynamic templates (Alg. 3) as the
 config says. With ``recovery.enabled`` a run of low-confidence frames turns the state to ``lost``:
-the dynamic templates are frozen and the search widens until the target is found again.
+the dynamic templates are frozen and the search widens until the target is found again. With
+``size_calibration.enabled`` the reported boxes are scaled to the convention of the operator's box,
+measured at ``initialize``; the search itself is unchanged.
 
 Every call validates its input before touching any state, so a rejected call (``ValueError``)
 leaves the tracker exactly as it was; the whole per-frame state is one frozen record swapped in at
@@ -303,12 +305,7 @@ class TSiamTPNTracker:
         return _Slot(crop=crop, feat=self.backend.encode_template(normalize(crop)))
 
     def _search(
-        self,
-        frame: np.ndarray,
-        around: BoxT,
-        factor: float,
-        feats: list[Feature],
-        hanning: float,
+        self, frame: np.ndarray, around: BoxT, factor: float, feats: list[Feature], hanning: float
     ) -> _Candidate:
         """Run the network on the crop around ``around``; the best box in image pixels, clipped."""
         crop, win = crop_image(frame, around, factor, self.backend.search_size)
