@@ -142,6 +142,7 @@ class _Shared:
     last_sent: tuple[float, float, float, float] = ZERO
     last_box: Box | None = None
     last_confidence: float = 0.0
+    selection_score: float = math.nan  # the tracker's first-frame score of the current target
     follow_state: str = ""
     frame_size: tuple[int, int] = (0, 0)
     diagnostics: dict[str, float] = field(default_factory=dict)
@@ -252,6 +253,7 @@ class Daemon:
             values.update(
                 {
                     "conf": s.last_confidence,
+                    "sel_score": s.selection_score,
                     "sp_vx": s.last_sent[0],
                     "sp_vy": s.last_sent[1],
                     "sp_vz": s.last_sent[2],
@@ -383,14 +385,17 @@ class Daemon:
         self.controller.reset()
         self.controller.operator_confirm()  # the operator's box is the target: acquire on the first frame
         self._tracking = True
+        score = self.tracker.selection_score
         with self._lock:
+            self._s.selection_score = math.nan if score is None else score
             self._s.tracking_mode = mode
             self._s.last_box = box
             self._s.engaged_s = self.clock.now_s()
             self._s.last_mode_request_s = -math.inf
             self._s.mode_requests = 0
+            scored = "" if score is None else f" (selection score {score:.2f})"
             self._set_state_locked(
-                DaemonState.ENGAGING, f"target selected at {[round(v) for v in box.as_tuple()]}"
+                DaemonState.ENGAGING, f"target selected at {[round(v) for v in box.as_tuple()]}{scored}"
             )
         log.info("tracking %s with %s", box, self.tracker.name)
 

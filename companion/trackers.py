@@ -21,6 +21,11 @@ log = logging.getLogger(__name__)
 class FrameTracker(Protocol):
     name: str
 
+    @property
+    def selection_score(self) -> float | None:
+        """How well the tracker sees the target it was last initialised on (0–1; None: not measured)."""
+        ...
+
     def initialize(self, frame: Frame, box: Box) -> None: ...
 
     def track(self, frame: Frame) -> TrackResult: ...
@@ -52,6 +57,10 @@ class NetworkTracker:
     def initialize(self, frame: Frame, box: Box) -> None:
         self._tracker.initialize(frame.image_rgb, box)
 
+    @property
+    def selection_score(self) -> float | None:
+        return self._tracker.selection_score
+
     def track(self, frame: Frame) -> TrackResult:
         return self._tracker.track(frame.image_rgb)
 
@@ -69,6 +78,8 @@ class OracleTracker:
         self._last: Box | None = None
         self._index = 0
         self.name = f"oracle (simulator ground truth, noise {noise_px:g} px, dropout {dropout:g})"
+
+    selection_score: float | None = None  # the simulator's truth needs no recognising
 
     def initialize(self, frame: Frame, box: Box) -> None:
         self._last = box

@@ -107,6 +107,11 @@ class FaultyTracker:
     def initialize(self, frame: Any, box: Box) -> None:
         self.inner.initialize(frame, box)
 
+    @property
+    def selection_score(self) -> float | None:
+        score: float | None = self.inner.selection_score
+        return score
+
     def track(self, frame: Any) -> TrackResult:
         if self.raising:
             self.raised += 1

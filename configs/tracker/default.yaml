@@ -22,6 +22,7 @@ update:                       # paper Alg. 3
   conf_th: 0.75               # strict >, on the confidence (the network's score at the chosen point)
 health:
   uncertain_conf_th: 0.3      # conf below this → state "uncertain"
+  weak_selection_score: 0.02  # first-frame score below this → a "weak selection" warning (needs size_calibration)
 recovery:                     # lost / re-acquire, beyond the paper (see follow.yaml)
   enabled: false
   lost_after_frames: 10       # K consecutive uncertain frames → "lost"

@@ -107,3 +107,18 @@ def test_refused_mode_switch_gives_up_instead_of_fighting(tmp_path) -> None:
         assert session.daemon.state == DaemonState.IDLE, session.daemon.state_changes
         assert len(requests) == 3 and ap.mode != "GUIDED"
         assert all(is_zero(m) for m in setpoints(ap))  # never in GUIDED: only the zero stop burst
+
+
+class UnsureTracker(OracleTracker):
+    """The oracle, reporting that it hardly sees the selected target (a network's weak selection)."""
+
+    selection_score = 0.01
+
+
+def test_selection_score_reaches_the_state_log_and_the_status(tmp_path) -> None:
+    opts = SimOptions(personality="arducopter", out_dir=tmp_path)
+    with SimSession(walker_scene(), opts, tracker=UnsureTracker()) as s:
+        s.run_for(2.0)
+        selected = [why for _, why in s.daemon.state_changes if "target selected" in why]
+        assert selected and selected[-1].endswith("(selection score 0.01)"), s.daemon.state_changes
+        assert s.daemon.tracking_status().values["sel_score"] == 0.01

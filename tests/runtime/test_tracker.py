@@ -344,3 +344,21 @@ def test_size_calibration_costs_no_network_run_when_off() -> None:
 def test_size_calibration_config_is_validated(bad: dict) -> None:
     with pytest.raises(ValueError, match="size_calibration"):
         with_overrides(TrackerConfig(), {"size_calibration": bad})
+
+
+def test_selection_score_is_the_median_first_frame_score_and_warns_when_weak(caplog) -> None:
+    backend = ScriptedBackend()
+    # The 7 calibration crops score 0.9, 0.8, 0.01, 0.01, 0.01, 0.0, 0.0: median 0.01.
+    backend.push(*(Peak(score=s) for s in (0.9, 0.8, 0.01, 0.01, 0.01, 0.0, 0.0)))
+    cfg = with_overrides(TrackerConfig(), {"size_calibration": {"enabled": True}})
+    tracker = TSiamTPNTracker(backend, cfg)
+    assert tracker.selection_score is None  # before initialize
+    with caplog.at_level("WARNING", logger="tracker.runtime.tracker"):
+        tracker.initialize(frame(), BOX)
+    assert tracker.selection_score == pytest.approx(0.01)
+    assert "weak selection" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="tracker.runtime.tracker"):
+        tracker.initialize(frame(), BOX)  # the scripted default scores 0.9 everywhere
+    assert tracker.selection_score == pytest.approx(0.9) and "weak selection" not in caplog.text
+    assert make()[0].selection_score is None  # calibration off: not measured

@@ -84,9 +84,14 @@ class UpdateConfig:
 
 @dataclass(frozen=True)
 class HealthConfig:
-    """Confidence below ``uncertain_conf_th`` marks a frame uncertain (reported in every result)."""
+    """Confidence below ``uncertain_conf_th`` marks a frame uncertain (reported in every result).
+
+    A selection whose first-frame score (``TSiamTPNTracker.selection_score``, measured with the
+    size calibration) is below ``weak_selection_score`` is logged as a warning: the network hardly
+    sees that target and the track is likely to fail."""
 
     uncertain_conf_th: float = 0.3
+    weak_selection_score: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -184,6 +189,7 @@ class TrackerConfig:
             ("update.interval_frames", self.update.interval_frames >= 1, "≥ 1"),
             ("update.conf_th", 0.0 <= self.update.conf_th <= 1.0, "in [0, 1]"),
             ("health.uncertain_conf_th", 0.0 <= self.health.uncertain_conf_th <= 1.0, "in [0, 1]"),
+            ("health.weak_selection_score", 0.0 <= self.health.weak_selection_score <= 1.0, "in [0, 1]"),
             ("recovery.lost_after_frames", rec.lost_after_frames >= 1, "≥ 1"),
             ("recovery.reacquire_conf_th", 0.0 <= rec.reacquire_conf_th <= 1.0, "in [0, 1]"),
             (

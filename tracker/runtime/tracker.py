@@ -80,6 +80,7 @@ class _State:
     # Width and height gains from the network's box convention (the state's) to the operator's:
     # reported boxes are the state's scaled by them, so the calibration never steers the search.
     size_gain: tuple[float, float] = (1.0, 1.0)
+    selection_score: float | None = None  # median network score in the first-frame crops
     reported: BoxT | None = None  # the box last returned by track(), in the operator's convention
 
 
@@ -131,6 +132,13 @@ class TSiamTPNTracker:
             return None
         return Box(*(self._state.reported or self._state.box))
 
+    @property
+    def selection_score(self) -> float | None:
+        """How well the network sees the selected target in its own first frame: the median score
+        over the size calibration's crops (``None`` without calibration or before ``initialize``).
+        Near 0 the network hardly responds to the target, and tracking it is likely to fail."""
+        return None if self._state is None else self._state.selection_score
+
     def reset(self) -> None:
         """Forget the target; ``track`` needs a new ``initialize``."""
         self._state = None
@@ -141,12 +149,24 @@ class TSiamTPNTracker:
         b = _check_box(box, frame.shape[1], frame.shape[0])
         static = self._template(frame, b)
         dynamic = tuple(static for _ in range(self.backend.num_templates - 1))
-        gain = self._size_gain(frame, b, [static.feat] * self.backend.num_templates)
+        gain, score = self._size_gain(frame, b, [static.feat] * self.backend.num_templates)
         # The state starts at the given box, as without calibration: the search follows exactly the
         # same path, and only the reported boxes are scaled.
         self._state = _State(
-            box=b, static=static, dynamic=dynamic, last_stable=_Stable(b, dynamic), anchor=b, size_gain=gain
+            box=b,
+            static=static,
+            dynamic=dynamic,
+            last_stable=_Stable(b, dynamic),
+            anchor=b,
+            size_gain=gain,
+            selection_score=score,
         )
+        if score is not None and score < self.config.health.weak_selection_score:
+            log.warning(
+                "weak selection: the network scores the target %.2f in its own frame; tracking it is"
+                " likely to fail (select a larger box around it, or another target)",
+                score,
+            )
 
     def track(self, frame: np.ndarray) -> TrackResult:
         """Track one frame; returns the box, the network's confidence in it and the health state."""
@@ -206,21 +226,26 @@ class TSiamTPNTracker:
             st = dataclasses.replace(st, box=st.anchor or box, lost_frames=0, scan_cursor=0)
         return dataclasses.replace(st, health=health), cand.confidence
 
-    def _size_gain(self, frame: np.ndarray, box: BoxT, feats: list[Feature]) -> tuple[float, float]:
+    def _size_gain(
+        self, frame: np.ndarray, box: BoxT, feats: list[Feature]
+    ) -> tuple[tuple[float, float], float | None]:
         """Width and height gains that turn the network's boxes of the first frame into the given
         one: the median over search crops around the target shifted and rescaled as tracking
-        would take them (one crop's answer is noisy), from those whose box centre lies in the target."""
+        would take them (one crop's answer is noisy), from those whose box centre lies in the
+        target; and the median score of those crops (``None`` when calibration is off)."""
         cal = self.config.size_calibration
         if not cal.enabled:
-            return (1.0, 1.0)
+            return (1.0, 1.0), None
         x, y, w, h = box
-        ratios = []
+        ratios, scores = [], []
         for dx, dy, s in _CALIBRATION_CROPS:
             cw, ch = w * s, h * s
             around = (x + w / 2 + dx * w - cw / 2, y + h / 2 + dy * h - ch / 2, cw, ch)
-            found = self._search(
+            cand = self._search(
                 frame, around, self.config.crops.search_factor, feats, self.config.hanning_factor
-            ).box
+            )
+            found = cand.box
+            scores.append(cand.confidence)
             cx, cy = found[0] + found[2] / 2, found[1] + found[3] / 2
             if x <= cx <= x + w and y <= cy <= y + h:
                 ratios.append((math.log(w / found[2]), math.log(h / found[3])))
@@ -230,12 +255,12 @@ class TSiamTPNTracker:
                 len(ratios),
                 len(_CALIBRATION_CROPS),
             )
-            return (1.0, 1.0)
+            return (1.0, 1.0), float(np.median(scores))
         median = np.median(np.asarray(ratios), axis=0) * cal.strength
         limit = math.log(cal.max_gain)
         gw, gh = (math.exp(float(np.clip(m, -limit, limit))) for m in median)
         log.debug("size calibration: width ×%.2f, height ×%.2f from %d crops", gw, gh, len(ratios))
-        return (gw, gh)
+        return (gw, gh), float(np.median(scores))
 
     def _update_due(self, frame_index: int, conf: float) -> bool:
         u = self.config.update
