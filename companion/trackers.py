@@ -78,8 +78,7 @@ class OracleTracker:
         self._last: Box | None = None
         self._index = 0
         self.name = f"oracle (simulator ground truth, noise {noise_px:g} px, dropout {dropout:g})"
-
-    selection_score: float | None = None  # the simulator's truth needs no recognising
+        self.selection_score: float | None = None  # the simulator's truth needs no recognising
 
     def initialize(self, frame: Frame, box: Box) -> None:
         self._last = box

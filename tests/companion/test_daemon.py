@@ -112,7 +112,9 @@ def test_refused_mode_switch_gives_up_instead_of_fighting(tmp_path) -> None:
 class UnsureTracker(OracleTracker):
     """The oracle, reporting that it hardly sees the selected target (a network's weak selection)."""
 
-    selection_score = 0.01
+    def __init__(self) -> None:
+        super().__init__()
+        self.selection_score = 0.01
 
 
 def test_selection_score_reaches_the_state_log_and_the_status(tmp_path) -> None:

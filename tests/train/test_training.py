@@ -386,6 +386,11 @@ def test_init_from_shipped_safetensors(tmp_path):
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-2) for k in a)
 
 
+def test_augment_probabilities_are_validated(tmp_path):
+    with pytest.raises(TrainConfigError, match="augment"):
+        train_config_from_dict(_config(tmp_path, augment={"channel_shuffle_prob": 1.5}))
+
+
 def test_permute_channels_moves_colours_exactly():
     rgb = np.zeros((1, 3, 2, 2), dtype=np.float32)
     rgb[0, 0] = 1.0  # pure red

@@ -187,6 +187,19 @@ class TrainConfig:
             ("data.searches_per_template", self.data.searches_per_template >= 1, "≥ 1"),
             ("data.distractor_prob", 0.0 <= self.data.distractor_prob < 1.0, "in [0, 1)"),
             (
+                "augment.*_prob",
+                all(
+                    0.0 <= v <= 1.0
+                    for v in (
+                        self.augment.gray_prob,
+                        self.augment.frame_flip_prob,
+                        self.augment.crop_flip_prob,
+                        self.augment.channel_shuffle_prob,
+                    )
+                ),
+                "in [0, 1]",
+            ),
+            (
                 "phases.batch_size",
                 all(p.batch_size % self.data.searches_per_template == 0 for p in self.phases),
                 "a multiple of data.searches_per_template",
