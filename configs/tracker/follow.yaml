@@ -5,9 +5,9 @@ base: default
 # pixel scale the network was trained at (64 px per target side), with less context around it, and
 # the network runs in ~0.65× the time (daemon capture-to-setpoint p95 median 47 ms on 2 cores, vs
 # 68 for `follow-wide`). Box extents are rescaled for the narrower crop (tracker.runtime.tracker).
-# With the shipped tsiamtpn-mnv2-local-v2 weights and the window and health settings below, against
-# `follow-wide` (the crops it was trained on): dev clips 50.7 vs 40.5 AUC one-pass (TRE 57.4 vs
-# 52.2), held-out training sequences 49.4 vs 42.0 TRE AUC (BENCHMARKS.md).
+# With the shipped tsiamtpn-mnv2-local-v2 weights and the settings below, against `follow-wide`
+# (the crops it was trained on; both with the size calibration): dev clips 52.4 vs 42.0 AUC
+# one-pass (TRE 58.6 vs 53.6), held-out training sequences 53.1 vs 44.7 TRE AUC (BENCHMARKS.md).
 network:
   template_size: 80
   search_size: 256
