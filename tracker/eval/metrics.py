@@ -104,9 +104,10 @@ class SequenceScores:
 ON_TARGET_IOU = 0.3
 
 
-def size_bias(pred: np.ndarray, gt: np.ndarray) -> float:
-    """Median log area ratio of predicted to true boxes on the frames with IoU > ON_TARGET_IOU."""
-    on = iou(pred, gt) > ON_TARGET_IOU
+def size_bias(pred: np.ndarray, gt: np.ndarray, ious: np.ndarray | None = None) -> float:
+    """Median log area ratio of predicted to true boxes on the frames with IoU > ON_TARGET_IOU
+    (``ious``: their IoUs when already computed)."""
+    on = (iou(pred, gt) if ious is None else ious) > ON_TARGET_IOU
     if not on.any():
         return float("nan")
     return float(np.median(np.log((pred[on, 2] * pred[on, 3]) / (gt[on, 2] * gt[on, 3]))))
@@ -133,7 +134,7 @@ def score_sequence(name: str, pred: np.ndarray, gt: np.ndarray) -> SequenceScore
         precision_curve=(err[None, :] <= CENTER_THRESHOLDS_PX[:, None]).mean(axis=1),
         norm_precision_curve=(nerr[None, :] <= NORM_THRESHOLDS[:, None]).mean(axis=1),
         mean_iou=float(ious.mean()),
-        size_bias=size_bias(p, g),
+        size_bias=size_bias(p, g, ious),
     )
 
 

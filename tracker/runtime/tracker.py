@@ -149,7 +149,7 @@ class TSiamTPNTracker:
         b = _check_box(box, frame.shape[1], frame.shape[0])
         static = self._template(frame, b)
         dynamic = tuple(static for _ in range(self.backend.num_templates - 1))
-        gain, score = self._size_gain(frame, b, [static.feat] * self.backend.num_templates)
+        gain, score = self._calibrate(frame, b, [static.feat] * self.backend.num_templates)
         # The state starts at the given box, as without calibration: the search follows exactly the
         # same path, and only the reported boxes are scaled.
         self._state = _State(
@@ -226,7 +226,7 @@ class TSiamTPNTracker:
             st = dataclasses.replace(st, box=st.anchor or box, lost_frames=0, scan_cursor=0)
         return dataclasses.replace(st, health=health), cand.confidence
 
-    def _size_gain(
+    def _calibrate(
         self, frame: np.ndarray, box: BoxT, feats: list[Feature]
     ) -> tuple[tuple[float, float], float | None]:
         """Width and height gains that turn the network's boxes of the first frame into the given
@@ -239,8 +239,7 @@ class TSiamTPNTracker:
         x, y, w, h = box
         ratios, scores = [], []
         for dx, dy, s in _CALIBRATION_CROPS:
-            cw, ch = w * s, h * s
-            around = (x + w / 2 + dx * w - cw / 2, y + h / 2 + dy * h - ch / 2, cw, ch)
+            around = _scaled((x + dx * w, y + dy * h, w, h), (s, s))
             cand = self._search(
                 frame, around, self.config.crops.search_factor, feats, self.config.hanning_factor
             )
