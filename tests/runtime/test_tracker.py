@@ -332,6 +332,25 @@ def test_size_calibration_is_skipped_when_the_network_misses_the_target() -> Non
     assert tracker._state is not None and tracker._state.size_gain == (1.0, 1.0)
 
 
+def test_size_calibration_leaves_out_extents_cut_by_the_frame_edge() -> None:
+    # A target at the left edge whose network box (80 px wide about its centre) the frame's edge
+    # cuts to 62 px: that width measures the edge, so the width keeps gain 1; the height, inside
+    # the frame, is calibrated as usual (32 → 40 px).
+    wide = (0.3, 0.42, 0.7, 0.58)
+    backend = ScriptedBackend()
+    backend.default = Peak(score=0.9, xyxy=wide)
+    cfg = with_overrides(
+        TrackerConfig(), {"smoothing": {"enabled": False}, "size_calibration": {"enabled": True}}
+    )
+    tracker = TSiamTPNTracker(backend, cfg)
+    tracker.initialize(frame(), (2.0, 80.0, 40.0, 40.0))
+    assert tracker._state is not None
+    assert tracker._state.size_gain == pytest.approx((1.0, 1.25))
+    # A given box the edge cuts: its width is the edge's too.
+    tracker.initialize(frame(), (-10.0, 80.0, 40.0, 40.0))
+    assert tracker._state.size_gain[0] == 1.0
+
+
 def test_size_calibration_costs_no_network_run_when_off() -> None:
     _, backend = make()
     assert backend.searches == []  # initialize encodes the template only

@@ -124,7 +124,8 @@ class SizeCalibrationConfig:
     convention (tight or loose, a rider with or without the bike) replaces the one the network
     learnt from its training annotations. Only the reported boxes change: the search state stays
     in the network's convention, so the track follows the same path as without calibration.
-    Skipped (gains 1) unless most first-frame crops box the target.
+    Skipped (gains 1) unless most first-frame crops box the target; a width or height that the
+    frame's edge cuts (the given box's, or the network's in most crops) keeps gain 1.
     """
 
     enabled: bool = False

@@ -237,7 +237,12 @@ class TSiamTPNTracker:
         if not cal.enabled:
             return (1.0, 1.0), None
         x, y, w, h = box
-        ratios, scores = [], []
+        fh, fw = frame.shape[:2]
+        given_inside = _inside_frame(box, fw, fh)
+        # Log ratios per axis; an extent cut by the frame's edge (the given box's or the network's,
+        # which is clipped) measures the edge, not the box convention, and is left out.
+        ratios: tuple[list[float], list[float]] = ([], [])
+        boxed, scores = 0, []
         for dx, dy, s in _CALIBRATION_CROPS:
             around = _scaled((x + dx * w, y + dy * h, w, h), (s, s))
             cand = self._search(
@@ -246,20 +251,29 @@ class TSiamTPNTracker:
             found = cand.box
             scores.append(cand.confidence)
             cx, cy = found[0] + found[2] / 2, found[1] + found[3] / 2
-            if x <= cx <= x + w and y <= cy <= y + h:
-                ratios.append((math.log(w / found[2]), math.log(h / found[3])))
-        if len(ratios) * 2 <= len(_CALIBRATION_CROPS):
+            if not (x <= cx <= x + w and y <= cy <= y + h):
+                continue
+            boxed += 1
+            for axis, (given, net) in enumerate(((w, found[2]), (h, found[3]))):
+                if given_inside[axis] and _inside_frame(found, fw, fh)[axis]:
+                    ratios[axis].append(math.log(given / net))
+        score = float(np.median(scores))
+        if boxed * 2 <= len(_CALIBRATION_CROPS):
             log.info(
                 "size calibration skipped: the network boxed the target in %d of %d crops",
-                len(ratios),
+                boxed,
                 len(_CALIBRATION_CROPS),
             )
-            return (1.0, 1.0), float(np.median(scores))
-        median = np.median(np.asarray(ratios), axis=0) * cal.strength
+            return (1.0, 1.0), score
         limit = math.log(cal.max_gain)
-        gw, gh = (math.exp(float(np.clip(m, -limit, limit))) for m in median)
-        log.debug("size calibration: width ×%.2f, height ×%.2f from %d crops", gw, gh, len(ratios))
-        return (gw, gh), float(np.median(scores))
+        gw, gh = (
+            math.exp(float(np.clip(np.median(r) * cal.strength, -limit, limit)))
+            if len(r) * 2 > len(_CALIBRATION_CROPS)
+            else 1.0
+            for r in ratios
+        )
+        log.debug("size calibration: width ×%.2f, height ×%.2f from %d crops", gw, gh, boxed)
+        return (gw, gh), score
 
     def _update_due(self, frame_index: int, conf: float) -> bool:
         u = self.config.update
@@ -380,6 +394,12 @@ def _scaled(box: BoxT, gain: tuple[float, float]) -> BoxT:
     x, y, w, h = box
     gw, gh = w * gain[0], h * gain[1]
     return (x + (w - gw) / 2, y + (h - gh) / 2, gw, gh)
+
+
+def _inside_frame(box: BoxT, width: int, height: int) -> tuple[bool, bool]:
+    """Whether ``box``'s horizontal and vertical extents lie inside the frame, uncut by its edges."""
+    x, y, w, h = box
+    return (x > 0.0 and x + w < width, y > 0.0 and y + h < height)
 
 
 def _blend(new: BoxT, prev: BoxT, alpha: float) -> BoxT:
