@@ -35,6 +35,13 @@ size_calibration:             # beyond the paper: reported boxes × given / netw
   enabled: false
   strength: 1.0               # exponent on the gain (0 = no effect)
   max_gain: 1.5               # per axis, either way
+classifier_fit:               # beyond the paper: the final classification layer refitted to the first frame
+  enabled: false
+  max_selection_score: null   # refit only targets scoring below this at selection (needs size_calibration); null = all
+  steps: 50                   # Adam steps of the logistic regression
+  learning_rate: 0.01
+  l2: 0.01                    # pull toward the trained weights
+  away_crops: 4               # first-frame crops 2.5 target sizes off the target (background only)
 network:                      # crop resolutions fed to the network
   template_size: null         # null: the model's own (80); set both or neither, multiples of 16
   search_size: null           # null: the model's own (320); per-frame cost grows with its square

@@ -117,13 +117,16 @@ def test_onnx_graphs_agree_with_torch(tmp_path):
     x = torch.randn(1, 3, 320, 320)
     with torch.no_grad():
         feats = [model.encode_template(z) for z in zs]
-        cls, ltrb = model.track(x, feats)
+        cls, ltrb, hidden = model.track_with_hidden(x, feats)
+        plain_cls, _ = model.track(x, feats)
+    np.testing.assert_array_equal(plain_cls.numpy(), cls.numpy())  # the same path, one more output
     tsess = ort.InferenceSession(str(tpath), providers=["CPUExecutionProvider"])
     fsess = ort.InferenceSession(str(fpath), providers=["CPUExecutionProvider"])
     ofeats = [tsess.run(None, {"z": z.numpy()})[0] for z in zs]
     for a, b in zip(ofeats, feats):
         np.testing.assert_allclose(a, b.numpy(), atol=1e-4)
     feed = {"x": x.numpy(), **{f"template_{i}": f for i, f in enumerate(ofeats)}}
-    ocls, oltrb = fsess.run(None, feed)
+    ocls, oltrb, ohidden = fsess.run(["cls", "ltrb", "cls_hidden"], feed)
     np.testing.assert_allclose(ocls, cls.numpy(), atol=1e-4)
     np.testing.assert_allclose(oltrb, ltrb.numpy(), atol=1e-4)
+    np.testing.assert_allclose(ohidden, hidden.numpy(), atol=1e-4)

@@ -29,8 +29,11 @@ class ScriptedBackend(InferenceBackend):
 
     name = "scripted"
 
-    def __init__(self, num_templates: int = 5, n: int = 20) -> None:
+    def __init__(
+        self, num_templates: int = 5, n: int = 20, classifier: tuple[np.ndarray, float] | None = None
+    ) -> None:
         self.num_templates = num_templates
+        self._classifier = classifier
         self.template_size = 80
         self.search_size = 16 * n
         self._n = n
@@ -61,3 +64,19 @@ class ScriptedBackend(InferenceBackend):
 
     def push(self, *peaks: Peak) -> None:
         self.queue.extend(peaks)
+
+    def classifier(self) -> tuple[np.ndarray, float] | None:
+        return self._classifier
+
+    def track_features(
+        self, search_norm: np.ndarray, feats: Sequence[int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """With ``classifier`` given: hidden features (N, 2), channel 0 marking the grid points
+        that score above the floor (the peak), channel 1 constant 1."""
+        if self._classifier is None:
+            raise NotImplementedError("no classifier features")
+        score, ltrb = self.track(search_norm, feats)
+        hidden = np.stack(
+            [(score > score.min()).astype(np.float32), np.ones_like(score, dtype=np.float32)], 1
+        )
+        return score, ltrb, hidden

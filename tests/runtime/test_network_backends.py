@@ -70,6 +70,32 @@ def test_backend_agrees_with_eager_fp32(backends: dict[str, InferenceBackend], n
     assert np.abs(ltrb - ref_ltrb).max() <= TOLERANCE[name]
 
 
+@pytest.mark.parametrize("name", ["torch", "onnx", "onnx-int8", "torch-bf16"])
+def test_hidden_features_and_final_layer_reproduce_the_score(
+    backends: dict[str, InferenceBackend], name: str
+) -> None:
+    # What the classifier fit relies on: the backend's final layer over its hidden features is
+    # the network's own score, and track_features answers as track does.
+    crops, search = inputs(3)
+    backend = backends[name]
+    feats = [backend.encode_template(c) for c in crops]
+    classifier = backend.classifier()
+    assert classifier is not None and classifier[0].shape == (96,)
+    score, ltrb, hidden = backend.track_features(search, feats)
+    assert hidden.shape == (400, 96) and hidden.dtype == np.float32
+    plain_score, plain_ltrb = backend.track(search, feats)
+    np.testing.assert_allclose(score, plain_score, atol=1e-6)
+    np.testing.assert_allclose(ltrb, plain_ltrb, atol=1e-6)
+    logits = hidden.astype(np.float64) @ classifier[0] + classifier[1]
+    rebuilt = 1.0 / (1.0 + np.exp(-logits))
+    assert np.abs(rebuilt - score).max() <= (2e-2 if name == "torch-bf16" else 1e-4)
+
+
+def test_softmax_heads_and_the_pixel_backend_expose_no_classifier() -> None:
+    assert make_backend("torch", informative("siamtpn.yaml"), 1).classifier() is None
+    assert make_backend("pixel", None).classifier() is None
+
+
 def test_template_slots_matter_and_are_wired_in_order(backends: dict[str, InferenceBackend]) -> None:
     crops, search = inputs(2)
     ref, onnx = backends["torch"], backends["onnx"]
@@ -104,6 +130,20 @@ def test_tracker_runs_end_to_end_on_the_network(backends: dict[str, InferenceBac
         b = r.box
         assert all(math.isfinite(v) for v in b.as_tuple())
         assert b.x >= 0.0 and b.x + b.w <= 320.0 + 1e-9 and b.y >= 0.0 and b.y + b.h <= 240.0 + 1e-9
+
+
+@pytest.mark.parametrize("name", ["torch", "onnx-int8"])
+def test_classifier_fit_on_the_network(backends: dict[str, InferenceBackend], name: str) -> None:
+    scene = Scene(width=320, height=240, size_px=36, path=lambda i: (100.0 + 4 * i, 90.0), seed=1)
+    cfg = with_overrides(load_tracker_config("follow"), {"classifier_fit": {"max_selection_score": 1.0}})
+    tracker = TSiamTPNTracker(backends[name], cfg)
+    tracker.initialize(scene.frame(0), scene.box(0))
+    assert tracker._state is not None and tracker._state.classifier is not None
+    weights, bias = tracker._state.classifier
+    assert weights.shape == (96,) and np.isfinite(weights).all() and math.isfinite(bias)
+    for i in range(1, 4):
+        r = tracker.track(scene.frame(i))
+        assert 0.0 <= r.confidence <= 1.0 and all(math.isfinite(v) for v in r.box.as_tuple())
 
 
 def test_siamtpn_network_with_its_preset() -> None:

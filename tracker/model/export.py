@@ -26,8 +26,8 @@ class _FrameGraph(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, x: Tensor, *templates: Tensor) -> tuple[Tensor, Tensor]:
-        return self.model.track(x, list(templates))
+    def forward(self, x: Tensor, *templates: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        return self.model.track_with_hidden(x, list(templates))
 
 
 def template_input_names(model: TSiamTPN) -> list[str]:
@@ -36,7 +36,7 @@ def template_input_names(model: TSiamTPN) -> list[str]:
 
 def export_onnx(model: TSiamTPN, out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``template.onnx`` (z (1,3,Tz,Tz) → feat) and ``frame.onnx`` (x, template_0..N-1 →
-    cls, ltrb) for batch 1; returns their paths."""
+    cls, ltrb, cls_hidden) for batch 1; returns their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
@@ -53,6 +53,6 @@ def export_onnx(model: TSiamTPN, out_dir: str | Path) -> tuple[Path, Path]:
     )  # fmt: skip
     torch.onnx.export(
         _FrameGraph(model).eval(), (x, *feats), str(fpath), input_names=["x", *template_input_names(model)],
-        output_names=["cls", "ltrb"], opset_version=OPSET, dynamo=False,
+        output_names=["cls", "ltrb", "cls_hidden"], opset_version=OPSET, dynamo=False,
     )  # fmt: skip
     return tpath, fpath

@@ -29,3 +29,9 @@ class ConvHead(nn.Module):
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         return self.cls(x), F.relu(self.box(x))
+
+    def forward_with_hidden(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """As :meth:`forward`, plus the classification tower's last hidden map (B, hidden, S, S),
+        which its final 1×1 convolution turns into the logits: a tracker can refit that layer."""
+        hidden = self.cls[:-1](x)
+        return self.cls[-1](hidden), F.relu(self.box(x)), hidden

@@ -44,6 +44,10 @@ class TSiamTPN(nn.Module):
         cls, ltrb = self.head(fused)
         return cls, ltrb
 
+    def track_with_hidden(self, x: Tensor, templates: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """As :meth:`track`, plus the head's hidden classification map (B, hidden, 20, 20)."""
+        return self.head.forward_with_hidden(self.fusion(self.features(x), templates))
+
     def forward(self, templates: Tensor, search: Tensor) -> tuple[Tensor, Tensor]:
         """Training forward: templates (B, T, 3, 80, 80), search (B, 3, 320, 320) → (cls, ltrb)."""
         b, t = templates.shape[:2]

@@ -51,6 +51,19 @@ class InferenceBackend(abc.ABC):
         ``feats`` is in slot order [static, dyn_1 (oldest) .. dyn_M (newest)].
         """
 
+    def classifier(self) -> tuple[np.ndarray, float] | None:
+        """The network's final classification layer over :meth:`track_features`' hidden features:
+        weights (C,) and bias of the sigmoid logit; ``None`` where the backend cannot expose it
+        (no hidden features, or a 2-way softmax head)."""
+        return None
+
+    def track_features(
+        self, search_norm: np.ndarray, feats: Sequence[Feature]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`track`, plus the hidden features (N, C) the final classification layer reads,
+        one row per grid point; only where :meth:`classifier` is not ``None``."""
+        raise NotImplementedError(f"backend {self.name} has no classifier features")
+
     def check_template(self, crop_norm: np.ndarray) -> None:
         _check_input(crop_norm, self.template_size, "template")
 
@@ -88,6 +101,24 @@ def ltrb_rows(ltrb_map: np.ndarray) -> np.ndarray:
     if arr.ndim != 4 or arr.shape[:2] != (1, 4):
         raise ValueError(f"box map must be (1, 4, n, n), got {arr.shape}")
     return arr[0].reshape(4, -1).T
+
+
+def hidden_rows(hidden_map: np.ndarray) -> np.ndarray:
+    """Hidden classification map (1, C, n, n) → (n·n, C) float32 rows in row-major grid order."""
+    arr = np.asarray(hidden_map, dtype=np.float32)
+    if arr.ndim != 4 or arr.shape[0] != 1:
+        raise ValueError(f"hidden map must be (1, C, n, n), got {arr.shape}")
+    return np.ascontiguousarray(arr[0].reshape(arr.shape[1], -1).T)
+
+
+def final_classifier(model: Any) -> tuple[np.ndarray, float] | None:
+    """A ``tracker.model`` network's final classification layer as (weights (C,), bias), or
+    ``None`` for a 2-way softmax head."""
+    final = model.head.cls[-1]
+    if final.out_channels != 1:
+        return None
+    w = final.weight.detach().float().cpu().numpy().reshape(-1)
+    return w.astype(np.float64), float(final.bias.detach().float().cpu().item())
 
 
 def cpu_has_bf16() -> bool:

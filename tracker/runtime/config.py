@@ -134,6 +134,28 @@ class SizeCalibrationConfig:
 
 
 @dataclass(frozen=True)
+class ClassifierFitConfig:
+    """First-frame classifier fit, beyond the paper (off in the benchmark presets).
+
+    At ``initialize`` the network's final classification layer is refitted to the selected target
+    (``tracker.runtime.classifier_fit``): logistic regression on its hidden features in the size
+    calibration's 7 first-frame crops plus ``away_crops`` crops shifted 2.5 target sizes off it,
+    ``steps`` Adam steps at ``learning_rate`` from the trained weights, ``l2`` the pull back to
+    them. The refitted layer scores every later frame of that target. With
+    ``max_selection_score`` set, only a target whose selection score is below it is refitted
+    (needs ``size_calibration``, which measures that score); ``null``: every target. Needs a
+    backend that exposes the head's hidden features (torch, onnx); elsewhere it is skipped.
+    """
+
+    enabled: bool = False
+    max_selection_score: float | None = None
+    steps: int = 50
+    learning_rate: float = 0.01
+    l2: float = 0.01
+    away_crops: int = 4
+
+
+@dataclass(frozen=True)
 class NetworkInputConfig:
     """Crop resolutions fed to the network; ``None`` keeps the model's own (80 / 320 px).
 
@@ -168,11 +190,13 @@ class TrackerConfig:
     health: HealthConfig = field(default_factory=HealthConfig)
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     size_calibration: SizeCalibrationConfig = field(default_factory=SizeCalibrationConfig)
+    classifier_fit: ClassifierFitConfig = field(default_factory=ClassifierFitConfig)
     network: NetworkInputConfig = field(default_factory=NetworkInputConfig)
 
     def __post_init__(self) -> None:
         rec = self.recovery
         net = self.network
+        fit = self.classifier_fit
         checks = [
             ("hanning_factor", 0.0 <= self.hanning_factor <= 1.0, "in [0, 1]"),
             ("shape_penalty", 0.0 <= self.shape_penalty <= 10.0, "in [0, 10]"),
@@ -203,6 +227,16 @@ class TrackerConfig:
             ("recovery.scan_overlap", 0.0 <= rec.scan_overlap < 1.0, "in [0, 1)"),
             ("size_calibration.strength", 0.0 <= self.size_calibration.strength <= 1.0, "in [0, 1]"),
             ("size_calibration.max_gain", 1.0 <= self.size_calibration.max_gain <= 4.0, "in [1, 4]"),
+            ("classifier_fit.steps", 1 <= fit.steps <= 1000, "in [1, 1000]"),
+            ("classifier_fit.learning_rate", 0.0 < fit.learning_rate <= 1.0, "in (0, 1]"),
+            ("classifier_fit.l2", fit.l2 >= 0.0, "≥ 0"),
+            ("classifier_fit.away_crops", 0 <= fit.away_crops <= 4, "in [0, 4]"),
+            (
+                "classifier_fit.max_selection_score",
+                fit.max_selection_score is None
+                or (0.0 <= fit.max_selection_score <= 1.0 and self.size_calibration.enabled),
+                "null, or in [0, 1] with size_calibration.enabled (which measures the score)",
+            ),
             (
                 "network",
                 (net.template_size is None) == (net.search_size is None),

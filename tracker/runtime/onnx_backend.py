@@ -26,7 +26,13 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from tracker.runtime.backend import InferenceBackend, foreground_probability, ltrb_rows
+from tracker.runtime.backend import (
+    InferenceBackend,
+    final_classifier,
+    foreground_probability,
+    hidden_rows,
+    ltrb_rows,
+)
 from tracker.runtime.onnx_rewrite import (
     bottleneck_conv_as_matmul,
     fold_static_shapes,
@@ -39,7 +45,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CACHE = Path(os.environ.get("TSIAMTPN_CACHE", Path.home() / ".cache" / "tsiamtpn")) / "onnx"
 # Part of the cache key: bump it whenever the export or rewrite pipeline changes its output.
-GRAPH_VERSION = 5
+GRAPH_VERSION = 6
 
 
 def model_key(model: Any) -> str:
@@ -181,6 +187,7 @@ class OnnxBackend(InferenceBackend):
             )
         self._template_name = self._template.get_inputs()[0].name
         self.frame_graph = fpath
+        self._classifier = final_classifier(model)
 
     def encode_template(self, crop_norm: np.ndarray) -> np.ndarray:
         self.check_template(crop_norm)
@@ -190,5 +197,16 @@ class OnnxBackend(InferenceBackend):
     def track(self, search_norm: np.ndarray, feats: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         self.check_search(search_norm, feats)
         inputs = {self._search_name: search_norm[None], **dict(zip(self._feat_names, feats))}
-        cls, ltrb = self._frame.run(None, inputs)
+        cls, ltrb = self._frame.run(["cls", "ltrb"], inputs)
         return foreground_probability(cls), ltrb_rows(ltrb)
+
+    def classifier(self) -> tuple[np.ndarray, float] | None:
+        return self._classifier
+
+    def track_features(
+        self, search_norm: np.ndarray, feats: Sequence[np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self.check_search(search_norm, feats)
+        inputs = {self._search_name: search_norm[None], **dict(zip(self._feat_names, feats))}
+        cls, ltrb, hidden = self._frame.run(["cls", "ltrb", "cls_hidden"], inputs)
+        return foreground_probability(cls), ltrb_rows(ltrb), hidden_rows(hidden)

@@ -15,7 +15,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from tracker.runtime.backend import InferenceBackend, cpu_has_bf16, foreground_probability, ltrb_rows
+from tracker.runtime.backend import (
+    InferenceBackend,
+    cpu_has_bf16,
+    final_classifier,
+    foreground_probability,
+    hidden_rows,
+    ltrb_rows,
+)
 
 log = logging.getLogger(__name__)
 
@@ -50,8 +57,9 @@ class TorchBackend(InferenceBackend):
         self._format = torch.channels_last if channels_last else torch.contiguous_format
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        track: Callable[..., Any] = self.model.track  # type: ignore[assignment]
+        track: Callable[..., Any] = self.model.track_with_hidden  # type: ignore[assignment]
         self._track = torch.compile(track, dynamic=False) if compile else track
+        self._classifier = final_classifier(self.model)
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
         if self.precision == "bf16":
@@ -69,6 +77,17 @@ class TorchBackend(InferenceBackend):
 
     def track(self, search_norm: np.ndarray, feats: Sequence[torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
         self.check_search(search_norm, feats)
+        score, ltrb, _ = self.track_features(search_norm, feats)
+        return score, ltrb
+
+    def classifier(self) -> tuple[np.ndarray, float] | None:
+        return self._classifier
+
+    def track_features(
+        self, search_norm: np.ndarray, feats: Sequence[torch.Tensor]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self.check_search(search_norm, feats)
         with torch.inference_mode(), self._autocast():
-            cls, ltrb = self._track(self._tensor(search_norm), list(feats))
-        return foreground_probability(cls.float().numpy()), ltrb_rows(ltrb.float().numpy())
+            cls, ltrb, hidden = self._track(self._tensor(search_norm), list(feats))
+        score = foreground_probability(cls.float().numpy())
+        return score, ltrb_rows(ltrb.float().numpy()), hidden_rows(hidden.float().numpy())

@@ -7,7 +7,9 @@ clips it, then smooths (Alg. 1), corrects (Alg. 2) and updates the dynamic templ
 config says. With ``recovery.enabled`` a run of low-confidence frames turns the state to ``lost``:
 the dynamic templates are frozen and the search widens until the target is found again. With
 ``size_calibration.enabled`` the reported boxes are scaled to the convention of the operator's box,
-measured at ``initialize``; the search itself is unchanged.
+measured at ``initialize``; the search itself is unchanged. With ``classifier_fit.enabled`` a target
+the network hardly sees gets the head's final classification layer refitted to its first frame
+(``tracker.runtime.classifier_fit``), and that layer scores its every later search.
 
 Every call validates its input before touching any state, so a rejected call (``ValueError``)
 leaves the tracker exactly as it was; the whole per-frame state is one frozen record swapped in at
@@ -26,6 +28,7 @@ import numpy as np
 
 from tracker.model.decode import grid_centers, hanning_window
 from tracker.runtime.backend import Feature, InferenceBackend
+from tracker.runtime.classifier_fit import fit_classifier, grid_labels, sigmoid
 from tracker.runtime.config import TrackerConfig
 from tracker.runtime.crops import clip_box, crop_image, crop_window, map_back, normalize
 from tracker.types import Box, TrackResult, TrackState
@@ -46,6 +49,10 @@ _CALIBRATION_CROPS = (
     (0.0, 0.0, 0.8),
     (0.0, 0.0, 1.25),
 )
+# The classifier fit's background-only crops: centre shifts in target widths / heights.
+_AWAY_CROPS = ((-2.5, 0.0), (2.5, 0.0), (0.0, -2.5), (0.0, 2.5))
+
+Classifier = tuple[np.ndarray, float]  # a final classification layer: weights (C,), bias
 
 
 @dataclass(frozen=True)
@@ -82,6 +89,7 @@ class _State:
     size_gain: tuple[float, float] = (1.0, 1.0)
     selection_score: float | None = None  # median network score in the first-frame crops
     reported: BoxT | None = None  # the box last returned by track(), in the operator's convention
+    classifier: Classifier | None = None  # the first-frame fit's layer; None: the network's own
 
 
 @dataclass(frozen=True)
@@ -149,7 +157,8 @@ class TSiamTPNTracker:
         b = _check_box(box, frame.shape[1], frame.shape[0])
         static = self._template(frame, b)
         dynamic = tuple(static for _ in range(self.backend.num_templates - 1))
-        gain, score = self._calibrate(frame, b, [static.feat] * self.backend.num_templates)
+        feats = [static.feat] * self.backend.num_templates
+        gain, score = self._calibrate(frame, b, feats)
         # The state starts at the given box, as without calibration: the search follows exactly the
         # same path, and only the reported boxes are scaled.
         self._state = _State(
@@ -160,12 +169,14 @@ class TSiamTPNTracker:
             anchor=b,
             size_gain=gain,
             selection_score=score,
+            classifier=self._fit_classifier(frame, b, feats, score),
         )
         if score is not None and score < self.config.health.weak_selection_score:
             log.warning(
                 "weak selection: the network scores the target %.2f in its own frame; tracking it is"
-                " likely to fail (select a larger box around it, or another target)",
+                " likely to fail%s (select a larger box around it, or another target)",
                 score,
+                ", even with its classifier refitted" if self._state.classifier is not None else "",
             )
 
     def track(self, frame: np.ndarray) -> TrackResult:
@@ -189,7 +200,7 @@ class TSiamTPNTracker:
     def _step(self, frame: np.ndarray, st: _State) -> tuple[_State, float]:
         cfg = self.config
         feats = [st.static.feat, *(s.feat for s in st.dynamic)]
-        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor)
+        cand = self._search(frame, st.box, cfg.crops.search_factor, feats, cfg.hanning_factor, st.classifier)
         prev = st.box
         box = cand.box
         if cfg.smoothing.enabled:
@@ -275,6 +286,50 @@ class TSiamTPNTracker:
         log.debug("size calibration: width ×%.2f, height ×%.2f from %d crops", gw, gh, boxed)
         return (gw, gh), score
 
+    def _fit_classifier(
+        self, frame: np.ndarray, box: BoxT, feats: list[Feature], selection_score: float | None
+    ) -> Classifier | None:
+        """The final classification layer refitted to this target (``classifier_fit``), or
+        ``None`` to keep the network's own: fit off, a target the network already sees (selection
+        score at or above ``max_selection_score``), or a backend without hidden features."""
+        fit = self.config.classifier_fit
+        if not fit.enabled:
+            return None
+        if fit.max_selection_score is not None and (
+            selection_score is None or selection_score >= fit.max_selection_score
+        ):
+            return None
+        initial = self.backend.classifier()
+        if initial is None:
+            log.info("classifier fit skipped: backend %s exposes no classifier features", self.backend.name)
+            return None
+        x, y, w, h = box
+        views = [*_CALIBRATION_CROPS, *((dx, dy, 1.0) for dx, dy in _AWAY_CROPS[: fit.away_crops])]
+        n = self.backend.search_size // 16
+        rows, labels = [], []
+        for dx, dy, s in views:
+            around = _scaled((x + dx * w, y + dy * h, w, h), (s, s))
+            crop, win = crop_image(frame, around, self.config.crops.search_factor, self.backend.search_size)
+            _, _, hidden = self.backend.track_features(normalize(crop), feats)
+            # The crop's top-left corner in the image, as map_back places it.
+            ox = around[0] + around[2] / 2 - win.size / 2
+            oy = around[1] + around[3] / 2 - win.size / 2
+            x1, y1, x2, y2 = (v / win.size for v in (x - ox, y - oy, x + w - ox, y + h - oy))
+            rows.append(hidden)
+            labels.append(grid_labels((x1, y1, x2, y2), n))
+        if not all(np.isfinite(r).all() for r in rows):
+            log.warning("classifier fit skipped: backend %s returned non-finite features", self.backend.name)
+            return None
+        weights, bias = fit_classifier(
+            np.concatenate(rows), np.concatenate(labels), initial, fit.steps, fit.learning_rate, fit.l2
+        )
+        log.info(
+            "classifier fitted to the target (selection score %s): %d crops",
+            "n/a" if selection_score is None else f"{selection_score:.3f}",
+            len(views),
+        )
+        return weights, bias
+
     def _update_due(self, frame_index: int, conf: float) -> bool:
         u = self.config.update
         return (
@@ -293,7 +348,9 @@ class TSiamTPNTracker:
         cursor = st.scan_cursor
         if stage < len(rec.widen_factors):
             feats = [st.static.feat, *(s.feat for s in st.dynamic)]
-            best = self._search(frame, anchor, rec.widen_factors[stage], feats, self.config.hanning_factor)
+            best = self._search(
+                frame, anchor, rec.widen_factors[stage], feats, self.config.hanning_factor, st.classifier
+            )
         else:
             static_only = [st.static.feat] * self.backend.num_templates
             tiles = self._scan_tiles(frame, anchor)
@@ -302,7 +359,9 @@ class TSiamTPNTracker:
                 centre = tiles[(cursor + k) % len(tiles)]
                 tile_box = (centre[0] - anchor[2] / 2, centre[1] - anchor[3] / 2, anchor[2], anchor[3])
                 # Position in a tile says nothing about the target, so no window prior here.
-                cand = self._search(frame, tile_box, self.config.crops.search_factor, static_only, 0.0)
+                cand = self._search(
+                    frame, tile_box, self.config.crops.search_factor, static_only, 0.0, st.classifier
+                )
                 if cand.confidence > best.confidence:
                     best = cand
             cursor = (cursor + rec.scan_tiles_per_frame) % len(tiles)
@@ -343,11 +402,22 @@ class TSiamTPNTracker:
         return _Slot(crop=crop, feat=self.backend.encode_template(normalize(crop)))
 
     def _search(
-        self, frame: np.ndarray, around: BoxT, factor: float, feats: list[Feature], hanning: float
+        self,
+        frame: np.ndarray,
+        around: BoxT,
+        factor: float,
+        feats: list[Feature],
+        hanning: float,
+        classifier: Classifier | None = None,
     ) -> _Candidate:
-        """Run the network on the crop around ``around``; the best box in image pixels, clipped."""
+        """Run the network on the crop around ``around``; the best box in image pixels, clipped.
+        With ``classifier`` the scores are that layer's over the network's hidden features."""
         crop, win = crop_image(frame, around, factor, self.backend.search_size)
-        score, ltrb = self.backend.track(normalize(crop), feats)
+        if classifier is None:
+            score, ltrb = self.backend.track(normalize(crop), feats)
+        else:
+            _, ltrb, hidden = self.backend.track_features(normalize(crop), feats)
+            score = sigmoid(np.asarray(hidden, dtype=np.float64) @ classifier[0] + classifier[1])
         score = np.asarray(score, dtype=np.float64)
         ltrb = np.asarray(ltrb, dtype=np.float64)
         if self.trained_search_factor is not None:
