@@ -75,10 +75,14 @@ class TorchBackend(InferenceBackend):
             feat = self.model.encode_template(self._tensor(crop_norm))  # type: ignore[operator]
         return feat.float().contiguous()
 
-    def track(self, search_norm: np.ndarray, feats: Sequence[torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    def _run(self, search_norm: np.ndarray, feats: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
         self.check_search(search_norm, feats)
-        score, ltrb, _ = self.track_features(search_norm, feats)
-        return score, ltrb
+        with torch.inference_mode(), self._autocast():
+            return tuple(self._track(self._tensor(search_norm), list(feats)))
+
+    def track(self, search_norm: np.ndarray, feats: Sequence[torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+        cls, ltrb, _ = self._run(search_norm, feats)
+        return foreground_probability(cls.float().numpy()), ltrb_rows(ltrb.float().numpy())
 
     def classifier(self) -> tuple[np.ndarray, float] | None:
         return self._classifier
@@ -86,8 +90,6 @@ class TorchBackend(InferenceBackend):
     def track_features(
         self, search_norm: np.ndarray, feats: Sequence[torch.Tensor]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        self.check_search(search_norm, feats)
-        with torch.inference_mode(), self._autocast():
-            cls, ltrb, hidden = self._track(self._tensor(search_norm), list(feats))
+        cls, ltrb, hidden = self._run(search_norm, feats)
         score = foreground_probability(cls.float().numpy())
         return score, ltrb_rows(ltrb.float().numpy()), hidden_rows(hidden.float().numpy())
