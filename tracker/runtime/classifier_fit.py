@@ -6,7 +6,8 @@ probe). Its head ends in a 1×1 convolution over a hidden map (C channels per gr
 ``initialize`` the tracker collects that map on search crops of the first frame around the target
 and away from it, labels each grid point as the training does (inside the box, centerness > 0.01),
 and refits the layer's C weights and bias by logistic regression from the trained values, pulled
-back toward them by an L2 term. All numpy: the fit costs a few ms beside the crops' network runs.
+back toward them by an L2 term. All numpy: 400 steps over 11 crops take ~80 ms, beside the
+crops' network runs.
 """
 
 from __future__ import annotations
