@@ -47,7 +47,7 @@ size_calibration:
 # truck on a dark road, selection score 0.012; S0601, a white van among white vans, 0.004) go lost
 # within frames. For a target scoring below 0.05 at selection the head's final layer is refitted to
 # it (logistic regression on the first frame's crops around and away from it; 400 Adam steps;
-# initialize 0.53 s instead of 0.2 s); every other target keeps the network's own layer. Against
+# initialize 0.35 s instead of 0.2 s); every other target keeps the network's own layer. Against
 # without: dev clips one-pass 55.6 / 80.8 P@20 vs 52.4 / 74.2, TRE 61.0 vs 58.6; held-out TRE 56.7
 # vs 53.1. Refitting every target lost on the held-out sequences (45.9). The step count was chosen
 # on truck2 and S0601 themselves (BENCHMARKS.md "First-frame classifier fit").

@@ -108,6 +108,8 @@ def test_the_fit_is_skipped_where_it_cannot_or_need_not_run() -> None:
     # Below the limit it is fitted.
     blind = fitted({"max_selection_score": 0.05}, calibration=True)
     assert blind._state is not None and blind._state.classifier is not None
+    # The fit reuses the calibration's 7 crops and adds its 4 away crops.
+    assert isinstance(blind.backend, ScriptedBackend) and len(blind.backend.searches) == 11
 
 
 def test_max_selection_score_needs_the_calibration_that_measures_it() -> None:

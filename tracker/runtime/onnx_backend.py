@@ -194,10 +194,13 @@ class OnnxBackend(InferenceBackend):
         (feat,) = self._template.run(None, {self._template_name: crop_norm[None]})
         return np.asarray(feat, dtype=np.float32)
 
-    def track(self, search_norm: np.ndarray, feats: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def _run(self, outputs: list[str], search_norm: np.ndarray, feats: Sequence[np.ndarray]) -> list[Any]:
         self.check_search(search_norm, feats)
         inputs = {self._search_name: search_norm[None], **dict(zip(self._feat_names, feats))}
-        cls, ltrb = self._frame.run(["cls", "ltrb"], inputs)
+        return list(self._frame.run(outputs, inputs))
+
+    def track(self, search_norm: np.ndarray, feats: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        cls, ltrb = self._run(["cls", "ltrb"], search_norm, feats)
         return foreground_probability(cls), ltrb_rows(ltrb)
 
     def classifier(self) -> tuple[np.ndarray, float] | None:
@@ -206,7 +209,5 @@ class OnnxBackend(InferenceBackend):
     def track_features(
         self, search_norm: np.ndarray, feats: Sequence[np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        self.check_search(search_norm, feats)
-        inputs = {self._search_name: search_norm[None], **dict(zip(self._feat_names, feats))}
-        cls, ltrb, hidden = self._frame.run(["cls", "ltrb", "cls_hidden"], inputs)
+        cls, ltrb, hidden = self._run(["cls", "ltrb", "cls_hidden"], search_norm, feats)
         return foreground_probability(cls), ltrb_rows(ltrb), hidden_rows(hidden)

@@ -93,9 +93,20 @@ class _State:
 
 
 @dataclass(frozen=True)
+class _View:
+    """One first-frame search crop: the box it was cut around, its side in image pixels and what
+    the network found in it."""
+
+    around: BoxT
+    crop_size: int
+    found: _Candidate
+
+
+@dataclass(frozen=True)
 class _Candidate:
     box: BoxT
     confidence: float
+    hidden: np.ndarray | None = None  # the head's hidden features (N, C), when asked for
 
 
 class TSiamTPNTracker:
@@ -158,7 +169,15 @@ class TSiamTPNTracker:
         static = self._template(frame, b)
         dynamic = tuple(static for _ in range(self.backend.num_templates - 1))
         feats = [static.feat] * self.backend.num_templates
-        gain, score = self._calibrate(frame, b, feats)
+        # The calibration's crops serve the classifier fit too: keep their hidden features when
+        # a fit may follow, so those crops run through the network once.
+        fit_possible = self.config.classifier_fit.enabled and self.backend.classifier() is not None
+        views = (
+            self._views(frame, b, feats, _CALIBRATION_CROPS, fit_possible)
+            if self.config.size_calibration.enabled
+            else []
+        )
+        gain, score = self._calibrate(frame, b, views)
         # The state starts at the given box, as without calibration: the search follows exactly the
         # same path, and only the reported boxes are scaled.
         self._state = _State(
@@ -169,7 +188,7 @@ class TSiamTPNTracker:
             anchor=b,
             size_gain=gain,
             selection_score=score,
-            classifier=self._fit_classifier(frame, b, feats, score),
+            classifier=self._fit_classifier(frame, b, feats, score, views),
         )
         if score is not None and score < self.config.health.weak_selection_score:
             log.warning(
@@ -237,15 +256,37 @@ class TSiamTPNTracker:
             st = dataclasses.replace(st, box=st.anchor or box, lost_frames=0, scan_cursor=0)
         return dataclasses.replace(st, health=health), cand.confidence
 
+    def _views(
+        self,
+        frame: np.ndarray,
+        box: BoxT,
+        feats: list[Feature],
+        geometry: Sequence[tuple[float, float, float]],
+        keep_hidden: bool,
+    ) -> list[_View]:
+        """The network run on first-frame crops around ``box`` shifted by (dx, dy) target widths /
+        heights and sized by ``s`` × the box, one per ``geometry`` row (dx, dy, s)."""
+        x, y, w, h = box
+        factor = self.config.crops.search_factor
+        views = []
+        for dx, dy, s in geometry:
+            around = _scaled((x + dx * w, y + dy * h, w, h), (s, s))
+            found = self._search(
+                frame, around, factor, feats, self.config.hanning_factor, keep_hidden=keep_hidden
+            )
+            views.append(_View(around, crop_window(around, factor, self.backend.search_size).size, found))
+        return views
+
     def _calibrate(
-        self, frame: np.ndarray, box: BoxT, feats: list[Feature]
+        self, frame: np.ndarray, box: BoxT, views: list[_View]
     ) -> tuple[tuple[float, float], float | None]:
         """Width and height gains that turn the network's boxes of the first frame into the given
-        one: the median over search crops around the target shifted and rescaled as tracking
-        would take them (one crop's answer is noisy), from those whose box centre lies in the
-        target; and the median score of those crops (``None`` when calibration is off)."""
+        one: the median over the calibration's crops (``views``: around the target, shifted and
+        rescaled as tracking would take them; one crop's answer is noisy), from those whose box
+        centre lies in the target; and the median score of those crops (``None`` when calibration
+        is off, ``views`` empty)."""
         cal = self.config.size_calibration
-        if not cal.enabled:
+        if not views:
             return (1.0, 1.0), None
         x, y, w, h = box
         fh, fw = frame.shape[:2]
@@ -254,13 +295,9 @@ class TSiamTPNTracker:
         # which is clipped) measures the edge, not the box convention, and is left out.
         ratios: tuple[list[float], list[float]] = ([], [])
         boxed, scores = 0, []
-        for dx, dy, s in _CALIBRATION_CROPS:
-            around = _scaled((x + dx * w, y + dy * h, w, h), (s, s))
-            cand = self._search(
-                frame, around, self.config.crops.search_factor, feats, self.config.hanning_factor
-            )
-            found = cand.box
-            scores.append(cand.confidence)
+        for view in views:
+            found = view.found.box
+            scores.append(view.found.confidence)
             cx, cy = found[0] + found[2] / 2, found[1] + found[3] / 2
             if not (x <= cx <= x + w and y <= cy <= y + h):
                 continue
@@ -269,17 +306,17 @@ class TSiamTPNTracker:
                 if given_inside[axis] and _inside_frame(found, fw, fh)[axis]:
                     ratios[axis].append(math.log(given / net))
         score = float(np.median(scores))
-        if boxed * 2 <= len(_CALIBRATION_CROPS):
+        if boxed * 2 <= len(views):
             log.info(
                 "size calibration skipped: the network boxed the target in %d of %d crops",
                 boxed,
-                len(_CALIBRATION_CROPS),
+                len(views),
             )
             return (1.0, 1.0), score
         limit = math.log(cal.max_gain)
         gw, gh = (
             math.exp(float(np.clip(np.median(r) * cal.strength, -limit, limit)))
-            if len(r) * 2 > len(_CALIBRATION_CROPS)
+            if len(r) * 2 > len(views)
             else 1.0
             for r in ratios
         )
@@ -287,11 +324,18 @@ class TSiamTPNTracker:
         return (gw, gh), score
 
     def _fit_classifier(
-        self, frame: np.ndarray, box: BoxT, feats: list[Feature], selection_score: float | None
+        self,
+        frame: np.ndarray,
+        box: BoxT,
+        feats: list[Feature],
+        selection_score: float | None,
+        calibration_views: list[_View],
     ) -> Classifier | None:
         """The final classification layer refitted to this target (``classifier_fit``), or
         ``None`` to keep the network's own: fit off, a target the network already sees (selection
-        score at or above ``max_selection_score``), or a backend without hidden features."""
+        score at or above ``max_selection_score``), or a backend without hidden features. Its
+        crops are the calibration's (``calibration_views``, with hidden features; run here when
+        calibration is off) and ``away_crops`` more."""
         fit = self.config.classifier_fit
         if not fit.enabled:
             return None
@@ -303,23 +347,26 @@ class TSiamTPNTracker:
         if initial is None:
             log.info("classifier fit skipped: backend %s exposes no classifier features", self.backend.name)
             return None
+        views = calibration_views or self._views(frame, box, feats, _CALIBRATION_CROPS, True)
+        away = [(dx, dy, 1.0) for dx, dy in _AWAY_CROPS[: fit.away_crops]]
+        views = [*views, *self._views(frame, box, feats, away, True)]
         x, y, w, h = box
-        views = [*_CALIBRATION_CROPS, *((dx, dy, 1.0) for dx, dy in _AWAY_CROPS[: fit.away_crops])]
         n = self.backend.search_size // 16
         rows, labels = [], []
-        for dx, dy, s in views:
-            around = _scaled((x + dx * w, y + dy * h, w, h), (s, s))
-            crop, win = crop_image(frame, around, self.config.crops.search_factor, self.backend.search_size)
-            _, _, hidden = self.backend.track_features(normalize(crop), feats)
+        for view in views:
+            hidden = view.found.hidden
+            if hidden is None or not np.isfinite(hidden).all():
+                log.warning(
+                    "classifier fit skipped: backend %s returned non-finite output", self.backend.name
+                )
+                return None
             # The crop's top-left corner in the image, as map_back places it.
-            ox = around[0] + around[2] / 2 - win.size / 2
-            oy = around[1] + around[3] / 2 - win.size / 2
-            x1, y1, x2, y2 = (v / win.size for v in (x - ox, y - oy, x + w - ox, y + h - oy))
+            size = view.crop_size
+            ox = view.around[0] + view.around[2] / 2 - size / 2
+            oy = view.around[1] + view.around[3] / 2 - size / 2
+            x1, y1, x2, y2 = (v / size for v in (x - ox, y - oy, x + w - ox, y + h - oy))
             rows.append(hidden)
             labels.append(grid_labels((x1, y1, x2, y2), n))
-        if not all(np.isfinite(r).all() for r in rows):
-            log.warning("classifier fit skipped: backend %s returned non-finite features", self.backend.name)
-            return None
         weights, bias = fit_classifier(
             np.concatenate(rows), np.concatenate(labels), initial, fit.steps, fit.learning_rate, fit.l2
         )
@@ -409,15 +456,19 @@ class TSiamTPNTracker:
         feats: list[Feature],
         hanning: float,
         classifier: Classifier | None = None,
+        keep_hidden: bool = False,
     ) -> _Candidate:
         """Run the network on the crop around ``around``; the best box in image pixels, clipped.
-        With ``classifier`` the scores are that layer's over the network's hidden features."""
+        With ``classifier`` the scores are that layer's over the network's hidden features; with
+        ``keep_hidden`` the candidate carries those features."""
         crop, win = crop_image(frame, around, factor, self.backend.search_size)
-        if classifier is None:
+        hidden = None
+        if classifier is None and not keep_hidden:
             score, ltrb = self.backend.track(normalize(crop), feats)
         else:
-            _, ltrb, hidden = self.backend.track_features(normalize(crop), feats)
-            score = sigmoid(np.asarray(hidden, dtype=np.float64) @ classifier[0] + classifier[1])
+            score, ltrb, hidden = self.backend.track_features(normalize(crop), feats)
+            if classifier is not None:
+                score = sigmoid(np.asarray(hidden, dtype=np.float64) @ classifier[0] + classifier[1])
         score = np.asarray(score, dtype=np.float64)
         ltrb = np.asarray(ltrb, dtype=np.float64)
         if self.trained_search_factor is not None:
@@ -443,7 +494,11 @@ class TSiamTPNTracker:
         # The window chooses among candidates but is no evidence the target is there: the
         # confidence is the network's own score, so health and updates mean the same at any
         # window weight (with a strong window the blend alone would keep a lost target "tracking").
-        return _Candidate(clip_box(box, w, h, self.config.crops.clip_margin_px), float(p[k]))
+        return _Candidate(
+            clip_box(box, w, h, self.config.crops.clip_margin_px),
+            float(p[k]),
+            hidden if keep_hidden else None,
+        )
 
 
 def shape_change_penalty(ltrb: np.ndarray, ref_wh: tuple[float, float], k: float) -> np.ndarray:
