@@ -13,6 +13,7 @@ from tracker.train.processing import (
     jitter_box,
     make_sample,
     make_search_at,
+    paste_patch,
     random_crop_box,
 )
 from tracker.train.sampling import CausalSampler, DatasetMix, TridentProSampler, build_sampler
@@ -206,3 +207,27 @@ def test_random_crop_boxes_cover_the_frame():
     cx = boxes[:, 0] + boxes[:, 2] / 2
     assert np.allclose(boxes[:, 2:], (10.0, 20.0))
     assert cx.min() < 20 and cx.max() > 180
+
+
+def test_paste_patch_lands_beside_the_target_at_its_size():
+    crop = np.zeros((128, 128, 3), np.uint8)
+    target = np.array([0.4, 0.4, 0.2, 0.2])  # 25.6 px square in the middle
+    patch = np.full((10, 20, 3), 200, np.uint8)  # aspect 2
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        out = paste_patch(rng, crop, target, patch, size_jitter=0.0)
+        assert out.dtype == np.uint8 and not crop.any()  # the input is not written to
+        ys, xs = np.nonzero(out[:, :, 0])
+        assert len(xs)
+        w, h = xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
+        assert w == pytest.approx(2 * h, rel=0.1) and w * h == pytest.approx(25.6**2, rel=0.15)
+        inside = out[51:77, 51:77]
+        assert not inside.any()  # the target's pixels stay as they were
+        assert out.max() == 200 and np.median(out[ys, xs, 0]) == 200  # full patch away from the feathered rim
+
+
+def test_paste_patch_leaves_the_crop_when_nothing_fits():
+    crop = np.zeros((64, 64, 3), np.uint8)
+    whole = np.array([0.0, 0.0, 1.0, 1.0])
+    out = paste_patch(np.random.default_rng(0), crop, whole, np.full((8, 8, 3), 255, np.uint8))
+    assert not out.any()

@@ -336,6 +336,20 @@ def test_negative_samples_share_and_labels(tmp_path):
     assert torch.isfinite(tr.train_step(batch).total)
 
 
+def test_pasted_distractors_change_search_crops_only(tmp_path):
+    plain = _trainer(tmp_path, out="plain")
+    pasted = _trainer(tmp_path, out="pasted", data={**_config(tmp_path)["data"], "paste_prob": 1.0})
+    changed = 0
+    for i in range(12):
+        a, b = plain.samples[i], pasted.samples[i]
+        np.testing.assert_array_equal(a.templates, b.templates)
+        np.testing.assert_array_equal(a.search_box, b.search_box)  # the label stays our target's
+        changed += not np.array_equal(a.search, b.search)
+    assert changed >= 6
+    assert plain.val_samples is not None and pasted.val_samples is not None
+    np.testing.assert_array_equal(plain.val_samples[0].search, pasted.val_samples[0].search)
+
+
 def test_init_loads_weights_and_opens_the_fusion_gate(tmp_path):
     first = _trainer(tmp_path, out="first")
     first.run(max_steps=1)

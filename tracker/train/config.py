@@ -58,6 +58,11 @@ class DataConfig:
     # the crop, else all background). Not in the spec (0): with few sequences the network otherwise
     # learns to box the salient object near the crop centre and ignores its templates.
     distractor_prob: float = 0.0
+    # Share of search crops with another sequence's target pasted beside ours (its pixels from its
+    # own frame, about our target's size, feathered edges; the label stays ours). Not in the spec
+    # (0): with both a known object and ours in the crop only the templates say which one to box,
+    # where the tracker is lost to look-alikes.
+    paste_prob: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -186,6 +191,7 @@ class TrainConfig:
             ("data.max_gap", self.data.max_gap >= 1, "≥ 1"),
             ("data.searches_per_template", self.data.searches_per_template >= 1, "≥ 1"),
             ("data.distractor_prob", 0.0 <= self.data.distractor_prob < 1.0, "in [0, 1)"),
+            ("data.paste_prob", 0.0 <= self.data.paste_prob <= 1.0, "in [0, 1]"),
             (
                 "augment.*_prob",
                 all(

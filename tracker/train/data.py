@@ -23,6 +23,7 @@ from tracker.train.processing import (
     jitter_box,
     make_sample,
     make_search_at,
+    paste_patch,
     permute_channels,
     random_crop_box,
 )
@@ -119,6 +120,7 @@ class TrackingSamples(Dataset):
         brightness: bool = True,
         fixed_sizes: tuple[int, int] | None = None,
         distractor_prob: float = 0.0,
+        paste_prob: float = 0.0,
     ) -> None:
         self.mix = mix
         self.sampler = sampler
@@ -126,6 +128,7 @@ class TrackingSamples(Dataset):
         self.brightness = brightness
         self.fixed_sizes = fixed_sizes
         self.distractor_prob = distractor_prob
+        self.paste_prob = paste_prob
 
     def spec_for(self, epoch: int) -> CropSpec:
         if self.fixed_sizes is not None:
@@ -141,6 +144,7 @@ class TrackingSamples(Dataset):
     def __getitem__(self, index: int) -> SampleArrays:
         epoch, k = divmod(int(index), EPOCH_STRIDE)
         rng = np.random.default_rng([self.cfg.runtime.seed, epoch, k])
+        paste_rng = np.random.default_rng([self.cfg.runtime.seed, epoch, k, 1])
         spec = self.spec_for(epoch)
         min_visible = 2 * (self.sampler.num_templates + 1)
         last_error: Exception | None = None
@@ -159,6 +163,7 @@ class TrackingSamples(Dataset):
                     draw.search_ids,
                     spec,
                     brightness=self.brightness,
+                    search_edit=self._paster(paste_rng, seq, min_visible) if self.paste_prob > 0 else None,
                 )
             except (InvalidSampleError, OSError, ValueError) as exc:
                 last_error = exc
@@ -178,6 +183,39 @@ class TrackingSamples(Dataset):
                 templates, search = permute_channels(templates, order), permute_channels(search, order)
             return SampleArrays(templates, search, search_box)
         raise RuntimeError(f"sample {index}: no valid draw in {MAX_REDRAWS} tries (last: {last_error})")
+
+    def _paster(
+        self, rng: np.random.Generator, seq: TrainSequence, min_visible: int
+    ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """A ``make_sample`` search edit pasting, on ``paste_prob`` of the crops, another
+        sequence's target (its box's pixels in one of its visible frames) beside ours; draws from
+        ``rng``, the sample's own paste stream."""
+
+        def edit(crop: np.ndarray, box: np.ndarray) -> np.ndarray:
+            if rng.random() >= self.paste_prob:
+                return crop
+            patch = self._other_target_patch(rng, seq, min_visible)
+            return crop if patch is None else paste_patch(rng, crop, box, patch)
+
+        return edit
+
+    def _other_target_patch(
+        self, rng: np.random.Generator, seq: TrainSequence, min_visible: int
+    ) -> np.ndarray | None:
+        """The pixels inside another sequence's box in a random visible frame (BGR), or None
+        when the draw lands on this sequence or on a box under 4 px."""
+        other = self.mix.pick(rng, min_visible)
+        ids = np.flatnonzero(other.visible)
+        if other.name == seq.name or len(ids) == 0:
+            return None
+        i = int(rng.choice(ids))
+        image = load_bgr(other.frames[i])
+        x, y, w, h = other.box(i)
+        x1, y1 = max(round(x), 0), max(round(y), 0)
+        x2, y2 = min(round(x + w), image.shape[1]), min(round(y + h), image.shape[0])
+        if x2 - x1 < 4 or y2 - y1 < 4:
+            return None
+        return image[y1:y2, x1:x2]
 
     def _off_target_search(
         self,
@@ -276,7 +314,9 @@ def build_mix(datasets: Sequence[DatasetConfig], forbidden: Sequence[str]) -> Da
 def build_samples(cfg: TrainConfig, num_templates: int) -> TrackingSamples:
     mix = build_mix(cfg.data.datasets, cfg.data.forbidden_roots)
     sampler = build_sampler(cfg.data.sampler, num_templates, cfg.data.max_gap, cfg.data.searches_per_template)
-    return TrackingSamples(mix, sampler, cfg, distractor_prob=cfg.data.distractor_prob)
+    return TrackingSamples(
+        mix, sampler, cfg, distractor_prob=cfg.data.distractor_prob, paste_prob=cfg.data.paste_prob
+    )
 
 
 def build_val_samples(

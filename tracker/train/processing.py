@@ -110,6 +110,47 @@ def _normalize_unit(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(y.transpose(2, 0, 1), dtype=np.float32)
 
 
+SearchEdit = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def paste_patch(
+    rng: np.random.Generator,
+    crop: np.ndarray,
+    target: np.ndarray,
+    patch: np.ndarray,
+    size_jitter: float = 0.3,
+) -> np.ndarray:
+    """``crop`` (S×S×3 uint8) with ``patch`` (h×w×3, another object's pixels) pasted where it does
+    not touch the target box ``target`` (x, y, w, h in crop units); unchanged when no place fits.
+
+    The patch keeps its aspect and takes the target's area times ``exp(N(0, 1)·size_jitter)``; its
+    edges are feathered over an eighth of its shorter side so that a seam does not mark it."""
+    s = crop.shape[0]
+    tx, ty, tw, th = (float(v) * s for v in target[:4])
+    area = max(tw * th, 16.0) * math.exp(rng.standard_normal() * size_jitter)
+    aspect = patch.shape[1] / patch.shape[0]
+    pw = round(min(max(math.sqrt(area * aspect), 4.0), s / 2))
+    ph = round(min(max(math.sqrt(area / aspect), 4.0), s / 2))
+    for _ in range(20):
+        x0, y0 = int(rng.integers(0, s - pw + 1)), int(rng.integers(0, s - ph + 1))
+        apart = x0 >= tx + tw or x0 + pw <= tx or y0 >= ty + th or y0 + ph <= ty
+        if apart:
+            break
+    else:
+        return crop
+    resized = cv2.resize(patch, (pw, ph), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    ramp = max(min(pw, ph) // 8, 1)
+    ax = np.clip((np.minimum(np.arange(pw), np.arange(pw)[::-1]) + 1) / ramp, 0.0, 1.0)
+    ay = np.clip((np.minimum(np.arange(ph), np.arange(ph)[::-1]) + 1) / ramp, 0.0, 1.0)
+    alpha = (ay[:, None] * ax[None, :])[:, :, None].astype(np.float32)
+    out = crop.copy()
+    region = out[y0 : y0 + ph, x0 : x0 + pw].astype(np.float32)
+    out[y0 : y0 + ph, x0 : x0 + pw] = np.clip(alpha * resized + (1.0 - alpha) * region + 0.5, 0, 255).astype(
+        np.uint8
+    )
+    return out
+
+
 def make_sample(
     rng: np.random.Generator,
     load: Callable[[int], np.ndarray],
@@ -118,11 +159,15 @@ def make_sample(
     search_ids: tuple[int, ...],
     spec: CropSpec,
     brightness: bool = True,
+    search_edit: SearchEdit | None = None,
 ) -> Sample:
     """Crop and augment one sample; raises ``InvalidSampleError`` (or an I/O error) for a redraw.
 
     ``load(i)`` gives frame ``i`` as BGR uint8 (OpenCV's order), ``boxes(i)`` its GT box. Templates
     are GT-centred crops (no jitter); the search crop is taken around a jittered box.
+    ``search_edit(crop, box)``, when given, may change each search crop (BGR, before colour, flips
+    and normalisation; ``box`` its target in crop units), e.g. paste a distractor. It draws from
+    its own generator, so the sample's other draws are the same with and without it.
 
     Colour conversion, grayscale and the joint flip act on the crops, not the full frames: cropping
     commutes with them (up to sub-pixel rounding of the window), and the crops are far smaller.
@@ -151,6 +196,8 @@ def make_sample(
         crop, box_n = _crop(
             frames[i], crop_box, gts[i], spec.search_factor, spec.search_size, spec.feature_stride
         )
+        if search_edit is not None:
+            crop = search_edit(crop, box_n)
         img, box_n = _finish(rng, colour(crop), box_n, spec, brightness, flip_all)
         searches.append(img)
         search_boxes.append(box_n)
