@@ -14,7 +14,7 @@ import yaml
 from tests.train import fixtures
 from tracker.runtime.crops import IMAGENET_MEAN, IMAGENET_STD
 from tracker.train.config import TrainConfigError, load_train_config, train_config_from_dict
-from tracker.train.data import EPOCH_STRIDE, collate
+from tracker.train.data import EPOCH_STRIDE, VAL_EPOCH, collate
 from tracker.train.processing import permute_channels
 from tracker.train.trainer import CHECKPOINT, Trainer
 
@@ -348,6 +348,22 @@ def test_pasted_distractors_change_search_crops_only(tmp_path):
     assert changed >= 6
     assert plain.val_samples is not None and pasted.val_samples is not None
     np.testing.assert_array_equal(plain.val_samples[0].search, pasted.val_samples[0].search)
+
+
+def test_validation_draws_do_not_depend_on_the_run_seed(tmp_path):
+    def run(seed: int, out: str) -> Trainer:
+        rt = {**_config(tmp_path)["runtime"], "seed": seed}
+        return _trainer(tmp_path, out=out, runtime=rt)
+
+    a, b = run(1, "a"), run(2, "b")
+    assert a.val_samples is not None and b.val_samples is not None
+    base = VAL_EPOCH * EPOCH_STRIDE
+    for i in range(4):
+        np.testing.assert_array_equal(a.val_samples[base + i].search, b.val_samples[base + i].search)
+    assert not np.array_equal(a.samples[0].search, b.samples[0].search)
+    other = _trainer(tmp_path, out="c", val={**_config(tmp_path)["val"], "seed": 5})
+    assert other.val_samples is not None
+    assert not np.array_equal(a.val_samples[base].search, other.val_samples[base].search)
 
 
 def test_init_loads_weights_and_opens_the_fusion_gate(tmp_path):

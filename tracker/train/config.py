@@ -67,12 +67,16 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class ValConfig:
-    """Held-out validation: ``samples`` fixed draws every ``every_epochs`` epochs (0 = never)."""
+    """Held-out validation: ``samples`` fixed draws every ``every_epochs`` epochs (0 = never).
+
+    The draws come from ``seed``, not the run's seed: runs validated on the same list see the same
+    samples, so their validation rows compare."""
 
     datasets: list[DatasetConfig] = field(default_factory=list)
     samples: int = 256
     every_epochs: int = 1
     batch_size: int = 16
+    seed: int = 0
 
 
 @dataclass(frozen=True)

@@ -121,6 +121,7 @@ class TrackingSamples(Dataset):
         fixed_sizes: tuple[int, int] | None = None,
         distractor_prob: float = 0.0,
         paste_prob: float = 0.0,
+        seed: int | None = None,
     ) -> None:
         self.mix = mix
         self.sampler = sampler
@@ -129,6 +130,7 @@ class TrackingSamples(Dataset):
         self.fixed_sizes = fixed_sizes
         self.distractor_prob = distractor_prob
         self.paste_prob = paste_prob
+        self.seed = cfg.runtime.seed if seed is None else seed
 
     def spec_for(self, epoch: int) -> CropSpec:
         if self.fixed_sizes is not None:
@@ -143,8 +145,8 @@ class TrackingSamples(Dataset):
 
     def __getitem__(self, index: int) -> SampleArrays:
         epoch, k = divmod(int(index), EPOCH_STRIDE)
-        rng = np.random.default_rng([self.cfg.runtime.seed, epoch, k])
-        paste_rng = np.random.default_rng([self.cfg.runtime.seed, epoch, k, 1])
+        rng = np.random.default_rng([self.seed, epoch, k])
+        paste_rng = np.random.default_rng([self.seed, epoch, k, 1])
         spec = self.spec_for(epoch)
         min_visible = 2 * (self.sampler.num_templates + 1)
         last_error: Exception | None = None
@@ -327,4 +329,6 @@ def build_val_samples(
     mix = build_mix(cfg.val.datasets, cfg.data.forbidden_roots)
     sampler = build_sampler(cfg.data.sampler, num_templates, cfg.data.max_gap, 1)
     # Validation (spec §9.5): crop jitter and flips as in training, no brightness jitter.
-    return TrackingSamples(mix, sampler, cfg, brightness=False, fixed_sizes=(template_size, search_size))
+    return TrackingSamples(
+        mix, sampler, cfg, brightness=False, fixed_sizes=(template_size, search_size), seed=cfg.val.seed
+    )
