@@ -25,6 +25,12 @@ _DELEGATED = {
         "run_probe",
         "how the network scores targets on their own frames",
     ),
+    "compare": (
+        "tracker.eval.cli",
+        "add_compare_arguments",
+        "run_compare",
+        "is one evaluation run ahead of another: a paired bootstrap over sequences",
+    ),
     "train": ("tracker.train.cli", "add_train_arguments", "run_train", "train the network"),
 }
 

@@ -14,6 +14,7 @@ import cv2
 from tqdm import tqdm
 
 from tracker.eval.bench import FRAME_H, FRAME_W, bench
+from tracker.eval.compare import METRICS, paired_difference, read_sequence_scores
 from tracker.eval.metrics import aggregate
 from tracker.eval.plots import save_plots
 from tracker.eval.readers import FORMATS, detect_format, load_sequences, read_attributes
@@ -214,4 +215,45 @@ def run_probe(args: argparse.Namespace) -> int:
         print(" | ".join([str(row["sequence"]), *cells]))
     if args.json is not None:
         write_json(args.json, {"root": str(args.root), "preset": args.preset, "gaps": gaps, "rows": rows})
+    return 0
+
+
+def _run_file(value: str) -> tuple[Path, str | None]:
+    """``FILE`` or ``FILE:TRACKER`` (the tracker inside a report holding several)."""
+    path, sep, tracker = value.rpartition(":")
+    if sep and path and not Path(value).exists():
+        return Path(path), tracker
+    return Path(value), None
+
+
+def add_compare_arguments(p: argparse.ArgumentParser) -> None:
+    """``tsiamtpn compare``: a paired bootstrap of two ``eval --json`` reports (tracker.eval.compare)."""
+    p.add_argument("a", metavar="A.json[:TRACKER]", help="the run to judge")
+    p.add_argument("b", metavar="B.json[:TRACKER]", help="the run it is compared with")
+    p.add_argument(
+        "--metric", action="append", choices=METRICS, help="metric(s) to compare (default: all three)"
+    )
+    p.add_argument("--resamples", type=int, default=10000, help="bootstrap resamples (default 10000)")
+    p.add_argument("--confidence", type=float, default=0.95, help="interval level (default 0.95)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    """Run ``tsiamtpn compare``; prints per-sequence differences and A − B with its interval."""
+    a = read_sequence_scores(*_run_file(args.a))
+    b = read_sequence_scores(*_run_file(args.b))
+    results = [
+        paired_difference(a, b, m, resamples=args.resamples, confidence=args.confidence, seed=args.seed)
+        for m in args.metric or METRICS
+    ]
+    names = list(results[0].per_sequence)
+    print(" | ".join(["sequence", *(f"Δ {r.metric}" for r in results)]))
+    for n in names:
+        print(" | ".join([n, *(f"{r.per_sequence[n]:+.1f}" for r in results)]))
+    for r in results:
+        print(
+            f"{r.metric}: A {r.mean_a:.1f} − B {r.mean_b:.1f} = {r.difference:+.1f} "
+            f"({r.confidence:.0%} interval {r.low:+.1f} … {r.high:+.1f}, {len(names)} sequences "
+            f"resampled; A ahead on {r.wins}, behind on {r.losses})"
+        )
     return 0
