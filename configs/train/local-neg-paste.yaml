@@ -2,12 +2,13 @@
 # beside ours in half the search crops (data.paste_prob): the tracker is lost to look-alikes, and the
 # model scores a known object nearly as high as its target, so crops holding two known objects
 # leave the templates as the only way to tell which one to box. The local-neg recipe otherwise, at
-# the training crops (80/320), backbone frozen, a quarter of local-neg's learning rate.
+# the training crops (80/320), backbone frozen, a quarter of local-neg's learning rate, dropped
+# ×0.1 for the last 2 epochs as local-neg's was (first run for 10 epochs, then resumed to 12).
 name: local-mnv2-neg-paste
 model: configs/tsiamtpn.yaml
 model_overrides:
   backbone: {name: mobilenet_v2, pretrained: imagenet}
-epochs: 10
+epochs: 12
 samples_per_epoch: 2000
 data:
   sampler: trident_pro
@@ -42,7 +43,7 @@ optim:
   lr: 5.0e-5
   backbone_lr_scale: 0.1
   weight_decay: 1.0e-5
-  lr_drop_epoch: 100
+  lr_drop_epoch: 10
   lr_drop_gamma: 0.1
   grad_clip: 0.1
   gate_lr_scale: 25.0

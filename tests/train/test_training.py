@@ -231,6 +231,7 @@ def test_config_errors_name_the_field(tmp_path):
         "local-ft",
         "local-neg",
         "local-neg-sf4",
+        "local-neg-paste",
         "local-shufflenet",
         "local-shufflenet-neg",
         "paper",
