@@ -232,6 +232,7 @@ def test_config_errors_name_the_field(tmp_path):
         "local-neg",
         "local-neg-sf4",
         "local-neg-paste",
+        "gpu-burst",
         "local-shufflenet",
         "local-shufflenet-neg",
         "paper",
