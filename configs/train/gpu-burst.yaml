@@ -3,7 +3,7 @@
 # in .burst/ (TSIAMTPN_SHARED=.burst on the device; 34 of the 40 sequences fit the 64 MiB tree).
 # The shipped model's recipe (`local-neg`: 30 % off-target crops), from its weights (no ImageNet
 # checkpoint on the device), with what the CPU runs could not afford: the backbone trained at 0.1×
-# the LR, batch 64, twelve epochs of 10,000 samples with the LR dropped ×0.1 after ten (the run
+# the LR, batch 64, twelve epochs of 16,000 samples with the LR dropped ×0.1 after ten (the run
 # stops where its time ends; every epoch is kept). tracker/train/README.md, "A GPU burst", has
 # the device command.
 name: gpu-burst
@@ -11,7 +11,7 @@ model: configs/tsiamtpn.yaml
 model_overrides:
   backbone: {name: mobilenet_v2, pretrained: null}
 epochs: 12
-samples_per_epoch: 10000
+samples_per_epoch: 16000
 data:
   sampler: trident_pro
   max_gap: 150
@@ -54,7 +54,7 @@ runtime:
   threads: 4
   channels_last: true
   compile: false
-  num_workers: 12
+  num_workers: 14
   seed: 47
 output:
   dir: runs/gpu-burst
