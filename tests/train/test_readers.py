@@ -88,6 +88,22 @@ def test_local_video_decoded_once(tmp_path):
     assert (cache / "clipA" / "000001.jpg").stat().st_mtime_ns == mtime  # not decoded again
 
 
+def test_cache_built_with_several_workers_matches_one(tmp_path):
+    from tracker.train.frame_cache import build_cache
+
+    for name, n in (("a", 10), ("b", 14), ("c", 12)):
+        fixtures.write_local_video(tmp_path / "train", name, n=n)
+    one = build_cache(tmp_path / "train", tmp_path / "one")
+    three = build_cache(tmp_path / "train", tmp_path / "three", workers=3)
+    assert one == three == {"a": 10, "b": 14, "c": 12}
+    for name in one:
+        assert (tmp_path / "one" / name / "000005.jpg").read_bytes() == (
+            tmp_path / "three" / name / "000005.jpg"
+        ).read_bytes()
+    with pytest.raises(ValueError, match="workers"):
+        build_cache(tmp_path / "train", tmp_path / "none", workers=0)
+
+
 def test_local_video_frame_count_mismatch(tmp_path):
     fixtures.write_local_video(tmp_path / "train")
     gt = tmp_path / "train" / "clipA" / "groundtruth.txt"

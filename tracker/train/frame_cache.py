@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -61,13 +62,18 @@ def decode_video(video: Path, cache_dir: Path) -> int:
     return n
 
 
-def build_cache(root: Path, cache_root: Path) -> dict[str, int]:
-    """Decode every ``<root>/<seq>/video.mp4``; returns frames per sequence name."""
+def build_cache(root: Path, cache_root: Path, workers: int = 1) -> dict[str, int]:
+    """Decode every ``<root>/<seq>/video.mp4``, ``workers`` videos at a time (OpenCV decodes and
+    encodes outside the GIL); returns frames per sequence name."""
+    if workers < 1:
+        raise ValueError(f"workers must be ≥ 1, got {workers}")
     videos = sorted(root.glob("*/video.mp4"))
-    counts: dict[str, int] = {}
-    for video in tqdm(videos, desc="decode videos", unit="video"):
-        name = video.parent.name
-        counts[name] = decode_video(video, cache_root / name)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        done = pool.map(lambda v: decode_video(v, cache_root / v.parent.name), videos)
+        counts = {
+            v.parent.name: n
+            for v, n in zip(videos, tqdm(done, total=len(videos), desc="decode videos", unit="video"))
+        }
     log.info("frame cache %s: %d sequences, %d frames", cache_root, len(counts), sum(counts.values()))
     return counts
 
@@ -76,9 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Decode training videos into a JPEG frame cache.")
     parser.add_argument("root", type=Path, help="folder of <seq>/video.mp4")
     parser.add_argument("cache", type=Path, help="cache folder (e.g. runs/cache)")
+    parser.add_argument("--workers", type=int, default=1, help="videos decoded at a time (default 1)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
-    build_cache(args.root, args.cache)
+    build_cache(args.root, args.cache, args.workers)
     return 0
 
 
