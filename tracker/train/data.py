@@ -146,7 +146,8 @@ class TrackingSamples(Dataset):
     def __getitem__(self, index: int) -> SampleArrays:
         epoch, k = divmod(int(index), EPOCH_STRIDE)
         rng = np.random.default_rng([self.seed, epoch, k])
-        paste_rng = np.random.default_rng([self.seed, epoch, k, 1])
+        # Pastes draw from a stream of their own: the sample's other draws stay as without them.
+        paste_rng = np.random.default_rng([self.seed, epoch, k, 1]) if self.paste_prob > 0 else None
         spec = self.spec_for(epoch)
         min_visible = 2 * (self.sampler.num_templates + 1)
         last_error: Exception | None = None
@@ -165,7 +166,7 @@ class TrackingSamples(Dataset):
                     draw.search_ids,
                     spec,
                     brightness=self.brightness,
-                    search_edit=self._paster(paste_rng, seq, min_visible) if self.paste_prob > 0 else None,
+                    search_edit=None if paste_rng is None else self._paster(paste_rng, seq, min_visible),
                 )
             except (InvalidSampleError, OSError, ValueError) as exc:
                 last_error = exc

@@ -166,8 +166,8 @@ def make_sample(
     ``load(i)`` gives frame ``i`` as BGR uint8 (OpenCV's order), ``boxes(i)`` its GT box. Templates
     are GT-centred crops (no jitter); the search crop is taken around a jittered box.
     ``search_edit(crop, box)``, when given, may change each search crop (BGR, before colour, flips
-    and normalisation; ``box`` its target in crop units), e.g. paste a distractor. It draws from
-    its own generator, so the sample's other draws are the same with and without it.
+    and normalisation; ``box`` its target in crop units), e.g. paste a distractor. Given a
+    generator of its own, it leaves the sample's other draws the same as without it.
 
     Colour conversion, grayscale and the joint flip act on the crops, not the full frames: cropping
     commutes with them (up to sub-pixel rounding of the window), and the crops are far smaller.
