@@ -34,6 +34,7 @@ val:
       cache: runs/cache-burst
       include: [person9, S1001, BMX3, Bolt]
   samples: 512
+  at_start: true
   every_epochs: 1
   batch_size: 64
 phases:

@@ -125,6 +125,24 @@ def test_resumed_run_reproduces_the_loss_curve(tmp_path):
     assert (tmp_path / "split" / "val.csv").read_text().count("\n") == 1 + 2
 
 
+def test_validation_at_start_records_the_starting_weights(tmp_path):
+    val = {**_config(tmp_path)["val"], "at_start": True}
+    torch.manual_seed(0)
+    first = _trainer(tmp_path, out="a", val=val)
+    start = first.validate()
+    assert start is not None
+    first.run(max_steps=1)
+    rows = (tmp_path / "a" / "val.csv").read_text().strip().splitlines()
+    assert len(rows) == 2 and rows[1].startswith("0,-1,0,")  # step 0, epoch −1, 0 samples
+    assert float(rows[1].split(",")[4]) == pytest.approx(start["iou"], abs=1e-6)
+    assert first.best_val_iou == pytest.approx(start["iou"], abs=1e-6)
+    first.save_checkpoint()
+    again = _trainer(tmp_path, out="a", val=val, resume=True)
+    again.run()  # a resumed run does not validate its start again
+    rows = (tmp_path / "a" / "val.csv").read_text().strip().splitlines()
+    assert [r.split(",")[1] for r in rows[1:]] == ["-1", "0", "1"]
+
+
 def _sigterm_after_second_step(tr: Trainer, monkeypatch, before=lambda: None) -> None:
     """Make ``tr`` raise SIGTERM in itself right after its second training step (``before`` first)."""
     real_step = tr.train_step

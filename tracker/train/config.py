@@ -70,13 +70,15 @@ class ValConfig:
     """Held-out validation: ``samples`` fixed draws every ``every_epochs`` epochs (0 = never).
 
     The draws come from ``seed``, not the run's seed: runs validated on the same list see the same
-    samples, so their validation rows compare."""
+    samples, so their validation rows compare. ``at_start``: a fresh run first validates its
+    starting weights (row epoch −1), and ``best.pt`` is written only for an epoch that beats them."""
 
     datasets: list[DatasetConfig] = field(default_factory=list)
     samples: int = 256
     every_epochs: int = 1
     batch_size: int = 16
     seed: int = 0
+    at_start: bool = False
 
 
 @dataclass(frozen=True)

@@ -568,6 +568,12 @@ class Trainer:
             mininterval=5.0,
             dynamic_ncols=True,
         )
+        if cfg.val.at_start and self.global_step == 0:
+            # The starting point of a fine-tune on the same samples; `best.pt` must beat it.
+            val = self.validate()
+            if val is not None:
+                self._record_val(val, -1)
+                self.best_val_iou = val["iou"]
         try:
             while self.epoch < cfg.epochs:
                 phase = cfg.phase_at(self.epoch)
@@ -635,25 +641,8 @@ class Trainer:
         self.step_in_epoch = 0
         every = cfg.val.every_epochs
         val = self.validate() if every > 0 and (finished + 1) % every == 0 else None
-        if val is not None and self.is_main:
-            log.info(
-                "val after epoch %d: loss %.4f, IoU %.4f, SR50 %.3f, IoU with swapped templates %.4f, "
-                "score on / off target %.3f / %.3f",
-                finished,
-                val["loss"],
-                val["iou"],
-                val["sr50"],
-                val["iou_swapped"],
-                val["score_on"],
-                val["score_off"],
-            )
-            assert self.val_csv is not None
-            self.val_csv.write(
-                {"step": self.global_step, "epoch": finished, "samples": self.samples_seen, **val}
-            )
-            if self.tb is not None:
-                for k, v in val.items():
-                    self.tb.add_scalar(f"val/{k}", v, self.samples_seen)
+        if val is not None:
+            self._record_val(val, finished)
         improved = val is not None and val["iou"] > self.best_val_iou
         if improved:
             self.best_val_iou = val["iou"]  # type: ignore[index]
@@ -663,6 +652,27 @@ class Trainer:
         keep = cfg.output.keep_every_epochs
         if keep > 0 and self.epoch % keep == 0:
             self.save_checkpoint(f"epoch{self.epoch:04d}.pt")
+
+    def _record_val(self, val: dict[str, float], epoch: int) -> None:
+        """Log and write one validation row (``epoch`` −1: the starting weights)."""
+        if not self.is_main:
+            return
+        log.info(
+            "val %s: loss %.4f, IoU %.4f, SR50 %.3f, IoU with swapped templates %.4f, "
+            "score on / off target %.3f / %.3f",
+            "of the starting weights" if epoch < 0 else f"after epoch {epoch}",
+            val["loss"],
+            val["iou"],
+            val["sr50"],
+            val["iou_swapped"],
+            val["score_on"],
+            val["score_off"],
+        )
+        assert self.val_csv is not None
+        self.val_csv.write({"step": self.global_step, "epoch": epoch, "samples": self.samples_seen, **val})
+        if self.tb is not None:
+            for k, v in val.items():
+                self.tb.add_scalar(f"val/{k}", v, self.samples_seen)
 
     def _log_step(self, terms: LossTerms, rate: float) -> None:
         if not self.is_main or self.train_csv is None:
