@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from tests.runtime.fakes import Peak, ScriptedBackend
-from tracker.runtime.classifier_fit import fit_classifier, grid_labels, sigmoid
+from tracker.runtime.backend import sigmoid
+from tracker.runtime.classifier_fit import fit_classifier, grid_labels
 from tracker.runtime.config import TrackerConfig, TrackerConfigError, with_overrides
 from tracker.runtime.tracker import TSiamTPNTracker
 

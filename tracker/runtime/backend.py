@@ -80,19 +80,22 @@ def _check_input(x: np.ndarray, size: int, what: str) -> None:
         raise ValueError(f"{what} input must be float32 (3, {size}, {size}), got {x.dtype} {x.shape}")
 
 
+def sigmoid(z: np.ndarray) -> np.ndarray:
+    """Logistic function without overflow for any finite ``z``."""
+    # exp of −|z| never overflows; the two branches are the same sigmoid.
+    e = np.exp(-np.abs(z))
+    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
 def foreground_probability(cls_logits: np.ndarray) -> np.ndarray:
-    """Head logits (1, C, n, n) → (n·n,) probabilities: sigmoid for C = 1, softmax[1] for C = 2."""
+    """Head logits (1, C, n, n) → (n·n,) probabilities: sigmoid for C = 1, softmax[1] for C = 2
+    (the sigmoid of the logit difference)."""
     logits = np.asarray(cls_logits, dtype=np.float64)
     if logits.ndim != 4 or logits.shape[0] != 1 or logits.shape[1] not in (1, 2):
         raise ValueError(f"classification logits must be (1, 1|2, n, n), got {logits.shape}")
     if logits.shape[1] == 1:
-        flat = logits[0, 0].reshape(-1)
-        # exp of −|x| never overflows; the two branches are the same sigmoid.
-        e = np.exp(-np.abs(flat))
-        return np.where(flat >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
-    diff = (logits[0, 1] - logits[0, 0]).reshape(-1)
-    e = np.exp(-np.abs(diff))
-    return np.where(diff >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+        return sigmoid(logits[0, 0].reshape(-1))
+    return sigmoid((logits[0, 1] - logits[0, 0]).reshape(-1))
 
 
 def ltrb_rows(ltrb_map: np.ndarray) -> np.ndarray:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tracker.runtime.backend import sigmoid
+
 
 def grid_labels(box_xyxy: tuple[float, float, float, float], n: int) -> np.ndarray:
     """(n·n,) 0/1 labels of an n×n grid (row-major) for a box in normalised crop coordinates:
@@ -27,12 +29,6 @@ def grid_labels(box_xyxy: tuple[float, float, float, float], n: int) -> np.ndarr
     cx = np.clip(np.minimum(left, right), 0.0, None) / np.maximum(np.maximum(left, right), tiny)
     cy = np.clip(np.minimum(top, bottom), 0.0, None) / np.maximum(np.maximum(top, bottom), tiny)
     return (cx * cy > 0.01).astype(np.float64)
-
-
-def sigmoid(z: np.ndarray) -> np.ndarray:
-    """Logistic function without overflow for any finite ``z``."""
-    e = np.exp(-np.abs(z))
-    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
 
 
 def fit_classifier(

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tracker.model.decode import grid_centers, hanning_window
-from tracker.runtime.backend import Feature, InferenceBackend
-from tracker.runtime.classifier_fit import fit_classifier, grid_labels, sigmoid
+from tracker.runtime.backend import Feature, InferenceBackend, sigmoid
+from tracker.runtime.classifier_fit import fit_classifier, grid_labels
 from tracker.runtime.config import TrackerConfig
 from tracker.runtime.crops import clip_box, crop_image, crop_window, map_back, normalize
 from tracker.types import Box, TrackResult, TrackState
