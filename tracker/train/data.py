@@ -202,16 +202,26 @@ class TrackingSamples(Dataset):
 
         return edit
 
+    def _other_visible_frame(
+        self, rng: np.random.Generator, seq: TrainSequence, min_visible: int
+    ) -> tuple[TrainSequence, int] | None:
+        """A sequence of the mix other than ``seq`` and one of its visible frames, or None when
+        the draw lands on ``seq`` itself (or on a sequence without a visible frame)."""
+        other = self.mix.pick(rng, min_visible)
+        ids = np.flatnonzero(other.visible)
+        if other.name == seq.name or len(ids) == 0:
+            return None
+        return other, int(rng.choice(ids))
+
     def _other_target_patch(
         self, rng: np.random.Generator, seq: TrainSequence, min_visible: int
     ) -> np.ndarray | None:
         """The pixels inside another sequence's box in a random visible frame (BGR), or None
         when the draw lands on this sequence or on a box under 4 px."""
-        other = self.mix.pick(rng, min_visible)
-        ids = np.flatnonzero(other.visible)
-        if other.name == seq.name or len(ids) == 0:
+        drawn = self._other_visible_frame(rng, seq, min_visible)
+        if drawn is None:
             return None
-        i = int(rng.choice(ids))
+        other, i = drawn
         image = load_bgr(other.frames[i])
         x, y, w, h = other.box(i)
         x1, y1 = max(round(x), 0), max(round(y), 0)
@@ -248,11 +258,10 @@ class TrackingSamples(Dataset):
                     else:
                         crop_box = random_crop_box(rng, image.shape, target, spec.scale_jitter)
                     return make_search_at(rng, image, crop_box, target, spec, self.brightness)
-                other = self.mix.pick(rng, min_visible)
-                ids = np.flatnonzero(other.visible)
-                if other.name == seq.name or len(ids) == 0:
+                drawn = self._other_visible_frame(rng, seq, min_visible)
+                if drawn is None:
                     continue
-                i = int(rng.choice(ids))
+                other, i = drawn
                 crop_box = jitter_box(rng, other.box(i), spec.scale_jitter, spec.center_jitter)
                 return make_search_at(rng, load_bgr(other.frames[i]), crop_box, None, spec, self.brightness)
             except (InvalidSampleError, OSError, ValueError) as exc:
