@@ -33,12 +33,13 @@ def _folder_bytes(path: Path) -> int:
 def plan_pack(sizes: dict[str, int], budget: int, always: Iterable[str] = ()) -> tuple[list[str], list[str]]:
     """(kept, dropped) sequence names: ``always`` first (all of them, or an error when they alone
     exceed ``budget``), then the others smallest first while their sizes fit."""
-    first = [n for n in sizes if n in set(always)]
-    used = sum(sizes[n] for n in first)
+    must = set(always)
+    kept = [n for n in sizes if n in must]
+    used = sum(sizes[n] for n in kept)
     if used > budget:
         raise ValueError(f"the sequences that must be kept take {used} bytes, over the budget of {budget}")
-    kept, dropped = list(first), []
-    for name in sorted((n for n in sizes if n not in set(first)), key=lambda n: (sizes[n], n)):
+    dropped: list[str] = []
+    for name in sorted((n for n in sizes if n not in must), key=lambda n: (sizes[n], n)):
         if used + sizes[name] <= budget:
             kept.append(name)
             used += sizes[name]
