@@ -6,7 +6,6 @@ fails at start with a message that names the field and what it accepts.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -21,6 +20,7 @@ from companion.security import (
     describe_security_options,
     security_config_from_dict,
 )
+from tracker.config_schema import apply_overrides as apply_dotted_overrides
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
@@ -276,19 +276,7 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
 
     Nested sections take a longer path: ``control.supervisor.min_confidence=0.2``.
     """
-    out = copy.deepcopy(raw)
-    for item in overrides:
-        key, sep, text = item.partition("=")
-        parts = key.strip().split(".")
-        if not sep or len(parts) < 2 or not all(parts):
-            raise ConfigError(f"override {item!r}: expected section.option=value")
-        node = out
-        for depth, name in enumerate(parts[:-1]):
-            node = node.setdefault(name, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {item!r}: {'.'.join(parts[: depth + 1])} is not a section")
-        node[parts[-1]] = yaml.safe_load(text) if text.strip() else ""
-    return out
+    return apply_dotted_overrides(raw, overrides, ConfigError)
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:

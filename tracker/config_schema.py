@@ -6,9 +6,12 @@ words of every message) and exception class.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
+
+import yaml
 
 T = TypeVar("T")
 
@@ -20,6 +23,30 @@ def build_dataclass(cls: type[T], data: Any, label: str, error: type[Exception])
     ``X | None``, ``bool``, ``int``, ``float`` (finite; ints accepted), ``str`` and ``dict``
     (taken as given). Unknown keys and missing required fields are errors."""
     return _Builder(label, error).build(cls, data, "")  # type: ignore[no-any-return]
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str], error: type[Exception]) -> dict[str, Any]:
+    """Apply ``section.option=value`` strings (value parsed as YAML) to a copy of a raw mapping.
+
+    Nested sections take a longer path (``control.supervisor.min_confidence=0.2``); a malformed
+    override raises ``error`` naming it. The result still goes through :func:`build_dataclass`, so
+    an unknown key or a wrong type is reported there."""
+    out = copy.deepcopy(raw)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or len(parts) < 2 or not all(parts):
+            raise error(f"override {item!r}: expected section.option=value")
+        node = out
+        for depth, name in enumerate(parts[:-1]):
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise error(f"override {item!r}: {'.'.join(parts[: depth + 1])} is not a section")
+        try:
+            node[parts[-1]] = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError as exc:
+            raise error(f"override {item!r}: the value is not valid YAML ({exc})") from None
+    return out
 
 
 class _Builder:

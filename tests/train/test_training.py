@@ -262,6 +262,22 @@ def test_presets_load(preset):
     assert cfg.data.datasets and cfg.epochs >= 1
 
 
+def test_overrides_change_a_preset_and_bad_ones_are_named():
+    preset = Path(__file__).resolve().parents[2] / "configs" / "train" / "local-neg.yaml"
+    base = load_train_config(preset)
+    cfg = load_train_config(preset, ["data.distractor_prob=0.5", "output.dir=runs/x", "val.at_start=true"])
+    assert (cfg.data.distractor_prob, cfg.output.dir, cfg.val.at_start) == (0.5, "runs/x", True)
+    assert base.data.distractor_prob == 0.3 and cfg.optim == base.optim
+    with pytest.raises(TrainConfigError, match="data.distractor_prob"):
+        load_train_config(preset, ["data.distractor_prob=lots"])
+    with pytest.raises(TrainConfigError, match="expected section.option=value"):
+        load_train_config(preset, ["distractor_prob=0.5"])
+    with pytest.raises(TrainConfigError, match="is not a section"):
+        load_train_config(preset, ["epochs.count=3"])
+    with pytest.raises(TrainConfigError, match="not valid YAML"):
+        load_train_config(preset, ["optim.lr=[1"])
+
+
 def test_resume_takes_the_schedule_from_the_config(tmp_path):
     tr = _trainer(tmp_path)
     tr.save_checkpoint()
@@ -292,6 +308,9 @@ def test_cli_rejects_a_bad_config(tmp_path):
     parser = argparse.ArgumentParser()
     add_train_arguments(parser)
     assert run_train(parser.parse_args(["--config", str(bad)])) == 2
+    good = tmp_path / "good.yaml"
+    good.write_text(yaml.safe_dump(_config(tmp_path)))
+    assert run_train(parser.parse_args(["--config", str(good), "--set", "optim.lr=fast"])) == 2
 
 
 def test_export_writes_weights_and_card_that_load(tmp_path):

@@ -18,6 +18,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="output folder (default: output.dir of the config)"
     )
     parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a preset value, e.g. data.distractor_prob=0.5 or output.dir=runs/x (repeatable;"
+        " values as YAML; resuming with other values than the checkpoint's logs a warning)",
+    )
+    parser.add_argument(
         "--max-steps", type=int, default=None, help="stop after this many steps (a smoke run)"
     )
 
@@ -28,7 +37,7 @@ def run_train(args: argparse.Namespace) -> int:
     from tracker.train.trainer import Trainer
 
     try:
-        cfg = load_train_config(args.config)
+        cfg = load_train_config(args.config, args.overrides)
     except (OSError, TrainConfigError) as exc:
         log.error("%s", exc)
         return 2

@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 import yaml
 
-from tracker.config_schema import build_dataclass
+from tracker.config_schema import apply_overrides, build_dataclass
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -258,10 +258,14 @@ def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
     return build_dataclass(TrainConfig, data, "train config", TrainConfigError)
 
 
-def load_train_config(path: str | Path) -> TrainConfig:
+def load_train_config(path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
+    """Read a training preset, apply ``section.option=value`` overrides (values as YAML:
+    ``data.distractor_prob=0.5``, ``optim.lr=1e-4``), validate."""
     with open(path) as f:
         data = yaml.safe_load(f)
-    return train_config_from_dict(data)
+    if not isinstance(data, dict):
+        raise TrainConfigError(f"{path}: expected a mapping at the top level")
+    return train_config_from_dict(apply_overrides(data, overrides or [], TrainConfigError))
 
 
 def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
