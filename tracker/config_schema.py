@@ -25,18 +25,22 @@ def build_dataclass(cls: type[T], data: Any, label: str, error: type[Exception])
     return _Builder(label, error).build(cls, data, "")  # type: ignore[no-any-return]
 
 
-def apply_overrides(raw: dict[str, Any], overrides: list[str], error: type[Exception]) -> dict[str, Any]:
+def apply_overrides(
+    raw: dict[str, Any], overrides: list[str], error: type[Exception], top_level: bool = False
+) -> dict[str, Any]:
     """Apply ``section.option=value`` strings (value parsed as YAML) to a copy of a raw mapping.
 
-    Nested sections take a longer path (``control.supervisor.min_confidence=0.2``); a malformed
-    override raises ``error`` naming it. The result still goes through :func:`build_dataclass`, so
-    an unknown key or a wrong type is reported there."""
+    Nested sections take a longer path (``control.supervisor.min_confidence=0.2``); with
+    ``top_level`` a bare ``option=value`` sets a top-level key. A malformed override raises
+    ``error`` naming it. The result still goes through :func:`build_dataclass`, so an unknown key
+    or a wrong type is reported there."""
     out = copy.deepcopy(raw)
+    form = "[section.]option=value" if top_level else "section.option=value"
     for item in overrides:
         key, sep, text = item.partition("=")
         parts = key.strip().split(".")
-        if not sep or len(parts) < 2 or not all(parts):
-            raise error(f"override {item!r}: expected section.option=value")
+        if not sep or len(parts) < (1 if top_level else 2) or not all(parts):
+            raise error(f"override {item!r}: expected {form}")
         node = out
         for depth, name in enumerate(parts[:-1]):
             node = node.setdefault(name, {})

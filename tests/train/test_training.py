@@ -265,13 +265,18 @@ def test_presets_load(preset):
 def test_overrides_change_a_preset_and_bad_ones_are_named():
     preset = Path(__file__).resolve().parents[2] / "configs" / "train" / "local-neg.yaml"
     base = load_train_config(preset)
-    cfg = load_train_config(preset, ["data.distractor_prob=0.5", "output.dir=runs/x", "val.at_start=true"])
-    assert (cfg.data.distractor_prob, cfg.output.dir, cfg.val.at_start) == (0.5, "runs/x", True)
+    cfg = load_train_config(
+        preset, ["data.distractor_prob=0.5", "output.dir=runs/x", "epochs=3", "phases=[{start_epoch: 0}]"]
+    )
+    assert (cfg.data.distractor_prob, cfg.output.dir, cfg.epochs) == (0.5, "runs/x", 3)
+    assert [p.search_size for p in cfg.phases] == [320]
     assert base.data.distractor_prob == 0.3 and cfg.optim == base.optim
     with pytest.raises(TrainConfigError, match="data.distractor_prob"):
         load_train_config(preset, ["data.distractor_prob=lots"])
-    with pytest.raises(TrainConfigError, match="expected section.option=value"):
+    with pytest.raises(TrainConfigError, match="distractor_prob"):
         load_train_config(preset, ["distractor_prob=0.5"])
+    with pytest.raises(TrainConfigError, match=r"expected \[section.\]option=value"):
+        load_train_config(preset, ["data..ratio=1"])
     with pytest.raises(TrainConfigError, match="is not a section"):
         load_train_config(preset, ["epochs.count=3"])
     with pytest.raises(TrainConfigError, match="not valid YAML"):

@@ -23,7 +23,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a preset value, e.g. data.distractor_prob=0.5 or output.dir=runs/x (repeatable;"
+        help="override a preset value, e.g. data.distractor_prob=0.5 or epochs=12 (repeatable;"
         " values as YAML; resuming with other values than the checkpoint's logs a warning)",
     )
     parser.add_argument(

@@ -259,13 +259,13 @@ def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
 
 
 def load_train_config(path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
-    """Read a training preset, apply ``section.option=value`` overrides (values as YAML:
-    ``data.distractor_prob=0.5``, ``optim.lr=1e-4``), validate."""
+    """Read a training preset, apply ``[section.]option=value`` overrides (values as YAML:
+    ``data.distractor_prob=0.5``, ``epochs=12``, ``phases=[{start_epoch: 0, ...}]``), validate."""
     with open(path) as f:
         data = yaml.safe_load(f)
     if not isinstance(data, dict):
         raise TrainConfigError(f"{path}: expected a mapping at the top level")
-    return train_config_from_dict(apply_overrides(data, overrides or [], TrainConfigError))
+    return train_config_from_dict(apply_overrides(data, overrides or [], TrainConfigError, top_level=True))
 
 
 def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
