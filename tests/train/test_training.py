@@ -316,6 +316,9 @@ def test_cli_rejects_a_bad_config(tmp_path):
     good = tmp_path / "good.yaml"
     good.write_text(yaml.safe_dump(_config(tmp_path)))
     assert run_train(parser.parse_args(["--config", str(good), "--set", "optim.lr=fast"])) == 2
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("epochs: [3\n")
+    assert run_train(parser.parse_args(["--config", str(broken)])) == 2
 
 
 def test_export_writes_weights_and_card_that_load(tmp_path):

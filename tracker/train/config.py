@@ -262,7 +262,10 @@ def load_train_config(path: str | Path, overrides: list[str] | None = None) -> T
     """Read a training preset, apply ``[section.]option=value`` overrides (values as YAML:
     ``data.distractor_prob=0.5``, ``epochs=12``, ``phases=[{start_epoch: 0, ...}]``), validate."""
     with open(path) as f:
-        data = yaml.safe_load(f)
+        try:
+            data = yaml.safe_load(f)
+        except yaml.YAMLError as exc:
+            raise TrainConfigError(f"{path} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise TrainConfigError(f"{path}: expected a mapping at the top level")
     return train_config_from_dict(apply_overrides(data, overrides or [], TrainConfigError, top_level=True))
