@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from tracker.eval.sequences import segment_sequence
+
 METRICS = ("success_auc", "precision_20", "norm_precision")
 
 
@@ -63,10 +65,6 @@ def read_sequence_scores(path: Path, tracker: str | None = None) -> dict[str, di
     return seqs
 
 
-def _base(name: str) -> str:
-    return name.rsplit("@", 1)[0] if "@" in name else name
-
-
 def paired_difference(
     a: dict[str, dict[str, float]],
     b: dict[str, dict[str, float]],
@@ -88,7 +86,7 @@ def paired_difference(
         va, vb = float(a[name][metric]), float(b[name][metric])
         if not (np.isfinite(va) and np.isfinite(vb)):
             raise ValueError(f"{name}: {metric} is not finite")
-        groups[_base(name)].append(va - vb)
+        groups[segment_sequence(name)].append(va - vb)
     names = sorted(groups)
     sums = np.array([sum(groups[n]) for n in names])
     counts = np.array([len(groups[n]) for n in names], dtype=np.float64)

@@ -173,6 +173,14 @@ def match_frames(name: str, images: list[Path], gt: np.ndarray) -> list[Path]:
     return images[: len(gt)]
 
 
+SEGMENT_MARK = "@"  # a TRE segment is named <sequence>@<first frame, 1-based>
+
+
+def segment_sequence(name: str) -> str:
+    """The sequence a result name belongs to: ``name`` without its TRE segment suffix, if any."""
+    return name.rsplit(SEGMENT_MARK, 1)[0]
+
+
 def temporal_segments(seq: Sequence, count: int, min_frames: int = 20) -> list[Sequence]:
     """OTB's temporal robustness evaluation (TRE): ``seq`` from ``count`` evenly spaced start
     frames to its end, each start moved on to the next frame where the target is visible.
@@ -196,7 +204,7 @@ def temporal_segments(seq: Sequence, count: int, min_frames: int = 20) -> list[S
         starts.append(start)
     return [
         Sequence(
-            f"{seq.name}@{start + 1}",
+            f"{seq.name}{SEGMENT_MARK}{start + 1}",
             seq.frames if start == 0 else SkipFrames(seq.frames, start),
             seq.gt[start:],
             seq.attributes,
