@@ -76,3 +76,15 @@ def test_normalize_layout():
     out = normalize(np.zeros((8, 8, 3), np.uint8))
     assert out.shape == (3, 8, 8) and out.dtype == np.float32
     assert np.isclose(out[0, 0, 0], -0.485 / 0.229)
+
+
+def test_crop_keeps_the_edge_column_the_reference_pad_quirk_blanks():
+    # The documented deviation (module docstring): the window ends exactly at the right edge
+    # (x2 = W), where the reference pads one column too many and blanks the image's last column.
+    image = np.full((100, 100, 3), 200, np.uint8)
+    box = (80.0, 40.0, 20.0, 20.0)  # window x1 = 80, side 20: columns 80..99
+    crop, win, mask = sample_crop(image, box, 1.0, 20)
+    assert win.x1 + win.size == 100
+    ref = reference_crop(image, box, 1.0, 20)
+    assert ref[:, -1].max() == 0 and mask[:, -1].all()  # the quirk: reference and mask
+    assert crop[:, -1].min() == 200  # this crop keeps the pixels

@@ -58,6 +58,21 @@ def test_eval_writes_results_json_and_plots(tmp_path: Path, capsys: pytest.Captu
     assert "AUC" in printed and "slow" in printed and "FM" in printed
 
 
+def test_eval_absent_frame_rule_is_applied_and_recorded(tmp_path: Path) -> None:
+    make_dataset(tmp_path / "data")
+    argv = ["--root", str(tmp_path / "data"), "--tracker", "mil", "--no-progress"]
+    assert run_eval(parse(add_eval_arguments, [*argv, "--results-dir", str(tmp_path / "a")])) == 0
+    default = json.loads((tmp_path / "a" / "eval.json").read_text())
+    assert default["absent_frames"] == "exclude" and "frames excluded" in default["pooling"]
+    argv += ["--results-dir", str(tmp_path / "b"), "--absent-frames", "pysot"]
+    assert run_eval(parse(add_eval_arguments, argv)) == 0
+    doc = json.loads((tmp_path / "b" / "eval.json").read_text())
+    assert doc["absent_frames"] == "pysot" and "pysot" in doc["pooling"]
+    assert doc["sequences"]["slow"]["frames_counted"] == 8  # the NaN frame counts
+    with pytest.raises(SystemExit):
+        parse(add_eval_arguments, [*argv, "--absent-frames", "ignore"])
+
+
 def test_eval_several_trackers_get_their_own_folders(tmp_path: Path) -> None:
     make_dataset(tmp_path / "data", n=5)
     out = tmp_path / "out"

@@ -15,9 +15,9 @@ def _scores(values: dict[str, float]) -> dict[str, dict[str, float]]:
     return {n: {"success_auc": v, "precision_20": v + 10, "norm_precision": v + 5} for n, v in values.items()}
 
 
-def _report(path, trackers: dict[str, dict[str, float]]):
+def _report(path, trackers: dict[str, dict[str, float]], **fields):
     results = {t: {"overall": {}, "sequences": _scores(v)} for t, v in trackers.items()}
-    path.write_text(json.dumps({"results": results}))
+    path.write_text(json.dumps({"results": results, **fields}))
     return path
 
 
@@ -79,3 +79,13 @@ def test_cli_prints_the_difference_and_its_interval(tmp_path, capsys):
     assert "success_auc: A 53.0 − B 50.0 = +3.0 (95% interval +3.0 … +3.0" in out
     assert "A ahead on 6, behind on 0" in out
     assert main(["compare", str(path), f"{path}:old"]) == 2  # several trackers and none named
+
+
+def test_cli_refuses_runs_scored_under_other_absent_frame_rules(tmp_path, capsys):
+    values = {"s0": 40.0, "s1": 60.0}
+    old = _report(tmp_path / "old.json", {"t": values})  # written before the rule was recorded
+    pysot = _report(tmp_path / "pysot.json", {"t": values}, absent_frames="pysot")
+    assert main(["compare", str(pysot), str(old)]) == 2
+    assert "absent-target frames differently (exclude and pysot)" in capsys.readouterr().err
+    excl = _report(tmp_path / "excl.json", {"t": values}, absent_frames="exclude")
+    assert main(["compare", str(excl), str(old)]) == 0

@@ -91,6 +91,34 @@ def test_absent_frames_are_excluded() -> None:
     np.testing.assert_array_equal(present_mask(gt), [True, False, False, True])
 
 
+def test_pysot_rule_counts_absent_frames_as_success_misses_and_precision_hits() -> None:
+    # 100 frames, target absent in 30; the tracker is exact where visible and holds its box after
+    gt = np.tile([50.0, 50.0, 40.0, 40.0], (100, 1))
+    gt[60:90] = np.nan
+    pred = np.tile([50.0, 50.0, 40.0, 40.0], (100, 1))
+    s = score_sequence("s", pred, gt, absent="pysot")
+    assert s.frames_counted == 100
+    assert s.success_auc == pytest.approx(0.7 * 20 / 21)  # pysot's toolkit gives 66.7
+    assert s.precision_20 == 1.0 and s.norm_precision == 1.0
+    assert s.precision_curve[0] == 1.0  # an absent frame is a hit even at 0 px (distance -1)
+    assert s.mean_iou == 1.0  # over the frames with a present target
+    excluded = score_sequence("s", pred, gt)
+    assert excluded.frames_counted == 70 and excluded.success_auc == pytest.approx(20 / 21)
+    pooled = aggregate_frames([(pred, gt), (pred[:10], gt[:10])], absent="pysot")
+    assert pooled.frames_counted == 110 and pooled.success_curve[0] == pytest.approx(80 / 110)
+
+
+def test_absent_rules_agree_without_absent_frames() -> None:
+    rng = np.random.default_rng(3)
+    gt = np.column_stack([rng.uniform(0, 50, (30, 2)), rng.uniform(5, 30, (30, 2))])
+    pred = gt + rng.normal(0, 5, gt.shape)
+    a, b = score_sequence("s", pred, gt), score_sequence("s", pred, gt, absent="pysot")
+    for curve in ("success_curve", "precision_curve", "norm_precision_curve"):
+        np.testing.assert_array_equal(getattr(a, curve), getattr(b, curve))
+    with pytest.raises(ValueError, match="absent-frame rule 'otb'"):
+        score_sequence("s", pred, gt, absent="otb")
+
+
 def test_all_absent_or_mismatched_input_is_an_error() -> None:
     with pytest.raises(ValueError, match="no frame"):
         score_sequence("s", np.zeros((2, 4)), np.array([NAN4, NAN4]))

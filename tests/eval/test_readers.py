@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -74,18 +75,76 @@ def test_video_layout(tmp_path: Path) -> None:
     assert len(levels) == 5 and levels == sorted(levels) and levels[-1] > 120
 
 
-def test_otb_layout_two_targets_offset_and_tabs(tmp_path: Path) -> None:
+def test_otb_layout_two_targets_and_tabs(tmp_path: Path) -> None:
     write_images(tmp_path / "Jogging" / "img", 3, "{:04d}.jpg")
     write_gt(tmp_path / "Jogging" / "groundtruth_rect.1.txt", boxes(3, "\t"))
     write_gt(tmp_path / "Jogging" / "groundtruth_rect.2.txt", boxes(3, " "))
-    # Tiger1's annotation starts at image 6 (OTB configSeqs)
-    write_images(tmp_path / "Tiger1" / "img", 8, "{:04d}.jpg")
-    write_gt(tmp_path / "Tiger1" / "groundtruth_rect.txt", boxes(3))
     assert detect_format(tmp_path) == "otb"
     seqs = {s.name: s for s in load_sequences(tmp_path)}
-    assert sorted(seqs) == ["Jogging-1", "Jogging-2", "Tiger1"]
-    assert blue_levels(seqs["Tiger1"]) == [6, 7, 8]
+    assert sorted(seqs) == ["Jogging-1", "Jogging-2"]
     np.testing.assert_array_equal(seqs["Jogging-1"].gt[1], [1, 2, 8, 6])
+
+
+def test_otb_tiger1_omits_its_first_five_frames(tmp_path: Path) -> None:
+    # OTB-100 ships Tiger1 with 354 images and 354 rows; the toolkit drops the first 5 of both
+    write_images(tmp_path / "Tiger1" / "img", 8, "{:04d}.jpg")
+    write_gt(tmp_path / "Tiger1" / "groundtruth_rect.txt", boxes(8))
+    (seq,) = load_sequences(tmp_path, "otb")
+    assert blue_levels(seq) == [6, 7, 8]
+    np.testing.assert_array_equal(seq.gt[:, 0], [5, 6, 7])
+
+
+def test_otb_start_frames_follow_the_image_counts(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # BlurCar1's files are numbered from its start frame 247: one image per row, no offset
+    write_images(tmp_path / "BlurCar1" / "img", 4, "{:04d}.jpg", first=247)
+    write_gt(tmp_path / "BlurCar1" / "groundtruth_rect.txt", boxes(4))
+    # David: 302 images, the annotation covers images 300..302
+    (tmp_path / "David" / "img").mkdir(parents=True)
+    for i in range(1, 303):
+        (tmp_path / "David" / "img" / f"{i:04d}.jpg").touch()
+    write_gt(tmp_path / "David" / "groundtruth_rect.txt", boxes(3))
+    # Football1: unannotated trailing images are dropped
+    write_images(tmp_path / "Football1" / "img", 5, "{:04d}.jpg")
+    write_gt(tmp_path / "Football1" / "groundtruth_rect.txt", boxes(3))
+    with caplog.at_level(logging.INFO, logger="tracker.eval"):
+        seqs = {s.name: s for s in load_sequences(tmp_path, "otb")}
+    assert seqs["BlurCar1"].frames.paths[0].name == "0247.jpg" and len(seqs["BlurCar1"]) == 4
+    assert [p.name for p in seqs["David"].frames.paths] == ["0300.jpg", "0301.jpg", "0302.jpg"]
+    assert blue_levels(seqs["Football1"]) == [1, 2, 3]
+    assert any(r.levelno == logging.WARNING and "Football1" in r.getMessage() for r in caplog.records)
+
+
+def test_otb_copy_already_trimmed_to_the_annotation_is_taken_as_is(tmp_path: Path) -> None:
+    write_images(tmp_path / "David" / "img", 3, "{:04d}.jpg", first=300)
+    write_gt(tmp_path / "David" / "groundtruth_rect.txt", boxes(3))
+    (seq,) = load_sequences(tmp_path, "otb")
+    assert blue_levels(seq) == [1, 2, 3]
+
+
+def test_otb_empty_annotation_file_is_skipped_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # OTB-100's Human4 ships an empty groundtruth_rect.1.txt beside groundtruth_rect.2.txt
+    write_images(tmp_path / "Human4" / "img", 3, "{:04d}.jpg")
+    (tmp_path / "Human4" / "groundtruth_rect.1.txt").write_text("")
+    write_gt(tmp_path / "Human4" / "groundtruth_rect.2.txt", boxes(3))
+    with caplog.at_level(logging.WARNING, logger="tracker.eval"):
+        seqs = load_sequences(tmp_path, "otb")
+    assert [s.name for s in seqs] == ["Human4-2"]
+    assert any("groundtruth_rect.1.txt is empty" in r.getMessage() for r in caplog.records)
+
+
+def test_otb_sequence_that_cannot_be_paired_is_named(tmp_path: Path) -> None:
+    write_images(tmp_path / "Basketball" / "img", 3, "{:04d}.jpg")
+    write_gt(tmp_path / "Basketball" / "groundtruth_rect.txt", boxes(3))
+    (tmp_path / "David" / "img").mkdir(parents=True)
+    for i in range(1, 11):
+        (tmp_path / "David" / "img" / f"{i:04d}.jpg").touch()
+    write_gt(tmp_path / "David" / "groundtruth_rect.txt", boxes(5))
+    with pytest.raises(
+        ValueError, match=r"^David: 5 rows from image 300 on need 304 images, the folder holds 10"
+    ):
+        load_sequences(tmp_path, "otb")
 
 
 def test_dtb70_reads_like_otb(tmp_path: Path) -> None:
@@ -210,6 +269,38 @@ def test_bad_ground_truth_is_a_clear_error(tmp_path: Path) -> None:
         load_sequences(tmp_path, "clips")
     with pytest.raises(ValueError, match="cannot tell"):
         detect_format(tmp_path / "short" / "img")
+
+
+def test_polygon_rows_become_their_bounding_rectangle(tmp_path: Path) -> None:
+    write_gt(tmp_path / "gt.txt", ["334,128,438,188,396,260,292,200", "nan,1,2,3,4,5,6,7", "1\t2\t8\t6"])
+    np.testing.assert_array_equal(
+        read_boxes(tmp_path / "gt.txt")[[0, 2]], [[292, 128, 146, 132], [1, 2, 8, 6]]
+    )
+    assert np.isnan(read_boxes(tmp_path / "gt.txt")[1]).all()
+
+
+@pytest.mark.parametrize(
+    ("rows", "message"),
+    [
+        (["1,2,3,4", "1,2,3,4,5"], r"gt\.txt:2: expected 4 values x,y,w,h or 8 \(a polygon\), got 5"),
+        (["1,2,3"], r"gt\.txt:1: expected 4 values"),
+        (["1,2,3,4", "1,,2,3,4"], r"gt\.txt:2: empty field"),
+        (["1,2,3,4,"], r"gt\.txt:1: empty field"),
+        (["1,2,3,4", "", "3,2,3,4"], r"gt\.txt:2: blank line before the box of line 3"),
+        (["", "1,2,3,4"], r"gt\.txt:1: blank line"),
+    ],
+)
+def test_malformed_box_rows_are_errors(tmp_path: Path, rows: list[str], message: str) -> None:
+    write_gt(tmp_path / "gt.txt", rows)
+    with pytest.raises(ValueError, match=message):
+        read_boxes(tmp_path / "gt.txt")
+
+
+def test_box_rows_separators_and_trailing_blank_lines(tmp_path: Path) -> None:
+    write_gt(tmp_path / "gt.txt", ["1, 2 ,3;4", "5  6\t7 8", "NaN,NaN,NaN,NaN", "", "  "])
+    gt = read_boxes(tmp_path / "gt.txt")
+    assert gt.shape == (3, 4) and np.isnan(gt[2]).all()
+    np.testing.assert_array_equal(gt[:2], [[1, 2, 3, 4], [5, 6, 7, 8]])
 
 
 def test_shared_clips_and_train_layouts(shared_dir: Path) -> None:

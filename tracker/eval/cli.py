@@ -14,8 +14,8 @@ import cv2
 from tqdm import tqdm
 
 from tracker.eval.bench import FRAME_H, FRAME_W, bench
-from tracker.eval.compare import METRICS, paired_difference, read_sequence_scores
-from tracker.eval.metrics import aggregate
+from tracker.eval.compare import METRICS, paired_difference, read_absent_rule, read_sequence_scores
+from tracker.eval.metrics import ABSENT_RULES, aggregate
 from tracker.eval.plots import save_plots
 from tracker.eval.readers import FORMATS, detect_format, load_sequences, read_attributes
 from tracker.eval.report import bench_report, eval_report, eval_tables, format_table, machine_name, write_json
@@ -104,6 +104,13 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         help="temporal robustness (OTB TRE): run each sequence from K evenly spaced start frames and "
         "average over all segments (default 1: one pass from frame 1)",
     )
+    p.add_argument(
+        "--absent-frames",
+        default="exclude",
+        choices=ABSENT_RULES,
+        help="frames where the target is absent: exclude them from every metric (default, GOT-10k's "
+        "rule) or count them as pysot does for UAV123/OTB/DTB70 (a miss in success, a hit in precision)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _tracker_arguments(p)
 
@@ -135,16 +142,24 @@ def run_eval(args: argparse.Namespace) -> int:
         return 2
     out: Path = args.results_dir
     runs = evaluate(
-        trackers, sequences, out, per_tracker_dirs=len(trackers) > 1, show_progress=not args.no_progress
+        trackers,
+        sequences,
+        out,
+        per_tracker_dirs=len(trackers) > 1,
+        show_progress=not args.no_progress,
+        absent=args.absent_frames,
     )
-    doc = eval_report(runs, attributes, dataset=str(args.root), fmt=fmt, tre_segments=args.tre)
+    doc = eval_report(
+        runs, attributes, dataset=str(args.root), fmt=fmt, tre_segments=args.tre, absent=args.absent_frames
+    )
     json_path: Path = args.json or out / "eval.json"
     write_json(json_path, doc)
     plots = save_plots(
         {n: aggregate(r.scores) for n, r in runs.items()}, out, title=f"{args.root.name} ({fmt})"
     )
     print(eval_tables(doc))
-    print(f"\nraw results in {out}/, report {json_path}, plots {', '.join(str(p) for p in plots)}")
+    print(f"\nscores: {doc['pooling']}")
+    print(f"raw results in {out}/, report {json_path}, plots {', '.join(str(p) for p in plots)}")
     return 0
 
 
@@ -242,6 +257,9 @@ def run_compare(args: argparse.Namespace) -> int:
     """Run ``tsiamtpn compare``; prints per-sequence differences and A − B with its interval."""
     a = read_sequence_scores(*_run_file(args.a))
     b = read_sequence_scores(*_run_file(args.b))
+    rules = {read_absent_rule(_run_file(run)[0]) for run in (args.a, args.b)}
+    if len(rules) > 1:
+        raise ValueError(f"the runs score absent-target frames differently ({' and '.join(sorted(rules))})")
     results = [
         paired_difference(a, b, m, resamples=args.resamples, confidence=args.confidence, seed=args.seed)
         for m in args.metric or METRICS

@@ -65,6 +65,13 @@ def read_sequence_scores(path: Path, tracker: str | None = None) -> dict[str, di
     return seqs
 
 
+def read_absent_rule(path: Path) -> str:
+    """The absent-frame rule a ``tsiamtpn eval --json`` report was scored under (reports written
+    before the rule was recorded used ``exclude``)."""
+    doc: Any = json.loads(Path(path).read_text())
+    return str(doc.get("absent_frames", "exclude")) if isinstance(doc, dict) else "exclude"
+
+
 def paired_difference(
     a: dict[str, dict[str, float]],
     b: dict[str, dict[str, float]],

@@ -1,8 +1,16 @@
-"""One-pass evaluation (OPE) metrics, as the OTB / UAV123 / LaSOT toolkits compute them.
+"""One-pass evaluation (OPE) metrics on the OTB / UAV123 / LaSOT threshold grids.
 
 Boxes are ``(x, y, w, h)`` rows in pixels. Ground-truth rows that are not finite or have no area mark
-frames where the target is absent; those frames are left out of every metric. A sequence's curves
-are fractions of its counted frames; a dataset's curves are the mean of its sequences' curves (the
+frames where the target is absent. The toolkits disagree on those frames, so the rule is a choice
+(``absent``, one of :data:`ABSENT_RULES`):
+
+- ``"exclude"`` (default): absent frames are left out of every metric, as GOT-10k's toolkit does.
+- ``"pysot"``: every frame counts, as in pysot's OPE benchmark (used for the UAV123, UAV123@10fps,
+  UAV20L, DTB70 and OTB figures of most papers): an absent frame is a miss in the success curve
+  (IoU -1) and a hit at every threshold of both precision curves (distance -1).
+
+On sequences without absent frames both rules give the same numbers. A sequence's curves are
+fractions of its counted frames; a dataset's curves are the mean of its sequences' curves (the
 toolkits' convention, so long sequences do not outweigh short ones).
 """
 
@@ -18,6 +26,8 @@ IOU_THRESHOLDS = np.linspace(0.0, 1.0, 21)  # 0:0.05:1, success counts IoU > t
 CENTER_THRESHOLDS_PX = np.arange(0, 51, dtype=np.float64)  # 0..50 px, precision counts error <= t
 NORM_THRESHOLDS = np.arange(0, 51, dtype=np.float64) / 100.0  # 0:0.01:0.5
 PRECISION_AT_PX = 20.0
+
+ABSENT_RULES = ("exclude", "pysot")
 
 
 def _as_boxes(boxes: np.ndarray | Sequence[Sequence[float]], what: str) -> np.ndarray:
@@ -79,11 +89,11 @@ class SequenceScores:
     """Curves and summary numbers of one tracker on one sequence (fractions in [0, 1])."""
 
     name: str
-    frames_counted: int
+    frames_counted: int  # frames in the curves' denominators (all frames under the "pysot" rule)
     success_curve: np.ndarray  # over IOU_THRESHOLDS
     precision_curve: np.ndarray  # over CENTER_THRESHOLDS_PX
     norm_precision_curve: np.ndarray  # over NORM_THRESHOLDS
-    mean_iou: float
+    mean_iou: float  # over the frames with a present target, whatever the absent rule
     # Median log(predicted area / true area) over frames on target (IoU > ON_TARGET_IOU): a box
     # convention the tracker keeps apart from the annotation's (0 = none; NaN: never on target).
     size_bias: float = float("nan")
@@ -113,26 +123,36 @@ def size_bias(pred: np.ndarray, gt: np.ndarray, ious: np.ndarray | None = None) 
     return float(np.median(np.log((pred[on, 2] * pred[on, 3]) / (gt[on, 2] * gt[on, 3]))))
 
 
-def score_sequence(name: str, pred: np.ndarray, gt: np.ndarray) -> SequenceScores:
-    """Scores of one sequence; frames where the ground truth marks the target absent are skipped."""
+def score_sequence(name: str, pred: np.ndarray, gt: np.ndarray, absent: str = "exclude") -> SequenceScores:
+    """Scores of one sequence; ``absent`` is the rule for frames where the ground truth marks the
+    target absent (module docstring)."""
+    if absent not in ABSENT_RULES:
+        raise ValueError(f"unknown absent-frame rule {absent!r}; choose from {', '.join(ABSENT_RULES)}")
     pred = _as_boxes(pred, "predictions")
     gt = _as_boxes(gt, "ground truth")
     if len(pred) != len(gt):
         raise ValueError(f"{name}: {len(pred)} predicted boxes for {len(gt)} ground-truth frames")
     keep = present_mask(gt)
-    n = int(keep.sum())
-    if n == 0:
+    if not keep.any():
         raise ValueError(f"{name}: no frame with a present target to score")
     p, g = pred[keep], gt[keep]
     ious = iou(p, g)
     err = center_error_px(p, g)
     nerr = normalized_center_error(p, g)
+    success = (ious[None, :] > IOU_THRESHOLDS[:, None]).sum(axis=1)
+    precision = (err[None, :] <= CENTER_THRESHOLDS_PX[:, None]).sum(axis=1)
+    norm_precision = (nerr[None, :] <= NORM_THRESHOLDS[:, None]).sum(axis=1)
+    n = int(keep.sum())
+    if absent == "pysot":  # absent frames: no success, a precision hit at every threshold
+        precision = precision + (len(gt) - n)
+        norm_precision = norm_precision + (len(gt) - n)
+        n = len(gt)
     return SequenceScores(
         name=name,
         frames_counted=n,
-        success_curve=(ious[None, :] > IOU_THRESHOLDS[:, None]).mean(axis=1),
-        precision_curve=(err[None, :] <= CENTER_THRESHOLDS_PX[:, None]).mean(axis=1),
-        norm_precision_curve=(nerr[None, :] <= NORM_THRESHOLDS[:, None]).mean(axis=1),
+        success_curve=success / n,
+        precision_curve=precision / n,
+        norm_precision_curve=norm_precision / n,
         mean_iou=float(ious.mean()),
         size_bias=size_bias(p, g, ious),
     )
@@ -174,13 +194,15 @@ def aggregate(scores: Sequence[SequenceScores]) -> AggregateScores:
     )
 
 
-def aggregate_frames(pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> AggregateScores:
+def aggregate_frames(
+    pairs: Sequence[tuple[np.ndarray, np.ndarray]], absent: str = "exclude"
+) -> AggregateScores:
     """Pool every counted frame of all sequences into one curve (each frame weighs the same)."""
     if not pairs:
         raise ValueError("no sequences to pool")
     pred = np.concatenate([_as_boxes(p, "predictions") for p, _ in pairs])
     gt = np.concatenate([_as_boxes(g, "ground truth") for _, g in pairs])
-    pooled = score_sequence("pooled", pred, gt)
+    pooled = score_sequence("pooled", pred, gt, absent)
     return AggregateScores(
         sequences=len(pairs),
         frames_counted=pooled.frames_counted,

@@ -45,8 +45,13 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 UAV123_ATTRIBUTES = ("SV", "ARC", "LR", "FM", "FOC", "POC", "OV", "BC", "IV", "VC", "CM", "SOB")
 UAVDT_ATTRIBUTES = ("BC", "CM", "OM", "SO", "IV", "OB", "SV", "LT", "LO")
 
-# OTB-100 sequences whose annotation starts after image 1 (the OTB toolkit's configSeqs).
-OTB_START_FRAME = {"David": 300, "Tiger1": 6, "BlurCar1": 247, "BlurCar3": 3, "BlurCar4": 18}
+# OTB-100 as downloaded holds as many images as annotation rows, except in these folders.
+# David: the annotation covers images 300..770 (got10k and pytracking agree); the extra trailing
+# images of Football1, Freeman3, Freeman4 and Diving are dropped by match_frames. (BlurCar1/3/4 start
+# at frame 247/3/18 in configSeqs, but their image files are already numbered from there.)
+OTB_FIRST_IMAGE = {"David": 300}
+# Tiger1 (354 images, 354 rows): pytracking's OTB list drops the first 5 of both (its initOmit).
+OTB_INIT_OMIT = {"Tiger1": 5}
 
 
 def list_images(folder: Path) -> list[Path]:
@@ -121,8 +126,31 @@ def read_videos(root: Path) -> list[Sequence]:
     return seqs
 
 
+def _otb_sequence(
+    folder: str, name: str, images: list[Path], gt: np.ndarray
+) -> tuple[list[Path], np.ndarray]:
+    """Images and rows of one OTB sequence, paired; decided by the counts, so a folder that is
+    already trimmed (as many images as rows) is taken as it is."""
+    omit = OTB_INIT_OMIT.get(folder, 0)
+    if omit and len(images) == len(gt) > omit:
+        log.info("%s: first %d images and rows omitted (pytracking's initOmit)", name, omit)
+        return images[omit:], gt[omit:]
+    first = OTB_FIRST_IMAGE.get(folder, 1)
+    if first > 1 and len(images) > len(gt):
+        if len(images) < first - 1 + len(gt):
+            raise ValueError(
+                f"{name}: {len(gt)} rows from image {first} on need {first - 1 + len(gt)} images, "
+                f"the folder holds {len(images)}"
+            )
+        log.info("%s: annotation starts at image %d of %d", name, first, len(images))
+        images = images[first - 1 :]
+    return match_frames(name, images, gt), gt
+
+
 def read_otb(root: Path) -> list[Sequence]:
-    """OTB-100 / DTB70: ``groundtruth_rect.N.txt`` makes sequence ``<Seq>-N`` (Jogging-1, Skating2-2)."""
+    """OTB-100 / DTB70: ``groundtruth_rect.N.txt`` makes sequence ``<Seq>-N`` (Jogging-1, Skating2-2).
+    Empty annotation files (OTB-100's Human4 ships an empty ``groundtruth_rect.1.txt``) are skipped
+    with a warning; a sequence whose images and rows cannot be paired stops the load with its name."""
     attrs = _index_attributes(root)
     seqs = []
     for d in _subdirs(root):
@@ -133,13 +161,14 @@ def read_otb(root: Path) -> list[Sequence]:
         if not gt_files:
             continue
         images = list_images(img_dir)
-        start = OTB_START_FRAME.get(d.name, 1)
         for gt_path in gt_files:
             m = re.fullmatch(r"groundtruth_rect\.(\d+)\.txt", gt_path.name)
             name = f"{d.name}-{m.group(1)}" if m else d.name
-            gt = read_boxes(gt_path)
-            frames = ImageFrames(match_frames(name, images[start - 1 :], gt))
-            seqs.append(Sequence(name, frames, gt, attrs.get(name, ())))
+            if not gt_path.read_text().strip():
+                log.warning("%s: %s is empty, sequence %s skipped", d.name, gt_path.name, name)
+                continue
+            paths, gt = _otb_sequence(d.name, name, images, read_boxes(gt_path))
+            seqs.append(Sequence(name, ImageFrames(paths), gt, attrs.get(name, ())))
     return seqs
 
 

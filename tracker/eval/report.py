@@ -14,6 +14,11 @@ from tracker.eval.bench import FRAME_H, FRAME_W, BenchResult
 from tracker.eval.metrics import AggregateScores, SequenceScores, aggregate, per_attribute
 from tracker.eval.runner import TrackerRun
 
+ABSENT_WORDING = {
+    "exclude": "absent-target frames excluded",
+    "pysot": "absent-target frames counted as pysot does (a miss in success, a hit in precision)",
+}
+
 
 def _pct(x: float) -> float:
     return round(100.0 * x, 4)
@@ -78,10 +83,12 @@ def eval_report(
     dataset: str,
     fmt: str,
     tre_segments: int = 1,
+    absent: str = "exclude",
 ) -> dict[str, Any]:
     """The ``--json`` document: one entry per tracker under ``results``; the first tracker's
     ``overall`` and ``sequences`` are repeated at top level. With ``tre_segments`` > 1 the
-    sequences are TRE segments (``<name>@<first frame>``)."""
+    sequences are TRE segments (``<name>@<first frame>``). ``absent`` names the absent-frame rule
+    the scores were computed with (tracker.eval.metrics)."""
     results = {name: tracker_report(run, attributes) for name, run in runs.items()}
     first = next(iter(results.values()))
     return {
@@ -90,7 +97,8 @@ def eval_report(
         "date_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "machine": machine_name(),
         "units": "scores in percent; fps = frames per second of tracker time (decoding excluded)",
-        "pooling": "mean over sequences of per-sequence curves; absent-target frames excluded",
+        "pooling": f"mean over sequences of per-sequence curves; {ABSENT_WORDING[absent]}",
+        "absent_frames": absent,
         "tre_segments": tre_segments,
         "trackers": list(results),
         "overall": first["overall"],

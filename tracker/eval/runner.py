@@ -127,9 +127,11 @@ def evaluate(
     results_dir: Path | None = None,
     per_tracker_dirs: bool = False,
     show_progress: bool = True,
+    absent: str = "exclude",
 ) -> dict[str, TrackerRun]:
-    """Run the trackers over each sequence, score them, and write raw results when ``results_dir``
-    is given. ``initialize`` starts each sequence afresh, so one tracker object serves them all."""
+    """Run the trackers over each sequence, score them (``absent``: the absent-frame rule of
+    :func:`score_sequence`), and write raw results when ``results_dir`` is given. ``initialize``
+    starts each sequence afresh, so one tracker object serves them all."""
     seqs = list(sequences)
     runs: dict[str, list[SequenceRun]] = {name: [] for name in trackers}
     scores: dict[str, list[SequenceScores]] = {name: [] for name in trackers}
@@ -140,7 +142,7 @@ def evaluate(
             results = run_sequence(trackers, seq, bar)
             for name, run in results.items():
                 runs[name].append(run)
-                scores[name].append(score_sequence(seq.name, run.boxes, seq.gt))
+                scores[name].append(score_sequence(seq.name, run.boxes, seq.gt, absent))
                 if results_dir is not None:
                     out = results_dir / name if per_tracker_dirs else results_dir
                     write_results(out / f"{seq.name}.txt", run.boxes)

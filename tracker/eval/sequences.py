@@ -6,6 +6,7 @@ Frames are read one at a time when iterated, so a long sequence never sits in me
 from __future__ import annotations
 
 import logging
+import math
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -19,26 +20,53 @@ from tracker.eval.metrics import present_mask
 log = logging.getLogger(__name__)
 
 _SEPARATORS = re.compile(r"[,\s;]+")
+# One field separator: a comma or semicolon (spaces around it allowed) or a run of blanks, so an
+# empty field (``1,,2,3``) stays visible instead of collapsing.
+_FIELD_SEPARATOR = re.compile(r"\s*[,;]\s*|\s+")
+
+
+def _parse_box(tokens: list[str], where: str, text: str) -> list[float]:
+    if "" in tokens:
+        raise ValueError(f"{where}: empty field in {text!r}")
+    if len(tokens) not in (4, 8):
+        raise ValueError(
+            f"{where}: expected 4 values x,y,w,h or 8 (a polygon), got {len(tokens)} in {text!r}"
+        )
+    try:
+        values = [float(t) for t in tokens]
+    except ValueError as exc:
+        raise ValueError(f"{where}: not a number in {text!r}") from exc
+    if len(values) == 4:
+        return values
+    # VOT polygon x1,y1,...,x4,y4: its axis-aligned bounding rectangle, as ../shared/clips/bag
+    # was converted (w = max x - min x, no +1); a NaN corner gives a NaN (absent) row.
+    if any(math.isnan(v) for v in values):
+        return [math.nan] * 4
+    xs, ys = values[0::2], values[1::2]
+    return [min(xs), min(ys), max(xs) - min(xs), max(ys) - min(ys)]
 
 
 def read_boxes(path: Path) -> np.ndarray:
-    """Read ``x,y,w,h`` rows (comma, tab or space separated) into an (N, 4) float array.
+    """Read one box per line into an (N, 4) float array of ``x,y,w,h``; line *i* is frame *i*.
 
-    ``NaN`` (any case) is kept as NaN: it marks a frame where the target is absent.
+    Values are comma, semicolon, tab or space separated. A line of 8 values is a VOT polygon and
+    becomes its axis-aligned bounding rectangle. ``NaN`` (any case) is kept as NaN: it marks a
+    frame where the target is absent. Any other value count, an empty field or a blank line
+    before the last box is an error naming ``path:line`` (a skipped line would shift every later
+    frame); trailing blank lines are fine.
     """
     rows: list[list[float]] = []
+    blank = 0  # first blank line since the last box
     for lineno, line in enumerate(path.read_text().splitlines(), start=1):
         text = line.strip()
         if not text:
+            blank = blank or lineno
             continue
-        tokens = [t for t in _SEPARATORS.split(text) if t]
-        if len(tokens) < 4:
-            raise ValueError(f"{path}:{lineno}: expected 4 values x,y,w,h, got {text!r}")
-        try:
-            values = [float(t) for t in tokens[:4]]
-        except ValueError as exc:
-            raise ValueError(f"{path}:{lineno}: not a number in {text!r}") from exc
-        rows.append(values)
+        if blank:
+            raise ValueError(
+                f"{path}:{blank}: blank line before the box of line {lineno} (one line per frame)"
+            )
+        rows.append(_parse_box(_FIELD_SEPARATOR.split(text), f"{path}:{lineno}", text))
     if not rows:
         raise ValueError(f"{path}: no boxes")
     return np.asarray(rows, dtype=np.float64)
@@ -169,7 +197,7 @@ def match_frames(name: str, images: list[Path], gt: np.ndarray) -> list[Path]:
     if len(images) < len(gt):
         raise ValueError(f"{name}: {len(images)} images but {len(gt)} ground-truth rows")
     if len(images) > len(gt):
-        log.info("%s: using the first %d of %d images (annotated range)", name, len(gt), len(images))
+        log.warning("%s: using the first %d of %d images (annotated range)", name, len(gt), len(images))
     return images[: len(gt)]
 
 

@@ -1,8 +1,19 @@
 """Square search/template crops around a box, and the mappings between crop and image (spec §7).
 
-Crops are taken with one ``cv2.warpAffine`` straight to the output size, which equals OpenCV's
-bilinear resize of the zero-padded crop (pixel-centre convention) without building the padded crop
-first: a 5× search crop around a large box would otherwise allocate megabytes per frame.
+Crops are taken with one ``cv2.warpAffine`` straight to the output size, sampling the image at the
+points ``cv2.resize`` (``INTER_LINEAR``, pixel-centre convention) samples in the zero-padded crop,
+without building the padded crop first: a 5× search crop around a large box would otherwise
+allocate megabytes per frame. It is not the spec's procedure pixel for pixel; the shipped weights
+were trained with this crop, so it stays as it is. Against slice + ``copyMakeBorder`` + resize:
+
+- Right/bottom pad quirk (spec §7, ``max(x2 − W + 1, 0)``): not reproduced. When the window
+  reaches past the right edge (``x2 ≥ W``) the reference blanks the image's last column ``W − 1``
+  (one pixel more padding than needed), and likewise the last row; here that column and row keep
+  their pixels. Only :func:`padding_mask` follows the quirk.
+- Upscaling (window side < output side, e.g. search crops of targets under 64 px): the outermost
+  ring of output pixels blends in the image pixels just outside the window, where ``cv2.resize``
+  repeats the window's edge pixel.
+- Elsewhere the two agree within 1–2 grey levels (fixed-point interpolation weights).
 """
 
 from __future__ import annotations
