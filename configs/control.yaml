@@ -36,9 +36,9 @@ control:
     targets:
       person: {axis: height, size_m: 1.7, depth_m: 0.4, size_rel_sigma: 0.1}
       car: {axis: width, size_m: 1.8, depth_m: 4.5, size_rel_sigma: 0.15}
-    box_sigma_px: 2.0  # box edge noise (std) in pixels [0.0, 100.0]
-    height_sigma_m: 0.3  # height-above-ground noise (std) [0.0, 100.0]
-    ground_rel_sigma: 0.05  # flat-ground model error (std / range): slopes, target's own height [0.0, 1.0]
+    box_sigma_px: 2.0  # box edge noise (std) in pixels (0.0, 100.0]
+    height_sigma_m: 0.3  # height-above-ground noise (std) (0.0, 100.0]
+    ground_rel_sigma: 0.05  # flat-ground model error (std / range): slopes, target's own height (0.0, 1.0]
     min_depression_deg: 3.0  # the ground intersection is only used this far below the horizon [0.1, 89.0]
     max_range_m: 200.0  # range estimates beyond this are discarded [1.0, 10000.0]
     agreement_sigma: 3.0  # ground and size ranges further apart than this many combined sigmas disagree [0.5, 100.0]
@@ -61,7 +61,7 @@ control:
     height_gain_per_s: 0.8  # vertical speed per metre of height error [0.0, 20.0]
     height_deadband_m: 0.2  # height error ignored [0.0, 50.0]
     max_horizontal_speed_m_s: 10.0  # limit on the horizontal speed (vector norm) [0.0, 50.0]
-    max_climb_m_s: 2.0  # limit on the upward speed [0.0, 20.0]
+    max_climb_m_s: 2.0  # limit on the upward speed (0.0, 20.0]
     max_descent_m_s: 1.5  # limit on the downward speed [0.0, 20.0]
     max_yaw_rate_deg_s: 60.0  # limit on the yaw rate [0.0, 720.0]
     max_horizontal_accel_m_s2: 4.0  # limit on the horizontal acceleration (norm) [0.01, 50.0]

@@ -61,12 +61,21 @@ class AttitudeHistory:
             return "attitude timestamp went backwards"
         q = euler_to_quaternion(sample.roll_rad, sample.pitch_rad, sample.yaw_rad)
         self._entries.append(_Entry(float(sample.t_s), q))
-        horizon = sample.t_s - self._cfg.history_s
-        drop = bisect.bisect_left([e.t_s for e in self._entries], horizon)
-        drop = max(drop, len(self._entries) - _MAX_SAMPLES)
-        if drop > 0:
-            del self._entries[: min(drop, len(self._entries) - 1)]
+        if len(self._entries) > _MAX_SAMPLES:  # bounds memory between prunes
+            del self._entries[0]
         return None
+
+    def prune(self, now_s: float, max_future_s: float) -> int:
+        """Keep the samples within ``history_s`` before ``now_s`` (at least the newest) and drop
+        those stamped after ``now_s + max_future_s``: one bad timestamp would otherwise refuse every
+        later sample as going backwards. Returns how many future samples were dropped."""
+        times = [e.t_s for e in self._entries]
+        keep = bisect.bisect_right(times, now_s + max_future_s)
+        future = len(self._entries) - keep
+        del self._entries[keep:]
+        old = bisect.bisect_left(times, now_s - self._cfg.history_s, hi=keep)
+        del self._entries[: min(old, len(self._entries) - 1)]
+        return future
 
     def latest(self) -> tuple[float, Matrix] | None:
         if not self._entries:

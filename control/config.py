@@ -26,8 +26,13 @@ def _opt(
     lo: float | None = None,
     hi: float | None = None,
     choices: tuple[Any, ...] | None = None,
+    lo_open: bool = False,
 ) -> Any:
-    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "choices": choices})
+    """``lo_open``: the value must be strictly above ``lo`` (a sigma that is divided by)."""
+    return field(
+        default=default,
+        metadata={"doc": doc, "lo": lo, "hi": hi, "choices": choices, "lo_open": lo_open},
+    )
 
 
 @dataclass(frozen=True)
@@ -129,7 +134,9 @@ class TargetSize:
         lo=0.0,
         hi=100.0,
     )
-    size_rel_sigma: float = _opt(0.1, "relative uncertainty of the size (std / size)", lo=0.0, hi=1.0)
+    size_rel_sigma: float = _opt(
+        0.1, "relative uncertainty of the size (std / size)", lo=0.0, hi=1.0, lo_open=True
+    )
 
 
 def _default_targets() -> dict[str, TargetSize]:
@@ -148,10 +155,15 @@ class RangeConfig:
         default_factory=_default_targets,
         metadata={"doc": "known sizes per class: {name: {axis, size_m, depth_m, size_rel_sigma}}"},
     )
-    box_sigma_px: float = _opt(2.0, "box edge noise (std) in pixels", lo=0.0, hi=100.0)
-    height_sigma_m: float = _opt(0.3, "height-above-ground noise (std)", lo=0.0, hi=100.0)
+    # range fusion weighs by 1/sigma^2: the sigmas must not be zero
+    box_sigma_px: float = _opt(2.0, "box edge noise (std) in pixels", lo=0.0, hi=100.0, lo_open=True)
+    height_sigma_m: float = _opt(0.3, "height-above-ground noise (std)", lo=0.0, hi=100.0, lo_open=True)
     ground_rel_sigma: float = _opt(
-        0.05, "flat-ground model error (std / range): slopes, target's own height", lo=0.0, hi=1.0
+        0.05,
+        "flat-ground model error (std / range): slopes, target's own height",
+        lo=0.0,
+        hi=1.0,
+        lo_open=True,
     )
     min_depression_deg: float = _opt(
         3.0, "the ground intersection is only used this far below the horizon", lo=0.1, hi=89.0
@@ -209,7 +221,8 @@ class FollowConfig:
     max_horizontal_speed_m_s: float = _opt(
         10.0, "limit on the horizontal speed (vector norm)", lo=0.0, hi=50.0
     )
-    max_climb_m_s: float = _opt(2.0, "limit on the upward speed", lo=0.0, hi=20.0)
+    # zero would leave a vehicle below the height floor unable to climb out (it may not move sideways)
+    max_climb_m_s: float = _opt(2.0, "limit on the upward speed", lo=0.0, hi=20.0, lo_open=True)
     max_descent_m_s: float = _opt(1.5, "limit on the downward speed", lo=0.0, hi=20.0)
     max_yaw_rate_deg_s: float = _opt(60.0, "limit on the yaw rate", lo=0.0, hi=720.0)
     max_horizontal_accel_m_s2: float = _opt(
@@ -273,15 +286,17 @@ class ControlConfig:
     def from_dict(cls, raw: dict[str, Any] | None, camera: dict[str, Any] | None = None) -> ControlConfig:
         """Validate a ``control:`` mapping; ``camera`` (e.g. the daemon's ``camera:`` section, only the
         keys this camera model knows) gives defaults that ``control.camera`` overrides."""
-        raw = dict(raw or {})
-        if not isinstance(raw, dict):
+        if raw is not None and not isinstance(raw, dict):
             raise ControlConfigError(f"control: expected a mapping, got {type(raw).__name__}")
+        if camera is not None and not isinstance(camera, dict):
+            raise ControlConfigError(f"camera: expected a mapping, got {type(camera).__name__}")
+        raw = dict(raw or {})
         if camera is not None:
             known = {f.name for f in dataclasses.fields(CameraConfig)}
             merged = {k: v for k, v in camera.items() if k in known}
             sub = raw.get("camera") or {}
             if not isinstance(sub, dict):
-                raise ControlConfigError("control.camera: expected a mapping")
+                raise ControlConfigError(f"control.camera: expected a mapping, got {type(sub).__name__}")
             merged.update(sub)
             raw["camera"] = merged
         cfg = _build(cls, raw, "control")
@@ -303,6 +318,13 @@ def _check_consistency(cfg: ControlConfig) -> None:
         raise ControlConfigError("control.follow.min_height_m: must be below follow.follow_height_m")
     if cfg.supervisor.give_up_time_s < cfg.supervisor.coast_time_s:
         raise ControlConfigError("control.supervisor.give_up_time_s: must be >= supervisor.coast_time_s")
+    need_s = cfg.camera.capture_latency_s + cfg.supervisor.max_observation_age_s
+    if cfg.attitude.history_s < need_s:
+        raise ControlConfigError(
+            f"control.attitude.history_s: {cfg.attitude.history_s} s is shorter than "
+            f"camera.capture_latency_s + supervisor.max_observation_age_s = {need_s:g} s, so the "
+            "attitude at an accepted frame's exposure time could already be forgotten"
+        )
     n = len(cfg.camera.dist_coeffs)
     if n not in (0, 4, 5, 8, 12, 14):
         raise ControlConfigError(f"control.camera.dist_coeffs: expected 0, 4, 5, 8, 12 or 14 values, got {n}")
@@ -364,12 +386,11 @@ def _scalar(path: str, value: Any, kind: Any, f: dataclasses.Field[Any]) -> Any:
     if choices and value not in choices:
         raise ControlConfigError(f"{path}: {value!r} is not one of: {', '.join(map(str, choices))}")
     lo, hi = meta.get("lo"), meta.get("hi")
-    if (
-        isinstance(value, int | float)
-        and not isinstance(value, bool)
-        and ((lo is not None and value < lo) or (hi is not None and value > hi))
-    ):
-        raise ControlConfigError(f"{path}: {value!r} is outside the allowed range [{lo}, {hi}]")
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise ControlConfigError(f"{path}: {value!r} is outside the allowed range [{lo}, {hi}]")
+        if meta.get("lo_open") and value == lo:
+            raise ControlConfigError(f"{path}: must be greater than {lo}, got {value!r}")
     return value
 
 
@@ -401,7 +422,7 @@ def defaults_yaml() -> str:
             if meta.get("choices"):
                 allowed = " (" + " | ".join(meta["choices"]) + ")"
             elif meta.get("lo") is not None:
-                allowed = f" [{meta['lo']}, {meta['hi']}]"
+                allowed = f" {'(' if meta.get('lo_open') else '['}{meta['lo']}, {meta['hi']}]"
             lines.append(f"    {f.name}: {_yaml_value(value)}  # {meta['doc']}{allowed}")
     return "\n".join(lines) + "\n"
 

@@ -105,11 +105,7 @@ class FollowController:
 
     def add_attitude(self, sample: AttitudeSample) -> None:
         """Record an attitude sample (the daemon may feed every ATTITUDE message here)."""
-        problem = self._attitude.add(sample)
-        if problem != self._attitude_problem:  # log changes only: samples come at up to 50 Hz
-            if problem:
-                log.warning("control: attitude sample refused: %s", problem)
-            self._attitude_problem = problem
+        self._attitude_status(self._attitude.add(sample))
 
     def update(
         self, observation: TargetObservation | None, vehicle: VehicleState | None, now_s: float
@@ -121,8 +117,7 @@ class FollowController:
             log.exception("control update failed")
             self._reset_limiters()
             t = float(now_s) if _finite(now_s) else 0.0
-            active = self._was_in_follow_mode and self.state is not FollowState.DISENGAGED
-            return self._emit(self._zero(t, active, f"internal error: {type(exc).__name__}: {exc}"))
+            return self._emit(self._zero(t, self._engaged(), f"internal error: {type(exc).__name__}: {exc}"))
 
     def telemetry(self) -> dict[str, Any]:
         """Plain values for logs: supervisor, bearing, range, filter state, last setpoint."""
@@ -170,24 +165,34 @@ class FollowController:
         self._obs_note = ""
         if not _finite(now_s):
             self._reset_limiters()
-            return self._emit(self._zero(0.0, self._was_in_follow_mode, "now_s is not finite"))
+            return self._emit(self._zero(0.0, self._engaged(), "now_s is not finite"))
         dt = 0.0 if self._last_now_s is None else now_s - self._last_now_s
         if dt < 0.0:
             self._last_now_s = now_s
             self._filter.reset()
             self._supervisor.on_clock_reset(now_s)
             self._last_obs_t_s = None
+            # stamped on the old clock, these would refuse every new sample until it catches up
+            self._attitude.clear()
+            self._velocity_history.clear()
             self._reset_limiters()
-            return self._emit(self._zero(now_s, self._was_in_follow_mode, "time went backwards"))
+            return self._emit(self._zero(now_s, self._engaged(), "time went backwards"))
         self._last_now_s = now_s
         dt = min(dt, self.cfg.follow.max_tick_s)
 
         if vehicle is not None and vehicle.attitude is not None:
             self.add_attitude(vehicle.attitude)
+        if self._attitude.prune(now_s, self.cfg.supervisor.max_future_s):
+            self._attitude_status("attitude sample from the future")
         self._record_velocity(vehicle, now_s)
         height = vehicle.height_agl_m if vehicle is not None else None
         if obs is not None:
             self._ingest(obs, now_s, height if _finite(height) else None)
+        if not self._filter.finite:
+            # a broken state would never gate anything again: start over on the next good frame
+            self._filter.reset()
+            self._note("filter state not finite: restarted")
+            self._supervisor.on_invalid("filter state not finite")
         self._supervisor.tick(now_s)
 
         # who is in charge of the vehicle
@@ -281,6 +286,10 @@ class FollowController:
             else None
         )
         bearing = self._model.bearing(obs.cx_px, obs.cy_px, r_ned_body, gimbal, size)
+        if not (math.isfinite(bearing.azimuth_rad) and math.isfinite(bearing.elevation_rad)):
+            # undistortion can fail for some pixels with some (rational) distortion models
+            self._reject(obs, "bearing not finite (camera model fails at this pixel)", malformed=True)
+            return
         self._last_bearing = bearing
         conf = float(obs.confidence)
         if obs.tracker_state == "lost" or conf < self.cfg.supervisor.min_confidence:
@@ -341,6 +350,9 @@ class FollowController:
                 return "gimbal angle not finite or out of range"
         if not 0.0 <= obs.confidence <= 1.0:
             return f"confidence {obs.confidence} outside [0, 1]"
+        if bool(obs.image_width_px) != bool(obs.image_height_px):
+            # rays would use the calibrated size while the box is checked against the other
+            return "image size has only one of width and height"
         width = obs.image_width_px or self._model.camera.width_px
         height = obs.image_height_px or self._model.camera.height_px
         if not (
@@ -438,6 +450,16 @@ class FollowController:
             else:
                 self._note("vehicle velocity invalid: ignored")
         return _Vehicle(float(h), v_ne, yaw_of(r_ned_body))
+
+    def _engaged(self) -> bool:
+        """Whether a stop must be sent as an active setpoint: we were commanding, not disengaged."""
+        return self._was_in_follow_mode and self.state is not FollowState.DISENGAGED
+
+    def _attitude_status(self, problem: str | None) -> None:
+        if problem != self._attitude_problem:  # log changes only: samples come at up to 50 Hz
+            if problem:
+                log.warning("control: attitude sample refused: %s", problem)
+            self._attitude_problem = problem
 
     def _zero(self, now_s: float, active: bool, reason: str) -> Setpoint:
         return Setpoint(now_s, 0.0, 0.0, 0.0, 0.0, self.state, active, reason)

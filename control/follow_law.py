@@ -3,7 +3,9 @@
 Along the line of sight the forward speed closes the range error and feeds forward the target's
 own speed; across it an optional follow angle steers the vehicle around the target; yaw turns the
 camera onto the target with the filtered azimuth rate fed forward; vertical speed holds the height
-above ground and never descends through the floor. Limits are applied afterwards (``limits.py``).
+above ground and never descends through the floor; at or below the floor the vehicle only climbs
+(no horizontal motion, as PX4 follow below its safety altitude), ramping horizontal speed back in
+over ``FLOOR_RAMP_M`` above it. Limits are applied afterwards (``limits.py``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import numpy as np
 from control.config import FollowConfig
 from control.kalman import Estimate
 from control.rotations import wrap_pi
+
+FLOOR_RAMP_M = 1.0  # horizontal speed grows from zero at the floor to full this far above it
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,17 @@ def vertical_speed(height_agl_m: float, cfg: FollowConfig) -> float:
     vd = cfg.height_gain_per_s * deadband(height_agl_m - cfg.follow_height_m, cfg.height_deadband_m)
     # approach the floor no faster than the gain allows, so the descent ends at the floor
     return min(vd, cfg.height_gain_per_s * (height_agl_m - cfg.min_height_m))
+
+
+def floor_scale(height_agl_m: float, cfg: FollowConfig) -> float:
+    """Share of the horizontal command allowed at this height: 0 at or below the floor, 1 from
+    ``FLOOR_RAMP_M`` above it (at most half-way to the follow height, so holding that is unaffected)."""
+    ramp = min(FLOOR_RAMP_M, 0.5 * (cfg.follow_height_m - cfg.min_height_m))
+    if height_agl_m <= cfg.min_height_m:
+        return 0.0
+    if ramp <= 0.0:
+        return 1.0
+    return min((height_agl_m - cfg.min_height_m) / ramp, 1.0)
 
 
 def follow_command(
@@ -90,9 +105,10 @@ def follow_command(
         v_h = along * u_los + across * u_right
 
     s = min(max(scale, 0.0), 1.0)
+    s_h = s * floor_scale(height_agl_m, cfg)  # yaw still turns the camera onto the target
     return FollowCommand(
-        vn_m_s=float(v_h[0]) * s,
-        ve_m_s=float(v_h[1]) * s,
+        vn_m_s=float(v_h[0]) * s_h,
+        ve_m_s=float(v_h[1]) * s_h,
         vd_m_s=vertical_speed(height_agl_m, cfg),
         yaw_rate_rad_s=yaw_rate * s,
         azimuth_error_rad=az_err,

@@ -73,6 +73,15 @@ class BearingRangeFilter:
     def has_range(self) -> bool:
         return self._range is not None
 
+    @property
+    def finite(self) -> bool:
+        """Whether every state and covariance entry is finite (False means the filter is broken)."""
+        return all(
+            bool(np.isfinite(kf.x).all() and np.isfinite(kf.P).all())
+            for kf in (self._angles, self._range)
+            if kf is not None
+        )
+
     def reset(self) -> None:
         self._angles = None
         self._range = None
@@ -134,6 +143,10 @@ class BearingRangeFilter:
     ) -> UpdateResult:
         """Predict to ``t_s`` and fuse one bearing, unless the innovation gate rejects it;
         ``sigma_scale`` widens the azimuth / elevation noise (a box cut by the image border)."""
+        if not (math.isfinite(azimuth_rad) and math.isfinite(elevation_rad)):
+            # `nan > gate` is False: a NaN would pass the gate and poison the state for good; it is
+            # no evidence against the state either, so it does not count toward a restart
+            return UpdateResult(False, math.inf, "bearing not finite")
         if self._angles is None:
             self.start(t_s, azimuth_rad, elevation_rad, confidence)
             return UpdateResult(True, 0.0, "filter started")
@@ -144,7 +157,7 @@ class BearingRangeFilter:
         y = z - kf.H @ kf.x
         s = kf.H @ kf.P @ kf.H.T + r
         d = math.sqrt(max(float(y @ np.linalg.solve(s, y)), 0.0))
-        if d > self._cfg.gate_sigma:
+        if not d <= self._cfg.gate_sigma:  # a NaN distance is rejected too
             self.rejections_in_row += 1
             return UpdateResult(False, d, f"bearing gated ({d:.1f} sigma)")
         kf.update(z, R=r)
@@ -157,6 +170,8 @@ class BearingRangeFilter:
         """Fuse one horizontal range measurement (the angle filter must be running)."""
         if self._angles is None:
             return UpdateResult(False, 0.0, "range before bearing")
+        if not (math.isfinite(range_m) and math.isfinite(sigma_m)):
+            return UpdateResult(False, math.inf, "range not finite")
         self.predict_to(t_s, closing_speed_m_s)
         r = np.array([[max(sigma_m, 1e-3) ** 2]])
         restart = self._range_rejections >= self._cfg.reset_after_rejections
@@ -174,7 +189,7 @@ class BearingRangeFilter:
         y = range_m - float(kf.x[0])
         s = float((kf.H @ kf.P @ kf.H.T)[0, 0] + r[0, 0])
         d = abs(y) / math.sqrt(s)
-        if d > self._cfg.gate_sigma:
+        if not d <= self._cfg.gate_sigma:  # a NaN distance is rejected too
             self._range_rejections += 1
             return UpdateResult(False, d, f"range gated ({d:.1f} sigma)")
         self._range_rejections = 0

@@ -41,7 +41,8 @@ class VectorLimiter:
         err = target - self.value
         snap_rate = err / dt
         jdt = self.max_jerk * dt
-        if float(np.linalg.norm(snap_rate)) <= jdt and float(np.linalg.norm(snap_rate - self.rate)) <= jdt:
+        snap = float(np.linalg.norm(snap_rate))
+        if snap <= min(jdt, self.max_accel) and float(np.linalg.norm(snap_rate - self.rate)) <= jdt:
             # close enough to land on the target this tick within every limit
             self.rate = snap_rate
             self.value = target.copy()

@@ -42,6 +42,9 @@ class Supervisor:
 
     def confirm(self) -> None:
         """Operator confirmation: re-engage after a take-over, re-acquire on the next good frame."""
+        if self.state is FollowState.TRACKING:
+            # nothing to confirm; kept pending it would later bypass the GIVE_UP re-acquire rules
+            return
         self.confirm_pending = True
         if self.state is FollowState.DISENGAGED:
             self._go(FollowState.ACQUIRING, "operator confirmed: waiting for the target")

@@ -50,11 +50,30 @@ def test_every_option_is_documented():
         ({"supervisor": {"coast_time_s": 5.0, "give_up_time_s": 2.0}}, "give_up_time_s"),
         ({"range": {"default_class": "whale"}}, "control.range.default_class"),
         ({"camera": 3}, "control.camera: expected a mapping"),
+        # range fusion divides by these
+        ({"range": {"box_sigma_px": 0}}, "control.range.box_sigma_px: must be greater than 0"),
+        ({"range": {"height_sigma_m": 0.0}}, "control.range.height_sigma_m: must be greater than 0"),
+        ({"range": {"ground_rel_sigma": 0.0}}, "control.range.ground_rel_sigma: must be greater than 0"),
+        (
+            {"range": {"targets": {"person": {"size_rel_sigma": 0.0}}}},
+            "control.range.targets.person.size_rel_sigma: must be greater than 0",
+        ),
+        (
+            {"attitude": {"history_s": 0.1}, "camera": {"capture_latency_s": 0.25}},
+            "control.attitude.history_s: 0.1 s is shorter than camera.capture_latency_s",
+        ),
+        ("follow", "control: expected a mapping, got str"),
+        ([("follow", {})], "control: expected a mapping, got list"),
     ],
 )
 def test_validation_errors_name_the_field(raw, message):
     with pytest.raises(ControlConfigError, match=message.replace("(", r"\(").replace("[", r"\[")):
         ControlConfig.from_dict(raw)
+
+
+def test_camera_section_must_be_a_mapping():
+    with pytest.raises(ControlConfigError, match="camera: expected a mapping, got list"):
+        ControlConfig.from_dict({}, camera=["width_px"])  # type: ignore[arg-type]
 
 
 def test_camera_section_gives_defaults_and_control_camera_overrides():

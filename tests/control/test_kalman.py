@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from control import ControlConfig, FollowController, FollowState, TargetObservation
+from control.bearing import Bearing
 from control.config import FilterConfig
 from control.kalman import BearingRangeFilter
 from tests.control.scene import Scene
@@ -166,3 +167,67 @@ def test_range_filter_restarts_after_repeated_rejections():
     assert [r.accepted for r in results] == [False, False, False, True]
     assert results[3].reason == "range filter restarted"
     assert kf.predicted_range()[0] == pytest.approx(25.0)
+
+
+def test_non_finite_measurements_are_rejected_and_keep_state():
+    """``nan > gate`` is False: a NaN must not pass the gate and poison the filter."""
+    kf = BearingRangeFilter(FilterConfig())
+    assert not kf.update_angles(0.0, math.nan, -0.5, 0.9).accepted  # nor start the filter
+    assert not kf.initialized
+    kf.update_angles(0.0, 0.1, -0.5, 0.9)
+    kf.update_range(0.0, 10.0, 1.0)
+    for az, el in ((math.nan, -0.5), (0.1, math.inf)):
+        assert not kf.update_angles(0.1, az, el, 0.9).accepted
+    assert not kf.update_range(0.1, math.nan, 1.0).accepted
+    assert not kf.update_range(0.1, 10.0, math.nan).accepted
+    assert kf.finite and kf.rejections_in_row == 0
+    assert kf.update_angles(0.2, 0.1, -0.5, 0.9).accepted
+    assert kf.predicted_range()[0] == pytest.approx(10.0)
+
+
+def _following(cfg: ControlConfig, scene: Scene) -> tuple[FollowController, float]:
+    ctl = FollowController(cfg)
+    ctl.operator_confirm()
+    t = 0.0
+    for i in range(20):
+        t = round(i * 0.05, 9)
+        ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert ctl.state is FollowState.TRACKING
+    return ctl, t
+
+
+def _good_frames(ctl: FollowController, scene: Scene, t: float, n: int) -> tuple[float, str]:
+    reason = ""
+    for _ in range(n):
+        t = round(t + 0.05, 9)
+        reason = ctl.update(scene.observation(t), scene.vehicle(t), t).reason
+    return t, reason
+
+
+def test_nan_bearing_is_a_malformed_observation(monkeypatch):
+    """Undistortion can give NaN rays for some pixels: hold, keep the filter, re-acquire."""
+    cfg = ControlConfig.from_dict({})
+    scene = Scene(cfg, distance_m=20.0)
+    ctl, t = _following(cfg, scene)
+    real = ctl._model.bearing
+    monkeypatch.setattr(ctl._model, "bearing", lambda *a, **k: Bearing(math.nan, math.nan))
+    t = round(t + 0.05, 9)
+    sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert "bearing not finite" in sp.reason and ctl.state is FollowState.HOLD
+    monkeypatch.setattr(ctl._model, "bearing", real)
+    assert ctl._filter.finite
+    _good_frames(ctl, scene, t, cfg.supervisor.reacquire_frames)
+    assert ctl.state is FollowState.TRACKING and ctl.telemetry()["kf_az_deg"] == pytest.approx(0.0, abs=0.5)
+
+
+def test_non_finite_filter_state_is_reset():
+    cfg = ControlConfig.from_dict({})
+    scene = Scene(cfg, distance_m=20.0)
+    ctl, t = _following(cfg, scene)
+    ctl._filter._angles.x[:] = math.nan  # however it got there
+    t, _ = _good_frames(ctl, scene, t, 1)
+    assert ctl.state is FollowState.HOLD and "filter state not finite" in ctl.telemetry()["state_reason"]
+    assert ctl._filter.finite
+    _, reason = _good_frames(ctl, scene, t, cfg.supervisor.reacquire_frames + 1)
+    assert ctl.state is FollowState.TRACKING and reason == ""
+    assert ctl.telemetry()["kf_az_deg"] == pytest.approx(0.0, abs=0.5)

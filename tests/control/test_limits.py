@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from control import ControlConfig, FollowController, FollowState
-from control.follow_law import deadband, vertical_speed
+from control.follow_law import FLOOR_RAMP_M, deadband, floor_scale, vertical_speed
 from control.limits import ScalarLimiter, VectorLimiter
 from tests.control.scene import Scene
 
@@ -117,3 +117,49 @@ def test_limiters_alone(dt):
     s = np.array(ss)
     assert s.max() == pytest.approx(1.5) and s.min() == pytest.approx(-2.0)
     assert np.abs(np.diff(s) / dt).max() <= 2.0 + 1e-9
+
+
+def test_floor_scale_ramps_horizontal_speed_in_above_the_floor():
+    f = ControlConfig().follow
+    assert floor_scale(f.min_height_m - 1.0, f) == 0.0
+    assert floor_scale(f.min_height_m, f) == 0.0
+    assert floor_scale(f.min_height_m + FLOOR_RAMP_M / 2, f) == pytest.approx(0.5)
+    assert floor_scale(f.min_height_m + FLOOR_RAMP_M, f) == 1.0
+    assert floor_scale(f.follow_height_m, f) == 1.0
+
+
+@pytest.mark.parametrize("height_m", [1.0, 2.0, 3.0])
+def test_no_horizontal_motion_at_or_below_the_floor(height_m):
+    """Like PX4 follow below its safety altitude: climb first; yaw still keeps the target in view."""
+    cfg = ControlConfig.from_dict({"camera": {"mount_pitch_deg": -10.0}})
+    f = cfg.follow
+    scene = Scene(cfg, distance_m=25.0, height_m=height_m)
+    scene.target = np.array([25.0 * math.cos(math.radians(20)), 25.0 * math.sin(math.radians(20))])
+    sps = _step_run(cfg, scene, 4.0)
+    assert sps[-1].follow_state is FollowState.TRACKING
+    assert all(s.vx_m_s == 0.0 and s.vy_m_s == 0.0 for s in sps)
+    assert sps[-1].vz_m_s == pytest.approx(-f.floor_climb_m_s)
+    assert max(s.yaw_rate_rad_s for s in sps) > 0.1
+
+
+def test_horizontal_speed_is_reduced_just_above_the_floor():
+    cfg = ControlConfig.from_dict({"camera": {"mount_pitch_deg": -10.0}})
+    f = cfg.follow
+    low = _step_run(cfg, Scene(cfg, distance_m=12.0, height_m=f.min_height_m + FLOOR_RAMP_M / 2), 4.0)
+    high = _step_run(cfg, Scene(cfg, distance_m=12.0, height_m=f.follow_height_m), 4.0)
+    assert low[-1].follow_state is high[-1].follow_state is FollowState.TRACKING
+    assert 0.0 < low[-1].vx_m_s < high[-1].vx_m_s < f.max_horizontal_speed_m_s
+
+
+@pytest.mark.parametrize("dt", [0.05, 0.18, 0.2, 0.3, 1.0])
+def test_landing_on_the_target_respects_the_acceleration_limit(dt):
+    f = ControlConfig().follow
+    yaw_max = math.radians(f.max_yaw_rate_deg_s)
+    accel = math.radians(f.max_yaw_accel_deg_s2)
+    yaw = ScalarLimiter(-yaw_max, yaw_max, accel, math.radians(f.max_yaw_jerk_deg_s3))
+    for target in np.linspace(0.0, yaw_max, 50):
+        yaw.reset(0.0)
+        assert abs(yaw.step(float(target), dt)) / dt <= accel + 1e-9
+    lim = VectorLimiter(2, 10.0, 4.0, 8.0)
+    out = lim.step(np.array([8.0 * dt * dt, 0.0]), dt)  # within jerk * dt^2, beyond accel * dt at 1 s
+    assert np.linalg.norm(out) / dt <= 4.0 + 1e-9

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -141,6 +142,10 @@ def test_bad_observations_are_rejected_with_a_reason():
         "far larger": TargetObservation(0.0, 0.0, 1e7, 1e7, 0.9, t),
         "from the future": TargetObservation(good.x_px, good.y_px, good.w_px, good.h_px, 0.9, t + 5.0),
         "confidence": TargetObservation(good.x_px, good.y_px, good.w_px, good.h_px, 7.0, t),
+        # rays would use the calibrated size, the box check the given one
+        "only one of width and height": TargetObservation(
+            good.x_px, good.y_px, good.w_px, good.h_px, 0.9, t, image_width_px=640
+        ),
     }
     for key, obs in bad.items():
         sp = ctl.update(obs, scene.vehicle(t), t)
@@ -157,6 +162,47 @@ def test_clock_going_backwards_stops_and_holds():
     sp = ctl.update(scene.observation(t - 3.0), scene.vehicle(t - 3.0), t - 3.0)
     assert sp.is_zero and sp.reason == "time went backwards"
     assert ctl.state.value == "hold"
+
+
+def test_clock_going_backwards_clears_the_histories_and_recovers():
+    scene = Scene(CFG, distance_m=20.0)
+    ctl = FollowController(CFG)
+    ctl.operator_confirm()
+    for i in range(20):
+        t = 100.0 + i * 0.05
+        ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert ctl.state.value == "tracking"
+    t = 50.0  # far behind everything stamped on the old clock
+    assert ctl.update(scene.observation(t), scene.vehicle(t), t).reason == "time went backwards"
+    for _ in range(20):
+        t += 0.05
+        sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert ctl.state.value == "tracking" and sp.reason == "" and not sp.is_zero
+    assert ctl._attitude.latest()[0] == pytest.approx(t)
+
+
+def test_attitude_sample_from_the_future_is_dropped():
+    """One bad timestamp must not make every later sample "go backwards" (nor look fresh)."""
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t = _tracking(scene)
+    ctl.add_attitude(AttitudeSample(t + 3600.0, 0.0, 0.0, 0.0))
+    for _ in range(40):
+        t += 0.05
+        sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+        assert sp.follow_state.value == "tracking" and not sp.is_zero, sp.reason
+    assert ctl._attitude.latest()[0] == pytest.approx(t)
+
+
+def test_stops_while_disengaged_are_inactive():
+    """A pilot take-over stays a take-over through a bad clock: no active (zero) setpoints."""
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t = _tracking(scene)
+    ctl.update(None, scene.vehicle(t, follow=False), t)
+    ctl.update(None, scene.vehicle(t + 0.05), t + 0.05)  # back in the mode, not confirmed
+    assert ctl.state.value == "disengaged"
+    for now in (t, math.nan):
+        sp = ctl.update(scene.observation(t), scene.vehicle(t), now)
+        assert not sp.active and sp.reason in ("time went backwards", "now_s is not finite")
 
 
 def test_internal_error_is_caught(monkeypatch):

@@ -9,6 +9,7 @@ import math
 import pytest
 
 from control import ControlConfig, FollowController, FollowState
+from control.supervisor import Supervisor
 from tests.control.scene import Scene
 
 TICK = 0.05
@@ -109,6 +110,25 @@ def test_give_up_needs_operator_confirm():
     assert {sp.follow_state for _, sp in states} == {FollowState.GIVE_UP}
     ctl.operator_confirm()
     assert _run(ctl, scene, 8.0, 8.1)[0][1].follow_state is FollowState.TRACKING
+
+
+def test_confirm_while_tracking_does_not_bypass_give_up_later():
+    cfg = _cfg()
+    scene = Scene(cfg)
+    ctl = FollowController(cfg)
+    _run(ctl, scene, 0.0, 1.0)
+    assert ctl.state is FollowState.TRACKING
+    ctl.operator_confirm()  # pressed again while following: nothing to confirm
+    _run(ctl, scene, 1.0, 6.0, obs=False)
+    assert ctl.state is FollowState.GIVE_UP
+    # confident frames alone do not re-acquire after GIVE_UP; a stale confirm must not either
+    states = _run(ctl, scene, 6.0, 7.0)
+    assert {sp.follow_state for _, sp in states} == {FollowState.GIVE_UP}
+    sup = Supervisor(cfg.supervisor)
+    sup.confirm()  # the daemon confirms a new selection
+    sup.on_frame(0.0, True, 0.9)
+    sup.confirm()
+    assert sup.state is FollowState.TRACKING and not sup.confirm_pending
 
 
 def test_pilot_mode_change_stops_commanding_at_once_and_stays_off():
