@@ -8,12 +8,11 @@ import logging
 import shutil
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 
 from companion.config import ConfigError, describe_options, load_config
-
-log = logging.getLogger("companion")
 
 
 def _floats(text: str, n: int, what: str) -> list[float]:
@@ -26,10 +25,15 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     return values
 
 
-def _install_signals(stop: object) -> None:
+def _install_signals(stop: Callable[[str], None]) -> None:
+    """SIGINT/SIGTERM call ``stop`` (``Daemon.request_stop``), which then logs and stops.
+
+    The handler runs on the main thread between two bytecodes, possibly inside a ``with lock:`` of
+    the daemon loop or a log write: so it takes no lock and writes no log itself.
+    """
+
     def handler(signum: int, _frame: FrameType | None) -> None:
-        log.warning("signal %d: stopping (zero velocity first)", signum)
-        stop()  # type: ignore[operator]
+        stop(f"signal {signum}")
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

@@ -36,8 +36,10 @@ def _opt(
     choices: tuple[Any, ...] | None = None,
     lo: float | None = None,
     hi: float | None = None,
+    why: str = "",
 ) -> Any:
-    return field(default=default, metadata={"doc": doc, "choices": choices, "lo": lo, "hi": hi})
+    """An option; ``why`` explains a non-obvious range in its error message."""
+    return field(default=default, metadata={"doc": doc, "choices": choices, "lo": lo, "hi": hi, "why": why})
 
 
 @dataclass(frozen=True)
@@ -135,7 +137,11 @@ class MavlinkConfig:
         0.3, "a control setpoint older than this is replaced by zero velocity", lo=0.05, hi=2.0
     )
     heartbeat_timeout_s: float = _opt(
-        2.0, "vehicle heartbeat silence that counts as link loss", lo=0.5, hi=30.0
+        2.0,
+        "vehicle heartbeat silence that counts as link loss",
+        lo=1.5,
+        hi=30.0,
+        why="autopilots send HEARTBEAT at 1 Hz: a shorter timeout declares a healthy link lost",
     )
     wait_heartbeat_s: float = _opt(30.0, "how long to wait for the vehicle at start", lo=0.5, hi=3600.0)
     px4_prestream_s: float = _opt(
@@ -232,7 +238,8 @@ def _coerce(path: str, value: Any, f: dataclasses.Field[Any]) -> Any:
         raise ConfigError(f"{path}: {value!r} is not one of: {allowed}")
     lo, hi = meta.get("lo"), meta.get("hi")
     if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ConfigError(f"{path}: {value!r} is outside the allowed range [{lo}, {hi}]")
+        why = f" ({meta['why']})" if meta.get("why") else ""
+        raise ConfigError(f"{path}: {value!r} is outside the allowed range [{lo}, {hi}]{why}")
     return value
 
 
@@ -264,6 +271,14 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
     if not isinstance(control, dict):
         raise ConfigError("control: expected a mapping")
     sections = {name: _build_section(name, cls, raw.get(name)) for name, cls in _SECTIONS.items()}
+    frame_period_s = 1.0 / sections["camera"].fps
+    if sections["mavlink"].setpoint_timeout_s <= frame_period_s:
+        # each frame makes one setpoint: a shorter timeout zeroes the command between frames
+        raise ConfigError(
+            f"mavlink.setpoint_timeout_s: {sections['mavlink'].setpoint_timeout_s} s must be longer than "
+            f"the frame period 1/camera.fps = {frame_period_s:.3f} s, or every setpoint expires before "
+            "the next frame's"
+        )
     try:
         security = security_config_from_dict(raw.get("security"))
     except SecurityError as exc:

@@ -132,7 +132,7 @@ class _Shared:
     state: DaemonState = DaemonState.IDLE
     pending: tuple[NormBox, int] | None = None  # operator selection not yet applied to a frame
     tracking_mode: int = 0
-    stop_requested: bool = False
+    selection_gen: int = 0  # bumped by an operator STOP: a selection popped before it is void
     setpoint: Setpoint | None = None
     setpoint_made_s: float = -math.inf
     engaged_s: float = math.inf  # when the current selection was made (for the PX4 pre-stream)
@@ -186,6 +186,10 @@ class Daemon:
         self.vision_fault = ""  # why the camera/tracker cannot be steered by now ('' = fine)
         self._lock = threading.Lock()
         self._s = _Shared()
+        # Set by request_stop, which a signal handler runs on the main thread, possibly while this
+        # thread holds self._lock: plain attributes, no lock (threading.Event.set takes one too).
+        self._stop_requested = False
+        self._stop_why = ""
         self._tracking = False
         self._last_frame: Frame | None = None
         self._last_attitude_t_s = -math.inf
@@ -204,12 +208,13 @@ class Daemon:
         """Carry out an accepted operator action; returns the final ACK result and a status text."""
         with self._lock:
             if action.kind == ActionKind.SELECT and action.box is not None:
-                if self._s.stop_requested:
+                if self._stop_requested:
                     return TEMPORARILY_REJECTED, "daemon stopping"
                 self._s.pending = (action.box, action.tracking_mode)
                 return ACCEPTED, "target selected"
             if action.kind == ActionKind.STOP:
                 self._s.pending = None
+                self._s.selection_gen += 1
                 self._s.tracking_mode = 0
                 self._stop_commanding_locked(DaemonState.IDLE, "operator stop")
                 self._tracking = False
@@ -230,10 +235,10 @@ class Daemon:
         ok = cv2.imwrite(str(path), cv2.cvtColor(draw_grid(frame.image_rgb), cv2.COLOR_RGB2BGR))
         return str(path.resolve()) if ok else ""
 
-    def request_stop(self) -> None:
-        with self._lock:
-            self._s.stop_requested = True
-        self.mailbox.close()
+    def request_stop(self, why: str = "stop requested") -> None:
+        """Make ``run`` stop (zero velocity first). Takes no lock: safe in a signal handler."""
+        self._stop_why = why
+        self._stop_requested = True
 
     @property
     def state(self) -> DaemonState:
@@ -308,7 +313,7 @@ class Daemon:
             self._last_attitude_t_s = a.t_s
         fresh_pos = math.isfinite(tel.position_t_s) and now_s - tel.position_t_s < 1.0
         velocity = (tel.vn_m_s, tel.ve_m_s, tel.vd_m_s) if fresh_pos else None
-        height = tel.height_agl_m if math.isfinite(tel.height_agl_m) else None
+        height = tel.height_agl(now_s)
         t_s = tel.attitude_t_s if math.isfinite(tel.attitude_t_s) else tel.heartbeat_t_s
         with self._lock:
             commanding = self._s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
@@ -328,9 +333,13 @@ class Daemon:
         code = 0
         try:
             while True:
-                with self._lock:
-                    if self._s.stop_requested:
-                        break
+                if self._stop_requested:
+                    log.info("stopping: %s", self._stop_why)
+                    break
+                if self._streamer_done.is_set():  # nothing would reach the vehicle any more
+                    log.error("setpoint streamer stopped; stopping with zero velocity")
+                    code = 1
+                    break
                 if self.duration_s > 0 and self.clock.now_s() - start_s >= self.duration_s:
                     break
                 frame = self.mailbox.get(timeout_s=0.05)
@@ -363,6 +372,7 @@ class Daemon:
         with self._lock:
             pending = self._s.pending
             self._s.pending = None
+            generation = self._s.selection_gen
         if pending is None and not self._tracking and self.auto_select is not None:
             box = self.auto_select(frame)
             if box is not None:
@@ -384,9 +394,13 @@ class Daemon:
             return
         self.controller.reset()
         self.controller.operator_confirm()  # the operator's box is the target: acquire on the first frame
-        self._tracking = True
         score = self.tracker.selection_score
         with self._lock:
+            if self._s.selection_gen != generation or self._stop_requested:
+                # the operator's STOP (already acknowledged) or a shutdown came during initialize()
+                log.info("selection %s dropped: stopped while the tracker initialised", box)
+                return
+            self._tracking = True
             self._s.selection_score = math.nan if score is None else score
             self._s.tracking_mode = mode
             self._s.last_box = box
@@ -521,7 +535,7 @@ class Daemon:
                 "north_m": tel.north_m,
                 "east_m": tel.east_m,
                 "down_m": tel.down_m,
-                "height_agl_m": tel.height_agl_m,
+                "height_agl_m": tel.height_agl(now_s),
             }
         return out
 
@@ -549,11 +563,7 @@ class Daemon:
         period_s = 1.0 / self.cfg.rate_hz
         next_s = self.clock.now_s()
         try:
-            while True:
-                with self._lock:
-                    stopping = self._s.stop_requested
-                if stopping:
-                    break
+            while not self._stop_requested:
                 self._stream_tick(self.clock.now_s())
                 for tick in self.tickers:
                     tick()
@@ -661,7 +671,7 @@ class Daemon:
     def _shutdown(self) -> None:
         with self._lock:
             was_commanding = self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING)
-            self._s.stop_requested = True
+            self._stop_requested = True
             self._set_state_locked(DaemonState.STOPPED, "shutdown")
         self._streamer_done.wait(timeout=2.0)
         tel = self.link.telemetry()

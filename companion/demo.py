@@ -146,7 +146,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     return summary
 
 
-def run_sim(cfg: Config, install_signals: Callable[[Callable[[], None]], None]) -> int:
+def run_sim(cfg: Config, install_signals: Callable[[Callable[[str], None]], None]) -> int:
     """``companion run`` with ``camera.source: sim`` / ``mavlink.url: sim``: the daemon with this
     config against the simulator, until ``daemon.duration_s`` or a signal."""
     scene = demo_scene("walker", cfg.camera.width_px or 1280, cfg.camera.height_px or 720)

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 FOLLOW_MODES = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
+HEIGHT_MAX_AGE_S = 1.0  # an older height is unknown, as an older velocity is (the daemon's rule)
 
 
 class LinkError(RuntimeError):
@@ -35,11 +36,32 @@ class Telemetry:
     ve_m_s: float = math.nan
     vd_m_s: float = math.nan
     position_t_s: float = math.nan
-    height_agl_m: float = math.nan
+    # height above ground, one value and receive time per source: ``height_agl`` picks one
+    rangefinder_height_m: float = math.nan  # downward DISTANCE_SENSOR in range, tilt-corrected
+    rangefinder_t_s: float = math.nan
+    relative_alt_m: float = math.nan  # GLOBAL_POSITION_INT.relative_alt: above home
+    relative_alt_t_s: float = math.nan
+    local_height_m: float = math.nan  # -LOCAL_POSITION_NED.z, from home's z when the vehicle sent it
+    local_height_t_s: float = math.nan
 
     @property
     def in_follow_mode(self) -> bool:
         return FOLLOW_MODES.get(self.autopilot) == self.mode
+
+    def height_agl(self, now_s: float) -> float | None:
+        """Height above ground from the first fresh source, None when none is.
+
+        A rangefinder sees the terrain actually below; relative altitude is above home, with the
+        autopilot's baro/GPS fusion; local z is the fallback for vehicles that send neither.
+        """
+        for value, t_s in (
+            (self.rangefinder_height_m, self.rangefinder_t_s),
+            (self.relative_alt_m, self.relative_alt_t_s),
+            (self.local_height_m, self.local_height_t_s),
+        ):
+            if math.isfinite(value) and math.isfinite(t_s) and now_s - t_s <= HEIGHT_MAX_AGE_S:
+                return value
+        return None
 
 
 @dataclass(frozen=True)

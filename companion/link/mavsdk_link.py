@@ -51,14 +51,12 @@ class MavsdkLink:
         self.attitude = AttitudeHistory()
         self._lock = threading.Lock()
         self._telemetry: Telemetry | None = None
-        self._stop = threading.Event()
         self._mavsdk: Any = None
         self._system: Any = None
         self._offboard: Any = None
         self._telemetry_plugin: Any = None
         self._offboard_started = False
         self._setpoint_cls: Any = None
-        self._poll: threading.Thread | None = None
         self.setpoints_sent = 0
 
     def start(self) -> None:
@@ -91,12 +89,15 @@ class MavsdkLink:
         self._offboard = Offboard(system)
         tel = MavsdkTelemetry(system)
         self._telemetry_plugin = tel
+        # MAVSDK hides HEARTBEAT, but calls these two back once per heartbeat: they stamp liveness.
+        # (Its is_connected() stays true for its own ~3 s timeout: too late for heartbeat_timeout_s.)
         tel.subscribe_flight_mode(lambda mode, _ud: self._on_mode(mode.name))
-        tel.subscribe_armed(lambda armed, _ud: self._update(armed=bool(armed)))
+        tel.subscribe_armed(
+            lambda armed, _ud: self._update(armed=bool(armed), heartbeat_t_s=self.clock.now_s())
+        )
         tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
         tel.subscribe_position_velocity_ned(lambda pv, _ud: self._on_position(pv))
-        self._poll = threading.Thread(target=self._poll_connected, name="mavsdk-poll", daemon=True)
-        self._poll.start()
+        tel.subscribe_position(lambda pos, _ud: self._on_global_position(pos))
 
     def _update(self, **values: Any) -> None:
         with self._lock:
@@ -108,7 +109,7 @@ class MavsdkLink:
             autopilot = self._telemetry.autopilot if self._telemetry else "unknown"
         # MAVSDK reports ArduPilot GUIDED as OFFBOARD: use the autopilot's own name for the follow mode
         mode = FOLLOW_MODES.get(autopilot, name) if name == "OFFBOARD" else name
-        self._update(mode=mode)
+        self._update(mode=mode, heartbeat_t_s=self.clock.now_s())
         if name != "OFFBOARD":
             self._offboard_started = False
 
@@ -120,6 +121,7 @@ class MavsdkLink:
 
     def _on_position(self, pv: Any) -> None:
         p, v = pv.position, pv.velocity
+        now = self.clock.now_s()
         self._update(
             north_m=p.north_m,
             east_m=p.east_m,
@@ -127,16 +129,13 @@ class MavsdkLink:
             vn_m_s=v.north_m_s,
             ve_m_s=v.east_m_s,
             vd_m_s=v.down_m_s,
-            position_t_s=self.clock.now_s(),
-            height_agl_m=-p.down_m,
+            position_t_s=now,
+            local_height_m=-p.down_m,
+            local_height_t_s=now,
         )
 
-    def _poll_connected(self) -> None:
-        # MAVSDK hides heartbeats; its "connected" flag (heartbeats within its own timeout) stands in
-        while not self._stop.is_set():
-            if self._system is not None and self._system.is_connected():
-                self._update(heartbeat_t_s=self.clock.now_s())
-            self._stop.wait(0.1)
+    def _on_global_position(self, pos: Any) -> None:
+        self._update(relative_alt_m=pos.relative_altitude_m, relative_alt_t_s=self.clock.now_s())
 
     def telemetry(self) -> Telemetry | None:
         with self._lock:
@@ -166,8 +165,5 @@ class MavsdkLink:
             log.warning("offboard start refused: %s", exc)
 
     def close(self) -> None:
-        self._stop.set()
-        if self._poll is not None:
-            self._poll.join(timeout=1.0)
         if self._mavsdk is not None:
             self._mavsdk.destroy()

@@ -100,8 +100,12 @@ class PymavlinkLink:
         self._threads: list[threading.Thread] = []
         self.sender: Sender | None = None
         self.setpoints_sent = 0
-        # ATTITUDE fast for frame-time alignment, position for velocity and height
-        self.stream_rates_hz = stream_rates_hz if stream_rates_hz is not None else {30: 50.0, 32: 20.0}
+        # ATTITUDE fast for frame-time alignment, LOCAL_POSITION_NED for velocity, GLOBAL_POSITION_INT
+        # for height above home, HOME_POSITION (slow) for home's local z
+        self.stream_rates_hz = (
+            stream_rates_hz if stream_rates_hz is not None else {30: 50.0, 32: 20.0, 33: 10.0, 242: 0.2}
+        )
+        self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
         self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
         self._offset_outliers = 0
 
@@ -235,9 +239,11 @@ class PymavlinkLink:
             elif kind == "LOCAL_POSITION_NED":
                 self._on_local_position(msg)
             elif kind == "GLOBAL_POSITION_INT":
-                self._update(height_agl_m=msg.relative_alt / 1000.0)
-            elif kind == "DISTANCE_SENSOR" and msg.current_distance > 0:
-                self._update(height_agl_m=msg.current_distance / 100.0)
+                self._update(relative_alt_m=msg.relative_alt / 1000.0, relative_alt_t_s=self.clock.now_s())
+            elif kind == "DISTANCE_SENSOR":
+                self._on_distance_sensor(msg)
+            elif kind == "HOME_POSITION":
+                self._home_down_m = msg.z
         assert self.sender is not None
         for handler in self.handlers:
             handler(msg, self.sender)
@@ -281,10 +287,25 @@ class PymavlinkLink:
             ve_m_s=msg.vy,
             vd_m_s=msg.vz,
             position_t_s=self.vehicle_time_s(msg.time_boot_ms, self.clock.now_s()),
+            local_height_m=self._home_down_m - msg.z,
+            local_height_t_s=self.clock.now_s(),
         )
+
+    def _on_distance_sensor(self, msg: Any) -> None:
+        if msg.orientation != mavlink.MAV_SENSOR_ROTATION_PITCH_270:
+            return  # forward or sideways obstacle sensors say nothing about the height
+        now = self.clock.now_s()
+        d = msg.current_distance
         with self._state_lock:
-            if self._telemetry is not None and not math.isfinite(self._telemetry.height_agl_m):
-                self._telemetry = replace(self._telemetry, height_agl_m=-msg.z)
+            tel = self._telemetry
+            if tel is None:
+                return
+            if d > 0 and msg.min_distance <= d <= msg.max_distance:
+                # the slant range along the tilted body z axis, made vertical
+                height = d / 100.0 * math.cos(tel.roll_rad) * math.cos(tel.pitch_rad)
+            else:
+                height = math.nan  # out of range: the next source is used, not the last reading
+            self._telemetry = replace(tel, rangefinder_height_m=height, rangefinder_t_s=now)
 
     def telemetry(self) -> Telemetry | None:
         with self._state_lock:

@@ -36,12 +36,25 @@ def test_every_option_is_documented() -> None:
         ({"mavlink": {"camera": "yes"}}, "mavlink.camera: expected true or false"),
         ({"mavlink": {"setpoint_rate_hz": float("nan")}}, "expected a finite number"),
         ({"camera": {"reconnect_initial_s": 5.0, "reconnect_max_s": 1.0}}, "camera.reconnect_max_s"),
+        (
+            {"mavlink": {"heartbeat_timeout_s": 0.6}},
+            "[1.5, 30.0] (autopilots send HEARTBEAT at 1 Hz: a shorter timeout declares a healthy link lost)",
+        ),
+        (
+            {"camera": {"fps": 2.0}},  # the default 0.3 s setpoint timeout is shorter than a frame
+            "mavlink.setpoint_timeout_s: 0.3 s must be longer than the frame period 1/camera.fps = 0.500 s",
+        ),
     ],
 )
 def test_bad_values_name_the_field(raw: dict, fragment: str) -> None:
     with pytest.raises(ConfigError) as exc:
         config_from_dict(raw)
     assert fragment in str(exc.value)
+
+
+def test_timeouts_that_fit_the_heartbeat_and_frame_rates_are_accepted() -> None:
+    cfg = config_from_dict({"mavlink": {"heartbeat_timeout_s": 1.5}, "camera": {"fps": 5.0}})
+    assert cfg.mavlink.heartbeat_timeout_s == 1.5 and cfg.mavlink.setpoint_timeout_s == 0.3
 
 
 def test_overrides_parse_yaml_values_and_reject_bad_keys(tmp_path) -> None:

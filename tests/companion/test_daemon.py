@@ -3,13 +3,19 @@ shutdown. Pilot take-over, link loss and target loss are in sim_tests/test_close
 
 from __future__ import annotations
 
+import threading
+import time
+
 import pytest
 
+from companion.camera_component import STATUS_IDLE
 from companion.daemon import DaemonState
+from companion.operator import ACCEPTED, Action, ActionKind
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from companion.trackers import OracleTracker
 from sim_tests.fake_autopilot import ReceivedMessage
+from tracker.types import Box
 
 
 def walker_scene() -> BoxScene:
@@ -124,3 +130,59 @@ def test_selection_score_reaches_the_state_log_and_the_status(tmp_path) -> None:
         selected = [why for _, why in s.daemon.state_changes if "target selected" in why]
         assert selected and selected[-1].endswith("(selection score 0.01)"), s.daemon.state_changes
         assert s.daemon.tracking_status().values["sel_score"] == 0.01
+
+
+class SlowStartTracker(OracleTracker):
+    """The oracle, whose initialize() waits until the test releases it (a network warming up)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def initialize(self, frame, box):  # type: ignore[no-untyped-def]
+        self.entered.set()
+        self.release.wait(10.0)
+        super().initialize(frame, box)
+
+
+def test_operator_stop_during_target_initialisation_is_kept(tmp_path) -> None:
+    tracker = SlowStartTracker()
+    opts = SimOptions(personality="arducopter", out_dir=tmp_path, auto_select=False)
+    with SimSession(walker_scene(), opts, tracker=tracker) as s:
+        ap = s.autopilot
+        assert ap.set_mode("LOITER")  # the pilot flies: a selection would ask for GUIDED
+        s.run_for(0.5)
+        w, h = s.scene.image_size
+        assert s.select(Box(0.4 * w, 0.4 * h, 0.2 * w, 0.2 * h), w, h) == ACCEPTED
+        stepping = threading.Thread(target=s.step)  # the frame the selection is applied on
+        stepping.start()
+        assert tracker.entered.wait(5.0)
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        tracker.release.set()
+        stepping.join(15.0)
+        s.run_for(4.0)  # long enough for the mode requests of a (wrongly) kept selection
+        assert s.daemon.state == DaemonState.IDLE, s.daemon.state_changes
+        assert s.daemon.tracking_status().status_flags == STATUS_IDLE  # no target
+        assert not [m for m in ap.received_of("COMMAND_LONG") if m.fields["command"] == 176]
+        assert ap.mode == "LOITER"
+
+
+def test_streamer_failure_stops_the_daemon_with_zero_velocity(tmp_path) -> None:
+    opts = SimOptions(personality="arducopter", out_dir=tmp_path)
+    with SimSession(walker_scene(), opts) as s:
+        s.run_for(5.0)
+        assert s.daemon.state == DaemonState.FOLLOWING
+
+        def broken_tick() -> None:
+            raise RuntimeError("camera component failed")
+
+        s.daemon.tickers.append(broken_tick)  # runs on the streamer thread: the streamer dies
+        t_fail = s.clock.now_s()
+        deadline = time.monotonic() + 10.0
+        while s.exit_code is None and time.monotonic() < deadline:
+            s.autopilot.advance(s.frame_period_s)  # the shutdown's zero burst sleeps on this clock
+            time.sleep(0.005)
+        assert s.exit_code == 1
+        tail = [m for m in setpoints(s.autopilot, t_fail) if m.src_component == 191]
+    assert len(tail) >= 8 and all(is_zero(m) for m in tail[-8:])

@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import threading
 import time
+from typing import Any
 
 import pytest
 
 from companion.link.base import LinkError
-from companion.link.pymavlink_link import FRAME_BODY_NED, MASK_VELOCITY_YAW_RATE, PymavlinkLink
-from sim_tests.fake_autopilot import FakeAutopilot
+from companion.link.pymavlink_link import (
+    FRAME_BODY_NED,
+    MASK_VELOCITY_YAW_RATE,
+    PymavlinkLink,
+    Sender,
+    mavlink,
+)
+from sim_tests.fake_autopilot import ARDUCOPTER, FakeAutopilot, SteppedClock
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
@@ -29,7 +38,10 @@ def test_link_identity_telemetry_mode_and_setpoint(personality: str) -> None:
             assert not tel.armed and not tel.in_follow_mode
             assert ap.arm() and ap.takeoff(10.0, teleport=True)
             assert ap.wait_until(
-                lambda: link.telemetry().armed and abs(link.telemetry().height_agl_m - 10) < 0.5
+                lambda: (
+                    link.telemetry().armed
+                    and abs((link.telemetry().height_agl(link.clock.now_s()) or 0.0) - 10) < 0.5
+                )
             )
             if personality == "px4":  # PX4 needs a live stream before OFFBOARD
                 for _ in range(10):
@@ -56,3 +68,107 @@ def test_no_vehicle_is_a_clear_error() -> None:
     with pytest.raises(LinkError, match="no vehicle heartbeat"):
         link.start()
     link.close()
+
+
+def test_height_tracks_local_position_alone_and_expires() -> None:
+    # a vehicle that streams only ATTITUDE and LOCAL_POSITION_NED: height comes from local z
+    quiet = dataclasses.replace(ARDUCOPTER, streams_hz={**ARDUCOPTER.streams_hz, "GLOBAL_POSITION_INT": 0.0})
+    ap = FakeAutopilot(quiet).start()
+    link = PymavlinkLink(
+        f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0, stream_rates_hz={30: 50.0, 32: 20.0}
+    )
+    link.start()
+    try:
+
+        def height() -> float | None:
+            tel = link.telemetry()
+            return None if tel is None else tel.height_agl(link.clock.now_s())
+
+        assert ap.wait_until(lambda: height() is not None)
+        assert height() == pytest.approx(0.0, abs=0.1)
+        assert ap.arm() and ap.takeoff(10.0, teleport=True)
+        assert ap.wait_until(lambda: abs((height() or 0.0) - 10.0) < 0.2), height()
+        ap.stop()  # the stream stops: the last height must not stay "known"
+        time.sleep(1.3)
+        assert height() is None
+    finally:
+        link.close()
+        ap.stop()
+
+
+def vehicle_msg(msg: Any) -> Any:
+    """``msg`` as the link receives it from the vehicle (1/1): encoded and decoded as MAVLink 2."""
+    return mavlink.MAVLink(None).parse_char(bytearray(msg.pack(mavlink.MAVLink(None, 1, 1))))
+
+
+class Feed:
+    """A link that is not started, fed vehicle messages by hand on a stepped clock."""
+
+    def __init__(self) -> None:
+        self.clock = SteppedClock(100.0)
+        self.link = PymavlinkLink("udpout:127.0.0.1:9", clock=self.clock)
+        self.link.sender = Sender(None, threading.Lock(), 1, 191, None)  # nothing is sent
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        self(
+            mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_QUADROTOR,
+                mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                base,
+                4,
+                mavlink.MAV_STATE_ACTIVE,
+                3,
+            )
+        )
+
+    def __call__(self, msg: Any) -> float | None:
+        """Height above ground after ``msg``."""
+        self.link._dispatch(vehicle_msg(msg))
+        tel = self.link.telemetry()
+        assert tel is not None
+        return tel.height_agl(self.clock.now_s())
+
+
+def local(z: float) -> Any:
+    return mavlink.MAVLink_local_position_ned_message(1000, 0.0, 0.0, z, 0.0, 0.0, 0.0)
+
+
+def relative_alt(m: float) -> Any:
+    return mavlink.MAVLink_global_position_int_message(1000, 0, 0, 30000, round(m * 1000), 0, 0, 0, 0)
+
+
+def distance(cm: int, orientation: int = mavlink.MAV_SENSOR_ROTATION_PITCH_270) -> Any:
+    return mavlink.MAVLink_distance_sensor_message(
+        1000, 20, 4000, cm, mavlink.MAV_DISTANCE_SENSOR_LASER, 0, orientation, 0
+    )
+
+
+ATTITUDE = mavlink.MAVLink_attitude_message(1000, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0)  # rolled 0.3 rad
+
+
+def test_height_from_local_position_every_sample_above_home_and_fresh_only() -> None:
+    feed = Feed()
+    assert feed(ATTITUDE) is None
+    assert feed(local(-0.1)) == pytest.approx(0.1)
+    assert feed(local(-12.0)) == pytest.approx(12.0)  # every sample, not only the first
+    feed(mavlink.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, -2.0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0))
+    assert feed(local(-12.0)) == pytest.approx(10.0)  # above home, not above the local origin
+    feed.clock.advance(1.1)
+    assert feed(ATTITUDE) is None  # the stream stopped: unknown, not the last value
+
+
+def test_height_from_a_downward_rangefinder_in_range_first_then_relative_altitude() -> None:
+    feed = Feed()
+    assert feed(relative_alt(9.5)) == pytest.approx(9.5)
+    assert feed(local(-12.0)) == pytest.approx(9.5)  # relative altitude before local z
+    assert feed(distance(150, mavlink.MAV_SENSOR_ROTATION_NONE)) == pytest.approx(9.5)  # a wall ahead
+    assert feed(distance(700)) == pytest.approx(7.0)  # downward rangefinder first
+    assert feed(relative_alt(9.5)) == pytest.approx(7.0)  # the sources do not overwrite each other
+    feed(ATTITUDE)
+    assert feed(distance(700)) == pytest.approx(7.0 * math.cos(0.3))  # slant range made vertical
+    assert feed(distance(4001)) == pytest.approx(9.5)  # out of range: no reading, not the last one
+    assert feed(distance(10)) == pytest.approx(9.5)  # below min_distance
+    assert feed(distance(700)) == pytest.approx(7.0 * math.cos(0.3))
+    feed.clock.advance(0.6)
+    assert feed(local(-12.0)) == pytest.approx(7.0 * math.cos(0.3))
+    feed.clock.advance(0.6)  # rangefinder and relative altitude 1.2 s old: local z takes over
+    assert feed(ATTITUDE) == pytest.approx(12.0)

@@ -46,3 +46,25 @@ def test_mavsdk_link_telemetry_offboard_and_setpoints(personality: str) -> None:
                 link.send_velocity_body(math.inf, 0.0, 0.0, 0.0)
         finally:
             link.close()
+
+
+@pytest.mark.parametrize("silence", ["vehicle", "heartbeat"])
+def test_mavsdk_link_loss_shows_within_the_heartbeat_timeout(silence: str) -> None:
+    ap = FakeAutopilot("arducopter").start()
+    link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
+    link.start()
+    try:
+        time.sleep(1.5)
+        assert link.clock.now_s() - link.telemetry().heartbeat_t_s < 1.2  # 1 Hz heartbeats seen
+        if silence == "vehicle":
+            ap.stop()
+        else:
+            ap.pause_heartbeat()  # the telemetry streams on
+        t_silent = time.monotonic()
+        # the daemon's default heartbeat_timeout_s is 2 s; the last heartbeat came up to 1 s before
+        while link.clock.now_s() - link.telemetry().heartbeat_t_s <= 2.0:
+            assert time.monotonic() - t_silent < 3.0, "link loss not visible in time"
+            time.sleep(0.02)
+    finally:
+        link.close()
+        ap.stop()

@@ -1,4 +1,5 @@
-"""``companion run`` as a process (simulator defaults): SIGTERM and SIGINT end in zero velocity."""
+"""``companion run`` as a process (simulator defaults): SIGTERM and SIGINT end in zero velocity; a signal
+that lands while the daemon loop holds its lock does not deadlock it."""
 
 from __future__ import annotations
 
@@ -53,3 +54,48 @@ def test_signal_stops_with_zero_velocity(sig: signal.Signals, tmp_path: Path) ->
             sent.append((m.vx, m.vy, m.vz, m.yaw_rate))
     assert any(v != (0.0, 0.0, 0.0, 0.0) for v in sent)  # it was flying
     assert len(sent) > 10 and all(v == (0.0, 0.0, 0.0, 0.0) for v in sent[-8:])
+
+
+# The daemon loop in the main thread, as `companion run` on a vehicle has it; the signal arrives while
+# that thread holds the daemon's lock (it takes it many times per frame), so the handler runs there.
+SIGNAL_IN_LOCK = """
+import logging, os, signal, sys
+from pathlib import Path
+from companion.app import control_config
+from companion.cli import _install_signals
+from companion.clock import MonotonicClock
+from companion.config import load_config
+from companion.daemon import Daemon, StreamerConfig
+from companion.frames import Mailbox
+from companion.link.pymavlink_link import PymavlinkLink
+from companion.trackers import OracleTracker
+from control import FollowController
+from sim_tests.fake_autopilot import FakeAutopilot
+
+logging.basicConfig(level=logging.INFO)
+with FakeAutopilot("arducopter") as ap:
+    link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
+    link.start()
+    daemon = Daemon(
+        link=link, mailbox=Mailbox(), tracker=OracleTracker(),
+        controller=FollowController(control_config(load_config(), 320, 180)), clock=MonotonicClock(),
+        streamer=StreamerConfig(), out_dir=Path(sys.argv[1]),
+    )
+    _install_signals(daemon.request_stop)
+    with daemon._lock:
+        os.kill(os.getpid(), signal.SIGTERM)
+    code = daemon.run()
+    link.close()
+sys.exit(code)
+"""
+
+
+def test_signal_while_the_loop_holds_its_lock_does_not_deadlock(tmp_path: Path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-c", SIGNAL_IN_LOCK, str(tmp_path)]
+    try:
+        done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=30)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the daemon deadlocked in its SIGTERM handler")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "stopping: signal 15" in done.stderr
