@@ -127,12 +127,7 @@ def test_controller_restarts_filter_after_repeated_confident_rejections():
     restarts on it instead of coasting forever."""
     cfg = ControlConfig.from_dict({"filter": {"reset_after_rejections": 4}})
     scene = Scene(cfg)
-    ctl = FollowController(cfg)
-    ctl.operator_confirm()
-    t = 0.0
-    for i in range(20):
-        t = round(i * 0.05, 9)
-        ctl.update(scene.observation(t), scene.vehicle(t), t)
+    ctl, t = _following(cfg, scene)
     good = scene.observation(t)
     reasons = []
     for _ in range(11):
