@@ -70,7 +70,7 @@ control:
     max_horizontal_jerk_m_s3: 8.0  # limit on the horizontal jerk (norm) [0.01, 1000.0]
     max_vertical_jerk_m_s3: 5.0  # limit on the vertical jerk [0.01, 1000.0]
     max_yaw_jerk_deg_s3: 1000.0  # limit on the yaw jerk [0.1, 100000.0]
-    max_tick_s: 0.5  # a gap between ticks longer than this restarts the limiters from the last output [0.01, 10.0]
+    max_tick_s: 0.5  # a longer gap between ticks counts as this long, so a stall cannot release a large step [0.01, 10.0]
   supervisor:
     min_confidence: 0.1  # frames below this confidence count as missing [0.0, 1.0]
     reacquire_confidence: 0.3  # confidence needed by the re-acquire frames [0.0, 1.0]

@@ -235,7 +235,7 @@ class FollowConfig:
     max_yaw_jerk_deg_s3: float = _opt(1000.0, "limit on the yaw jerk", lo=0.1, hi=100000.0)
     max_tick_s: float = _opt(
         0.5,
-        "a gap between ticks longer than this restarts the limiters from the last output",
+        "a longer gap between ticks counts as this long, so a stall cannot release a large step",
         lo=0.01,
         hi=10.0,
     )
