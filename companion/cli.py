@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
 import signal
 import sys
 from collections.abc import Callable
@@ -171,15 +170,17 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_snapshot(args: argparse.Namespace) -> int:
+    from companion.client import RESULT_NAMES, copy_snapshot
+
     client = _client(args)
     try:
         result, url = client.snapshot()
     finally:
         client.close()
-    if result != 0 or not url.startswith("file://"):
-        print(f"snapshot failed ({result}, {url!r})", file=sys.stderr)
+    if result != 0 or not url:
+        print(f"snapshot failed ({RESULT_NAMES.get(result, result)}, {url!r})", file=sys.stderr)
         return 1
-    shutil.copyfile(url[len("file://") :], args.out)
+    copy_snapshot(url, args.out)  # refuses anything but a plain local JPEG/PNG (ClientError)
     print(args.out)
     return 0
 

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import math
+import os
+import shutil
+import stat
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pymavlink import mavutil
@@ -20,6 +25,10 @@ from companion.operator import (
     MSG_CAMERA_TRACKING_IMAGE_STATUS,
 )
 from companion.security import SigningSetup
+
+log = logging.getLogger(__name__)
+
+IMAGE_SIGNATURES = (b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n")  # JPEG, PNG
 
 RESULT_NAMES = {
     0: "ACCEPTED",
@@ -64,22 +73,48 @@ class OperatorClient:
         signing: SigningSetup | None = None,
     ) -> None:
         self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+        self.sysid = sysid
+        self.compid = compid
         if signing is not None:  # sign our commands; refuse unsigned replies
             signing.apply_to_connection(self.conn)
         self.timeout_s = timeout_s
         self.camera_system = 1
         self.camera_component = 100
         self.resolution: tuple[int, int] | None = None
+        self._ignored: set[tuple[int, int, str]] = set()  # (sysid, compid, type) of replies dropped
 
     def close(self) -> None:
         self.conn.close()
 
-    def _recv(self, types: list[str], deadline: float) -> Any:
+    def _recv(self, types: list[str], deadline: float, *, any_source: bool = False) -> Any:
+        """The next message of ``types`` from the camera component we address (from anyone with
+        ``any_source``); replies from other nodes on the link are dropped: they are not our camera."""
         while time.monotonic() < deadline:
             msg = self.conn.recv_match(type=types, blocking=True, timeout=0.1)
-            if msg is not None:
+            if msg is None:
+                continue
+            if any_source or self._is_camera_reply(msg):
                 return msg
+            key = (msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())
+            if key not in self._ignored:  # once per sender and type: a flood must not flood stderr
+                self._ignored.add(key)
+                log.warning(
+                    "ignored %s from %d/%d: not the camera %d/%d, or not addressed to us",
+                    key[2],
+                    key[0],
+                    key[1],
+                    self.camera_system,
+                    self.camera_component,
+                )
         return None
+
+    def _is_camera_reply(self, msg: Any) -> bool:
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.camera_system, self.camera_component):
+            return False
+        if msg.get_type() != "COMMAND_ACK":
+            return True
+        # the ACK's MAVLink 2 extension names the requester; 0 = not filled in (MAVLink 1, old cameras)
+        return msg.target_system in (0, self.sysid) and msg.target_component in (0, self.compid)
 
     def connect(self) -> None:
         """Announce ourselves (the daemon answers the last sender) and wait for the camera heartbeat."""
@@ -92,7 +127,7 @@ class OperatorClient:
                 0,
                 mavutil.mavlink.MAV_STATE_ACTIVE,
             )
-            msg = self._recv(["HEARTBEAT"], min(deadline, time.monotonic() + 1.0))
+            msg = self._recv(["HEARTBEAT"], min(deadline, time.monotonic() + 1.0), any_source=True)
             if msg is not None and msg.type == mavutil.mavlink.MAV_TYPE_CAMERA:
                 self.camera_system = msg.get_srcSystem()
                 self.camera_component = msg.get_srcComponent()
@@ -123,7 +158,12 @@ class OperatorClient:
                         return int(msg.result), collected
                 else:
                     collected.append(msg)
-        raise ClientError(f"no COMMAND_ACK for command {command} after 3 tries")
+        ignored = ", ".join(sorted({f"{sys_id}/{comp_id}" for sys_id, comp_id, _ in self._ignored}))
+        raise ClientError(
+            f"no COMMAND_ACK for command {command} from the camera "
+            f"{self.camera_system}/{self.camera_component} after 3 tries"
+            + (f" (ignored replies from {ignored})" if ignored else "")
+        )
 
     def camera_resolution(self) -> tuple[int, int]:
         if self.resolution is None:
@@ -183,3 +223,32 @@ class OperatorClient:
             "" if cap is None else (cap.file_url if isinstance(cap.file_url, str) else cap.file_url.decode())
         )
         return result, url.rstrip("\0")
+
+
+def copy_snapshot(url: str, out: str | Path) -> None:
+    """Copy the image a CAMERA_IMAGE_CAPTURED ``file://`` URL names to ``out``.
+
+    The URL comes off the link, so it is checked before anything is read: an absolute path without
+    symlinks, naming a regular file that starts like a JPEG or PNG. Opened once (no symlink followed,
+    no blocking on a FIFO) and checked and copied through that one descriptor, so it cannot be
+    swapped in between.
+    """
+    if not url.startswith("file://"):
+        raise ClientError(f"snapshot: camera sent {url!r}, not a file:// URL")
+    path = url[len("file://") :]
+    if not os.path.isabs(path) or os.path.realpath(path) != os.path.normpath(path):
+        raise ClientError(f"snapshot: refusing {path!r}: not an absolute path without symlinks")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as exc:
+        raise ClientError(f"snapshot: cannot open {path!r}: {exc.strerror}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ClientError(f"snapshot: refusing {path!r}: not a regular file")
+    with os.fdopen(fd, "rb") as src:
+        head = src.read(8)
+        if not head.startswith(IMAGE_SIGNATURES):
+            raise ClientError(f"snapshot: refusing {path!r}: not a JPEG or PNG image")
+        src.seek(0)
+        with open(out, "wb") as dst:
+            shutil.copyfileobj(src, dst)

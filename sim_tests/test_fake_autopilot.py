@@ -330,6 +330,33 @@ def test_request_message_and_message_interval(px4: FakeAutopilot) -> None:
     c.close()
 
 
+def test_lost_command_is_not_received_nor_acknowledged(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    ap.inject_command_loss(CMD_SET_INTERVAL, count=1)
+    c.conn.mav.command_long_send(1, 1, CMD_SET_INTERVAL, 0, 30, 20_000, 0, 0, 0, 0, 0)
+    time.sleep(0.3)
+    assert ap.received_of("COMMAND_LONG") == []
+    assert not any(m.get_type() == "COMMAND_ACK" for m in c.drain())
+    assert c.command(CMD_SET_INTERVAL, 30, 20_000) == ACCEPTED  # only the next one was lost
+    c.drain()
+    c.run(1.0)
+    assert 49 <= [m.get_type() for m in c.drain()].count("ATTITUDE") <= 51
+    c.close()
+
+
+def test_reboot_restarts_boot_time_and_forgets_intervals(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    assert c.command(CMD_SET_INTERVAL, 30, 20_000) == ACCEPTED  # ATTITUDE at 50 Hz
+    c.run(5.0)
+    c.drain()
+    ap.reboot()
+    c.run(2.0)
+    att = [m for m in c.drain() if m.get_type() == "ATTITUDE"]
+    assert 19 <= len(att) <= 21  # back at the 10 Hz default
+    assert att[0].time_boot_ms < 100 and att[-1].time_boot_ms < 2100
+    c.close()
+
+
 def test_default_rates_and_telemetry_content(arducopter: FakeAutopilot) -> None:
     ap, c = arducopter, _client(arducopter)
     _hover(ap, c, alt_m=12.0)

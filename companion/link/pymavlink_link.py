@@ -23,6 +23,10 @@ mavlink = mavutil.mavlink
 FRAME_BODY_NED = 8
 MASK_VELOCITY_YAW_RATE = 1479
 COMPANION_HEARTBEAT_S = 1.0
+# A requested stream silent this long (or 3 of its periods, if longer) since its last message and
+# since the last request is asked for again: the request may have been lost, or the vehicle
+# rebooted and forgot it (rates are not persisted).
+STREAM_SILENT_S = 2.0
 
 Handler = Callable[[Any, "Sender"], None]
 
@@ -108,6 +112,12 @@ class PymavlinkLink:
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
         self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
         self._offset_outliers = 0
+        # per requested message id: last received from the vehicle (or asked for), last asked for,
+        # re-requests since it was last seen
+        self._stream_seen_s: dict[int, float] = {}
+        self._stream_asked_s: dict[int, float] = {}
+        self._stream_retries: dict[int, int] = {}
+        self._vehicle_rebooted = False  # set by vehicle_time_s: re-request every stream
 
     # -- setup -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -155,22 +165,68 @@ class PymavlinkLink:
         raise LinkError(f"no vehicle heartbeat on {self.url} within {self.wait_heartbeat_s:.1f} s")
 
     def _request_streams(self) -> None:
-        assert self.sender is not None
+        now = self.clock.now_s()
         for msg_id, hz in self.stream_rates_hz.items():
-            self.sender.send(
-                "command_long_send",
-                self.target_system,
-                self.target_component,
-                mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                0,
-                float(msg_id),
-                1e6 / hz,
-                0,
-                0,
-                0,
-                0,
-                0,
+            self._request_stream(msg_id, hz, now)
+            self._stream_seen_s.setdefault(msg_id, now)  # the first silence is counted from the request
+            self._stream_retries.setdefault(msg_id, 0)
+
+    def _request_stream(self, msg_id: int, hz: float, now: float) -> None:
+        assert self.sender is not None
+        self.sender.send(
+            "command_long_send",
+            self.target_system,
+            self.target_component,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+            0,
+            float(msg_id),
+            1e6 / hz,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+        self._stream_asked_s[msg_id] = now
+
+    def _check_streams(self, now: float) -> None:
+        """Re-request every stream after a reboot, and any requested stream that went silent.
+
+        No COMMAND_ACK is awaited: it names no message id, and an accepted request proves nothing
+        once the vehicle reboots; the stream itself arriving is what counts.
+        """
+        if self._vehicle_rebooted:
+            self._vehicle_rebooted = False
+            log.warning("vehicle restarted: requesting the telemetry streams again")
+            self._request_streams()
+            return
+        for msg_id, hz in self.stream_rates_hz.items():
+            silent_s = now - self._stream_seen_s[msg_id]
+            since_asked_s = now - self._stream_asked_s[msg_id]
+            if min(silent_s, since_asked_s) < max(STREAM_SILENT_S, 3.0 / hz):
+                continue
+            retries = self._stream_retries[msg_id] = self._stream_retries[msg_id] + 1
+            # warn once per outage; a message the vehicle cannot send yet (HOME_POSITION before a
+            # home is set) must not flood the log
+            log.log(
+                logging.WARNING if retries == 1 else logging.DEBUG,
+                "no %s from the vehicle for %.1f s: requesting it again at %g Hz (try %d)",
+                mavlink.mavlink_map[msg_id].msgname,
+                silent_s,
+                hz,
+                retries,
             )
+            self._request_stream(msg_id, hz, now)
+
+    def _on_stream_message(self, msg_id: int, now: float) -> None:
+        if self._stream_retries[msg_id]:
+            log.info(
+                "%s arriving after %d re-request(s)",
+                mavlink.mavlink_map[msg_id].msgname,
+                self._stream_retries[msg_id],
+            )
+            self._stream_retries[msg_id] = 0
+        self._stream_seen_s[msg_id] = now
 
     def vehicle_time_s(self, time_boot_ms: int, now_s: float) -> float:
         """Our clock at the vehicle's ``time_boot_ms``: receive time minus the smallest delay seen.
@@ -188,6 +244,7 @@ class PymavlinkLink:
                 log.warning("vehicle clock jumped (reboot?): re-syncing")
                 self._boot_offset_s = diff
                 self._offset_outliers = 0
+                self._vehicle_rebooted = True  # a rebooted vehicle is back at its default rates
         return min(now_s, time_boot_ms / 1000.0 + self._boot_offset_s)
 
     # -- threads -----------------------------------------------------------------------------------
@@ -215,16 +272,17 @@ class PymavlinkLink:
                 log.warning("receive failed: %s", exc)
                 self._stop.wait(0.1)
                 continue
-            if msg is None:
-                continue
-            if msg.get_type() == "BAD_DATA":
-                continue
-            if self.tlog is not None:
-                self.tlog.write(msg)
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                if self.tlog is not None:
+                    self.tlog.write(msg)
+                try:
+                    self._dispatch(msg)
+                except Exception:
+                    log.exception("error handling %s", msg.get_type())
             try:
-                self._dispatch(msg)
-            except Exception:
-                log.exception("error handling %s", msg.get_type())
+                self._check_streams(self.clock.now_s())
+            except Exception:  # the receive thread must outlive any failed request
+                log.exception("stream request failed")
 
     def _dispatch(self, msg: Any) -> None:
         kind = msg.get_type()
@@ -232,6 +290,8 @@ class PymavlinkLink:
             msg.get_srcComponent() == self.target_component
         )
         if from_vehicle:
+            if msg.get_msgId() in self._stream_seen_s:
+                self._on_stream_message(msg.get_msgId(), self.clock.now_s())
             if kind == "HEARTBEAT":
                 self._on_heartbeat(msg)
             elif kind == "ATTITUDE":

@@ -157,6 +157,7 @@ class FakeAutopilot:
         self._reorder = {"rx": (0.0, 0.0), "tx": (0.0, 0.0)}
         self._latency_s = {"rx": 0.0, "tx": 0.0}
         self._heartbeat_paused = False
+        self._command_losses: dict[int, int] = {}  # command id -> how many more to drop
         self._advance_carry_s = 0.0
         self._running = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -395,8 +396,29 @@ class FakeAutopilot:
                 self._latency_s[d] = delay_s
             self._event("fault", f"latency {delay_s} {direction}")
 
+    def inject_command_loss(self, command: int, count: int = 1) -> None:
+        """Lose the next ``count`` received COMMAND_LONG/COMMAND_INT with this command id on the way in
+        (a lost uplink packet: not recorded in ``received``, not acknowledged)."""
+        if count < 0:
+            raise ValueError(f"count must be >= 0, got {count}")
+        with self._lock:
+            self._command_losses[int(command)] = count
+            self._event("fault", f"lose the next {count} command {command}")
+
+    def reboot(self) -> None:
+        """What a restarted autopilot shows on the link: ``time_boot_ms`` starts again at 0 and every
+        stream is back at its default rate (intervals set by SET_MESSAGE_INTERVAL are not persisted).
+        The vehicle's motion, mode and arming are kept."""
+        with self._lock:
+            now = self.clock.now_s()
+            self._boot_s = now
+            self._interval_s = {n: (1.0 / hz if hz > 0 else 0.0) for n, hz in self._default_hz.items()}
+            self._next_due = {name: now for name in self._interval_s}
+            self._event("fault", "reboot")
+
     def clear_faults(self) -> None:
         with self._lock:
+            self._command_losses = {}
             self._loss = {"rx": 0.0, "tx": 0.0}
             self._reorder = {"rx": (0.0, 0.0), "tx": (0.0, 0.0)}
             self._latency_s = {"rx": 0.0, "tx": 0.0}
@@ -562,7 +584,7 @@ class FakeAutopilot:
             return
         for msg in messages:
             name = msg.get_type()
-            if name == "BAD_DATA":
+            if name == "BAD_DATA" or self._command_lost(msg):
                 continue
             fields = msg.to_dict()
             fields.pop("mavpackettype", None)
@@ -578,6 +600,16 @@ class FakeAutopilot:
             handler = self._handlers.get(name)
             if handler is not None:
                 handler(msg, rec)
+
+    def _command_lost(self, msg: Any) -> bool:
+        if msg.get_type() not in ("COMMAND_LONG", "COMMAND_INT"):
+            return False
+        left = self._command_losses.get(msg.command, 0)
+        if left <= 0:
+            return False
+        self._command_losses[msg.command] = left - 1
+        self._event("fault", f"lost command {msg.command} {msg.param1}")
+        return True
 
     def _route(self, msg: Any, rec: ReceivedMessage) -> None:
         """Forward like ArduPilot's MAVLink routing (notes §1.7): targeted messages to the link where

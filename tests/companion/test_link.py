@@ -96,6 +96,60 @@ def test_height_tracks_local_position_alone_and_expires() -> None:
         ap.stop()
 
 
+def set_interval_requests(ap: FakeAutopilot, msg_id: int, since_s: float = -math.inf) -> list[float]:
+    """When the fake received SET_MESSAGE_INTERVAL for ``msg_id``."""
+    return [
+        m.time_s
+        for m in ap.received_of("COMMAND_LONG")
+        if m.fields["command"] == 511 and m.fields["param1"] == msg_id and m.time_s >= since_s
+    ]
+
+
+def attitude_sent(ap: FakeAutopilot, t0_s: float, t1_s: float) -> int:
+    return sum(1 for m in ap.sent if m.msg_type == "ATTITUDE" and t0_s <= m.time_s < t1_s)
+
+
+def test_a_lost_stream_request_is_sent_again(caplog: pytest.LogCaptureFixture) -> None:
+    # ArduPilot with SRn_EXTRA1=0: no ATTITUDE until asked; the first request is lost on the radio
+    sr0 = dataclasses.replace(ARDUCOPTER, streams_hz={**ARDUCOPTER.streams_hz, "ATTITUDE": 0.0})
+    with FakeAutopilot(sr0) as ap:
+        ap.inject_command_loss(511, count=1)  # the first request sent is ATTITUDE's
+        link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
+        link.start()
+        try:
+            t0 = ap.time_s
+            assert ap.wait_until(
+                lambda: (t := link.telemetry()) is not None and math.isfinite(t.attitude_t_s), timeout_s=6.0
+            ), ap.events
+            assert any(e.detail == "lost command 511 30.0" for e in ap.events)
+            asked = set_interval_requests(ap, 30)
+            assert len(asked) == 1 and 2.0 <= asked[0] - t0 <= 3.5  # after 2 s of silence
+            assert "no ATTITUDE from the vehicle" in caplog.text
+            time.sleep(3.5)  # streaming now: no more requests, also none for the streams that flowed
+            assert len(set_interval_requests(ap, 30)) == 1 and len(set_interval_requests(ap, 32)) == 1
+            assert attitude_sent(ap, ap.time_s - 1.0, ap.time_s) >= 40  # the 50 Hz asked for
+        finally:
+            link.close()
+
+
+def test_streams_are_requested_again_after_a_vehicle_reboot(caplog: pytest.LogCaptureFixture) -> None:
+    with FakeAutopilot("arducopter") as ap:
+        link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
+        link.start()
+        try:
+            assert ap.wait_until(lambda: attitude_sent(ap, ap.time_s - 1.0, ap.time_s) >= 40)
+            time.sleep(max(0.0, 2.0 - ap.time_s))  # up long enough for the restart to show as a clock jump
+            t_reboot = ap.time_s
+            ap.reboot()  # back at the 10 Hz default, time_boot_ms from 0
+            assert ap.wait_until(lambda: set_interval_requests(ap, 30, t_reboot), timeout_s=3.0)
+            assert set_interval_requests(ap, 32, t_reboot) and set_interval_requests(ap, 33, t_reboot)
+            assert "vehicle restarted: requesting the telemetry streams again" in caplog.text
+            time.sleep(1.2)
+            assert attitude_sent(ap, ap.time_s - 1.0, ap.time_s) >= 40
+        finally:
+            link.close()
+
+
 def vehicle_msg(msg: Any) -> Any:
     """``msg`` as the link receives it from the vehicle (1/1): encoded and decoded as MAVLink 2."""
     return mavlink.MAVLink(None).parse_char(bytearray(msg.pack(mavlink.MAVLink(None, 1, 1))))
