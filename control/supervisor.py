@@ -72,6 +72,8 @@ class Supervisor:
             enough = False
         if self.confirm_pending or enough:
             how = "operator confirmed" if self.confirm_pending else f"{self.good_streak} confident frames"
+            # the operator vouches for this frame: the loss clock restarts even if it scored low
+            self.t_last_good_s = t_s
             self.confirm_pending = False
             self._go(FollowState.TRACKING, f"target acquired ({how})")
 

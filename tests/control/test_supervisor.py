@@ -131,6 +131,18 @@ def test_confirm_while_tracking_does_not_bypass_give_up_later():
     assert sup.state is FollowState.TRACKING and not sup.confirm_pending
 
 
+def test_a_confirm_after_give_up_holds_on_a_frame_below_the_reacquire_confidence():
+    cfg = _cfg()
+    sup = Supervisor(cfg.supervisor)
+    sup.on_frame(0.0, True, 0.9)
+    sup.confirm()
+    sup.on_frame(0.05, True, 0.9)
+    assert sup.tick(10.0) is FollowState.GIVE_UP
+    sup.confirm()
+    sup.on_frame(10.0, True, 0.5)  # good enough to track, below reacquire_confidence (0.7)
+    assert sup.tick(10.0) is FollowState.TRACKING  # not straight back to GIVE_UP, confirm spent
+
+
 def test_pilot_mode_change_stops_commanding_at_once_and_stays_off():
     cfg = _cfg()
     scene = Scene(cfg)
