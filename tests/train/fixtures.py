@@ -140,3 +140,19 @@ def write_detection(root: Path) -> Path:
     _write_jpg(root / "SRC" / "img1.jpg", frames[0])
     (root / "SRC" / "img1.txt").write_text("10,8,20,16,ship\n50,40,30,12,harbor\n70,70,1,1,ship\n")
     return root
+
+
+def write_index(root: Path, sources: dict[str, str], dataset: str = "UAV123@10fps") -> Path:
+    """``root/index.json`` as in ``../shared/train``: one ``sot`` entry per sequence, named with its
+    source video's path (ranges of one video share it), and one ``det`` entry (no source video)."""
+    entries: list[dict[str, object]] = [
+        {"name": name, "type": "sot", "dataset": dataset, "source_path": path}
+        for name, path in sources.items()
+    ]
+    entries.append(
+        {"name": "P0001", "type": "det", "dataset": "DOTA", "source_path": "example/images/P0001.png"}
+    )
+    path = root / "index.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(entries))
+    return path

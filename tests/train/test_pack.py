@@ -26,7 +26,8 @@ def test_pack_copies_whole_sequences_within_the_budget(tmp_path):
     fixtures.write_detection(root / "det")
     size = {p.name: sum(f.stat().st_size for f in p.iterdir()) for p in root.iterdir() if p.name != "det"}
     det = sum(f.stat().st_size for f in (root / "det").rglob("*") if f.is_file())
-    budget = det + size["short"] + size["held"] + size["long"] // 2  # "long" does not fit
+    index = fixtures.write_index(root, {"short": "seq/walk", "held": "seq/walk", "long": "seq/long"})
+    budget = index.stat().st_size + det + size["short"] + size["held"] + size["long"] // 2  # no "long"
     out = tmp_path / "packed"
     manifest = pack(root, out, budget, always=["held"])
     assert manifest["kept"] == ["held", "short"] and manifest["dropped"] == ["long"]
@@ -35,6 +36,7 @@ def test_pack_copies_whole_sequences_within_the_budget(tmp_path):
     assert (out / "det" / "SRC" / "img1.jpg").read_bytes() == (root / "det" / "SRC" / "img1.jpg").read_bytes()
     ds = read_local_videos(out, tmp_path / "cache")  # the packed tree reads like the original
     assert sorted(ds.sequence(i).name for i in range(len(ds))) == ["held", "short"]
+    assert {ds.sequence(i).group for i in range(len(ds))} == {"UAV123@10fps:seq/walk"}  # one video
     with pytest.raises(FileExistsError):
         pack(root, out, budget, always=["held"])
 

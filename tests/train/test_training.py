@@ -359,6 +359,33 @@ def test_export_records_the_crop_sizes_of_the_last_trained_phase(tmp_path):
     assert (load_model(second)[1].template_size, load_model(second)[1].search_size) == (48, 96)
 
 
+CURRICULUM = [
+    {"start_epoch": 0, "template_size": 32, "search_size": 64, "batch_size": 4, "freeze_backbone": True},
+    {"start_epoch": 1, "template_size": 48, "search_size": 96, "batch_size": 4, "freeze_backbone": True},
+]
+
+
+def test_export_of_a_mid_epoch_checkpoint_takes_the_phase_of_its_last_step(tmp_path):
+    from tracker.model.weights import load_model
+    from tracker.train.export import export
+
+    no_val = {**_config(tmp_path)["val"], "every_epochs": 9}
+    tr = _trainer(tmp_path, phases=CURRICULUM, samples_per_epoch=8, val=no_val)  # 2 steps an epoch
+    tr.run(max_steps=3)  # epoch 0, then the first step of epoch 1 (the second phase)
+    assert (tr.epoch, tr.step_in_epoch) == (1, 1)
+    cfg = load_model(export(tr.save_checkpoint(), "mid-epoch", out_dir=tmp_path / "w")[0])[1]
+    assert (cfg.template_size, cfg.search_size) == (48, 96)
+
+
+def test_validation_runs_at_the_crop_sizes_the_run_ends_at(tmp_path):
+    tr = _trainer(tmp_path, phases=CURRICULUM)  # the model file says 32/64
+    assert tr.val_samples is not None
+    item = tr.val_samples[VAL_EPOCH * EPOCH_STRIDE]
+    assert (item.templates.shape[-1], item.search.shape[-1]) == (48, 96)
+    val = tr.validate()  # labels on the 6 × 6 grid of these crops, not the model file's 4 × 4
+    assert val is not None and all(np.isfinite(v) for v in val.values())
+
+
 def test_export_records_the_crop_factors_the_samples_were_cut_with(tmp_path):
     from tracker.model.weights import load_model
     from tracker.train.export import export

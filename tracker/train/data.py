@@ -167,6 +167,7 @@ class TrackingSamples(Dataset):
                     spec,
                     brightness=self.brightness,
                     search_edit=None if paste_rng is None else self._paster(paste_rng, seq, min_visible),
+                    dynamic_box=_nearest_visible_box(seq),
                 )
             except (InvalidSampleError, OSError, ValueError) as exc:
                 last_error = exc
@@ -206,10 +207,13 @@ class TrackingSamples(Dataset):
         self, rng: np.random.Generator, seq: TrainSequence, min_visible: int
     ) -> tuple[TrainSequence, int] | None:
         """A sequence of the mix other than ``seq`` and one of its visible frames, or None when
-        the draw lands on ``seq`` itself (or on a sequence without a visible frame)."""
+        the draw lands on ``seq`` itself, on another range of its video (its group: our target
+        again) or on a sequence without a visible frame. Another box of ``seq``'s own still image
+        is drawn like any other sequence: its ``group`` tells the caller our target may be near."""
         other = self.mix.pick(rng, min_visible)
         ids = np.flatnonzero(other.visible)
-        if other.name == seq.name or len(ids) == 0:
+        same_video = other.group == seq.group and not other.is_image
+        if other.name == seq.name or same_video or len(ids) == 0:
             return None
         return other, int(rng.choice(ids))
 
@@ -217,9 +221,9 @@ class TrackingSamples(Dataset):
         self, rng: np.random.Generator, seq: TrainSequence, min_visible: int
     ) -> np.ndarray | None:
         """The pixels inside another sequence's box in a random visible frame (BGR), or None
-        when the draw lands on this sequence or on a box under 4 px."""
+        when the draw lands on this sequence's group or on a box under 4 px."""
         drawn = self._other_visible_frame(rng, seq, min_visible)
-        if drawn is None:
+        if drawn is None or drawn[0].group == seq.group:  # a box of our image may hold our target
             return None
         other, i = drawn
         image = load_bgr(other.frames[i])
@@ -244,7 +248,8 @@ class TrackingSamples(Dataset):
         them apart); on another object of the same still image (a look-alike, e.g. the next car of
         a parking lot; other sequences' targets where the image has none or for videos); on a random
         place of the search frame. The label follows the target: its box when its centre lies in the
-        crop, else empty. ``load`` is the sample's frame loader (frames already decoded are reused)."""
+        crop, else empty; a first-way draw of another box of our own image is labelled so too.
+        ``load`` is the sample's frame loader (frames already decoded are reused)."""
         last_error: Exception | None = None
         look_alikes = seq.others_px if seq.others_px is not None else np.zeros((0, 4))
         for _ in range(MAX_REDRAWS):
@@ -263,10 +268,19 @@ class TrackingSamples(Dataset):
                     continue
                 other, i = drawn
                 crop_box = jitter_box(rng, other.box(i), spec.scale_jitter, spec.center_jitter)
+                if other.group == seq.group:  # our own image: the target may be in the crop
+                    target = seq.box(search_id)
+                    return make_search_at(rng, load(search_id), crop_box, target, spec, self.brightness)
                 return make_search_at(rng, load_bgr(other.frames[i]), crop_box, None, spec, self.brightness)
             except (InvalidSampleError, OSError, ValueError) as exc:
                 last_error = exc
         raise RuntimeError(f"no target-off-centre search crop in {MAX_REDRAWS} tries (last: {last_error})")
+
+
+def _nearest_visible_box(seq: TrainSequence) -> Callable[[int], tuple[float, float, float, float]]:
+    """Where a dynamic template on an invisible frame of ``seq`` is cropped: at the box of the
+    nearest visible frame, the target's last or next known place (its own frame's pixels)."""
+    return lambda i: seq.box(seq.nearest_visible(i))
 
 
 def _frame_loader(seq: TrainSequence) -> Callable[[int], np.ndarray]:

@@ -34,12 +34,19 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 
 
 def trained_crop_sizes(state: dict[str, Any]) -> tuple[int, int] | None:
-    """(template, search) crop sizes of the curriculum phase the checkpoint's last epoch ran in."""
+    """(template, search) crop sizes of the curriculum phase the checkpoint's last step ran in."""
     phases = [PhaseConfig(**p) for p in state.get("config", {}).get("phases") or []]
     if not phases:
         return None
-    phase = active_phase(phases, max(int(state["epoch"]) - 1, 0))
+    phase = active_phase(phases, last_trained_epoch(state))
     return phase.template_size, phase.search_size
+
+
+def last_trained_epoch(state: dict[str, Any]) -> int:
+    """The epoch of the checkpoint's last step: ``epoch`` itself when steps of it were taken (a
+    mid-epoch save), else the one before (an epoch's end advances ``epoch`` and zeroes the step)."""
+    epoch = int(state["epoch"])
+    return epoch if int(state["step_in_epoch"]) > 0 else max(epoch - 1, 0)
 
 
 def load_checkpoint_model(path: Path) -> tuple[torch.nn.Module, dict[str, Any]]:

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from tracker.runtime.crops import IMAGENET_MEAN, IMAGENET_STD, box_to_crop, sample_crop
+from tracker.train.sequences import box_is_usable
 
 Box = tuple[float, float, float, float]
 
@@ -151,6 +152,25 @@ def paste_patch(
     return out
 
 
+def _crop_boxes(
+    boxes: Callable[[int], Box],
+    ids: list[int],
+    own_box_ids: set[int],
+    dynamic_box: Callable[[int], Box] | None,
+) -> dict[int, Box]:
+    """The box each frame of ``ids`` is cropped at: its own, or for a frame only dynamic templates
+    use (not in ``own_box_ids``) ``dynamic_box``'s; ``InvalidSampleError`` where none is usable."""
+    out = {}
+    for i in ids:
+        b = boxes(i)
+        if not box_is_usable(b) and dynamic_box is not None and i not in own_box_ids:
+            b = dynamic_box(i)
+        if not box_is_usable(b):
+            raise InvalidSampleError(f"frame {i} has no usable box {b}")
+        out[i] = b
+    return out
+
+
 def make_sample(
     rng: np.random.Generator,
     load: Callable[[int], np.ndarray],
@@ -160,11 +180,15 @@ def make_sample(
     spec: CropSpec,
     brightness: bool = True,
     search_edit: SearchEdit | None = None,
+    dynamic_box: Callable[[int], Box] | None = None,
 ) -> Sample:
     """Crop and augment one sample; raises ``InvalidSampleError`` (or an I/O error) for a redraw.
 
     ``load(i)`` gives frame ``i`` as BGR uint8 (OpenCV's order), ``boxes(i)`` its GT box. Templates
     are GT-centred crops (no jitter); the search crop is taken around a jittered box.
+    ``dynamic_box(i)``, when given, is the box a dynamic template (slot ≥ 1; spec §9.3: its frame
+    may be invisible) on a frame ``i`` without a usable box of its own is cropped at, e.g. that of
+    the nearest visible frame. The static template (slot 0) and the searches need their own box.
     ``search_edit(crop, box)``, when given, may change each search crop (BGR, before colour, flips
     and normalisation; ``box`` its target in crop units), e.g. paste a distractor. Given a
     generator of its own, it leaves the sample's other draws the same as without it.
@@ -174,10 +198,7 @@ def make_sample(
     """
     ids = sorted(set(template_ids) | set(search_ids))
     frames = {i: load(i) for i in ids}
-    gts = {i: boxes(i) for i in ids}
-    for i, b in gts.items():
-        if not (all(math.isfinite(v) for v in b) and b[2] > 0 and b[3] > 0):
-            raise InvalidSampleError(f"frame {i} has no usable box {b}")
+    gts = _crop_boxes(boxes, ids, {*template_ids[:1], *search_ids}, dynamic_box)
     gray = rng.random() < spec.gray_prob
     flip_all = rng.random() < spec.frame_flip_prob
 

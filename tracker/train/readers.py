@@ -186,6 +186,7 @@ class ImageBoxDataset:
             valid_boxes(box),
             is_image=True,
             others_px=others,
+            group=self.image_paths[slot],
         )
 
 
@@ -260,7 +261,12 @@ class RandomBoxViews:
         y = float(rng.uniform(0.0, h_img - h))
         box = np.array([[x, y, w, h]], dtype=np.float64)
         return TrainSequence(
-            f"{self.name}:{index}", [self.frames[slot]], box, valid_boxes(box), is_image=True
+            f"{self.name}:{index}",
+            [self.frames[slot]],
+            box,
+            valid_boxes(box),
+            is_image=True,
+            group=self.frames[slot],
         )
 
 
@@ -283,6 +289,22 @@ def random_box_views(videos: ListDataset) -> RandomBoxViews:
 
 # ---------------------------------------------------------------- local layouts (../shared/train)
 
+LOCAL_INDEX = "index.json"
+
+
+def read_source_videos(root: Path) -> dict[str, str]:
+    """Sequence name → its source video, ``<dataset>:<source_path>`` from ``root/index.json`` (see
+    ``../shared/train/README.md``): UAV123's ranges of one video (``person12_1``, ``person12_2``) share
+    one, with one target. Empty without an index: each sequence is then a group of its own."""
+    index = root / LOCAL_INDEX
+    if not index.is_file():
+        return {}
+    return {
+        e["name"]: f"{e['dataset']}:{e['source_path']}"
+        for e in json.loads(index.read_text())
+        if e.get("type") == "sot" and e.get("source_path")
+    }
+
 
 def read_local_videos(
     root: Path,
@@ -295,9 +317,11 @@ def read_local_videos(
 
     A missing cache is decoded once (``decode_missing``); a frame count that disagrees with the
     ground truth is an error. Visible = a finite, positive-size box (``NaN`` lines = absent).
+    Groups: the source videos of ``root/index.json`` (:func:`read_source_videos`).
     """
     inc = set(include) if include is not None else None
     exc = set(exclude)
+    groups = read_source_videos(root)
     seqs: list[TrainSequence] = []
     for video in sorted(root.glob("*/video.mp4")):
         name = video.parent.name
@@ -313,16 +337,18 @@ def read_local_videos(
         if count != len(boxes):
             raise ValueError(f"{name}: {count} decoded frames but {len(boxes)} ground-truth lines")
         frames = PatternFrames(str(cache_dir / "{:06d}.jpg"), count, first=1)
-        seqs.append(TrainSequence(name, frames, boxes, valid_boxes(boxes)))
+        seqs.append(TrainSequence(name, frames, boxes, valid_boxes(boxes), group=groups.get(name, "")))
     return ListDataset("local-video", seqs)
 
 
 def read_local_images(
     root: Path, include: Iterable[str] | None = None, exclude: Iterable[str] = ()
 ) -> ListDataset:
-    """``<seq>/img/*.jpg`` + ``<seq>/groundtruth.txt`` (frames in name order)."""
+    """``<seq>/img/*.jpg`` + ``<seq>/groundtruth.txt`` (frames in name order; groups as in
+    :func:`read_local_videos`)."""
     inc = set(include) if include is not None else None
     exc = set(exclude)
+    groups = read_source_videos(root)
     seqs: list[TrainSequence] = []
     for gt in sorted(root.glob("*/groundtruth.txt")):
         seq_dir = gt.parent
@@ -332,7 +358,8 @@ def read_local_images(
         boxes = read_boxes(gt)
         if len(frames) != len(boxes):
             raise ValueError(f"{seq_dir.name}: {len(frames)} images but {len(boxes)} ground-truth lines")
-        seqs.append(TrainSequence(seq_dir.name, frames, boxes, valid_boxes(boxes)))
+        name = seq_dir.name
+        seqs.append(TrainSequence(name, frames, boxes, valid_boxes(boxes), group=groups.get(name, "")))
     return ListDataset("local-img", seqs)
 
 

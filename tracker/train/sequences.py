@@ -18,7 +18,9 @@ class TrainSequence:
 
     ``boxes_px`` is (N, 4) float64 x, y, w, h in image pixels (NaN where unknown); ``visible`` is (N,)
     bool: the dataset's own visibility rule applied per frame. ``others_px``: for a box of a still
-    image, the image's other boxes.
+    image, the image's other boxes. ``group``: sequences of one group show one target (ranges of
+    one video) or one scene (the boxes of one still image), so none is "another target" for the
+    others; empty = a group of its own, named after the sequence.
     """
 
     name: str
@@ -28,8 +30,11 @@ class TrainSequence:
     is_image: bool = False
     # Still images: the other objects' boxes (K, 4) in the same image, look-alikes to crop around.
     others_px: np.ndarray | None = None
+    group: str = ""
 
     def __post_init__(self) -> None:
+        if not self.group:
+            object.__setattr__(self, "group", self.name)
         if self.boxes_px.shape != (len(self.frames), 4):
             raise ValueError(
                 f"{self.name}: {len(self.frames)} frames but boxes of shape {self.boxes_px.shape}"
@@ -43,6 +48,14 @@ class TrainSequence:
     def box(self, index: int) -> tuple[float, float, float, float]:
         x, y, w, h = (float(v) for v in self.boxes_px[index])
         return (x, y, w, h)
+
+    def nearest_visible(self, index: int) -> int:
+        """The visible frame nearest to ``index`` (``index`` itself when visible; the earlier of two
+        at the same distance)."""
+        ids = np.flatnonzero(self.visible)
+        if len(ids) == 0:
+            raise ValueError(f"{self.name}: no visible frame")
+        return int(ids[np.argmin(np.abs(ids - index))])  # argmin: the first, i.e. earlier, on a tie
 
 
 @dataclass(frozen=True)

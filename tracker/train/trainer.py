@@ -206,8 +206,11 @@ class Trainer:
 
         k = cfg.data.searches_per_template
         self.samples: TrackingSamples = build_samples(cfg, self.model_cfg.fusion.num_templates)
+        # Validation (and with it best.pt) at the crop sizes the run ends at, which the exported
+        # weights carry (`export.trained_crop_sizes`), not the model file's: a preset may train at others.
+        end = cfg.phase_at(cfg.epochs - 1)
         self.val_samples = build_val_samples(
-            cfg, self.model_cfg.fusion.num_templates, self.model_cfg.template_size, self.model_cfg.search_size
+            cfg, self.model_cfg.fusion.num_templates, end.template_size, end.search_size
         )
         self.k = k
         if self.is_main:
@@ -371,22 +374,21 @@ class Trainer:
         on_scores, off_scores = [], []
         base = VAL_EPOCH * EPOCH_STRIDE
 
-        def top_iou(
-            templates: Tensor, search: Tensor, labels: GridLabels
-        ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-            """IoU of the top-scoring box, the head's outputs and the foreground score."""
+        def top_box(templates: Tensor, search: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+            """The top-scoring box (xyxy), the head's outputs and the foreground score."""
             with self._autocast():
                 cls, ltrb = fwd(templates, search)
             score = foreground_score(cls.float())
             boxes = ltrb_to_xyxy(ltrb.float())
-            top = boxes[torch.arange(len(search)), score.argmax(dim=1)]
-            return _iou(top, labels.gt_xyxy), cls, ltrb, score
+            return boxes[torch.arange(len(search)), score.argmax(dim=1)], cls, ltrb, score
 
         for start in range(self.rank * bs, n, bs * self.world):
             items = [self.val_samples[base + i] for i in range(start, min(start + bs, n))]
             b = self._to_device(collate(items))
-            labels = build_labels(b["search_box"].float(), self.model_cfg.search_size // 16)
-            iou, cls, ltrb, score = top_iou(b["templates"], b["search"], labels)
+            top, cls, ltrb, score = top_box(b["templates"], b["search"])
+            # The grid of the crops validated (the run's last phase), as in `train_step`.
+            labels = build_labels(b["search_box"].float(), cls.shape[-1])
+            iou = _iou(top, labels.gt_xyxy)
             on, off = on_off_target_scores(score, labels)
             on_scores.append(on)
             off_scores.append(off)
@@ -394,7 +396,7 @@ class Trainer:
             tot_loss += terms.total.item() * len(items)
             ious.append(iou)
             if len(items) > 1:
-                swapped.append(top_iou(b["templates"].roll(1, 0), b["search"], labels)[0])
+                swapped.append(_iou(top_box(b["templates"].roll(1, 0), b["search"])[0], labels.gt_xyxy))
         iou = torch.cat(ious) if ious else torch.zeros(0)
         iou_sw = torch.cat(swapped) if swapped else torch.zeros(0)
         on_t = torch.cat(on_scores) if on_scores else torch.zeros(0)
