@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -133,7 +134,7 @@ def _speed(ap: FakeAutopilot) -> float:
 def test_arducopter_guided_arm_takeoff_and_acks(arducopter: FakeAutopilot) -> None:
     ap, c = arducopter, _client(arducopter)
     assert c.command(CMD_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == FAILED  # not armed
-    assert c.command(CMD_SET_MODE, 1, 99) == UNSUPPORTED  # no such mode
+    assert c.command(CMD_SET_MODE, 1, 99) == FAILED  # no such mode (ArduPilot: FAILED + "No such mode")
     assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
     c.run(1.25)
     hb = [m for m in c.drain() if m.get_type() == "HEARTBEAT"][-1]
@@ -552,3 +553,131 @@ def test_latency_injection_delays_in_simulated_time(arducopter: FakeAutopilot) -
     rec = ap.wait_received("SET_POSITION_TARGET_LOCAL_NED", timeout_s=1.0)[0]
     assert rec.time_s == pytest.approx(0.3, abs=0.021)
     c.close()
+
+
+# ---------------------------------------------------------------- fidelity to ArduCopter 4.5 / PX4 1.14
+def _texts(msgs: list) -> list[str]:
+    return [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+
+
+def test_arducopter_ack_codes_for_unknown_modes_and_messages(arducopter: FakeAutopilot) -> None:
+    c = _client(arducopter)
+    assert c.command(CMD_SET_MODE, 1, 99) == FAILED
+    assert "No such mode 99" in _texts(c.drain())
+    assert c.command(CMD_SET_MODE, 0, 4) == DENIED  # no custom-mode flag in param1
+    assert c.command(CMD_SET_INTERVAL, 999, 100_000) == FAILED
+    assert "No ap_message for mavlink id (999)" in _texts(c.drain())
+    assert c.command(CMD_REQUEST_MESSAGE, 999) == FAILED
+    assert "No ap_message for mavlink id (999)" in _texts(c.drain())
+    assert arducopter.mode == "STABILIZE"
+    c.close()
+
+
+def test_px4_ack_codes_unchanged(px4: FakeAutopilot) -> None:
+    c = _client(px4)
+    assert c.command(CMD_REQUEST_MESSAGE, 999) == UNSUPPORTED
+    assert c.command(CMD_SET_INTERVAL, 999, 100_000) == UNSUPPORTED
+    c.close()
+
+
+def _last_heartbeat(c: Client):
+    c.drain()
+    c.run(1.25)
+    return [m for m in c.drain() if m.get_type() == "HEARTBEAT"][-1]
+
+
+def test_heartbeat_base_mode_per_personality(arducopter: FakeAutopilot, px4: FakeAutopilot) -> None:
+    c = _client(arducopter)
+    assert _last_heartbeat(c).base_mode == 1 | 16 | 64  # STABILIZE | MANUAL_INPUT | CUSTOM, disarmed
+    _hover(arducopter, c)
+    assert _last_heartbeat(c).base_mode == 217  # + ARMED + GUIDED (position controller running)
+    assert arducopter.set_mode("ALT_HOLD")
+    assert _last_heartbeat(c).base_mode == 1 | 16 | 64 | 128
+    c.close()
+    c = _client(px4)
+    assert _last_heartbeat(c).base_mode == 1 | 4 | 8 | 16  # AUTO.LOITER: auto flags, disarmed
+    _hover(px4, c)
+    c.stream(0.5)
+    assert c.command(CMD_SET_MODE, 1, 6) == ACCEPTED
+    assert _last_heartbeat(c).base_mode == 157  # OFFBOARD armed: CUSTOM | AUTO | GUIDED | STABILIZE | ARMED
+    assert px4.set_mode("POSCTL")
+    assert _last_heartbeat(c).base_mode == 1 | 8 | 16 | 64 | 128
+    c.close()
+
+
+def test_capabilities_and_param_encoding(arducopter: FakeAutopilot, px4: FakeAutopilot) -> None:
+    from pymavlink.dialects.v20 import common
+
+    for ap, param_flag in (
+        (arducopter, common.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST),
+        (px4, common.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE),
+    ):
+        c = _client(ap)
+        assert c.command(CMD_REQUEST_MESSAGE, 148) == ACCEPTED
+        ver = c.conn.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=2)
+        assert ver.capabilities & param_flag
+        assert not ver.capabilities & common.MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION
+        c.close()
+    c = _client(px4)
+    c.conn.mav.param_request_read_send(1, 1, b"COM_OBL_RC_ACT", -1)
+    pv = c.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+    assert pv.param_type == 6  # INT32, bytewise
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 5
+    c.conn.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", struct.unpack("<f", struct.pack("<i", 4))[0], 6)
+    pv = c.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+    assert (
+        px4.params["COM_OBL_RC_ACT"] == 4.0 and struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 4
+    )
+    c.close()
+    c = _client(arducopter)
+    c.conn.mav.param_request_read_send(1, 1, b"RTL_ALT", -1)
+    pv = c.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+    assert pv.param_type == 6 and pv.param_value == 1500.0  # C-cast: the value as a float
+    c.close()
+
+
+def test_px4_body_ned_velocity_with_one_ignored_axis_is_refused_over_the_wire(px4: FakeAutopilot) -> None:
+    c = _client(px4)
+    _hover(px4, c)
+    c.stream(0.5, vx=3.0, mask=MASK_VEL_YAWRATE | 32)  # vz ignored: no velocity at all in BODY_NED
+    assert c.command(CMD_SET_MODE, 1, 6) == TEMP_REJECTED
+    assert "SET_POSITION_TARGET_LOCAL_NED invalid" in _texts(c.drain())
+    c.close()
+
+
+def test_position_loss_in_flight_fails_safe_with_statustext(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c)
+    c.stream(1.0, vx=3.0)
+    ap.set_position_estimate(False)
+    c.stream(0.5, vx=3.0)
+    assert ap.mode == "GUIDED"
+    c.stream(1.0, vx=3.0)
+    assert ap.mode == "LAND" and "EKF variance" in _texts(c.drain())
+    c.close()
+
+
+def test_rangefinder_vehicle_streams_distance_sensor_and_home_off_the_origin() -> None:
+    from sim_tests.fake_autopilot.personality import ARDUCOPTER, with_rangefinder
+
+    vehicle = with_rangefinder(ARDUCOPTER, hz=10.0, home_down_m=-5.0)  # origin 5 m below home
+    with FakeAutopilot(vehicle, clock="stepped") as ap:
+        c = _client(ap)
+        _hover(ap, c, alt_m=8.0)
+        assert c.command(CMD_REQUEST_MESSAGE, 242) == ACCEPTED
+        before = c.drain()
+        c.run(2.0)  # nothing asked for DISTANCE_SENSOR
+        msgs = before + c.drain()
+        ranges = [m for m in msgs[len(before) :] if m.get_type() == "DISTANCE_SENSOR"]
+        assert 19 <= len(ranges) <= 21 and ranges[-1].current_distance == pytest.approx(800, abs=3)
+        home = next(m for m in msgs if m.get_type() == "HOME_POSITION")
+        lpn = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
+        gpi = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"][-1]
+        assert home.z == pytest.approx(-5.0) and lpn.z == pytest.approx(-13.0, abs=0.05)
+        assert gpi.relative_alt == pytest.approx(8000, abs=50) and ap.vehicle.height_m == pytest.approx(
+            8.0, abs=0.05
+        )
+        # a LOCAL_NED position target is in the reported frame: z = -15 is 10 m above home
+        c.stream(8.0, frame=LOCAL_NED, mask=0b110111111000, xyz=(0.0, 0.0, -15.0))
+        assert ap.vehicle.height_m == pytest.approx(10.0, abs=0.2)
+        c.close()

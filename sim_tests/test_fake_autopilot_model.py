@@ -110,10 +110,13 @@ def test_decoding_rules_per_personality() -> None:
     assert d.guidance is not None and d.guidance.yaw_rad == pytest.approx(0.5)
     assert all(math.isnan(v) for v in d.guidance.position_ned_m)
     assert d.guidance.velocity_ned_m_s == pytest.approx((0.0, 1.0, 0.0))
-    # ArduCopter group semantics: one vel bit ignores all velocity; FORCE rejected
+    # ArduCopter group semantics: one vel bit ignores all velocity; FORCE rejected only with an
+    # acceleration used (GCS_Mavlink.cpp: force_set && !acc_ignore), and then the vehicle stops
     d = decode_setpoint(ARDUCOPTER, _sp(1, 0b110111001111, vx=3.0), here, 0.0, True)
     assert d.stop and d.guidance is None
-    assert decode_setpoint(ARDUCOPTER, _sp(8, 1479 | 512, vx=1.0), here, 0.0, True).reason.startswith("FORCE")
+    assert decode_setpoint(ARDUCOPTER, _sp(8, 1479 | 512, vx=1.0), here, 0.0, True).guidance is not None
+    d = decode_setpoint(ARDUCOPTER, _sp(8, 0b010000000111 | 512, vx=1.0), here, 0.0, True)
+    assert d.stop and d.reason.startswith("FORCE")
     assert decode_setpoint(PX4, _sp(9, 1479, vx=1.0), here, 0.0, False).guidance is None
 
 
@@ -180,3 +183,172 @@ def test_absurd_finite_targets_are_clamped() -> None:
         True,
     )
     assert all(math.isfinite(v) for v in m.vel) and math.hypot(m.vel[0], m.vel[1]) > 0.0
+
+
+# ---------------------------------------------------------------- fidelity to ArduCopter 4.5 / PX4 1.14
+def _logic(personality, mode: str | None = None, height_m: float = 10.0) -> FlightLogic:
+    m = MulticopterModel(None, (0.0, 0.0, -height_m), 0.0)
+    logic = FlightLogic(personality, m, dict(personality.params))
+    logic.armed = True
+    logic.enter_mode(mode or personality.follow_mode, 0.0)
+    return logic
+
+
+def _fly(
+    logic: FlightLogic, t0: float, seconds: float, sp: dict | None = None, rate_hz: float = 20.0
+) -> float:
+    """Step the logic and airframe for ``seconds`` from ``t0`` (sending ``sp`` at ``rate_hz``)."""
+    n = round(seconds / DT)
+    every = max(1, round(1.0 / (rate_hz * DT)))
+    t = t0
+    for i in range(n):
+        t = t0 + (i + 1) * DT
+        if sp is not None and i % every == 0:
+            logic.on_setpoint(sp, t)
+        logic.model.step(DT, logic.tick(t), logic.speed_limits(), motors_on=logic.armed)
+    return t
+
+
+def test_px4_body_ned_any_velocity_ignore_bit_means_no_velocity() -> None:
+    # mavlink_receiver.cpp: in BODY_NED any of VX|VY|VZ ignore drops the whole velocity; with the
+    # position NaN in body frame nothing is left: invalid, no proof of life
+    here = (0.0, 0.0, -10.0)
+    d = decode_setpoint(PX4, _sp(8, 1479 | 32, vx=3.0), here, 0.0, False)
+    assert d.guidance is None and not d.proof_of_life and d.notice == "SET_POSITION_TARGET_LOCAL_NED invalid"
+    texts: list[str] = []
+    logic = FlightLogic(PX4, _airborne(), dict(PX4.params), notify=lambda sev, text: texts.append(text))
+    for i in range(10):
+        logic.on_setpoint(_sp(8, 1479 | 32, vx=3.0), i * 0.05)
+    assert not logic.stream_alive(0.5)
+    assert logic.set_mode("OFFBOARD", 0.5)[0] == TEMPORARILY_REJECTED
+    assert "SET_POSITION_TARGET_LOCAL_NED invalid" in texts
+    # in LOCAL_NED the bits stay per axis: vx, vy flown with z held by position
+    d = decode_setpoint(PX4, _sp(1, 0b110111100011, vx=3.0, vy=1.0, z=-10.0), here, 0.0, False)
+    assert d.proof_of_life and d.guidance is not None
+    assert d.guidance.velocity_ned_m_s == pytest.approx((3.0, 1.0, 0.0))
+    assert d.guidance.position_ned_m[2] == -10.0
+
+
+def test_px4_force_with_acceleration_is_dropped_and_acceleration_alone_is_proof_of_life() -> None:
+    here = (0.0, 0.0, -10.0)
+    accel_only = 0b110000111111  # 3135: afx, afy, afz used
+    d = decode_setpoint(PX4, _sp(1, accel_only | 512, afx=1.0), here, 0.0, False)
+    assert d.guidance is None and not d.proof_of_life and "force not supported" in d.notice
+    d = decode_setpoint(PX4, _sp(8, 1479 | 512, vx=1.0), here, 0.0, False)  # FORCE, acceleration ignored
+    assert d.guidance is not None and d.proof_of_life
+    logic = _logic(PX4, "AUTO.LOITER")
+    for i in range(4):
+        logic.on_setpoint(_sp(1, accel_only, afx=1.0), 0.1 * i)
+    assert logic.stream_alive(0.35) and logic.set_mode("OFFBOARD", 0.35)[0] == ACCEPTED
+    _fly(logic, 0.35, 2.0, _sp(1, accel_only, afx=1.0))
+    assert logic.mode == "OFFBOARD" and logic.model.vel[0] == pytest.approx(2.0, abs=0.3)  # 1 m/s² for 2 s
+    assert abs(logic.model.vel[1]) < 0.05 and abs(logic.model.vel[2]) < 0.05
+
+
+def test_px4_incomplete_setpoint_makes_the_position_controller_stop() -> None:
+    # vx, vy used but neither z nor vz nor az: PositionControl::_inputValid() fails -> stop and wait
+    logic = _logic(PX4, "AUTO.LOITER")
+    sp = _sp(1, 0b100111100111, vx=4.0)
+    for i in range(4):
+        logic.on_setpoint(sp, 0.1 * i)
+    assert logic.set_mode("OFFBOARD", 0.35)[0] == ACCEPTED  # still proof of life
+    _fly(logic, 0.35, 2.0, sp)
+    assert logic.mode == "OFFBOARD" and float(np.linalg.norm(logic.model.vel)) < 0.05
+
+
+def test_arducopter_ekf_failsafe_lands_about_one_second_after_position_loss() -> None:
+    texts: list[str] = []
+    logic = _logic(ARDUCOPTER)
+    logic._notify = lambda sev, text: texts.append(text)
+    t = _fly(logic, 0.0, 1.0, _sp(8, 1479, vx=3.0))
+    logic.set_position_ok(False, t)
+    t = _fly(logic, t, 0.8, _sp(8, 1479, vx=3.0))
+    assert logic.mode == "GUIDED"
+    t = _fly(logic, t, 0.4, _sp(8, 1479, vx=3.0))
+    assert logic.mode == "LAND" and "EKF variance" in texts
+    _fly(logic, t, 3.0, _sp(8, 1479, vx=3.0))
+    s = logic.model.snapshot()
+    assert s.velocity_ned_m_s[2] > 0.3 and s.ground_speed_m_s < 0.3  # descending, no longer flying the target
+    # FS_EKF_ACTION 2 = AltHold; a mode that needs no position (STABILIZE) is left alone
+    logic = _logic(ARDUCOPTER)
+    logic.params["FS_EKF_ACTION"] = 2.0
+    logic.set_position_ok(False, 0.0)
+    _fly(logic, 0.0, 1.2)
+    assert logic.mode == "ALT_HOLD"
+    logic = _logic(ARDUCOPTER, "STABILIZE")
+    logic.set_position_ok(False, 0.0)
+    _fly(logic, 0.0, 2.0)
+    assert logic.mode == "STABILIZE"
+
+
+def test_px4_offboard_without_local_position_fails_over_to_com_obl_rc_act() -> None:
+    for action, expected in ((5.0, "AUTO.LAND"), (1.0, "ALTCTL"), (4.0, "AUTO.LAND")):
+        texts: list[str] = []
+        logic = _logic(PX4, "AUTO.LOITER")
+        logic._notify = lambda sev, text, texts=texts: texts.append(text)
+        logic.params["COM_OBL_RC_ACT"] = action
+        sp = _sp(8, 1479, vx=2.0)
+        t = _fly(logic, 0.0, 0.3, sp)
+        assert logic.set_mode("OFFBOARD", t)[0] == ACCEPTED
+        logic.set_position_ok(False, t)
+        t = _fly(logic, t, 0.8, sp)
+        assert logic.mode == "OFFBOARD"
+        _fly(logic, t, 0.4, sp)
+        # Hold needs a position: PX4 descends (reported as AUTO.LAND)
+        assert logic.mode == expected, action
+        assert any(text.startswith("Failsafe") and expected in text for text in texts), texts
+
+
+def test_px4_preflight_disarm_counts_in_offboard_on_the_ground() -> None:
+    texts: list[str] = []
+    logic = _logic(PX4, "AUTO.LOITER", height_m=0.0)
+    logic._notify = lambda sev, text: texts.append(text)
+    logic.arm(0.0)
+    sp = _sp(8, 1479)  # zero velocity: never takes off
+    t = _fly(logic, 0.0, 0.3, sp)
+    assert logic.set_mode("OFFBOARD", t)[0] == ACCEPTED
+    t = _fly(logic, t, 9.0, sp)
+    assert logic.armed and logic.task == "velocity"
+    _fly(logic, t, 1.5, sp)
+    assert not logic.armed and "Disarmed by auto preflight disarming" in texts
+
+
+def test_arducopter_position_only_target_never_times_out() -> None:
+    logic = _logic(ARDUCOPTER)
+    logic.on_setpoint(_sp(1, 0b110111111000, x=60.0, z=-10.0), 0.0)  # GUID_TIMEOUT is 3 s
+    _fly(logic, 0.0, 14.0)
+    assert logic.model.pos[0] == pytest.approx(60.0, abs=0.5) and logic.task == "velocity"
+
+
+def test_arducopter_dispatch_force_accel_and_pos_accel() -> None:
+    here = (0.0, 0.0, -10.0)
+    # position + acceleration without velocity: the else branch, the vehicle stops
+    d = decode_setpoint(ARDUCOPTER, _sp(1, 0b110000111000, x=30.0, z=-10.0), here, 0.0, True)
+    assert d.stop and d.guidance is None
+    # FORCE with the acceleration used while flying: rejected and the vehicle stops (init(true))
+    logic = _logic(ARDUCOPTER)
+    t = _fly(logic, 0.0, 2.0, _sp(8, 1479, vx=2.0))
+    assert logic.on_setpoint(_sp(8, 0b010000000111 | 512, vx=2.0), t).startswith("stopped")
+    _fly(logic, t, 2.0)
+    assert float(np.linalg.norm(logic.model.vel)) < 0.1
+    # FORCE with the acceleration ignored is flown
+    assert logic.on_setpoint(_sp(8, 1479 | 512, vx=2.0), t) == "flown"
+    # acceleration alone is flown (set_accel) and times out like a velocity target
+    logic = _logic(ARDUCOPTER)
+    accel_only = 0b010000111111
+    assert logic.on_setpoint(_sp(8, accel_only, afx=1.0), 0.0) == "flown"
+    _fly(logic, 0.0, 2.0)
+    assert logic.model.vel[0] == pytest.approx(2.0, abs=0.3)
+    _fly(logic, 2.0, 4.0)
+    assert logic.task == "hold" and float(np.linalg.norm(logic.model.vel)) < 0.3
+
+
+def test_arducopter_pos_vel_target_moves_with_its_velocity_and_timeout_keeps_the_position() -> None:
+    logic = _logic(ARDUCOPTER)
+    # position (0, 0, -10) with 2 m/s north: the target moves on at 2 m/s
+    logic.on_setpoint(_sp(1, 0b110000000000 | 0b111 << 6, x=0.0, z=-10.0, vx=2.0), 0.0)
+    _fly(logic, 0.0, 2.5)
+    assert logic.model.vel[0] == pytest.approx(2.0, abs=0.3)
+    _fly(logic, 2.5, 6.0)  # GUID_TIMEOUT 3 s: velocity dropped, holds at the target reached by then
+    assert float(np.linalg.norm(logic.model.vel)) < 0.1
+    assert logic.model.pos[0] == pytest.approx(6.0, abs=0.6)

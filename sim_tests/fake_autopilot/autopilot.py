@@ -17,6 +17,7 @@ import logging
 import math
 import random
 import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -27,8 +28,21 @@ from typing import Any, Protocol
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim_tests.fake_autopilot.clock import RealTimeClock, SteppedClock
-from sim_tests.fake_autopilot.flight import ACCEPTED, DENIED, UNSUPPORTED, FlightLogic
-from sim_tests.fake_autopilot.personality import Personality, get_personality
+from sim_tests.fake_autopilot.flight import (
+    ACCEPTED,
+    DENIED,
+    FAILED,
+    SEVERITY_INFO,
+    SEVERITY_WARNING,
+    UNSUPPORTED,
+    FlightLogic,
+)
+from sim_tests.fake_autopilot.personality import (
+    PARAM_TYPE_INT32,
+    PARAM_TYPE_REAL32,
+    Personality,
+    get_personality,
+)
 from sim_tests.fake_autopilot.telemetry import GeoPoint, TelemetryBuilder
 from sim_tests.fake_autopilot.vehicle import MulticopterModel, VehicleParams, VehicleSnapshot
 
@@ -36,7 +50,6 @@ log = logging.getLogger(__name__)
 
 Address = tuple[str, int]
 FORCE_MAGIC = 21196
-PARAM_TYPE_REAL32 = 9
 MAX_CATCH_UP_S = 1.0
 
 
@@ -363,10 +376,22 @@ class FakeAutopilot:
                 raise KeyError(f"{self.personality.name} has no parameter {name!r}")
             self.params[name] = float(value)
 
-    def set_position_estimate(self, ok: bool) -> None:
-        """Lose (False) or regain the position estimate: modes that need one are then refused."""
+    def set_stream_rate(self, msg_type: str, hz: float) -> None:
+        """Stream ``msg_type`` at ``hz`` (0 = off) as if configured on the vehicle (e.g. a sensor
+        failing: ``set_stream_rate("DISTANCE_SENSOR", 0)``)."""
         with self._lock:
-            self.logic.position_ok = bool(ok)
+            if msg_type not in self._interval_s:
+                raise KeyError(f"{msg_type} is not a stream of the fake")
+            self._interval_s[msg_type] = max(1.0 / hz, self.tick_s) if hz > 0 else 0.0
+            self._next_due[msg_type] = self.clock.now_s()
+            self._event("fault", f"stream {msg_type} at {hz} Hz")
+
+    def set_position_estimate(self, ok: bool) -> None:
+        """Lose (False) or regain the position estimate: modes that need one are then refused, and
+        about 1 s later an armed vehicle fails safe (ArduCopter: EKF failsafe, FS_EKF_ACTION = LAND;
+        PX4: OFFBOARD falls back to COM_OBL_RC_ACT, other position modes descend)."""
+        with self._lock:
+            self.logic.set_position_ok(ok, self.time_s)
             self._event("fault", f"position estimate {'ok' if ok else 'lost'}")
 
     def inject_loss(self, probability: float, direction: str = "both") -> None:
@@ -656,11 +681,12 @@ class FakeAutopilot:
         cm = int(rec.fields["custom_mode"])
         base = float(rec.fields["base_mode"])
         if self.logic.is_arducopter:
-            mode = self.personality.decode_set_mode(base, cm, 0.0)
+            result, reason = self._do_set_mode(base, float(cm), 0.0, rec.time_s)
         else:
-            mode = self.personality.decode_set_mode(base, (cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
-        result, reason = self.logic.set_mode(mode, rec.time_s) if mode else (UNSUPPORTED, "unknown mode")
-        self._event("mode", f"SET_MODE {mode}: result {result} {reason}".strip())
+            result, reason = self._do_set_mode(
+                base, float((cm >> 16) & 0xFF), float((cm >> 24) & 0xFF), rec.time_s
+            )
+        self._event("mode", f"SET_MODE {cm}: result {result} {reason}".strip())
         if self.logic.is_arducopter:  # ArduPilot acknowledges SET_MODE with command = 11
             self._ack(11, result, rec)
 
@@ -690,8 +716,7 @@ class FakeAutopilot:
         follow_up: mavlink.MAVLink_message | None = None
         lg = self.logic
         if command == 176:  # DO_SET_MODE
-            mode = self.personality.decode_set_mode(p[0], p[1], p[2])
-            result, reason = lg.set_mode(mode, now) if mode else (UNSUPPORTED, f"unknown mode {p[:3]}")
+            result, reason = self._do_set_mode(p[0], p[1], p[2], now)
         elif command == 400:  # COMPONENT_ARM_DISARM
             force = p[1] == FORCE_MAGIC
             if p[0] == 1.0:
@@ -710,9 +735,13 @@ class FakeAutopilot:
             msg_id = int(p[0]) if command == 512 and math.isfinite(p[0]) else (148 if command == 520 else 242)
             name = _message_name(msg_id)
             follow_up = self._telemetry.build(name, self.model.snapshot(), self._boot_ms()) if name else None
-            result, reason = (
-                (ACCEPTED, "") if follow_up is not None else (UNSUPPORTED, f"cannot send {msg_id}")
-            )
+            if follow_up is not None:
+                result, reason = ACCEPTED, ""
+            elif lg.is_arducopter:  # GCS_MAVLINK::handle_command_request_message
+                self._no_ap_message(msg_id)
+                result, reason = FAILED, f"cannot send {msg_id}"
+            else:
+                result, reason = UNSUPPORTED, f"cannot send {msg_id}"
         elif command == 511:  # SET_MESSAGE_INTERVAL
             result, reason = self._set_interval(p[0], p[1], now)
         elif command == 510:  # GET_MESSAGE_INTERVAL
@@ -732,10 +761,32 @@ class FakeAutopilot:
         if follow_up is not None:
             self._send(follow_up)
 
+    def _do_set_mode(self, base: float, main: float, sub: float, now: float) -> tuple[int, str]:
+        """DO_SET_MODE and SET_MODE. ArduPilot (_set_mode_common): without the custom-mode bit
+        DENIED; an unknown mode number or a refused change FAILED (+ "No such mode")."""
+        mode = self.personality.decode_set_mode(base, main, sub)
+        if mode:
+            return self.logic.set_mode(mode, now)
+        if not self.logic.is_arducopter:
+            return UNSUPPORTED, f"unknown mode {(base, main, sub)}"
+        if not (int(base) if math.isfinite(base) else 0) & 1:
+            return DENIED, f"base mode {base} without the custom-mode flag"
+        number = int(main) if math.isfinite(main) else 0
+        self._on_notice(SEVERITY_WARNING, f"No such mode {number}")
+        return FAILED, f"unknown mode {number}"
+
+    def _no_ap_message(self, msg_id: int) -> None:
+        self._on_notice(SEVERITY_INFO, f"No ap_message for mavlink id ({msg_id})")
+
     def _set_interval(self, msg_id_f: float, interval_us: float, now: float) -> tuple[int, str]:
         name = _message_name(int(msg_id_f)) if math.isfinite(msg_id_f) else None
         if name is None or name not in self._telemetry.names:
-            return UNSUPPORTED, f"cannot stream message {msg_id_f}"
+            if not self.logic.is_arducopter:
+                return UNSUPPORTED, f"cannot stream message {msg_id_f}"
+            # GCS_MAVLINK::set_message_interval: FAILED, and a STATUSTEXT unless asking for the default
+            if interval_us != 0 and math.isfinite(msg_id_f):
+                self._no_ap_message(int(msg_id_f))
+            return FAILED, f"cannot stream message {msg_id_f}"
         if not math.isfinite(interval_us) or interval_us < -1:
             return DENIED, f"bad interval {interval_us}"
         if interval_us == -1:
@@ -755,10 +806,21 @@ class FakeAutopilot:
             return None
         return self._param_value(names[index])
 
+    def _param_type(self, name: str) -> int:
+        return self.personality.param_types.get(name, PARAM_TYPE_REAL32)
+
+    def _bytewise(self, name: str) -> bool:
+        """PX4 puts INT32 parameters' bytes in the float field (PARAM_ENCODE_BYTEWISE); ArduPilot
+        sends the value cast to float (C_CAST)."""
+        return not self.logic.is_arducopter and self._param_type(name) == PARAM_TYPE_INT32
+
     def _param_value(self, name: str) -> mavlink.MAVLink_message:
         names = list(self.params)
+        value = self.params[name]
+        if self._bytewise(name):
+            value = struct.unpack("<f", struct.pack("<i", int(value)))[0]
         return self._mav.param_value_encode(
-            name.encode(), self.params[name], PARAM_TYPE_REAL32, len(names), names.index(name)
+            name.encode(), value, self._param_type(name), len(names), names.index(name)
         )
 
     def _on_param_request_list(self, msg: Any, rec: ReceivedMessage) -> None:
@@ -783,6 +845,8 @@ class FakeAutopilot:
         if not self._for_me(rec.fields):
             return
         name, value = str(rec.fields["param_id"]), float(rec.fields["param_value"])
+        if name in self.params and self._bytewise(name):
+            value = float(struct.unpack("<i", struct.pack("<f", value))[0])
         if name in self.params and math.isfinite(value):
             self.params[name] = value
             self._event("param", f"{name} = {value}")

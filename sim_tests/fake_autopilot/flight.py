@@ -10,12 +10,18 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from sim_tests.fake_autopilot.personality import MAV_AUTOPILOT_ARDUPILOTMEGA, Personality
-from sim_tests.fake_autopilot.setpoints import decode_setpoint
+from sim_tests.fake_autopilot.setpoints import (
+    FRAME_LOCAL_NED,
+    KIND_POS,
+    KIND_POSVELACCEL,
+    decode_setpoint,
+)
 from sim_tests.fake_autopilot.vehicle import Guidance, MulticopterModel, SpeedLimits
 
 log = logging.getLogger(__name__)
@@ -31,6 +37,11 @@ ARDUCOPTER_NEEDS_POSITION = frozenset(
 PX4_NO_POSITION_NEEDED = frozenset({"MANUAL", "STABILIZED", "ACRO", "ALTCTL"})
 HOLD_CAPTURE_SPEED_M_S = 0.3
 PX4_STREAM_MIN_COUNT = 3  # >2 Hz: three setpoints within one second
+# ArduCopter's ekf_check (10 Hz, 10 bad iterations) and PX4's estimator invalidating the local
+# position: both about one second after the position estimate goes bad
+NAV_FAILSAFE_DELAY_S = 1.0
+FS_EKF_ACTION_ALTHOLD = 2
+FS_EKF_ACTION_LAND_EVEN_STABILIZE = 3
 
 Notify = Callable[[int, str], None]
 
@@ -52,6 +63,8 @@ class FlightLogic:
         self.mode = personality.boot_mode
         self.armed = False
         self.position_ok = True
+        self._position_lost_s: float | None = None
+        self._nav_failsafe = False  # EKF failsafe (ArduCopter) / no local position (PX4) handled
         self.home_ned_m = (float(model.pos[0]), float(model.pos[1]), 0.0)
         self.task = "hold"  # hold | velocity | takeoff | land | rtl | idle
         self._guidance: Guidance = Guidance()
@@ -60,6 +73,8 @@ class FlightLogic:
         self._takeoff_alt_m = 0.0
         self._rtl_phase = "climb"
         self._last_setpoint_s: float | None = None  # last setpoint flown (ArduCopter GUID_TIMEOUT)
+        self._kind = ""  # ArduCopter guided sub-mode of the target being flown
+        self._last_tick_s: float | None = None
         self._stream_s: deque[float] = deque(maxlen=PX4_STREAM_MIN_COUNT)  # PX4 proof of life
         self._px4_latest: Guidance | None = None
         self._ground_since_s: float | None = None
@@ -109,6 +124,25 @@ class FlightLogic:
             return False
         return self._stream_s[-1] - self._stream_s[0] < 1.0 and now_s - self._stream_s[-1] < 0.5
 
+    def needs_position(self, mode: str) -> bool:
+        if self.is_arducopter:
+            return mode in ARDUCOPTER_NEEDS_POSITION
+        return mode not in PX4_NO_POSITION_NEEDED
+
+    def set_position_ok(self, ok: bool, now_s: float) -> None:
+        """The position estimate goes bad (False) or recovers; a failsafe follows ~1 s after a loss."""
+        ok = bool(ok)
+        if ok and not self.position_ok and self._nav_failsafe:
+            self._say(
+                SEVERITY_CRITICAL, "EKF failsafe cleared" if self.is_arducopter else "Local position regained"
+            )
+        if ok:
+            self._position_lost_s = None
+            self._nav_failsafe = False
+        elif self.position_ok:
+            self._position_lost_s = now_s
+        self.position_ok = ok
+
     # ----------------------------------------------------------------- modes
     def set_mode(self, mode: str, now_s: float) -> tuple[int, str]:
         """Switch mode as a DO_SET_MODE would; returns (MAV_RESULT, reason)."""
@@ -116,10 +150,7 @@ class FlightLogic:
             return UNSUPPORTED, f"unknown mode {mode}"
         if mode == self.mode:
             return ACCEPTED, ""
-        needs_position = (
-            mode in ARDUCOPTER_NEEDS_POSITION if self.is_arducopter else mode not in PX4_NO_POSITION_NEEDED
-        )
-        if needs_position and not self.position_ok:
+        if self.needs_position(mode) and not self.position_ok:
             self._say(SEVERITY_CRITICAL, f"Mode change to {mode} failed: requires position")
             return self._reject(), "no position estimate"
         if not self.is_arducopter and mode == self.p.follow_mode and not self.stream_alive(now_s):
@@ -216,16 +247,24 @@ class FlightLogic:
     # ----------------------------------------------------------------- setpoints
     def on_setpoint(self, fields: dict[str, Any], now_s: float) -> str:
         """Handle one SET_POSITION_TARGET_LOCAL_NED; returns what was done with it."""
+        offset = self.p.home_down_m  # the model's z is relative to home; the wire's local frame is not
+        if offset and int(fields["coordinate_frame"]) == FRAME_LOCAL_NED:
+            fields = {**fields, "z": float(fields["z"]) - offset}
         decision = decode_setpoint(
             self.p,
             fields,
             (float(self.model.pos[0]), float(self.model.pos[1]), float(self.model.pos[2])),
             self.model.yaw,
             face_travel_default=self.params.get("WP_YAW_BEHAVIOR", 0.0) != 0.0,
+            roll_pitch_rad=(self.model.roll, self.model.pitch),
         )
+        if decision.notice:
+            self._say(SEVERITY_CRITICAL, decision.notice)
         if decision.proof_of_life and not self.is_arducopter:
             self._stream_s.append(now_s)
             self._px4_latest = decision.guidance
+        if not self.is_arducopter and decision.guidance is None:
+            return f"ignored: {decision.reason}"  # dropped by the MAVLink receiver, in any mode
         if not self.in_follow_mode:
             return f"ignored: mode {self.mode}"
         if decision.stop:
@@ -236,45 +275,114 @@ class FlightLogic:
             return f"ignored: {decision.reason}"
         if self.model.on_ground and self.is_arducopter:
             return "ignored: landed (take off first)"
-        self._fly(decision.guidance, now_s)
-        return "flown"
+        self._fly(decision.guidance, now_s, decision.kind)
+        return "flown" if not decision.reason else f"flown: {decision.reason}"
 
-    def _fly(self, guidance: Guidance, now_s: float) -> None:
+    def _fly(self, guidance: Guidance, now_s: float, kind: str = "") -> None:
         self.task = "velocity"
         self._guidance = guidance
+        self._kind = kind
         self._last_setpoint_s = now_s
         self.setpoints_flown += 1
 
     # ----------------------------------------------------------------- tick
     def tick(self, now_s: float) -> Guidance:
         """Apply timeouts and task progress at ``now_s``; return what the airframe should do."""
+        dt = 0.0 if self._last_tick_s is None else max(0.0, now_s - self._last_tick_s)
+        self._last_tick_s = now_s
+        self._advance_target(dt)
         self._timeouts(now_s)
+        self._nav_failsafe_check(now_s)
         self._progress(now_s)
         return self._current_guidance()
+
+    def _advance_target(self, dt: float) -> None:
+        """ArduCopter's pos/vel/accel target moves on with its velocity (AC_PosControl shaping)."""
+        g = self._guidance
+        if self.task != "velocity" or self._kind != KIND_POSVELACCEL or dt <= 0.0:
+            return
+        pos = tuple(p + v * dt for p, v in zip(g.position_ned_m, g.velocity_ned_m_s, strict=True))
+        self._guidance = replace(g, position_ned_m=(pos[0], pos[1], pos[2]))
 
     def _timeouts(self, now_s: float) -> None:
         if self.in_follow_mode and self.task == "velocity" and self._last_setpoint_s is not None:
             if self.is_arducopter:
-                if now_s - self._last_setpoint_s > self.params["GUID_TIMEOUT"]:
+                # position-only (waypoint) targets never time out; pos/vel/accel targets lose their
+                # velocity and acceleration and go to the position; vel/accel targets stop
+                late = now_s - self._last_setpoint_s > self.params["GUID_TIMEOUT"]
+                if late and self._kind == KIND_POSVELACCEL:
+                    self._say(SEVERITY_WARNING, "GUIDED: target timed out, stopping")
+                    g = self._guidance
+                    self._guidance = replace(
+                        g,
+                        velocity_ned_m_s=(0.0, 0.0, 0.0),
+                        acceleration_ned_m_s2=(math.nan, math.nan, math.nan),
+                        yaw_rate_rad_s=None,
+                    )
+                    self._kind = KIND_POS
+                elif late and self._kind != KIND_POS:
                     self._say(SEVERITY_WARNING, "GUIDED: target timed out, stopping")
                     self.hold_here()
             elif self._stream_s and now_s - self._stream_s[-1] > self.params["COM_OF_LOSS_T"]:
                 self._offboard_failsafe(now_s)
-        if self.armed and self.model.on_ground and self.task not in ("takeoff", "velocity"):
+        # ArduCopter: auto-disarm only while idling (not taking off or flying a guided target);
+        # PX4: COM_DISARM_PRFLT counts from arming while landed, whatever the mode or task
+        idling = self.task not in ("takeoff", "velocity") or not self.is_arducopter
+        if self.armed and self.model.on_ground and idling:
             if self._ground_since_s is None:
                 self._ground_since_s = now_s
             delay = self.params["DISARM_DELAY" if self.is_arducopter else "COM_DISARM_PRFLT"]
             if delay > 0 and now_s - self._ground_since_s > delay:
                 self.armed = False
-                self._say(SEVERITY_INFO, "Auto disarmed: no takeoff")
+                self._ground_since_s = None
+                self.hold_here()
+                self._say(
+                    SEVERITY_INFO,
+                    "Auto disarmed: no takeoff"
+                    if self.is_arducopter
+                    else "Disarmed by auto preflight disarming",
+                )
         elif not self.model.on_ground:
             self._ground_since_s = None
 
-    def _offboard_failsafe(self, now_s: float) -> None:
+    def _nav_failsafe_check(self, now_s: float) -> None:
+        """ArduCopter's EKF failsafe (FS_EKF_ACTION) and PX4's loss of the local position estimate."""
+        lost = self._position_lost_s
+        if self.position_ok or lost is None or self._nav_failsafe or now_s - lost < NAV_FAILSAFE_DELAY_S:
+            return
+        if not self.armed:
+            return  # both only act on an armed vehicle (the check runs again once armed)
+        self._nav_failsafe = True
+        if self.is_arducopter:
+            self._say(SEVERITY_CRITICAL, "EKF variance")
+            action = int(self.params.get("FS_EKF_ACTION", 1))
+            if not self.needs_position(self.mode) and action != FS_EKF_ACTION_LAND_EVEN_STABILIZE:
+                return
+            if self.mode == self.p.land_mode:
+                return  # already landing (without GPS from now on)
+            target = "ALT_HOLD" if action == FS_EKF_ACTION_ALTHOLD else self.p.land_mode
+            self._say(SEVERITY_CRITICAL, f"EKF Failsafe: changed to {target} mode")
+            self.enter_mode(target, now_s)
+            return
+        if not self.needs_position(self.mode) or self.mode == self.p.land_mode:
+            return
+        # OFFBOARD velocity control needs a valid local velocity: offboard_control_signal_lost
+        target = self._obl_target() if self.mode == self.p.follow_mode else self.p.land_mode
+        if target == "POSCTL":
+            target = "ALTCTL"
+        elif self.needs_position(target):
+            target = self.p.land_mode  # Hold, Return and Land need a position: PX4 descends
+        self._say(SEVERITY_CRITICAL, f"Failsafe activated: no local position, switching to {target}")
+        self.enter_mode(target, now_s)
+
+    def _obl_target(self) -> str:
         action = int(self.params["COM_OBL_RC_ACT"])
-        target = {0: "POSCTL", 1: "ALTCTL", 3: self.p.rtl_mode, 4: self.p.land_mode}.get(
+        return {0: "POSCTL", 1: "ALTCTL", 3: self.p.rtl_mode, 4: self.p.land_mode}.get(
             action, self.p.hold_mode
         )
+
+    def _offboard_failsafe(self, now_s: float) -> None:
+        target = self._obl_target()
         self._say(SEVERITY_CRITICAL, f"Failsafe: offboard setpoints lost, switching to {target}")
         self.enter_mode(target, now_s)
 

@@ -6,11 +6,14 @@ Numbers follow ``mavlink-followme-notes.md`` §1.5: ArduCopter puts its mode num
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
+# MAV_PARAM_TYPE
+PARAM_TYPE_INT8, PARAM_TYPE_INT16, PARAM_TYPE_INT32, PARAM_TYPE_REAL32 = 2, 4, 6, 9
 
 ARDUCOPTER_MODES: dict[str, int] = {
     "STABILIZE": 0,
@@ -44,8 +47,13 @@ class Personality:
     ``follow_mode`` is the mode that flies SET_POSITION_TARGET_LOCAL_NED (GUIDED / OFFBOARD);
     ``hold_mode`` is where the vehicle goes after takeoff or when it gives up on a stream;
     ``takeoff_mode`` is None where takeoff happens inside the current mode (ArduCopter GUIDED).
-    ``params`` are the defaults of the parameters the fake reads (all REAL32 on the wire).
-    ``streams_hz`` are the default telemetry rates (0 = only on request).
+    ``params`` are the defaults of the parameters the fake reads; ``param_types`` gives the
+    MAV_PARAM_TYPE of those that are not REAL32 (PX4 sends INT32 ones bytewise, ArduPilot C-cast).
+    ``streams_hz`` are the default telemetry rates (0 = only on request); a DISTANCE_SENSOR rate
+    above 0 is a downward rangefinder streamed without being asked (see :func:`with_rangefinder`).
+    ``home_down_m`` is home's z in the local frame the vehicle reports (LOCAL_POSITION_NED,
+    HOME_POSITION, LOCAL_NED setpoints): 0 = the local origin is at home; -5 = the origin (where the
+    estimator started) is 5 m below home. :attr:`FakeAutopilot.vehicle` stays relative to home.
     """
 
     name: str
@@ -63,6 +71,8 @@ class Personality:
     home_lat_lon_alt: tuple[float, float, float]
     version: int
     aliases: dict[str, str] = field(default_factory=dict)
+    param_types: dict[str, int] = field(default_factory=dict)
+    home_down_m: float = 0.0
 
     def custom_mode(self, mode: str) -> int:
         return self.modes[mode]
@@ -120,6 +130,7 @@ ARDUCOPTER = Personality(
         "DISARM_DELAY": 10.0,
         "WP_YAW_BEHAVIOR": 2.0,  # face direction of travel
         "SYSID_THISMAV": 1.0,
+        "FS_EKF_ACTION": 1.0,  # EKF failsafe: 1 Land, 2 AltHold, 3 Land even in Stabilize
     },
     streams_hz={
         "HEARTBEAT": 1.0,
@@ -137,6 +148,14 @@ ARDUCOPTER = Personality(
     home_lat_lon_alt=(-35.363261, 149.165230, 584.0),  # ArduPilot SITL's default home
     version=(4 << 24) | (6 << 16) | (0 << 8) | 255,
     aliases={"HOLD": "LOITER"},
+    param_types={
+        "LAND_SPEED": PARAM_TYPE_INT16,
+        "RTL_ALT": PARAM_TYPE_INT32,
+        "DISARM_DELAY": PARAM_TYPE_INT8,
+        "WP_YAW_BEHAVIOR": PARAM_TYPE_INT8,
+        "SYSID_THISMAV": PARAM_TYPE_INT16,
+        "FS_EKF_ACTION": PARAM_TYPE_INT8,
+    },
 )
 
 PX4 = Personality(
@@ -189,6 +208,7 @@ PX4 = Personality(
         "POSITION": "POSCTL",
         "ALTITUDE": "ALTCTL",
     },
+    param_types={"COM_OBL_RC_ACT": PARAM_TYPE_INT32, "MAV_SYS_ID": PARAM_TYPE_INT32},
 )
 
 PERSONALITIES = {"arducopter": ARDUCOPTER, "px4": PX4}
@@ -199,3 +219,15 @@ def get_personality(name: str) -> Personality:
         return PERSONALITIES[name.lower()]
     except KeyError:
         raise ValueError(f"unknown personality {name!r}; choose one of {sorted(PERSONALITIES)}") from None
+
+
+def with_rangefinder(
+    personality: Personality, hz: float = 10.0, home_down_m: float | None = None
+) -> Personality:
+    """``personality`` with a downward rangefinder streaming DISTANCE_SENSOR at ``hz`` unasked (as
+    real vehicles with one do), and optionally home at ``home_down_m`` in the local frame."""
+    return dataclasses.replace(
+        personality,
+        streams_hz={**personality.streams_hz, "DISTANCE_SENSOR": float(hz)},
+        home_down_m=personality.home_down_m if home_down_m is None else float(home_down_m),
+    )

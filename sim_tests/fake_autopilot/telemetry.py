@@ -13,7 +13,21 @@ from sim_tests.fake_autopilot.vehicle import VehicleSnapshot
 
 EARTH_RADIUS_M = 6_378_137.0
 MAV_TYPE_QUADROTOR = 2
-MODE_FLAG_CUSTOM, MODE_FLAG_ARMED = 1, 128
+# MAV_MODE_FLAG
+MODE_FLAG_CUSTOM, MODE_FLAG_AUTO, MODE_FLAG_GUIDED, MODE_FLAG_STABILIZE = 1, 4, 8, 16
+MODE_FLAG_MANUAL_INPUT, MODE_FLAG_ARMED = 64, 128
+PX4_AUTO_FLAGS = MODE_FLAG_AUTO | MODE_FLAG_STABILIZE | MODE_FLAG_GUIDED
+PX4_MANUAL_FLAGS = {  # get_mavlink_navigation_mode() for a multicopter
+    "MANUAL": MODE_FLAG_MANUAL_INPUT | MODE_FLAG_STABILIZE,
+    "ACRO": MODE_FLAG_MANUAL_INPUT,
+    "STABILIZED": MODE_FLAG_MANUAL_INPUT | MODE_FLAG_STABILIZE,
+    "ALTCTL": MODE_FLAG_MANUAL_INPUT | MODE_FLAG_STABILIZE,
+    "POSCTL": MODE_FLAG_MANUAL_INPUT | MODE_FLAG_STABILIZE | MODE_FLAG_GUIDED,
+}
+# ArduCopter modes whose horizontal position controller runs (base_mode GUIDED flag)
+ARDUCOPTER_POSITION_CONTROLLED = frozenset(
+    {"GUIDED", "LOITER", "POSHOLD", "RTL", "SMART_RTL", "AUTO", "CIRCLE", "BRAKE", "FOLLOW", "LAND"}
+)
 STATE_STANDBY, STATE_ACTIVE = 3, 4
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 SENSORS = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 16384 | 32768 | 2097152
@@ -21,7 +35,8 @@ SENSOR_GPS = 32
 CAP_BASE = (
     1 | 2 | 4 | 8 | 128 | 256 | 8192
 )  # mission/param float+int, COMMAND_INT, local+global setpoints, MAVLink 2
-CAP_PARAM_C_CAST, CAP_PARAM_BYTEWISE = 131072, 4096
+# MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST / _BYTEWISE (4096 would be COMPASS_CALIBRATION)
+CAP_PARAM_C_CAST, CAP_PARAM_BYTEWISE = 131072, 16
 RANGEFINDER_MIN_CM, RANGEFINDER_MAX_CM, ORIENTATION_DOWN = 20, 4000, 25
 
 
@@ -82,12 +97,25 @@ class TelemetryBuilder:
         builder = self._builders.get(name)
         return builder(s, boot_ms) if builder else None
 
+    def base_mode(self, s: VehicleSnapshot) -> int:
+        """ArduCopter: STABILIZE | MANUAL_INPUT | CUSTOM, + GUIDED while the horizontal position
+        controller runs (GCS_MAVLINK_Copter::base_mode); PX4: get_mavlink_navigation_mode()."""
+        lg = self.logic
+        flags = MODE_FLAG_CUSTOM | (MODE_FLAG_ARMED if lg.armed else 0)
+        if lg.p.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA:
+            flags |= MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT
+            flying_on_position = lg.armed and not s.on_ground and lg.position_ok
+            if flying_on_position and lg.mode in ARDUCOPTER_POSITION_CONTROLLED:
+                flags |= MODE_FLAG_GUIDED
+            return flags
+        return flags | PX4_MANUAL_FLAGS.get(lg.mode, PX4_AUTO_FLAGS)
+
     def heartbeat(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
         lg = self.logic
         return self.mav.heartbeat_encode(
             MAV_TYPE_QUADROTOR,
             lg.p.autopilot_type,
-            MODE_FLAG_CUSTOM | (MODE_FLAG_ARMED if lg.armed else 0),
+            self.base_mode(s),
             lg.p.custom_mode(lg.mode),
             STATE_ACTIVE if lg.armed else STATE_STANDBY,
         )
@@ -131,7 +159,10 @@ class TelemetryBuilder:
         )
 
     def local_position_ned(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
-        return self.mav.local_position_ned_encode(boot_ms, *s.position_ned_m, *s.velocity_ned_m_s)
+        n, e, d = s.position_ned_m
+        return self.mav.local_position_ned_encode(
+            boot_ms, n, e, d + self.logic.p.home_down_m, *s.velocity_ned_m_s
+        )
 
     def global_position_int(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
         g = ned_to_geo(self.home, *s.position_ned_m)
@@ -181,7 +212,7 @@ class TelemetryBuilder:
             round(g.alt_amsl_m * 1000),
             h[0],
             h[1],
-            h[2],
+            h[2] + self.logic.p.home_down_m,
             [1.0, 0.0, 0.0, 0.0],
             0.0,
             0.0,

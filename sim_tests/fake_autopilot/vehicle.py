@@ -49,9 +49,12 @@ class Guidance:
     """What the autopilot asks of the airframe this tick.
 
     For each axis the velocity command is ``velocity_ned_m_s`` plus the position gain times the error
-    to ``position_ned_m`` (NaN axis = no position control). Yaw: ``yaw_rad`` (absolute target) wins
-    over ``yaw_rate_rad_s``; with neither, ``face_travel`` turns the nose into the commanded velocity
-    (ArduCopter's default auto-yaw) and otherwise the heading is held.
+    to ``position_ned_m`` (NaN axis = no position control) plus ``acceleration_ned_m_s2`` times the
+    velocity time constant (an acceleration feed-forward; NaN = none). A NaN velocity axis has no
+    velocity command: it keeps the current velocity, so an acceleration alone accelerates.
+    Yaw: ``yaw_rad`` (absolute target) wins over ``yaw_rate_rad_s``; with neither, ``face_travel``
+    turns the nose into the commanded velocity (ArduCopter's default auto-yaw) and otherwise the
+    heading is held.
     """
 
     velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -59,6 +62,7 @@ class Guidance:
     yaw_rad: float | None = None
     yaw_rate_rad_s: float | None = None
     face_travel: bool = False
+    acceleration_ned_m_s2: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
 
 HOLD_HEADING = Guidance()
@@ -147,10 +151,15 @@ class MulticopterModel:
 
     def velocity_command(self, guidance: Guidance, limits: SpeedLimits) -> np.ndarray:
         cmd = np.array(guidance.velocity_ned_m_s, dtype=float)
+        no_velocity = ~np.isfinite(cmd)
+        cmd[no_velocity] = self.vel[no_velocity]
         target = np.array(guidance.position_ned_m, dtype=float)
         controlled = np.isfinite(target)
+        accel = np.array(guidance.acceleration_ned_m_s2, dtype=float)
+        feed_forward = np.isfinite(accel)
         with np.errstate(over="ignore", invalid="ignore"):  # absurd targets are clamped just below
             cmd[controlled] += self.params.position_gain_1_s * (target[controlled] - self.pos[controlled])
+            cmd[feed_forward] += self.params.velocity_time_constant_s * accel[feed_forward]
         cmd = np.nan_to_num(np.clip(cmd, -1e6, 1e6))
         cmd[:2] = _clip_norm(cmd[:2], limits.max_xy_m_s)
         cmd[2] = float(np.clip(cmd[2], -limits.max_up_m_s, limits.max_down_m_s))
