@@ -216,6 +216,22 @@ class FollowConfig:
     follow_angle_min_speed_m_s: float = _opt(
         1.0, "the target's course is only trusted above this speed", lo=0.0, hi=50.0
     )
+    # Normal tracking shows a relative range sigma of about 0.02 (0.06 on the first fix); without
+    # range fixes (box cut by the image border) it grows by about 0.05 a second at 10 m.
+    range_trust_rel_sigma: float = _opt(
+        0.15,
+        "horizontal motion (range closing, target-speed feed-forward, follow angle) is at full "
+        "strength while range sigma / max(range, follow distance) is at most this",
+        lo=0.001,
+        hi=10.0,
+    )
+    range_ignore_rel_sigma: float = _opt(
+        0.3,
+        "... and fades linearly to none at this relative range sigma (the range is dead-reckoned "
+        "too long); yaw keeps tracking the bearing",
+        lo=0.001,
+        hi=10.0,
+    )
     height_gain_per_s: float = _opt(0.8, "vertical speed per metre of height error", lo=0.0, hi=20.0)
     height_deadband_m: float = _opt(0.2, "height error ignored", lo=0.0, hi=50.0)
     max_horizontal_speed_m_s: float = _opt(
@@ -316,6 +332,10 @@ def _check_consistency(cfg: ControlConfig) -> None:
         )
     if cfg.follow.min_height_m >= cfg.follow.follow_height_m:
         raise ControlConfigError("control.follow.min_height_m: must be below follow.follow_height_m")
+    if cfg.follow.range_ignore_rel_sigma <= cfg.follow.range_trust_rel_sigma:
+        raise ControlConfigError(
+            "control.follow.range_ignore_rel_sigma: must be above follow.range_trust_rel_sigma"
+        )
     if cfg.supervisor.give_up_time_s < cfg.supervisor.coast_time_s:
         raise ControlConfigError("control.supervisor.give_up_time_s: must be >= supervisor.coast_time_s")
     need_s = cfg.camera.capture_latency_s + cfg.supervisor.max_observation_age_s

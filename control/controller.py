@@ -146,6 +146,7 @@ class FollowController:
             "azimuth_error_deg": math.degrees(cmd.azimuth_error_rad) if cmd else None,
             "range_error_m": cmd.range_error_m if cmd else None,
             "target_velocity_ne_m_s": cmd.target_velocity_ne_m_s if cmd else None,
+            "range_weight": cmd.range_weight if cmd else None,
             "lost_for_s": self._supervisor.lost_for_s(self._last_now_s)
             if self._last_now_s is not None
             else None,
@@ -240,6 +241,8 @@ class FollowController:
                 est, veh.yaw_rad, self._model.mount_yaw_rad, v_ne, veh.height_agl_m, cfg, scale
             )
             want_h = np.array([cmd.vn_m_s, cmd.ve_m_s])
+            if cmd.range_weight < 1.0:
+                reason = reason or "range too uncertain: horizontal speed reduced"
             want_yaw = cmd.yaw_rate_rad_s
             if est.azimuth_sigma_rad > _MAX_SIGMA_FOR_YAW_RAD:
                 want_h, want_yaw = np.zeros(2), 0.0

@@ -5,7 +5,10 @@ own speed; across it an optional follow angle steers the vehicle around the targ
 camera onto the target with the filtered azimuth rate fed forward; vertical speed holds the height
 above ground and never descends through the floor; at or below the floor the vehicle only climbs
 (no horizontal motion, as PX4 follow below its safety altitude), ramping horizontal speed back in
-over ``FLOOR_RAMP_M`` above it. Limits are applied afterwards (``limits.py``).
+over ``FLOOR_RAMP_M`` above it. All horizontal motion rests on the range filter, so it fades out
+as the range's relative uncertainty grows (no range fix for a while: the range is only dead-reckoned
+with the target's last speed), while yaw keeps following the bearing. Limits are applied afterwards
+(``limits.py``).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ class FollowCommand:
     azimuth_error_rad: float
     range_error_m: float | None
     target_velocity_ne_m_s: tuple[float, float] | None
+    range_weight: float = 1.0  # share of the horizontal command the range's uncertainty allows
 
 
 def deadband(value: float, width: float) -> float:
@@ -47,6 +51,20 @@ def vertical_speed(height_agl_m: float, cfg: FollowConfig) -> float:
     vd = cfg.height_gain_per_s * deadband(height_agl_m - cfg.follow_height_m, cfg.height_deadband_m)
     # approach the floor no faster than the gain allows, so the descent ends at the floor
     return min(vd, cfg.height_gain_per_s * (height_agl_m - cfg.min_height_m))
+
+
+def range_weight(range_m: float, range_sigma_m: float | None, cfg: FollowConfig) -> float:
+    """Share of the horizontal command the range estimate supports: 1 while its sigma relative to
+    max(range, follow distance) is at most ``range_trust_rel_sigma``, fading linearly to 0 at
+    ``range_ignore_rel_sigma``. (Relative to the follow distance at least, so a close target, whose
+    range is well known in metres, can still be backed away from.)"""
+    if range_sigma_m is None:
+        return 1.0
+    rel = range_sigma_m / max(range_m, cfg.follow_distance_m)
+    if not math.isfinite(rel):
+        return 0.0
+    lo, hi = cfg.range_trust_rel_sigma, cfg.range_ignore_rel_sigma  # hi > lo: config check
+    return min(max((hi - rel) / (hi - lo), 0.0), 1.0)
 
 
 def floor_scale(height_agl_m: float, cfg: FollowConfig) -> float:
@@ -82,6 +100,7 @@ def follow_command(
     v_h = np.zeros(2)
     range_err = None
     target_v = None
+    w_range = 1.0
     if est.range_m is not None and est.target_speed_along_m_s is not None:
         r = est.range_m
         v_vehicle = np.asarray(vehicle_velocity_ne_m_s, dtype=np.float64)
@@ -102,7 +121,8 @@ def follow_command(
             # holding a place beside the target means matching all of its velocity; moving right of
             # the line of sight turns the azimuth to the target anticlockwise
             across = t_across + cfg.follow_angle_gain_per_s * r * wrap_pi(az - az_wanted)
-        v_h = along * u_los + across * u_right
+        w_range = range_weight(r, est.range_sigma_m, cfg)
+        v_h = w_range * (along * u_los + across * u_right)
 
     s = min(max(scale, 0.0), 1.0)
     s_h = s * floor_scale(height_agl_m, cfg)  # yaw still turns the camera onto the target
@@ -114,4 +134,5 @@ def follow_command(
         azimuth_error_rad=az_err,
         range_error_m=range_err,
         target_velocity_ne_m_s=target_v,
+        range_weight=w_range,
     )
