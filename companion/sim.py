@@ -32,6 +32,7 @@ from companion.operator import Action, ActionKind, NormBox
 from companion.trackers import FrameTracker
 from sim_tests.fake_autopilot import (
     FakeAutopilot,
+    Personality,
     RealTimeClock,
     SteppedClock,
     VehicleParams,
@@ -109,7 +110,7 @@ def free_udp_port() -> int:
 
 @dataclass
 class SimOptions:
-    personality: str = "arducopter"
+    personality: str | Personality = "arducopter"  # a name, or one built e.g. with ``with_signing``
     tracker: str = "oracle"
     stepped: bool = True
     speed: float = 1.0  # real-time clock only

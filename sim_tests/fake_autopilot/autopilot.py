@@ -51,6 +51,16 @@ log = logging.getLogger(__name__)
 Address = tuple[str, int]
 FORCE_MAGIC = 21196
 MAX_CATCH_UP_S = 1.0
+# seconds from the UNIX epoch to the MAVLink signing epoch (2015-01-01); timestamps in 10 µs units
+SIGNING_EPOCH_S = 1_420_070_400
+# accepted unsigned (or badly signed) even with a key set: radio modems' own messages, as ArduPilot
+# (and, simplified, PX4) let them through
+UNSIGNED_ALLOWED_MSG_IDS = frozenset({109, 166})  # RADIO_STATUS, RADIO
+
+
+def signing_timestamp_now() -> int:
+    """MAVLink signing timestamp of the wall clock: 10 µs units since 2015-01-01."""
+    return int(max(time.time() - SIGNING_EPOCH_S, 0.0) * 100_000)
 
 
 class ClockLike(Protocol):
@@ -68,6 +78,7 @@ class ReceivedMessage:
     src_system: int
     src_component: int
     peer: Address
+    signed: bool = False  # carried a valid signature (only checked when the fake has a key)
 
 
 @dataclass(frozen=True)
@@ -78,7 +89,7 @@ class SentMessage:
 
 @dataclass(frozen=True)
 class AutopilotEvent:
-    """Something the autopilot did: ``kind`` is mode, command, setpoint, text, fault or peer."""
+    """Something the autopilot did: ``kind`` is mode, command, setpoint, text, fault, peer or signing."""
 
     time_s: float
     kind: str
@@ -116,8 +127,22 @@ class FakeAutopilot:
         params: dict[str, float] | None = None,
         record_limit: int = 200_000,
         forwarding: bool | None = None,
+        signing_key: bytes | None = None,
+        signing_link_id: int | None = None,
+        signing_timestamp: int | None = None,
     ) -> None:
         self.personality = get_personality(personality) if isinstance(personality, str) else personality
+        # MAVLink 2 signing: the argument, else the personality's (see personality.with_signing)
+        key = signing_key if signing_key is not None else self.personality.signing_key
+        if key is not None and len(key) != 32:
+            raise ValueError(f"a signing key has 32 bytes, got {len(key)}")
+        self.signing_key: bytes | None = None if key is None else bytes(key)
+        link_id = self.personality.signing_link_id if signing_link_id is None else signing_link_id
+        if not 0 <= int(link_id) <= 255:
+            raise ValueError(f"signing_link_id must be in [0, 255], got {link_id}")
+        # incoming packets dropped for a missing or bad signature: total, and per message type
+        self.signing_rejected = 0
+        self.signing_rejected_by_type: dict[str, int] = {}
         if clock == "realtime":
             self.clock: ClockLike = RealTimeClock()
         elif clock == "stepped":
@@ -144,6 +169,12 @@ class FakeAutopilot:
         self._peers: list[Address] = list(self._targets)
         self._parsers: dict[Address, mavlink.MAVLink] = {}
         self._mav = mavlink.MAVLink(_Writer(self), srcSystem=self.sysid, srcComponent=self.compid)
+        if self.signing_key is not None:
+            sg = self._mav.signing
+            sg.secret_key = self.signing_key
+            sg.link_id = int(link_id)
+            sg.sign_outgoing = True
+            sg.timestamp = signing_timestamp_now() if signing_timestamp is None else int(signing_timestamp)
         self.params: dict[str, float] = dict(self.personality.params)
         for name, value in (params or {}).items():
             if name not in self.params:
@@ -601,6 +632,11 @@ class FakeAutopilot:
         if parser is None:
             parser = mavlink.MAVLink(None)
             parser.robust_parsing = True
+            if self.signing_key is not None:
+                sg = parser.signing
+                sg.secret_key = self.signing_key
+                sg.allow_unsigned_callback = self._allow_unsigned
+                sg.timestamp = self._mav.signing.timestamp  # a new stream may lag ours by 1 minute
             self._parsers[addr] = parser
         try:
             messages = parser.parse_buffer(data) or []
@@ -614,7 +650,14 @@ class FakeAutopilot:
             fields = msg.to_dict()
             fields.pop("mavpackettype", None)
             rec = ReceivedMessage(
-                now, name, msg.get_msgId(), fields, msg.get_srcSystem(), msg.get_srcComponent(), addr
+                now,
+                name,
+                msg.get_msgId(),
+                fields,
+                msg.get_srcSystem(),
+                msg.get_srcComponent(),
+                addr,
+                bool(msg.get_signed()),
             )
             self._received.append(rec)
             self._received_by_type.setdefault(name, deque(maxlen=self._record_limit)).append(rec)
@@ -625,6 +668,17 @@ class FakeAutopilot:
             handler = self._handlers.get(name)
             if handler is not None:
                 handler(msg, rec)
+
+    def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        """pymavlink's callback for an unsigned or badly signed packet while a key is set: only radio
+        status passes; anything else is dropped (a BAD_DATA for the parser) and counted."""
+        if msg_id in UNSIGNED_ALLOWED_MSG_IDS:
+            return True
+        name = _message_name(msg_id) or f"#{msg_id}"
+        self.signing_rejected += 1
+        self.signing_rejected_by_type[name] = self.signing_rejected_by_type.get(name, 0) + 1
+        self._event("signing", f"rejected unsigned/badly signed {name}")
+        return False
 
     def _command_lost(self, msg: Any) -> bool:
         if msg.get_type() not in ("COMMAND_LONG", "COMMAND_INT"):

@@ -73,6 +73,8 @@ class Personality:
     aliases: dict[str, str] = field(default_factory=dict)
     param_types: dict[str, int] = field(default_factory=dict)
     home_down_m: float = 0.0
+    signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing key; None = off
+    signing_link_id: int = 0
 
     def custom_mode(self, mode: str) -> int:
         return self.modes[mode]
@@ -231,3 +233,11 @@ def with_rangefinder(
         streams_hz={**personality.streams_hz, "DISTANCE_SENSOR": float(hz)},
         home_down_m=personality.home_down_m if home_down_m is None else float(home_down_m),
     )
+
+
+def with_signing(personality: Personality, key: bytes, link_id: int = 0) -> Personality:
+    """``personality`` with a MAVLink 2 signing key set: it signs everything it sends and drops
+    unsigned or badly signed packets except RADIO_STATUS / RADIO (see ``FakeAutopilot``)."""
+    if len(key) != 32:
+        raise ValueError(f"a signing key has 32 bytes, got {len(key)}")
+    return dataclasses.replace(personality, signing_key=bytes(key), signing_link_id=int(link_id))
