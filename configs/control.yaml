@@ -59,7 +59,7 @@ control:
     follow_angle_gain_per_s: 0.3  # sideways speed per rad of follow-angle error per metre of range [0.0, 10.0]
     follow_angle_min_speed_m_s: 1.0  # the target's course is only trusted above this speed [0.0, 50.0]
     range_trust_rel_sigma: 0.15  # horizontal motion (range closing, target-speed feed-forward, follow angle) is at full strength while range sigma / max(range, follow distance) is at most this [0.001, 10.0]
-    range_ignore_rel_sigma: 0.3  # ... and fades linearly to none at this relative range sigma (the range is dead-reckoned too long); yaw keeps tracking the bearing [0.001, 10.0]
+    range_ignore_rel_sigma: 0.3  # horizontal motion fades linearly from range_trust_rel_sigma to none at this relative range sigma (the range dead-reckoned too long); yaw keeps tracking the bearing [0.001, 10.0]
     height_gain_per_s: 0.8  # vertical speed per metre of height error [0.0, 20.0]
     height_deadband_m: 0.2  # height error ignored [0.0, 50.0]
     max_horizontal_speed_m_s: 10.0  # limit on the horizontal speed (vector norm) [0.0, 50.0]

@@ -227,8 +227,8 @@ class FollowConfig:
     )
     range_ignore_rel_sigma: float = _opt(
         0.3,
-        "... and fades linearly to none at this relative range sigma (the range is dead-reckoned "
-        "too long); yaw keeps tracking the bearing",
+        "horizontal motion fades linearly from range_trust_rel_sigma to none at this relative "
+        "range sigma (the range dead-reckoned too long); yaw keeps tracking the bearing",
         lo=0.001,
         hi=10.0,
     )

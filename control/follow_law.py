@@ -70,11 +70,10 @@ def range_weight(range_m: float, range_sigma_m: float | None, cfg: FollowConfig)
 def floor_scale(height_agl_m: float, cfg: FollowConfig) -> float:
     """Share of the horizontal command allowed at this height: 0 at or below the floor, 1 from
     ``FLOOR_RAMP_M`` above it (at most half-way to the follow height, so holding that is unaffected)."""
+    # ramp > 0: the config requires min_height_m below follow_height_m
     ramp = min(FLOOR_RAMP_M, 0.5 * (cfg.follow_height_m - cfg.min_height_m))
     if height_agl_m <= cfg.min_height_m:
         return 0.0
-    if ramp <= 0.0:
-        return 1.0
     return min((height_agl_m - cfg.min_height_m) / ramp, 1.0)
 
 

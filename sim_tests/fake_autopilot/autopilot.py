@@ -58,6 +58,11 @@ SIGNING_EPOCH_S = 1_420_070_400
 UNSIGNED_ALLOWED_MSG_IDS = frozenset({109, 166})  # RADIO_STATUS, RADIO
 
 
+def _interval_of(hz: float) -> float:
+    """Seconds between messages of a stream at ``hz`` (0 = off)."""
+    return 1.0 / hz if hz > 0 else 0.0
+
+
 def signing_timestamp_now() -> int:
     """MAVLink signing timestamp of the wall clock: 10 µs units since 2015-01-01."""
     return int(max(time.time() - SIGNING_EPOCH_S, 0.0) * 100_000)
@@ -186,7 +191,7 @@ class FakeAutopilot:
         self.home = GeoPoint(lat, lon, alt)
         self._telemetry = TelemetryBuilder(self._mav, self.logic, self.home)
         self._default_hz = dict(self.personality.streams_hz)
-        self._interval_s = {n: (1.0 / hz if hz > 0 else 0.0) for n, hz in self._default_hz.items()}
+        self._interval_s = self._default_intervals()
         self._boot_s = self.clock.now_s()
         self._t_phys = self._boot_s
         self._next_due = {name: self._t_phys for name in self._interval_s}
@@ -468,9 +473,13 @@ class FakeAutopilot:
         with self._lock:
             now = self.clock.now_s()
             self._boot_s = now
-            self._interval_s = {n: (1.0 / hz if hz > 0 else 0.0) for n, hz in self._default_hz.items()}
+            self._interval_s = self._default_intervals()
             self._next_due = {name: now for name in self._interval_s}
             self._event("fault", "reboot")
+
+    def _default_intervals(self) -> dict[str, float]:
+        """Seconds between messages of each stream at the personality's default rates (0 = off)."""
+        return {name: _interval_of(hz) for name, hz in self._default_hz.items()}
 
     def clear_faults(self) -> None:
         with self._lock:
@@ -846,8 +855,7 @@ class FakeAutopilot:
         if interval_us == -1:
             interval = 0.0
         elif interval_us == 0:
-            hz = self._default_hz.get(name, 0.0)
-            interval = 1.0 / hz if hz > 0 else 0.0
+            interval = _interval_of(self._default_hz.get(name, 0.0))
         else:
             interval = max(interval_us / 1e6, self.tick_s)
         self._interval_s[name] = interval

@@ -238,6 +238,5 @@ def with_rangefinder(
 def with_signing(personality: Personality, key: bytes, link_id: int = 0) -> Personality:
     """``personality`` with a MAVLink 2 signing key set: it signs everything it sends and drops
     unsigned or badly signed packets except RADIO_STATUS / RADIO (see ``FakeAutopilot``)."""
-    if len(key) != 32:
-        raise ValueError(f"a signing key has 32 bytes, got {len(key)}")
+    # its length is checked by FakeAutopilot, which takes a key from here or as an argument
     return dataclasses.replace(personality, signing_key=bytes(key), signing_link_id=int(link_id))
