@@ -52,7 +52,9 @@ class DataConfig:
     sampler: SamplerName = "trident_pro"
     max_gap: int = 150
     searches_per_template: int = 1
-    forbidden_roots: list[str] = field(default_factory=list)
+    # The evaluation clips are never trained on, whatever a user's own preset says; a preset that
+    # lists its own folders replaces this default.
+    forbidden_roots: list[str] = field(default_factory=lambda: ["{shared}/clips"])
     # Share of search crops centred away from the target (on another sequence's target, a look-alike
     # of the same still image, or a random place; labelled with the target's box if it is still in
     # the crop, else all background). Not in the spec (0): with few sequences the network otherwise

@@ -118,7 +118,7 @@ def model_card(
         "",
         "## Training",
         "",
-        f"- Preset: `{cfg['name']}`; sampler `{cfg['data']['sampler']}` (gap {cfg['data']['max_gap']}); "
+        f"- Run: `{cfg['name']}`; sampler `{cfg['data']['sampler']}` (gap {cfg['data']['max_gap']}); "
         f"AdamW lr {cfg['optim']['lr']:g} (backbone ×{cfg['optim']['backbone_lr_scale']:g}), "
         f"weight decay {cfg['optim']['weight_decay']:g}, grad clip {cfg['optim']['grad_clip']:g}, "
         f"AMP {cfg['runtime']['amp']}.",
