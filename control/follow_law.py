@@ -20,6 +20,7 @@ import numpy as np
 
 from control.config import FollowConfig
 from control.kalman import Estimate
+from control.limits import clip_norm
 from control.rotations import wrap_pi
 
 FLOOR_RAMP_M = 1.0  # horizontal speed grows from zero at the floor to full this far above it
@@ -121,8 +122,12 @@ def follow_command(
             # the line of sight turns the azimuth to the target anticlockwise
             across = t_across + cfg.follow_angle_gain_per_s * r * wrap_pi(az - az_wanted)
         w_range = range_weight(r, est.range_sigma_m, cfg)
-        v_h = w_range * (along * u_los + across * u_right)
+        v_h = w_range * clip_norm(along * u_los + across * u_right, cfg.max_horizontal_speed_m_s)
 
+    # The fades below act on what can be flown: scaled after the limits, a far target's saturated
+    # command would keep the vehicle at full speed through most of a coast.
+    yaw_max = math.radians(cfg.max_yaw_rate_deg_s)
+    yaw_rate = min(max(yaw_rate, -yaw_max), yaw_max)
     s = min(max(scale, 0.0), 1.0)
     s_h = s * floor_scale(height_agl_m, cfg)  # yaw still turns the camera onto the target
     return FollowCommand(

@@ -35,7 +35,7 @@ class VectorLimiter:
         self.rate = np.zeros_like(self.value)
 
     def step(self, target: Vec, dt: float) -> Vec:
-        target = _clip_norm(np.asarray(target, dtype=np.float64), self.max_speed)
+        target = clip_norm(np.asarray(target, dtype=np.float64), self.max_speed)
         if dt <= 0.0:
             return self.value.copy()
         err = target - self.value
@@ -49,9 +49,9 @@ class VectorLimiter:
             return target.copy()
         e = float(np.linalg.norm(err))
         a_want = err / e * min(self.max_accel, _braking_accel(e, self.max_jerk, dt)) if e > 0.0 else 0.0 * err
-        da = _clip_norm(a_want - self.rate, self.max_jerk * dt)
-        rate = _clip_norm(self.rate + da, self.max_accel)
-        value = _clip_norm(self.value + rate * dt, self.max_speed)
+        da = clip_norm(a_want - self.rate, self.max_jerk * dt)
+        rate = clip_norm(self.rate + da, self.max_accel)
+        value = clip_norm(self.value + rate * dt, self.max_speed)
         self.rate = (value - self.value) / dt
         self.value = value
         return value.copy()
@@ -92,7 +92,8 @@ def _braking_accel(distance: float, jerk: float, dt: float) -> float:
     return jerk * (-1.5 * dt + math.sqrt(2.25 * dt * dt + 2.0 * distance / jerk))
 
 
-def _clip_norm(v: Vec, limit: float) -> Vec:
+def clip_norm(v: Vec, limit: float) -> Vec:
+    """``v`` shortened to length ``limit`` if longer."""
     n = float(np.linalg.norm(v))
     if n > limit and n > 0.0:
         return v * (limit / n)

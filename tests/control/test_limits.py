@@ -87,6 +87,25 @@ def test_hard_floor_never_descends_and_climbs_below_it():
     assert sps[-1].vz_m_s == pytest.approx(-f.floor_climb_m_s)
 
 
+@pytest.mark.parametrize("below_m", [0.01, 0.0])
+def test_hard_floor_drops_a_descent_on_the_tick_it_is_reached(below_m):
+    """A descent under way must stop at the floor at once, not ramp down within the limits."""
+    cfg = ControlConfig.from_dict({})
+    f = cfg.follow
+    scene = Scene(cfg, height_m=20.0)
+    ctl = FollowController(cfg)
+    ctl.operator_confirm()
+    for i in range(round(2.0 / DT)):
+        t = round(i * DT, 9)
+        sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert sp.vz_m_s == pytest.approx(f.max_descent_m_s)  # the limiter is commanding the descent
+    scene.height_m = f.min_height_m - below_m
+    for i in range(1, 10):
+        t = round(2.0 + i * DT, 9)
+        sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+        assert sp.vz_m_s <= 0.0, (i, sp.vz_m_s)
+
+
 def test_deadbands():
     assert deadband(0.1, 0.2) == 0.0
     assert deadband(-0.5, 0.2) == pytest.approx(-0.3)

@@ -9,7 +9,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from control import AttitudeSample, ControlConfig, FollowController, Setpoint, TargetObservation, VehicleState
+import control.controller as controller_module
+from control import (
+    AttitudeSample,
+    ControlConfig,
+    FollowController,
+    FollowState,
+    Setpoint,
+    TargetObservation,
+    VehicleState,
+)
+from control.follow_law import FollowCommand
 from tests.control.scene import Scene
 
 CFG = ControlConfig.from_dict({})
@@ -108,29 +118,36 @@ def _tracking(scene: Scene) -> tuple[FollowController, float]:
 
 def test_unsafe_vehicle_state_gives_zero_with_reason():
     scene = Scene(CFG, distance_m=20.0)
-    cases = {
-        "height above ground unknown": dict(height_agl_m=None),
-        "height above ground not finite or out of range": dict(height_agl_m=math.nan),
-        "vehicle state is stale": dict(t_s=-5.0),
-        "vehicle state time is not finite": dict(t_s=math.inf),
+    late = CFG.supervisor.max_state_age_s + 0.1
+    cases = {  # reason: (changed fields, seconds after the last following tick)
+        "height above ground unknown": (dict(height_agl_m=None), 0.05),
+        "height above ground not finite or out of range": (dict(height_agl_m=math.nan), 0.05),
+        "vehicle state is stale": (dict(t_s=-5.0), 0.05),
+        "vehicle state time is not finite": (dict(t_s=math.inf), 0.05),
+        "vehicle state from the future": (dict(t_s=1000.0), 0.05),
+        # the vehicle state is fresh but no attitude sample has come since the last tick
+        "attitude is stale": (dict(attitude=None), late),
     }
-    for why, change in cases.items():
+    for why, (change, delay) in cases.items():
         ctl, t = _tracking(scene)
         good = ctl.update(scene.observation(t), scene.vehicle(t), t)
         assert not good.is_zero  # it was following
+        now = t + delay
         fields = dict(
-            t_s=t + 0.05,
+            t_s=now,
             height_agl_m=scene.height_m,
             velocity_ned_m_s=(0.0, 0.0, 0.0),
             in_follow_mode=True,
             armed=True,
-            attitude=scene.attitude(t + 0.05),
+            attitude=scene.attitude(now),
         )
         fields.update(change)
-        sp = ctl.update(None, VehicleState(**fields), t + 0.05)
+        sp = ctl.update(None, VehicleState(**fields), now)
         assert sp.is_zero and sp.active and sp.reason == why
     ctl, t = _tracking(scene)
     assert ctl.update(None, None, t).reason == "no vehicle state"
+    sp = FollowController(CFG).update(None, VehicleState(0.0, 8.0, (0.0, 0.0, 0.0), True, True), 0.0)
+    assert sp.is_zero and sp.active and sp.reason == "no attitude received"
 
 
 def test_bad_observations_are_rejected_with_a_reason():
@@ -142,6 +159,9 @@ def test_bad_observations_are_rejected_with_a_reason():
         "far larger": TargetObservation(0.0, 0.0, 1e7, 1e7, 0.9, t),
         "from the future": TargetObservation(good.x_px, good.y_px, good.w_px, good.h_px, 0.9, t + 5.0),
         "confidence": TargetObservation(good.x_px, good.y_px, good.w_px, good.h_px, 7.0, t),
+        "stale": TargetObservation(
+            good.x_px, good.y_px, good.w_px, good.h_px, 0.9, t - CFG.supervisor.max_observation_age_s - 0.05
+        ),
         # rays would use the calibrated size, the box check the given one
         "only one of width and height": TargetObservation(
             good.x_px, good.y_px, good.w_px, good.h_px, 0.9, t, image_width_px=640
@@ -154,6 +174,85 @@ def test_bad_observations_are_rejected_with_a_reason():
     ctl.update(scene.observation(t), scene.vehicle(t), t)
     sp = ctl.update(scene.observation(t - 0.2), scene.vehicle(t + 0.05), t + 0.05)
     assert "went backwards" in sp.reason
+
+
+def test_stale_observations_do_not_keep_the_track():
+    """Frames from a slow tracker, each too old when it arrives, must not count as seeing the target."""
+    sup = CFG.supervisor
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t0 = _tracking(scene)
+    last_good = t0 - 0.05
+    late = sup.max_observation_age_s + 0.05
+    states, stale = [], 0
+    for i in range(60):
+        now = round(t0 + i * 0.05, 9)
+        captured = round(now - late, 9)
+        obs = scene.observation(captured) if captured > last_good else None  # newer than the last good
+        sp = ctl.update(obs, scene.vehicle(now), now)
+        if obs is not None:
+            stale += 1
+            assert sp.reason == "observation rejected: observation is stale"
+        states.append((now, sp.follow_state))
+    assert stale > 2 * sup.reacquire_frames  # enough confident frames to re-acquire, were they fresh
+    coast = next(i for i, (_, s) in enumerate(states) if s is FollowState.COASTING)
+    assert states[coast][0] == pytest.approx(last_good + sup.loss_timeout_s, abs=0.05 + 1e-9)
+    assert FollowState.TRACKING not in [s for _, s in states[coast:]]
+    hold = next(t for t, s in states if s is FollowState.HOLD)
+    assert hold == pytest.approx(last_good + sup.coast_time_s, abs=0.05 + 1e-9)
+
+
+def _law_returning(value: float):
+    def law(*_args, **_kwargs):
+        return FollowCommand(value, value, value, value, 0.0, None, None)
+
+    return law
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # inf in the limiter
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_non_finite_follow_command_gives_zero_with_reason(monkeypatch, value):
+    """A non-finite command from the follow law must become a zero stop and not poison the limiters."""
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t = _tracking(scene)
+    with monkeypatch.context() as m:
+        m.setattr(controller_module, "follow_command", _law_returning(value))
+        sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert sp.is_zero and sp.active and sp.reason == "non-finite command replaced by zero"
+    t += 0.05
+    sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    _check(sp)
+    assert not sp.is_zero and sp.reason == ""  # following again from the reset limiters
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_huge_command_is_clamped_to_every_limit(monkeypatch, sign):
+    """Should the limiters let a huge command through, the setpoint still stays inside every limit."""
+    f = CFG.follow
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t = _tracking(scene)
+    monkeypatch.setattr(controller_module, "follow_command", _law_returning(sign * 1e6))
+    for limiter in (ctl._horizontal, ctl._vertical, ctl._yaw):
+        monkeypatch.setattr(limiter, "step", lambda target, _dt: target)  # limits nothing
+    sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert sp.active and sp.follow_state is FollowState.TRACKING
+    # yaw 0 (body = NED): equal north and east commands share the speed limit evenly
+    assert sp.vx_m_s == pytest.approx(sign * f.max_horizontal_speed_m_s / math.sqrt(2.0))
+    assert sp.vy_m_s == pytest.approx(sign * f.max_horizontal_speed_m_s / math.sqrt(2.0))
+    assert sp.vz_m_s == (f.max_descent_m_s if sign > 0 else -f.max_climb_m_s)
+    assert sp.yaw_rate_rad_s == sign * math.radians(f.max_yaw_rate_deg_s)
+
+
+def test_an_inactive_setpoint_is_always_zero(monkeypatch):
+    """An inactive ("do not command") setpoint must never carry a velocity, whatever produced it."""
+    scene = Scene(CFG, distance_m=20.0)
+    ctl, t = _tracking(scene)
+
+    def command(*_args, **_kwargs):
+        return Setpoint(t, 3.0, -2.0, 1.0, 0.5, FollowState.TRACKING, False, "")
+
+    monkeypatch.setattr(ctl, "_command", command)
+    sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+    assert not sp.active and sp.is_zero
 
 
 def test_clock_going_backwards_stops_and_holds():

@@ -6,6 +6,7 @@ import itertools
 import logging
 import math
 
+import numpy as np
 import pytest
 
 from control import ControlConfig, FollowController, FollowState
@@ -66,11 +67,16 @@ def test_low_confidence_frames_never_acquire_but_confirm_does():
 
 
 def test_loss_transitions_at_configured_times(caplog):
+    """HOLD and GIVE_UP must stop: never run the follow law, only brake to exactly zero and stay."""
     cfg = _cfg()
-    scene = Scene(cfg)
+    # far, off to the right and above the follow height: the follow law commands all four axes
+    scene = Scene(cfg, distance_m=25.0, height_m=12.0)
+    scene.target = 25.0 * np.array([math.cos(math.radians(30.0)), math.sin(math.radians(30.0))])
     ctl = FollowController(cfg)
-    _run(ctl, scene, 0.0, 2.0)
+    tracked = _run(ctl, scene, 0.0, 2.0)
     assert ctl.state is FollowState.TRACKING
+    moving = tracked[-1][1]
+    assert min(moving.vx_m_s, moving.vy_m_s, moving.vz_m_s, moving.yaw_rate_rad_s) > 0.5
     last_good = 2.0 - TICK
     with caplog.at_level(logging.INFO, logger="control"):
         states = _run(ctl, scene, 2.0, 8.0, obs=False)
@@ -81,11 +87,68 @@ def test_loss_transitions_at_configured_times(caplog):
     assert _first(states, FollowState.COASTING) >= last_good + sup.loss_timeout_s - 1e-9
     assert _first(states, FollowState.HOLD) == pytest.approx(last_good + sup.coast_time_s, abs=1e-6)
     assert _first(states, FollowState.GIVE_UP) == pytest.approx(last_good + sup.give_up_time_s, abs=1e-6)
-    for _, sp in states:
-        if sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
-            assert sp.vx_m_s == sp.vy_m_s == sp.yaw_rate_rad_s == 0.0
-            assert sp.active and sp.reason
+    stopping = [sp for _, sp in states if sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP)]
+    assert all(sp.active and sp.reason for sp in stopping)
+    # from the first HOLD tick every axis only brakes (within the limits) and, once at zero, stays
+    # exactly zero; by GIVE_UP all of them are zero
+    for axis in (
+        lambda sp: math.hypot(sp.vx_m_s, sp.vy_m_s),
+        lambda sp: abs(sp.vz_m_s),
+        lambda sp: abs(sp.yaw_rate_rad_s),
+    ):
+        mags = [axis(sp) for sp in stopping]
+        assert all(b <= a for a, b in itertools.pairwise(mags)), mags
+    for sp in stopping:
+        if sp.follow_state is FollowState.GIVE_UP:
+            assert sp.vx_m_s == sp.vy_m_s == sp.vz_m_s == sp.yaw_rate_rad_s == 0.0
     assert any("gave up" in r.message for r in caplog.records)
+
+
+def test_coasting_slows_down_with_the_time_lost():
+    """COASTING must scale the command by 1 - lost/coast_time, not keep flying at tracking speed."""
+    cfg = ControlConfig.from_dict(
+        {"camera": {"capture_latency_s": 0.0}, "supervisor": {"coast_time_s": 2.0, "reacquire_frames": 4}}
+    )
+    scene = Scene(cfg, distance_m=14.0)  # 4 m too far: a steady forward command below the limit
+    ctl = FollowController(cfg)
+    tracked = _run(ctl, scene, 0.0, 4.0)
+    speeds = [math.hypot(sp.vx_m_s, sp.vy_m_s) for _, sp in tracked[-3:]]
+    v_track = speeds[-1]
+    assert speeds == pytest.approx([v_track] * 3, abs=1e-9)  # settled: the limiter is on the command
+    assert 2.0 < v_track < cfg.follow.max_horizontal_speed_m_s
+    last_good = 4.0 - TICK
+    states = _run(ctl, scene, 4.0, 6.0, obs=False)
+    coasting = [(t, sp) for t, sp in states if sp.follow_state is FollowState.COASTING]
+    assert len(coasting) > 20
+    sup, f = cfg.supervisor, cfg.follow
+    # the jerk-limited limiter cannot take the step down on entering COASTING and lags the ramp
+    # after it (v_track / coast_time per second) by at most rate^2 / (2 jerk)
+    rate = v_track / sup.coast_time_s
+    step = v_track * (sup.loss_timeout_s + TICK) / sup.coast_time_s
+    slack = step + rate**2 / (2 * f.max_horizontal_jerk_m_s3)
+    coast_speeds = [v_track]
+    for t, sp in coasting:
+        speed = math.hypot(sp.vx_m_s, sp.vy_m_s)
+        assert speed <= (1.0 - (t - last_good) / sup.coast_time_s) * v_track + slack, (t, speed)
+        coast_speeds.append(speed)
+    assert all(b < a for a, b in itertools.pairwise(coast_speeds)), coast_speeds  # keeps falling
+
+
+def test_coasting_slows_down_from_a_saturated_command():
+    """A far target's command is above the speed limit: the coast's fade must act on the limited
+    command, else the vehicle keeps full speed (or accelerates) through most of the coast."""
+    cfg = ControlConfig.from_dict(
+        {"camera": {"capture_latency_s": 0.0}, "supervisor": {"coast_time_s": 2.0, "reacquire_frames": 4}}
+    )
+    scene = Scene(cfg, distance_m=30.0, height_m=12.0)
+    ctl = FollowController(cfg)
+    tracked = _run(ctl, scene, 0.0, 4.0)
+    v_track = math.hypot(tracked[-1][1].vx_m_s, tracked[-1][1].vy_m_s)
+    assert v_track == pytest.approx(cfg.follow.max_horizontal_speed_m_s, rel=1e-6)
+    states = _run(ctl, scene, 4.0, 6.0, obs=False)
+    coast = [math.hypot(sp.vx_m_s, sp.vy_m_s) for _, sp in states if sp.follow_state is FollowState.COASTING]
+    assert len(coast) > 20
+    assert all(b < a for a, b in itertools.pairwise([v_track, *coast])), coast
 
 
 def test_explicit_lost_frame_starts_coasting_at_once_and_reacquire_needs_n_frames():
