@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import socket
@@ -382,6 +383,30 @@ def test_default_rates_and_telemetry_content(arducopter: FakeAutopilot) -> None:
     }
     assert 5 <= counts["HEARTBEAT"] <= 6
     assert 49 <= counts["ATTITUDE"] <= 51 and 49 <= counts["GLOBAL_POSITION_INT"] <= 51
+    c.close()
+
+
+def test_attitude_rates_are_body_rates_within_the_tilt_rate_limit(arducopter: FakeAutopilot) -> None:
+    ap, c = arducopter, _client(arducopter)
+    _hover(ap, c)
+    for msg_id in (30, 31):  # ATTITUDE, ATTITUDE_QUATERNION at every 50 Hz tick
+        assert c.command(CMD_SET_INTERVAL, msg_id, 20_000) == ACCEPTED
+    c.drain()
+    c.stream(1.5, vx=5.0, vy=-2.0, yaw_rate=0.5)  # a velocity step while turning
+    msgs = c.drain()
+    att = [m for m in msgs if m.get_type() == "ATTITUDE"]
+    quat = {m.time_boot_ms: m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION"}
+    limit = ap.model.params.max_tilt_rate_rad_s
+    assert len(att) >= 70 and min(m.pitch for m in att) < -0.3  # it tilted hard
+    assert abs(att[0].pitch) + abs(att[0].roll) < 2 * limit * 0.02  # ... but not at once
+    for a, b in itertools.pairwise(att):
+        assert abs(b.pitch - a.pitch) <= limit * (b.time_boot_ms - a.time_boot_ms) / 1000 + 1e-3
+    assert max(math.hypot(m.rollspeed, m.pitchspeed) for m in att) <= limit * 1.001  # no spikes
+    for m in att:
+        q = quat[m.time_boot_ms]
+        assert (q.rollspeed, q.pitchspeed, q.yawspeed) == pytest.approx(
+            (m.rollspeed, m.pitchspeed, m.yawspeed)
+        )
     c.close()
 
 

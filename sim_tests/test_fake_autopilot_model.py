@@ -19,6 +19,7 @@ from sim_tests.fake_autopilot.vehicle import (
     MulticopterModel,
     SpeedLimits,
     VehicleParams,
+    accel_from_tilt,
     tilt_from_accel,
 )
 
@@ -36,7 +37,13 @@ def _run(m: MulticopterModel, g: Guidance, seconds: float, limits: SpeedLimits =
 
 
 def test_first_order_velocity_response() -> None:
-    p = VehicleParams(velocity_time_constant_s=0.5, max_accel_xy_m_s2=100.0)
+    # the velocity loop alone: attitude reached at once (the lag is tested below)
+    p = VehicleParams(
+        velocity_time_constant_s=0.5,
+        max_accel_xy_m_s2=100.0,
+        attitude_time_constant_s=0.0,
+        max_tilt_rate_rad_s=math.inf,
+    )
     m = _airborne(p)
     _run(m, Guidance(velocity_ned_m_s=(2.0, 0.0, 0.0)), 0.5)
     assert m.vel[0] == pytest.approx(2.0 * (1 - math.exp(-1.0)), rel=0.03)  # 63 % after one tau
@@ -47,7 +54,8 @@ def test_first_order_velocity_response() -> None:
 def test_acceleration_speed_and_yaw_rate_limits() -> None:
     m = _airborne(VehicleParams(max_accel_xy_m_s2=2.0))
     _run(m, Guidance(velocity_ned_m_s=(30.0, 0.0, 0.0), yaw_rate_rad_s=5.0), 1.0, SpeedLimits(6.0, 2.0, 1.0))
-    assert m.vel[0] == pytest.approx(2.0, abs=0.05)  # accel-limited ramp
+    # accel-limited ramp; the achieved acceleration follows the tilt, one attitude time constant late
+    assert m.vel[0] == pytest.approx(2.0 * (1.0 - m.params.attitude_time_constant_s), abs=0.05)
     assert m.yaw_rate == pytest.approx(math.radians(90.0), abs=0.01)  # yaw-rate limit
     _run(m, Guidance(velocity_ned_m_s=(30.0, 0.0, -9.0)), 5.0, SpeedLimits(6.0, 2.0, 1.0))
     assert m.vel[0] == pytest.approx(6.0, abs=0.01) and m.vel[2] == pytest.approx(-2.0, abs=0.01)
@@ -91,6 +99,161 @@ def test_ground_stops_descent_and_motors_off_falls() -> None:
     for _ in range(50):
         m.step(DT, Guidance(velocity_ned_m_s=(5.0, 0.0, 0.0)), FAST, motors_on=False)
     assert m.vel[2] > 0.0 and m.roll == 0.0 and m.pitch == 0.0
+
+
+# ---------------------------------------------------------------- attitude loop and body rates
+def _rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Body FRD -> NED for ZYX Euler angles."""
+    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return rz @ ry @ rx
+
+
+def _angular_velocity(before: tuple[float, float, float], after: tuple[float, float, float]) -> np.ndarray:
+    """Body angular velocity that turns attitude ``before`` into ``after`` in one step (independent
+    of any Euler-rate formula)."""
+    d = _rotation(*before).T @ _rotation(*after)
+    return np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]]) / (2.0 * DT)
+
+
+def _attitude(m: MulticopterModel) -> tuple[float, float, float]:
+    return (m.roll, m.pitch, m.yaw)
+
+
+def _tilt(roll: float, pitch: float) -> float:
+    """Angle between the thrust axis and the vertical."""
+    return math.acos(math.cos(roll) * math.cos(pitch))
+
+
+@pytest.mark.parametrize(
+    ("yaw", "step"), [(0.0, (3.0, 0.0, 0.0)), (0.7, (-2.0, 3.0, 0.0)), (-2.0, (4.0, 1.0, -2.0))]
+)
+def test_velocity_step_tilts_over_the_attitude_time_constant_within_the_rate_limit(
+    yaw: float, step: tuple[float, float, float]
+) -> None:
+    m = _airborne(yaw=yaw)
+    p = m.params
+    g = Guidance(velocity_ned_m_s=step)
+    m.step(DT, g, FAST, motors_on=True)
+    demand = tilt_from_accel(m.acc_cmd, m.yaw, p.max_tilt_rad)
+    peak = _tilt(*demand)
+    tilt = [_tilt(m.roll, m.pitch)]
+    rates = [m.body_rates]
+    for _ in range(round(1.5 / DT)):
+        before = _attitude(m)
+        m.step(DT, g, FAST, motors_on=True)
+        tilt.append(_tilt(m.roll, m.pitch))
+        rates.append(m.body_rates)
+        # the thrust axis turns no faster than the limit (body rates about x and y)
+        assert math.hypot(*_angular_velocity(before, _attitude(m))[:2]) <= p.max_tilt_rate_rad_s * 1.001
+    assert tilt[0] <= p.max_tilt_rate_rad_s * DT + 1e-9  # not at once
+    t63 = DT * (1 + next(i for i, v in enumerate(tilt) if v >= 0.63 * peak))
+    assert 0.7 * p.attitude_time_constant_s <= t63 <= 1.6 * p.attitude_time_constant_s
+    # reported body rates: within the limit, no finite-difference spikes
+    assert max(math.hypot(r[0], r[1]) for r in rates) <= p.max_tilt_rate_rad_s * 1.001
+    assert max(abs(r[2]) for r in rates) <= p.max_tilt_rate_rad_s
+    assert max(math.hypot(r[0], r[1]) for r in rates) > 0.5 * p.max_tilt_rate_rad_s  # it did tilt fast
+
+
+def test_achieved_acceleration_follows_the_tilt_and_lags_the_command() -> None:
+    m = _airborne()
+    g = Guidance(velocity_ned_m_s=(3.0, 0.0, 0.0))
+    achieved, commanded = [], []
+    for _ in range(round(1.0 / DT)):
+        m.step(DT, g, FAST, motors_on=True)
+        achieved.append(m.acc[0])
+        commanded.append(m.acc_cmd[0])
+        # the acceleration is the thrust axis's, at this heading and vertical acceleration
+        assert accel_from_tilt(m.roll, m.pitch, m.yaw, m.acc[2]) == pytest.approx(m.acc, abs=1e-9)
+        assert tilt_from_accel(m.acc, m.yaw, 1.5) == pytest.approx((m.roll, m.pitch), abs=1e-9)
+    assert commanded[0] == pytest.approx(m.params.max_accel_xy_m_s2)
+    assert achieved[0] < 0.2 * commanded[0]  # one step in, the airframe has barely tilted
+    t_half = DT * (1 + next(i for i, a in enumerate(achieved) if a >= 0.5 * commanded[i]))
+    assert 0.04 <= t_half <= 0.15
+    # the velocity ramps later than a point mass would (at 0.4 s: 1.79 m/s with instant tilt)
+    assert m.vel[0] > 2.7
+    m2 = _airborne()
+    _run(m2, g, 0.4)
+    assert 1.2 < m2.vel[0] < 1.6
+    # a steady ramp: achieved = commanded
+    m3 = _airborne(VehicleParams(max_accel_xy_m_s2=2.0))
+    _run(m3, Guidance(velocity_ned_m_s=(30.0, 0.0, 0.0)), 1.0)
+    assert m3.acc[0] == pytest.approx(m3.acc_cmd[0], rel=1e-3)
+
+
+def test_level_pirouette_yaws_about_the_vertical_and_a_tilted_one_about_the_thrust_axis() -> None:
+    m = _airborne(yaw=3.0)  # through +-pi
+    g = Guidance(velocity_ned_m_s=(0.0, 0.0, 0.0), yaw_rate_rad_s=0.5)
+    for _ in range(round(3.0 / DT)):
+        m.step(DT, g, FAST, motors_on=True)
+        p, q, r = m.body_rates
+        assert abs(p) < 1e-9 and abs(q) < 1e-9 and r == pytest.approx(m.yaw_rate, abs=1e-12)
+    assert m.yaw_rate == pytest.approx(0.5, abs=1e-3) and m.roll == m.pitch == 0.0
+    # a constant world acceleration while yawing: the thrust axis (and the acceleration) stays put
+    # in the world and the body turns about it, so p, q ~ 0 though roll and pitch trade places
+    m = _airborne()
+    g = Guidance(
+        velocity_ned_m_s=(math.nan, math.nan, 0.0), acceleration_ned_m_s2=(2.0, 0.0, 0.0), yaw_rate_rad_s=0.8
+    )
+    _run(m, g, 1.0)
+    for _ in range(round(2.0 / DT)):
+        before = _attitude(m)
+        m.step(DT, g, FAST, motors_on=True)
+        p, q, r = m.body_rates
+        assert abs(p) < 5e-3 and abs(q) < 5e-3, m.body_rates
+        assert r == pytest.approx(m.yaw_rate * math.cos(m.pitch) / math.cos(m.roll), rel=5e-3)
+        assert m.body_rates == pytest.approx(tuple(_angular_velocity(before, _attitude(m))), abs=5e-3)
+        assert m.acc[:2] == pytest.approx((2.0, 0.0), abs=1e-3)
+    assert abs(m.roll) > 0.1 and abs(m.pitch) > 0.1  # tilted, neither pure roll nor pure pitch
+
+
+def test_body_rates_at_constant_tilt_and_yaw_rate_follow_the_euler_formula() -> None:
+    # an acceleration fixed in the body (1.5 forward, 1 right) while yawing: constant roll and pitch
+    m = _airborne(yaw=-1.0)
+    rate = 0.6
+
+    def body_fixed_accel() -> Guidance:
+        c, s = math.cos(m.yaw), math.sin(m.yaw)
+        acc = (1.5 * c - 1.0 * s, 1.5 * s + 1.0 * c, 0.0)
+        return Guidance(
+            velocity_ned_m_s=(math.nan, math.nan, 0.0), acceleration_ned_m_s2=acc, yaw_rate_rad_s=rate
+        )
+
+    for _ in range(round(3.0 / DT)):
+        m.step(DT, body_fixed_accel(), FAST, motors_on=True)
+    for _ in range(round(1.0 / DT)):
+        before = _attitude(m)
+        m.step(DT, body_fixed_accel(), FAST, motors_on=True)
+        assert (m.roll, m.pitch) == pytest.approx(before[:2], abs=1e-6)  # steady tilt
+        roll, pitch, psi_dot = m.roll, m.pitch, m.yaw_rate
+        expected = (
+            -psi_dot * math.sin(pitch),
+            psi_dot * math.cos(pitch) * math.sin(roll),
+            psi_dot * math.cos(pitch) * math.cos(roll),
+        )
+        assert m.body_rates == pytest.approx(expected, abs=1e-6)
+        assert m.body_rates == pytest.approx(tuple(_angular_velocity(before, _attitude(m))), abs=2e-3)
+    assert m.roll > 0.05 and m.pitch < -0.1 and m.yaw_rate == pytest.approx(rate, abs=1e-6)
+    s = m.snapshot()
+    assert s.body_rates_rad_s == m.body_rates and s.yaw_rate_rad_s == m.yaw_rate
+    assert (
+        abs(s.body_rates_rad_s[0]) > 0.05
+    )  # the formula's -yaw_rate * sin(pitch), not the Euler roll rate (0)
+
+
+def test_ground_and_teleport_are_level_and_at_rest() -> None:
+    m = MulticopterModel(None, (0.0, 0.0, 0.0))
+    for _ in range(50):  # armed on the ground, asked to fly sideways without climbing: no sliding
+        m.step(DT, Guidance(velocity_ned_m_s=(4.0, 2.0, 0.0)), FAST, motors_on=True)
+    assert m.on_ground and m.roll == m.pitch == 0.0 and float(np.linalg.norm(m.vel)) == 0.0
+    assert m.body_rates == (0.0, 0.0, 0.0)
+    m = _airborne()
+    _run(m, Guidance(velocity_ned_m_s=(5.0, 0.0, 0.0)), 0.3)
+    assert m.pitch < -0.2
+    m.teleport((0.0, 0.0, -10.0))
+    assert m.roll == m.pitch == 0.0 and m.body_rates == (0.0, 0.0, 0.0)
 
 
 def _sp(frame: int, mask: int, **kw: float) -> dict[str, float]:

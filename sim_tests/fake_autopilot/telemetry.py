@@ -147,16 +147,12 @@ class TelemetryBuilder:
             s.roll_rad,
             s.pitch_rad,
             s.yaw_rad,
-            s.roll_rate_rad_s,
-            s.pitch_rate_rad_s,
-            s.yaw_rate_rad_s,
+            *s.body_rates_rad_s,  # rollspeed, pitchspeed, yawspeed are body rates, not Euler rates
         )
 
     def attitude_quaternion(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
         q = euler_to_quaternion(s.roll_rad, s.pitch_rad, s.yaw_rad)
-        return self.mav.attitude_quaternion_encode(
-            boot_ms, *q, s.roll_rate_rad_s, s.pitch_rate_rad_s, s.yaw_rate_rad_s
-        )
+        return self.mav.attitude_quaternion_encode(boot_ms, *q, *s.body_rates_rad_s)
 
     def local_position_ned(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
         n, e, d = s.position_ned_m

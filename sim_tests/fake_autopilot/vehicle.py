@@ -1,8 +1,12 @@
-"""Point-mass multicopter: first-order velocity response, acceleration, speed and yaw-rate limits.
+"""Multicopter: first-order velocity response, acceleration, speed and yaw-rate limits, and a tilt
+that lags the acceleration it is asked for.
 
-Attitude is not simulated as a state: roll and pitch are the tilt a multicopter needs to produce
-the current acceleration (thrust vector along ``a - g``), which is what a camera on the airframe
-sees. Frames: NED world (x north, y east, z down), body FRD, ZYX Euler angles.
+The velocity loop asks for an acceleration; the thrust axis turns towards the tilt that produces it
+(``tilt_from_accel``) through a first-order lag with a tilt-rate limit, as a real attitude loop does,
+and the horizontal acceleration actually achieved is the one the current thrust axis gives. The
+thrust axis is held in the world frame while the vehicle yaws (the attitude controllers of PX4 and
+ArduCopter steer the thrust vector, and yaw about it). Vertical acceleration is the commanded one.
+Frames: NED world (x north, y east, z down), body FRD, ZYX Euler angles.
 """
 
 from __future__ import annotations
@@ -28,6 +32,12 @@ class VehicleParams:
     max_accel_xy_m_s2: float = 5.0
     max_accel_z_m_s2: float = 3.0
     max_tilt_rad: float = math.radians(35.0)
+    # tilt response, first order: PX4's angle gain MC_ROLL_P 6.5 is 1/0.15 s, ArduCopter shapes its
+    # input with ATC_INPUT_TC 0.15 s; a little quicker here (a well-tuned small quad). <= 0: at once
+    attitude_time_constant_s: float = 0.12
+    # how fast the thrust axis may turn: PX4 MC_ROLLRATE_MAX / MC_PITCHRATE_MAX are 220 deg/s;
+    # ArduCopter's ATC_RATE_R_MAX / _P_MAX are off by default (180 = "Medium")
+    max_tilt_rate_rad_s: float = math.radians(200.0)
     yaw_rate_time_constant_s: float = 0.15
     max_yaw_rate_rad_s: float = math.radians(90.0)
     max_yaw_accel_rad_s2: float = math.radians(360.0)
@@ -79,9 +89,8 @@ class VehicleSnapshot:
     roll_rad: float
     pitch_rad: float
     yaw_rad: float
-    roll_rate_rad_s: float
-    pitch_rate_rad_s: float
-    yaw_rate_rad_s: float
+    yaw_rate_rad_s: float  # heading rate d(yaw)/dt, what a yaw-rate setpoint commands
+    body_rates_rad_s: tuple[float, float, float]  # p, q, r: FRD angular velocity (ATTITUDE's *speed)
     on_ground: bool
 
     @property
@@ -108,6 +117,46 @@ def tilt_from_accel(accel_ned_m_s2: np.ndarray, yaw_rad: float, max_tilt_rad: fl
     )
 
 
+def accel_from_tilt(roll_rad: float, pitch_rad: float, yaw_rad: float, accel_down_m_s2: float) -> np.ndarray:
+    """Acceleration of a thrust axis at this attitude whose thrust gives ``accel_down`` vertically
+    (the inverse of :func:`tilt_from_accel`)."""
+    axis = thrust_axis(roll_rad, pitch_rad, yaw_rad)
+    thrust = max(GRAVITY_M_S2 - accel_down_m_s2, 0.1) / -axis[2]
+    return np.array([thrust * axis[0], thrust * axis[1], accel_down_m_s2])
+
+
+def thrust_axis(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Unit vector (NED) along the thrust, i.e. body -z, at this attitude."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    return -np.array([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr])
+
+
+def tilt_of_axis(axis_ned: np.ndarray, yaw_rad: float) -> tuple[float, float]:
+    """Roll and pitch that point the thrust along ``axis_ned`` at heading ``yaw`` (inverse of
+    :func:`thrust_axis`)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    # body z in the heading frame is (sin(pitch) cos(roll), -sin(roll), cos(pitch) cos(roll))
+    fwd = -(c * axis_ned[0] + s * axis_ned[1])
+    right = -(-s * axis_ned[0] + c * axis_ned[1])
+    down = -float(axis_ned[2])
+    return math.atan2(-right, math.hypot(fwd, down)), math.atan2(fwd, down)
+
+
+def body_rates(
+    roll_rad: float, pitch_rad: float, roll_rate_rad_s: float, pitch_rate_rad_s: float, yaw_rate_rad_s: float
+) -> tuple[float, float, float]:
+    """Body (FRD) angular rates p, q, r from ZYX Euler angles and their rates."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    return (
+        roll_rate_rad_s - yaw_rate_rad_s * sp,
+        pitch_rate_rad_s * cr + yaw_rate_rad_s * cp * sr,
+        -pitch_rate_rad_s * sr + yaw_rate_rad_s * cp * cr,
+    )
+
+
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     n = float(np.linalg.norm(v))
     return v * (limit / n) if n > limit else v
@@ -127,13 +176,13 @@ class MulticopterModel:
         self.pos = np.array(position_ned_m, dtype=float)
         self.pos[2] = min(self.pos[2], 0.0)
         self.vel = np.zeros(3)
-        self.acc = np.zeros(3)
+        self.acc = np.zeros(3)  # achieved, from the thrust axis
+        self.acc_cmd = np.zeros(3)  # what the velocity loop asked for
         self.yaw = wrap_pi(yaw_rad)
         self.yaw_rate = 0.0
         self.roll = 0.0
         self.pitch = 0.0
-        self.roll_rate = 0.0
-        self.pitch_rate = 0.0
+        self.body_rates = (0.0, 0.0, 0.0)
 
     @property
     def on_ground(self) -> bool:
@@ -145,7 +194,10 @@ class MulticopterModel:
         self.pos[2] = min(self.pos[2], 0.0)
         self.vel[:] = 0.0
         self.acc[:] = 0.0
+        self.acc_cmd[:] = 0.0
         self.yaw_rate = 0.0
+        self.roll = self.pitch = 0.0
+        self.body_rates = (0.0, 0.0, 0.0)
         if yaw_rad is not None:
             self.yaw = wrap_pi(yaw_rad)
 
@@ -186,7 +238,8 @@ class MulticopterModel:
         else:
             vel_cmd = np.array([0.0, 0.0, limits.max_down_m_s * 2.0])
             rate_cmd = 0.0
-        if self.on_ground and vel_cmd[2] >= 0.0:
+        sitting = self.on_ground and vel_cmd[2] >= 0.0
+        if sitting:
             # Sitting on the ground: no sliding, no spinning.
             self.vel[:] = 0.0
             self.acc[:] = 0.0
@@ -196,23 +249,57 @@ class MulticopterModel:
         acc = (vel_cmd - self.vel) / p.velocity_time_constant_s
         acc[:2] = _clip_norm(acc[:2], p.max_accel_xy_m_s2)
         acc[2] = float(np.clip(acc[2], -p.max_accel_z_m_s2, p.max_accel_z_m_s2))
-        self.vel = self.vel + acc * dt_s
-        self.pos = self.pos + self.vel * dt_s
-        if self.pos[2] > 0.0:
-            self.pos[2] = 0.0
-            self.vel[2] = min(self.vel[2], 0.0)
-        self.acc = acc
+        self.acc_cmd = acc.copy()
+        yaw_before = self.yaw
         yaw_acc = (rate_cmd - self.yaw_rate) / p.yaw_rate_time_constant_s
         yaw_acc = float(np.clip(yaw_acc, -p.max_yaw_accel_rad_s2, p.max_yaw_accel_rad_s2))
         self.yaw_rate = float(
             np.clip(self.yaw_rate + yaw_acc * dt_s, -p.max_yaw_rate_rad_s, p.max_yaw_rate_rad_s)
         )
         self.yaw = wrap_pi(self.yaw + self.yaw_rate * dt_s)
-        roll, pitch = tilt_from_accel(acc, self.yaw, p.max_tilt_rad) if motors_on else (0.0, 0.0)
-        self.roll_rate = (roll - self.roll) / dt_s
-        self.pitch_rate = (pitch - self.pitch) / dt_s
-        self.roll, self.pitch = roll, pitch
+        if motors_on and not sitting:
+            roll_before, pitch_before = self.roll, self.pitch
+            self._tilt_towards(acc, yaw_before, dt_s)
+            acc[:2] = accel_from_tilt(self.roll, self.pitch, self.yaw, acc[2])[:2]
+        else:
+            # Level on its legs, or falling unpowered (braked as if by drag; attitude not modelled).
+            self.roll = self.pitch = roll_before = pitch_before = 0.0
+        self.vel = self.vel + acc * dt_s
+        self.pos = self.pos + self.vel * dt_s
+        if self.pos[2] > 0.0:
+            self.pos[2] = 0.0
+            self.vel[2] = min(self.vel[2], 0.0)
+        self.acc = acc
+        self.body_rates = body_rates(
+            0.5 * (roll_before + self.roll),  # mid-step angles: the rates are over the whole step
+            0.5 * (pitch_before + self.pitch),
+            (self.roll - roll_before) / dt_s,
+            (self.pitch - pitch_before) / dt_s,
+            self.yaw_rate,
+        )
         self.t_s += dt_s
+
+    def _tilt_towards(self, accel_cmd: np.ndarray, yaw_before: float, dt_s: float) -> None:
+        """Turn the thrust axis towards the tilt that gives ``accel_cmd``: first-order lag, rate limit.
+
+        The axis is kept in the world frame across the yaw step (yawing turns about the thrust axis).
+        """
+        p = self.params
+        want = thrust_axis(*tilt_from_accel(accel_cmd, self.yaw, p.max_tilt_rad), self.yaw)
+        axis = thrust_axis(self.roll, self.pitch, yaw_before)
+        normal = np.cross(axis, want)
+        error = math.atan2(float(np.linalg.norm(normal)), float(axis @ want))
+        tau = p.attitude_time_constant_s
+        turn = error * (1.0 - math.exp(-dt_s / tau)) if tau > 0.0 else error
+        turn = min(turn, p.max_tilt_rate_rad_s * dt_s)
+        if error <= turn or error < 1e-9:
+            axis = want
+        else:  # Rodrigues about the axis normal to both: the shortest way round
+            k = normal / np.linalg.norm(normal)
+            axis = axis * math.cos(turn) + np.cross(k, axis) * math.sin(turn)
+        roll, pitch = tilt_of_axis(axis, self.yaw)
+        self.roll = float(np.clip(roll, -p.max_tilt_rad, p.max_tilt_rad))
+        self.pitch = float(np.clip(pitch, -p.max_tilt_rad, p.max_tilt_rad))
 
     def snapshot(self) -> VehicleSnapshot:
         def t3(v: np.ndarray) -> tuple[float, float, float]:
@@ -226,8 +313,7 @@ class MulticopterModel:
             roll_rad=self.roll,
             pitch_rad=self.pitch,
             yaw_rad=self.yaw,
-            roll_rate_rad_s=self.roll_rate,
-            pitch_rate_rad_s=self.pitch_rate,
             yaw_rate_rad_s=self.yaw_rate,
+            body_rates_rad_s=self.body_rates,
             on_ground=bool(self.on_ground),
         )
