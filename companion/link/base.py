@@ -43,10 +43,13 @@ class Telemetry:
     relative_alt_t_s: float = math.nan
     local_height_m: float = math.nan  # -LOCAL_POSITION_NED.z, from home's z when the vehicle sent it
     local_height_t_s: float = math.nan
+    # a multirotor or helicopter (heartbeat MAV_TYPE): only these fly our body-frame velocity
+    # setpoints in GUIDED/OFFBOARD; "GUIDED" on a plane or rover is not a follow mode for us
+    multirotor: bool = True
 
     @property
     def in_follow_mode(self) -> bool:
-        return FOLLOW_MODES.get(self.autopilot) == self.mode
+        return self.multirotor and FOLLOW_MODES.get(self.autopilot) == self.mode
 
     def height_agl(self, now_s: float) -> float | None:
         """Height above ground from the first fresh source, None when none is.

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from dataclasses import replace
 from typing import Any
 
@@ -17,6 +18,9 @@ from companion.clock import Clock, MonotonicClock
 from companion.link.base import FOLLOW_MODES, AttitudeHistory, AttitudeSample, LinkError, Telemetry
 
 log = logging.getLogger(__name__)
+
+AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
+SYSTEM_POLL_S = 0.1
 
 
 def mavsdk_url(url: str) -> str:
@@ -58,10 +62,12 @@ class MavsdkLink:
         self._offboard_started = False
         self._setpoint_cls: Any = None
         self.setpoints_sent = 0
+        self.vehicle_type: Any = None  # mavsdk.Vehicle of the bound system
+        self._mode_refusals = 0
 
     def start(self) -> None:
         try:
-            from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk
+            from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk, Vehicle
             from mavsdk.plugins.offboard import Offboard, VelocityBodyYawspeed
             from mavsdk.plugins.telemetry import Telemetry as MavsdkTelemetry
         except ImportError as exc:
@@ -74,17 +80,19 @@ class MavsdkLink:
         self._mavsdk = Mavsdk(cfg)
         result = self._mavsdk.add_any_connection(self.url)
         log.info("mavsdk connection %s: %s", self.url, result)
-        system = self._mavsdk.first_autopilot(timeout_s=self.wait_heartbeat_s)
-        if system is None:
-            raise LinkError(f"no vehicle heartbeat on {self.url} within {self.wait_heartbeat_s:.1f} s")
+        system = self._wait_system(Autopilot)
         self._system = system
         if self.forced_autopilot != "auto":
             autopilot = self.forced_autopilot
         else:
             kind = system.autopilot_type()
             autopilot = {Autopilot.PX4: "px4", Autopilot.ARDUPILOT: "ardupilot"}.get(kind, "unknown")
+        self.vehicle_type = system.vehicle_type()
+        multirotor = self.vehicle_type == Vehicle.MULTICOPTER
         now = self.clock.now_s()
-        self._telemetry = Telemetry(heartbeat_t_s=now, autopilot=autopilot, mode="UNKNOWN", armed=False)
+        self._telemetry = Telemetry(
+            heartbeat_t_s=now, autopilot=autopilot, mode="UNKNOWN", armed=False, multirotor=multirotor
+        )
         self._setpoint_cls = VelocityBodyYawspeed
         self._offboard = Offboard(system)
         tel = MavsdkTelemetry(system)
@@ -98,6 +106,49 @@ class MavsdkLink:
         tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
         tel.subscribe_position_velocity_ned(lambda pv, _ud: self._on_position(pv))
         tel.subscribe_position(lambda pos, _ud: self._on_global_position(pos))
+
+    def _wait_system(self, autopilot_enum: Any) -> Any:
+        """The configured vehicle: system ``sysid`` with an ArduPilot or PX4 autopilot at compid 1.
+
+        ``first_autopilot`` takes whichever autopilot MAVSDK discovers first, whatever its system
+        id: another drone on the network would get our setpoints. Every other system is warned
+        about once and released.
+        """
+        supported = (autopilot_enum.PX4, autopilot_enum.ARDUPILOT)
+        warned: set[int] = set()
+        deadline = time.monotonic() + self.wait_heartbeat_s
+        while True:
+            chosen = None
+            for system in self._mavsdk.get_systems():
+                sysid = system.get_system_id()
+                ours = (
+                    sysid == self.sysid
+                    and system.has_autopilot()
+                    and AUTOPILOT_COMPID in system.component_ids()
+                    and system.autopilot_type() in supported
+                )
+                if ours and chosen is None:
+                    chosen = system
+                    continue
+                if sysid not in warned and system.has_autopilot():
+                    warned.add(sysid)
+                    log.warning(
+                        "IGNORING vehicle %d (%s): not our vehicle %d/%d (ArduPilot or PX4). "
+                        "Another vehicle on this link, or mavlink.sysid is wrong?",
+                        sysid,
+                        system.autopilot_type().name,
+                        self.sysid,
+                        AUTOPILOT_COMPID,
+                    )
+                system.destroy()  # each get_systems() hands out new handles: release the others
+            if chosen is not None:
+                return chosen
+            if time.monotonic() >= deadline:
+                raise LinkError(
+                    f"no vehicle heartbeat from system {self.sysid} (autopilot component {AUTOPILOT_COMPID}, "
+                    f"ArduPilot or PX4) on {self.url} within {self.wait_heartbeat_s:.1f} s"
+                )
+            time.sleep(SYSTEM_POLL_S)
 
     def _update(self, **values: Any) -> None:
         with self._lock:
@@ -153,6 +204,18 @@ class MavsdkLink:
 
     def request_follow_mode(self) -> None:
         if self._offboard_started:
+            return
+        tel = self.telemetry()
+        if tel is not None and not tel.multirotor:
+            # offboard.start() is DO_SET_MODE custom 4 on ArduPilot: ACRO on a plane, HOLD on a
+            # rover. in_follow_mode stays False, so the daemon sends no velocity setpoints either.
+            self._mode_refusals += 1
+            log.log(
+                logging.ERROR if self._mode_refusals == 1 else logging.DEBUG,
+                "NOT starting offboard: the vehicle is %s, not a multicopter; no velocity "
+                "setpoints will be flown",
+                getattr(self.vehicle_type, "name", self.vehicle_type),
+            )
             return
         # offboard.start() blocks until the vehicle answers: keep it off the streamer thread
         threading.Thread(target=self._start_offboard, name="mavsdk-offboard", daemon=True).start()

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import math
 import threading
+import time
+import types
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -27,7 +32,42 @@ COMPANION_HEARTBEAT_S = 1.0
 # since the last request is asked for again: the request may have been lost, or the vehicle
 # rebooted and forgot it (rates are not persisted).
 STREAM_SILENT_S = 2.0
+# After this many quick re-requests the wait doubles per request up to STREAM_RETRY_MAX_S: a vehicle
+# without the sensor (no rangefinder: no DISTANCE_SENSOR) accepts the request and never sends it.
+STREAM_FAST_RETRIES = 3
+STREAM_RETRY_MAX_S = 30.0
+# ATTITUDE fast for frame-time alignment, LOCAL_POSITION_NED for velocity, GLOBAL_POSITION_INT for
+# height above home, DISTANCE_SENSOR for height above the ground below (ArduPilot sends it only in
+# SRn_EXTRA3, PX4 only when asked), HOME_POSITION (slow) for home's local z
+DEFAULT_STREAM_RATES_HZ: dict[int, float] = {30: 50.0, 32: 20.0, 33: 10.0, 132: 10.0, 242: 0.2}
 
+# Vehicle types whose GUIDED (ArduCopter custom mode 4) / OFFBOARD flies our body-frame velocity
+# setpoints. Mode 4 is ACRO on ArduPlane and HOLD on Rover, so nothing else gets a mode request.
+MULTIROTOR_TYPES = frozenset(
+    {
+        mavlink.MAV_TYPE_QUADROTOR,
+        mavlink.MAV_TYPE_COAXIAL,
+        mavlink.MAV_TYPE_HELICOPTER,
+        mavlink.MAV_TYPE_HEXAROTOR,
+        mavlink.MAV_TYPE_OCTOROTOR,
+        mavlink.MAV_TYPE_TRICOPTER,
+        mavlink.MAV_TYPE_DODECAROTOR,
+        mavlink.MAV_TYPE_DECAROTOR,
+        mavlink.MAV_TYPE_GENERIC_MULTIROTOR,
+    }
+)
+SUPPORTED_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4})
+OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not remembered
+
+# udpin: besides the bound vehicle, at most this many addresses get what we send (the newest that
+# sent a valid packet for us), and each only while it keeps sending (a GCS beats at 1 Hz).
+UDP_PEERS_MAX = 4
+UDP_PEER_TIMEOUT_S = 30.0
+# a vehicle heartbeat from a new address moves the binding only once the old address is this quiet
+# (a restarted router or bridge sends from a new port)
+VEHICLE_ADDRESS_MOVE_S = 3.0
+
+Address = tuple[str, int]
 Handler = Callable[[Any, "Sender"], None]
 
 
@@ -49,13 +89,185 @@ class Sender:
             getattr(self.mav, method)(*args, **kwargs)
 
 
+def post_message_bounded(conn: Any, msg: Any) -> None:
+    """``mavfile.post_message`` without its stores that grow with what senders choose.
+
+    pymavlink keeps a copy per (sender, NAMED_VALUE_*/DEBUG_VECT name), per (sender, PARAM_VALUE id)
+    and per message type (``UNKNOWN_<id>`` for each of 2^24 ids); the daemon reads none of them. Only
+    a state per sender system stays (at most 256), as ``recv_match`` skips messages of systems
+    without one.
+    """
+    if "_posted" in msg.__dict__:
+        return
+    msg._posted = True
+    msg._timestamp = time.time()
+    conn.timestamp = msg._timestamp
+    src_system = msg.get_srcSystem()
+    if src_system not in conn.sysid_state:
+        conn.sysid_state[src_system] = mavutil.mavfile_state()
+    for hook in conn.message_hooks:
+        hook(conn, msg)
+
+
+class UdpInConnection(mavutil.mavudp):
+    """A ``udpin`` socket that sends to the bound vehicle and a few known peers, not to every sender.
+
+    pymavlink's ``mavudp`` adds every source address that ever sent a datagram (garbage included)
+    to its client set, forever, and sends each packet to all of them under the link lock. Here an
+    address gets our packets only as the vehicle (:meth:`bind_vehicle`) or as one of the
+    ``UDP_PEERS_MAX`` newest peers that sent a valid packet for us, e.g. a GCS on the same port of a
+    mavlink-router. With signing, a validly signed peer is never displaced by an unsigned one (an
+    unsigned sender still hears our signed packets while there is room, so a CLI without the key
+    learns that its commands are refused). Bytes of one sender never complete a packet of another,
+    and each message carries its sender address (:func:`source_address`).
+    """
+
+    def __init__(self, device: str, source_system: int, source_component: int) -> None:
+        super().__init__(device, input=True, source_system=source_system, source_component=source_component)
+        self.vehicle_address: Address | None = None
+        self.vehicle_heard_s = -math.inf  # monotonic time of the vehicle address's last valid packet
+        # address -> (monotonic time of its last valid packet, whether one was validly signed)
+        self._peers: OrderedDict[Address, tuple[float, bool]] = OrderedDict()
+        self._peers_lock = threading.Lock()
+        self._rx_address: Address | None = None  # sender of the datagram read last
+        self._buffer_address: Address | None = None  # sender of the bytes in the parser's buffer
+        self._no_signing_parser = mavlink.MAVLink(None)  # reads what signing refused, to judge it
+
+    # pymavlink's post_message grows without bound: see post_message_bounded
+    post_message = post_message_bounded
+
+    def bind_vehicle(self, address: Address) -> None:
+        with self._peers_lock:
+            self.vehicle_address = address
+            self.vehicle_heard_s = time.monotonic()
+            self._peers.pop(address, None)
+
+    def peers(self) -> list[Address]:
+        """Where a packet goes now: the vehicle, then the fresh peers."""
+        now = time.monotonic()
+        with self._peers_lock:
+            for address in [a for a, (t, _) in self._peers.items() if now - t > UDP_PEER_TIMEOUT_S]:
+                del self._peers[address]
+            out = [] if self.vehicle_address is None else [self.vehicle_address]
+            return out + list(self._peers)
+
+    def recv(self, n: int | None = None) -> bytes:
+        try:
+            data, address = self.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return b""
+            raise
+        self._rx_address = (str(address[0]), int(address[1]))
+        return bytes(data)
+
+    def recv_msg(self) -> Any:
+        self.pre_message()
+        # messages left in the parser from the last datagram first, so each is its sender's
+        msg = self.mav.parse_char(b"") if self.mav.buf_len() > 0 else None
+        if msg is None:
+            data = self.recv()
+            if not data:
+                return None
+            if self._rx_address != self._buffer_address and self.mav.buf_len() > 0:
+                # a partial packet from another sender: this datagram cannot continue it
+                self.mav.buf = bytearray()
+                self.mav.buf_index = 0
+                self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            self._buffer_address = self._rx_address
+            if self.first_byte:
+                self.auto_mavlink_version(data)
+            msg = self.mav.parse_char(data)
+            if msg is None:
+                return None
+        address = self._buffer_address
+        msg._source_address = address
+        if address is not None:
+            if msg.get_type() != "BAD_DATA":
+                self._heard(address, msg, bool(msg.get_signed()))
+            elif msg.reason == "Invalid signature":  # a well-formed frame (CRC passed), not garbage
+                refused = self._decode_refused(msg)
+                if refused is not None and address != self.vehicle_address:
+                    self._heard(address, refused, False)
+        self.post_message(msg)
+        return msg
+
+    def _decode_refused(self, bad: Any) -> Any:
+        try:
+            return self._no_signing_parser.decode(bytearray(bad.data))
+        except Exception:  # anything pymavlink cannot read is no peer
+            return None
+
+    def _heard(self, address: Address, msg: Any, signed: bool) -> None:
+        now = time.monotonic()
+        with self._peers_lock:
+            if address == self.vehicle_address:
+                self.vehicle_heard_s = now
+                return
+            if not self._is_peer_packet(msg):
+                return
+            signed = signed or self._peers.get(address, (0.0, False))[1]
+            self._peers[address] = (now, signed)
+            self._peers.move_to_end(address)
+            if len(self._peers) <= UDP_PEERS_MAX:
+                return
+            # full: the oldest unsigned peer goes (the newcomer itself if all others are signed)
+            unsigned = [a for a, (_, s) in self._peers.items() if not s]
+            del self._peers[unsigned[0] if unsigned else next(iter(self._peers))]
+
+    def _is_peer_packet(self, msg: Any) -> bool:
+        """A packet that makes its sender a peer: one addressed to our system, or a GCS heartbeat
+        (a GCS that talks to our camera component). Garbage, other vehicles' chatter and the
+        vehicle's own broadcasts do not: the vehicle is reached through :meth:`bind_vehicle`."""
+        if getattr(msg, "target_system", None) == self.source_system:
+            return True
+        return bool(msg.get_type() == "HEARTBEAT" and msg.type == mavlink.MAV_TYPE_GCS)
+
+    def write(self, buf: bytes) -> None:
+        for address in self.peers():
+            with contextlib.suppress(OSError):  # a peer that went away must not stop the others
+                self.port.sendto(buf, address)
+
+
+def source_address(msg: Any) -> Address | None:
+    """The UDP address a message came from (``UdpInConnection`` only), else None."""
+    address: Address | None = msg.__dict__.get("_source_address")
+    return address
+
+
 def open_connection(url: str, baud: int, sysid: int, compid: int) -> Any:
     try:
-        return mavutil.mavlink_connection(
+        if url.startswith(("udpin:", "udp:")):  # pymavlink's "udp:" listens too
+            return UdpInConnection(url.partition(":")[2], sysid, compid)
+        conn = mavutil.mavlink_connection(
             url, baud=baud, source_system=sysid, source_component=compid, autoreconnect=url.startswith("tcp")
         )
     except Exception as exc:
         raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from exc
+    conn.post_message = types.MethodType(post_message_bounded, conn)
+    return conn
+
+
+def vehicle_like(hb: Any) -> bool:
+    """pymavlink's ``probably_vehicle_heartbeat``: not a GCS, gimbal, ADS-B or onboard computer."""
+    if hb.get_srcComponent() == mavlink.MAV_COMP_ID_GIMBAL:
+        return False
+    if hb.type in (
+        mavlink.MAV_TYPE_GCS,
+        mavlink.MAV_TYPE_GIMBAL,
+        mavlink.MAV_TYPE_ADSB,
+        mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+    ):
+        return False
+    return bool(hb.autopilot != mavlink.MAV_AUTOPILOT_INVALID)
+
+
+def stream_retry_wait_s(hz: float, retries: int) -> float:
+    """Silence before the next request of a stream asked for ``retries`` times since last seen."""
+    base = max(STREAM_SILENT_S, 3.0 / hz)
+    if retries < STREAM_FAST_RETRIES:
+        return base
+    return min(STREAM_RETRY_MAX_S, base * 2.0 ** (retries - STREAM_FAST_RETRIES + 1))
 
 
 def decode_autopilot(hb: Any) -> str:
@@ -104,11 +316,7 @@ class PymavlinkLink:
         self._threads: list[threading.Thread] = []
         self.sender: Sender | None = None
         self.setpoints_sent = 0
-        # ATTITUDE fast for frame-time alignment, LOCAL_POSITION_NED for velocity, GLOBAL_POSITION_INT
-        # for height above home, HOME_POSITION (slow) for home's local z
-        self.stream_rates_hz = (
-            stream_rates_hz if stream_rates_hz is not None else {30: 50.0, 32: 20.0, 33: 10.0, 242: 0.2}
-        )
+        self.stream_rates_hz = dict(DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz)
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
         self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
         self._offset_outliers = 0
@@ -118,6 +326,10 @@ class PymavlinkLink:
         self._stream_asked_s: dict[int, float] = {}
         self._stream_retries: dict[int, int] = {}
         self._vehicle_rebooted = False  # set by vehicle_time_s: re-request every stream
+        self.vehicle_type: int | None = None  # MAV_TYPE from the vehicle's heartbeat
+        self._other_heartbeats: set[tuple[int, int]] = set()  # senders already warned about
+        self._foreign_addresses: set[Address] = set()  # vehicle ids from a wrong address, warned
+        self._mode_refusals = 0
 
     # -- setup -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -157,12 +369,52 @@ class PymavlinkLink:
                 continue
             if self.tlog is not None:
                 self.tlog.write(msg)
-            if self._conn.probably_vehicle_heartbeat(msg):
+            if self.is_our_vehicle(msg):
                 self.target_system = msg.get_srcSystem()
                 self.target_component = msg.get_srcComponent()
+                address = source_address(msg)
+                if isinstance(self._conn, UdpInConnection) and address is not None:
+                    self._conn.bind_vehicle(address)  # from now on we send only there (+ peers)
                 self._on_heartbeat(msg)
                 return
-        raise LinkError(f"no vehicle heartbeat on {self.url} within {self.wait_heartbeat_s:.1f} s")
+            self._warn_other_heartbeat(msg)
+        raise LinkError(
+            f"no vehicle heartbeat from system {self.sysid} (autopilot component "
+            f"{mavlink.MAV_COMP_ID_AUTOPILOT1}, ArduPilot or PX4) on {self.url} within "
+            f"{self.wait_heartbeat_s:.1f} s"
+        )
+
+    def is_our_vehicle(self, hb: Any) -> bool:
+        """The autopilot of the configured system: mavlink.sysid is the vehicle's (docs/deployment.md).
+
+        Any other vehicle-like heartbeat (another drone on the network, a second flight stack, a
+        simulator) must not become the target of our setpoints.
+        """
+        return bool(
+            hb.get_srcSystem() == self.sysid
+            and hb.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+            and hb.autopilot in SUPPORTED_AUTOPILOTS
+            and vehicle_like(hb)
+        )
+
+    def _warn_other_heartbeat(self, hb: Any) -> None:
+        """Once per sender, loudly: a vehicle-like heartbeat that is not our vehicle."""
+        key = (hb.get_srcSystem(), hb.get_srcComponent())
+        if key in self._other_heartbeats or not vehicle_like(hb):
+            return
+        if len(self._other_heartbeats) >= OTHER_HEARTBEATS_LOGGED_MAX:
+            return
+        self._other_heartbeats.add(key)
+        log.warning(
+            "IGNORING vehicle heartbeat from %d/%d (type %d, autopilot %d): not our vehicle "
+            "%d/%d (ArduPilot or PX4). Another vehicle on this link, or mavlink.sysid is wrong?",
+            key[0],
+            key[1],
+            hb.type,
+            hb.autopilot,
+            self.sysid,
+            mavlink.MAV_COMP_ID_AUTOPILOT1,
+        )
 
     def _request_streams(self) -> None:
         now = self.clock.now_s()
@@ -193,7 +445,9 @@ class PymavlinkLink:
         """Re-request every stream after a reboot, and any requested stream that went silent.
 
         No COMMAND_ACK is awaited: it names no message id, and an accepted request proves nothing
-        once the vehicle reboots; the stream itself arriving is what counts.
+        once the vehicle reboots; the stream itself arriving is what counts. After
+        ``STREAM_FAST_RETRIES`` the wait doubles (to ``STREAM_RETRY_MAX_S``): a vehicle without the
+        sensor (DISTANCE_SENSOR without a rangefinder) accepts every request and never sends it.
         """
         if self._vehicle_rebooted:
             self._vehicle_rebooted = False
@@ -203,19 +457,28 @@ class PymavlinkLink:
         for msg_id, hz in self.stream_rates_hz.items():
             silent_s = now - self._stream_seen_s[msg_id]
             since_asked_s = now - self._stream_asked_s[msg_id]
-            if min(silent_s, since_asked_s) < max(STREAM_SILENT_S, 3.0 / hz):
+            if min(silent_s, since_asked_s) < stream_retry_wait_s(hz, self._stream_retries[msg_id]):
                 continue
             retries = self._stream_retries[msg_id] = self._stream_retries[msg_id] + 1
+            name = mavlink.mavlink_map[msg_id].msgname
             # warn once per outage; a message the vehicle cannot send yet (HOME_POSITION before a
-            # home is set) must not flood the log
+            # home is set) or at all (no rangefinder) must not flood the log
             log.log(
                 logging.WARNING if retries == 1 else logging.DEBUG,
                 "no %s from the vehicle for %.1f s: requesting it again at %g Hz (try %d)",
-                mavlink.mavlink_map[msg_id].msgname,
+                name,
                 silent_s,
                 hz,
                 retries,
             )
+            if retries == STREAM_FAST_RETRIES:
+                log.info(
+                    "still no %s after %d requests: asking less often (at most every %.0f s); a "
+                    "vehicle without that sensor never sends it",
+                    name,
+                    retries,
+                    STREAM_RETRY_MAX_S,
+                )
             self._request_stream(msg_id, hz, now)
 
     def _on_stream_message(self, msg_id: int, now: float) -> None:
@@ -227,6 +490,40 @@ class PymavlinkLink:
             )
             self._stream_retries[msg_id] = 0
         self._stream_seen_s[msg_id] = now
+
+    def _from_vehicle_address(self, msg: Any) -> bool:
+        """udpin: the vehicle's ids from another address are not the vehicle, unless the vehicle
+        moved (its heartbeat from a new address while the old one is quiet: a restarted router)."""
+        conn = self._conn
+        address = source_address(msg)
+        if not isinstance(conn, UdpInConnection) or address is None or conn.vehicle_address is None:
+            return True
+        if address == conn.vehicle_address:
+            return True
+        quiet_s = time.monotonic() - conn.vehicle_heard_s
+        if msg.get_type() == "HEARTBEAT" and self.is_our_vehicle(msg) and quiet_s > VEHICLE_ADDRESS_MOVE_S:
+            log.warning(
+                "vehicle %d/%d now at %s:%d (%s:%d quiet for %.1f s): sending there",
+                self.target_system,
+                self.target_component,
+                *address,
+                *conn.vehicle_address,
+                quiet_s,
+            )
+            conn.bind_vehicle(address)
+            return True
+        seen = self._foreign_addresses
+        if address not in seen and len(seen) < OTHER_HEARTBEATS_LOGGED_MAX:
+            seen.add(address)
+            log.warning(
+                "IGNORING %s claiming to be vehicle %d/%d from %s:%d: the vehicle is at %s:%d",
+                msg.get_type(),
+                self.target_system,
+                self.target_component,
+                *address,
+                *conn.vehicle_address,
+            )
+        return False
 
     def vehicle_time_s(self, time_boot_ms: int, now_s: float) -> float:
         """Our clock at the vehicle's ``time_boot_ms``: receive time minus the smallest delay seen.
@@ -262,6 +559,8 @@ class PymavlinkLink:
                 )
             except OSError as exc:
                 log.warning("heartbeat send failed: %s", exc)
+            except Exception:  # the vehicle must keep hearing us: never let this thread die
+                log.exception("heartbeat send failed")
             self._stop.wait(COMPANION_HEARTBEAT_S / getattr(self.clock, "speed", 1.0))
 
     def _rx_loop(self) -> None:
@@ -286,9 +585,14 @@ class PymavlinkLink:
 
     def _dispatch(self, msg: Any) -> None:
         kind = msg.get_type()
-        from_vehicle = msg.get_srcSystem() == self.target_system and (
-            msg.get_srcComponent() == self.target_component
+        from_vehicle = (
+            msg.get_srcSystem() == self.target_system
+            and msg.get_srcComponent() == self.target_component
+            and self._from_vehicle_address(msg)
         )
+        ids = (msg.get_srcSystem(), msg.get_srcComponent())
+        if not from_vehicle and kind == "HEARTBEAT" and ids != (self.target_system, self.target_component):
+            self._warn_other_heartbeat(msg)
         if from_vehicle:
             if msg.get_msgId() in self._stream_seen_s:
                 self._on_stream_message(msg.get_msgId(), self.clock.now_s())
@@ -314,12 +618,21 @@ class PymavlinkLink:
         now = self.clock.now_s()
         mode = mavutil.mode_string_v10(hb)
         armed = bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.vehicle_type = hb.type
+        multirotor = hb.type in MULTIROTOR_TYPES
         with self._state_lock:
             if self._telemetry is None:
-                self._telemetry = Telemetry(heartbeat_t_s=now, autopilot=autopilot, mode=mode, armed=armed)
+                self._telemetry = Telemetry(
+                    heartbeat_t_s=now, autopilot=autopilot, mode=mode, armed=armed, multirotor=multirotor
+                )
             else:
                 self._telemetry = replace(
-                    self._telemetry, heartbeat_t_s=now, autopilot=autopilot, mode=mode, armed=armed
+                    self._telemetry,
+                    heartbeat_t_s=now,
+                    autopilot=autopilot,
+                    mode=mode,
+                    armed=armed,
+                    multirotor=multirotor,
                 )
 
     def _update(self, **values: Any) -> None:
@@ -360,11 +673,12 @@ class PymavlinkLink:
             tel = self._telemetry
             if tel is None:
                 return
-            if d > 0 and msg.min_distance <= d <= msg.max_distance:
+            tilt_known = math.isfinite(tel.roll_rad) and math.isfinite(tel.pitch_rad)
+            if d > 0 and msg.min_distance <= d <= msg.max_distance and tilt_known:
                 # the slant range along the tilted body z axis, made vertical
                 height = d / 100.0 * math.cos(tel.roll_rad) * math.cos(tel.pitch_rad)
             else:
-                height = math.nan  # out of range: the next source is used, not the last reading
+                height = math.nan  # out of range (or a garbage tilt): the next source is used
             self._telemetry = replace(tel, rangefinder_height_m=height, rangefinder_t_s=now)
 
     def telemetry(self) -> Telemetry | None:
@@ -405,6 +719,21 @@ class PymavlinkLink:
         tel = self.telemetry()
         autopilot = tel.autopilot if tel else self.forced_autopilot
         assert self.sender is not None
+        if self.vehicle_type not in MULTIROTOR_TYPES:
+            # custom mode 4 is ACRO on ArduPlane and HOLD on Rover; PX4 OFFBOARD velocity setpoints
+            # are multicopter ones. Telemetry.in_follow_mode is False too, so the daemon never
+            # starts following: it sends no velocity setpoints to this vehicle (PX4: only its zero
+            # pre-stream), and gives up after its mode-request limit.
+            self._mode_refusals += 1
+            log.log(
+                logging.ERROR if self._mode_refusals == 1 else logging.DEBUG,
+                "NOT requesting a follow mode: vehicle %d/%d is MAV_TYPE %s, not a multirotor or "
+                "helicopter; no velocity setpoints will be flown",
+                self.target_system,
+                self.target_component,
+                self.vehicle_type,
+            )
+            return
         # custom mode flag, then PX4 main mode OFFBOARD (6) or ArduCopter GUIDED (4)
         params = (1.0, 6.0, 0.0) if autopilot == "px4" else (1.0, 4.0, 0.0)
         self.sender.send(

@@ -5,7 +5,9 @@
 * :func:`load_signing_key`: the 32-byte secret from a file that must be a regular file of mode 0600
   owned by us (raw 32 bytes or 64 hex digits).
 * :class:`SigningSetup`: applies the key to a pymavlink connection (receive side: unsigned and badly
-  signed messages are refused by the parser) and to every encoder that sends on it.
+  signed messages are refused by the parser) and to every encoder that sends on it. All of them
+  share one timestamp (the newest of the wall clock, what we sent and what we accepted) and one
+  record of the accepted streams, so a packet accepted on one connection is a replay on another.
 * :class:`CommandPolicy`: the per-command check the camera component runs before acting.
 
 Nothing here takes a file name or a program from the link: the key path comes from the config only.
@@ -13,10 +15,12 @@ Nothing here takes a file name or a program from the link: the key path comes fr
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
 import stat
+import threading
 import time
 import types
 from collections.abc import Iterable
@@ -213,6 +217,55 @@ def signing_timestamp_now() -> int:
     return int(max(time.time() - SIGNING_EPOCH_S, 0.0) * 100_000)
 
 
+class SigningClock:
+    """The signing state one :class:`SigningSetup` shares between its connections and encoders.
+
+    MAVLink signing: a system's timestamp never goes backwards and follows the newest one it has
+    seen. Ours is the newest of the wall clock, every timestamp we sent and every timestamp we
+    accepted: a companion without RTC/NTP whose clock lags the autopilot's by more than a minute
+    would otherwise send "new streams from long ago" that the autopilot drops, for good.
+    """
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.newest = 0
+        # (link id, system, component) -> last accepted timestamp, for every connection
+        self.streams: dict[tuple[int, int, int], int] = {}
+
+    def now(self) -> int:
+        return max(self.newest, signing_timestamp_now())
+
+    def advance(self, timestamp: int) -> None:
+        if timestamp > self.newest:
+            self.newest = int(timestamp)
+
+
+class SharedSigning:
+    """A drop-in for pymavlink's ``MAVLinkSigning`` whose ``timestamp`` is the shared clock's."""
+
+    def __init__(self, clock: SigningClock, key: bytes, link_id: int, allow_unsigned: Any) -> None:
+        self.clock = clock
+        self.secret_key: bytes | None = key
+        self.link_id = link_id
+        self.sign_outgoing = True
+        self.allow_unsigned_callback = allow_unsigned
+        self.stream_timestamps = clock.streams
+        self.sig_count = 0
+        self.badsig_count = 0
+        self.goodsig_count = 0
+        self.unsigned_count = 0
+        self.reject_count = 0
+
+    @property
+    def timestamp(self) -> int:
+        # pymavlink signs with this, then stores it + 1: each packet of a stream is newer
+        return self.clock.now()
+
+    @timestamp.setter
+    def timestamp(self, value: int) -> None:
+        self.clock.advance(value)
+
+
 def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
     """MAVLink 2 signature check where only a *valid* signature advances a stream's timestamp.
 
@@ -226,13 +279,16 @@ def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component
     if hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
         return False
     stream = (link_id, src_system, src_component)
-    last = s.stream_timestamps.get(stream)
-    if last is not None and timestamp <= last:
-        return False  # a replay (or reordering) of this stream
-    if last is None and timestamp + NEW_STREAM_MAX_AGE < s.timestamp:
-        return False  # a "new" stream from long ago: a recorded session played back
-    s.stream_timestamps[stream] = timestamp
-    s.timestamp = max(s.timestamp, timestamp)
+    clock = getattr(s, "clock", None)
+    # the streams are shared by the receive threads of every connection: check and set at once
+    with clock.lock if isinstance(clock, SigningClock) else contextlib.nullcontext():
+        last = s.stream_timestamps.get(stream)
+        if last is not None and timestamp <= last:
+            return False  # a replay (or reordering) of this stream
+        if last is None and timestamp + NEW_STREAM_MAX_AGE < s.timestamp:
+            return False  # a "new" stream from long ago: a recorded session played back
+        s.stream_timestamps[stream] = timestamp
+        s.timestamp = max(s.timestamp, timestamp)
     return True
 
 
@@ -244,6 +300,7 @@ class SigningSetup:
     unsigned_vehicle_telemetry: bool = False
     _next_link_id: int = field(default=1, repr=False)
     refused: int = field(default=0, repr=False)
+    clock: SigningClock = field(default_factory=SigningClock, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if len(self.key) != SIGNING_KEY_BYTES:
@@ -265,23 +322,12 @@ class SigningSetup:
 
     def apply_to_connection(self, conn: Any) -> None:
         """A ``mavutil`` connection: verify what it receives, sign what its own encoder sends."""
-        conn.setup_signing(
-            self.key,
-            sign_outgoing=True,
-            allow_unsigned_callback=self.allow_unsigned,
-            initial_timestamp=signing_timestamp_now(),
-            link_id=self._link_id(),
-        )
-        conn.mav.check_signature = types.MethodType(_check_signature, conn.mav)
+        self.apply_to_encoder(conn.mav)
 
     def apply_to_encoder(self, mav: Any) -> None:
-        """A bare ``MAVLink`` encoder (e.g. ``companion.link.pymavlink_link.Sender.mav``): sign its output."""
-        s = mav.signing
-        s.secret_key = self.key
-        s.sign_outgoing = True
-        s.allow_unsigned_callback = self.allow_unsigned
-        s.link_id = self._link_id()
-        s.timestamp = signing_timestamp_now()
+        """A ``MAVLink`` encoder/parser (e.g. ``companion.link.pymavlink_link.Sender.mav``): sign its
+        output, verify its input; its timestamp and accepted streams are this setup's shared ones."""
+        mav.signing = SharedSigning(self.clock, self.key, self._link_id(), self.allow_unsigned)
         mav.check_signature = types.MethodType(_check_signature, mav)
 
 
