@@ -3,7 +3,8 @@
 Threads: capture (one-slot mailbox), this main loop, the streamer (which is also the watchdog for the
 vehicle link and for stale setpoints), the link's receive thread and the operator endpoint. Every way
 out of commanding -- target loss, link loss, pilot mode change, a signal, an error -- ends in explicit
-zero-velocity setpoints.
+zero-velocity setpoints (none to a vehicle that disarmed while engaging). A target is selected only
+on an armed vehicle, and a selection the vehicle does not follow within ``engage_limit_s`` expires.
 """
 
 from __future__ import annotations
@@ -32,7 +33,15 @@ from companion.clock import Clock
 from companion.frames import Frame, Mailbox
 from companion.link.base import Link, Telemetry
 from companion.logs import JsonlLog, VideoLog, annotate, draw_grid
-from companion.operator import ACCEPTED, FAILED, TEMPORARILY_REJECTED, Action, ActionKind, NormBox
+from companion.operator import (
+    ACCEPTED,
+    DENIED,
+    FAILED,
+    TEMPORARILY_REJECTED,
+    Action,
+    ActionKind,
+    NormBox,
+)
 from companion.security.vision import Pose, VisionGuard
 from companion.trackers import FrameTracker, result_is_sane
 from control.types import AttitudeSample, FollowState, Setpoint, TargetObservation, VehicleState
@@ -43,7 +52,7 @@ log = logging.getLogger(__name__)
 
 class DaemonState(enum.StrEnum):
     IDLE = "idle"  # no target selected; nothing commanded
-    ENGAGING = "engaging"  # target selected; waiting for GUIDED/OFFBOARD (PX4: pre-streaming zeros)
+    ENGAGING = "engaging"  # selected; waiting (at most engage_limit_s) for GUIDED/OFFBOARD (PX4: zeros)
     FOLLOWING = "following"  # in the follow mode, streaming the control setpoints
     PILOT = "pilot"  # the pilot left the follow mode: we stopped commanding until a new selection
     LINK_LOST = "link_lost"  # vehicle heartbeat lost: we stopped commanding until a new selection
@@ -76,9 +85,26 @@ class StreamerConfig:
     request_mode: bool = True
     mode_retry_s: float = 1.5  # > the 1 s heartbeat period, so a granted switch shows before a retry
     max_mode_requests: int = 3  # then give up (refused, or the pilot keeps switching away)
+    # ENGAGING lasts at most this long, then the selection expires (0: the PX4 pre-stream and every
+    # mode request's retry period, plus ENGAGE_MARGIN_S). Without a bound a selection the vehicle
+    # never followed stays armed for whenever the vehicle next enters GUIDED/OFFBOARD.
+    engage_timeout_s: float = 0.0
+    # a selection on a vehicle below this height (the follow law's floor) is refused: below it the
+    # law climbs, so a selection on an armed vehicle on the ground would be an autonomous take-off
+    min_select_height_m: float = 0.0
     max_horizontal_m_s: float = 10.0
     max_vertical_m_s: float = 2.0
     max_yaw_rate_rad_s: float = math.radians(60.0)
+
+    @property
+    def engage_limit_s(self) -> float:
+        if self.engage_timeout_s > 0:
+            return self.engage_timeout_s
+        return self.px4_prestream_s + self.max_mode_requests * self.mode_retry_s + ENGAGE_MARGIN_S
+
+
+ENGAGE_MARGIN_S = 2.0  # > one heartbeat period: the last request's grant has time to show
+STATE_CHANGES_KEPT = 1000  # the newest state changes kept for status and summaries (bounded memory)
 
 
 @dataclass
@@ -135,7 +161,9 @@ class _Shared:
     selection_gen: int = 0  # bumped by an operator STOP: a selection popped before it is void
     setpoint: Setpoint | None = None
     setpoint_made_s: float = -math.inf
-    engaged_s: float = math.inf  # when the current selection was made (for the PX4 pre-stream)
+    engaged_s: float = math.inf  # when the current selection was made (PX4 pre-stream, expiry)
+    engage_mode: str = ""  # the vehicle's mode when the selection was made (pilot take-over check)
+    commanding_ended_s: float = -math.inf  # when we last left ENGAGING/FOLLOWING (shutdown burst)
     last_mode_request_s: float = -math.inf
     mode_requests: int = 0
     burst_until_s: float = -math.inf
@@ -146,7 +174,7 @@ class _Shared:
     follow_state: str = ""
     frame_size: tuple[int, int] = (0, 0)
     diagnostics: dict[str, float] = field(default_factory=dict)
-    state_changes: list[tuple[float, str]] = field(default_factory=list)
+    state_changes: deque[tuple[float, str]] = field(default_factory=lambda: deque(maxlen=STATE_CHANGES_KEPT))
 
 
 class Daemon:
@@ -205,7 +233,42 @@ class Daemon:
 
     # -- operator actions (any thread) ------------------------------------------------------------
     def apply_action(self, action: Action) -> tuple[int, str]:
-        """Carry out an accepted operator action; returns the final ACK result and a status text."""
+        """Carry out an accepted operator action; returns the final ACK result and a status text.
+
+        Never raises: a failed action is answered FAILED (a GCS waiting for the ACK would otherwise
+        retransmit, then report a timeout instead of the failure)."""
+        try:
+            return self._apply_action(action)
+        except Exception as exc:
+            log.exception("operator action %s failed", action.kind.value)
+            return FAILED, f"{action.kind.value} failed: {type(exc).__name__}"
+
+    def _selection_refusal(self, now_s: float) -> tuple[int, str] | None:
+        """Why a target selection must not start now (ACK result and reason), or None.
+
+        Disarmed is DENIED, not TEMPORARILY_REJECTED: waiting does not fix it, and a GCS that
+        retries a temporary rejection would have its old selection accepted the moment the pilot
+        arms, turning arming into an autonomous take-off. The pilot arms and flies, then selects."""
+        tel = self.link.telemetry()
+        if tel is None or now_s - tel.heartbeat_t_s > self.cfg.heartbeat_timeout_s:
+            return TEMPORARILY_REJECTED, "no vehicle heartbeat"
+        if not tel.armed:
+            return DENIED, "vehicle disarmed: arm and fly first"
+        floor = self.cfg.min_select_height_m
+        if floor > 0.0:
+            height = tel.height_agl(now_s)
+            if height is None:
+                return TEMPORARILY_REJECTED, "height above ground unknown"
+            if height < floor:
+                return DENIED, f"vehicle at {height:.1f} m, below the {floor:g} m floor: take off first"
+        return None
+
+    def _apply_action(self, action: Action) -> tuple[int, str]:
+        if action.kind == ActionKind.SELECT and action.box is not None:
+            refusal = self._selection_refusal(self.clock.now_s())
+            if refusal is not None:
+                log.warning("target selection refused: %s", refusal[1])
+                return refusal[0], f"select refused: {refusal[1]}"
         with self._lock:
             if action.kind == ActionKind.SELECT and action.box is not None:
                 if self._stop_requested:
@@ -294,9 +357,13 @@ class Daemon:
             self._s.state = state
             self._s.state_changes.append((self.clock.now_s(), f"{state.value}: {why}"))
 
-    def _stop_commanding_locked(self, state: DaemonState, why: str) -> None:
+    def _stop_commanding_locked(self, state: DaemonState, why: str, *, burst: bool = True) -> None:
+        """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints."""
+        now = self.clock.now_s()
         if self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
-            self._s.burst_until_s = self.clock.now_s() + self.cfg.stop_burst_s
+            if burst:
+                self._s.burst_until_s = now + self.cfg.stop_burst_s
+            self._s.commanding_ended_s = now
         self._s.engaged_s = math.inf
         self._set_state_locked(state, why)
 
@@ -376,10 +443,18 @@ class Daemon:
         if pending is None and not self._tracking and self.auto_select is not None:
             box = self.auto_select(frame)
             if box is not None:
+                refusal = self._selection_refusal(self.clock.now_s())
+                if refusal is not None and refusal[0] == TEMPORARILY_REJECTED:
+                    return  # the simulator's selection waits for the vehicle's heartbeat and height
                 h, w = frame.image_rgb.shape[:2]
                 pending = (NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h), 2)
                 self.auto_select = None
         if pending is None:
+            return
+        # the vehicle may have disarmed since the ACK (or this is the simulator's auto-selection)
+        refusal = self._selection_refusal(self.clock.now_s())
+        if refusal is not None:
+            log.warning("target selection dropped: %s", refusal[1])
             return
         norm, mode = pending
         h, w = frame.image_rgb.shape[:2]
@@ -395,6 +470,7 @@ class Daemon:
         self.controller.reset()
         self.controller.operator_confirm()  # the operator's box is the target: acquire on the first frame
         score = self.tracker.selection_score
+        tel = self.link.telemetry()  # (the link's lock is never taken under ours)
         with self._lock:
             if self._s.selection_gen != generation or self._stop_requested:
                 # the operator's STOP (already acknowledged) or a shutdown came during initialize()
@@ -405,6 +481,7 @@ class Daemon:
             self._s.tracking_mode = mode
             self._s.last_box = box
             self._s.engaged_s = self.clock.now_s()
+            self._s.engage_mode = tel.mode if tel is not None else ""
             self._s.last_mode_request_s = -math.inf
             self._s.mode_requests = 0
             scored = "" if score is None else f" (selection score {score:.2f})"
@@ -625,12 +702,29 @@ class Daemon:
             return self._current_setpoint_locked(now_s), False
         if s.state != DaemonState.ENGAGING:
             return None, False
-        if tel.in_follow_mode and tel.armed:
+        if not tel.armed:
+            # never wait through a disarm: the next arming would become a mode switch and a take-off
+            # (and no zeros to a disarmed vehicle: PX4 takes a stream as leave to arm in OFFBOARD)
+            self._stop_commanding_locked(
+                DaemonState.IDLE, f"vehicle disarmed ({tel.mode}): selection dropped", burst=False
+            )
+            return None, False
+        if tel.in_follow_mode:
             self._set_state_locked(DaemonState.FOLLOWING, f"vehicle in {tel.mode}")
             return self._current_setpoint_locked(now_s), False
-        want_request = (
-            self.cfg.request_mode and tel.armed and now_s - s.last_mode_request_s >= self.cfg.mode_retry_s
-        )
+        if s.engage_mode and tel.mode != s.engage_mode:
+            # not the mode we found, not the one we asked for: the pilot chose another; do not retry
+            self._stop_commanding_locked(
+                DaemonState.PILOT, f"pilot switched {s.engage_mode} -> {tel.mode} while engaging"
+            )
+            return None, False
+        if now_s - s.engaged_s >= self.cfg.engage_limit_s:
+            self._stop_commanding_locked(
+                DaemonState.IDLE,
+                f"selection expired: vehicle still in {tel.mode} after {now_s - s.engaged_s:.1f} s",
+            )
+            return None, False
+        want_request = self.cfg.request_mode and now_s - s.last_mode_request_s >= self.cfg.mode_retry_s
         if want_request and s.mode_requests >= self.cfg.max_mode_requests:
             # never fight the pilot or a refusing autopilot: stop and wait for a new selection
             self._stop_commanding_locked(
@@ -671,11 +765,15 @@ class Daemon:
     def _shutdown(self) -> None:
         with self._lock:
             was_commanding = self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING)
+            # a stop burst cut short by the shutdown, or a setpoint of ours the vehicle may still fly
+            recent_s = max(self.cfg.setpoint_timeout_s, self.cfg.stop_burst_s)
+            was_commanding |= self.clock.now_s() - self._s.commanding_ended_s <= recent_s
             self._stop_requested = True
             self._set_state_locked(DaemonState.STOPPED, "shutdown")
         self._streamer_done.wait(timeout=2.0)
-        tel = self.link.telemetry()
-        if was_commanding or (tel is not None and tel.in_follow_mode):
+        # Only our own commanding ends in zeros: a vehicle in GUIDED/OFFBOARD that we were not
+        # commanding may be flying a GCS's target, which a restart must not override.
+        if was_commanding:
             # A fixed count at the stream rate, not "until the time is up": a starved process
             # (or a simulated clock run ahead) must still send the whole burst.
             period_s = 1.0 / self.cfg.rate_hz

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import enum
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 # MAVLink ids used here (common.xml)
@@ -73,6 +75,7 @@ class CommandIn:
     source_system: int = 255
     source_component: int = 190
     target_component: int = 0
+    confirmation: int = 0  # COMMAND_LONG's retransmission counter (COMMAND_INT has none: 0)
 
 
 @dataclass(frozen=True)
@@ -165,3 +168,71 @@ def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | 
             return UNSUPPORTED, None
         return ACCEPTED, Action(ActionKind.SNAPSHOT)
     return UNSUPPORTED, None
+
+
+# Commands with an effect a retransmission must not repeat. Requests for information are left out:
+# their reply is lost with the ACK as often as not, so answering a repeat again is what the GCS needs.
+REPEAT_SENSITIVE = (
+    MAV_CMD_CAMERA_TRACK_POINT,
+    MAV_CMD_CAMERA_TRACK_RECTANGLE,
+    MAV_CMD_CAMERA_STOP_TRACKING,
+    MAV_CMD_IMAGE_START_CAPTURE,
+)
+
+
+class RecentCommands:
+    """Results of recently answered commands, so a retransmission is re-ACKed, not executed again.
+
+    MAVLink command protocol: a sender that misses the ACK sends the same command again with
+    ``confirmation`` incremented; the receiver answers it with the result it already gave. Without
+    this a lost ACK re-selects the target (tracker and controller reset) and a late copy re-engages
+    after the pilot took over. Keyed on sender (system, component), command and params; a
+    ``confirmation`` 0 command is always new (the operator clicked again). An entry lasts ``ttl_s``
+    after the last copy seen. Thread-safe: the vehicle link and the operator endpoint call it from
+    their own receive threads.
+    """
+
+    def __init__(self, ttl_s: float = 5.0, max_entries: int = 64) -> None:
+        self.ttl_s = ttl_s
+        self.max_entries = max_entries  # a flood of distinct commands must not grow memory
+        self._results: OrderedDict[tuple[object, ...], tuple[float, int]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _key(cmd: CommandIn) -> tuple[object, ...]:
+        # NaN never equals itself: map it to None so a NaN "unset" param still matches its repeat
+        params = tuple(None if math.isnan(p) else p for p in cmd.params)
+        return (cmd.source_system, cmd.source_component, cmd.command, params)
+
+    def repeat_result(self, cmd: CommandIn, now_s: float) -> int | None:
+        """The result already sent if ``cmd`` is a retransmission of a recent command, else None."""
+        if cmd.confirmation <= 0 or cmd.command not in REPEAT_SENSITIVE:
+            return None
+        with self._lock:
+            self._expire_locked(now_s)
+            key = self._key(cmd)
+            entry = self._results.pop(key, None)
+            if entry is None:
+                return None
+            # each copy keeps the entry alive: a late copy counts from the last one seen
+            self._results[key] = (now_s, entry[1])
+        return entry[1]
+
+    def remember(self, cmd: CommandIn, result: int, now_s: float) -> None:
+        """Record the result sent for ``cmd`` (the ACK its retransmissions will get)."""
+        if cmd.command not in REPEAT_SENSITIVE:
+            return
+        with self._lock:
+            self._expire_locked(now_s)
+            key = self._key(cmd)
+            self._results.pop(key, None)
+            self._results[key] = (now_s, result)
+            while len(self._results) > self.max_entries:
+                self._results.popitem(last=False)
+
+    def _expire_locked(self, now_s: float) -> None:
+        while self._results:
+            t_s = next(iter(self._results.values()))[0]
+            if now_s - t_s <= self.ttl_s and t_s <= now_s:  # t_s > now_s: the clock went back
+                break
+            self._results.popitem(last=False)

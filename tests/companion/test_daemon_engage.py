@@ -1,0 +1,386 @@
+"""Engagement rules of the daemon against the fake autopilot (stepped clock, loopback UDP): no target
+selection on a disarmed vehicle, a bounded ENGAGING, pilot take-over while engaging, request_mode off;
+and the operator path's answers (failed actions, retransmitted commands) through the real camera
+component and link dispatcher of the MAVLink fuzz harness."""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.daemon import STATE_CHANGES_KEPT, ZERO, DaemonState
+from companion.frames import Frame
+from companion.operator import (
+    ACCEPTED,
+    DENIED,
+    FAILED,
+    MAV_CMD_CAMERA_TRACK_RECTANGLE,
+    MAV_CMD_REQUEST_MESSAGE,
+    MSG_CAMERA_INFORMATION,
+    Action,
+    ActionKind,
+    CommandIn,
+    NormBox,
+    RecentCommands,
+)
+from companion.sim import SimOptions, SimSession
+from companion.sim_scene import BoxScene
+from control.types import FollowState, Setpoint
+from sim_tests.fake_autopilot import ReceivedMessage
+from tests.security.mavlink_fuzz import Harness
+from tracker.types import Box
+
+HOLD_MODE = {"arducopter": "LOITER", "px4": "AUTO.LOITER"}
+FOLLOW_MODE = {"arducopter": "GUIDED", "px4": "OFFBOARD"}
+OTHER_PILOT_MODE = {"arducopter": "ALT_HOLD", "px4": "POSCTL"}  # neither the found nor the asked mode
+PERSONALITIES = ["arducopter", "px4"]
+
+
+def walker_scene() -> BoxScene:
+    return BoxScene(path=lambda t: (12.0, 1.0 * t))
+
+
+def standing_scene() -> BoxScene:
+    """A target a level camera on the ground sees (the review's reproduction)."""
+    return BoxScene(path=lambda t: (12.0, 0.0), mount_pitch_deg=0.0)
+
+
+def ours(ap: Any, msg_type: str, since_s: float = -1.0) -> list[ReceivedMessage]:
+    return [m for m in ap.received_of(msg_type) if m.src_component == 191 and m.time_s >= since_s]
+
+
+def setpoints(ap: Any, since_s: float = -1.0) -> list[ReceivedMessage]:
+    return ours(ap, "SET_POSITION_TARGET_LOCAL_NED", since_s)
+
+
+def mode_requests(ap: Any) -> list[ReceivedMessage]:
+    """Every way of asking for a mode: DO_SET_MODE (176) or the legacy SET_MODE message."""
+    commands = [m for m in ours(ap, "COMMAND_LONG") if m.fields["command"] == 176]
+    return commands + ours(ap, "SET_MODE")
+
+
+def is_zero(m: ReceivedMessage) -> bool:
+    f = m.fields
+    return (f["vx"], f["vy"], f["vz"], f["yaw_rate"]) == ZERO
+
+
+def centre_box(s: SimSession) -> Box:
+    w, h = s.scene.image_size
+    return Box(0.4 * w, 0.4 * h, 0.2 * w, 0.2 * h)
+
+
+@contextmanager
+def on_the_ground(
+    personality: str, tmp_path: Path, scene: BoxScene | None = None, **opts: Any
+) -> Iterator[SimSession]:
+    """A session whose vehicle sits disarmed on the ground: the session's arm and take-off skipped."""
+    s = SimSession(scene or standing_scene(), SimOptions(personality=personality, out_dir=tmp_path, **opts))
+    ap = s.autopilot
+    ap.arm = lambda force=False: True  # type: ignore[method-assign]
+    ap.takeoff = lambda altitude_m, teleport=False: True  # type: ignore[method-assign]
+    with s:
+        del ap.arm, ap.takeoff  # the pilot's arm() from here on is the real one
+        assert not ap.armed
+        yield s
+
+
+@contextmanager
+def hovering_in(personality: str, mode: str, tmp_path: Path, **opts: Any) -> Iterator[SimSession]:
+    """Airborne, armed, in ``mode`` (the pilot flies), no target selected yet."""
+    opts.setdefault("auto_select", False)
+    with SimSession(walker_scene(), SimOptions(personality=personality, out_dir=tmp_path, **opts)) as s:
+        assert s.autopilot.set_mode(mode)
+        s.run_for(1.5)  # a heartbeat shows the mode to the daemon
+        yield s
+
+
+def state_log(s: SimSession) -> list[str]:
+    return [why for _, why in s.daemon.state_changes]
+
+
+# -- 1. no selection on a disarmed vehicle ---------------------------------------------------------
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_selection_while_disarmed_is_denied_and_arming_is_no_takeoff(
+    personality: str, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with on_the_ground(personality, tmp_path, auto_select=False) as s:
+        ap = s.autopilot
+        s.run_for(1.0)
+        result, text = s.daemon.apply_action(
+            Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+        )
+        assert result == DENIED and "disarmed" in text  # the camera component sends it as STATUSTEXT
+        assert any("selection refused" in r.getMessage() for r in caplog.records)
+        s.run_for(3.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        mode_before = ap.mode
+        assert ap.arm()  # the pilot arms, meaning to take off by hand
+        s.run_for(8.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert mode_requests(ap) == [] and setpoints(ap) == []
+        assert ap.mode == mode_before and ap.vehicle.height_m < 0.1
+
+
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_auto_selection_on_a_disarmed_vehicle_never_engages(personality: str, tmp_path: Path) -> None:
+    """The review's reproduction: selected on the ground (PX4 streamed zeros for 30 s), armed in
+    Hold, and two seconds later the daemon switched to OFFBOARD and climbed."""
+    with on_the_ground(personality, tmp_path) as s:
+        ap = s.autopilot
+        s.run_for(10.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert setpoints(ap) == []  # no pre-stream to a disarmed PX4 either
+        assert ap.arm()
+        s.run_for(8.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert mode_requests(ap) == [] and setpoints(ap) == []
+        assert ap.mode != FOLLOW_MODE[personality] and ap.vehicle.height_m < 0.1
+
+
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_selection_on_an_armed_vehicle_on_the_ground_is_denied(personality: str, tmp_path: Path) -> None:
+    """Armed but not flown: below the floor the follow law climbs, so accepting the selection would
+    make it an autonomous take-off (PX4 in OFFBOARD lifts off on the climb setpoints)."""
+    with on_the_ground(personality, tmp_path, auto_select=False) as s:
+        ap = s.autopilot
+        assert ap.arm()
+        s.run_for(1.5)  # a heartbeat shows it armed
+        result, text = s.daemon.apply_action(
+            Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+        )
+        assert result == DENIED and "take off first" in text, text
+        s.run_for(6.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert mode_requests(ap) == [] and setpoints(ap) == []
+        assert ap.vehicle.height_m < 0.1
+
+
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_disarm_while_engaging_drops_the_selection(personality: str, tmp_path: Path) -> None:
+    # request_mode off: the daemon waits in ENGAGING for the pilot to switch
+    with hovering_in(
+        personality, HOLD_MODE[personality], tmp_path, overrides=["mavlink.request_mode=false"]
+    ) as s:
+        ap = s.autopilot
+        assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
+        s.run_for(1.0)
+        assert s.daemon.state == DaemonState.ENGAGING, state_log(s)
+        assert ap.disarm(force=True)
+        t_disarm = s.clock.now_s()
+        s.run_for(1.5)  # the next heartbeat shows it
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert "disarmed" in state_log(s)[-1]
+        t_seen = next(t for t, why in s.daemon.state_changes if "disarmed" in why)
+        assert setpoints(ap, t_seen + 0.01) == []  # no zeros to a disarmed vehicle
+        assert ap.arm()
+        if personality == "arducopter":  # PX4 refuses OFFBOARD without a stream anyway
+            assert ap.set_mode("GUIDED")
+        t_armed = s.clock.now_s()
+        s.run_for(4.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert all(is_zero(m) for m in setpoints(ap, t_disarm)) and setpoints(ap, t_armed) == []
+        assert mode_requests(ap) == []
+
+
+# -- 1 and 8. a bounded ENGAGING; request_mode off never asks for a mode ----------------------------
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_engaging_without_mode_requests_expires_to_idle(
+    personality: str, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="companion.daemon")
+    with hovering_in(
+        personality, HOLD_MODE[personality], tmp_path, overrides=["mavlink.request_mode=false"]
+    ) as s:
+        ap = s.autopilot
+        limit_s = s.daemon.cfg.engage_limit_s
+        assert 5.0 <= limit_s <= 10.0  # a few seconds beyond pre-stream + mode retries
+        assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
+        s.step()
+        t_sel = next(t for t, why in s.daemon.state_changes if "target selected" in why)
+        while s.clock.now_s() < t_sel + limit_s - 0.5:
+            s.run_for(0.5)
+            assert s.daemon.state == DaemonState.ENGAGING, state_log(s)
+        s.run_for(1.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert "selection expired" in state_log(s)[-1]
+        assert any("selection expired" in r.getMessage() for r in caplog.records)
+        t_expired = s.clock.now_s()
+        s.run_for(1.0)
+        assert mode_requests(ap) == [] and ap.mode == HOLD_MODE[personality]
+        assert all(is_zero(m) for m in setpoints(ap))  # PX4's pre-stream only
+        assert setpoints(ap, t_expired) == []
+        if personality == "arducopter":  # the pilot switching much later gets no stale follow
+            assert ap.set_mode("GUIDED")
+            t_guided = s.clock.now_s()
+            s.run_for(2.0)
+            assert s.daemon.state == DaemonState.IDLE and setpoints(ap, t_guided) == []
+
+
+# -- 5. a pilot's mode change while engaging is a take-over -----------------------------------------
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_pilot_mode_change_while_engaging_is_a_takeover(personality: str, tmp_path: Path) -> None:
+    with hovering_in(personality, HOLD_MODE[personality], tmp_path) as s:
+        ap = s.autopilot
+        link = s.daemon.link
+        # time the selection so that the mode request lands mid-way between two heartbeats: the
+        # grant is then never seen before the pilot's switch (PX4 asks after its 1 s pre-stream)
+        last_hb = link.telemetry().heartbeat_t_s
+        while link.telemetry().heartbeat_t_s == last_hb:
+            s.step()
+        s.run_for(0.2 if personality == "arducopter" else 0.4)
+        assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
+        for _ in range(60):
+            s.step()
+            if mode_requests(ap):
+                break
+        assert len(mode_requests(ap)) == 1 and ap.mode == FOLLOW_MODE[personality]
+        assert s.daemon.state == DaemonState.ENGAGING  # the grant is not yet in a heartbeat
+        assert ap.set_mode(OTHER_PILOT_MODE[personality])  # the pilot switches away at once
+        s.run_for(5.0)
+        assert s.daemon.state == DaemonState.PILOT, state_log(s)
+        assert len(mode_requests(ap)) == 1  # no re-request against the pilot
+        assert ap.mode == OTHER_PILOT_MODE[personality]
+        assert all(is_zero(m) for m in setpoints(ap))
+
+
+# -- the operator path: failed actions, retransmissions, bounded state log ---------------------------
+VEHICLE_ENCODER = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+GCS_ENCODER = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+
+def harness(out_dir: Path) -> Harness:
+    h = Harness(require_signed=False, out_dir=out_dir, rng=random.Random(0))
+    h.daemon._last_frame = Frame(np.zeros((96, 160, 3), np.uint8), 0.0, 1, None)
+    return h
+
+
+def dispatch(h: Harness, msg: Any, encoder: Any = GCS_ENCODER) -> list[Any]:
+    """``msg`` through the real parser and link dispatcher; the replies on the wire."""
+    h.sink.take()
+    for parsed in h.parser.parse_buffer(bytes(msg.pack(encoder))) or []:
+        h.link._dispatch(parsed)
+    return list(h.out.parse_buffer(h.sink.take()) or [])
+
+
+def armed_heartbeat(h: Harness) -> None:
+    # ArduCopter, armed, in LOITER (5): a selection is allowed, the daemon would ask for GUIDED
+    dispatch(h, mavlink.MAVLink_heartbeat_message(2, 3, 128 | 1, 5, 4, 3), VEHICLE_ENCODER)
+
+
+def acks(replies: list[Any]) -> list[tuple[int, int]]:
+    return [(m.command, m.result) for m in replies if m.get_type() == "COMMAND_ACK"]
+
+
+def test_an_action_that_raises_is_answered_failed(tmp_path: Path) -> None:
+    blocker = tmp_path / "out"
+    blocker.write_text("a file where the run folder should be")  # mkdir raises FileExistsError
+    h = harness(blocker)
+    snapshot = mavlink.MAVLink_command_long_message(1, 100, 2000, 0, 0, 0, 1, 0, 0, 0, 0)
+    replies = dispatch(h, snapshot)
+    assert acks(replies) == [(2000, FAILED)]
+    assert not [m for m in replies if m.get_type() == "CAMERA_IMAGE_CAPTURED"]
+    assert h.daemon.apply_action(Action(ActionKind.SNAPSHOT))[0] == FAILED
+
+
+def test_selection_denied_on_the_wire_while_disarmed(tmp_path: Path) -> None:
+    h = harness(tmp_path)
+    dispatch(h, mavlink.MAVLink_heartbeat_message(2, 3, 1, 5, 3, 3), VEHICLE_ENCODER)  # disarmed
+    track = mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.4, 0.4, 0.6, 0.6, 0, 0, 0)
+    replies = dispatch(h, track)
+    assert acks(replies) == [(2005, DENIED)]
+    texts = [m.text for m in replies if m.get_type() == "STATUSTEXT"]
+    assert texts and "disarmed" in texts[0]
+    assert h.daemon._s.pending is None
+
+
+def test_state_changes_are_bounded(tmp_path: Path) -> None:
+    h = harness(tmp_path)
+    states = (FollowState.TRACKING, FollowState.COASTING)
+    n = 3 * STATE_CHANGES_KEPT
+    for i in range(n):
+        sp = Setpoint(float(i), 0.0, 0.0, 0.0, 0.0, states[i % 2], True, "test")
+        h.daemon._publish(sp, float(i))
+    changes = h.daemon.state_changes
+    assert len(changes) == STATE_CHANGES_KEPT
+    assert changes[-1] == (float(n - 1), f"follow {states[(n - 1) % 2].value}")  # the newest kept
+
+
+@pytest.mark.parametrize("state", [FollowState.HOLD, FollowState.GIVE_UP])
+def test_hold_and_give_up_streams_exact_zero_whatever_the_control_output(
+    state: FollowState, tmp_path: Path
+) -> None:
+    """The streamer, not the control law's ramp, makes HOLD/GIVE_UP zero (the wire test is in
+    sim_tests/test_daemon_safety.py)."""
+    h = harness(tmp_path)
+    now = h.clock.now_s()
+    h.daemon._publish(Setpoint(now, 6.0, -2.0, 0.5, 0.3, FollowState.COASTING, True, "coasting"), now)
+    with h.daemon._lock:
+        assert h.daemon._current_setpoint_locked(now) != ZERO
+    h.daemon._publish(Setpoint(now, 6.0, -2.0, 0.5, 0.3, state, True, "lost"), now)
+    with h.daemon._lock:
+        assert h.daemon._current_setpoint_locked(now) == ZERO
+
+
+# -- 2. retransmitted commands -----------------------------------------------------------------------
+def track(confirmation: int, x0: float = 0.45) -> CommandIn:
+    return CommandIn(
+        MAV_CMD_CAMERA_TRACK_RECTANGLE, (x0, 0.3, 0.55, 0.7, math.nan, 0.0, 0.0), confirmation=confirmation
+    )
+
+
+def test_recent_commands_answers_a_retransmission_with_the_first_result() -> None:
+    recent = RecentCommands(ttl_s=5.0)
+    assert recent.repeat_result(track(0), 10.0) is None
+    recent.remember(track(0), ACCEPTED, 10.0)
+    assert recent.repeat_result(track(1), 11.0) == ACCEPTED  # NaN param matched too
+    assert recent.repeat_result(track(0), 11.0) is None  # confirmation 0: the operator clicked again
+    assert recent.repeat_result(track(1, x0=0.2), 11.0) is None  # another box
+    other = CommandIn(track(1).command, track(1).params, source_system=42, confirmation=1)
+    assert recent.repeat_result(other, 11.0) is None  # another sender
+    assert recent.repeat_result(track(2), 14.9) == ACCEPTED
+    assert recent.repeat_result(track(2), 19.8) == ACCEPTED  # 5 s after the last copy seen
+    assert recent.repeat_result(track(3), 24.9) is None  # too old: a new command
+    recent.remember(track(0), DENIED, 30.0)
+    assert recent.repeat_result(track(1), 31.0) == DENIED  # the same result, whatever it was
+
+
+def test_recent_commands_is_bounded_and_skips_information_requests() -> None:
+    recent = RecentCommands(ttl_s=5.0, max_entries=8)
+    for i in range(100):
+        recent.remember(track(0, x0=i / 1000), ACCEPTED, 1.0)
+    assert len(recent._results) == 8
+    assert recent.repeat_result(track(1, x0=99 / 1000), 1.0) == ACCEPTED
+    info = CommandIn(MAV_CMD_REQUEST_MESSAGE, (float(MSG_CAMERA_INFORMATION), 0, 0, 0, 0, 0, 0))
+    recent.remember(info, ACCEPTED, 1.0)
+    # the information went out with the lost ACK: answer (and send it) again
+    assert recent.repeat_result(CommandIn(info.command, info.params, confirmation=1), 1.5) is None
+
+
+def test_retransmitted_track_rectangle_is_acked_not_executed_again(tmp_path: Path) -> None:
+    h = harness(tmp_path)
+    armed_heartbeat(h)
+    results = []
+    for confirmation in (0, 1, 2):  # one click whose ACK got lost twice
+        msg = mavlink.MAVLink_command_long_message(
+            1, 100, 2005, confirmation, 0.45, 0.30, 0.55, 0.70, 0, 0, 0
+        )
+        results += acks(dispatch(h, msg))
+        h.clock.t_s += 1.5
+    assert results == [(2005, ACCEPTED)] * 3
+    assert [a.kind for a in h.applied] == [ActionKind.SELECT]  # selected once, ACKed three times
+    h.clock.t_s += 2.5  # a late copy (the pilot may have taken over meanwhile) re-engages nothing
+    late = mavlink.MAVLink_command_long_message(1, 100, 2005, 1, 0.45, 0.30, 0.55, 0.70, 0, 0, 0)
+    assert acks(dispatch(h, late)) == [(2005, ACCEPTED)]
+    assert len(h.applied) == 1
+    armed_heartbeat(h)  # (the harness clock ran on without one)
+    new_click = mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.45, 0.30, 0.55, 0.70, 0, 0, 0)
+    assert acks(dispatch(h, new_click)) == [(2005, ACCEPTED)] and len(h.applied) == 2
