@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from companion.camera_component import CameraComponent
+from companion.camera_component import CameraComponent, OwnComponentResponder
 from companion.clock import Clock, MonotonicClock
 from companion.config import Config
 from companion.daemon import Daemon, StreamerConfig
@@ -19,7 +19,7 @@ from companion.frames import CaptureThread, Frame, FrameReader, Mailbox, make_re
 from companion.link.base import Link
 from companion.link.mavsdk_link import MavsdkLink
 from companion.link.pymavlink_link import PymavlinkLink
-from companion.logs import JsonlLog, VideoLog
+from companion.logs import JsonlLog, VideoLog, new_run_dir
 from companion.operator import OperatorContext
 from companion.security import CommandPolicy, SecurityError, SigningSetup, signing_from_config
 from companion.tlog import TlogWriter
@@ -77,6 +77,19 @@ def make_link(
     )
 
 
+class WatchedCapture(CaptureThread):
+    """A capture thread that remembers the error it ended with (``failure``, '' if none)."""
+
+    failure = ""
+
+    def _run(self) -> None:
+        try:
+            super()._run()
+        except Exception as exc:
+            self.failure = f"{type(exc).__name__}: {exc}"
+            raise
+
+
 @dataclass
 class Running:
     """A built daemon and what must be closed after it ran."""
@@ -89,11 +102,26 @@ class Running:
     out_dir: Path
     stack: ExitStack
     extras: dict[str, Any] = field(default_factory=dict)
+    source_ended = False  # the frame source ended by itself, before the daemon stopped
 
     def run(self) -> int:
         with self.stack:
             self.capture.start()
-            return self.daemon.run()
+            code = self.daemon.run()
+            self.source_ended = self.capture.stats.ended  # before the stack stops the capture
+            return code
+
+    def unexpected_end(self) -> str:
+        """Why the run ended although nobody stopped it and its source had not simply run out
+        ('' if it had): a camera that failed, or a live camera that stopped delivering frames."""
+        if not self.source_ended:
+            return ""
+        failure = getattr(self.capture, "failure", "")
+        if failure:
+            return f"the camera failed ({failure})"
+        if self.capture.reader.live:
+            return "the live camera stopped delivering frames"
+        return ""
 
 
 def build(
@@ -105,23 +133,35 @@ def build(
     on_step: Callable[[dict[str, Any]], None] | None = None,
     image_size: tuple[int, int] | None = None,
     tracker: FrameTracker | None = None,
+    new_run: bool = False,
 ) -> Running:
-    """Wire the parts; the link is connected (waits for the vehicle) before this returns."""
+    """Wire the parts; the link is connected (waits for the vehicle) before this returns.
+
+    ``new_run``: log into a new run folder under ``output.dir`` (``companion.logs.new_run_dir``: never
+    over an earlier run's logs, the oldest beyond ``output.keep_runs`` deleted); otherwise into
+    ``output.dir`` itself, replacing its logs (the simulator, tests).
+    """
     clock = clock or MonotonicClock()
     stack = ExitStack()
-    out_dir = Path(cfg.output.dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tlog = TlogWriter(out_dir / "telemetry.tlog") if cfg.output.tlog else None
-    if tlog is not None:
-        stack.callback(tlog.close)
     width_px, height_px = image_size or (cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
     ctrl_cfg = control_config(cfg, width_px, height_px)  # validate before touching any device
     signing = signing_from_config(cfg.security)  # a bad key file stops the start, before any device
     tracker = tracker or make_tracker(cfg)
     reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
+    # the run folder only once the config, key and model are good: a start that fails on them
+    # leaves no empty folder behind (and so deletes no old run to make room for one)
+    if new_run:
+        out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs)
+    else:
+        out_dir = Path(cfg.output.dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+    overwrite = not new_run
+    tlog = TlogWriter(out_dir / "telemetry.tlog", overwrite=overwrite) if cfg.output.tlog else None
+    if tlog is not None:
+        stack.callback(tlog.close)
     mailbox = Mailbox()
     paced = not reader.live and cfg.camera.pace == "realtime"
-    capture = CaptureThread(
+    capture = WatchedCapture(
         reader,
         mailbox,
         clock=clock,
@@ -136,7 +176,7 @@ def build(
     link = make_link(cfg, clock, tlog, signing)
     link.start()
     stack.callback(link.close)
-    jsonl = JsonlLog(out_dir / "frames.jsonl") if cfg.output.jsonl else None
+    jsonl = JsonlLog(out_dir / "frames.jsonl", overwrite=overwrite) if cfg.output.jsonl else None
     if jsonl is not None:
         stack.callback(jsonl.close)
     video = VideoLog(out_dir / "annotated.mp4", cfg.camera.fps) if cfg.output.video else None
@@ -153,6 +193,7 @@ def build(
         max_horizontal_m_s=m.max_horizontal_m_s,
         max_vertical_m_s=m.max_vertical_m_s,
         max_yaw_rate_rad_s=math.radians(m.max_yaw_rate_deg_s),
+        min_select_height_m=ctrl_cfg.follow.min_height_m,
     )
 
     daemon = Daemon(
@@ -188,8 +229,10 @@ def build(
             policy=CommandPolicy.from_config(cfg.security),
         )
         if isinstance(link, PymavlinkLink):
-            camera.attach(link.make_sender(m.camera_compid))
-            link.handlers.append(camera.on_message)
+            link_sender = link.make_sender(m.camera_compid)
+            camera.attach(link_sender, routed=True)
+            # the link hands its handlers its own (compid 191) encoder: the camera answers as itself
+            link.handlers.append(camera.handler_for(link_sender))
         if m.operator_url:
             endpoint = OperatorEndpoint(
                 m.operator_url, m.sysid, m.camera_compid, camera.on_message, tlog, signing=signing
@@ -198,6 +241,10 @@ def build(
             endpoint.start()
             stack.callback(endpoint.close)
         daemon.tickers.append(camera.tick)
+        camera.start()
+        stack.callback(camera.close)
+    if isinstance(link, PymavlinkLink):
+        link.handlers.append(OwnComponentResponder(m.sysid, m.compid, clock).on_message)
     log.info("tracker: %s; link: %s %s", tracker.name, m.backend, m.url)
     return Running(
         daemon=daemon,

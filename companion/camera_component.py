@@ -3,15 +3,24 @@
 It answers CAMERA_INFORMATION with the tracking flags, turns TRACK_RECTANGLE / TRACK_POINT / STOP into
 daemon actions through ``companion.operator.handle_command`` (the one code path) and streams
 CAMERA_TRACKING_IMAGE_STATUS at the rate a GCS asked for with SET_MESSAGE_INTERVAL.
+
+Anyone on the link may ask the read-only questions, so they cost the sender more than they cost us:
+replies are rate-limited per sender (and in total), and on the vehicle link -- where the autopilot
+forwards every untargeted message to all its links, the radio too -- a status request gets only the
+status message, not the extra values the CLI reads on its direct endpoint. Snapshots (a JPEG encode
+and a file each) run on a worker thread, at most ``snapshot_rate_hz``, keeping ``snapshots_kept``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pymavlink import mavutil
@@ -22,13 +31,17 @@ from companion.link.pymavlink_link import Sender
 from companion.operator import (
     ACCEPTED,
     DENIED,
+    FAILED,
     MSG_CAMERA_INFORMATION,
     MSG_CAMERA_TRACKING_IMAGE_STATUS,
     MSG_VIDEO_STREAM_INFORMATION,
+    TEMPORARILY_REJECTED,
+    UNSUPPORTED,
     Action,
     ActionKind,
     CommandIn,
     OperatorContext,
+    RecentCommands,
     handle_command,
 )
 from companion.security import CommandPolicy
@@ -58,6 +71,110 @@ class _Endpoint:
     status_interval_s: float = 0.0
     next_status_s: float = 0.0
     next_heartbeat_s: float = 0.0
+    routed: bool = False  # the vehicle link: what we send without a target reaches every link
+
+
+class RateLimiter:
+    """Token bucket on ``clock``: ``rate_hz`` on average, up to ``burst`` at once."""
+
+    def __init__(self, rate_hz: float, burst: float, clock: Clock) -> None:
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self.clock = clock
+        self._tokens = burst
+        self._t_s = clock.now_s()
+        self._lock = threading.Lock()
+
+    def allow(self) -> bool:
+        with self._lock:
+            now = self.clock.now_s()
+            # a clock that went back refills nothing (and does not lock the bucket until it catches up)
+            self._tokens = min(self.burst, self._tokens + max(0.0, now - self._t_s) * self.rate_hz)
+            self._t_s = now
+            if self._tokens < 1.0:
+                return False
+            self._tokens -= 1.0
+            return True
+
+
+class SenderRateLimiter:
+    """A :class:`RateLimiter` per sender (system id, component id), plus one for all of them: sender
+    ids are whatever the packet says, so a flood from many made-up ids still meets the total."""
+
+    def __init__(
+        self,
+        rate_hz: float,
+        burst: float,
+        clock: Clock,
+        *,
+        total_rate_hz: float,
+        total_burst: float,
+        max_senders: int = 256,
+    ) -> None:
+        self.rate_hz, self.burst, self.clock, self.max_senders = rate_hz, burst, clock, max_senders
+        self._total = RateLimiter(total_rate_hz, total_burst, clock)
+        self._per: OrderedDict[tuple[int, int], RateLimiter] = OrderedDict()
+        self._lock = threading.Lock()
+        self.limited = 0
+
+    def allow(self, key: tuple[int, int]) -> bool:
+        with self._lock:
+            bucket = self._per.get(key)
+            if bucket is None:
+                bucket = self._per[key] = RateLimiter(self.rate_hz, self.burst, self.clock)
+                while len(self._per) > self.max_senders:  # bounded memory: forget the least recent
+                    self._per.popitem(last=False)
+            self._per.move_to_end(key)
+        ok = bucket.allow() and self._total.allow()
+        if not ok:
+            self.limited += 1
+            # the first ones, then one in a thousand: a flood must not fill the log
+            if self.limited <= 20 or self.limited % 1000 == 0:
+                log.warning("request from %d/%d not answered: rate limit (%d so far)", *key, self.limited)
+        return ok
+
+
+def _send_ack(sender: Sender, cmd: CommandIn, result: int) -> None:
+    """COMMAND_ACK addressed to the requester (MAVLink 2 target fields), so routing takes it there only."""
+    sender.send("command_ack_send", cmd.command, result, 0, 0, cmd.source_system, cmd.source_component)
+
+
+def _command_in(msg: Any) -> CommandIn:
+    if msg.get_type() == "COMMAND_LONG":
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+    else:  # COMMAND_INT: x, y are integers; only the float params matter for our commands
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+    return CommandIn(
+        command=msg.command,
+        params=params,
+        source_system=msg.get_srcSystem(),
+        source_component=msg.get_srcComponent(),
+        target_component=msg.target_component,
+        confirmation=msg.confirmation if msg.get_type() == "COMMAND_LONG" else 0,
+    )
+
+
+class OwnComponentResponder:
+    """Answers UNSUPPORTED to commands addressed to the daemon's own component (``mavlink.compid``,
+    191 = onboard computer): it carries out none, and the command protocol wants an answer, or a GCS
+    retries and then times out. Broadcasts stay unanswered (the camera or the autopilot answers)."""
+
+    def __init__(self, sysid: int, compid: int, clock: Clock | None = None) -> None:
+        self.sysid = sysid
+        self.compid = compid
+        self.limiter = SenderRateLimiter(
+            2.0, 5.0, clock or MonotonicClock(), total_rate_hz=10.0, total_burst=20.0
+        )
+
+    def on_message(self, msg: Any, sender: Sender) -> None:
+        """A link handler; ``sender`` must be the encoder of our own component."""
+        if msg.get_type() not in ("COMMAND_LONG", "COMMAND_INT"):
+            return
+        if msg.target_system not in (0, self.sysid) or msg.target_component != self.compid:
+            return
+        cmd = _command_in(msg)
+        if self.limiter.allow((cmd.source_system, cmd.source_component)):
+            _send_ack(sender, cmd, UNSUPPORTED)
 
 
 class CameraComponent:
@@ -75,7 +192,14 @@ class CameraComponent:
         default_status_rate_hz: float = 0.0,
         clock: Clock | None = None,
         policy: CommandPolicy | None = None,
+        reply_rate_hz: float = 5.0,
+        reply_burst: int = 10,
+        snapshot_rate_hz: float = 2.0,
+        snapshots_kept: int = 50,
     ) -> None:
+        """``reply_rate_hz``/``reply_burst``: answers to read-only requests per sender (ten times that
+        in total); ``snapshot_rate_hz``: snapshots accepted (all senders); ``snapshots_kept``: newest
+        snapshot files kept in the daemon's folder (older ones are deleted)."""
         self.ctx = ctx
         self.policy = policy or CommandPolicy()  # fail closed: only GCS 255 unless configured
         self.commands_refused = 0
@@ -89,14 +213,110 @@ class CameraComponent:
         self._endpoints: list[_Endpoint] = []
         self._lock = threading.Lock()
         self._images = 0
+        self.replies = SenderRateLimiter(
+            reply_rate_hz,
+            reply_burst,
+            self.clock,
+            total_rate_hz=10 * reply_rate_hz,
+            total_burst=10 * reply_burst,
+        )
+        self._snapshot_rate = RateLimiter(snapshot_rate_hz, max(1.0, snapshot_rate_hz), self.clock)
+        self.snapshots_kept = snapshots_kept
+        self.snapshots_refused = 0
+        # one waiting request at most: more while one is being saved are refused, not queued up
+        self._snapshots: queue.Queue[tuple[CommandIn, Sender] | None] = queue.Queue(maxsize=1)
+        self._worker: threading.Thread | None = None
+        # answers already given: a retransmission (confirmation > 0) gets the same, and is not redone
+        self.recent = RecentCommands()
 
-    def attach(self, sender: Sender) -> None:
+    def attach(self, sender: Sender, *, routed: bool = False) -> None:
+        """Serve the camera on ``sender``'s endpoint; ``routed``: the vehicle link, whose autopilot
+        forwards our untargeted messages to all its links (then only what was asked for is sent)."""
         with self._lock:
-            self._endpoints.append(_Endpoint(sender, status_interval_s=self.default_interval_s))
+            self._endpoints.append(
+                _Endpoint(sender, status_interval_s=self.default_interval_s, routed=routed)
+            )
+
+    def handler_for(self, sender: Sender) -> Callable[[Any, Any], None]:
+        """A link handler that answers through ``sender`` (our camera's encoder on that link) instead
+        of the one the link passes (the link's own component)."""
+
+        def handle(msg: Any, _link_sender: Any) -> None:
+            self.on_message(msg, sender)
+
+        return handle
 
     def _endpoint(self, sender: Sender) -> _Endpoint | None:
         with self._lock:
             return next((e for e in self._endpoints if e.sender is sender), None)
+
+    # -- snapshot worker ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Save snapshots on a worker thread (without it they are saved on the receiving thread)."""
+        if self._worker is None:
+            self._worker = threading.Thread(target=self._snapshot_loop, name="camera-snapshots", daemon=True)
+            self._worker.start()
+
+    def close(self) -> None:
+        worker, self._worker = self._worker, None
+        if worker is not None:
+            try:
+                self._snapshots.put(None, timeout=1.0)
+            except queue.Full:
+                log.warning("snapshot worker busy at shutdown")
+            worker.join(timeout=2.0)
+
+    def _snapshot_loop(self) -> None:
+        while (job := self._snapshots.get()) is not None:
+            self._snapshot(*job)
+
+    def _request_snapshot(self, cmd: CommandIn, sender: Sender) -> None:
+        if not self._snapshot_rate.allow():
+            self.snapshots_refused += 1
+            log.info("snapshot refused: over the snapshot rate limit")
+            _send_ack(sender, cmd, TEMPORARILY_REJECTED)
+            return
+        if self._worker is None:
+            self._snapshot(cmd, sender)
+            return
+        try:
+            self._snapshots.put_nowait((cmd, sender))
+        except queue.Full:
+            self.snapshots_refused += 1
+            _send_ack(sender, cmd, TEMPORARILY_REJECTED)
+
+    def _ack(self, sender: Sender, cmd: CommandIn, result: int) -> None:
+        """The final COMMAND_ACK for ``cmd``, remembered for its retransmissions."""
+        self.recent.remember(cmd, result, self.clock.now_s())
+        _send_ack(sender, cmd, result)
+
+    def _snapshot(self, cmd: CommandIn, sender: Sender) -> None:
+        try:
+            result, path = self.apply_action(Action(ActionKind.SNAPSHOT))
+        except Exception:
+            log.exception("snapshot failed")
+            result, path = FAILED, ""
+        if result == ACCEPTED:
+            self._prune_snapshots(path)
+        try:
+            self._ack(sender, cmd, result)
+            if result == ACCEPTED:
+                self._send_captured(sender, path)
+        except OSError as exc:
+            log.debug("camera endpoint send failed: %s", exc)
+
+    def _prune_snapshots(self, path: str) -> None:
+        """Keep the newest ``snapshots_kept`` snapshot files beside the one just written."""
+        p = Path(path)
+        if not (p.is_absolute() and p.name.startswith("snapshot-") and p.is_file()):
+            return  # not a file the daemon wrote: nothing to tidy beside it
+        try:
+            files = sorted(p.parent.glob("snapshot-*.jpg"), key=lambda f: f.stat().st_mtime)
+            for old in files[: max(0, len(files) - self.snapshots_kept)]:
+                if old != p:
+                    old.unlink(missing_ok=True)
+        except OSError as exc:
+            log.warning("cannot tidy the snapshots in %s: %s", p.parent, exc)
 
     # -- receive -----------------------------------------------------------------------------------
     def on_message(self, msg: Any, sender: Sender) -> None:
@@ -109,17 +329,7 @@ class CameraComponent:
         broadcast = msg.target_component == 0
         if not broadcast and msg.target_component != self.ctx.camera_compid:
             return
-        if kind == "COMMAND_LONG":
-            params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-        else:  # COMMAND_INT: x, y are integers; only the float params matter for our commands
-            params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
-        cmd = CommandIn(
-            command=msg.command,
-            params=params,
-            source_system=msg.get_srcSystem(),
-            source_component=msg.get_srcComponent(),
-            target_component=msg.target_component,
-        )
+        cmd = _command_in(msg)
         refusal = self.policy.refusal(cmd, msg.get_signed())
         if refusal is not None:
             self.commands_refused += 1
@@ -128,17 +338,36 @@ class CameraComponent:
                 log.warning("%s (%d refused so far)", refusal, self.commands_refused)
             result, action = DENIED, None
         else:
+            repeat = self.recent.repeat_result(cmd, self.clock.now_s())
+            if repeat is not None:
+                log.info(
+                    "command %d from %d/%d repeated (confirmation %d): answered %d again, not redone",
+                    cmd.command,
+                    cmd.source_system,
+                    cmd.source_component,
+                    cmd.confirmation,
+                    repeat,
+                )
+                _send_ack(sender, cmd, repeat)
+                return
             result, action = handle_command(cmd, self.ctx)
         if broadcast and result != ACCEPTED:
             return  # a broadcast for some other component: stay quiet
+        sent_by = (cmd.source_system, cmd.source_component)
+        if action is not None and action.kind == ActionKind.SEND_MESSAGE and not self.replies.allow(sent_by):
+            return  # no answer at all: a flood of requests must not become a bigger flood
+        if action is not None and action.kind == ActionKind.SNAPSHOT:
+            self._request_snapshot(cmd, sender)  # answered once saved
+            return
         text = ""
         if result == ACCEPTED and action is not None:
-            result, text = self._act(action, sender)
-        sender.send("command_ack_send", cmd.command, result, 0, 0, cmd.source_system, cmd.source_component)
-        if action is not None and action.kind == ActionKind.SNAPSHOT:
-            if result == ACCEPTED:
-                self._send_captured(sender, text)
-        elif text:
+            try:
+                result, text = self._act(action, sender)
+            except Exception:  # the requester still gets an answer, and the receive thread lives on
+                log.exception("operator action %s failed", action.kind.value)
+                result, text = FAILED, ""
+        self._ack(sender, cmd, result)
+        if text:
             sender.send("statustext_send", mavlink.MAV_SEVERITY_INFO, text.encode()[:50])
 
     def _act(self, action: Action, sender: Sender) -> tuple[int, str]:
@@ -175,7 +404,9 @@ class CameraComponent:
                 self.video_uri.encode()[:160],
             )
         elif message_id == MSG_CAMERA_TRACKING_IMAGE_STATUS:
-            self._send_status(sender, with_values=True)
+            # the values and the state line carry no target: only on a direct (unrouted) endpoint
+            ep = self._endpoint(sender)
+            self._send_status(sender, with_values=ep is not None and not ep.routed)
 
     def _send_captured(self, sender: Sender, path: str) -> None:
         self._images += 1

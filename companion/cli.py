@@ -11,7 +11,15 @@ from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 
-from companion.config import ConfigError, describe_options, load_config
+from companion.config import Config, ConfigError, describe_options, load_config, uses_simulator
+from control.config import ControlConfigError
+from tracker.runtime.config import TrackerConfigError
+
+log = logging.getLogger("companion")
+
+# Every config error class the parts raise (companion, control section, tracker preset): all end in
+# one `config error: ...` line and exit code 2, never a traceback.
+CONFIG_ERRORS = (ConfigError, ControlConfigError, TrackerConfigError)
 
 
 def _floats(text: str, n: int, what: str) -> list[float]:
@@ -38,13 +46,26 @@ def _install_signals(stop: Callable[[str], None]) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
+def _check_parts(cfg: Config) -> None:
+    """The sections other packages validate (control, the tracker preset), before anything starts."""
+    from companion.app import control_config
+
+    control_config(cfg, cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
+    if cfg.tracker.kind == "tsiamtpn":
+        from tracker.runtime.config import load_tracker_config
+
+        load_tracker_config(cfg.tracker.preset)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.config, args.overrides)
-    except ConfigError as exc:
+        simulated = uses_simulator(cfg)
+        _check_parts(cfg)
+    except CONFIG_ERRORS as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
-    if cfg.camera.source == "sim" or cfg.mavlink.url == "sim":
+    if simulated:
         from companion.demo import run_sim
 
         return run_sim(cfg, install_signals=_install_signals)
@@ -58,14 +79,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     from companion.app import build
     from companion.link.base import LinkError
     from companion.security import SecurityError
+    from tracker.model.weights import WeightsError
 
     try:
-        running = build(cfg)
-    except (LinkError, OSError, SecurityError) as exc:
+        running = build(cfg, new_run=True)
+    except (LinkError, OSError, SecurityError, WeightsError) as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 1
     _install_signals(running.daemon.request_stop)
-    return running.run()
+    code = running.run()
+    why = running.unexpected_end()
+    if code == 0 and why:
+        # exit 0 would read as "stopped as asked" to a supervisor (systemd): this run failed
+        log.error("%s: exiting with code 1", why)
+        return 1
+    return code
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -96,8 +124,11 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     try:
         cfg = load_config(args.config)
         signing = signing_from_config(cfg.security)  # the daemon's key: the CLI signs its commands too
-    except (ConfigError, SecurityError) as exc:
-        raise SystemExit(f"config error: {exc}") from None
+    except (*CONFIG_ERRORS, SecurityError) as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        stop = SystemExit(f"config error: {exc}")
+        stop.code = 2  # the exit status of every config error (an int code prints nothing more)
+        raise stop from None
     url = args.url if args.url is not None else client_url(cfg.mavlink.operator_url)
     client = OperatorClient(url, timeout_s=args.timeout, signing=signing)
     client.connect()
@@ -220,7 +251,12 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
 
 def cmd_options(_args: argparse.Namespace) -> int:
+    section = ""
     for name, default, doc in describe_options():
+        group = name.rsplit(".", 1)[0]
+        if group != section:  # a header per section (control: per sub-section)
+            print(f"{chr(10) if section else ''}[{group}]")
+            section = group
         print(f"{name} = {default!r}\n    {doc}")
     return 0
 
@@ -294,7 +330,9 @@ def parser() -> argparse.ArgumentParser:
     so.add_argument("--json")
     so.set_defaults(func=cmd_soak)
 
-    sub.add_parser("options", help="list every config option").set_defaults(func=cmd_options)
+    sub.add_parser("options", help="list every config option (control.* included)").set_defaults(
+        func=cmd_options
+    )
     return p
 
 
@@ -309,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         if args.verbose:
             raise
-        if isinstance(exc, ConfigError):
+        if isinstance(exc, CONFIG_ERRORS):
             print(f"config error: {exc}", file=sys.stderr)
             return 2
         if exc.__class__.__name__ == "ClientError":

@@ -108,10 +108,10 @@ class TrackerConfig:
 class MavlinkConfig:
     backend: str = _opt("pymavlink", "link implementation", choices=("pymavlink", "mavsdk"))
     url: str = _opt(
-        "udpin:127.0.0.1:14550",
-        "vehicle connection: udpin:HOST:PORT, udpout:HOST:PORT, "
-        "tcp:HOST:PORT, or a serial device (/dev/ttyAMA0); the mavsdk backend also takes "
-        "its own udpin:// style URLs",
+        "sim",  # as configs/default.yaml; 'sim' only together with camera.source 'sim' (uses_simulator)
+        "vehicle connection: 'sim' (the simulator's fake autopilot, with camera.source 'sim'), "
+        "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, or a serial device (/dev/ttyAMA0); "
+        "the mavsdk backend also takes its own udpin:// style URLs",
     )
     baud: int = _opt(921600, "serial baud rate", lo=1200, hi=12_000_000)
     sysid: int = _opt(1, "our system id (the vehicle's)", lo=1, hi=255)
@@ -167,7 +167,17 @@ class MavlinkConfig:
 
 @dataclass(frozen=True)
 class OutputConfig:
-    dir: str = _opt("runs/latest", "folder for the logs of this run")
+    dir: str = _opt(
+        "runs/daemon",
+        "log folder. On a vehicle every run gets its own <dir>/<NNNNN>-<YYYYmmdd-HHMMSS>/ (never "
+        "overwritten) and <dir>/latest links to the newest; the simulator writes into <dir> itself",
+    )
+    keep_runs: int = _opt(
+        20,
+        "run folders kept in output.dir (the oldest are deleted when a run starts; bounds disk use)",
+        lo=1,
+        hi=100_000,
+    )
     jsonl: bool = _opt(True, "write frames.jsonl: one line per frame")
     video: bool = _opt(False, "write annotated.mp4 (box, state, setpoint drawn on each frame)")
     tlog: bool = _opt(True, "write telemetry.tlog (every MAVLink message in and out)")
@@ -306,12 +316,66 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     return config_from_dict(apply_overrides(raw, overrides or []))
 
 
+def uses_simulator(cfg: Config) -> bool:
+    """Whether ``companion run`` runs against the simulator: camera.source and mavlink.url both 'sim'.
+
+    Only one of them 'sim' is refused: the simulator would replace the real camera or the real
+    vehicle named in the other, silently.
+    """
+    camera_sim, link_sim = cfg.camera.source == "sim", cfg.mavlink.url == "sim"
+    if camera_sim != link_sim:
+        raise ConfigError(
+            "camera.source and mavlink.url: both 'sim' (the simulator) or neither (a real camera and "
+            f"vehicle), got camera.source={cfg.camera.source!r} and mavlink.url={cfg.mavlink.url!r}"
+        )
+    return camera_sim
+
+
+def _allowed(meta: Any) -> str:
+    if meta.get("choices"):
+        return f" [{' | '.join(map(str, meta['choices']))}]"
+    if meta.get("lo") is not None or meta.get("hi") is not None:
+        low = "above" if meta.get("lo_open") else "from"
+        return f" (range: {low} {meta.get('lo')} to {meta.get('hi')})"
+    return ""
+
+
+# control.camera keys that default to the daemon's camera section (companion.app.control_config)
+_CONTROL_CAMERA_FROM = {
+    "hfov_deg": "camera.hfov_deg",
+    "mount_pitch_deg": "camera.mount_pitch_deg",
+    "width_px": "camera.width_px (the frame width)",
+    "height_px": "camera.height_px (the frame height)",
+}
+
+
+def describe_control_options() -> list[tuple[str, Any, str]]:
+    """(dotted name, default, doc) of every ``control.*`` key, from control/config.py's dataclasses."""
+    from control.config import ControlConfig
+
+    defaults = ControlConfig()
+    rows: list[tuple[str, Any, str]] = []
+    for sec in dataclasses.fields(defaults):
+        sub = getattr(defaults, sec.name)
+        for f in dataclasses.fields(sub):
+            name = f"control.{sec.name}.{f.name}"
+            value = getattr(sub, f.name)
+            doc = f.metadata["doc"] + _allowed(f.metadata)
+            if sec.name == "camera" and f.name in _CONTROL_CAMERA_FROM:
+                value = getattr(CameraConfig(), f.name, value)
+                doc += f"; default: {_CONTROL_CAMERA_FROM[f.name]}"
+            if isinstance(value, dict):  # range.targets: named classes, each a small dataclass
+                value = {k: dataclasses.asdict(v) for k, v in value.items()}
+            rows.append((name, value, doc))
+    return rows
+
+
 def describe_options() -> list[tuple[str, Any, str]]:
-    """(dotted name, default, doc) for every option, for docs and ``companion config --help``."""
+    """(dotted name, default, doc) for every option, for docs and ``companion options``."""
     rows = []
     for name, cls in _SECTIONS.items():
         for f in dataclasses.fields(cls):
             choices = f.metadata.get("choices")
             doc = f.metadata["doc"] + (f" [{' | '.join(map(str, choices))}]" if choices else "")
             rows.append((f"{name}.{f.name}", f.default, doc))
-    return rows + describe_security_options()
+    return rows + describe_control_options() + describe_security_options()

@@ -1,11 +1,15 @@
-"""Per-frame JSONL log and the optional annotated video."""
+"""Per-frame JSONL log, the optional annotated video, and one folder per daemon run."""
 
 from __future__ import annotations
 
 import json
 import logging
 import math
+import os
+import re
+import shutil
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +30,83 @@ def _clean(value: Any) -> Any:
     return value
 
 
+RUN_NAME = re.compile(r"^(\d{5,})-(\d{8}-\d{6})$")  # NNNNN-YYYYmmdd-HHMMSS
+LATEST = "latest"
+
+
+def _runs(base: Path) -> list[tuple[int, Path]]:
+    """The run folders in ``base`` as (sequence number, path), oldest first."""
+    found = []
+    for p in base.iterdir() if base.is_dir() else ():
+        m = RUN_NAME.match(p.name)
+        if m and p.is_dir() and not p.is_symlink():
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def _logged_frames(run: Path) -> bool:
+    try:
+        return (run / "frames.jsonl").stat().st_size > 0
+    except OSError:
+        return False
+
+
+def _point_latest(base: Path, run: Path) -> None:
+    """Make ``base/latest`` a relative symlink to ``run``, atomically (rename over the old link)."""
+    latest = base / LATEST
+    if latest.exists() and not latest.is_symlink():
+        # a real folder from before run folders existed: keep its logs, out of the way
+        aside = base / f"{LATEST}-before-runs-{time.strftime('%Y%m%d-%H%M%S')}"
+        latest.rename(aside)
+        log.warning("moved the old %s aside to %s", latest, aside)
+    tmp = base / f".{LATEST}.{os.getpid()}.tmp"
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(run.name)
+    os.replace(tmp, latest)
+
+
+def new_run_dir(base: str | Path, keep: int = 20) -> Path:
+    """Create a fresh, empty ``base/<NNNNN>-<YYYYmmdd-HHMMSS>/`` for one daemon run and return it.
+
+    ``base/latest`` then links to it, and only the newest ``keep`` run folders stay (this one
+    included). The sequence number orders the runs, not the time in the name: a companion computer
+    without a real-time clock may boot with its clock behind the last run's.
+    """
+    base = Path(base)
+    base.mkdir(parents=True, exist_ok=True)
+    runs = _runs(base)
+    seq = runs[-1][0] + 1 if runs else 1
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    while True:
+        run = base / f"{seq:05d}-{stamp}"
+        try:
+            run.mkdir()  # never an existing folder: a run never writes over another's logs
+            break
+        except FileExistsError:
+            seq += 1
+    try:
+        _point_latest(base, run)
+    except OSError as exc:  # e.g. a file system without symlinks: the run itself still logs
+        log.warning("cannot point %s at %s: %s", base / LATEST, run, exc)
+    older = [p for _, p in _runs(base) if p != run]
+    excess = len(older) + 1 - max(1, keep)
+    if excess > 0:
+        # runs that never logged a frame (a start that found no vehicle, in a restart loop) go
+        # first, so that such a loop does not delete the logs of the flight that failed
+        order = sorted(range(len(older)), key=lambda i: (_logged_frames(older[i]), i))
+        for old in (older[i] for i in order[:excess]):
+            shutil.rmtree(old, ignore_errors=True)
+            log.info("deleted old run folder %s (output.keep_runs %d)", old, keep)
+    log.info("logs of this run: %s", run)
+    return run
+
+
 class JsonlLog:
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, overwrite: bool = True) -> None:
+        """``overwrite=False``: refuse (FileExistsError) to replace an existing log."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = self.path.open("w", encoding="utf-8")
+        self._f = self.path.open("w" if overwrite else "x", encoding="utf-8")
         self._lock = threading.Lock()
         self.failed = False
 

@@ -13,10 +13,11 @@ log = logging.getLogger(__name__)
 
 
 class TlogWriter:
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, overwrite: bool = True) -> None:
+        """``overwrite=False``: refuse (FileExistsError) to replace an existing log."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = self.path.open("wb")
+        self._f = self.path.open("wb" if overwrite else "xb")
         self._lock = threading.Lock()
         self.failed = False
 

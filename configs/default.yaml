@@ -64,7 +64,8 @@ mavlink:
   status_rate_hz: 0.0     # CAMERA_TRACKING_IMAGE_STATUS before a GCS asks (0 = only when asked)
 
 output:
-  dir: runs/latest        # logs of this run
+  dir: runs/daemon        # one folder per vehicle run under it, `latest` links the newest
+  keep_runs: 20           # older run folders are deleted
   jsonl: true             # frames.jsonl, one line per frame
   video: false            # annotated.mp4
   tlog: true              # telemetry.tlog (MAVLink in and out)

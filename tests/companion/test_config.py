@@ -88,3 +88,115 @@ def test_control_section_is_validated_by_control(tmp_path) -> None:
     cfg = load_config(None, ["control.follow={follow_distanse_m: 7.5}"])
     with pytest.raises(ValueError, match="follow_distanse_m"):
         control_config(cfg, 640, 360)
+
+
+# -- `companion options` lists control.* too ---------------------------------------------------------
+def test_options_list_every_control_key_grouped(capsys) -> None:
+    import dataclasses
+
+    from companion.cli import main
+    from control.config import ControlConfig
+
+    names = {name for name, _, _ in describe_options()}
+    defaults = ControlConfig()
+    for sec in dataclasses.fields(defaults):
+        for f in dataclasses.fields(getattr(defaults, sec.name)):
+            assert f"control.{sec.name}.{f.name}" in names
+    rows = {name: (default, doc) for name, default, doc in describe_options()}
+    assert rows["control.follow.follow_distance_m"][0] == defaults.follow.follow_distance_m
+    assert "default: camera.hfov_deg" in rows["control.camera.hfov_deg"][1]
+    assert "person" in rows["control.range.targets"][0]
+    assert main(["options"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "\n[control.supervisor]\ncontrol.supervisor." in out and "control.supervisor.coast_time_s = " in out
+    )
+    assert "[mavlink]\n" in out and "[security]\n" in out
+
+
+# -- camera.source and mavlink.url: both 'sim' or neither ---------------------------------------------
+def test_builtin_defaults_match_the_shipped_config() -> None:
+    from companion.config import uses_simulator
+
+    builtin = config_from_dict({})
+    shipped = load_config()
+    assert (builtin.camera.source, builtin.mavlink.url) == (shipped.camera.source, shipped.mavlink.url)
+    assert uses_simulator(builtin) and uses_simulator(shipped)
+    real = config_from_dict({"camera": {"source": "/dev/video0"}, "mavlink": {"url": "/dev/ttyAMA0"}})
+    assert not uses_simulator(real)
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        {"mavlink": {"url": "udpin:0.0.0.0:14550"}},  # only the vehicle set: camera.source stays 'sim'
+        {"camera": {"source": "/dev/video0"}},  # only the camera set: mavlink.url stays 'sim'
+    ],
+)
+def test_exactly_one_of_camera_and_vehicle_sim_is_refused(raw: dict, tmp_path, capsys) -> None:
+    from companion.cli import main
+    from companion.config import uses_simulator
+
+    with pytest.raises(ConfigError, match="camera.source and mavlink.url: both 'sim'"):
+        uses_simulator(config_from_dict(raw))
+    # a hand-written config (not the shipped one): before, this ran the simulator for 1 s, exit 0
+    path = tmp_path / "vehicle.yaml"
+    section, values = next(iter(raw.items()))
+    key, value = next(iter(values.items()))
+    path.write_text(f"{section}:\n  {key}: '{value}'\ndaemon:\n  duration_s: 1\n")
+    assert main(["run", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("config error: camera.source and mavlink.url") and "'sim'" in err
+
+
+# -- control and tracker config errors: one line, exit code 2 ---------------------------------------
+BAD_PARTS = [
+    ("control.follow.follow_distanse_m=3", "control.follow.follow_distanse_m: unknown option"),
+    ("control.supervisor.coast_time_s=-1", "control.supervisor.coast_time_s"),
+    ("tracker.preset=no-such-preset", "unknown tracker preset or file 'no-such-preset'"),
+]
+
+
+@pytest.mark.parametrize(("override", "fragment"), BAD_PARTS)
+def test_run_reports_bad_control_and_tracker_values_as_config_errors(override, fragment, capsys) -> None:
+    from companion.cli import main
+
+    for config in (["camera.source=0", "mavlink.url=udpin:127.0.0.1:9"], []):  # vehicle, simulator
+        assert main(["run", *config, override]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("config error: ") and fragment in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(("override", "fragment"), BAD_PARTS[:1] + BAD_PARTS[2:])
+def test_demo_and_benchmark_report_bad_control_and_tracker_values(
+    override, fragment, tmp_path, capsys
+) -> None:
+    from companion.cli import main
+
+    tracker = "tsiamtpn" if override.startswith("tracker.") else "oracle"  # the preset needs the network
+    demo = [
+        "demo",
+        "--stepped",
+        "--no-video",
+        "--duration",
+        "1",
+        "--tracker",
+        tracker,
+        "--out",
+        str(tmp_path),
+    ]
+    for command in (demo, ["benchmark", "--frames", "5", "--tracker", tracker]):
+        assert main([*command, override]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("config error: ") and fragment in err
+
+
+def test_operator_commands_report_config_errors_with_exit_code_2(tmp_path, capsys) -> None:
+    from companion.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("mavlink:\n  operator_url: 5\n  sysid: 0\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["status", "--config", str(bad), "--timeout", "1"])
+    assert exit_info.value.code == 2
+    assert "config error: mavlink.sysid" in capsys.readouterr().err

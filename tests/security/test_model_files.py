@@ -3,6 +3,7 @@ their SHA-256 must match the model card (``tracker.model.weights``)."""
 
 from __future__ import annotations
 
+import logging
 import pickle
 
 import pytest
@@ -10,7 +11,7 @@ import torch
 
 import tracker.model.weights as weights
 from tracker.model import ModelConfig, build_model
-from tracker.model.weights import card_sha256, load_default_model, load_model, save_weights
+from tracker.model.weights import WeightsError, card_sha256, load_default_model, load_model, save_weights
 
 
 class _Payload:
@@ -98,3 +99,42 @@ def test_a_card_cannot_vouch_for_a_different_file(tmp_path, monkeypatch, small_m
     monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path)
     with pytest.raises(ValueError, match="does not match"):
         load_default_model()
+
+
+# -- weights given by path (tracker.weights=FILE, --weights): the card beside them is checked ---------
+def test_weights_by_path_are_checked_against_the_card_beside_them(tmp_path, small_model) -> None:
+    path, digest = _ship(tmp_path, small_model, tamper=True)
+    with pytest.raises(WeightsError, match=f"does not match the expected {digest} of its model card"):
+        load_model(path)  # before: loaded without a look at the card
+
+
+def test_weights_by_path_with_a_matching_card_load(tmp_path, small_model, caplog) -> None:
+    path, _ = _ship(tmp_path, small_model)
+    with caplog.at_level(logging.INFO, logger="tracker.model.weights"):
+        model, _ = load_model(path)
+    assert "matches its model card m.md" in caplog.text and "UNVERIFIED" not in caplog.text
+    assert sum(p.numel() for p in model.parameters()) > 0
+
+
+def test_weights_by_path_with_a_card_without_sha_are_refused(tmp_path, small_model) -> None:
+    path, _ = _ship(tmp_path, small_model, card="# m\n\nnotes, no checksum\n")
+    with pytest.raises(WeightsError, match="has no 'SHA-256: <hex>' line"):
+        load_model(path)
+
+
+def test_weights_by_path_without_a_card_load_unverified(tmp_path, small_model, caplog) -> None:
+    path = tmp_path / "mine.safetensors"
+    digest = save_weights(small_model, path)
+    with caplog.at_level(logging.WARNING, logger="tracker.model.weights"):
+        load_model(path)
+    assert "UNVERIFIED" in caplog.text and digest in caplog.text and "mine.md" in caplog.text
+
+
+def test_companion_run_stops_on_weights_that_fail_their_card(tmp_path, small_model, capsys) -> None:
+    from companion.cli import main
+
+    path, _ = _ship(tmp_path, small_model, tamper=True)
+    args = ["run", "camera.source=0", "mavlink.url=udpin:127.0.0.1:9", f"tracker.weights={path}"]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("cannot start: ") and "model card" in err and "Traceback" not in err

@@ -1,7 +1,9 @@
 """Model weights as safetensors files (never pickle), with the config inside and SHA-256 checks.
 
 A shipped model is ``tracker/weights/<name>.safetensors`` plus its model card ``<name>.md``, whose
-``SHA-256:`` line must match the file. ``tracker/weights/DEFAULT`` names the default model.
+``SHA-256:`` line must match the file. ``tracker/weights/DEFAULT`` names the default model. Any other
+weights file is checked the same way when its card ``<stem>.md`` sits beside it (``tracker.weights=FILE``,
+``--weights``); without a card it loads with a warning that it is unverified.
 """
 
 from __future__ import annotations
@@ -26,6 +28,10 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 _SHA_LINE = re.compile(r"SHA-256[^0-9a-fA-F]*([0-9a-fA-F]{64})")
 
 
+class WeightsError(ValueError):
+    """A weights file does not match its model card or expected SHA-256, or its card is unusable."""
+
+
 def sha256_of(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -38,7 +44,7 @@ def card_sha256(card: str | Path) -> str:
     """The SHA-256 written in a model card (a line containing ``SHA-256`` and 64 hex digits)."""
     m = _SHA_LINE.search(Path(card).read_text(encoding="utf-8"))
     if not m:
-        raise ValueError(f"model card {card} has no 'SHA-256: <hex>' line")
+        raise WeightsError(f"model card {card} has no 'SHA-256: <hex>' line")
     return m.group(1).lower()
 
 
@@ -72,7 +78,7 @@ def load_weights(model: TSiamTPN, path: str | Path, sha256: str | None = None) -
     if sha256 is not None:
         actual = sha256_of(path)
         if actual != sha256.lower():
-            raise ValueError(f"{path}: SHA-256 {actual} does not match the expected {sha256}")
+            raise WeightsError(f"{path}: SHA-256 {actual} does not match the expected {sha256}")
     ref = model.state_dict()
     state = {}
     with safe_open(str(path), framework="pt") as fh:
@@ -82,8 +88,41 @@ def load_weights(model: TSiamTPN, path: str | Path, sha256: str | None = None) -
     model.load_state_dict(state, strict=True)
 
 
+def expected_sha256(path: str | Path) -> str | None:
+    """The SHA-256 the model card ``<stem>.md`` beside ``path`` gives, or None when there is no card.
+
+    A card without a ``SHA-256:`` line is an error, as for the shipped model: a card that vouches
+    for nothing must not look like a check that passed.
+    """
+    card = Path(path).with_suffix(".md")
+    if not card.is_file():
+        return None
+    return card_sha256(card)
+
+
 def load_model(path: str | Path, sha256: str | None = None) -> tuple[TSiamTPN, ModelConfig]:
-    """Rebuild the network from a weights file's own config and load it (eval mode)."""
+    """Rebuild the network from a weights file's own config and load it (eval mode).
+
+    The file's SHA-256 must match ``sha256`` when given, else the card beside the file when there is
+    one; with neither it loads, logged as unverified.
+    """
+    if sha256 is None:
+        card = Path(path).with_suffix(".md")
+        expected = expected_sha256(path)
+        actual = sha256_of(path)
+        if expected is None:
+            logger.warning(
+                "%s: no model card %s beside it: these weights are UNVERIFIED (SHA-256 %s)",
+                path,
+                card.name,
+                actual,
+            )
+        elif actual != expected:
+            raise WeightsError(
+                f"{path}: SHA-256 {actual} does not match the expected {expected} of its model card {card}"
+            )
+        else:
+            logger.info("%s: SHA-256 matches its model card %s", path, card.name)
     cfg = read_config(path)
     model = TSiamTPN(cfg)
     load_weights(model, path, sha256)

@@ -1,0 +1,210 @@
+"""``companion.app.build`` and ``companion run`` against the fake autopilot: the config's last-line
+clamps and timeouts reach the setpoint streamer and the wire (in its units); every vehicle run logs
+into a folder of its own and exits non-zero when its camera fails; the camera component answers on
+the vehicle link as itself, addressed, without flooding the other links."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from companion.cli import main
+from companion.daemon import DaemonState
+from companion.frames import RawFrame
+from companion.logs import LATEST, new_run_dir, read_jsonl
+from companion.operator import MAV_CMD_REQUEST_MESSAGE, MSG_CAMERA_TRACKING_IMAGE_STATUS, UNSUPPORTED
+from companion.sim import SimOptions, SimSession
+from companion.sim_scene import BoxScene
+from companion.trackers import OracleTracker
+from sim_tests.fake_autopilot import FakeAutopilot
+
+LIMITS = [
+    "mavlink.max_horizontal_m_s=1.0",
+    "mavlink.max_vertical_m_s=0.3",
+    "mavlink.max_yaw_rate_deg_s=10",
+    "mavlink.heartbeat_timeout_s=4.0",
+    "mavlink.setpoint_timeout_s=0.5",
+    "control.follow.follow_height_m=14",  # 6 m above the take-off height: the climb hits the clamp
+]
+
+
+def ours(ap: FakeAutopilot, since_s: float = -1.0) -> list[tuple[float, float, float, float]]:
+    """The setpoints the autopilot received from the daemon (compid 191) since ``since_s``."""
+    return [
+        (m.fields["vx"], m.fields["vy"], m.fields["vz"], m.fields["yaw_rate"])
+        for m in ap.received_of("SET_POSITION_TARGET_LOCAL_NED")
+        if m.src_component == 191 and m.time_s >= since_s
+    ]
+
+
+# -- item: the config's clamps and timeouts reach the streamer ----------------------------------------
+def test_clamps_and_timeouts_reach_the_streamer_in_its_units(tmp_path: Path) -> None:
+    scene = BoxScene(path=lambda t: (12.0, 4.0 * t))  # a runner crossing: more than 1 m/s and 10 deg/s
+    with SimSession(scene, SimOptions(out_dir=tmp_path, overrides=LIMITS)) as s:
+        cfg = s.daemon.cfg
+        assert (cfg.max_horizontal_m_s, cfg.max_vertical_m_s) == (1.0, 0.3)
+        assert cfg.max_yaw_rate_rad_s == pytest.approx(math.radians(10.0))  # deg/s in, rad/s out
+        assert (cfg.heartbeat_timeout_s, cfg.setpoint_timeout_s) == (4.0, 0.5)
+        s.run_for(6.0)
+        sent = ours(s.autopilot)
+    assert len(sent) > 60
+    horizontal = [math.hypot(vx, vy) for vx, vy, _, _ in sent]
+    assert max(horizontal) <= 1.0 + 1e-4 and max(horizontal) > 0.99  # clamped at the configured 1 m/s
+    assert max(abs(v[2]) for v in sent) <= 0.3 + 1e-4 and max(abs(v[2]) for v in sent) > 0.29
+    yaw = [abs(v[3]) for v in sent]
+    assert max(yaw) <= math.radians(10.0) + 1e-4 and max(yaw) > math.radians(10.0) - 1e-3
+
+
+def test_the_configured_heartbeat_timeout_decides_link_loss(tmp_path: Path) -> None:
+    scene = BoxScene(path=lambda t: (12.0, 1.0 * t))
+    with SimSession(scene, SimOptions(out_dir=tmp_path, overrides=["mavlink.heartbeat_timeout_s=4.0"])) as s:
+        s.run_for(5.0)
+        assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes
+        t0 = s.clock.now_s()
+        s.autopilot.pause_heartbeat()
+        while s.daemon.state != DaemonState.LINK_LOST and s.clock.now_s() < t0 + 8.0:
+            s.step()
+        lost_after_s = s.clock.now_s() - t0
+        assert s.daemon.state == DaemonState.LINK_LOST, s.daemon.state_changes
+    # the last heartbeat came up to 1 s before the pause; the default 2 s would call it at <= 2.1 s
+    assert 3.0 <= lost_after_s <= 4.2, lost_after_s
+
+
+# -- item: one folder per run, latest, bounded -------------------------------------------------------
+def test_run_folders_never_overwrite_point_latest_and_stay_bounded(tmp_path: Path) -> None:
+    base = tmp_path / "logs"
+    legacy = base / LATEST  # the layout before run folders: a real folder named latest
+    legacy.mkdir(parents=True)
+    (legacy / "frames.jsonl").write_text('{"old": 1}\n')
+    runs = []
+    for i in range(4):
+        run = new_run_dir(base, keep=3)
+        assert run.is_dir() and not any(run.iterdir())  # fresh and empty
+        assert (base / LATEST).is_symlink() and (base / LATEST).resolve() == run.resolve()
+        (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
+        runs.append(run)
+    assert [r.name[:5] for r in runs] == ["00001", "00002", "00003", "00004"]
+    kept = sorted(p for p in base.iterdir() if p.name[:1].isdigit())
+    assert kept == runs[1:]  # the oldest beyond keep=3 went
+    assert read_jsonl(base / LATEST / "frames.jsonl") == [{"run": 3}]
+    (aside,) = base.glob("latest-before-runs-*")  # the old logs were moved, not deleted
+    assert read_jsonl(aside / "frames.jsonl") == [{"old": 1}]
+    # a restart loop that never flies must not push the last flight's logs out
+    for _ in range(5):
+        new_run_dir(base, keep=3)
+    assert runs[3].is_dir()
+
+
+class FakeCamera:
+    """A live camera whose driver fails after ``frames`` frames (or a file that ends)."""
+
+    def __init__(self, frames: int, live: bool = True, end: type[Exception] = RuntimeError) -> None:
+        self.left = frames
+        self.live = live
+        self.end = end
+        self.rng = np.random.default_rng(0)
+
+    def open(self) -> None:
+        pass
+
+    def read(self) -> RawFrame:
+        if self.left <= 0:
+            raise self.end("camera driver crashed" if self.end is RuntimeError else "end of file")
+        self.left -= 1
+        time.sleep(0.02)
+        return RawFrame(self.rng.integers(0, 256, (180, 320, 3), dtype=np.uint8))
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize(
+    ("live", "end", "code"),
+    [(True, RuntimeError, 1), (True, EOFError, 1), (False, EOFError, 0), (False, RuntimeError, 1)],
+    ids=["camera-crash", "live-camera-ends", "file-ends", "file-reader-crash"],
+)
+def test_companion_run_logs_each_run_apart_and_exits_1_when_its_camera_fails(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    live: bool,
+    end: Any,
+    code: int,
+) -> None:
+    monkeypatch.setattr("companion.app.make_reader", lambda *a, **k: FakeCamera(15, live, end))
+    monkeypatch.setattr("companion.app.make_tracker", lambda cfg: OracleTracker())
+    monkeypatch.setattr("companion.cli._install_signals", lambda stop: None)  # keep pytest's handlers
+    base = tmp_path / "var"
+    with FakeAutopilot("arducopter") as ap:
+        args = [
+            "run",
+            "camera.source=/dev/video-test",
+            f"mavlink.url=udpout:127.0.0.1:{ap.port}",
+            "mavlink.operator_url=",
+            "mavlink.wait_heartbeat_s=5",
+            "camera.width_px=320",
+            "camera.height_px=180",
+            f"output.dir={base}",
+            "output.keep_runs=2",
+        ]
+        with caplog.at_level(logging.ERROR, logger="companion"):
+            assert main(args) == code
+        if code:
+            assert "exiting with code 1" in caplog.text
+        first = (base / LATEST).resolve()
+        first_log = (first / "frames.jsonl").read_bytes()
+        assert first_log.count(b"\n") >= 5 and (first / "telemetry.tlog").stat().st_size > 0
+        assert main(args) == code  # the restart: a new folder, the failed run's logs untouched
+        second = (base / LATEST).resolve()
+        assert second != first and (first / "frames.jsonl").read_bytes() == first_log
+    assert main(["report", str(base / LATEST / "frames.jsonl")]) == 0
+    assert (second / "setpoints.png").is_file()
+
+
+# -- item: the camera answers on the vehicle link as itself, addressed -----------------------------
+def test_camera_on_the_vehicle_link_answers_as_itself_without_flooding_other_links(tmp_path: Path) -> None:
+    scene = BoxScene(path=lambda t: (12.0, 1.0 * t))
+    with SimSession(scene, SimOptions(out_dir=tmp_path)) as s:
+        s.run_for(2.0)  # the camera's heartbeats reach the autopilot, which then routes to it
+        gcs = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{s.autopilot.port}", source_system=255, source_component=190
+        )
+        radio = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{s.autopilot.port}", source_system=250, source_component=68
+        )
+        try:
+            for conn in (gcs, radio):
+                conn.mav.heartbeat_send(6, 8, 0, 0, 4)  # the autopilot learns both links
+            time.sleep(0.2)
+            gcs.mav.command_long_send(
+                1, 100, MAV_CMD_REQUEST_MESSAGE, 0, MSG_CAMERA_TRACKING_IMAGE_STATUS, 0, 0, 0, 0, 0, 0
+            )
+            gcs.mav.command_long_send(1, 191, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # to the onboard computer
+            got: dict[str, list[Any]] = {"gcs": [], "radio": []}
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end:
+                s.run_for(0.1)
+                for name, conn in (("gcs", gcs), ("radio", radio)):
+                    while (m := conn.recv_match(blocking=False)) is not None:
+                        if m.get_srcSystem() == 1 and m.get_srcComponent() in (100, 191):
+                            got[name].append(m)
+        finally:
+            gcs.close()
+            radio.close()
+    acks = [m for m in got["gcs"] if m.get_type() == "COMMAND_ACK"]
+    camera_ack = [m for m in acks if m.command == MAV_CMD_REQUEST_MESSAGE]
+    assert camera_ack and camera_ack[0].get_srcComponent() == 100  # the camera, not the link's 191
+    assert (camera_ack[0].target_system, camera_ack[0].target_component) == (255, 190)
+    own = [m for m in acks if m.command == 400]
+    assert own and own[0].get_srcComponent() == 191 and own[0].result == UNSUPPORTED
+    radio_types = {m.get_type() for m in got["radio"]}
+    assert "COMMAND_ACK" not in radio_types  # addressed to the GCS: not forwarded to the radio
+    assert not radio_types & {"NAMED_VALUE_FLOAT", "STATUSTEXT"}  # the untargeted extras stay home
+    assert any(m.get_type() == "CAMERA_TRACKING_IMAGE_STATUS" for m in got["gcs"])
