@@ -1,13 +1,13 @@
 # The shipped recipe (`local-neg`: 30 % off-target crops, the MPA gate γ opened at 0.5) in one run
 # from the ImageNet backbone, instead of the three-run chain local → local-ft → local-neg whose
-# intermediate checkpoints live only in runs/ (gone on a fresh machine). 32,000 samples, about
-# 1.8 h on 2 cores: 256/64 crops first, then 320/80 as used at run time, the LR dropped ×0.1 for
-# the last three epochs. Every epoch is kept for the held-out TRE selection.
+# intermediate checkpoints live only in runs/ (gone on a fresh machine). 24,000 samples, about
+# 1.3 h on 2 idle cores: 256/64 crops first, then 320/80 as used at run time, the LR dropped ×0.1
+# for the last two epochs. Every epoch is kept for the held-out TRE selection.
 name: local-mnv2-neg-scratch
 model: configs/tsiamtpn.yaml
 model_overrides:
   backbone: {name: mobilenet_v2, pretrained: imagenet}
-epochs: 16
+epochs: 12
 samples_per_epoch: 2000
 data:
   sampler: trident_pro
@@ -36,14 +36,14 @@ val:
   batch_size: 16
 phases:
   - {start_epoch: 0, template_size: 64, search_size: 256, batch_size: 16, freeze_backbone: true}
-  - {start_epoch: 11, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: true}
+  - {start_epoch: 9, template_size: 80, search_size: 320, batch_size: 16, freeze_backbone: true}
 init:
   fusion_gate: 0.5
 optim:
   lr: 2.0e-4
   backbone_lr_scale: 0.1
   weight_decay: 1.0e-5
-  lr_drop_epoch: 13
+  lr_drop_epoch: 10
   lr_drop_gamma: 0.1
   grad_clip: 0.1
   gate_lr_scale: 25.0
