@@ -27,7 +27,6 @@ class Telemetry:
     roll_rad: float = 0.0
     pitch_rad: float = 0.0
     yaw_rad: float = 0.0
-    yaw_rate_rad_s: float = 0.0
     attitude_t_s: float = math.nan
     north_m: float = math.nan
     east_m: float = math.nan

@@ -647,7 +647,6 @@ class PymavlinkLink:
             roll_rad=msg.roll,
             pitch_rad=msg.pitch,
             yaw_rad=msg.yaw,
-            yaw_rate_rad_s=msg.yawspeed,
             attitude_t_s=now,
         )
 
