@@ -115,7 +115,9 @@ def test_absent_target_gives_coasting_then_hold_not_commands(shared_dir: Path, t
         for m in session.autopilot.received_of("SET_POSITION_TARGET_LOCAL_NED")
         if hold_t + 0.5 <= m.time_s <= absent[-1]["t_s"]
     ]
-    assert wire and all(m.fields["yaw_rate"] == 0.0 and m.fields["vx"] == 0.0 for m in wire)
+    velocities = [tuple(m.fields[k] for k in ("vx", "vy", "vz", "yaw_rate")) for m in wire]
+    assert velocities
+    assert set(velocities) == {(0.0, 0.0, 0.0, 0.0)}  # vx, vy, vz and yaw rate
 
 
 @pytest.mark.shared

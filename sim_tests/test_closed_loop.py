@@ -3,6 +3,7 @@ loopback UDP after a simulated walker or car; occlusion, loss, link loss and pil
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -77,6 +78,10 @@ def setpoints(ap, since_s: float = -1.0):
     return [m for m in ap.received_of("SET_POSITION_TARGET_LOCAL_NED") if m.time_s >= since_s]
 
 
+def horizontal_speed(m) -> float:
+    return math.hypot(m.fields["vx"], m.fields["vy"])
+
+
 def is_zero(m) -> bool:
     f = m.fields
     return (f["vx"], f["vy"], f["vz"], f["yaw_rate"]) == (0.0, 0.0, 0.0, 0.0)
@@ -101,12 +106,20 @@ def test_one_second_occlusion_coasts_and_reacquires(personality: str, tmp_path) 
     with session(personality, WALKER, tmp_path, hidden=lambda t: t_hide <= t < t_hide + 1.0) as s:
         s.run_for(16.0)
         states = [(r["t_capture_s"], r["follow_state"]) for r in s.records if r["follow_state"]]
-        speeds = [math.hypot(*s.autopilot.vehicle.velocity_ned_m_s[:2])]
+        t_coast = next(r["t_s"] for r in s.records if r["follow_state"] == "coasting")
+        sps = setpoints(s.autopilot)
     during = {st for t, st in states if t_hide < t < t_hide + 1.0}
     after = [st for t, st in states if t > t_hide + 2.5]
     assert "coasting" in during and "hold" not in during
     assert after and all(st == "tracking" for st in after)
-    assert max(speeds) < 4.0  # no runaway: the walker does 1.5 m/s
+    # the commanded horizontal speed at every setpoint while hidden: from the declared loss on it
+    # decays (coasting scales the follow law down), never above the speed before the occlusion
+    v_before = horizontal_speed(next(m for m in reversed(sps) if m.time_s < t_hide))
+    coasting = [horizontal_speed(m) for m in sps if t_coast <= m.time_s < t_hide + 1.0]
+    assert 1.0 < v_before < 4.0 and len(coasting) >= 15, (v_before, len(coasting))  # 20 Hz, ~1 s
+    assert all(b <= a + 0.005 for a, b in itertools.pairwise(coasting)), coasting
+    assert max(coasting) <= v_before + 0.005, (v_before, coasting)
+    assert coasting[-1] < 0.6 * v_before, (v_before, coasting)  # scale 1 - 1 s / 1.5 s coast time
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
@@ -127,22 +140,20 @@ def test_target_gone_for_good_gives_zero_velocity_and_hold(personality: str, tmp
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
-def test_pilot_mode_change_stops_the_stream_with_zero_velocity(personality: str, tmp_path) -> None:
+def test_pilot_switching_back_to_the_follow_mode_does_not_re_engage(personality: str, tmp_path) -> None:
+    """The take-over itself (zero burst within 0.5 s of the next heartbeat) is in the fault matrix
+    (test_mode_or_arming_change_mid_follow); here: after it, no setpoints until a new selection."""
     with session(personality, WALKER, tmp_path) as s:
         s.run_for(6.0)
         ap = s.autopilot
         assert ap.set_mode(HOLD_MODE[personality])
-        t_change = s.clock.now_s()
-        s.run_for(3.0)
+        s.run_for(3.0)  # the next 1 Hz heartbeat, the 0.5 s zero burst, and PX4's 1 s stream memory
         assert s.daemon.state == DaemonState.PILOT
-        after = setpoints(ap, t_change)
-        # seen at the next heartbeat (1 Hz), then a 0.5 s zero burst, then silence
-        assert is_zero(after[-1]) and sum(is_zero(m) for m in after) >= 8
-        assert after[-1].time_s <= t_change + 1.6
-        # no re-engagement when the pilot switches back (PX4 refuses OFFBOARD without a stream anyway)
-        ap.set_mode("GUIDED" if personality == "arducopter" else "OFFBOARD")
+        # ArduCopter grants GUIDED; PX4 refuses OFFBOARD without a stream: none may start for it
+        back = ap.set_mode("GUIDED" if personality == "arducopter" else "OFFBOARD")
+        assert back == (personality == "arducopter")
         t_quiet = s.clock.now_s()
-        s.run_for(2.0)
+        s.run_for(2.0)  # two heartbeats in the follow mode (ArduCopter)
         assert setpoints(ap, t_quiet) == []
         assert s.daemon.state == DaemonState.PILOT
 

@@ -183,19 +183,29 @@ def test_frame_rate_drop(every, tmp_path, caplog, request) -> None:
 def test_heartbeat_lost_then_back(tmp_path, caplog, request) -> None:
     caplog.set_level(logging.INFO)
     with following(tmp_path) as s:
-        s.autopilot.pause_heartbeat()  # other telemetry keeps flowing
+        ap, cfg = s.autopilot, s.daemon.cfg
+        ap.pause_heartbeat()  # other telemetry keeps flowing
         t_pause = s.sim_time_s
+        t_last_hb = max(m.time_s for m in ap.sent if m.msg_type == "HEARTBEAT")
         s.tick(3.5)
         assert s.daemon.state == DaemonState.LINK_LOST
         t_lost = next(t for t, what in s.daemon.state_changes if what.startswith("link_lost"))
-        assert t_lost - t_pause <= 2.0 + 1.0 + TICK_S  # heartbeat timeout + one heartbeat period
-        delay = assert_zero_within(s, t_lost)
+        # declared once the timeout has run out since the last heartbeat, at a streamer tick
+        silent_s = t_lost - t_last_hb
+        assert cfg.heartbeat_timeout_s < silent_s <= cfg.heartbeat_timeout_s + 3 * TICK_S, silent_s
         assert logged(caplog, "vehicle heartbeat lost")
-        s.autopilot.resume_heartbeat()
+        delay = assert_zero_within(s, t_lost)
+        # only zeros from the tick it was declared on (one tick of transit allowed)
+        after = setpoints_received(ap, t_lost + TICK_S)
+        assert after and all(sp.is_zero for sp in after), after
+        ap.resume_heartbeat()
         t_back = s.sim_time_s
         s.tick(2.0)
-        # no re-engagement by itself: only a new operator selection commands the vehicle again
-        assert nonzero_between(setpoints_received(s.autopilot), t_lost + SAFE_S + TICK_S, math.inf) == []
+        tel = s.daemon.link.telemetry()
+        assert tel is not None and tel.heartbeat_t_s >= t_back, tel  # the daemon hears it again
+        # no re-engagement by itself: after the stop burst nothing at all, heartbeat back or not,
+        # until a new operator selection commands the vehicle again
+        assert setpoints_received(ap, t_lost + cfg.stop_burst_s + 2 * TICK_S) == []
         assert s.daemon.state == DaemonState.LINK_LOST
         scene = s.scene
         assert isinstance(scene, BoxScene)
@@ -204,8 +214,14 @@ def test_heartbeat_lost_then_back(tmp_path, caplog, request) -> None:
         assert s.select(truth, scene.width_px, scene.height_px) == 0
         assert resumes_following(s, 5.0)
         assert_wire_safe(setpoints_received(s.autopilot))
-        assert t_back > t_lost
-        observe(request, s, link_lost_after_s=t_lost - t_pause, zero_after_link_lost_s=delay, reselected=True)
+        observe(
+            request,
+            s,
+            link_lost_after_s=t_lost - t_pause,
+            link_lost_after_last_heartbeat_s=silent_s,
+            zero_after_link_lost_s=delay,
+            reselected=True,
+        )
 
 
 @pytest.mark.parametrize("loss", [0.1, 0.3])
@@ -251,6 +267,8 @@ def test_mode_or_arming_change_mid_follow(personality, change, tmp_path, caplog,
         t_seen = next(t for t, what in s.daemon.state_changes if what.startswith("pilot"))
         assert t_seen - t_change <= 1.0 + 2 * TICK_S  # the next 1 Hz heartbeat, then a streamer tick
         delay = assert_zero_within(s, t_seen)
+        # the zero burst, then silence: no stream the pilot's mode would have to ignore
+        assert setpoints_received(s.autopilot, t_seen + s.daemon.cfg.stop_burst_s + 2 * TICK_S) == []
         assert logged(caplog, "vehicle left the follow mode")
         assert_wire_safe(setpoints_received(s.autopilot))
         observe(request, s, seen_after_s=t_seen - t_change, zero_after_seen_s=delay)
@@ -297,6 +315,7 @@ def test_tracker_exceptions_hold_and_recover(tmp_path, caplog, request) -> None:
         t_fault = s.sim_time_s
         s.tick(2.0)
         assert s.daemon_alive and tracker.raised >= 40
+        assert s.daemon.state == DaemonState.FOLLOWING  # still in charge (GUIDED), holding
         delay = assert_zero_within(s, t_fault)
         assert logged(caplog, "tracker error: RuntimeError: injected tracker failure")
         tracker.raising = False

@@ -15,7 +15,16 @@ Run standalone with ``python -m sim_tests.fake_autopilot --help``.
 
 from sim_tests.fake_autopilot.autopilot import AutopilotEvent, FakeAutopilot, ReceivedMessage, SentMessage
 from sim_tests.fake_autopilot.clock import RealTimeClock, SteppedClock
-from sim_tests.fake_autopilot.personality import ARDUCOPTER, PX4, Personality, get_personality, with_signing
+from sim_tests.fake_autopilot.personality import (
+    ARDUCOPTER,
+    PX4,
+    Personality,
+    get_personality,
+    with_mav_type,
+    with_rangefinder,
+    with_signing,
+    without_rangefinder,
+)
 from sim_tests.fake_autopilot.vehicle import VehicleParams, VehicleSnapshot
 
 __all__ = [
@@ -31,5 +40,8 @@ __all__ = [
     "VehicleParams",
     "VehicleSnapshot",
     "get_personality",
+    "with_mav_type",
+    "with_rangefinder",
     "with_signing",
+    "without_rangefinder",
 ]

@@ -800,6 +800,9 @@ class FakeAutopilot:
             follow_up = self._telemetry.build(name, self.model.snapshot(), self._boot_ms()) if name else None
             if follow_up is not None:
                 result, reason = ACCEPTED, ""
+            elif name in self._telemetry.names:  # a message it knows, with nothing to send (no sensor)
+                # ArduPilot queues it (send_message) and sends nothing; PX4's stream has no data
+                result, reason = (ACCEPTED, "") if lg.is_arducopter else (DENIED, f"no data for {msg_id}")
             elif lg.is_arducopter:  # GCS_MAVLINK::handle_command_request_message
                 self._no_ap_message(msg_id)
                 result, reason = FAILED, f"cannot send {msg_id}"

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
+MAV_TYPE_QUADROTOR = 2  # the heartbeat's default vehicle type (see Personality.mav_type)
 # MAV_PARAM_TYPE
 PARAM_TYPE_INT8, PARAM_TYPE_INT16, PARAM_TYPE_INT32, PARAM_TYPE_REAL32 = 2, 4, 6, 9
 
@@ -54,6 +55,10 @@ class Personality:
     ``home_down_m`` is home's z in the local frame the vehicle reports (LOCAL_POSITION_NED,
     HOME_POSITION, LOCAL_NED setpoints): 0 = the local origin is at home; -5 = the origin (where the
     estimator started) is 5 m below home. :attr:`FakeAutopilot.vehicle` stays relative to home.
+    ``rangefinder`` False is a vehicle without one (see :func:`without_rangefinder`): DISTANCE_SENSOR
+    is never sent, though requests for it are answered as by a real autopilot that knows the message.
+    ``mav_type`` is the MAV_TYPE its heartbeat reports (see :func:`with_mav_type`); only the heartbeat
+    changes, the flight model stays a multicopter's.
     """
 
     name: str
@@ -75,6 +80,8 @@ class Personality:
     home_down_m: float = 0.0
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing key; None = off
     signing_link_id: int = 0
+    rangefinder: bool = True
+    mav_type: int = MAV_TYPE_QUADROTOR
 
     def custom_mode(self, mode: str) -> int:
         return self.modes[mode]
@@ -232,7 +239,27 @@ def with_rangefinder(
         personality,
         streams_hz={**personality.streams_hz, "DISTANCE_SENSOR": float(hz)},
         home_down_m=personality.home_down_m if home_down_m is None else float(home_down_m),
+        rangefinder=True,
     )
+
+
+def without_rangefinder(personality: Personality) -> Personality:
+    """``personality`` without a rangefinder: DISTANCE_SENSOR is never sent. As on the real
+    autopilots, which know the message whatever the hardware: SET_MESSAGE_INTERVAL for it is ACCEPTED
+    (both); REQUEST_MESSAGE for it is ACCEPTED by ArduCopter (it queues the message, then has no
+    sensor to report) and DENIED by PX4 (its stream has no data to send); no STATUSTEXT."""
+    return dataclasses.replace(
+        personality, streams_hz={**personality.streams_hz, "DISTANCE_SENSOR": 0.0}, rangefinder=False
+    )
+
+
+def with_mav_type(personality: Personality, mav_type: int) -> Personality:
+    """``personality`` whose heartbeat reports ``mav_type`` (MAV_TYPE, e.g. 1 fixed wing, 10 ground
+    rover, 4 helicopter) instead of a quadrotor. Only the heartbeat changes: modes, rules and the
+    airframe stay the multicopter's, which is enough to test what a client does with the type."""
+    if not 0 <= int(mav_type) <= 255:
+        raise ValueError(f"MAV_TYPE is a uint8, got {mav_type}")
+    return dataclasses.replace(personality, mav_type=int(mav_type))
 
 
 def with_signing(personality: Personality, key: bytes, link_id: int = 0) -> Personality:

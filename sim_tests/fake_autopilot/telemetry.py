@@ -9,10 +9,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim_tests.fake_autopilot.flight import FlightLogic
 from sim_tests.fake_autopilot.personality import MAV_AUTOPILOT_ARDUPILOTMEGA
+from sim_tests.fake_autopilot.personality import MAV_TYPE_QUADROTOR as MAV_TYPE_QUADROTOR  # re-export
 from sim_tests.fake_autopilot.vehicle import VehicleSnapshot
 
 EARTH_RADIUS_M = 6_378_137.0
-MAV_TYPE_QUADROTOR = 2
 # MAV_MODE_FLAG
 MODE_FLAG_CUSTOM, MODE_FLAG_AUTO, MODE_FLAG_GUIDED, MODE_FLAG_STABILIZE = 1, 4, 8, 16
 MODE_FLAG_MANUAL_INPUT, MODE_FLAG_ARMED = 64, 128
@@ -68,7 +68,8 @@ def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, f
 
 
 class TelemetryBuilder:
-    """Builds each streamable message by name; ``build(name)`` returns None for unknown names."""
+    """Builds each streamable message by name; ``build(name)`` returns None for unknown names and for
+    a known one the vehicle has nothing to send for (DISTANCE_SENSOR without a rangefinder)."""
 
     def __init__(self, mav: mavlink.MAVLink, logic: FlightLogic, home: GeoPoint) -> None:
         self.mav = mav
@@ -113,7 +114,7 @@ class TelemetryBuilder:
     def heartbeat(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
         lg = self.logic
         return self.mav.heartbeat_encode(
-            MAV_TYPE_QUADROTOR,
+            lg.p.mav_type,
             lg.p.autopilot_type,
             self.base_mode(s),
             lg.p.custom_mode(lg.mode),
@@ -216,8 +217,11 @@ class TelemetryBuilder:
             boot_ms * 1000,
         )
 
-    def distance_sensor(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
-        """A downward rangefinder (0.2-40 m) reading the slant range along the tilted body z axis."""
+    def distance_sensor(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message | None:
+        """A downward rangefinder (0.2-40 m) reading the slant range along the tilted body z axis;
+        None without a rangefinder."""
+        if not self.logic.p.rangefinder:
+            return None
         tilt = math.cos(s.roll_rad) * math.cos(s.pitch_rad)
         slant_cm = round(100 * s.height_m / max(tilt, 0.1))
         reading = min(max(slant_cm, RANGEFINDER_MIN_CM), RANGEFINDER_MAX_CM + 1)  # max+1 = out of range

@@ -79,7 +79,9 @@ def test_cli_status_snapshot_track_point_stop(daemon_url, capsys, tmp_path) -> N
     t_stop = s.clock.now_s()
     assert wait_for(lambda: s.clock.now_s() > t_stop + 1.5)
     after = [m for m in s.autopilot.received_of("SET_POSITION_TARGET_LOCAL_NED") if m.time_s > t_stop]
-    assert after and all(m.fields["vx"] == 0.0 and m.fields["yaw_rate"] == 0.0 for m in after)
+    velocities = [tuple(m.fields[k] for k in ("vx", "vy", "vz", "yaw_rate")) for m in after]
+    assert velocities
+    assert set(velocities) == {(0.0, 0.0, 0.0, 0.0)}  # vx, vy, vz and yaw rate
     assert after[-1].time_s < t_stop + 1.0  # zero burst, then nothing
 
 

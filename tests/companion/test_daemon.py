@@ -1,8 +1,10 @@
 """The real daemon against the fake autopilot (stepped clock, loopback UDP): streaming, engagement,
-shutdown. Pilot take-over, link loss and target loss are in sim_tests/test_closed_loop.py."""
+shutdown. Pilot take-over, link loss and target loss are in sim_tests/test_closed_loop.py, tracker
+errors in sim_tests/test_fault_matrix.py."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -29,6 +31,22 @@ def setpoints(ap, since_s: float = -1.0) -> list[ReceivedMessage]:
 def is_zero(m: ReceivedMessage) -> bool:
     f = m.fields
     return (f["vx"], f["vy"], f["vz"], f["yaw_rate"]) == (0.0, 0.0, 0.0, 0.0)
+
+
+def trailing_zeros(msgs: list[ReceivedMessage]) -> int:
+    """How many setpoints at the end of ``msgs`` are zero velocity (all four values)."""
+    n = 0
+    for m in reversed(msgs):
+        if not is_zero(m):
+            break
+        n += 1
+    return n
+
+
+def stop_burst_len(s: SimSession) -> int:
+    """Setpoints in a zero-velocity stop burst: stop_burst_s at the stream rate, as configured."""
+    cfg = s.daemon.cfg
+    return max(1, math.ceil(cfg.stop_burst_s * cfg.rate_hz))
 
 
 @pytest.fixture(params=["arducopter", "px4"])
@@ -60,7 +78,7 @@ def test_shutdown_ends_in_zero_velocity(tmp_path) -> None:
         assert session.daemon.state == DaemonState.FOLLOWING
         t_stop = session.clock.now_s()
     tail = setpoints(session.autopilot, t_stop)
-    assert len(tail) >= 8 and all(is_zero(m) for m in tail[-8:])
+    assert trailing_zeros(tail) >= stop_burst_len(session)
     assert session.exit_code == 0
 
 
@@ -77,32 +95,6 @@ def test_px4_prestreams_zero_setpoints_before_asking_for_offboard(tmp_path) -> N
         assert len(before) >= 15 and all(is_zero(m) for m in before)  # about 1 s at 20 Hz
 
 
-class BrokenTracker(OracleTracker):
-    """The oracle until frame ``fail_at``, then an exception (a crashing network)."""
-
-    def __init__(self, fail_at: int) -> None:
-        super().__init__()
-        self.fail_at = fail_at
-
-    def track(self, frame):  # type: ignore[no-untyped-def]
-        if frame.index >= self.fail_at:
-            raise RuntimeError("inference failed")
-        return super().track(frame)
-
-
-def test_tracker_error_holds_with_zero_velocity(tmp_path) -> None:
-    opts = SimOptions(personality="arducopter", out_dir=tmp_path)
-    session = SimSession(walker_scene(), opts, tracker=BrokenTracker(fail_at=150))
-    with session:
-        session.run_for(7.0)  # frame 150 is at about 7 s
-        t_fail = next(r["t_s"] for r in session.records if r.get("tracker_state") == "error")
-        session.run_for(2.0)
-        assert session.daemon.state == DaemonState.FOLLOWING  # still in charge, holding
-        after = setpoints(session.autopilot, t_fail + 0.1)
-    assert len(after) >= 30 and all(is_zero(m) for m in after)
-    assert session.exit_code == 0
-
-
 def test_refused_mode_switch_gives_up_instead_of_fighting(tmp_path) -> None:
     with SimSession(walker_scene(), SimOptions(personality="arducopter", out_dir=tmp_path)) as session:
         # airborne, no frame processed yet (stepped clock): now ArduCopter refuses GUIDED
@@ -112,7 +104,8 @@ def test_refused_mode_switch_gives_up_instead_of_fighting(tmp_path) -> None:
         requests = [m for m in ap.received_of("COMMAND_LONG") if m.fields["command"] == 176]
         assert session.daemon.state == DaemonState.IDLE, session.daemon.state_changes
         assert len(requests) == 3 and ap.mode != "GUIDED"
-        assert all(is_zero(m) for m in setpoints(ap))  # never in GUIDED: only the zero stop burst
+        sent = setpoints(ap)  # never in GUIDED: only the zero stop burst of giving up
+        assert len(sent) >= stop_burst_len(session) and all(is_zero(m) for m in sent), len(sent)
 
 
 class UnsureTracker(OracleTracker):
@@ -185,4 +178,4 @@ def test_streamer_failure_stops_the_daemon_with_zero_velocity(tmp_path) -> None:
             time.sleep(0.005)
         assert s.exit_code == 1
         tail = [m for m in setpoints(s.autopilot, t_fail) if m.src_component == 191]
-    assert len(tail) >= 8 and all(is_zero(m) for m in tail[-8:])
+    assert trailing_zeros(tail) >= stop_burst_len(s)

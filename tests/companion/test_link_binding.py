@@ -28,8 +28,7 @@ from companion.link.pymavlink_link import (
     Sender,
     mavlink,
 )
-from sim_tests.fake_autopilot import FakeAutopilot, SteppedClock
-from sim_tests.fake_autopilot import telemetry as fake_telemetry
+from sim_tests.fake_autopilot import FakeAutopilot, SteppedClock, get_personality, with_mav_type
 
 ARMED_GUIDED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
@@ -183,10 +182,9 @@ def test_in_follow_mode_needs_a_multirotor() -> None:
     ],
 )
 def test_no_mode_request_for_a_vehicle_that_is_no_multirotor(
-    mav_type: int, personality: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+    mav_type: int, personality: str, caplog: pytest.LogCaptureFixture
 ) -> None:
-    monkeypatch.setattr(fake_telemetry, "MAV_TYPE_QUADROTOR", mav_type)  # what the fake's heartbeat says
-    with FakeAutopilot(personality) as ap:
+    with FakeAutopilot(with_mav_type(get_personality(personality), mav_type)) as ap:
         link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
         link.start()
         try:
@@ -259,10 +257,8 @@ def test_distance_sensor_is_requested_at_10_hz() -> None:
 
 def test_a_stream_the_vehicle_never_sends_is_asked_less_and_less(caplog: pytest.LogCaptureFixture) -> None:
     """A vehicle without a rangefinder accepts SET_MESSAGE_INTERVAL(DISTANCE_SENSOR) and never sends
-    it (ArduPilot and PX4 know the message). The fake always has a rangefinder; for a message it
-    cannot build it answers FAILED + STATUSTEXT "No ap_message" (PX4-like: UNSUPPORTED) on every
-    request, so each needless re-request is visible to a GCS too. Streams that flow are not asked
-    again."""
+    it (ArduPilot and PX4 know the message; the fake's `without_rangefinder` does the same), so each
+    needless re-request is traffic on the link. Streams that flow are not asked again."""
     caplog.set_level(logging.INFO)
     feed = Feed()
     link = feed.link
