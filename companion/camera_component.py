@@ -268,7 +268,10 @@ class CameraComponent:
 
     def _snapshot_loop(self) -> None:
         while (job := self._snapshots.get()) is not None:
-            self._snapshot(*job)
+            try:
+                self._snapshot(*job)
+            except Exception:  # the worker must outlive one bad snapshot, or every later one is refused
+                log.exception("snapshot failed")
 
     def _request_snapshot(self, cmd: CommandIn, sender: Sender) -> None:
         if not self._snapshot_rate.allow():

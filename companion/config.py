@@ -266,6 +266,17 @@ def _build_section(name: str, cls: type, raw: Any) -> Any:
     section = cls(**values)
     if cls is CameraConfig and section.reconnect_max_s < section.reconnect_initial_s:
         raise ConfigError("camera.reconnect_max_s: must be >= camera.reconnect_initial_s")
+    if cls is MavlinkConfig:
+        if section.compid == 1:
+            raise ConfigError(
+                "mavlink.compid: 1 is the autopilot's component (MAV_COMP_ID_AUTOPILOT1); "
+                "use another id, e.g. 191 (MAV_COMP_ID_ONBOARD_COMPUTER)"
+            )
+        if section.camera and section.compid == section.camera_compid:
+            raise ConfigError(
+                f"mavlink.compid: {section.compid} equals mavlink.camera_compid; the link and the "
+                "camera component need different component ids"
+            )
     return section
 
 

@@ -156,7 +156,8 @@ class _Shared:
     """State the main loop, the streamer and the operator threads share (under ``Daemon._lock``)."""
 
     state: DaemonState = DaemonState.IDLE
-    pending: tuple[NormBox, int] | None = None  # operator selection not yet applied to a frame
+    # operator selection not yet applied to a frame: box, tracking mode, daemon time of the ACK
+    pending: tuple[NormBox, int, float] | None = None
     tracking_mode: int = 0
     selection_gen: int = 0  # bumped by an operator STOP: a selection popped before it is void
     setpoint: Setpoint | None = None
@@ -273,7 +274,7 @@ class Daemon:
             if action.kind == ActionKind.SELECT and action.box is not None:
                 if self._stop_requested:
                     return TEMPORARILY_REJECTED, "daemon stopping"
-                self._s.pending = (action.box, action.tracking_mode)
+                self._s.pending = (action.box, action.tracking_mode, self.clock.now_s())
                 return ACCEPTED, "target selected"
             if action.kind == ActionKind.STOP:
                 self._s.pending = None
@@ -360,9 +361,9 @@ class Daemon:
     def _stop_commanding_locked(self, state: DaemonState, why: str, *, burst: bool = True) -> None:
         """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints."""
         now = self.clock.now_s()
-        if self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
-            if burst:
-                self._s.burst_until_s = now + self.cfg.stop_burst_s
+        # no burst (a disarmed vehicle): no shutdown burst either
+        if burst and self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
+            self._s.burst_until_s = now + self.cfg.stop_burst_s
             self._s.commanding_ended_s = now
         self._s.engaged_s = math.inf
         self._set_state_locked(state, why)
@@ -447,7 +448,11 @@ class Daemon:
                 if refusal is not None and refusal[0] == TEMPORARILY_REJECTED:
                     return  # the simulator's selection waits for the vehicle's heartbeat and height
                 h, w = frame.image_rgb.shape[:2]
-                pending = (NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h), 2)
+                pending = (
+                    NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h),
+                    2,
+                    self.clock.now_s(),
+                )
                 self.auto_select = None
         if pending is None:
             return
@@ -456,7 +461,12 @@ class Daemon:
         if refusal is not None:
             log.warning("target selection dropped: %s", refusal[1])
             return
-        norm, mode = pending
+        norm, mode, selected_s = pending
+        age_s = frame.t_capture_s - selected_s
+        if age_s > self.frame_timeout_s:
+            # the camera stalled after the ACK: this frame may show another scene than the operator's
+            log.warning("target selection dropped: the next frame came %.1f s after it", age_s)
+            return
         h, w = frame.image_rgb.shape[:2]
         box = Box(*norm.to_pixels(w, h))
         try:

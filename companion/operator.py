@@ -172,12 +172,15 @@ def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | 
 
 # Commands with an effect a retransmission must not repeat. Requests for information are left out:
 # their reply is lost with the ACK as often as not, so answering a repeat again is what the GCS needs.
+# STOP is left out too: stopping twice does no harm, and a STOP whose first copy was lost must never
+# be taken for a repeat of an earlier one (it would be ACKed and the daemon would keep following).
 REPEAT_SENSITIVE = (
     MAV_CMD_CAMERA_TRACK_POINT,
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
-    MAV_CMD_CAMERA_STOP_TRACKING,
     MAV_CMD_IMAGE_START_CAPTURE,
 )
+# Any of these from a sender supersedes its earlier commands: a copy of one of those is no repeat.
+WITH_EFFECT = (*REPEAT_SENSITIVE, MAV_CMD_CAMERA_STOP_TRACKING)
 
 
 class RecentCommands:
@@ -219,13 +222,19 @@ class RecentCommands:
         return entry[1]
 
     def remember(self, cmd: CommandIn, result: int, now_s: float) -> None:
-        """Record the result sent for ``cmd`` (the ACK its retransmissions will get)."""
-        if cmd.command not in REPEAT_SENSITIVE:
+        """Record the final result sent for ``cmd`` (the ACK its retransmissions will get). A command
+        with an effect forgets the sender's earlier ones: select A, stop, select A again (its first
+        copy lost) is a new selection. A temporary rejection is not final: a retry is evaluated."""
+        if cmd.command not in WITH_EFFECT:
             return
         with self._lock:
             self._expire_locked(now_s)
+            sender = (cmd.source_system, cmd.source_component)
+            for key in [k for k in self._results if k[:2] == sender]:
+                del self._results[key]
+            if cmd.command not in REPEAT_SENSITIVE or result == TEMPORARILY_REJECTED:
+                return
             key = self._key(cmd)
-            self._results.pop(key, None)
             self._results[key] = (now_s, result)
             while len(self._results) > self.max_entries:
                 self._results.popitem(last=False)

@@ -7,8 +7,9 @@ above ground and never descends through the floor; at or below the floor the veh
 (no horizontal motion, as PX4 follow below its safety altitude), ramping horizontal speed back in
 over ``FLOOR_RAMP_M`` above it. All horizontal motion rests on the range filter, so it fades out
 as the range's relative uncertainty grows (no range fix for a while: the range is only dead-reckoned
-with the target's last speed), while yaw keeps following the bearing. Limits are applied afterwards
-(``limits.py``).
+with the target's last speed), while yaw keeps following the bearing. Horizontal speed and yaw rate
+are clipped to their limits before these fades, so a fade acts on what can be flown; acceleration
+and jerk limits are applied afterwards (``limits.py``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ FLOOR_RAMP_M = 1.0  # horizontal speed grows from zero at the floor to full this
 
 @dataclass(frozen=True)
 class FollowCommand:
-    """Unlimited command: horizontal velocity in NED, vertical speed (down positive), yaw rate."""
+    """Speed-limited command (no acceleration limits yet): horizontal velocity in NED, vertical speed
+    (down positive), yaw rate."""
 
     vn_m_s: float
     ve_m_s: float

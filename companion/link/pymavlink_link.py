@@ -36,6 +36,10 @@ STREAM_SILENT_S = 2.0
 # without the sensor (no rangefinder: no DISTANCE_SENSOR) accepts the request and never sends it.
 STREAM_FAST_RETRIES = 3
 STREAM_RETRY_MAX_S = 30.0
+# Only streams a healthy vehicle may lack back off (no rangefinder; no home before a GPS fix): the
+# others carry the state the daemon flies on (and the boot time a reboot shows in), so after an
+# outage they are asked for every STREAM_SILENT_S until they come back.
+OPTIONAL_STREAMS = frozenset({132, 242})  # DISTANCE_SENSOR, HOME_POSITION
 # ATTITUDE fast for frame-time alignment, LOCAL_POSITION_NED for velocity, GLOBAL_POSITION_INT for
 # height above home, DISTANCE_SENSOR for height above the ground below (ArduPilot sends it only in
 # SRn_EXTRA3, PX4 only when asked), HOME_POSITION (slow) for home's local z
@@ -446,8 +450,9 @@ class PymavlinkLink:
 
         No COMMAND_ACK is awaited: it names no message id, and an accepted request proves nothing
         once the vehicle reboots; the stream itself arriving is what counts. After
-        ``STREAM_FAST_RETRIES`` the wait doubles (to ``STREAM_RETRY_MAX_S``): a vehicle without the
-        sensor (DISTANCE_SENSOR without a rangefinder) accepts every request and never sends it.
+        ``STREAM_FAST_RETRIES`` the wait of an optional stream doubles (to ``STREAM_RETRY_MAX_S``): a
+        vehicle without the sensor (DISTANCE_SENSOR without a rangefinder) accepts every request and
+        never sends it. The state streams are asked for every ``STREAM_SILENT_S`` until they come.
         """
         if self._vehicle_rebooted:
             self._vehicle_rebooted = False
@@ -457,7 +462,8 @@ class PymavlinkLink:
         for msg_id, hz in self.stream_rates_hz.items():
             silent_s = now - self._stream_seen_s[msg_id]
             since_asked_s = now - self._stream_asked_s[msg_id]
-            if min(silent_s, since_asked_s) < stream_retry_wait_s(hz, self._stream_retries[msg_id]):
+            backoff = self._stream_retries[msg_id] if msg_id in OPTIONAL_STREAMS else 0
+            if min(silent_s, since_asked_s) < stream_retry_wait_s(hz, backoff):
                 continue
             retries = self._stream_retries[msg_id] = self._stream_retries[msg_id] + 1
             name = mavlink.mavlink_map[msg_id].msgname
@@ -471,7 +477,7 @@ class PymavlinkLink:
                 hz,
                 retries,
             )
-            if retries == STREAM_FAST_RETRIES:
+            if retries == STREAM_FAST_RETRIES and msg_id in OPTIONAL_STREAMS:
                 log.info(
                     "still no %s after %d requests: asking less often (at most every %.0f s); a "
                     "vehicle without that sensor never sends it",

@@ -6,8 +6,9 @@
   owned by us (raw 32 bytes or 64 hex digits).
 * :class:`SigningSetup`: applies the key to a pymavlink connection (receive side: unsigned and badly
   signed messages are refused by the parser) and to every encoder that sends on it. All of them
-  share one timestamp (the newest of the wall clock, what we sent and what we accepted) and one
-  record of the accepted streams, so a packet accepted on one connection is a replay on another.
+  share one outgoing timestamp (the newest of the wall clock, what we sent and what we accepted on
+  any connection); replay state (the accepted streams) is kept per connection, as in pymavlink, so
+  two signers with the same (link id, system, component) on different connections never collide.
 * :class:`CommandPolicy`: the per-command check the camera component runs before acting.
 
 Nothing here takes a file name or a program from the link: the key path comes from the config only.
@@ -15,7 +16,6 @@ Nothing here takes a file name or a program from the link: the key path comes fr
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import logging
 import os
@@ -224,24 +224,30 @@ class SigningClock:
     seen. Ours is the newest of the wall clock, every timestamp we sent and every timestamp we
     accepted: a companion without RTC/NTP whose clock lags the autopilot's by more than a minute
     would otherwise send "new streams from long ago" that the autopilot drops, for good.
+    Only the clock is shared: each connection keeps its own replay state (:class:`SharedSigning`).
     """
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.newest = 0
-        # (link id, system, component) -> last accepted timestamp, for every connection
-        self.streams: dict[tuple[int, int, int], int] = {}
 
     def now(self) -> int:
         return max(self.newest, signing_timestamp_now())
 
     def advance(self, timestamp: int) -> None:
-        if timestamp > self.newest:
-            self.newest = int(timestamp)
+        # send threads of several encoders call this: check and write under the lock
+        with self.lock:
+            if timestamp > self.newest:
+                self.newest = int(timestamp)
 
 
 class SharedSigning:
-    """A drop-in for pymavlink's ``MAVLinkSigning`` whose ``timestamp`` is the shared clock's."""
+    """A drop-in for pymavlink's ``MAVLinkSigning`` whose ``timestamp`` is the shared clock's.
+
+    Replay state is this connection's own: ``stream_timestamps`` and ``newest_accepted`` (the
+    reference a new stream's first timestamp may lag by :data:`NEW_STREAM_MAX_AGE`, with the wall
+    clock), so another connection's signer using the same ids or a clock far ahead changes nothing.
+    """
 
     def __init__(self, clock: SigningClock, key: bytes, link_id: int, allow_unsigned: Any) -> None:
         self.clock = clock
@@ -249,7 +255,10 @@ class SharedSigning:
         self.link_id = link_id
         self.sign_outgoing = True
         self.allow_unsigned_callback = allow_unsigned
-        self.stream_timestamps = clock.streams
+        # (link id, system, component) -> last accepted timestamp, on this connection only
+        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self.newest_accepted = 0
+        self.lock = threading.Lock()
         self.sig_count = 0
         self.badsig_count = 0
         self.goodsig_count = 0
@@ -272,23 +281,26 @@ def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component
     pymavlink records the timestamp before comparing the signature, so one forged packet with a
     far-future timestamp would make every later genuine packet of that stream look like a replay.
     """
-    s = mav.signing
+    s: SharedSigning = mav.signing  # installed with this check by SigningSetup.apply_to_encoder
     link_id = msgbuf[-13]
     t_low, t_high = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
     timestamp = t_low + (t_high << 32)
-    if hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+    key = s.secret_key
+    if key is None or hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
         return False
     stream = (link_id, src_system, src_component)
-    clock = getattr(s, "clock", None)
-    # the streams are shared by the receive threads of every connection: check and set at once
-    with clock.lock if isinstance(clock, SigningClock) else contextlib.nullcontext():
+    # replay state is this connection's; its lock guards it against another receive thread
+    with s.lock:
         last = s.stream_timestamps.get(stream)
         if last is not None and timestamp <= last:
-            return False  # a replay (or reordering) of this stream
-        if last is None and timestamp + NEW_STREAM_MAX_AGE < s.timestamp:
+            return False  # a replay (or reordering) of this stream on this connection
+        # not the shared clock: another connection's signer far ahead must not age our new streams
+        reference = max(s.newest_accepted, signing_timestamp_now())
+        if last is None and timestamp + NEW_STREAM_MAX_AGE < reference:
             return False  # a "new" stream from long ago: a recorded session played back
         s.stream_timestamps[stream] = timestamp
-        s.timestamp = max(s.timestamp, timestamp)
+        s.newest_accepted = max(s.newest_accepted, timestamp)
+    s.clock.advance(timestamp)  # our outgoing timestamp follows the newest accepted anywhere
     return True
 
 
@@ -326,7 +338,7 @@ class SigningSetup:
 
     def apply_to_encoder(self, mav: Any) -> None:
         """A ``MAVLink`` encoder/parser (e.g. ``companion.link.pymavlink_link.Sender.mav``): sign its
-        output, verify its input; its timestamp and accepted streams are this setup's shared ones."""
+        output, verify its input; its timestamp is this setup's shared clock, its replay state its own."""
         mav.signing = SharedSigning(self.clock, self.key, self._link_id(), self.allow_unsigned)
         mav.check_signature = types.MethodType(_check_signature, mav)
 

@@ -52,6 +52,27 @@ def test_bad_values_name_the_field(raw: dict, fragment: str) -> None:
     assert fragment in str(exc.value)
 
 
+@pytest.mark.parametrize(
+    ("mavlink", "fragment"),
+    [
+        ({"compid": 1}, "mavlink.compid: 1 is the autopilot's component"),
+        ({"compid": 100}, "mavlink.compid: 100 equals mavlink.camera_compid"),
+        ({"compid": 102, "camera_compid": 102}, "mavlink.compid: 102 equals mavlink.camera_compid"),
+    ],
+)
+def test_component_ids_that_collide_are_refused(mavlink: dict, fragment: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict({"mavlink": mavlink})
+    assert fragment in str(exc.value)
+
+
+def test_distinct_component_ids_are_accepted() -> None:
+    cfg = config_from_dict({"mavlink": {"compid": 101, "camera_compid": 100}})
+    assert (cfg.mavlink.compid, cfg.mavlink.camera_compid) == (101, 100)
+    # no camera component: its id is unused, so the link may take it
+    assert config_from_dict({"mavlink": {"compid": 100, "camera": False}}).mavlink.compid == 100
+
+
 def test_timeouts_that_fit_the_heartbeat_and_frame_rates_are_accepted() -> None:
     cfg = config_from_dict({"mavlink": {"heartbeat_timeout_s": 1.5}, "camera": {"fps": 5.0}})
     assert cfg.mavlink.heartbeat_timeout_s == 1.5 and cfg.mavlink.setpoint_timeout_s == 0.3

@@ -23,9 +23,11 @@ from companion.operator import (
     ACCEPTED,
     DENIED,
     FAILED,
+    MAV_CMD_CAMERA_STOP_TRACKING,
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
     MAV_CMD_REQUEST_MESSAGE,
     MSG_CAMERA_INFORMATION,
+    TEMPORARILY_REJECTED,
     Action,
     ActionKind,
     CommandIn,
@@ -355,14 +357,33 @@ def test_recent_commands_answers_a_retransmission_with_the_first_result() -> Non
 
 def test_recent_commands_is_bounded_and_skips_information_requests() -> None:
     recent = RecentCommands(ttl_s=5.0, max_entries=8)
-    for i in range(100):
-        recent.remember(track(0, x0=i / 1000), ACCEPTED, 1.0)
+
+    def from_sender(i: int, confirmation: int) -> CommandIn:
+        return CommandIn(track(0).command, track(0).params, source_system=i, confirmation=confirmation)
+
+    for i in range(100):  # a flood of senders
+        recent.remember(from_sender(i, 0), ACCEPTED, 1.0)
     assert len(recent._results) == 8
-    assert recent.repeat_result(track(1, x0=99 / 1000), 1.0) == ACCEPTED
+    assert recent.repeat_result(from_sender(99, 1), 1.0) == ACCEPTED
     info = CommandIn(MAV_CMD_REQUEST_MESSAGE, (float(MSG_CAMERA_INFORMATION), 0, 0, 0, 0, 0, 0))
     recent.remember(info, ACCEPTED, 1.0)
     # the information went out with the lost ACK: answer (and send it) again
     assert recent.repeat_result(CommandIn(info.command, info.params, confirmation=1), 1.5) is None
+
+
+def test_a_stop_or_a_new_selection_is_never_taken_for_a_repeat() -> None:
+    """A STOP whose first copy was lost must stop (once swallowed as a repeat of an earlier STOP it
+    was ACKed while the daemon kept following); select A, stop, select A again is a new selection;
+    a temporary rejection is retried, not replayed."""
+    recent = RecentCommands(ttl_s=5.0)
+    stop = CommandIn(MAV_CMD_CAMERA_STOP_TRACKING, (0.0,) * 7)
+    recent.remember(stop, ACCEPTED, 100.0)
+    recent.remember(track(0), ACCEPTED, 101.0)
+    assert recent.repeat_result(CommandIn(stop.command, stop.params, confirmation=1), 102.0) is None
+    recent.remember(CommandIn(stop.command, stop.params, confirmation=1), ACCEPTED, 102.0)
+    assert recent.repeat_result(track(1), 103.0) is None  # the stop superseded the selection
+    recent.remember(track(0), TEMPORARILY_REJECTED, 104.0)
+    assert recent.repeat_result(track(1), 104.5) is None
 
 
 def test_retransmitted_track_rectangle_is_acked_not_executed_again(tmp_path: Path) -> None:
@@ -384,3 +405,23 @@ def test_retransmitted_track_rectangle_is_acked_not_executed_again(tmp_path: Pat
     armed_heartbeat(h)  # (the harness clock ran on without one)
     new_click = mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.45, 0.30, 0.55, 0.70, 0, 0, 0)
     assert acks(dispatch(h, new_click)) == [(2005, ACCEPTED)] and len(h.applied) == 2
+
+
+def test_a_selection_is_not_applied_to_a_frame_long_after_it(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The camera stalled after the ACK: the next frame may show another scene than the operator's,
+    so the selection is dropped instead of boxing whatever is at its place then."""
+    h = harness(tmp_path)
+    armed_heartbeat(h)
+    select = Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+    image = np.zeros((96, 160, 3), np.uint8)
+    assert h.daemon.apply_action(select)[0] == ACCEPTED
+    h.clock.t_s += h.daemon.frame_timeout_s + 0.5
+    h.daemon._apply_selection(Frame(image, h.clock.now_s(), 2, Box(64, 38, 32, 20)))
+    assert not h.daemon._tracking
+    assert any("the next frame came" in r.getMessage() for r in caplog.records)
+    assert h.daemon.apply_action(select)[0] == ACCEPTED  # a fresh selection on a live camera applies
+    h.clock.t_s += 0.05
+    h.daemon._apply_selection(Frame(image, h.clock.now_s(), 3, Box(64, 38, 32, 20)))
+    assert h.daemon._tracking

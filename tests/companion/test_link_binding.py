@@ -284,6 +284,17 @@ def test_a_stream_the_vehicle_never_sends_is_asked_less_and_less(caplog: pytest.
     assert gaps[-1] == pytest.approx(STREAM_RETRY_MAX_S, abs=0.15)
     assert len(times) <= 30, times  # instead of ~300 (every 2 s)
     assert sum("no DISTANCE_SENSOR from the vehicle" in r.getMessage() for r in caplog.records) == 1
+    # a state stream never backs off: after an outage it is asked for every 2 s until it returns
+    link._stream_seen_s[30] = feed.clock.now_s()
+    attitude_asked = []
+    for _ in range(600):  # a minute without ATTITUDE
+        feed.clock.advance(0.1)
+        n_att = len(feed.requests_of(30))
+        link._check_streams(feed.clock.now_s())
+        if len(feed.requests_of(30)) > n_att:
+            attitude_asked.append(feed.clock.now_s())
+    assert len(attitude_asked) >= 25
+    assert max(b - a for a, b in itertools.pairwise(attitude_asked)) <= 2.0 + 0.15
     assert any("still no DISTANCE_SENSOR after 3 requests" in r.getMessage() for r in caplog.records)
     # the sensor comes up: the stream counts as seen and the next silence is asked about quickly
     distance = mavlink.MAVLink_distance_sensor_message(0, 20, 4000, 800, 0, 0, 25, 0)

@@ -6,8 +6,8 @@
   address never swallows another's datagram.
 * pymavlink's per-sender stores (NAMED_VALUE_* / DEBUG_VECT names, PARAM_VALUE ids) stay bounded.
 * Signing: our timestamp follows the newest one accepted (an autopilot clock ahead by minutes
-  must not make it drop everything we send); replay state is shared by the connections of one
-  signing setup.
+  must not make it drop everything we send); that clock is shared by the connections of one
+  signing setup, replay state is per connection (two signers with the same ids never collide).
 """
 
 from __future__ import annotations
@@ -269,13 +269,40 @@ def test_an_encoder_never_signs_older_than_the_newest_accepted_timestamp() -> No
     assert ours == sorted(set(ours))  # and never repeated or going back
 
 
-def test_a_signed_packet_accepted_on_one_connection_is_a_replay_on_another() -> None:
+def test_same_ids_on_two_connections_with_different_clocks_are_both_accepted() -> None:
+    """The operator CLI signs as 255/190 link id 1 from its own setup; a GCS forwarded over the
+    vehicle link commonly uses the same ids, its clock following an autopilot 2 min ahead. Replay
+    state is per connection: neither rejects the other (was: the CLI's STOP dropped, no ACK)."""
     setup = SigningSetup(KEY)  # one process: the vehicle link and the operator endpoint
     link_parser, endpoint_parser = mavlink.MAVLink(None), mavlink.MAVLink(None)
     for p in (link_parser, endpoint_parser):
         p.robust_parsing = True
         setup.apply_to_encoder(p)
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    SigningSetup(KEY).apply_to_encoder(gcs)
+    ahead = signing_timestamp_now() + 120 * 100_000
+    gcs.signing.timestamp = ahead
+    cli = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    SigningSetup(KEY).apply_to_encoder(cli)
+    assert gcs.signing.link_id == cli.signing.link_id == 1
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 4, 3)
+    stop = mavlink.MAVLink_command_long_message(1, 100, 2010, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert [m.get_type() for m in link_parser.parse_buffer(bytes(hb.pack(gcs)))] == ["HEARTBEAT"]
+    assert [m.get_type() for m in endpoint_parser.parse_buffer(bytes(stop.pack(cli)))] == ["COMMAND_LONG"]
+    # and the other order: the CLI's older stream on the endpoint does not make the GCS a replay
+    assert [m.get_type() for m in link_parser.parse_buffer(bytes(hb.pack(gcs)))] == ["HEARTBEAT"]
+    assert [m.get_type() for m in endpoint_parser.parse_buffer(bytes(stop.pack(cli)))] == ["COMMAND_LONG"]
+    # the shared outgoing clock still follows the newest accepted on any connection
+    assert signature_timestamp(bytes(hb.pack(link_parser))) >= ahead
+    assert signature_timestamp(bytes(hb.pack(endpoint_parser))) >= ahead
+
+
+def test_a_signed_packet_replayed_on_the_same_connection_is_refused() -> None:
+    setup = SigningSetup(KEY)
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    setup.apply_to_encoder(parser)
     stop = mavlink.MAVLink_command_long_message(1, 100, 2010, 0, 0, 0, 0, 0, 0, 0, 0)
     pkt = packet(stop, 255, 190, SigningSetup(KEY))
-    assert [m.get_type() for m in link_parser.parse_buffer(pkt)] == ["COMMAND_LONG"]
-    assert [m.get_type() for m in endpoint_parser.parse_buffer(pkt)] == ["BAD_DATA"]  # was: accepted
+    assert [m.get_type() for m in parser.parse_buffer(pkt)] == ["COMMAND_LONG"]
+    assert [m.get_type() for m in parser.parse_buffer(pkt)] == ["BAD_DATA"]  # same timestamp: a replay
