@@ -2,7 +2,9 @@
 # from the ImageNet backbone, instead of the three-run chain local → local-ft → local-neg whose
 # intermediate checkpoints live only in runs/ (gone on a fresh machine). 24,000 samples, about
 # 1.3 h on 2 idle cores: 256/64 crops first, then 320/80 as used at run time, the LR dropped ×0.1
-# for the last two epochs. Every epoch is kept for the held-out TRE selection.
+# for the last two epochs. Every epoch is kept for the held-out TRE selection. Measured 2026-12-14
+# (BENCHMARKS.md): best epoch (epoch0011.pt) held-out TRE 49.9 AUC vs the shipped 48.6 on the same
+# machine, dev clips 46.2 vs 56.5: not shipped.
 name: local-mnv2-neg-scratch
 model: configs/tsiamtpn.yaml
 model_overrides:
