@@ -122,6 +122,13 @@ def test_weights_by_path_with_a_card_without_sha_are_refused(tmp_path, small_mod
         load_model(path)
 
 
+def test_weights_by_path_with_a_card_that_is_not_text_are_refused(tmp_path, small_model) -> None:
+    path, _ = _ship(tmp_path, small_model)
+    path.with_suffix(".md").write_bytes(b"\xff\xfe SHA-256 \x00\x81")
+    with pytest.raises(WeightsError, match="is not UTF-8 text"):
+        load_model(path)
+
+
 def test_weights_by_path_without_a_card_load_unverified(tmp_path, small_model, caplog) -> None:
     path = tmp_path / "mine.safetensors"
     digest = save_weights(small_model, path)

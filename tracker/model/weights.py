@@ -42,7 +42,10 @@ def sha256_of(path: str | Path) -> str:
 
 def card_sha256(card: str | Path) -> str:
     """The SHA-256 written in a model card (a line containing ``SHA-256`` and 64 hex digits)."""
-    m = _SHA_LINE.search(Path(card).read_text(encoding="utf-8"))
+    try:
+        m = _SHA_LINE.search(Path(card).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:  # a clear refusal, not a traceback at start-up
+        raise WeightsError(f"model card {card} is not UTF-8 text: {exc.reason}") from exc
     if not m:
         raise WeightsError(f"model card {card} has no 'SHA-256: <hex>' line")
     return m.group(1).lower()
