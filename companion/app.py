@@ -77,19 +77,6 @@ def make_link(
     )
 
 
-class WatchedCapture(CaptureThread):
-    """A capture thread that remembers the error it ended with (``failure``, '' if none)."""
-
-    failure = ""
-
-    def _run(self) -> None:
-        try:
-            super()._run()
-        except Exception as exc:
-            self.failure = f"{type(exc).__name__}: {exc}"
-            raise
-
-
 @dataclass
 class Running:
     """A built daemon and what must be closed after it ran."""
@@ -116,9 +103,8 @@ class Running:
         ('' if it had): a camera that failed, or a live camera that stopped delivering frames."""
         if not self.source_ended:
             return ""
-        failure = getattr(self.capture, "failure", "")
-        if failure:
-            return f"the camera failed ({failure})"
+        if self.capture.stats.failure:
+            return f"the camera failed ({self.capture.stats.failure})"
         if self.capture.reader.live:
             return "the live camera stopped delivering frames"
         return ""
@@ -161,7 +147,7 @@ def build(
         stack.callback(tlog.close)
     mailbox = Mailbox()
     paced = not reader.live and cfg.camera.pace == "realtime"
-    capture = WatchedCapture(
+    capture = CaptureThread(
         reader,
         mailbox,
         clock=clock,

@@ -441,23 +441,22 @@ class Daemon:
             pending = self._s.pending
             self._s.pending = None
             generation = self._s.selection_gen
+        now = self.clock.now_s()
+        automatic = False
         if pending is None and not self._tracking and self.auto_select is not None:
             box = self.auto_select(frame)
             if box is not None:
-                refusal = self._selection_refusal(self.clock.now_s())
-                if refusal is not None and refusal[0] == TEMPORARILY_REJECTED:
-                    return  # the simulator's selection waits for the vehicle's heartbeat and height
                 h, w = frame.image_rgb.shape[:2]
-                pending = (
-                    NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h),
-                    2,
-                    self.clock.now_s(),
-                )
-                self.auto_select = None
+                pending = (NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h), 2, now)
+                automatic = True
         if pending is None:
             return
         # the vehicle may have disarmed since the ACK (or this is the simulator's auto-selection)
-        refusal = self._selection_refusal(self.clock.now_s())
+        refusal = self._selection_refusal(now)
+        if automatic:
+            if refusal is not None and refusal[0] == TEMPORARILY_REJECTED:
+                return  # the simulator's selection waits for the vehicle's heartbeat and height
+            self.auto_select = None
         if refusal is not None:
             log.warning("target selection dropped: %s", refusal[1])
             return

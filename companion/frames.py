@@ -204,6 +204,7 @@ class CaptureStats:
     bad: int = 0
     reconnects: int = 0
     ended: bool = False
+    failure: str = ""  # the error the capture thread ended with ('' if none)
 
 
 class CaptureThread(threading.Thread):
@@ -258,8 +259,9 @@ class CaptureThread(threading.Thread):
     def run(self) -> None:
         try:
             self._run()
-        except Exception:
+        except Exception as exc:
             log.exception("capture thread failed")
+            self.stats.failure = f"{type(exc).__name__}: {exc}"
         finally:
             self.stats.ended = True
             self.reader.close()

@@ -88,7 +88,7 @@ def new_run_dir(base: str | Path, keep: int = 20) -> Path:
         _point_latest(base, run)
     except OSError as exc:  # e.g. a file system without symlinks: the run itself still logs
         log.warning("cannot point %s at %s: %s", base / LATEST, run, exc)
-    older = [p for _, p in _runs(base) if p != run]
+    older = [p for _, p in runs]  # listed before this run's folder was made
     excess = len(older) + 1 - max(1, keep)
     if excess > 0:
         # runs that never logged a frame (a start that found no vehicle, in a restart loop) go
