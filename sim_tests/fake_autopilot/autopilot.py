@@ -145,8 +145,7 @@ class FakeAutopilot:
         link_id = self.personality.signing_link_id if signing_link_id is None else signing_link_id
         if not 0 <= int(link_id) <= 255:
             raise ValueError(f"signing_link_id must be in [0, 255], got {link_id}")
-        # incoming packets dropped for a missing or bad signature: total, and per message type
-        self.signing_rejected = 0
+        # incoming packets dropped for a missing or bad signature, per message type
         self.signing_rejected_by_type: dict[str, int] = {}
         if clock == "realtime":
             self.clock: ClockLike = RealTimeClock()
@@ -678,13 +677,17 @@ class FakeAutopilot:
             if handler is not None:
                 handler(msg, rec)
 
+    @property
+    def signing_rejected(self) -> int:
+        """Incoming packets dropped for a missing or bad signature."""
+        return sum(self.signing_rejected_by_type.values())
+
     def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
         """pymavlink's callback for an unsigned or badly signed packet while a key is set: only radio
         status passes; anything else is dropped (a BAD_DATA for the parser) and counted."""
         if msg_id in UNSIGNED_ALLOWED_MSG_IDS:
             return True
         name = _message_name(msg_id) or f"#{msg_id}"
-        self.signing_rejected += 1
         self.signing_rejected_by_type[name] = self.signing_rejected_by_type.get(name, 0) + 1
         self._event("signing", f"rejected unsigned/badly signed {name}")
         return False

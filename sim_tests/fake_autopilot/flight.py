@@ -20,6 +20,7 @@ from sim_tests.fake_autopilot.setpoints import (
     FRAME_LOCAL_NED,
     KIND_POS,
     KIND_POSVELACCEL,
+    NAN3,
     decode_setpoint,
 )
 from sim_tests.fake_autopilot.vehicle import Guidance, MulticopterModel, SpeedLimits
@@ -62,8 +63,7 @@ class FlightLogic:
         self._notify = notify or (lambda severity, text: None)
         self.mode = personality.boot_mode
         self.armed = False
-        self.position_ok = True
-        self._position_lost_s: float | None = None
+        self._position_lost_s: float | None = None  # when the position estimate went bad; None: good
         self._nav_failsafe = False  # EKF failsafe (ArduCopter) / no local position (PX4) handled
         self.home_ned_m = (float(model.pos[0]), float(model.pos[1]), 0.0)
         self.task = "hold"  # hold | velocity | takeoff | land | rtl | idle
@@ -129,6 +129,10 @@ class FlightLogic:
             return mode in ARDUCOPTER_NEEDS_POSITION
         return mode not in PX4_NO_POSITION_NEEDED
 
+    @property
+    def position_ok(self) -> bool:
+        return self._position_lost_s is None
+
     def set_position_ok(self, ok: bool, now_s: float) -> None:
         """The position estimate goes bad (False) or recovers; a failsafe follows ~1 s after a loss."""
         ok = bool(ok)
@@ -141,7 +145,6 @@ class FlightLogic:
             self._nav_failsafe = False
         elif self.position_ok:
             self._position_lost_s = now_s
-        self.position_ok = ok
 
     # ----------------------------------------------------------------- modes
     def set_mode(self, mode: str, now_s: float) -> tuple[int, str]:
@@ -310,19 +313,18 @@ class FlightLogic:
                 # position-only (waypoint) targets never time out; pos/vel/accel targets lose their
                 # velocity and acceleration and go to the position; vel/accel targets stop
                 late = now_s - self._last_setpoint_s > self.params["GUID_TIMEOUT"]
-                if late and self._kind == KIND_POSVELACCEL:
+                if late and self._kind != KIND_POS:
                     self._say(SEVERITY_WARNING, "GUIDED: target timed out, stopping")
-                    g = self._guidance
-                    self._guidance = replace(
-                        g,
-                        velocity_ned_m_s=(0.0, 0.0, 0.0),
-                        acceleration_ned_m_s2=(math.nan, math.nan, math.nan),
-                        yaw_rate_rad_s=None,
-                    )
-                    self._kind = KIND_POS
-                elif late and self._kind != KIND_POS:
-                    self._say(SEVERITY_WARNING, "GUIDED: target timed out, stopping")
-                    self.hold_here()
+                    if self._kind == KIND_POSVELACCEL:
+                        self._guidance = replace(
+                            self._guidance,
+                            velocity_ned_m_s=(0.0, 0.0, 0.0),
+                            acceleration_ned_m_s2=NAN3,
+                            yaw_rate_rad_s=None,
+                        )
+                        self._kind = KIND_POS
+                    else:
+                        self.hold_here()
             elif self._stream_s and now_s - self._stream_s[-1] > self.params["COM_OF_LOSS_T"]:
                 self._offboard_failsafe(now_s)
         # ArduCopter: auto-disarm only while idling (not taking off or flying a guided target);
@@ -348,7 +350,7 @@ class FlightLogic:
     def _nav_failsafe_check(self, now_s: float) -> None:
         """ArduCopter's EKF failsafe (FS_EKF_ACTION) and PX4's loss of the local position estimate."""
         lost = self._position_lost_s
-        if self.position_ok or lost is None or self._nav_failsafe or now_s - lost < NAV_FAILSAFE_DELAY_S:
+        if lost is None or self._nav_failsafe or now_s - lost < NAV_FAILSAFE_DELAY_S:
             return
         if not self.armed:
             return  # both only act on an armed vehicle (the check runs again once armed)

@@ -8,8 +8,6 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim_tests.fake_autopilot.flight import FlightLogic
-from sim_tests.fake_autopilot.personality import MAV_AUTOPILOT_ARDUPILOTMEGA
-from sim_tests.fake_autopilot.personality import MAV_TYPE_QUADROTOR as MAV_TYPE_QUADROTOR  # re-export
 from sim_tests.fake_autopilot.vehicle import VehicleSnapshot
 
 EARTH_RADIUS_M = 6_378_137.0
@@ -103,7 +101,7 @@ class TelemetryBuilder:
         controller runs (GCS_MAVLINK_Copter::base_mode); PX4: get_mavlink_navigation_mode()."""
         lg = self.logic
         flags = MODE_FLAG_CUSTOM | (MODE_FLAG_ARMED if lg.armed else 0)
-        if lg.p.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA:
+        if lg.is_arducopter:
             flags |= MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT
             flying_on_position = lg.armed and not s.on_ground and lg.position_ok
             if flying_on_position and lg.mode in ARDUCOPTER_POSITION_CONTROLLED:
@@ -230,7 +228,7 @@ class TelemetryBuilder:
         )
 
     def autopilot_version(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
-        ap = self.logic.p.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA
+        ap = self.logic.is_arducopter
         caps = CAP_BASE | (CAP_PARAM_C_CAST if ap else CAP_PARAM_BYTEWISE)
         zeros = [0] * 8
         return self.mav.autopilot_version_encode(
