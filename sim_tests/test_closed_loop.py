@@ -51,11 +51,13 @@ WALKER = Target(1.5, (0.5, 0.5, 1.7), "person")
 CAR = Target(8.0, (1.8, 4.5, 1.5), "car")
 
 
-def session(personality: str, target: Target, tmp_path, hidden=lambda t: False) -> SimSession:
+def session(personality: str, target: Target, tmp_path, hidden=lambda t: False, extra=()) -> SimSession:
+    """The walker or the car against the fake autopilot; ``extra``: more config overrides."""
     scene = BoxScene(path=target.path, size_m=target.size_m, hidden=hidden)
     overrides = [
         f"control.range={{default_class: {target.target_class}}}",
         f"control.follow={{follow_distance_m: {FOLLOW_DISTANCE_M}}}",
+        *extra,
     ]
     return SimSession(scene, SimOptions(personality=personality, out_dir=tmp_path, overrides=overrides))
 

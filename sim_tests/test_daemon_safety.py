@@ -8,47 +8,17 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from companion.camera_component import STATUS_IDLE
 from companion.cli import STATUS_LABELS
-from companion.daemon import ZERO, DaemonState
+from companion.daemon import DaemonState
 from companion.operator import ACCEPTED, Action, ActionKind
-from companion.sim import SimOptions, SimSession
-from companion.sim_scene import BoxScene
-from sim_tests.fake_autopilot import ReceivedMessage
-from sim_tests.test_closed_loop import CAR, WALKER, Target
+from sim_tests.faults import setpoints_received
+from sim_tests.test_closed_loop import CAR, WALKER, session
 
 TICK_S = 0.05  # the 20 Hz streamer's period
-FOLLOW_DISTANCE_M = 10.0
-
-
-def setpoints(ap: Any, since_s: float = -1.0) -> list[ReceivedMessage]:
-    """The daemon's setpoints (component 191) the vehicle received at or after ``since_s``."""
-    return [
-        m
-        for m in ap.received_of("SET_POSITION_TARGET_LOCAL_NED")
-        if m.src_component == 191 and m.time_s >= since_s
-    ]
-
-
-def values(m: ReceivedMessage) -> tuple[float, float, float, float]:
-    f = m.fields
-    return (f["vx"], f["vy"], f["vz"], f["yaw_rate"])
-
-
-def session(
-    personality: str, target: Target, tmp_path: Path, hidden: Any = lambda t: False, extra: Any = ()
-) -> SimSession:
-    scene = BoxScene(path=target.path, size_m=target.size_m, hidden=hidden)
-    overrides = [
-        f"control.range={{default_class: {target.target_class}}}",
-        f"control.follow={{follow_distance_m: {FOLLOW_DISTANCE_M}}}",
-        *extra,
-    ]
-    return SimSession(scene, SimOptions(personality=personality, out_dir=tmp_path, overrides=overrides))
 
 
 def settle_delivery() -> None:
@@ -81,15 +51,15 @@ def test_hold_and_give_up_send_exact_zero_at_once(
         if state == "give_up":
             assert "hold" not in {st for t, st in states if t_gone < t <= t_state}
         s.run_for(1.0)
-        before = setpoints(ap, t_state - 0.5)
+        before = setpoints_received(ap, t_state - 0.5)
         before = [m for m in before if m.time_s < t_state]
-        after = setpoints(ap, t_state + TICK_S)
+        after = setpoints_received(ap, t_state + TICK_S)
         assert s.daemon.state == DaemonState.FOLLOWING  # still in charge, holding
     # the controller was still moving the vehicle fast right up to it (a coast, not a ramp to zero)
-    assert before and math.hypot(*values(before[-1])[:2]) > 2.0, [values(m) for m in before[-3:]]
+    assert before and math.hypot(before[-1].vx_m_s, before[-1].vy_m_s) > 2.0, before[-3:]
     assert len(after) >= 15
-    assert values(after[0]) == ZERO, (after[0].time_s, t_state, values(after[0]))
-    assert all(values(m) == ZERO for m in after), [values(m) for m in after if values(m) != ZERO][:3]
+    assert after[0].is_zero, (t_state, after[0])
+    assert all(m.is_zero for m in after), [m for m in after if not m.is_zero][:3]
 
 
 # -- 9. STOP while following: zero at once, status idle ---------------------------------------------
@@ -100,16 +70,16 @@ def test_stop_while_following_sends_zero_at_once_and_reports_idle(personality: s
         ap = s.autopilot
         assert s.daemon.state == DaemonState.FOLLOWING
         settle_delivery()
-        assert any(values(m) != ZERO for m in setpoints(ap, s.clock.now_s() - 1.0))
+        assert any(not m.is_zero for m in setpoints_received(ap, s.clock.now_s() - 1.0))
         t_stop = s.clock.now_s()
         # what the camera component calls for MAV_CMD_CAMERA_STOP_TRACKING
         assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
         s.run_for(2.0)
-        after = [m for m in setpoints(ap) if m.time_s > t_stop]
+        after = [m for m in setpoints_received(ap) if m.time_s > t_stop]
         status = s.daemon.tracking_status()  # what CAMERA_TRACKING_IMAGE_STATUS / STATUSTEXT carry
         assert s.daemon.state == DaemonState.IDLE
-    assert after and values(after[0]) == ZERO and after[0].time_s <= t_stop + 2 * TICK_S
-    assert all(values(m) == ZERO for m in after)
+    assert after and after[0].is_zero and after[0].time_s <= t_stop + 2 * TICK_S
+    assert all(m.is_zero for m in after)
     assert len(after) >= 8 and after[-1].time_s <= t_stop + 1.0  # the stop burst, then silence
     # `companion status` shows these: tracking "idle", state "idle ...", no box
     assert status.status_flags == STATUS_IDLE and STATUS_LABELS[status.status_flags] == "idle"
@@ -128,10 +98,10 @@ def test_shutdown_does_not_override_a_guided_vehicle_it_was_not_commanding(tmp_p
         s.run_for(2.0)  # the stop burst is over; a GCS may fly the vehicle in GUIDED now
         assert ap.mode == "GUIDED" and s.daemon.state == DaemonState.IDLE
         t_quiet = s.clock.now_s()
-        assert setpoints(ap, t_quiet - 1.0) == []
+        assert setpoints_received(ap, t_quiet - 1.0) == []
     # the session ended: the daemon shut down (a restart) without touching the GCS's guided target
     assert s.exit_code == 0
-    assert setpoints(ap, t_quiet) == []
+    assert setpoints_received(ap, t_quiet) == []
 
 
 def test_shutdown_right_after_a_stop_still_ends_in_zeros(tmp_path: Path) -> None:
@@ -143,6 +113,6 @@ def test_shutdown_right_after_a_stop_still_ends_in_zeros(tmp_path: Path) -> None
         settle_delivery()
         assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
         t_stop = s.clock.now_s()  # shut down within the stop burst: the shutdown's own burst runs
-    tail = [m for m in setpoints(ap) if m.time_s > t_stop]
-    assert len(tail) >= 8 and all(values(m) == ZERO for m in tail)
+    tail = [m for m in setpoints_received(ap) if m.time_s > t_stop]
+    assert len(tail) >= 8 and all(m.is_zero for m in tail)
     assert s.exit_code == 0

@@ -24,6 +24,7 @@ from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from companion.trackers import OracleTracker
 from sim_tests.fake_autopilot import FakeAutopilot
+from sim_tests.faults import setpoints_received
 
 LIMITS = [
     "mavlink.max_horizontal_m_s=1.0",
@@ -35,15 +36,6 @@ LIMITS = [
 ]
 
 
-def ours(ap: FakeAutopilot, since_s: float = -1.0) -> list[tuple[float, float, float, float]]:
-    """The setpoints the autopilot received from the daemon (compid 191) since ``since_s``."""
-    return [
-        (m.fields["vx"], m.fields["vy"], m.fields["vz"], m.fields["yaw_rate"])
-        for m in ap.received_of("SET_POSITION_TARGET_LOCAL_NED")
-        if m.src_component == 191 and m.time_s >= since_s
-    ]
-
-
 # -- item: the config's clamps and timeouts reach the streamer ----------------------------------------
 def test_clamps_and_timeouts_reach_the_streamer_in_its_units(tmp_path: Path) -> None:
     scene = BoxScene(path=lambda t: (12.0, 4.0 * t))  # a runner crossing: more than 1 m/s and 10 deg/s
@@ -53,12 +45,12 @@ def test_clamps_and_timeouts_reach_the_streamer_in_its_units(tmp_path: Path) -> 
         assert cfg.max_yaw_rate_rad_s == pytest.approx(math.radians(10.0))  # deg/s in, rad/s out
         assert (cfg.heartbeat_timeout_s, cfg.setpoint_timeout_s) == (4.0, 0.5)
         s.run_for(6.0)
-        sent = ours(s.autopilot)
+        sent = setpoints_received(s.autopilot)
     assert len(sent) > 60
-    horizontal = [math.hypot(vx, vy) for vx, vy, _, _ in sent]
+    horizontal = [math.hypot(v.vx_m_s, v.vy_m_s) for v in sent]
     assert max(horizontal) <= 1.0 + 1e-4 and max(horizontal) > 0.99  # clamped at the configured 1 m/s
-    assert max(abs(v[2]) for v in sent) <= 0.3 + 1e-4 and max(abs(v[2]) for v in sent) > 0.29
-    yaw = [abs(v[3]) for v in sent]
+    assert max(abs(v.vz_m_s) for v in sent) <= 0.3 + 1e-4 and max(abs(v.vz_m_s) for v in sent) > 0.29
+    yaw = [abs(v.yaw_rate_rad_s) for v in sent]
     assert max(yaw) <= math.radians(10.0) + 1e-4 and max(yaw) > math.radians(10.0) - 1e-3
 
 

@@ -33,17 +33,7 @@ from companion.operator import (
     OperatorContext,
 )
 from companion.security import CommandPolicy
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t_s = 100.0
-
-    def now_s(self) -> float:
-        return self.t_s
-
-    def sleep(self, dt_s: float) -> None:
-        self.t_s += dt_s
+from tests.security.mavlink_fuzz import ManualClock
 
 
 class RecordingSender:
@@ -82,7 +72,7 @@ STATUS = TrackingStatus(values={"conf": 0.9, "range_m": 10.0, "brg_deg": 3.0}, t
 
 
 def make_camera(
-    apply: Any = None, clock: Clock | None = None, **kw: Any
+    apply: Any = None, clock: ManualClock | None = None, **kw: Any
 ) -> tuple[CameraComponent, list[Action]]:
     actions: list[Action] = []
 
@@ -97,7 +87,7 @@ def make_camera(
         lambda: STATUS,
         sysid=1,
         hfov_deg=90.0,
-        clock=clock or Clock(),
+        clock=clock or ManualClock(),
         policy=CommandPolicy.of([255]),
         **kw,
     )
@@ -122,7 +112,7 @@ def test_status_on_the_vehicle_link_sends_only_the_status_message() -> None:
 
 
 def test_read_only_replies_are_rate_limited_per_sender_and_in_total() -> None:
-    clock = Clock()
+    clock = ManualClock()
     cam, _ = make_camera(clock=clock, reply_rate_hz=5.0, reply_burst=10)
     out = RecordingSender()
     cam.attach(out)
@@ -173,7 +163,7 @@ def _wait(predicate: Any, timeout_s: float = 5.0) -> bool:
 
 
 def test_snapshots_run_off_the_receive_thread_rate_limited_with_bounded_files(tmp_path: Path) -> None:
-    clock = Clock()
+    clock = ManualClock()
     saved: list[str] = []
     threads: set[str] = set()
 
@@ -239,7 +229,7 @@ def test_a_snapshot_that_raises_is_answered_failed() -> None:
 def test_commands_to_the_onboard_computer_are_answered_unsupported(
     target: tuple[int, int], answered: bool
 ) -> None:
-    responder = OwnComponentResponder(sysid=1, compid=191, clock=Clock())
+    responder = OwnComponentResponder(sysid=1, compid=191, clock=ManualClock())
     out = RecordingSender()
     responder.on_message(command(target[1], 400, 1.0, src=(255, 190), target_system=target[0]), out)
     expected = [(400, UNSUPPORTED, 0, 0, 255, 190)] if answered else []
@@ -247,7 +237,7 @@ def test_commands_to_the_onboard_computer_are_answered_unsupported(
 
 
 def test_unsupported_answers_are_rate_limited() -> None:
-    responder = OwnComponentResponder(sysid=1, compid=191, clock=Clock())
+    responder = OwnComponentResponder(sysid=1, compid=191, clock=ManualClock())
     out = RecordingSender()
     for _ in range(100):
         responder.on_message(command(191, 400, 1.0, src=(7, 1)), out)

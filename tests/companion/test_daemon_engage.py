@@ -38,6 +38,7 @@ from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from control.types import FollowState, Setpoint
 from sim_tests.fake_autopilot import ReceivedMessage
+from sim_tests.faults import setpoints_received
 from tests.security.mavlink_fuzz import Harness
 from tracker.types import Box
 
@@ -60,19 +61,10 @@ def ours(ap: Any, msg_type: str, since_s: float = -1.0) -> list[ReceivedMessage]
     return [m for m in ap.received_of(msg_type) if m.src_component == 191 and m.time_s >= since_s]
 
 
-def setpoints(ap: Any, since_s: float = -1.0) -> list[ReceivedMessage]:
-    return ours(ap, "SET_POSITION_TARGET_LOCAL_NED", since_s)
-
-
 def mode_requests(ap: Any) -> list[ReceivedMessage]:
     """Every way of asking for a mode: DO_SET_MODE (176) or the legacy SET_MODE message."""
     commands = [m for m in ours(ap, "COMMAND_LONG") if m.fields["command"] == 176]
     return commands + ours(ap, "SET_MODE")
-
-
-def is_zero(m: ReceivedMessage) -> bool:
-    f = m.fields
-    return (f["vx"], f["vy"], f["vz"], f["yaw_rate"]) == ZERO
 
 
 def centre_box(s: SimSession) -> Box:
@@ -128,7 +120,7 @@ def test_selection_while_disarmed_is_denied_and_arming_is_no_takeoff(
         assert ap.arm()  # the pilot arms, meaning to take off by hand
         s.run_for(8.0)
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
-        assert mode_requests(ap) == [] and setpoints(ap) == []
+        assert mode_requests(ap) == [] and setpoints_received(ap) == []
         assert ap.mode == mode_before and ap.vehicle.height_m < 0.1
 
 
@@ -140,11 +132,11 @@ def test_auto_selection_on_a_disarmed_vehicle_never_engages(personality: str, tm
         ap = s.autopilot
         s.run_for(10.0)
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
-        assert setpoints(ap) == []  # no pre-stream to a disarmed PX4 either
+        assert setpoints_received(ap) == []  # no pre-stream to a disarmed PX4 either
         assert ap.arm()
         s.run_for(8.0)
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
-        assert mode_requests(ap) == [] and setpoints(ap) == []
+        assert mode_requests(ap) == [] and setpoints_received(ap) == []
         assert ap.mode != FOLLOW_MODE[personality] and ap.vehicle.height_m < 0.1
 
 
@@ -162,7 +154,7 @@ def test_selection_on_an_armed_vehicle_on_the_ground_is_denied(personality: str,
         assert result == DENIED and "take off first" in text, text
         s.run_for(6.0)
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
-        assert mode_requests(ap) == [] and setpoints(ap) == []
+        assert mode_requests(ap) == [] and setpoints_received(ap) == []
         assert ap.vehicle.height_m < 0.1
 
 
@@ -182,14 +174,15 @@ def test_disarm_while_engaging_drops_the_selection(personality: str, tmp_path: P
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
         assert "disarmed" in state_log(s)[-1]
         t_seen = next(t for t, why in s.daemon.state_changes if "disarmed" in why)
-        assert setpoints(ap, t_seen + 0.01) == []  # no zeros to a disarmed vehicle
+        assert setpoints_received(ap, t_seen + 0.01) == []  # no zeros to a disarmed vehicle
         assert ap.arm()
         if personality == "arducopter":  # PX4 refuses OFFBOARD without a stream anyway
             assert ap.set_mode("GUIDED")
         t_armed = s.clock.now_s()
         s.run_for(4.0)
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
-        assert all(is_zero(m) for m in setpoints(ap, t_disarm)) and setpoints(ap, t_armed) == []
+        assert all(m.is_zero for m in setpoints_received(ap, t_disarm))
+        assert setpoints_received(ap, t_armed) == []
         assert mode_requests(ap) == []
 
 
@@ -218,13 +211,13 @@ def test_engaging_without_mode_requests_expires_to_idle(
         t_expired = s.clock.now_s()
         s.run_for(1.0)
         assert mode_requests(ap) == [] and ap.mode == HOLD_MODE[personality]
-        assert all(is_zero(m) for m in setpoints(ap))  # PX4's pre-stream only
-        assert setpoints(ap, t_expired) == []
+        assert all(m.is_zero for m in setpoints_received(ap))  # PX4's pre-stream only
+        assert setpoints_received(ap, t_expired) == []
         if personality == "arducopter":  # the pilot switching much later gets no stale follow
             assert ap.set_mode("GUIDED")
             t_guided = s.clock.now_s()
             s.run_for(2.0)
-            assert s.daemon.state == DaemonState.IDLE and setpoints(ap, t_guided) == []
+            assert s.daemon.state == DaemonState.IDLE and setpoints_received(ap, t_guided) == []
 
 
 # -- 5. a pilot's mode change while engaging is a take-over -----------------------------------------
@@ -251,7 +244,7 @@ def test_pilot_mode_change_while_engaging_is_a_takeover(personality: str, tmp_pa
         assert s.daemon.state == DaemonState.PILOT, state_log(s)
         assert len(mode_requests(ap)) == 1  # no re-request against the pilot
         assert ap.mode == OTHER_PILOT_MODE[personality]
-        assert all(is_zero(m) for m in setpoints(ap))
+        assert all(m.is_zero for m in setpoints_received(ap))
 
 
 # -- the operator path: failed actions, retransmissions, bounded state log ---------------------------

@@ -28,15 +28,10 @@ from companion.link.pymavlink_link import (
     Sender,
     mavlink,
 )
+from companion.sim import free_udp_port
 from sim_tests.fake_autopilot import FakeAutopilot, SteppedClock, get_personality, with_mav_type
 
 ARMED_GUIDED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Impostors:
@@ -87,7 +82,7 @@ class Impostors:
 
 
 def test_link_binds_only_to_the_configured_vehicle_autopilot(caplog: pytest.LogCaptureFixture) -> None:
-    port = free_port()
+    port = free_udp_port()
     with Impostors(port) as impostors:
         link = PymavlinkLink(f"udpin:127.0.0.1:{port}", sysid=1, wait_heartbeat_s=5.0)
         starter = threading.Thread(target=link.start)
@@ -120,7 +115,7 @@ def test_link_binds_only_to_the_configured_vehicle_autopilot(caplog: pytest.LogC
 def test_link_follows_the_vehicle_to_a_new_address() -> None:
     """A restarted router or bridge sends from a new port: after the old one is quiet, the vehicle's
     own heartbeat from the new address moves the binding (no permanent lock-out)."""
-    port = free_port()
+    port = free_udp_port()
     first = FakeAutopilot("arducopter", targets=[("127.0.0.1", port)]).start()
     link = PymavlinkLink(f"udpin:127.0.0.1:{port}", sysid=1, wait_heartbeat_s=5.0)
     second: FakeAutopilot | None = None
@@ -147,7 +142,7 @@ def test_mavsdk_binds_only_to_the_configured_vehicle(caplog: pytest.LogCaptureFi
     pytest.importorskip("mavsdk", reason="MAVSDK 4.x is not installed")
     from companion.link.mavsdk_link import MavsdkLink
 
-    port = free_port()
+    port = free_udp_port()
     with Impostors(port):
         link = MavsdkLink(f"udpin:127.0.0.1:{port}", sysid=1, wait_heartbeat_s=10.0)
         starter = threading.Thread(target=link.start)

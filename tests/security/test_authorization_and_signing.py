@@ -114,14 +114,19 @@ def test_parser_refuses_unsigned_commands_and_accepts_unsigned_telemetry_only_if
     assert good is not None and good.get_signed()
 
 
-def test_parser_refuses_a_replayed_signed_command() -> None:
+@pytest.mark.parametrize("robust_parsing", [False, True])  # True: the link's parser (a BAD_DATA)
+def test_parser_refuses_a_replayed_signed_command(robust_parsing: bool) -> None:
     parser = mavlink.MAVLink(None)
-    parser.robust_parsing = False
+    parser.robust_parsing = robust_parsing
     SigningSetup(KEY).apply_to_encoder(parser)
     sender = _encoder(255, 190, KEY)
     packet = _command(sender)
     assert _decode(parser, packet) is not None
-    assert _decode(parser, packet) is None  # same timestamp again: a replay
+    # same timestamp again: a replay (the link's robust parser hands it on as BAD_DATA)
+    if robust_parsing:
+        assert [m.get_type() for m in parser.parse_buffer(packet)] == ["BAD_DATA"]
+    else:
+        assert _decode(parser, packet) is None
     assert _decode(parser, _command(sender)) is not None  # the sender's next one is fine
 
 

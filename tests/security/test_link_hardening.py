@@ -29,16 +29,11 @@ from companion.link.pymavlink_link import (
     open_connection,
 )
 from companion.security import SigningSetup, signing_timestamp_now
+from companion.sim import free_udp_port
 from sim_tests.fake_autopilot import FakeAutopilot
 
 KEY = bytes(range(1, 33))
 SETPOINT = "SET_POSITION_TARGET_LOCAL_NED"
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def packet(msg: Any, sysid: int, compid: int, signing: SigningSetup | None = None) -> bytes:
@@ -82,7 +77,7 @@ def drain(conn: Any) -> list[Any]:
 
 @contextmanager
 def udpin_link() -> Iterator[tuple[PymavlinkLink, FakeAutopilot, int]]:
-    port = free_port()
+    port = free_udp_port()
     ap = FakeAutopilot("arducopter", targets=[("127.0.0.1", port)]).start()
     link = PymavlinkLink(f"udpin:127.0.0.1:{port}", sysid=1, wait_heartbeat_s=5.0)
     try:
@@ -127,7 +122,7 @@ def spoof_sources(port: int, count: int, payloads: list[bytes], first: int = 0) 
 
 
 def test_udpin_many_spoofed_sources_do_not_multiply_each_send() -> None:
-    port = free_port()
+    port = free_udp_port()
     conn = UdpInConnection(f"127.0.0.1:{port}", 1, 191)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle:
         vehicle.bind(("127.0.0.1", 0))
@@ -152,7 +147,7 @@ def test_udpin_many_spoofed_sources_do_not_multiply_each_send() -> None:
 
 def test_udpin_signed_peer_is_not_displaced_by_unsigned_ones() -> None:
     setup = SigningSetup(KEY)
-    port = free_port()
+    port = free_udp_port()
     conn = UdpInConnection(f"127.0.0.1:{port}", 1, 191)
     setup.apply_to_connection(conn)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
@@ -170,7 +165,7 @@ def test_udpin_signed_peer_is_not_displaced_by_unsigned_ones() -> None:
 
 
 def test_udpin_a_partial_packet_from_another_address_does_not_swallow_the_vehicles() -> None:
-    port = free_port()
+    port = free_udp_port()
     conn = UdpInConnection(f"127.0.0.1:{port}", 1, 191)
     with (
         socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle,
@@ -212,7 +207,7 @@ def test_named_values_and_params_from_senders_do_not_accumulate(url: str) -> Non
 
 
 def test_recv_match_still_returns_every_message_over_udp() -> None:
-    port = free_port()
+    port = free_udp_port()
     conn = open_connection(f"udpin:127.0.0.1:{port}", 57600, 1, 191)
     got = []
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -295,14 +290,3 @@ def test_same_ids_on_two_connections_with_different_clocks_are_both_accepted() -
     # the shared outgoing clock still follows the newest accepted on any connection
     assert signature_timestamp(bytes(hb.pack(link_parser))) >= ahead
     assert signature_timestamp(bytes(hb.pack(endpoint_parser))) >= ahead
-
-
-def test_a_signed_packet_replayed_on_the_same_connection_is_refused() -> None:
-    setup = SigningSetup(KEY)
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
-    setup.apply_to_encoder(parser)
-    stop = mavlink.MAVLink_command_long_message(1, 100, 2010, 0, 0, 0, 0, 0, 0, 0, 0)
-    pkt = packet(stop, 255, 190, SigningSetup(KEY))
-    assert [m.get_type() for m in parser.parse_buffer(pkt)] == ["COMMAND_LONG"]
-    assert [m.get_type() for m in parser.parse_buffer(pkt)] == ["BAD_DATA"]  # same timestamp: a replay
