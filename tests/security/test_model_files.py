@@ -101,6 +101,40 @@ def test_a_card_cannot_vouch_for_a_different_file(tmp_path, monkeypatch, small_m
         load_default_model()
 
 
+def test_weights_swapped_after_their_check_are_not_loaded(tmp_path, monkeypatch, small_model) -> None:
+    """The bytes whose SHA-256 matched the card are the bytes loaded: a file swapped in right after
+    the check (a second open of the path) must not get past it."""
+    path, _ = _ship(tmp_path, small_model)
+    torch.manual_seed(1)
+    other = tmp_path / "other.safetensors"
+    save_weights(build_model(ModelConfig()).eval(), other)
+    real_sha256 = weights.hashlib.sha256
+
+    class SwapAfterDigest:
+        def __init__(self, data: bytes = b"") -> None:
+            self._h = real_sha256(data)
+
+        def update(self, data: bytes) -> None:
+            self._h.update(data)
+
+        def hexdigest(self) -> str:
+            digest = self._h.hexdigest()
+            other.replace(path)  # the attacker's file lands the moment the check is done
+            return digest
+
+    monkeypatch.setattr(weights.hashlib, "sha256", SwapAfterDigest)
+    model, _ = load_model(path)
+    ref = {k: v.to(torch.float16) for k, v in small_model.state_dict().items()}
+    assert all(torch.equal(v.to(torch.float16), ref[k]) for k, v in model.state_dict().items())
+
+
+def test_a_file_that_is_not_safetensors_is_refused_clearly(tmp_path) -> None:
+    path = tmp_path / "junk.safetensors"
+    path.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all")
+    with pytest.raises(WeightsError, match="is not a safetensors weights file"):
+        load_model(path)
+
+
 # -- weights given by path (tracker.weights=FILE, --weights): the card beside them is checked ---------
 def test_weights_by_path_are_checked_against_the_card_beside_them(tmp_path, small_model) -> None:
     path, digest = _ship(tmp_path, small_model, tamper=True)

@@ -16,7 +16,8 @@ import re
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors
 from safetensors.torch import save_file
 
 from .config import ModelConfig, model_config_from_dict, model_config_to_dict
@@ -67,28 +68,16 @@ def save_weights(
     return sha256_of(path)
 
 
-def read_config(path: str | Path) -> ModelConfig:
-    """The model config stored in a weights file."""
-    with safe_open(str(path), framework="pt") as fh:
-        meta = fh.metadata() or {}
-    if "config" not in meta:
-        raise ValueError(f"{path} carries no model config in its metadata")
-    return model_config_from_dict(json.loads(meta["config"]))
-
-
-def load_weights(model: TSiamTPN, path: str | Path, sha256: str | None = None) -> None:
-    """Load a safetensors file into ``model`` (strict), after checking its SHA-256 when given."""
-    if sha256 is not None:
-        actual = sha256_of(path)
-        if actual != sha256.lower():
-            raise WeightsError(f"{path}: SHA-256 {actual} does not match the expected {sha256}")
-    ref = model.state_dict()
-    state = {}
-    with safe_open(str(path), framework="pt") as fh:
-        for k in fh.keys():  # noqa: SIM118 (safe_open has no __iter__)
-            t = fh.get_tensor(k)
-            state[k] = t.to(ref[k].dtype) if k in ref else t
-    model.load_state_dict(state, strict=True)
+def _read_safetensors(data: bytes, path: str | Path) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
+    """Metadata and tensors of a safetensors file's bytes (header: 8-byte length, then JSON)."""
+    try:
+        size = int.from_bytes(data[:8], "little")
+        header = json.loads(data[8 : 8 + size])
+        tensors = load_safetensors(data)
+    except (ValueError, SafetensorError) as exc:  # json's errors are ValueErrors
+        raise WeightsError(f"{path} is not a safetensors weights file: {exc}") from exc
+    metadata = header.get("__metadata__") if isinstance(header, dict) else None
+    return metadata or {}, tensors
 
 
 def expected_sha256(path: str | Path) -> str | None:
@@ -104,31 +93,35 @@ def expected_sha256(path: str | Path) -> str | None:
 
 
 def load_model(path: str | Path, sha256: str | None = None) -> tuple[TSiamTPN, ModelConfig]:
-    """Rebuild the network from a weights file's own config and load it (eval mode).
+    """Rebuild the network from a weights file's own config and load it (strict, eval mode).
 
     The file's SHA-256 must match ``sha256`` when given, else the card beside the file when there is
-    one; with neither it loads, logged as unverified.
+    one; with neither it loads, logged as unverified. The file is read once: the bytes checked are
+    the bytes loaded, even if the file is replaced meanwhile.
     """
-    if sha256 is None:
-        card = Path(path).with_suffix(".md")
-        expected = expected_sha256(path)
-        actual = sha256_of(path)
-        if expected is None:
-            logger.warning(
-                "%s: no model card %s beside it: these weights are UNVERIFIED (SHA-256 %s)",
-                path,
-                card.name,
-                actual,
-            )
-        elif actual != expected:
-            raise WeightsError(
-                f"{path}: SHA-256 {actual} does not match the expected {expected} of its model card {card}"
-            )
-        else:
-            logger.info("%s: SHA-256 matches its model card %s", path, card.name)
-    cfg = read_config(path)
+    card = Path(path).with_suffix(".md")
+    expected = sha256.lower() if sha256 is not None else expected_sha256(path)
+    data = Path(path).read_bytes()
+    actual = hashlib.sha256(data).hexdigest()
+    if expected is None:
+        logger.warning(
+            "%s: no model card %s beside it: these weights are UNVERIFIED (SHA-256 %s)",
+            path,
+            card.name,
+            actual,
+        )
+    elif actual != expected:
+        of_card = f" of its model card {card}" if sha256 is None else ""
+        raise WeightsError(f"{path}: SHA-256 {actual} does not match the expected {expected}{of_card}")
+    elif sha256 is None:
+        logger.info("%s: SHA-256 matches its model card %s", path, card.name)
+    metadata, tensors = _read_safetensors(data, path)
+    if "config" not in metadata:
+        raise WeightsError(f"{path} carries no model config in its metadata")
+    cfg = model_config_from_dict(json.loads(metadata["config"]))
     model = TSiamTPN(cfg)
-    load_weights(model, path, sha256)
+    ref = model.state_dict()
+    model.load_state_dict({k: t.to(ref[k].dtype) if k in ref else t for k, t in tensors.items()}, strict=True)
     return model.eval(), cfg
 
 
