@@ -19,7 +19,7 @@ from companion.frames import CaptureThread, Frame, FrameReader, Mailbox, make_re
 from companion.link.base import Link
 from companion.link.mavsdk_link import MavsdkLink
 from companion.link.pymavlink_link import PymavlinkLink
-from companion.logs import JsonlLog, VideoLog, new_run_dir
+from companion.logs import JsonlLog, VideoLog, new_run_dir, release_run_dir
 from companion.operator import OperatorContext
 from companion.security import CommandPolicy, SecurityError, SigningSetup, signing_from_config
 from companion.tlog import TlogWriter
@@ -138,6 +138,7 @@ def build(
     # leaves no empty folder behind (and so deletes no old run to make room for one)
     if new_run:
         out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs)
+        stack.callback(release_run_dir, out_dir)
     else:
         out_dir = Path(cfg.output.dir)
         out_dir.mkdir(parents=True, exist_ok=True)

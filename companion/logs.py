@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import math
@@ -65,15 +66,66 @@ def _point_latest(base: Path, run: Path) -> None:
     os.replace(tmp, latest)
 
 
+# A run folder is in use while a process holds an flock on the folder itself (no marker file to
+# go stale: the kernel drops the lock when the process ends, however it ends). The base folder's
+# own flock is held while a run folder is made and old ones are pruned.
+_held_run_locks: dict[Path, int] = {}
+
+
+def _lock_dir(path: Path, *, wait: bool) -> int | None:
+    """An open descriptor of the folder ``path`` holding an exclusive flock, or None when it is gone
+    or another process holds the lock (``wait=False``)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:  # gone, or not ours to open: not deleted either way
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    except OSError as exc:  # a file system without flock: no protection, as before run locks
+        log.warning("cannot lock %s (%s): runs on this file system are not protected from pruning", path, exc)
+    return fd
+
+
+def _delete_unless_in_use(run: Path) -> bool:
+    """Delete a run folder unless a process still logs into it (holds its lock)."""
+    fd = _lock_dir(run, wait=False)
+    if fd is None:
+        return not run.exists()
+    try:
+        shutil.rmtree(run, ignore_errors=True)
+    finally:
+        os.close(fd)
+    return True
+
+
 def new_run_dir(base: str | Path, keep: int = 20) -> Path:
     """Create a fresh, empty ``base/<NNNNN>-<YYYYmmdd-HHMMSS>/`` for one daemon run and return it.
 
     ``base/latest`` then links to it, and only the newest ``keep`` run folders stay (this one
     included). The sequence number orders the runs, not the time in the name: a companion computer
-    without a real-time clock may boot with its clock behind the last run's.
+    without a real-time clock may boot with its clock behind the last run's. The new folder is
+    marked in use (an flock on it, released by ``release_run_dir`` or when the process ends,
+    however it ends): no other start on the same ``base`` deletes a running daemon's
+    folder, whatever ``keep`` is.
     """
     base = Path(base)
     base.mkdir(parents=True, exist_ok=True)
+    guard = _lock_dir(base, wait=True)
+    try:
+        run, older = _make_run_dir(base)
+        _prune(older, keep)
+    finally:
+        if guard is not None:
+            os.close(guard)
+    log.info("logs of this run: %s", run)
+    return run
+
+
+def _make_run_dir(base: Path) -> tuple[Path, list[Path]]:
+    """The new run folder (marked in use, ``latest`` pointed at it) and the run folders before it."""
     runs = _runs(base)
     seq = runs[-1][0] + 1 if runs else 1
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -84,21 +136,37 @@ def new_run_dir(base: str | Path, keep: int = 20) -> Path:
             break
         except FileExistsError:
             seq += 1
+    fd = _lock_dir(run, wait=False)
+    if fd is not None:
+        _held_run_locks[run] = fd
     try:
         _point_latest(base, run)
     except OSError as exc:  # e.g. a file system without symlinks: the run itself still logs
         log.warning("cannot point %s at %s: %s", base / LATEST, run, exc)
-    older = [p for _, p in runs]  # listed before this run's folder was made
+    return run, [p for _, p in runs]  # listed before this run's folder was made
+
+
+def _prune(older: list[Path], keep: int) -> None:
+    """Delete the oldest of ``older`` until ``keep`` runs remain with the new one, skipping runs in use."""
     excess = len(older) + 1 - max(1, keep)
-    if excess > 0:
-        # runs that never logged a frame (a start that found no vehicle, in a restart loop) go
-        # first, so that such a loop does not delete the logs of the flight that failed
-        order = sorted(range(len(older)), key=lambda i: (_logged_frames(older[i]), i))
-        for old in (older[i] for i in order[:excess]):
-            shutil.rmtree(old, ignore_errors=True)
+    # runs that never logged a frame (a start that found no vehicle, in a restart loop) go first,
+    # so that such a loop does not delete the logs of the flight that failed
+    order = sorted(range(len(older)), key=lambda i: (_logged_frames(older[i]), i))
+    for old in (older[i] for i in order):
+        if excess <= 0:
+            break
+        if _delete_unless_in_use(old):
+            excess -= 1
             log.info("deleted old run folder %s (output.keep_runs %d)", old, keep)
-    log.info("logs of this run: %s", run)
-    return run
+        else:
+            log.info("kept run folder %s: another process is logging into it", old)
+
+
+def release_run_dir(run: Path) -> None:
+    """Mark a run folder of this process as no longer in use (pruning may delete it from now on)."""
+    fd = _held_run_locks.pop(run, None)
+    if fd is not None:
+        os.close(fd)
 
 
 class JsonlLog:

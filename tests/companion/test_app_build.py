@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import logging
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -18,7 +20,7 @@ from pymavlink import mavutil
 from companion.cli import main
 from companion.daemon import DaemonState
 from companion.frames import RawFrame
-from companion.logs import LATEST, new_run_dir, read_jsonl
+from companion.logs import LATEST, new_run_dir, read_jsonl, release_run_dir
 from companion.operator import MAV_CMD_REQUEST_MESSAGE, MSG_CAMERA_TRACKING_IMAGE_STATUS, UNSUPPORTED
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
@@ -81,6 +83,7 @@ def test_run_folders_never_overwrite_point_latest_and_stay_bounded(tmp_path: Pat
         assert run.is_dir() and not any(run.iterdir())  # fresh and empty
         assert (base / LATEST).is_symlink() and (base / LATEST).resolve() == run.resolve()
         (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
+        release_run_dir(run)  # the run ended
         runs.append(run)
     assert [r.name[:5] for r in runs] == ["00001", "00002", "00003", "00004"]
     kept = sorted(p for p in base.iterdir() if p.name[:1].isdigit())
@@ -90,8 +93,38 @@ def test_run_folders_never_overwrite_point_latest_and_stay_bounded(tmp_path: Pat
     assert read_jsonl(aside / "frames.jsonl") == [{"old": 1}]
     # a restart loop that never flies must not push the last flight's logs out
     for _ in range(5):
-        new_run_dir(base, keep=3)
+        release_run_dir(new_run_dir(base, keep=3))
     assert runs[3].is_dir()
+
+
+def test_a_run_folder_in_use_by_another_process_is_never_pruned(tmp_path: Path) -> None:
+    """A second ``companion run`` on the service's output.dir (keep_runs 1) must not delete the
+    folder the running service logs into; once that process is gone its folder is fair game."""
+    base = tmp_path / "logs"
+    service = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from companion.logs import new_run_dir; "
+            "print(new_run_dir(sys.argv[1], keep=1), flush=True); sys.stdin.read()",
+            str(base),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert service.stdout is not None
+        running = Path(service.stdout.readline().strip())
+        assert running.is_dir() and not any(running.iterdir())
+        second = new_run_dir(base, keep=1)
+        assert running.is_dir() and second.is_dir()  # before: the service's folder was deleted
+        release_run_dir(second)
+    finally:
+        service.communicate("", timeout=30)  # the service stops: its lock goes with the process
+    third = new_run_dir(base, keep=1)
+    assert not running.exists() and not second.exists() and third.is_dir()
+    release_run_dir(third)
 
 
 class FakeCamera:
