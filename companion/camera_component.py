@@ -32,6 +32,7 @@ from companion.operator import (
     ACCEPTED,
     DENIED,
     FAILED,
+    IN_PROGRESS,
     MSG_CAMERA_INFORMATION,
     MSG_CAMERA_TRACKING_IMAGE_STATUS,
     MSG_VIDEO_STREAM_INFORMATION,
@@ -279,6 +280,8 @@ class CameraComponent:
             log.info("snapshot refused: over the snapshot rate limit")
             _send_ack(sender, cmd, TEMPORARILY_REJECTED)
             return
+        # until it is saved, a retransmission is answered IN_PROGRESS, not queued again
+        self.recent.remember(cmd, IN_PROGRESS, self.clock.now_s())
         if self._worker is None:
             self._snapshot(cmd, sender)
             return
@@ -286,6 +289,7 @@ class CameraComponent:
             self._snapshots.put_nowait((cmd, sender))
         except queue.Full:
             self.snapshots_refused += 1
+            self.recent.settle(cmd, TEMPORARILY_REJECTED, self.clock.now_s())
             _send_ack(sender, cmd, TEMPORARILY_REJECTED)
 
     def _ack(self, sender: Sender, cmd: CommandIn, result: int) -> None:
@@ -302,7 +306,8 @@ class CameraComponent:
         if result == ACCEPTED:
             self._prune_snapshots(path)
         try:
-            self._ack(sender, cmd, result)
+            self.recent.settle(cmd, result, self.clock.now_s())
+            _send_ack(sender, cmd, result)
             if result == ACCEPTED:
                 self._send_captured(sender, path)
         except OSError as exc:

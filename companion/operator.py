@@ -25,7 +25,7 @@ MSG_CAMERA_INFORMATION = 259
 MSG_VIDEO_STREAM_INFORMATION = 269
 MSG_CAMERA_TRACKING_IMAGE_STATUS = 275
 
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED, IN_PROGRESS = 0, 1, 2, 3, 4, 5
 
 SUPPORTED_MESSAGES = (MSG_CAMERA_INFORMATION, MSG_VIDEO_STREAM_INFORMATION, MSG_CAMERA_TRACKING_IMAGE_STATUS)
 
@@ -238,6 +238,18 @@ class RecentCommands:
             self._results[key] = (now_s, result)
             while len(self._results) > self.max_entries:
                 self._results.popitem(last=False)
+
+    def settle(self, cmd: CommandIn, result: int, now_s: float) -> None:
+        """The final result of a command remembered as ``IN_PROGRESS`` (a snapshot, queued). Only
+        its own entry changes: whatever the sender sent meanwhile stays superseding it."""
+        with self._lock:
+            key = self._key(cmd)
+            if key not in self._results:
+                return
+            if result == TEMPORARILY_REJECTED:
+                del self._results[key]
+            else:
+                self._results[key] = (now_s, result)
 
     def _expire_locked(self, now_s: float) -> None:
         while self._results:

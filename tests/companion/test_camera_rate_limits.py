@@ -21,6 +21,7 @@ from companion.camera_component import (
 from companion.operator import (
     ACCEPTED,
     FAILED,
+    IN_PROGRESS,
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
     MAV_CMD_IMAGE_START_CAPTURE,
     MAV_CMD_REQUEST_MESSAGE,
@@ -57,12 +58,17 @@ class RecordingSender:
 
 
 def command(
-    target_component: int, cmd: int, *params: float, src: tuple[int, int] = (255, 190), target_system: int = 1
+    target_component: int,
+    cmd: int,
+    *params: float,
+    src: tuple[int, int] = (255, 190),
+    target_system: int = 1,
+    confirmation: int = 0,
 ) -> Any:
     """A COMMAND_LONG as the link's parser hands it over (source ids from the header)."""
     enc = mavlink.MAVLink(None, srcSystem=src[0], srcComponent=src[1])
     p = [*params, *([0.0] * (7 - len(params)))]
-    buf = enc.command_long_encode(target_system, target_component, cmd, 0, *p).pack(enc)
+    buf = enc.command_long_encode(target_system, target_component, cmd, confirmation, *p).pack(enc)
     parser = mavlink.MAVLink(None)
     (msg,) = parser.parse_buffer(buf)
     return msg
@@ -203,6 +209,40 @@ def test_snapshots_run_off_the_receive_thread_rate_limited_with_bounded_files(tm
         assert len(saved) == 7
         assert sorted(p.name for p in tmp_path.glob("snapshot-*.jpg")) == [Path(p).name for p in saved[-3:]]
     finally:
+        cam.close()
+
+
+def test_a_snapshot_retransmitted_while_it_is_saved_is_answered_in_progress_not_saved_twice() -> None:
+    """A ground station that misses no ACK in time sends the capture again (confirmation 1): it is
+    answered IN_PROGRESS while the first is being saved, then ACCEPTED again, and saved once."""
+    release = threading.Event()
+    saved: list[Action] = []
+
+    def slow_save(action: Action) -> tuple[int, str]:
+        release.wait(5.0)
+        saved.append(action)
+        return ACCEPTED, "ok"
+
+    cam, _ = make_camera(apply=slow_save)
+    out = RecordingSender()
+    cam.attach(out)
+    cam.start()
+    try:
+        snap = (MAV_CMD_IMAGE_START_CAPTURE, 0.0, 0.0, 1.0)
+        cam.on_message(command(100, *snap), out)
+        cam.on_message(command(100, *snap, confirmation=1), out)
+        assert [a[1] for a in out.acks()] == [IN_PROGRESS]  # before: queued and saved a second time
+        release.set()
+        assert _wait(lambda: len(out.acks()) == 2)
+        cam.on_message(command(100, *snap, confirmation=2), out)
+        assert _wait(lambda: len(out.acks()) == 3)
+        assert [a[1] for a in out.acks()] == [IN_PROGRESS, ACCEPTED, ACCEPTED]
+        time.sleep(0.05)
+        assert len(saved) == 1
+        cam.on_message(command(100, *snap), out)  # a new click (confirmation 0) is a new snapshot
+        assert _wait(lambda: len(saved) == 2)
+    finally:
+        release.set()
         cam.close()
 
 
