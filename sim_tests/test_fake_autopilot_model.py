@@ -20,6 +20,7 @@ from sim_tests.fake_autopilot.vehicle import (
     SpeedLimits,
     VehicleParams,
     accel_from_tilt,
+    thrust_axis,
     tilt_from_accel,
 )
 
@@ -84,10 +85,27 @@ def test_model_stays_finite_and_within_tilt(vx: float, vy: float, vz: float, yaw
     _run(m, Guidance(velocity_ned_m_s=(vx, vy, vz), yaw_rate_rad_s=1.0), 0.6)
     s = m.snapshot()
     assert all(math.isfinite(v) for v in (*s.position_ned_m, *s.velocity_ned_m_s, s.roll_rad, s.pitch_rad))
-    assert (
-        abs(s.roll_rad) <= m.params.max_tilt_rad + 1e-9 and abs(s.pitch_rad) <= m.params.max_tilt_rad + 1e-9
-    )
+    assert _lean(s.roll_rad, s.pitch_rad) <= m.params.max_tilt_rad + 1e-9
     assert s.position_ned_m[2] <= 0.0
+
+
+def _lean(roll_rad: float, pitch_rad: float) -> float:
+    """Angle between the thrust axis and vertical."""
+    return math.acos(-thrust_axis(roll_rad, pitch_rad, 0.0)[2])
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
+def test_the_tilt_limit_is_a_cone_as_angle_max(yaw: float) -> None:
+    """A diagonal demand beyond the limit leans exactly to it, in the demanded direction (roll and
+    pitch each at the limit leaned 45° for a 35° ANGLE_MAX)."""
+    limit = math.radians(35.0)
+    demand = np.array([20.0, 20.0, 0.0])
+    roll, pitch = tilt_from_accel(demand, yaw, limit)
+    assert _lean(roll, pitch) == pytest.approx(limit, abs=1e-9)
+    accel = accel_from_tilt(roll, pitch, yaw, 0.0)
+    assert math.atan2(accel[1], accel[0]) == pytest.approx(math.pi / 4, abs=1e-9)
+    inside = np.array([2.0, -1.0, 0.0])  # within the cone: untouched
+    assert accel_from_tilt(*tilt_from_accel(inside, yaw, limit), yaw, 0.0) == pytest.approx(inside)
 
 
 def test_ground_stops_descent_and_motors_off_falls() -> None:

@@ -104,17 +104,20 @@ class VehicleSnapshot:
 
 
 def tilt_from_accel(accel_ned_m_s2: np.ndarray, yaw_rad: float, max_tilt_rad: float) -> tuple[float, float]:
-    """Roll and pitch of a thrust vector that produces ``accel`` at heading ``yaw``."""
+    """Roll and pitch of a thrust vector that produces ``accel`` at heading ``yaw``, its lean from
+    vertical limited to ``max_tilt_rad`` as a cone (ArduCopter's ANGLE_MAX, PX4's MPC_TILTMAX_AIR
+    bound the total lean, not roll and pitch each: a diagonal demand leans no further)."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     a_fwd = c * accel_ned_m_s2[0] + s * accel_ned_m_s2[1]
     a_right = -s * accel_ned_m_s2[0] + c * accel_ned_m_s2[1]
     lift = max(GRAVITY_M_S2 - accel_ned_m_s2[2], 0.1)  # thrust cannot pull downwards
+    horizontal = math.hypot(a_fwd, a_right)
+    limit = lift * math.tan(max_tilt_rad)
+    if horizontal > limit:  # the direction kept, the lean cut to the cone's edge
+        a_fwd, a_right = a_fwd * limit / horizontal, a_right * limit / horizontal
     pitch = math.atan2(-a_fwd, lift)
     roll = math.atan2(a_right, math.hypot(a_fwd, lift))
-    return (
-        float(np.clip(roll, -max_tilt_rad, max_tilt_rad)),
-        float(np.clip(pitch, -max_tilt_rad, max_tilt_rad)),
-    )
+    return float(roll), float(pitch)
 
 
 def accel_from_tilt(roll_rad: float, pitch_rad: float, yaw_rad: float, accel_down_m_s2: float) -> np.ndarray:
@@ -297,9 +300,8 @@ class MulticopterModel:
         else:  # Rodrigues about the axis normal to both: the shortest way round
             k = normal / np.linalg.norm(normal)
             axis = axis * math.cos(turn) + np.cross(k, axis) * math.sin(turn)
-        roll, pitch = tilt_of_axis(axis, self.yaw)
-        self.roll = float(np.clip(roll, -p.max_tilt_rad, p.max_tilt_rad))
-        self.pitch = float(np.clip(pitch, -p.max_tilt_rad, p.max_tilt_rad))
+        # both ends lie inside the tilt cone and so does the shortest way between them: no clip
+        self.roll, self.pitch = tilt_of_axis(axis, self.yaw)
 
     def snapshot(self) -> VehicleSnapshot:
         def t3(v: np.ndarray) -> tuple[float, float, float]:
