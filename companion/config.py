@@ -174,7 +174,8 @@ class OutputConfig:
     )
     keep_runs: int = _opt(
         20,
-        "run folders kept in output.dir (the oldest are deleted when a run starts; bounds disk use)",
+        "run folders kept in output.dir (the oldest are deleted when a run starts, never one a running "
+        "daemon logs into; bounds disk use)",
         lo=1,
         hi=100_000,
     )
