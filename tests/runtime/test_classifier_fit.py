@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from tests.runtime.fakes import Peak, ScriptedBackend
-from tracker.runtime.backend import sigmoid
+from tracker.runtime.backend import foreground_probability, sigmoid
 from tracker.runtime.classifier_fit import fit_classifier, grid_labels
 from tracker.runtime.config import TrackerConfig, TrackerConfigError, with_overrides
 from tracker.runtime.tracker import TSiamTPNTracker
+from tracker.types import TrackState
 
 W, H = 320, 240
 BOX = (100.0, 80.0, 40.0, 40.0)
@@ -37,6 +38,29 @@ def test_sigmoid_is_finite_for_large_logits() -> None:
     z = np.array([-1e4, -30.0, 0.0, 30.0, 1e4])
     p = sigmoid(z)
     assert np.isfinite(p).all() and p[0] == 0.0 and p[2] == 0.5 and p[-1] == 1.0
+
+
+def test_sigmoid_of_a_non_finite_logit_is_nan_not_certainty() -> None:
+    p = sigmoid(np.array([np.inf, -np.inf, np.nan, 1.0]))
+    assert np.isnan(p[:3]).all() and p[3] == pytest.approx(0.731, abs=1e-3)
+    probability = foreground_probability(np.array([[[[np.inf, 1.0]]]]))
+    assert np.isnan(probability[0]) and np.isfinite(probability[1])
+
+
+def test_infinite_hidden_features_are_a_miss_not_a_perfect_lock(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A backend gone numerically wrong after the fit (+inf features) read as confidence 1.0."""
+    tracker = fitted({"steps": 300, "learning_rate": 0.05, "l2": 0.0})
+    backend = tracker.backend
+    assert isinstance(backend, ScriptedBackend)
+    healthy = backend.track_features
+
+    def broken(search_norm: np.ndarray, feats: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        score, ltrb, hidden = healthy(search_norm, feats)
+        return score, ltrb, np.where(hidden > 0.5, np.inf, hidden).astype(np.float32)
+
+    monkeypatch.setattr(backend, "track_features", broken)
+    result = tracker.track(frame(1))
+    assert result.confidence == 0.0 and result.state is not TrackState.TRACKING
 
 
 def test_fit_separates_what_the_initial_layer_did_not() -> None:

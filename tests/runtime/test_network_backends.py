@@ -8,6 +8,8 @@ slots are wired in order, and the tracker runs end to end on real network output
 from __future__ import annotations
 
 import math
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +118,42 @@ def test_export_is_cached(model: torch.nn.Module, cache: Path, backends: dict[st
     again = make_backend("onnx", model, 2, cache_dir=cache)
     assert again.frame_graph == graph and graph.stat().st_mtime_ns == stamp  # type: ignore[attr-defined]
     assert len(list(cache.iterdir())) == 1
+
+
+def _same_output(a: InferenceBackend, b: InferenceBackend) -> bool:
+    crops, search = inputs(4)
+    score_a = a.track(search, [a.encode_template(c) for c in crops])[0]
+    score_b = b.track(search, [b.encode_template(c) for c in crops])[0]
+    return bool(np.abs(score_a - score_b).max() <= 1e-6)
+
+
+@pytest.mark.parametrize("broken", ["frame.fast.int8.onnx", "template.onnx"])
+def test_a_corrupt_cached_graph_is_exported_again(
+    model: torch.nn.Module, cache: Path, backends: dict[str, InferenceBackend], tmp_path: Path, broken: str
+) -> None:
+    """A graph cut short (a power cut after an export, a failing SD card) used to stop every start
+    with an onnxruntime InvalidProtobuf: it is now exported again, once."""
+    (key,) = cache.iterdir()
+    copy = tmp_path / "cache"
+    shutil.copytree(key, copy / key.name)
+    graph = copy / key.name / broken
+    intact = graph.stat().st_size
+    graph.write_bytes(graph.read_bytes()[: intact // 3])
+    again = make_backend("onnx-int8", model, 1, cache_dir=copy)
+    assert _same_output(again, backends["onnx-int8"])
+    assert graph.stat().st_size == intact  # mended on disk: the next start loads it at once
+
+
+def test_an_unusable_cache_folder_still_gives_the_graphs(
+    model: torch.nn.Module, backends: dict[str, InferenceBackend], tmp_path: Path
+) -> None:
+    """A cache under a read-only or wrong path (here: below a file) used to stop the start with an
+    OSError; the graphs are now exported into a private folder for this run, removed once loaded."""
+    (tmp_path / "a-file").write_text("not a folder")
+    before = set(Path(tempfile.gettempdir()).glob("tsiamtpn-onnx-*"))
+    backend = make_backend("onnx-int8", model, 1, cache_dir=tmp_path / "a-file" / "cache")
+    assert _same_output(backend, backends["onnx-int8"])
+    assert set(Path(tempfile.gettempdir()).glob("tsiamtpn-onnx-*")) == before
 
 
 @pytest.mark.parametrize("name", ["torch", "onnx-int8"])

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tests.runtime.fakes import Peak, ScriptedBackend
+from tracker.runtime.config import TrackerConfig, with_overrides
 from tracker.runtime.tracker import TSiamTPNTracker
 from tracker.types import Box
 
@@ -54,6 +55,7 @@ BAD_BOXES: dict[str, object] = {
     "above frame": (40.0, -25.0, 30.0, 20.0),
     "three values": (40.0, 30.0, 30.0),
     "strings": ("a", "b", "c", "d"),
+    "finite but overflowing": (0.0, 0.0, 1e200, 1e200),
 }
 
 
@@ -107,3 +109,16 @@ def test_strided_views_track_like_contiguous_frames() -> None:
     b.initialize(np.ascontiguousarray(view), BOX)
     assert a.track(frame(8)[:, :, ::-1]) == b.track(np.ascontiguousarray(frame(8)[:, :, ::-1]))
     assert np.array_equal(a.backend.encoded[0], b.backend.encoded[0])  # type: ignore[attr-defined]
+
+
+def test_a_zero_clip_margin_still_leaves_a_box_to_track_from() -> None:
+    """crops.clip_margin_px 0 is allowed: a target running off the right edge was clipped to width 0,
+    and every later frame then failed with 'box must have positive size'."""
+    backend = ScriptedBackend()
+    backend.default = Peak(0.9, (0.9, 0.4, 1.4, 0.6))  # the answer lies right of the crop
+    cfg = with_overrides(TrackerConfig(), {"crops": {"clip_margin_px": 0}, "smoothing": {"enabled": False}})
+    tracker = TSiamTPNTracker(backend, cfg)
+    tracker.initialize(frame(0), (W - 20.0, 30.0, 18.0, 20.0))
+    for i in range(1, 6):
+        r = tracker.track(frame(i))
+        assert r.box.w >= 1.0 and r.box.h >= 1.0 and r.box.x + r.box.w <= W

@@ -81,10 +81,11 @@ def _check_input(x: np.ndarray, size: int, what: str) -> None:
 
 
 def sigmoid(z: np.ndarray) -> np.ndarray:
-    """Logistic function without overflow for any finite ``z``."""
+    """Logistic function without overflow for any finite ``z``; NaN where ``z`` is not finite (an
+    infinite logit is a broken network, not certainty: it must read as a miss, never as 1.0)."""
     # exp of −|z| never overflows; the two branches are the same sigmoid.
     e = np.exp(-np.abs(z))
-    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    return np.where(np.isfinite(z), np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e)), np.nan)
 
 
 def foreground_probability(cls_logits: np.ndarray) -> np.ndarray:

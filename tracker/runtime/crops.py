@@ -53,7 +53,10 @@ def crop_window(box: tuple[float, float, float, float], factor: float, out_size:
         raise ValueError(f"box must be finite, got {box}")
     if w <= 0 or h <= 0:
         raise ValueError(f"box must have positive size, got w={w}, h={h}")
-    size = math.ceil(math.sqrt(w * h) * factor)
+    side = math.sqrt(w * h) * factor
+    if not math.isfinite(side):
+        raise ValueError(f"box {box} with factor {factor} gives a crop of no finite size")
+    size = math.ceil(side)
     if size < 1:
         raise ValueError(f"crop size {size} < 1 for box {box} and factor {factor}")
     cx, cy = x + 0.5 * w, y + 0.5 * h
@@ -161,8 +164,10 @@ def map_back(
 def clip_box(
     box: tuple[float, float, float, float], width: int, height: int, margin: float = 10.0
 ) -> tuple[float, float, float, float]:
-    """Clamp x1 to [0, W−m], x2 to [m, W] and keep at least m pixels of size (same for y)."""
+    """Clamp x1 to [0, W−m], x2 to [m, W] and keep at least m pixels of size (same for y); m is at
+    least 1 pixel, since a box of no size cannot be tracked from."""
     x, y, w, h = box
+    margin = max(margin, 1.0)
     x1 = min(max(x, 0.0), width - margin)
     y1 = min(max(y, 0.0), height - margin)
     x2 = min(max(x + w, margin), float(width))

@@ -13,6 +13,7 @@ the weights and config, so a second backend for the same model loads in well und
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -71,10 +72,16 @@ def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path
     out = Path(cache_dir or DEFAULT_CACHE) / model_key(model)
     tpath, base, fast = out / "template.onnx", out / "frame.base.onnx", out / "frame.fast.onnx"
     if tpath.is_file() and base.is_file() and fast.is_file():
+        # in use: pruning goes by this time and must not evict a model loaded every start (a
+        # read-only cache still serves)
+        with contextlib.suppress(OSError):
+            os.utime(out)
         return tpath, fast
     log.info("exporting ONNX graphs to %s", out)
-    # A private folder, then atomic renames: concurrent exporters of one model cannot clash.
-    tmp = out / f"raw-{os.getpid()}"
+    # A private folder, then atomic renames: concurrent exporters of one model cannot clash (a pid
+    # alone could: two containers sharing the cache both run as pid 1).
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="raw-", dir=out))
     raw_t, raw_f = export_onnx(model.eval(), tmp)
     graph = onnx.load(str(raw_f))
     rewrite_pointwise_deconv(graph)
@@ -84,13 +91,25 @@ def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path
     onnx.save(graph, str(tmp / base.name))
     fuse_attention(graph)
     onnx.save(graph, str(tmp / fast.name))
-    os.replace(raw_t, tpath)
-    os.replace(tmp / base.name, base)
-    os.replace(tmp / fast.name, fast)
-    raw_f.unlink()
-    tmp.rmdir()
+    _durable_replace(raw_t, tpath)
+    _durable_replace(tmp / base.name, base)
+    _durable_replace(tmp / fast.name, fast)
+    shutil.rmtree(tmp, ignore_errors=True)
     _prune_cache(out.parent)
     return tpath, fast
+
+
+def _durable_replace(src: Path, dst: Path) -> None:
+    """``os.replace``, with the data on disk first: a power cut right after an export must not leave
+    an empty graph under the final name (a rename can reach the disk before the data)."""
+    with open(src, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(src, dst)
+    dir_fd = os.open(dst.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
 
 
 def _prune_cache(root: Path, keep: int = 4) -> None:
@@ -135,11 +154,17 @@ def quantized_frame_graph(fast_path: Path) -> Path:
         graph = onnx.load(str(tmp))
         fuse_attention(graph)
         onnx.save(graph, str(tmp))
-        os.replace(tmp, qpath)
+        _durable_replace(tmp, qpath)
     finally:
         logging.disable(previous)
         shutil.rmtree(work, ignore_errors=True)
     return qpath
+
+
+def _graphs(model: Any, precision: str, cache: Path) -> tuple[Path, Path]:
+    """Template graph and the per-frame graph of ``precision`` in ``cache``, exported when missing."""
+    tpath, fpath = export_graphs(model, cache)
+    return tpath, quantized_frame_graph(fpath) if precision == "int8" else fpath
 
 
 def make_session(path: Path, threads: int, spinning: bool) -> ort.InferenceSession:
@@ -174,11 +199,26 @@ class OnnxBackend(InferenceBackend):
         self.search_size = cfg.search_size
         self.num_templates = cfg.fusion.num_templates
         self.threads = threads
-        tpath, fpath = export_graphs(model, cache_dir)
-        if precision == "int8":
-            fpath = quantized_frame_graph(fpath)
-        self._template = make_session(tpath, threads, spinning)
-        self._frame = make_session(fpath, threads, spinning)
+        cache = Path(cache_dir or DEFAULT_CACHE)
+        try:
+            tpath, fpath = _graphs(model, precision, cache)
+            self._template = make_session(tpath, threads, spinning)
+            self._frame = make_session(fpath, threads, spinning)
+        except OSError as exc:  # not writable, full, or not a folder: the run still gets its graphs
+            private = Path(tempfile.mkdtemp(prefix="tsiamtpn-onnx-"))
+            log.warning("ONNX cache %s is unusable (%s): exporting into %s for this run", cache, exc, private)
+            try:
+                tpath, fpath = _graphs(model, precision, private)
+                self._template = make_session(tpath, threads, spinning)
+                self._frame = make_session(fpath, threads, spinning)
+            finally:  # the sessions hold the graphs in memory
+                shutil.rmtree(private, ignore_errors=True)
+        except Exception as exc:  # a corrupt or truncated cached graph (power cut, bad SD card)
+            log.warning("cached ONNX graphs in %s do not load (%s): exporting them again", cache, exc)
+            shutil.rmtree(cache / model_key(model), ignore_errors=True)
+            tpath, fpath = _graphs(model, precision, cache)
+            self._template = make_session(tpath, threads, spinning)
+            self._frame = make_session(fpath, threads, spinning)
         names = [i.name for i in self._frame.get_inputs()]
         self._search_name, self._feat_names = names[0], names[1:]
         if len(self._feat_names) != self.num_templates:
