@@ -68,6 +68,8 @@ class Controller(Protocol):
 
     def reset(self) -> None: ...
 
+    def zero_sent(self, seconds: float = math.inf, vertical: bool = True) -> None: ...
+
     def operator_confirm(self) -> None: ...
 
     def add_attitude(self, sample: AttitudeSample) -> None: ...
@@ -566,12 +568,20 @@ class Daemon:
                 record.update(tracker_state="invalid")
         now = self.clock.now_s()
         vehicle = self._vehicle_state(now)
+        with self._lock:
+            zeros_s = now - self._s.setpoint_made_s - self.cfg.setpoint_timeout_s
+        if zeros_s > 0.0:  # the streamer has been sending zeros for this long
+            self.controller.zero_sent(zeros_s)
         sp = self.controller.update(observation, vehicle, now) if self._tracking else None
         if self._tracking:
             self._note_fault(fault)
         if sp is not None and fault:
             sp = self._hold(sp, fault)
+            self.controller.zero_sent()
             record["vision_fault"] = fault
+        elif sp is not None and sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
+            # streamed as an exact stop, a climb excepted (_current_setpoint_locked)
+            self.controller.zero_sent(vertical=sp.vz_m_s >= 0.0)
         made_s = self.clock.now_s()
         if sp is not None:
             self._publish(sp, made_s)
@@ -759,15 +769,14 @@ class Daemon:
         sp = s.setpoint
         if sp is None or now_s - s.setpoint_made_s > self.cfg.setpoint_timeout_s:
             return ZERO  # tracker or camera stalled: stop rather than fly an old command
-        if not sp.active or sp.follow_state in (
-            FollowState.HOLD,
-            FollowState.GIVE_UP,
-            FollowState.DISENGAGED,
-        ):
+        if not sp.active or sp.follow_state is FollowState.DISENGAGED:
             return ZERO
         values, note = guard_setpoint(sp, self.cfg)
         if note:
             log.warning("%s: %s", note, sp)
+        if sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
+            # stopped, except a climb back above the floor (the controller's only motion there)
+            return (0.0, 0.0, min(values[2], 0.0), 0.0)
         return values
 
     # -- shutdown -----------------------------------------------------------------------------------

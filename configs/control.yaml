@@ -41,6 +41,7 @@ control:
     ground_rel_sigma: 0.05  # flat-ground model error (std / range): slopes, target's own height (0.0, 1.0]
     min_depression_deg: 3.0  # the ground intersection is only used this far below the horizon [0.1, 89.0]
     max_range_m: 200.0  # range estimates beyond this are discarded [1.0, 10000.0]
+    max_size_tilt_deg: 30.0  # the size range is only used while the box's axis is within this angle of the target's (the camera rolled in a banked turn); below it its sigma grows with the tilt [0.0, 89.0]
     agreement_sigma: 3.0  # ground and size ranges further apart than this many combined sigmas disagree [0.5, 100.0]
     prefer_on_disagreement: filter  # on disagreement use the estimate closer to the filter ('filter'), or always one (filter | ground | size)
   follow:
@@ -72,7 +73,7 @@ control:
     max_horizontal_jerk_m_s3: 8.0  # limit on the horizontal jerk (norm) [0.01, 1000.0]
     max_vertical_jerk_m_s3: 5.0  # limit on the vertical jerk [0.01, 1000.0]
     max_yaw_jerk_deg_s3: 1000.0  # limit on the yaw jerk [0.1, 100000.0]
-    max_tick_s: 0.5  # a longer gap between ticks counts as this long, so a stall cannot release a large step [0.01, 10.0]
+    max_tick_s: 0.5  # a longer gap between ticks (a stalled loop) restarts the limits from standstill, so a stall cannot release a large step [0.01, 10.0]
   supervisor:
     min_confidence: 0.1  # frames below this confidence count as missing [0.0, 1.0]
     reacquire_confidence: 0.3  # confidence needed by the re-acquire frames [0.0, 1.0]

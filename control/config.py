@@ -14,6 +14,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 
 class ControlConfigError(ValueError):
     """A control configuration value is unknown, of the wrong type or out of range."""
@@ -169,6 +171,13 @@ class RangeConfig:
         3.0, "the ground intersection is only used this far below the horizon", lo=0.1, hi=89.0
     )
     max_range_m: float = _opt(200.0, "range estimates beyond this are discarded", lo=1.0, hi=10000.0)
+    max_size_tilt_deg: float = _opt(
+        30.0,
+        "the size range is only used while the box's axis is within this angle of the target's (the "
+        "camera rolled in a banked turn); below it its sigma grows with the tilt",
+        lo=0.0,
+        hi=89.0,
+    )
     agreement_sigma: float = _opt(
         3.0, "ground and size ranges further apart than this many combined sigmas disagree", lo=0.5, hi=100.0
     )
@@ -251,7 +260,8 @@ class FollowConfig:
     max_yaw_jerk_deg_s3: float = _opt(1000.0, "limit on the yaw jerk", lo=0.1, hi=100000.0)
     max_tick_s: float = _opt(
         0.5,
-        "a longer gap between ticks counts as this long, so a stall cannot release a large step",
+        "a longer gap between ticks (a stalled loop) restarts the limits from standstill, so a stall "
+        "cannot release a large step",
         lo=0.01,
         hi=10.0,
     )
@@ -348,6 +358,31 @@ def _check_consistency(cfg: ControlConfig) -> None:
     n = len(cfg.camera.dist_coeffs)
     if n not in (0, 4, 5, 8, 12, 14):
         raise ControlConfigError(f"control.camera.dist_coeffs: expected 0, 4, 5, 8, 12 or 14 values, got {n}")
+    if any(c != 0.0 for c in cfg.camera.dist_coeffs):
+        _check_distortion_inverts(cfg.camera)
+
+
+def _check_distortion_inverts(camera: CameraConfig) -> None:
+    """Every pixel of the image must undistort to a ray that projects back onto it: a calibration
+    used beyond the region it was fitted on (a strong k1 at the corners) otherwise gives finite
+    but wrong bearings, silently."""
+    from control.camera import CameraModel  # camera.py imports this module
+
+    model = CameraModel(camera)
+    u, v = np.meshgrid(np.linspace(0.0, camera.width_px, 33), np.linspace(0.0, camera.height_px, 19))
+    pixels = np.stack([u.ravel(), v.ravel()], axis=1)
+    rays = model.rays(pixels)
+    error = np.full(len(pixels), np.inf)
+    ahead = rays[:, 2] > 1e-6
+    error[ahead] = np.linalg.norm(model.project(rays[ahead]) - pixels[ahead], axis=1)
+    worst = int(np.argmax(np.where(np.isfinite(error), error, np.inf)))
+    if not error[worst] <= 1.0:
+        x, y = pixels[worst]
+        raise ControlConfigError(
+            f"control.camera.dist_coeffs: the distortion model does not invert over the image (pixel "
+            f"({x:.0f}, {y:.0f}) undistorts to a ray {error[worst]:.0f} px away); use a calibration "
+            "fitted to the whole image at this resolution"
+        )
 
 
 def _build(cls: type, raw: Any, path: str) -> Any:

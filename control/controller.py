@@ -89,6 +89,17 @@ class FollowController:
     def state(self) -> FollowState:
         return self._supervisor.state
 
+    def zero_sent(self, seconds: float = math.inf, vertical: bool = True) -> None:
+        """The caller flew zero velocity instead of the last setpoints for ``seconds`` (a stalled
+        stream), or stopped on purpose (a camera fault, an exact stop on HOLD: the default): the
+        limits resume from what the vehicle may still be doing, the old speed less the acceleration
+        limit over that time, so the next command does not step from nothing to the speed they had
+        kept. ``vertical=False``: the vertical command was sent as it was (a climb above the floor)."""
+        self._horizontal.brake(seconds)
+        self._yaw.brake(seconds)
+        if vertical:
+            self._vertical.brake(seconds)
+
     def reset(self) -> None:
         """Forget the target (a new one was selected); the attitude history is kept."""
         self._filter.reset()
@@ -179,7 +190,12 @@ class FollowController:
             self._reset_limiters()
             return self._emit(self._zero(now_s, self._engaged(), "time went backwards"))
         self._last_now_s = now_s
-        dt = min(dt, self.cfg.follow.max_tick_s)
+        if dt > self.cfg.follow.max_tick_s:
+            # a stalled loop: what the vehicle flew meanwhile is unknown (a caller with a setpoint
+            # timeout sent zeros), so the limits restart from standstill now, not from the old
+            # speed, nor with the whole gap's worth of acceleration at once
+            self._reset_limiters()
+            dt = 0.0
 
         if vehicle is not None and vehicle.attitude is not None:
             self.add_attitude(vehicle.attitude)
@@ -302,10 +318,18 @@ class FollowController:
             self._reject(obs, "frame older than the filter state", malformed=True)
             return
         closing = self._closing_speed(t_exp, bearing.azimuth_rad)
-        result = self._filter.update_angles(
-            t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf, closing, self._border_scale(obs)
-        )
-        if not result.accepted:
+        gap_s = t_exp - self._filter.t_s if self._filter.t_s is not None else 0.0
+        if self._filter.initialized and gap_s > self.cfg.supervisor.coast_time_s:
+            # the rates it carries are a guess by now: fed forward, a target standing still after
+            # the gap was turned after at the old rate for many frames
+            self._filter.start(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf)
+            self._note(f"filter restarted after {gap_s:.1f} s without a bearing")
+            result = None
+        else:
+            result = self._filter.update_angles(
+                t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf, closing, self._border_scale(obs)
+            )
+        if result is not None and not result.accepted:
             if (
                 self._filter.rejections_in_row >= self.cfg.filter.reset_after_rejections
                 and conf >= self.cfg.supervisor.reacquire_confidence

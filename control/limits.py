@@ -34,6 +34,14 @@ class VectorLimiter:
         )
         self.rate = np.zeros_like(self.value)
 
+    def brake(self, seconds: float) -> None:
+        """Zero was flown for ``seconds`` instead of the output: what the vehicle may still be
+        doing is the output slowed by at most the acceleration limit over that time, at rest."""
+        n = float(np.linalg.norm(self.value))
+        left = max(0.0, n - self.max_accel * seconds) if math.isfinite(seconds) else 0.0
+        self.value = self.value * (left / n) if n > 0.0 else self.value
+        self.rate = np.zeros_like(self.value)
+
     def step(self, target: Vec, dt: float) -> Vec:
         target = clip_norm(np.asarray(target, dtype=np.float64), self.max_speed)
         if dt <= 0.0:
@@ -74,6 +82,9 @@ class ScalarLimiter:
 
     def reset(self, value: float = 0.0) -> None:
         self._inner.reset(np.array([value]))
+
+    def brake(self, seconds: float) -> None:
+        self._inner.brake(seconds)
 
     def step(self, target: float, dt: float) -> float:
         t = min(max(target, self.lo), self.hi)

@@ -29,6 +29,22 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b)))
 
 
+def axis_tilt_rad(
+    line_of_sight: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray, horizontal: bool
+) -> float:
+    """Angle between the box axis from ray ``edge_a`` to ray ``edge_b`` and the world direction the
+    target's known size lies along, seen across the line of sight: the horizontal (``horizontal``,
+    a car's width) or the vertical (a person's height). Camera roll tilts it by the roll; a box far
+    off centre in a pitched camera a little too. 0 when looking straight down (no horizon)."""
+    across = np.cross(line_of_sight, np.array([0.0, 0.0, 1.0]))  # horizontal, across the sight line
+    axis = edge_b - edge_a
+    n_across, n_axis = float(np.linalg.norm(across)), float(np.linalg.norm(axis))
+    if n_across < 1e-9 or n_axis < 1e-12:
+        return 0.0
+    c = min(abs(float(axis @ across)) / (n_across * n_axis), 1.0)
+    return math.acos(c) if horizontal else math.asin(c)
+
+
 def ground_range(
     depression_rad: float, height_agl_m: float, depth_m: float, fy_px: float, cfg: RangeConfig
 ) -> tuple[float, float] | None:
@@ -47,10 +63,18 @@ def ground_range(
 
 
 def size_range(
-    angle_rad: float, extent_px: float, depression_rad: float, target: TargetSize, cfg: RangeConfig
+    angle_rad: float,
+    extent_px: float,
+    depression_rad: float,
+    target: TargetSize,
+    cfg: RangeConfig,
+    tilt_rad: float = 0.0,
 ) -> tuple[float, float] | None:
-    """Range and sigma from the angle a known target size subtends."""
-    if angle_rad <= 0.0 or extent_px <= 0.0:
+    """Range and sigma from the angle a known target size subtends; ``tilt_rad`` (``axis_tilt_rad``)
+    adds the other dimensions a tilted box also spans: its sigma grows, and beyond
+    ``cfg.max_size_tilt_deg`` there is no size range (a car's box in a 30° bank ranged it 23-31 %
+    short, 3 sigma off)."""
+    if angle_rad <= 0.0 or extent_px <= 0.0 or tilt_rad > math.radians(cfg.max_size_tilt_deg):
         return None
     offset_m = 0.0
     if target.axis == "height":
@@ -64,7 +88,7 @@ def size_range(
         offset_m = target.depth_m / 2.0
     slant = extent_m / (2.0 * math.tan(angle_rad / 2.0))
     r = slant * math.cos(depression_rad) + offset_m
-    rel = math.hypot(target.size_rel_sigma, math.sqrt(2.0) * cfg.box_sigma_px / extent_px)
+    rel = math.hypot(target.size_rel_sigma, math.sqrt(2.0) * cfg.box_sigma_px / extent_px, math.tan(tilt_rad))
     return r, r * rel
 
 
@@ -108,7 +132,14 @@ def estimate_range(
     size = (
         None
         if cut_size
-        else size_range(_angle_between(rays[2], rays[3]), extent_px, depression_centre, target, cfg)
+        else size_range(
+            _angle_between(rays[2], rays[3]),
+            extent_px,
+            depression_centre,
+            target,
+            cfg,
+            axis_tilt_rad(rays[0], rays[2], rays[3], horizontal=target.axis != "height"),
+        )
     )
     cands = [c for c in (ground, size) if c is not None and 0.0 < c[0] <= cfg.max_range_m]
     ground = ground if ground in cands else None

@@ -8,6 +8,7 @@ Evidence is what the fake autopilot received on the wire. RELIABILITY.md tabulat
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -65,10 +66,13 @@ def walker() -> BoxScene:
 
 @contextmanager
 def following(
-    tmp_path: Path, personality: str = "arducopter", jumping_clock: bool = False
+    tmp_path: Path,
+    personality: str = "arducopter",
+    jumping_clock: bool = False,
+    scene: BoxScene | None = None,
 ) -> Iterator[FaultSession]:
     opts = SimOptions(personality=personality, out_dir=tmp_path)
-    with FaultSession(walker(), opts, jumping_clock=jumping_clock) as s:
+    with FaultSession(scene or walker(), opts, jumping_clock=jumping_clock) as s:
         s.tick(4.0)
         assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes
         assert any(not sp.is_zero for sp in setpoints_received(s.autopilot, s.sim_time_s - 1.0))
@@ -136,6 +140,36 @@ def test_camera_fault_holds_within_half_a_second_and_recovers(fault, why, tmp_pa
         assert_wire_safe(setpoints_received(s.autopilot))
         assert_no_motion_from_stale_pictures(s, t_fault)
         observe(request, s, zero_after_s=delay, resumed=True)
+
+
+@pytest.mark.parametrize(
+    ("fault", "fault_s"),
+    # a short vision fault (shorter than the 0.3 s target-loss timeout: the controller stays
+    # TRACKING while the daemon stops the vehicle), or a camera silent long enough to have stopped
+    # it (a short silence resumes near the speed the vehicle still has: tests/control/test_gaps.py)
+    [(CameraFault.BLACK, 0.25), (CameraFault.UNPLUGGED, 2.0)],
+    ids=["black", "unplugged"],
+)
+def test_following_resumes_within_the_acceleration_limit_after_a_camera_fault(
+    fault, fault_s, tmp_path
+) -> None:
+    """The daemon stopped the vehicle through a short fault while the controller's limiter kept
+    its speed: the first setpoint after it stepped from 0 to that speed. It now ramps up from
+    standstill."""
+    accel_m_s2 = 4.0  # control.follow.max_horizontal_accel_m_s2
+    runner = BoxScene(path=lambda t: (12.0 + 2.0 * t, 0.0))  # running away: followed at ~2 m/s
+    with following(tmp_path, scene=runner) as s:
+        s.camera.fault = fault
+        s.tick(fault_s)
+        t_back = s.sim_time_s
+        s.camera.fault = CameraFault.NONE
+        s.tick(3.0)
+        after = [sp for sp in setpoints_received(s.autopilot, t_back) if sp.finite]
+    speeds = [(sp.time_s, math.hypot(sp.vx_m_s, sp.vy_m_s)) for sp in after]
+    assert max(v for _, v in speeds) > 0.5  # it did follow again
+    steps = [(v1 - v0) / max(t1 - t0, TICK_S) for (t0, v0), (t1, v1) in itertools.pairwise(speeds)]
+    # one frame period of slack on top of a tick: the 25 fps frames and the 20 Hz stream beat
+    assert max(steps) <= accel_m_s2 * (1.0 + 0.04 / TICK_S) + 0.1, [round(x, 2) for x in steps]
 
 
 def test_corrupt_jpeg_frames_never_steer_on_stale_pictures(tmp_path, caplog, request) -> None:

@@ -40,7 +40,7 @@ from control.types import FollowState, Setpoint
 from sim_tests.fake_autopilot import ReceivedMessage
 from sim_tests.faults import setpoints_received
 from tests.security.mavlink_fuzz import Harness
-from tracker.types import Box
+from tracker.types import Box, TrackResult, TrackState
 
 HOLD_MODE = {"arducopter": "LOITER", "px4": "AUTO.LOITER"}
 FOLLOW_MODE = {"arducopter": "GUIDED", "px4": "OFFBOARD"}
@@ -313,8 +313,8 @@ def test_state_changes_are_bounded(tmp_path: Path) -> None:
 def test_hold_and_give_up_streams_exact_zero_whatever_the_control_output(
     state: FollowState, tmp_path: Path
 ) -> None:
-    """The streamer, not the control law's ramp, makes HOLD/GIVE_UP zero (the wire test is in
-    sim_tests/test_daemon_safety.py)."""
+    """The streamer, not the control law's ramp, makes HOLD/GIVE_UP zero, a climb excepted (the wire
+    test is in sim_tests/test_daemon_safety.py)."""
     h = harness(tmp_path)
     now = h.clock.now_s()
     h.daemon._publish(Setpoint(now, 6.0, -2.0, 0.5, 0.3, FollowState.COASTING, True, "coasting"), now)
@@ -323,6 +323,13 @@ def test_hold_and_give_up_streams_exact_zero_whatever_the_control_output(
     h.daemon._publish(Setpoint(now, 6.0, -2.0, 0.5, 0.3, state, True, "lost"), now)
     with h.daemon._lock:
         assert h.daemon._current_setpoint_locked(now) == ZERO
+    # the one motion the controller keeps there: a climb back above the floor (was dropped too)
+    h.daemon._publish(Setpoint(now, 6.0, -2.0, -0.5, 0.3, state, True, "lost, below the floor"), now)
+    with h.daemon._lock:
+        assert h.daemon._current_setpoint_locked(now) == (0.0, 0.0, -0.5, 0.0)
+    h.daemon._publish(Setpoint(now, 0.0, 0.0, -50.0, 0.0, state, True, "lost, below the floor"), now)
+    with h.daemon._lock:
+        assert h.daemon._current_setpoint_locked(now) == (0.0, 0.0, -h.daemon.cfg.max_vertical_m_s, 0.0)
 
 
 # -- 2. retransmitted commands -----------------------------------------------------------------------
@@ -418,3 +425,41 @@ def test_a_selection_is_not_applied_to_a_frame_long_after_it(
     h.clock.t_s += 0.05
     h.daemon._apply_selection(Frame(image, h.clock.now_s(), 3, Box(64, 38, 32, 20)))
     assert h.daemon._tracking
+
+
+@pytest.mark.parametrize(("vz_m_s", "vertical_reset"), [(0.3, True), (-0.5, False)])
+def test_a_hold_streamed_as_a_stop_restarts_the_controller_limits(
+    vz_m_s: float, vertical_reset: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """HOLD/GIVE_UP go out as an exact stop (a climb excepted): the daemon tells the controller,
+    whose limiter would otherwise resume from the speed it had kept (0 then 9.8 m/s on the wire)."""
+    h = harness(tmp_path)
+    told: list[bool] = []
+    now = h.clock.now_s()
+    hold = Setpoint(now, 6.0, -2.0, vz_m_s, 0.3, FollowState.HOLD, True, "lost")
+    monkeypatch.setattr(h.daemon.controller, "update", lambda *_args: hold)
+    monkeypatch.setattr(h.daemon.controller, "zero_sent", lambda vertical=True: told.append(vertical))
+    h.daemon._tracking = True
+    h.daemon._s.setpoint_made_s = now  # a live stream: not the stalled-stream restart
+    lost = TrackResult(Box(60.0, 30.0, 20.0, 20.0), 0.0, TrackState.LOST, 1)
+    monkeypatch.setattr(h.daemon.tracker, "track", lambda _frame: lost)
+    picture = np.random.default_rng(0).integers(0, 256, (96, 160, 3), dtype=np.uint8)  # not black
+    h.daemon._step(Frame(picture, now, 2, None))
+    assert told == [vertical_reset]
+
+
+def test_a_stalled_stream_tells_the_controller_how_long_it_sent_zeros(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """After a stall the limits resume from the speed the vehicle may still have (the old one less
+    the acceleration over the zeros), not from the speed they had kept."""
+    h = harness(tmp_path)
+    told: list[float] = []
+    monkeypatch.setattr(
+        h.daemon.controller, "zero_sent", lambda seconds=math.inf, vertical=True: told.append(seconds)
+    )
+    now = h.clock.now_s()
+    h.daemon._s.setpoint_made_s = now - 0.45  # the stream timed out 0.15 s ago (setpoint_timeout_s 0.3)
+    picture = np.random.default_rng(0).integers(0, 256, (96, 160, 3), dtype=np.uint8)
+    h.daemon._step(Frame(picture, now, 2, None))
+    assert told == [pytest.approx(0.45 - h.daemon.cfg.setpoint_timeout_s)]

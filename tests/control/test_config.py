@@ -46,6 +46,11 @@ def test_every_option_is_documented():
         ({"range": {"prefer_on_disagreement": "coin"}}, "is not one of: filter, ground, size"),
         ({"range": {"targets": {"bike": {"axis": "diagonal"}}}}, "control.range.targets.bike.axis"),
         ({"camera": {"dist_coeffs": [0.1, 0.2]}}, "control.camera.dist_coeffs: expected 0, 4, 5, 8"),
+        # barrel distortion too strong for the corners: they undistort to rays 216 px off
+        (
+            {"camera": {"fx_px": 500.0, "dist_coeffs": [-0.1, 0.0, 0.0, 0.0, 0.0]}},
+            "control.camera.dist_coeffs: the distortion model does not invert over the image",
+        ),
         ({"follow": {"min_height_m": 9.0, "follow_height_m": 8.0}}, "control.follow.min_height_m"),
         ({"supervisor": {"coast_time_s": 5.0, "give_up_time_s": 2.0}}, "give_up_time_s"),
         ({"range": {"default_class": "whale"}}, "control.range.default_class"),
@@ -95,3 +100,11 @@ def test_extra_target_classes_extend_the_built_in_ones():
     cfg = ControlConfig.from_dict({"range": {"targets": {"bike": {"size_m": 1.6}}, "default_class": "bike"}})
     assert set(cfg.range.targets) == {"person", "car", "bike"}
     assert cfg.range.targets["bike"].size_m == 1.6
+
+
+def test_a_real_lens_calibration_is_accepted():
+    """A typical wide-angle calibration (the bearing tests' intrinsics) inverts over the image."""
+    intrinsics = {"fx_px": 700.0, "fy_px": 705.0, "cx_px": 652.0, "cy_px": 351.0}
+    coeffs = [-0.28, 0.09, 0.0012, -0.0008, -0.012]
+    cfg = ControlConfig.from_dict({"camera": {**intrinsics, "dist_coeffs": coeffs}})
+    assert cfg.camera.dist_coeffs[0] == -0.28

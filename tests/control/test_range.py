@@ -92,3 +92,37 @@ def test_box_cut_by_the_image_border_gives_no_ground_or_size_range():
     cut_side = (0.0, car[1], car[0] + car[2], car[3])  # width cut at the left border
     est = estimate_range(model, cut_side, np.eye(3), (0, 0, 0), None, 8.0, cfg.targets["car"], cfg, None)
     assert est is not None and est.size_m is None and est.ground_m is not None
+
+
+@pytest.mark.parametrize("mount_deg", [0.0, -35.0])
+def test_a_car_seen_from_a_rolled_camera_is_not_ranged_short_with_confidence(mount_deg):
+    """In a 30° bank the car's box also spans its height: the size range came out 23-31 % short with
+    its usual sigma (3 sigma off where no ground range backs it up). Its sigma now grows with the
+    box's tilt against the horizon, and a tilt beyond max_size_tilt_deg gives no size range."""
+    model = BearingModel(CameraConfig(width_px=1280, height_px=720, hfov_deg=90.0, mount_pitch_deg=mount_deg))
+    cfg = RangeConfig()
+    drone = np.array([0.0, 0.0, -8.0])
+    for roll_deg in (0.0, 20.0, 30.0, 45.0):
+        attitude = (math.radians(roll_deg), 0.0, 0.0)
+        box = project_box(model, drone, attitude, box_corners(np.array([10.0, 0.0]), 0.0, CAR), clip=True)
+        assert box is not None
+        est = estimate_range(
+            model, box, euler_to_matrix(*attitude), (0, 0, 0), None, 8.0, cfg.targets["car"], cfg, None
+        )
+        if roll_deg > cfg.max_size_tilt_deg:
+            assert est is None or est.size_m is None  # no range beats a confidently wrong one
+            continue
+        assert est is not None
+        assert abs(est.range_m - 10.0) <= 3.0 * est.sigma_m, (roll_deg, est)
+    level = estimate_range(
+        model,
+        _box(model, CAR, 10.0, 8.0),
+        np.eye(3),
+        (0, 0, 0),
+        None,
+        8.0,
+        cfg.targets["car"],
+        RangeConfig(max_size_tilt_deg=1.0),  # a level camera, the car dead ahead: no tilt at all
+        None,
+    )
+    assert level is not None and level.size_m is not None
