@@ -128,117 +128,117 @@ def build(
     ``output.dir`` itself, replacing its logs (the simulator, tests).
     """
     clock = clock or MonotonicClock()
-    stack = ExitStack()
-    width_px, height_px = image_size or (cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
-    ctrl_cfg = control_config(cfg, width_px, height_px)  # validate before touching any device
-    signing = signing_from_config(cfg.security)  # a bad key file stops the start, before any device
-    tracker = tracker or make_tracker(cfg)
-    reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
-    # the run folder only once the config, key and model are good: a start that fails on them
-    # leaves no empty folder behind (and so deletes no old run to make room for one)
-    if new_run:
-        out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs)
-        stack.callback(release_run_dir, out_dir)
-    else:
-        out_dir = Path(cfg.output.dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-    overwrite = not new_run
-    tlog = TlogWriter(out_dir / "telemetry.tlog", overwrite=overwrite) if cfg.output.tlog else None
-    if tlog is not None:
-        stack.callback(tlog.close)
-    mailbox = Mailbox()
-    paced = not reader.live and cfg.camera.pace == "realtime"
-    capture = CaptureThread(
-        reader,
-        mailbox,
-        clock=clock,
-        period_s=1.0 / cfg.camera.fps if paced else 0.0,
-        lockstep=not reader.live and cfg.camera.pace == "lockstep",
-        loop=cfg.camera.loop,
-        reconnect_initial_s=cfg.camera.reconnect_initial_s,
-        reconnect_max_s=cfg.camera.reconnect_max_s,
-    )
-    stack.callback(capture.join, 2.0)
-    stack.callback(capture.stop)
-    link = make_link(cfg, clock, tlog, signing)
-    link.start()
-    stack.callback(link.close)
-    jsonl = JsonlLog(out_dir / "frames.jsonl", overwrite=overwrite) if cfg.output.jsonl else None
-    if jsonl is not None:
-        stack.callback(jsonl.close)
-    video = VideoLog(out_dir / "annotated.mp4", cfg.camera.fps) if cfg.output.video else None
-    if video is not None:
-        stack.callback(video.close)
-    m = cfg.mavlink
-    streamer = StreamerConfig(
-        rate_hz=m.setpoint_rate_hz,
-        setpoint_timeout_s=m.setpoint_timeout_s,
-        heartbeat_timeout_s=m.heartbeat_timeout_s,
-        px4_prestream_s=m.px4_prestream_s,
-        stop_burst_s=m.stop_burst_s,
-        request_mode=m.request_mode,
-        max_horizontal_m_s=m.max_horizontal_m_s,
-        max_vertical_m_s=m.max_vertical_m_s,
-        max_yaw_rate_rad_s=math.radians(m.max_yaw_rate_deg_s),
-        min_select_height_m=ctrl_cfg.follow.min_height_m,
-    )
-
-    daemon = Daemon(
-        link=link,
-        mailbox=mailbox,
-        tracker=tracker,
-        controller=FollowController(ctrl_cfg),
-        clock=clock,
-        streamer=streamer,
-        out_dir=out_dir,
-        frame_timeout_s=cfg.daemon.frame_timeout_s,
-        duration_s=cfg.daemon.duration_s,
-        jsonl=jsonl,
-        video=video,
-        auto_select=auto_select,
-        on_step=on_step,
-    )
-    stack.callback(daemon.request_stop)
-    camera = None
-    if m.camera:
-        ctx = OperatorContext(
-            camera_compid=m.camera_compid, image_width_px=width_px, image_height_px=height_px
-        )
-        camera = CameraComponent(
-            ctx,
-            daemon.apply_action,
-            daemon.tracking_status,
-            sysid=m.sysid,
-            hfov_deg=cfg.camera.hfov_deg,
-            video_uri=m.video_uri,
-            default_status_rate_hz=m.status_rate_hz,
+    # a start that fails half-way closes what it opened (the run folder's lock, link, files)
+    with ExitStack() as stack:
+        width_px, height_px = image_size or (cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
+        ctrl_cfg = control_config(cfg, width_px, height_px)  # validate before touching any device
+        signing = signing_from_config(cfg.security)  # a bad key file stops the start, before any device
+        tracker = tracker or make_tracker(cfg)
+        reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
+        # the run folder only once the config, key and model are good: a start that fails on them
+        # leaves no empty folder behind (and so deletes no old run to make room for one)
+        if new_run:
+            out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs)
+            stack.callback(release_run_dir, out_dir)
+        else:
+            out_dir = Path(cfg.output.dir)
+            out_dir.mkdir(parents=True, exist_ok=True)
+        overwrite = not new_run
+        tlog = TlogWriter(out_dir / "telemetry.tlog", overwrite=overwrite) if cfg.output.tlog else None
+        if tlog is not None:
+            stack.callback(tlog.close)
+        mailbox = Mailbox()
+        paced = not reader.live and cfg.camera.pace == "realtime"
+        capture = CaptureThread(
+            reader,
+            mailbox,
             clock=clock,
-            policy=CommandPolicy.from_config(cfg.security),
+            period_s=1.0 / cfg.camera.fps if paced else 0.0,
+            lockstep=not reader.live and cfg.camera.pace == "lockstep",
+            loop=cfg.camera.loop,
+            reconnect_initial_s=cfg.camera.reconnect_initial_s,
+            reconnect_max_s=cfg.camera.reconnect_max_s,
         )
-        if isinstance(link, PymavlinkLink):
-            link_sender = link.make_sender(m.camera_compid)
-            camera.attach(link_sender, routed=True)
-            # the link hands its handlers its own (compid 191) encoder: the camera answers as itself
-            link.handlers.append(camera.handler_for(link_sender))
-        if m.operator_url:
-            endpoint = OperatorEndpoint(
-                m.operator_url, m.sysid, m.camera_compid, camera.on_message, tlog, signing=signing
+        stack.callback(capture.finish, 2.0)
+        link = make_link(cfg, clock, tlog, signing)
+        link.start()
+        stack.callback(link.close)
+        jsonl = JsonlLog(out_dir / "frames.jsonl", overwrite=overwrite) if cfg.output.jsonl else None
+        if jsonl is not None:
+            stack.callback(jsonl.close)
+        video = VideoLog(out_dir / "annotated.mp4", cfg.camera.fps) if cfg.output.video else None
+        if video is not None:
+            stack.callback(video.close)
+        m = cfg.mavlink
+        streamer = StreamerConfig(
+            rate_hz=m.setpoint_rate_hz,
+            setpoint_timeout_s=m.setpoint_timeout_s,
+            heartbeat_timeout_s=m.heartbeat_timeout_s,
+            px4_prestream_s=m.px4_prestream_s,
+            stop_burst_s=m.stop_burst_s,
+            request_mode=m.request_mode,
+            max_horizontal_m_s=m.max_horizontal_m_s,
+            max_vertical_m_s=m.max_vertical_m_s,
+            max_yaw_rate_rad_s=math.radians(m.max_yaw_rate_deg_s),
+            min_select_height_m=ctrl_cfg.follow.min_height_m,
+        )
+
+        daemon = Daemon(
+            link=link,
+            mailbox=mailbox,
+            tracker=tracker,
+            controller=FollowController(ctrl_cfg),
+            clock=clock,
+            streamer=streamer,
+            out_dir=out_dir,
+            frame_timeout_s=cfg.daemon.frame_timeout_s,
+            duration_s=cfg.daemon.duration_s,
+            jsonl=jsonl,
+            video=video,
+            auto_select=auto_select,
+            on_step=on_step,
+        )
+        stack.callback(daemon.request_stop)
+        camera = None
+        if m.camera:
+            ctx = OperatorContext(
+                camera_compid=m.camera_compid, image_width_px=width_px, image_height_px=height_px
             )
-            camera.attach(endpoint.sender)
-            endpoint.start()
-            stack.callback(endpoint.close)
-        daemon.tickers.append(camera.tick)
-        camera.start()
-        stack.callback(camera.close)
-    if isinstance(link, PymavlinkLink):
-        link.handlers.append(OwnComponentResponder(m.sysid, m.compid, clock).on_message)
-    log.info("tracker: %s; link: %s %s", tracker.name, m.backend, m.url)
-    return Running(
-        daemon=daemon,
-        capture=capture,
-        link=link,
-        camera=camera,
-        tracker=tracker,
-        out_dir=out_dir,
-        stack=stack,
-    )
+            camera = CameraComponent(
+                ctx,
+                daemon.apply_action,
+                daemon.tracking_status,
+                sysid=m.sysid,
+                hfov_deg=cfg.camera.hfov_deg,
+                video_uri=m.video_uri,
+                default_status_rate_hz=m.status_rate_hz,
+                clock=clock,
+                policy=CommandPolicy.from_config(cfg.security),
+            )
+            if isinstance(link, PymavlinkLink):
+                link_sender = link.make_sender(m.camera_compid)
+                camera.attach(link_sender, routed=True)
+                # the link hands its handlers its own (compid 191) encoder: the camera answers as itself
+                link.handlers.append(camera.handler_for(link_sender))
+            if m.operator_url:
+                endpoint = OperatorEndpoint(
+                    m.operator_url, m.sysid, m.camera_compid, camera.on_message, tlog, signing=signing
+                )
+                camera.attach(endpoint.sender)
+                endpoint.start()
+                stack.callback(endpoint.close)
+            daemon.tickers.append(camera.tick)
+            camera.start()
+            stack.callback(camera.close)
+        if isinstance(link, PymavlinkLink):
+            link.handlers.append(OwnComponentResponder(m.sysid, m.compid, clock).on_message)
+        log.info("tracker: %s; link: %s %s", tracker.name, m.backend, m.url)
+        return Running(
+            daemon=daemon,
+            capture=capture,
+            link=link,
+            camera=camera,
+            tracker=tracker,
+            out_dir=out_dir,
+            stack=stack.pop_all(),
+        )

@@ -518,8 +518,10 @@ class Daemon:
         self.vision_fault = fault
 
     def _hold(self, sp: Setpoint, why: str) -> Setpoint:
-        """``sp`` with zero velocity: a sensor fault is not a lost target, so no coasting on the estimate."""
+        """``sp`` with zero velocity: a sensor fault is not a lost target, so no coasting on the
+        estimate. The controller is told, so that following resumes as a ramp from standstill."""
         self._note_fault(why)
+        self.controller.zero_sent()
         return replace(sp, vx_m_s=0.0, vy_m_s=0.0, vz_m_s=0.0, yaw_rate_rad_s=0.0, reason=why)
 
     def _step(self, frame: Frame) -> None:
@@ -577,7 +579,6 @@ class Daemon:
             self._note_fault(fault)
         if sp is not None and fault:
             sp = self._hold(sp, fault)
-            self.controller.zero_sent()
             record["vision_fault"] = fault
         elif sp is not None and sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
             # streamed as an exact stop, a climb excepted (_current_setpoint_locked)
@@ -771,12 +772,13 @@ class Daemon:
             return ZERO  # tracker or camera stalled: stop rather than fly an old command
         if not sp.active or sp.follow_state is FollowState.DISENGAGED:
             return ZERO
+        if sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
+            # stopped, except a climb back above the floor (the controller's only motion there)
+            climb = sp.vz_m_s if isinstance(sp.vz_m_s, int | float) and math.isfinite(sp.vz_m_s) else 0.0
+            return (0.0, 0.0, max(min(float(climb), 0.0), -self.cfg.max_vertical_m_s), 0.0)
         values, note = guard_setpoint(sp, self.cfg)
         if note:
             log.warning("%s: %s", note, sp)
-        if sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
-            # stopped, except a climb back above the floor (the controller's only motion there)
-            return (0.0, 0.0, min(values[2], 0.0), 0.0)
         return values
 
     # -- shutdown -----------------------------------------------------------------------------------

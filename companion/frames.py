@@ -241,6 +241,12 @@ class CaptureThread(threading.Thread):
     def stop(self) -> None:
         self._halt.set()
 
+    def finish(self, timeout_s: float) -> None:
+        """Stop, and wait up to ``timeout_s`` for the thread if it was ever started."""
+        self.stop()
+        if self.ident is not None:
+            self.join(timeout_s)
+
     def _open_with_backoff(self) -> bool:
         wait_s = self.reconnect_initial_s
         while not self._halt.is_set():

@@ -159,7 +159,7 @@ def _prune(older: list[Path], keep: int) -> None:
             excess -= 1
             log.info("deleted old run folder %s (output.keep_runs %d)", old, keep)
         else:
-            log.info("kept run folder %s: another process is logging into it", old)
+            log.info("kept run folder %s: a running daemon still logs into it", old)
 
 
 def release_run_dir(run: Path) -> None:

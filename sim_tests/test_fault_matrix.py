@@ -145,9 +145,9 @@ def test_camera_fault_holds_within_half_a_second_and_recovers(fault, why, tmp_pa
 @pytest.mark.parametrize(
     ("fault", "fault_s"),
     # a short vision fault (shorter than the 0.3 s target-loss timeout: the controller stays
-    # TRACKING while the daemon stops the vehicle), or a camera silent long enough to have stopped
-    # it (a short silence resumes near the speed the vehicle still has: tests/control/test_gaps.py)
-    [(CameraFault.BLACK, 0.25), (CameraFault.UNPLUGGED, 2.0)],
+    # TRACKING while the daemon stops the vehicle), or a camera silent past the 0.5 s frame timeout
+    # (a hold) but not long enough for the controller's own coast and HOLD (1.8 s) to have slowed it
+    [(CameraFault.BLACK, 0.25), (CameraFault.UNPLUGGED, 0.9)],
     ids=["black", "unplugged"],
 )
 def test_following_resumes_within_the_acceleration_limit_after_a_camera_fault(

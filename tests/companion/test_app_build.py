@@ -233,3 +233,24 @@ def test_camera_on_the_vehicle_link_answers_as_itself_without_flooding_other_lin
     assert "COMMAND_ACK" not in radio_types  # addressed to the GCS: not forwarded to the radio
     assert not radio_types & {"NAMED_VALUE_FLOAT", "STATUSTEXT"}  # the untargeted extras stay home
     assert any(m.get_type() == "CAMERA_TRACKING_IMAGE_STATUS" for m in got["gcs"])
+
+
+def test_a_start_that_fails_after_making_its_run_folder_releases_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A start that failed half-way (here: the link) kept its run folder marked in use, and its
+    open files, until the process ended."""
+    import companion.app as app
+    from companion.config import load_config
+
+    def no_link(*_args: Any, **_kwargs: Any) -> Any:
+        raise RuntimeError("no vehicle")
+
+    monkeypatch.setattr(app, "make_link", no_link)
+    cfg = load_config(None, [f"output.dir={tmp_path / 'logs'}", "camera.source=sim", "mavlink.url=sim"])
+    with pytest.raises(RuntimeError, match="no vehicle"):
+        app.build(cfg, tracker=OracleTracker(), new_run=True)
+    (failed,) = [p for p in (tmp_path / "logs").iterdir() if p.name[:1].isdigit()]
+    later = new_run_dir(tmp_path / "logs", keep=1)
+    assert not failed.exists()  # no longer held: pruned like any finished run
+    release_run_dir(later)

@@ -141,8 +141,11 @@ def test_streams_are_requested_again_after_a_vehicle_reboot(caplog: pytest.LogCa
             time.sleep(max(0.0, 2.0 - ap.time_s))  # up long enough for the restart to show as a clock jump
             t_reboot = ap.time_s
             ap.reboot()  # back at the 10 Hz default, time_boot_ms from 0
-            assert ap.wait_until(lambda: set_interval_requests(ap, 30, t_reboot), timeout_s=3.0)
-            assert set_interval_requests(ap, 32, t_reboot) and set_interval_requests(ap, 33, t_reboot)
+            # the three requests leave one after another: on a loaded machine 32 and 33 land later
+            assert ap.wait_until(
+                lambda: all(set_interval_requests(ap, msg_id, t_reboot) for msg_id in (30, 32, 33)),
+                timeout_s=3.0,
+            )
             assert "vehicle restarted: requesting the telemetry streams again" in caplog.text
             time.sleep(1.2)
             assert attitude_sent(ap, ap.time_s - 1.0, ap.time_s) >= 40

@@ -287,3 +287,24 @@ def test_concurrent_int8_quantisation_of_one_model_does_not_clash(
         "frame.fast.onnx",
     ]
     ort.InferenceSession(str(paths[0]), providers=["CPUExecutionProvider"])
+
+
+def test_a_failing_fresh_export_is_not_retried_and_leaves_nothing(
+    model: torch.nn.Module, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Only a graph already cached is exported again on a load failure: a fresh export that fails
+    would fail again (minutes on a small board); and its partial files go with it."""
+    import tracker.model.export as export
+
+    calls: list[Path] = []
+
+    def failing(_model: torch.nn.Module, out: Path) -> tuple[Path, Path]:
+        calls.append(out)
+        (Path(out) / "template.onnx").write_bytes(b"partial")
+        raise RuntimeError("exporter broke")
+
+    monkeypatch.setattr(export, "export_onnx", failing)
+    with pytest.raises(RuntimeError, match="exporter broke"):
+        make_backend("onnx", model, 1, cache_dir=tmp_path)
+    assert len(calls) == 1
+    assert [p for p in tmp_path.rglob("*") if p.is_file()] == []

@@ -82,19 +82,21 @@ def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path
     # alone could: two containers sharing the cache both run as pid 1).
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="raw-", dir=out))
-    raw_t, raw_f = export_onnx(model.eval(), tmp)
-    graph = onnx.load(str(raw_f))
-    rewrite_pointwise_deconv(graph)
-    pointwise_conv_as_matmul(graph)
-    fold_static_shapes(graph)
-    bottleneck_conv_as_matmul(graph)
-    onnx.save(graph, str(tmp / base.name))
-    fuse_attention(graph)
-    onnx.save(graph, str(tmp / fast.name))
-    _durable_replace(raw_t, tpath)
-    _durable_replace(tmp / base.name, base)
-    _durable_replace(tmp / fast.name, fast)
-    shutil.rmtree(tmp, ignore_errors=True)
+    try:  # a failed export (disk full, killed) leaves no partial graphs behind
+        raw_t, raw_f = export_onnx(model.eval(), tmp)
+        graph = onnx.load(str(raw_f))
+        rewrite_pointwise_deconv(graph)
+        pointwise_conv_as_matmul(graph)
+        fold_static_shapes(graph)
+        bottleneck_conv_as_matmul(graph)
+        onnx.save(graph, str(tmp / base.name))
+        fuse_attention(graph)
+        onnx.save(graph, str(tmp / fast.name))
+        _durable_replace(raw_t, tpath)
+        _durable_replace(tmp / base.name, base)
+        _durable_replace(tmp / fast.name, fast)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     _prune_cache(out.parent)
     return tpath, fast
 
@@ -200,25 +202,31 @@ class OnnxBackend(InferenceBackend):
         self.num_templates = cfg.fusion.num_templates
         self.threads = threads
         cache = Path(cache_dir or DEFAULT_CACHE)
-        try:
-            tpath, fpath = _graphs(model, precision, cache)
+        key_dir = cache / model_key(model)
+        was_cached = key_dir.is_dir()
+
+        def load(folder: Path) -> Path:
+            tpath, fpath = _graphs(model, precision, folder)
             self._template = make_session(tpath, threads, spinning)
             self._frame = make_session(fpath, threads, spinning)
+            return fpath
+
+        try:
+            fpath = load(cache)
         except OSError as exc:  # not writable, full, or not a folder: the run still gets its graphs
             private = Path(tempfile.mkdtemp(prefix="tsiamtpn-onnx-"))
             log.warning("ONNX cache %s is unusable (%s): exporting into %s for this run", cache, exc, private)
             try:
-                tpath, fpath = _graphs(model, precision, private)
-                self._template = make_session(tpath, threads, spinning)
-                self._frame = make_session(fpath, threads, spinning)
-            finally:  # the sessions hold the graphs in memory
+                fpath = load(private)
+            finally:  # the sessions hold the graphs in memory (frame_graph then names a removed file)
                 shutil.rmtree(private, ignore_errors=True)
-        except Exception as exc:  # a corrupt or truncated cached graph (power cut, bad SD card)
-            log.warning("cached ONNX graphs in %s do not load (%s): exporting them again", cache, exc)
-            shutil.rmtree(cache / model_key(model), ignore_errors=True)
-            tpath, fpath = _graphs(model, precision, cache)
-            self._template = make_session(tpath, threads, spinning)
-            self._frame = make_session(fpath, threads, spinning)
+        except Exception as exc:
+            if not was_cached:  # a fresh export that fails: exporting again would fail the same way
+                raise
+            # a corrupt or truncated cached graph (power cut, bad SD card)
+            log.warning("cached ONNX graphs in %s do not load (%s): exporting them again", key_dir, exc)
+            shutil.rmtree(key_dir, ignore_errors=True)
+            fpath = load(cache)
         names = [i.name for i in self._frame.get_inputs()]
         self._search_name, self._feat_names = names[0], names[1:]
         if len(self._feat_names) != self.num_templates:
