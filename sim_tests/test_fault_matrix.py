@@ -142,25 +142,17 @@ def test_camera_fault_holds_within_half_a_second_and_recovers(fault, why, tmp_pa
         observe(request, s, zero_after_s=delay, resumed=True)
 
 
-@pytest.mark.parametrize(
-    ("fault", "fault_s"),
-    # a short vision fault (shorter than the 0.3 s target-loss timeout: the controller stays
-    # TRACKING while the daemon stops the vehicle), or a camera silent past the 0.5 s frame timeout
-    # (a hold) but not long enough for the controller's own coast and HOLD (1.8 s) to have slowed it
-    [(CameraFault.BLACK, 0.25), (CameraFault.UNPLUGGED, 0.9)],
-    ids=["black", "unplugged"],
-)
-def test_following_resumes_within_the_acceleration_limit_after_a_camera_fault(
-    fault, fault_s, tmp_path
-) -> None:
-    """The daemon stopped the vehicle through a short fault while the controller's limiter kept
-    its speed: the first setpoint after it stepped from 0 to that speed. It now ramps up from
-    standstill."""
+def test_following_resumes_within_the_acceleration_limit_after_a_camera_fault(tmp_path) -> None:
+    """The daemon stopped the vehicle through a short black-frame fault (shorter than the 0.3 s
+    target-loss timeout: the controller stays TRACKING) while the controller's limiter kept its
+    speed: the first setpoint after it stepped from 0 to that speed. It now ramps up from standstill.
+    (A silent camera reconnects with a back-off, by which time the controller's own coast has slowed
+    it: the watchdog's hold is checked in tests/companion/test_daemon_engage.py.)"""
     accel_m_s2 = 4.0  # control.follow.max_horizontal_accel_m_s2
     runner = BoxScene(path=lambda t: (12.0 + 2.0 * t, 0.0))  # running away: followed at ~2 m/s
     with following(tmp_path, scene=runner) as s:
-        s.camera.fault = fault
-        s.tick(fault_s)
+        s.camera.fault = CameraFault.BLACK
+        s.tick(0.25)
         t_back = s.sim_time_s
         s.camera.fault = CameraFault.NONE
         s.tick(3.0)

@@ -463,3 +463,20 @@ def test_a_stalled_stream_tells_the_controller_how_long_it_sent_zeros(
     picture = np.random.default_rng(0).integers(0, 256, (96, 160, 3), dtype=np.uint8)
     h.daemon._step(Frame(picture, now, 2, None))
     assert told == [pytest.approx(0.45 - h.daemon.cfg.setpoint_timeout_s)]
+
+
+def test_the_silent_camera_hold_restarts_the_controller_limits(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The camera watchdog streams zeros too: the controller must hear of it like any other hold."""
+    h = harness(tmp_path)
+    told: list[float] = []
+    monkeypatch.setattr(
+        h.daemon.controller,
+        "zero_sent",
+        lambda seconds=math.inf, vertical=True: told.append(seconds),
+    )
+    h.daemon._tracking = True
+    h.clock.t_s = h.daemon._last_frame.t_arrival_s + h.daemon.frame_timeout_s + 0.1  # its frame: too old
+    h.daemon._no_frame()
+    assert told == [math.inf]
