@@ -41,6 +41,20 @@ def test_pack_copies_whole_sequences_within_the_budget(tmp_path):
         pack(root, out, budget, always=["held"])
 
 
+def test_pack_carries_the_clips_index_so_shared_frames_stay_out(tmp_path):
+    """On the GPU machine only the pack exists: without the clips' index the frames a training
+    sequence shares with a clip (car16_2's first) were trained on there."""
+    root = tmp_path / "shared" / "train"
+    fixtures.write_local_video(root, "held", n=12)
+    (tmp_path / "shared" / "clips").mkdir(parents=True)
+    (tmp_path / "shared" / "clips" / "index.json").write_text('[{"name": "c1", "source_path": "seq/walk"}]')
+    pack(root, tmp_path / "burst" / "train", 10**9, always=["held"])
+    assert (tmp_path / "burst" / "clips" / "index.json").read_text() == (
+        tmp_path / "shared" / "clips" / "index.json"
+    ).read_text()
+    assert [p.name for p in (tmp_path / "burst" / "clips").iterdir()] == ["index.json"]  # no frames
+
+
 def test_cli_refuses_missing_sequences_and_roots(tmp_path, capsys):
     fixtures.write_local_video(tmp_path / "train", "only", n=10)
     assert main(["--root", str(tmp_path / "train"), "--out", str(tmp_path / "o"), "--always", "nope"]) == 2

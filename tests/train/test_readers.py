@@ -88,6 +88,28 @@ def test_local_video_decoded_once(tmp_path):
     assert (cache / "clipA" / "000001.jpg").stat().st_mtime_ns == mtime  # not decoded again
 
 
+@pytest.mark.parametrize("damage", ["marker cut short", "frame missing", "frame empty", "video replaced"])
+def test_a_broken_or_stale_frame_cache_is_decoded_again(tmp_path, damage):
+    """A marker cut short was a bare ``invalid literal for int()``; missing or empty frames were
+    trained on unnoticed (their draws silently redrawn); a replaced video kept its old frames."""
+    fixtures.write_local_video(tmp_path / "train")
+    video = tmp_path / "train" / "clipA" / "video.mp4"
+    cache = tmp_path / "cache" / "clipA"
+    assert decode_video(video, cache) == 24
+    if damage == "marker cut short":
+        (cache / ".complete").write_text("")
+    elif damage == "frame missing":
+        (cache / "000007.jpg").unlink()
+    elif damage == "frame empty":
+        (cache / "000007.jpg").write_bytes(b"")
+    else:
+        fixtures.write_local_video(tmp_path / "train", n=20)  # another video under the same name
+    assert cached_frame_count(cache, video) is None
+    expected = 20 if damage == "video replaced" else 24
+    assert decode_video(video, cache) == expected
+    assert cached_frame_count(cache, video) == expected and (cache / "000007.jpg").stat().st_size > 0
+
+
 def test_cache_built_with_several_workers_matches_one(tmp_path):
     from tracker.train.frame_cache import build_cache
 

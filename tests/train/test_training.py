@@ -243,6 +243,99 @@ def test_shared_clips_are_forbidden_by_default(tmp_path, monkeypatch):
         Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
 
 
+def test_the_clips_stay_forbidden_when_a_preset_lists_none(tmp_path, monkeypatch):
+    """``forbidden_roots: []`` (or a preset's own list) used to replace the clips default."""
+    monkeypatch.setenv("TSIAMTPN_SHARED", str(tmp_path / "shared"))
+    clips = tmp_path / "shared" / "clips"
+    fixtures.write_local_images(clips, names=("seqA", "seqB"), n=30)
+    cfg = _config(tmp_path)
+    cfg["data"]["forbidden_roots"] = []
+    cfg["data"]["datasets"] = [{"kind": "local_img", "root": str(clips)}]
+    with pytest.raises(ValueError, match="forbidden"):
+        Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
+
+
+def test_a_root_whose_sequences_link_into_the_clips_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setenv("TSIAMTPN_SHARED", str(tmp_path / "shared"))
+    clips = tmp_path / "shared" / "clips"
+    fixtures.write_local_images(clips, names=("seqA", "seqB"), n=30)
+    mix = tmp_path / "mix"
+    mix.mkdir()
+    (mix / "seqA").symlink_to(clips / "seqA")
+    cfg = _config(tmp_path)
+    cfg["data"]["datasets"] = [{"kind": "local_img", "root": str(mix)}]
+    with pytest.raises(ValueError, match="leads into, the forbidden folder"):
+        Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
+
+
+def _index(folder: Path, entries: list[dict]) -> None:
+    import json
+
+    (folder / "index.json").write_text(json.dumps(entries))
+
+
+def test_frames_shared_with_the_clips_by_source_are_left_out(tmp_path, monkeypatch):
+    """UAV123's ranges of one video share their boundary frame: car16_2 starts on the last frame of
+    the dev clip car16_1, and every preset trained on it. Such frames are now cut off, and a
+    sequence sharing frames inside its range is left out."""
+    from tracker.train.config import DatasetConfig
+    from tracker.train.data import open_dataset
+    from tracker.train.readers import read_local_images
+
+    monkeypatch.setenv("TSIAMTPN_SHARED", str(tmp_path / "shared"))
+    clips = tmp_path / "shared" / "clips"
+    clips.mkdir(parents=True)
+    source = {"source_repo": "lab/uav", "source_path": "seq/car16"}
+    _index(
+        clips,
+        [
+            {"name": "car16_1", **source, "source_frames": "000001.jpg .. 000139.jpg"},
+            {
+                "name": "car17",
+                "source_repo": "lab/uav",
+                "source_path": "seq/car17",
+                "source_frames": "000500.jpg .. 000510.jpg",
+            },
+        ],
+    )
+    train = tmp_path / "train"
+    fixtures.write_local_images(train, names=("car16_2", "inside", "other"), n=30)
+    _index(
+        train,
+        [
+            {"name": "car16_2", **source, "source_frames": "000139.jpg .. 000168.jpg"},
+            # the same frames published again elsewhere: a copy listed by the index
+            {
+                "name": "inside",
+                "source_repo": "mirror/uav",
+                "source_path": "car17",
+                "source_frames": "000495.jpg .. 000524.jpg",
+                "identical_frames_also_in": ["lab/uav:seq/car17 (named car17 there)"],
+            },
+            {"name": "other", **source, "source_frames": "000140.jpg .. 000169.jpg"},
+        ],
+    )
+    ds = open_dataset(DatasetConfig(kind="local_img", root=str(train)), [])
+    by_name = {seq.name: seq for seq in ds.sequences}
+    full = {seq.name: seq for seq in read_local_images(train).sequences}
+    assert len(by_name["car16_2"]) == 29 and by_name["car16_2"].frames[0] == full["car16_2"].frames[1]
+    assert np.array_equal(by_name["car16_2"].boxes_px, full["car16_2"].boxes_px[1:])
+    assert "inside" not in by_name  # a copy of the clip car17's frames, inside its range
+    assert len(by_name["other"]) == 30  # no frame in common
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated"])
+def test_a_damaged_checkpoint_is_refused_naming_it(tmp_path, damage):
+    """An empty or cut-short last.pt (power cut mid-write, before the fsync) was a bare EOFError or
+    zip error on --resume, naming no file."""
+    cfg = train_config_from_dict(_config(tmp_path))
+    path = Trainer(cfg, out_dir=tmp_path / "o").save_checkpoint()
+    assert path is not None and path.stat().st_size > 1000
+    path.write_bytes(b"" if damage == "empty" else path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(RuntimeError, match=f"checkpoint {path} cannot be read"):
+        Trainer(cfg, out_dir=tmp_path / "o").load_checkpoint(path)
+
+
 def test_config_errors_name_the_field(tmp_path):
     cfg = _config(tmp_path)
     cfg["optim"] = {"lr": "fast"}

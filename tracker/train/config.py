@@ -52,8 +52,8 @@ class DataConfig:
     sampler: SamplerName = "trident_pro"
     max_gap: int = 150
     searches_per_template: int = 1
-    # The evaluation clips are never trained on, whatever a user's own preset says; a preset that
-    # lists its own folders replaces this default.
+    # Folders never trained on. The evaluation clips (data.EVALUATION_SETS) are always added,
+    # whatever a preset lists, and so are the frames other folders share with them.
     forbidden_roots: list[str] = field(default_factory=lambda: ["{shared}/clips"])
     # Share of search crops centred away from the target (on another sequence's target, a look-alike
     # of the same still image, or a random place; labelled with the target's box if it is still in
@@ -223,9 +223,25 @@ class TrainConfig:
                 not {"template_factor", "search_factor"} & set(self.model_overrides),
                 "free of crop factors (set augment.template_factor / augment.search_factor)",
             ),
+            (
+                "phases.*_size",
+                all(p.template_size > 0 and p.search_size > 0 for p in self.phases),
+                "> 0",
+            ),
+            (
+                "phases.start_epoch",
+                self.phases[-1].start_epoch < self.epochs if self.phases else True,
+                "< epochs",
+            ),
             ("optim.lr", self.optim.lr > 0, "> 0"),
             ("optim.grad_clip", self.optim.grad_clip > 0, "> 0"),
+            ("optim.lr_drop_epoch", self.optim.lr_drop_epoch >= 1, "≥ 1"),
+            ("val.batch_size", self.val.batch_size >= 1, "≥ 1"),
+            ("val.every_epochs", self.val.every_epochs >= 1, "≥ 1"),
+            ("runtime.num_workers", self.runtime.num_workers >= 0, "≥ 0"),
             ("output.checkpoint_minutes", self.output.checkpoint_minutes > 0, "> 0"),
+            ("output.log_every_steps", self.output.log_every_steps >= 1, "≥ 1"),
+            ("output.keep_every_epochs", self.output.keep_every_epochs >= 0, "≥ 0"),
         ]
         for name, ok, allowed in checks:
             if not ok:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from tracker.train.config import AugmentConfig, DatasetConfig, TrainConfig, resolve_path
+from tracker.train.config import REPO_ROOT, AugmentConfig, DatasetConfig, TrainConfig, resolve_path
 from tracker.train.processing import (
     CropSpec,
     InvalidSampleError,
@@ -28,6 +28,7 @@ from tracker.train.processing import (
     random_crop_box,
 )
 from tracker.train.readers import (
+    frames_shared_with,
     random_box_views,
     read_coco,
     read_detection_images,
@@ -39,7 +40,7 @@ from tracker.train.readers import (
     read_trackingnet,
 )
 from tracker.train.sampling import DatasetMix, FrameSampler, build_sampler
-from tracker.train.sequences import TrackingDataset, TrainSequence, load_bgr
+from tracker.train.sequences import ListDataset, TrackingDataset, TrainSequence, load_bgr
 
 log = logging.getLogger(__name__)
 
@@ -48,13 +49,61 @@ VAL_EPOCH = (1 << 20) - 1  # the fixed validation draws live in their own "epoch
 MAX_REDRAWS = 100
 
 
+# The evaluation clips, wherever the shared folder is said to be: added to any preset's own list.
+EVALUATION_SETS = ("{shared}/clips", str(REPO_ROOT.parent / "shared" / "clips"))
+
+
+def forbidden_folders(forbidden: Sequence[str]) -> list[Path]:
+    """The configured forbidden folders plus the evaluation sets, resolved."""
+    return [resolve_path(f).resolve() for f in (*EVALUATION_SETS, *forbidden)]
+
+
 def check_not_forbidden(root: Path, forbidden: Sequence[str]) -> None:
-    """Refuse a dataset root inside a forbidden folder (the evaluation clips are never trained on)."""
-    r = root.resolve()
-    for f in forbidden:
-        fr = resolve_path(f).resolve()
-        if r == fr or fr in r.parents:
-            raise ValueError(f"dataset root {root} lies in the forbidden folder {fr}")
+    """Refuse a dataset root inside a forbidden folder (the evaluation clips are never trained on),
+    or one whose sequence folders lead into one (symbolic links)."""
+    folders = forbidden_folders(forbidden)
+    inside = [root, *(p for p in root.iterdir() if p.is_dir())] if root.is_dir() else [root]
+    for path in inside:
+        r = path.resolve()
+        for fr in folders:
+            if r == fr or fr in r.parents:
+                raise ValueError(f"dataset root {root} lies in, or leads into, the forbidden folder {fr}")
+
+
+def without_shared_frames(dataset: ListDataset, root: Path, forbidden: Sequence[str]) -> ListDataset:
+    """``dataset`` less the frames it shares with a forbidden folder (by source frame, from the
+    folders' index.json): shared first or last frames are cut off, a sequence sharing others goes."""
+    shared: dict[str, set[int]] = {}
+    for folder in forbidden_folders(forbidden):
+        for name, frames in frames_shared_with(root, folder).items():
+            shared.setdefault(name, set()).update(frames)
+    if not shared:
+        return dataset
+    kept = []
+    for seq in dataset.sequences:
+        drop = shared.get(seq.name, set())
+        n = len(seq)
+        first = next((i for i in range(n) if i not in drop), n)
+        last = next((i for i in range(n - 1, -1, -1) if i not in drop), -1)
+        if not drop:
+            kept.append(seq)
+        elif first > last or drop & set(range(first, last + 1)):
+            log.warning("%s: left out, it shares frames with an evaluation set inside its range", seq.name)
+        else:
+            log.info("%s: %d frame(s) shared with an evaluation set left out", seq.name, len(drop))
+            cut = slice(first, last + 1)
+            kept.append(
+                TrainSequence(
+                    seq.name,
+                    list(seq.frames[cut]),
+                    seq.boxes_px[cut],
+                    seq.visible[cut],
+                    seq.is_image,
+                    seq.others_px,
+                    seq.group,
+                )
+            )
+    return ListDataset(dataset.name, kept)
 
 
 def open_dataset(cfg: DatasetConfig, forbidden: Sequence[str] = ()) -> TrackingDataset:
@@ -72,12 +121,12 @@ def open_dataset(cfg: DatasetConfig, forbidden: Sequence[str] = ()) -> TrackingD
         return read_trackingnet(root, cfg.chunks, cfg.exclude)
     if cfg.kind == "coco":
         return read_coco(root)
-    if cfg.kind == "local_video":
-        return read_local_videos(root, resolve_path(cfg.cache), cfg.include, cfg.exclude)
-    if cfg.kind == "local_video_boxes":
-        return random_box_views(read_local_videos(root, resolve_path(cfg.cache), cfg.include, cfg.exclude))
+    if cfg.kind in ("local_video", "local_video_boxes"):
+        videos = read_local_videos(root, resolve_path(cfg.cache), cfg.include, cfg.exclude)
+        videos = without_shared_frames(videos, root, forbidden)
+        return videos if cfg.kind == "local_video" else random_box_views(videos)
     if cfg.kind == "local_img":
-        return read_local_images(root, cfg.include, cfg.exclude)
+        return without_shared_frames(read_local_images(root, cfg.include, cfg.exclude), root, forbidden)
     if cfg.kind == "local_det":
         return read_detection_images(root)
     raise ValueError(f"unknown dataset kind {cfg.kind!r}")

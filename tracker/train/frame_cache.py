@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -25,17 +26,35 @@ def frame_path(cache_dir: Path, index: int) -> Path:
     return cache_dir / f"{index + 1:06d}.jpg"
 
 
-def cached_frame_count(cache_dir: Path) -> int | None:
-    """Number of frames of a completed cache folder, or None when it is missing or partial."""
+def _video_stamp(video: Path) -> str:
+    st = video.stat()
+    return f"{st.st_size} {st.st_mtime_ns}"
+
+
+def cached_frame_count(cache_dir: Path, video: Path | None = None) -> int | None:
+    """Number of frames of a completed cache folder, or None when it is missing, partial (a marker
+    cut short, a frame missing or empty) or stale (decoded from another or an older ``video``, where
+    the marker records it): the caller then decodes it again."""
     marker = cache_dir / DONE_MARKER
-    if not marker.is_file():
+    try:
+        fields = marker.read_text().split()
+        n = int(fields[0])
+    except (OSError, ValueError, IndexError):
         return None
-    return int(marker.read_text().strip())
+    if video is not None and len(fields) == 3 and " ".join(fields[1:]) != _video_stamp(video):
+        return None
+    for i in range(n):
+        try:
+            if frame_path(cache_dir, i).stat().st_size == 0:
+                return None
+        except OSError:
+            return None
+    return n
 
 
 def decode_video(video: Path, cache_dir: Path) -> int:
     """Decode ``video`` into ``cache_dir`` unless a complete cache is there; returns the frame count."""
-    done = cached_frame_count(cache_dir)
+    done = cached_frame_count(cache_dir, video)
     if done is not None:
         return done
     cache_dir.mkdir(parents=True, exist_ok=True)
@@ -57,8 +76,12 @@ def decode_video(video: Path, cache_dir: Path) -> int:
         cap.release()
     if n == 0:
         raise OSError(f"no frame decoded from {video}")
-    # The marker is written last so that an interrupted decode is redone, not trusted.
-    (cache_dir / DONE_MARKER).write_text(f"{n}\n")
+    # The marker is written last, after the frames are on disk, and whole (a rename), so that an
+    # interrupted decode or a power cut is redone, not trusted.
+    os.sync()
+    tmp = cache_dir / f"{DONE_MARKER}.tmp"
+    tmp.write_text(f"{n} {_video_stamp(video)}\n")
+    os.replace(tmp, cache_dir / DONE_MARKER)
     return n
 
 

@@ -53,8 +53,8 @@ def plan_pack(sizes: dict[str, int], budget: int, always: Iterable[str] = ()) ->
 
 def pack(root: Path, out: Path, budget_bytes: int, always: Sequence[str] = HELD_OUT) -> dict[str, object]:
     """Copy ``root``'s sequences (``<seq>/video.mp4`` + ``groundtruth.txt``), ``det/`` and
-    ``index.json`` into ``out`` within ``budget_bytes``; returns the manifest, also written to
-    ``out/PACK.json``."""
+    ``index.json`` into ``out`` within ``budget_bytes`` (and the ``index.json`` of ``root``'s sibling
+    ``clips/`` into ``out``'s); returns the manifest, also written to ``out/PACK.json``."""
     seqs = sorted(p.parent for p in root.glob("*/video.mp4"))
     if not seqs:
         raise FileNotFoundError(f"no <sequence>/video.mp4 under {root}")
@@ -77,6 +77,12 @@ def pack(root: Path, out: Path, budget_bytes: int, always: Sequence[str] = HELD_
         shutil.copytree(det, out / "det")
     if index.is_file():
         shutil.copy2(index, out / LOCAL_INDEX)
+    # the evaluation clips' index (no frames) beside it: training there still leaves out the frames
+    # the training sequences share with the clips (tracker.train.data.without_shared_frames)
+    clips_index = root.parent / "clips" / LOCAL_INDEX
+    if clips_index.is_file():
+        (out.parent / "clips").mkdir(parents=True, exist_ok=True)
+        shutil.copy2(clips_index, out.parent / "clips" / LOCAL_INDEX)
     manifest: dict[str, object] = {
         "source": str(root),
         "budget_bytes": budget_bytes,

@@ -14,6 +14,7 @@ import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +45,14 @@ def _check_len(name: str, what: str, values: np.ndarray, n: int) -> None:
 
 def _keep(name: str, include: set[str] | None, exclude: set[str]) -> bool:
     return (include is None or name in include) and name not in exclude
+
+
+def _check_named(root: Path, names: Iterable[str], include: set[str] | None, exclude: set[str]) -> None:
+    """Every sequence an include or exclude list names must exist: a typo in ``exclude`` trained on
+    the held-out validation sequences, one in ``include`` dropped a sequence without a word."""
+    unknown = sorted(((include or set()) | exclude) - set(names))
+    if unknown:
+        raise ValueError(f"{root}: include/exclude name(s) {', '.join(unknown)} are not sequences there")
 
 
 # ---------------------------------------------------------------- LaSOT
@@ -306,6 +315,48 @@ def read_source_videos(root: Path) -> dict[str, str]:
     }
 
 
+def _source_ids(entry: dict[str, Any]) -> set[str]:
+    """Where an index entry's frames come from: its ``repo:path`` and the copies it lists."""
+    ids = {f"{entry.get('source_repo')}:{entry.get('source_path')}"}
+    ids.update(str(c).split(" ")[0] for c in entry.get("identical_frames_also_in", ()))
+    return ids
+
+
+def _source_range(entry: dict[str, Any]) -> tuple[int, int] | None:
+    """``source_frames: '000139.jpg .. 000665.jpg'`` → (139, 665)."""
+    parts = str(entry.get("source_frames", "")).split("..")
+    try:
+        first, last = (int(Path(x.strip()).stem) for x in parts)
+    except ValueError:
+        return None
+    return first, last
+
+
+def frames_shared_with(root: Path, other: Path) -> dict[str, set[int]]:
+    """Sequence name in ``root`` → its frames (0-based) whose source frame is also a frame of a
+    sequence in ``other``, from both folders' ``index.json`` (UAV123's ranges of one video share
+    their boundary frame: ``car16_2`` starts on the last frame of the dev clip ``car16_1``)."""
+
+    def entries(folder: Path) -> list[dict[str, Any]]:
+        index = folder / LOCAL_INDEX
+        return [e for e in json.loads(index.read_text()) if e.get("source_path")] if index.is_file() else []
+
+    theirs = [(_source_ids(e), _source_range(e)) for e in entries(other)]
+    shared: dict[str, set[int]] = {}
+    for e in entries(root):
+        mine = _source_range(e)
+        if mine is None:
+            continue
+        ids = _source_ids(e)
+        for other_ids, span in theirs:
+            if span is None or not ids & other_ids:
+                continue
+            lo, hi = max(mine[0], span[0]), min(mine[1], span[1])
+            if lo <= hi:
+                shared.setdefault(e["name"], set()).update(range(lo - mine[0], hi - mine[0] + 1))
+    return shared
+
+
 def read_local_videos(
     root: Path,
     cache_root: Path,
@@ -323,13 +374,15 @@ def read_local_videos(
     exc = set(exclude)
     groups = read_source_videos(root)
     seqs: list[TrainSequence] = []
-    for video in sorted(root.glob("*/video.mp4")):
+    videos = sorted(root.glob("*/video.mp4"))
+    _check_named(root, (v.parent.name for v in videos), inc, exc)
+    for video in videos:
         name = video.parent.name
         if not _keep(name, inc, exc):
             continue
         boxes = read_boxes(video.parent / "groundtruth.txt")
         cache_dir = cache_root / name
-        count = cached_frame_count(cache_dir)
+        count = cached_frame_count(cache_dir, video)
         if count is None:
             if not decode_missing:
                 raise FileNotFoundError(f"no frame cache for {name} in {cache_root}")
@@ -350,7 +403,9 @@ def read_local_images(
     exc = set(exclude)
     groups = read_source_videos(root)
     seqs: list[TrainSequence] = []
-    for gt in sorted(root.glob("*/groundtruth.txt")):
+    annotated = sorted(root.glob("*/groundtruth.txt"))
+    _check_named(root, (gt.parent.name for gt in annotated), inc, exc)
+    for gt in annotated:
         seq_dir = gt.parent
         if not (seq_dir / "img").is_dir() or not _keep(seq_dir.name, inc, exc):
             continue

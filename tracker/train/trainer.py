@@ -462,8 +462,16 @@ class Trainer:
         if not self.is_main:
             return None
         tmp = path.with_suffix(".tmp")
-        torch.save(self._state(), tmp)
+        with open(tmp, "wb") as fh:
+            torch.save(self._state(), fh)
+            fh.flush()
+            os.fsync(fh.fileno())  # on disk before the rename: a power cut leaves the old one whole
         os.replace(tmp, path)  # atomic: a crash mid-write never leaves a broken checkpoint
+        dir_fd = os.open(self.out_dir, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
         log.info(
             "checkpoint %s (epoch %d, step %d, %d samples)",
             path,
@@ -505,7 +513,14 @@ class Trainer:
         if not path.is_file():
             log.info("no checkpoint at %s: starting fresh", path)
             return False
-        state = torch.load(path, map_location=self.device, weights_only=False)
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=False)
+        except (EOFError, RuntimeError, OSError, ValueError) as exc:
+            raise RuntimeError(
+                f"checkpoint {path} cannot be read ({exc}): resume from another one in "
+                f"{path.parent} (epochNNNN.pt, best.pt) copied to {path.name}, or start afresh "
+                "in another output folder"
+            ) from exc
         self.model.load_state_dict(state["model"])
         self.scheduler.load_state_dict(state["scheduler"])
         # The schedule is the config's: a preset edited between runs moves the LR drop of a resumed run.
