@@ -214,6 +214,7 @@ def build(
                 default_status_rate_hz=m.status_rate_hz,
                 clock=clock,
                 policy=CommandPolicy.from_config(cfg.security),
+                frame_size=daemon.frame_size,
             )
             if isinstance(link, PymavlinkLink):
                 link_sender = link.make_sender(m.camera_compid)

@@ -19,7 +19,7 @@ import queue
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -197,11 +197,14 @@ class CameraComponent:
         reply_burst: int = 10,
         snapshot_rate_hz: float = 2.0,
         snapshots_kept: int = 50,
+        frame_size: Callable[[], tuple[int, int]] | None = None,
     ) -> None:
         """``reply_rate_hz``/``reply_burst``: answers to read-only requests per sender (ten times that
         in total); ``snapshot_rate_hz``: snapshots accepted (all senders); ``snapshots_kept``: newest
-        snapshot files kept in the daemon's folder (older ones are deleted)."""
-        self.ctx = ctx
+        snapshot files kept in the daemon's folder (older ones are deleted); ``frame_size``: the
+        camera's real frame size, (0, 0) before the first frame (then ``ctx``'s configured one)."""
+        self._configured_ctx = ctx
+        self._frame_size = frame_size
         self.policy = policy or CommandPolicy()  # fail closed: only GCS 255 unless configured
         self.commands_refused = 0
         self.apply_action = apply_action
@@ -250,6 +253,24 @@ class CameraComponent:
     def _endpoint(self, sender: Sender) -> _Endpoint | None:
         with self._lock:
             return next((e for e in self._endpoints if e.sender is sender), None)
+
+    @property
+    def ctx(self) -> OperatorContext:
+        """The operator context at the camera's real frame size: CAMERA_INFORMATION advertised the
+        configured size, so a ground station's pixel boxes landed elsewhere on a camera that gives
+        another (a UVC camera ignoring the request, ``width_px: 0``)."""
+        size = self._frame_size() if self._frame_size is not None else (0, 0)
+        if (
+            size[0] <= 0
+            or size[1] <= 0
+            or size
+            == (
+                self._configured_ctx.image_width_px,
+                self._configured_ctx.image_height_px,
+            )
+        ):
+            return self._configured_ctx
+        return replace(self._configured_ctx, image_width_px=size[0], image_height_px=size[1])
 
     # -- snapshot worker ---------------------------------------------------------------------------
     def start(self) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -129,7 +130,7 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         stop = SystemExit(f"config error: {exc}")
         stop.code = 2  # the exit status of every config error (an int code prints nothing more)
         raise stop from None
-    url = args.url if args.url is not None else client_url(cfg.mavlink.operator_url)
+    url = client_url(args.url if args.url is not None else cfg.mavlink.operator_url)
     client = OperatorClient(url, timeout_s=args.timeout, signing=signing)
     client.connect()
     return client
@@ -192,8 +193,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         "box_norm": report.box_norm,
         **report.values,
     }
-    if args.json:
-        print(json.dumps(out))
+    if args.json:  # strict JSON: a value not known (NaN) is null, as in frames.jsonl
+        from companion.logs import clean_json
+
+        print(json.dumps(clean_json(out), allow_nan=False))
     else:
         for k, v in out.items():
             print(f"{k:>12}: {v:.3f}" if isinstance(v, float) else f"{k:>12}: {v}")
@@ -219,7 +222,15 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from companion.report import render_report
 
-    for path in render_report(args.log, args.out):
+    log_path = Path(args.log)
+    if log_path.is_dir():  # a run folder, or its `latest` link
+        log_path = log_path / "frames.jsonl"
+    try:
+        paths = render_report(log_path, args.out)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    for path in paths:
         print(path)
     return 0
 
@@ -308,7 +319,7 @@ def parser() -> argparse.ArgumentParser:
     sn.add_argument("--out", default="frame.jpg")
     sn.set_defaults(func=cmd_snapshot)
 
-    rp = sub.add_parser("report", help="PNG plots from a frames.jsonl")
+    rp = sub.add_parser("report", help="PNG plots from a frames.jsonl (or a run folder)")
     rp.add_argument("log")
     rp.add_argument("--out", help="folder (default: beside the log)")
     rp.set_defaults(func=cmd_report)
@@ -344,13 +355,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
+    except BrokenPipeError:  # `companion options | head`: the reader left, nothing went wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 0
     except Exception as exc:
         if args.verbose:
             raise
         if isinstance(exc, CONFIG_ERRORS):
             print(f"config error: {exc}", file=sys.stderr)
             return 2
-        if exc.__class__.__name__ == "ClientError":
+        if exc.__class__.__name__ == "ClientError" or isinstance(exc, OSError):
+            # the client's side: a snapshot into a missing folder, a refused TCP connection
             print(f"error: {exc}", file=sys.stderr)
             return 1
         raise

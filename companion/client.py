@@ -46,10 +46,15 @@ class ClientError(RuntimeError):
 
 
 def client_url(operator_url: str) -> str:
-    """The daemon listens with ``udpin:HOST:PORT``; the client talks to it with ``udpout:HOST:PORT``."""
+    """The daemon listens with ``udpin:HOST:PORT``; the client talks to it with ``udpout:HOST:PORT``
+    (a bare ``HOST:PORT`` too: listening there would bind the daemon's own port)."""
     if operator_url.startswith("udpin:"):
-        host, _, port = operator_url[len("udpin:") :].rpartition(":")
-        return f"udpout:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
+        operator_url = operator_url[len("udpin:") :]
+    scheme = operator_url.split(":", 1)[0]
+    if ":" in operator_url and scheme not in ("udpout", "udp", "tcp", "tcpin", "serial"):
+        host, _, port = operator_url.rpartition(":")
+        if port.isdigit() and "/" not in host:
+            return f"udpout:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
     return operator_url
 
 

@@ -273,12 +273,27 @@ def _build_section(name: str, cls: type, raw: Any) -> Any:
                 "mavlink.compid: 1 is the autopilot's component (MAV_COMP_ID_AUTOPILOT1); "
                 "use another id, e.g. 191 (MAV_COMP_ID_ONBOARD_COMPUTER)"
             )
+        for key in ("url", "operator_url"):
+            _check_network_url(f"mavlink.{key}", getattr(section, key), section.backend)
         if section.camera and section.compid == section.camera_compid:
             raise ConfigError(
                 f"mavlink.compid: {section.compid} equals mavlink.camera_compid; the link and the "
                 "camera component need different component ids"
             )
     return section
+
+
+def _check_network_url(path: str, url: str, backend: str) -> None:
+    """``udpin:``/``udpout:``/``udp:``/``tcp:``/``tcpin:`` URLs need HOST:PORT with a port in 1..65535
+    (found only after the vehicle link was up, and as exit 1, before: systemd restarted it in vain)."""
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin"):
+        return  # 'sim', a serial device, '' (none)
+    if backend == "mavsdk" and rest.startswith("//"):
+        return  # MAVSDK's own udpin://HOST:PORT style
+    host, colon, port = rest.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ConfigError(f"{path}: {url!r} must be {scheme}:HOST:PORT with a port in 1..65535")
 
 
 def config_from_dict(raw: dict[str, Any]) -> Config:

@@ -264,6 +264,11 @@ class Daemon:
                 return TEMPORARILY_REJECTED, "height above ground unknown"
             if height < floor:
                 return DENIED, f"vehicle at {height:.1f} m, below the {floor:g} m floor: take off first"
+        last = self._last_frame
+        if last is None or now_s - last.t_arrival_s > self.frame_timeout_s:
+            # accepted, it would be dropped at the next frame (or never applied): the operator is
+            # told the camera is the problem instead of seeing ACCEPTED and nothing happen
+            return TEMPORARILY_REJECTED, "no camera frame" if last is None else "camera silent"
         return None
 
     def _apply_action(self, action: Action) -> tuple[int, str]:
@@ -284,6 +289,12 @@ class Daemon:
                 self._s.tracking_mode = 0
                 self._stop_commanding_locked(DaemonState.IDLE, "operator stop")
                 self._tracking = False
+                # the status must not go on showing the stopped target's state, range and score
+                self._s.follow_state = ""
+                self._s.diagnostics = {}
+                self._s.last_box = None
+                self._s.last_confidence = 0.0
+                self._s.selection_score = math.nan
                 return ACCEPTED, "tracking stopped"
             if action.kind == ActionKind.SNAPSHOT:
                 frame = self._last_frame
@@ -315,6 +326,11 @@ class Daemon:
     def state_changes(self) -> list[tuple[float, str]]:
         with self._lock:
             return list(self._s.state_changes)
+
+    def frame_size(self) -> tuple[int, int]:
+        """(width, height) of the newest camera frame, (0, 0) before the first."""
+        with self._lock:
+            return self._s.frame_size
 
     def tracking_status(self) -> TrackingStatus:
         now = self.clock.now_s()

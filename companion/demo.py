@@ -157,6 +157,7 @@ def run_sim(cfg: Config, install_signals: Callable[[Callable[[str], None]], None
         video=cfg.output.video,
         operator_url=cfg.mavlink.operator_url,
         auto_select=cfg.daemon.auto_select,
+        fps=cfg.camera.fps,  # the option text says it paces the simulator: it does
     )
     print(
         "companion: camera.source/mavlink.url are 'sim': running against the simulator "

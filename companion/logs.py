@@ -20,14 +20,14 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def _clean(value: Any) -> Any:
+def clean_json(value: Any) -> Any:
     """JSON has no NaN/inf: write them as null."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
+        return {k: clean_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
+        return [clean_json(v) for v in value]
     return value
 
 
@@ -179,7 +179,7 @@ class JsonlLog:
         self.failed = False
 
     def write(self, record: dict[str, Any]) -> None:
-        line = json.dumps(_clean(record), separators=(",", ":"))
+        line = json.dumps(clean_json(record), separators=(",", ":"))
         with self._lock:
             if self._f.closed or self.failed:
                 return
@@ -198,8 +198,18 @@ class JsonlLog:
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    with Path(path).open(encoding="utf-8") as f:
-        return [json.loads(line) for line in f if line.strip()]
+    """The records of a JSONL log; a last line cut short (disk full, power cut) is skipped, logged."""
+    with Path(path).open(encoding="utf-8", errors="replace") as f:
+        lines = [line for line in f if line.strip()]
+    records = []
+    for i, line in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i != len(lines) - 1:
+                raise
+            log.warning("%s: its last line is cut short (the run ended mid-write): skipped", path)
+    return records
 
 
 STATE_COLOURS = {

@@ -6,6 +6,7 @@ import contextlib
 import errno
 import logging
 import math
+import socket
 import threading
 import time
 import types
@@ -239,7 +240,28 @@ def source_address(msg: Any) -> Address | None:
     return address
 
 
+def refuse_port_in_use(address: str) -> None:
+    """LinkError when another socket already listens on UDP ``host:port``. pymavlink binds with
+    SO_REUSEADDR, so a second daemon on the same port silently took over the vehicle's (or the
+    operator's) packets from the running one; a probe socket without it is refused instead."""
+    host, _, port = address.rpartition(":")
+    try:
+        target = (host or "0.0.0.0", int(port))
+    except ValueError:
+        return  # pymavlink names the malformed address
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind(target)
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            raise LinkError(f"UDP {address} is already in use (another companion daemon running?)") from exc
+    finally:
+        probe.close()
+
+
 def open_connection(url: str, baud: int, sysid: int, compid: int) -> Any:
+    if url.startswith(("udpin:", "udp:")):
+        refuse_port_in_use(url.partition(":")[2])
     try:
         if url.startswith(("udpin:", "udp:")):  # pymavlink's "udp:" listens too
             return UdpInConnection(url.partition(":")[2], sysid, compid)

@@ -282,3 +282,27 @@ def test_unsupported_answers_are_rate_limited() -> None:
     for _ in range(100):
         responder.on_message(command(191, 400, 1.0, src=(7, 1)), out)
     assert len(out.acks()) == 5
+
+
+def test_camera_information_advertises_the_frames_real_size() -> None:
+    """A ground station turns its pixel boxes into the normalised ones of CAMERA_TRACK_RECTANGLE by
+    the advertised resolution: with a 640x480 camera under a 1280x720 config, a box at (300, 200)
+    was selected at (150, 133)."""
+    size = [(0, 0)]
+    cam, actions = make_camera(frame_size=lambda: size[0])
+    out = RecordingSender()
+    cam.attach(out)
+
+    def advertised() -> tuple[int, int]:
+        cam.on_message(command(100, MAV_CMD_REQUEST_MESSAGE, float(MSG_CAMERA_INFORMATION)), out)
+        (args,) = [a for m, a in out.calls if m == "camera_information_send"][-1:]
+        return args[7], args[8]
+
+    assert advertised() == (640, 360)  # the configured size until a frame came
+    size[0] = (640, 480)
+    assert advertised() == (640, 480)
+    # a box selected in those pixels maps back onto them (the daemon scales by the frame it has)
+    cam.on_message(
+        command(100, MAV_CMD_CAMERA_TRACK_RECTANGLE, 300 / 640, 200 / 480, 340 / 640, 280 / 480), out
+    )
+    assert actions and actions[-1].kind == ActionKind.SELECT

@@ -36,6 +36,10 @@ def daemon_url(tmp_path):
         yield s, f"udpout:127.0.0.1:{port}"
 
 
+def _not_json(constant: str) -> None:
+    raise ValueError(f"{constant} is not JSON")
+
+
 def run_cli(capsys, *args: str) -> tuple[int, str]:
     code = main(list(args))
     return code, capsys.readouterr().out
@@ -43,11 +47,14 @@ def run_cli(capsys, *args: str) -> tuple[int, str]:
 
 def test_cli_status_snapshot_track_point_stop(daemon_url, capsys, tmp_path) -> None:
     s, url = daemon_url
-    code, out = run_cli(capsys, "status", "--url", url, "--json")
+    # the daemon's own form of the address (udpin:...) is taken too: before, the client listened there
+    code, out = run_cli(capsys, "status", "--url", url.replace("udpout:", "udpin:"), "--json")
     assert code == 0
-    status = json.loads(out)
+    status = json.loads(out, parse_constant=_not_json)  # strict: NaN is not JSON (null instead)
     assert status["tracking"] == "idle" and status["state"].startswith("idle")
 
+    code = main(["snapshot", "--url", url, "--out", str(tmp_path / "no" / "such" / "f.jpg")])
+    assert code == 1 and "error:" in capsys.readouterr().err  # was a FileNotFoundError traceback
     snap = tmp_path / "frame.jpg"
     code, _ = run_cli(capsys, "snapshot", "--url", url, "--out", str(snap))
     assert code == 0
@@ -83,6 +90,10 @@ def test_cli_status_snapshot_track_point_stop(daemon_url, capsys, tmp_path) -> N
     assert velocities
     assert set(velocities) == {(0.0, 0.0, 0.0, 0.0)}  # vx, vy, vz and yaw rate
     assert after[-1].time_s < t_stop + 1.0  # zero burst, then nothing
+    code, out = run_cli(capsys, "status", "--url", url, "--json")
+    status = json.loads(out, parse_constant=_not_json)
+    # before: "idle tracking" with the stopped target's confidence and range, for ever
+    assert status["state"] == "idle -" and status["conf"] == 0.0 and "range_m" not in status, status
 
 
 def test_cli_without_daemon_is_a_clear_error(capsys) -> None:

@@ -40,6 +40,15 @@ def test_every_option_is_documented() -> None:
             {"mavlink": {"heartbeat_timeout_s": 0.6}},
             "[1.5, 30.0] (autopilots send HEARTBEAT at 1 Hz: a shorter timeout declares a healthy link lost)",
         ),
+        # found only once the vehicle link was up, and as exit 1 (systemd restarted it in vain)
+        (
+            {"mavlink": {"operator_url": "udpin:127.0.0.1"}},
+            "mavlink.operator_url: 'udpin:127.0.0.1' must be udpin:HOST:PORT with a port in 1..65535",
+        ),
+        (
+            {"mavlink": {"url": "udpout:host:99999"}},
+            "mavlink.url: 'udpout:host:99999' must be udpout:HOST:PORT",
+        ),
         (
             {"camera": {"fps": 2.0}},  # the default 0.3 s setpoint timeout is shorter than a frame
             "mavlink.setpoint_timeout_s: 0.3 s must be longer than the frame period 1/camera.fps = 0.500 s",
@@ -221,3 +230,11 @@ def test_operator_commands_report_config_errors_with_exit_code_2(tmp_path, capsy
         main(["status", "--config", str(bad), "--timeout", "1"])
     assert exit_info.value.code == 2
     assert "config error: mavlink.sysid" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "url", ["sim", "", "udpin:0.0.0.0:14550", "udpout:10.0.0.2:14550", "tcp:127.0.0.1:5760", "/dev/ttyAMA0"]
+)
+def test_valid_link_urls_are_accepted(url: str) -> None:
+    cfg = config_from_dict({"mavlink": {"operator_url": url}})
+    assert cfg.mavlink.operator_url == url

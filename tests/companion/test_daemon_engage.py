@@ -254,8 +254,19 @@ GCS_ENCODER = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
 
 def harness(out_dir: Path) -> Harness:
     h = Harness(require_signed=False, out_dir=out_dir, rng=random.Random(0))
-    h.daemon._last_frame = Frame(np.zeros((96, 160, 3), np.uint8), 0.0, 1, None)
+    live_camera(h)
     return h
+
+
+def next_frame(h: Harness, frame: Frame) -> None:
+    """A frame reaching the daemon's loop, up to the selection (as ``Daemon._step`` takes it)."""
+    h.daemon._last_frame = frame
+    h.daemon._apply_selection(frame)
+
+
+def live_camera(h: Harness) -> None:
+    """A frame just now, as a running camera gives (a selection needs one)."""
+    h.daemon._last_frame = Frame(np.zeros((96, 160, 3), np.uint8), h.clock.now_s(), 1, None)
 
 
 def dispatch(h: Harness, msg: Any, encoder: Any = GCS_ENCODER) -> list[Any]:
@@ -402,7 +413,8 @@ def test_retransmitted_track_rectangle_is_acked_not_executed_again(tmp_path: Pat
     late = mavlink.MAVLink_command_long_message(1, 100, 2005, 1, 0.45, 0.30, 0.55, 0.70, 0, 0, 0)
     assert acks(dispatch(h, late)) == [(2005, ACCEPTED)]
     assert len(h.applied) == 1
-    armed_heartbeat(h)  # (the harness clock ran on without one)
+    armed_heartbeat(h)  # (the harness clock ran on without one, and without frames)
+    live_camera(h)
     new_click = mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.45, 0.30, 0.55, 0.70, 0, 0, 0)
     assert acks(dispatch(h, new_click)) == [(2005, ACCEPTED)] and len(h.applied) == 2
 
@@ -418,12 +430,13 @@ def test_a_selection_is_not_applied_to_a_frame_long_after_it(
     image = np.zeros((96, 160, 3), np.uint8)
     assert h.daemon.apply_action(select)[0] == ACCEPTED
     h.clock.t_s += h.daemon.frame_timeout_s + 0.5
-    h.daemon._apply_selection(Frame(image, h.clock.now_s(), 2, Box(64, 38, 32, 20)))
+    next_frame(h, Frame(image, h.clock.now_s(), 2, Box(64, 38, 32, 20)))
     assert not h.daemon._tracking
     assert any("the next frame came" in r.getMessage() for r in caplog.records)
+    live_camera(h)
     assert h.daemon.apply_action(select)[0] == ACCEPTED  # a fresh selection on a live camera applies
     h.clock.t_s += 0.05
-    h.daemon._apply_selection(Frame(image, h.clock.now_s(), 3, Box(64, 38, 32, 20)))
+    next_frame(h, Frame(image, h.clock.now_s(), 3, Box(64, 38, 32, 20)))
     assert h.daemon._tracking
 
 
@@ -480,3 +493,19 @@ def test_the_silent_camera_hold_restarts_the_controller_limits(
     h.clock.t_s = h.daemon._last_frame.t_arrival_s + h.daemon.frame_timeout_s + 0.1  # its frame: too old
     h.daemon._no_frame()
     assert told == [math.inf]
+
+
+def test_a_selection_without_a_live_camera_is_temporarily_rejected(tmp_path: Path) -> None:
+    """ACCEPTED, it was dropped at the next frame or never applied (a missing camera device):
+    the operator saw ACCEPTED and nothing happen."""
+    h = harness(tmp_path)
+    armed_heartbeat(h)
+    select = Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+    h.daemon._last_frame = None
+    assert h.daemon.apply_action(select) == (TEMPORARILY_REJECTED, "select refused: no camera frame")
+    live_camera(h)
+    h.clock.t_s += h.daemon.frame_timeout_s + 0.1
+    armed_heartbeat(h)
+    assert h.daemon.apply_action(select) == (TEMPORARILY_REJECTED, "select refused: camera silent")
+    live_camera(h)
+    assert h.daemon.apply_action(select)[0] == ACCEPTED

@@ -229,3 +229,21 @@ def test_height_from_a_downward_rangefinder_in_range_first_then_relative_altitud
     assert feed(local(-12.0)) == pytest.approx(7.0 * math.cos(0.3))
     feed.clock.advance(0.6)  # rangefinder and relative altitude 1.2 s old: local z takes over
     assert feed(ATTITUDE) == pytest.approx(12.0)
+
+
+def test_a_second_listener_on_a_port_in_use_is_refused() -> None:
+    """pymavlink binds with SO_REUSEADDR: a second daemon on the running one's udpin port started
+    without a word and took the vehicle's packets (the first went LINK_LOST, its operator's status
+    and stop reached the second)."""
+    from companion.link.base import LinkError
+    from companion.link.pymavlink_link import open_connection
+    from companion.sim import free_udp_port
+
+    port = free_udp_port()
+    first = open_connection(f"udpin:127.0.0.1:{port}", 57600, 1, 191)
+    try:
+        with pytest.raises(LinkError, match="already in use"):
+            open_connection(f"udpin:127.0.0.1:{port}", 57600, 1, 191)
+    finally:
+        first.close()
+    open_connection(f"udpin:127.0.0.1:{port}", 57600, 1, 191).close()  # free again once closed

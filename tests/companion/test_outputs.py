@@ -56,3 +56,16 @@ def test_jsonl_video_tlog_and_report(tmp_path, capsys) -> None:
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape[0] > 200, name
     assert "setpoints.png" in capsys.readouterr().out
+
+    # a run that ended mid-write (disk full, power cut): its last line is cut short
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    text = (out / "frames.jsonl").read_text()
+    (cut / "frames.jsonl").write_text(text[: len(text) - 37])
+    assert main(["report", str(cut)]) == 0  # a run folder is taken for its frames.jsonl
+    assert (cut / "setpoints.png").is_file()
+    (cut / "empty").mkdir()
+    (cut / "empty" / "frames.jsonl").write_text("")
+    assert main(["report", str(cut / "empty")]) == 1  # a run that logged no frame: an error line
+    assert main(["report", str(cut / "missing.jsonl")]) == 1
+    assert "holds no records" in capsys.readouterr().err

@@ -426,6 +426,23 @@ def test_cli_rejects_a_bad_config(tmp_path):
     assert run_train(parser.parse_args(["--config", str(broken)])) == 2
 
 
+def test_cli_refuses_a_fresh_start_over_a_run_without_resume(tmp_path):
+    """Forgetting --resume cut the old run's train.csv/val.csv and overwrote its last.pt."""
+    import argparse
+
+    from tracker.train.cli import add_train_arguments, run_train
+
+    good = tmp_path / "good.yaml"
+    good.write_text(yaml.safe_dump(_config(tmp_path)))
+    out = tmp_path / "run"
+    Trainer(train_config_from_dict(_config(tmp_path)), out_dir=out).save_checkpoint()
+    (out / "train.csv").write_text("step,loss\n1,2.0\n")
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    assert run_train(parser.parse_args(["--config", str(good), "--out", str(out), "--max-steps", "1"])) == 2
+    assert (out / "train.csv").read_text() == "step,loss\n1,2.0\n"
+
+
 def test_export_writes_weights_and_card_that_load(tmp_path):
     from tracker.model.weights import card_sha256, load_model
     from tracker.train.export import export

@@ -34,12 +34,17 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 def run_train(args: argparse.Namespace) -> int:
     """Train per ``args``; returns a process exit code."""
     from tracker.train.config import TrainConfigError, load_train_config
-    from tracker.train.trainer import Trainer
+    from tracker.train.trainer import CHECKPOINT, Trainer
 
     try:
         cfg = load_train_config(args.config, args.overrides)
     except (OSError, TrainConfigError) as exc:
         log.error("%s", exc)
+        return 2
+    out_dir = Path(args.out) if args.out else Path(cfg.output.dir)
+    if not args.resume and (out_dir / CHECKPOINT).is_file():
+        # a fresh start there would cut its train.csv/val.csv and overwrite its last.pt
+        log.error("%s holds a run (%s): --resume to continue it, or --out another", out_dir, CHECKPOINT)
         return 2
     trainer = Trainer(cfg, out_dir=args.out, resume=args.resume)
     losses = trainer.run(max_steps=args.max_steps)
