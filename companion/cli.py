@@ -355,9 +355,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except BrokenPipeError:  # `companion options | head`: the reader left, nothing went wrong
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
-        return 0
+    except BrokenPipeError:
+        try:
+            sys.stdout.flush()
+        except BrokenPipeError:  # `companion options | head`: the reader left, nothing went wrong
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+            return 0
+        print("error: connection closed by the other side", file=sys.stderr)  # a socket's, not stdout's
+        return 1
     except Exception as exc:
         if args.verbose:
             raise

@@ -48,10 +48,12 @@ class ClientError(RuntimeError):
 def client_url(operator_url: str) -> str:
     """The daemon listens with ``udpin:HOST:PORT``; the client talks to it with ``udpout:HOST:PORT``
     (a bare ``HOST:PORT`` too: listening there would bind the daemon's own port)."""
-    if operator_url.startswith("udpin:"):
+    if operator_url.startswith("udpin:") and not operator_url.startswith("udpin://"):
         operator_url = operator_url[len("udpin:") :]
-    scheme = operator_url.split(":", 1)[0]
-    if ":" in operator_url and scheme not in ("udpout", "udp", "tcp", "tcpin", "serial"):
+    first = operator_url.split(":", 1)[0]
+    # a scheme (udpout, tcp, udpbcast, COM3, ...) stays; a host (an address, localhost, none) is bare
+    looks_like_scheme = first.isalnum() and not first.isdigit() and first != "localhost"
+    if ":" in operator_url and not looks_like_scheme:
         host, _, port = operator_url.rpartition(":")
         if port.isdigit() and "/" not in host:
             return f"udpout:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"

@@ -291,8 +291,8 @@ def _check_network_url(path: str, url: str, backend: str) -> None:
         return  # 'sim', a serial device, '' (none)
     if backend == "mavsdk" and rest.startswith("//"):
         return  # MAVSDK's own udpin://HOST:PORT style
-    host, colon, port = rest.rpartition(":")
-    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+    _, colon, port = rest.rpartition(":")
+    if not colon or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise ConfigError(f"{path}: {url!r} must be {scheme}:HOST:PORT with a port in 1..65535")
 
 

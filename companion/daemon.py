@@ -579,8 +579,9 @@ class Daemon:
                     box=b.as_tuple(), confidence=result.confidence, tracker_state=result.state.value
                 )
                 with self._lock:
-                    self._s.last_box = b
-                    self._s.last_confidence = float(result.confidence)
+                    if self._tracking:  # an operator STOP meanwhile cleared them
+                        self._s.last_box = b
+                        self._s.last_confidence = float(result.confidence)
             else:
                 log.warning("tracker returned an unusable result %s; treated as no observation", result)
                 record.update(tracker_state="invalid")

@@ -233,8 +233,36 @@ def test_operator_commands_report_config_errors_with_exit_code_2(tmp_path, capsy
 
 
 @pytest.mark.parametrize(
-    "url", ["sim", "", "udpin:0.0.0.0:14550", "udpout:10.0.0.2:14550", "tcp:127.0.0.1:5760", "/dev/ttyAMA0"]
+    "url",
+    [
+        "sim",
+        "",
+        "udpin:0.0.0.0:14550",
+        "udpin::14550",
+        "udpout:10.0.0.2:14550",
+        "tcp:127.0.0.1:5760",
+        "/dev/ttyAMA0",
+    ],
 )
 def test_valid_link_urls_are_accepted(url: str) -> None:
     cfg = config_from_dict({"mavlink": {"operator_url": url}})
     assert cfg.mavlink.operator_url == url
+
+
+@pytest.mark.parametrize(
+    ("given", "client"),
+    [
+        ("udpin:0.0.0.0:14590", "udpout:127.0.0.1:14590"),  # the daemon's side: the client sends there
+        ("udpin::14590", "udpout:127.0.0.1:14590"),
+        ("127.0.0.1:14590", "udpout:127.0.0.1:14590"),
+        ("udpout:10.0.0.2:14590", "udpout:10.0.0.2:14590"),
+        ("tcp:127.0.0.1:5760", "tcp:127.0.0.1:5760"),
+        ("udpbcast:255.255.255.255:14550", "udpbcast:255.255.255.255:14550"),
+        ("COM3:57600", "COM3:57600"),
+        ("/dev/ttyUSB0:921600", "/dev/ttyUSB0:921600"),
+    ],
+)
+def test_the_client_talks_to_the_daemons_endpoint(given: str, client: str) -> None:
+    from companion.client import client_url
+
+    assert client_url(given) == client

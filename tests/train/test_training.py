@@ -321,17 +321,21 @@ def test_frames_shared_with_the_clips_by_source_are_left_out(tmp_path, monkeypat
     assert len(by_name["car16_2"]) == 29 and by_name["car16_2"].frames[0] == full["car16_2"].frames[1]
     assert np.array_equal(by_name["car16_2"].boxes_px, full["car16_2"].boxes_px[1:])
     assert "inside" not in by_name  # a copy of the clip car17's frames, inside its range
+    from tracker.train.readers import _source_range
+
+    assert _source_range({"source_frames": "img000012.jpg .. img000340.jpg"}) == (12, 340)  # UAVDT's
     assert len(by_name["other"]) == 30  # no frame in common
 
 
-@pytest.mark.parametrize("damage", ["empty", "truncated"])
+@pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
 def test_a_damaged_checkpoint_is_refused_naming_it(tmp_path, damage):
     """An empty or cut-short last.pt (power cut mid-write, before the fsync) was a bare EOFError or
     zip error on --resume, naming no file."""
     cfg = train_config_from_dict(_config(tmp_path))
     path = Trainer(cfg, out_dir=tmp_path / "o").save_checkpoint()
     assert path is not None and path.stat().st_size > 1000
-    path.write_bytes(b"" if damage == "empty" else path.read_bytes()[: path.stat().st_size // 2])
+    damaged = {"empty": b"", "garbage": b"not a checkpoint at all", "truncated": path.read_bytes()[:-5000]}
+    path.write_bytes(damaged[damage])
     with pytest.raises(RuntimeError, match=f"checkpoint {path} cannot be read"):
         Trainer(cfg, out_dir=tmp_path / "o").load_checkpoint(path)
 

@@ -33,7 +33,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_train(args: argparse.Namespace) -> int:
     """Train per ``args``; returns a process exit code."""
-    from tracker.train.config import TrainConfigError, load_train_config
+    from tracker.train.config import TrainConfigError, load_train_config, resolve_path
     from tracker.train.trainer import CHECKPOINT, Trainer
 
     try:
@@ -41,7 +41,7 @@ def run_train(args: argparse.Namespace) -> int:
     except (OSError, TrainConfigError) as exc:
         log.error("%s", exc)
         return 2
-    out_dir = Path(args.out) if args.out else Path(cfg.output.dir)
+    out_dir = Path(args.out) if args.out else resolve_path(cfg.output.dir)
     if not args.resume and (out_dir / CHECKPOINT).is_file():
         # a fresh start there would cut its train.csv/val.csv and overwrite its last.pt
         log.error("%s holds a run (%s): --resume to continue it, or --out another", out_dir, CHECKPOINT)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import configparser
 import json
 import logging
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -323,12 +324,18 @@ def _source_ids(entry: dict[str, Any]) -> set[str]:
 
 
 def _source_range(entry: dict[str, Any]) -> tuple[int, int] | None:
-    """``source_frames: '000139.jpg .. 000665.jpg'`` → (139, 665)."""
-    parts = str(entry.get("source_frames", "")).split("..")
-    try:
-        first, last = (int(Path(x.strip()).stem) for x in parts)
-    except ValueError:
+    """``source_frames: '000139.jpg .. 000665.jpg'`` (or ``img000001.jpg ..``) → (139, 665)."""
+    if not entry.get("source_frames"):
+        return None  # a still image (a detection source): no frame range
+    numbers = [re.search(r"(\d+)\D*$", Path(x.strip()).stem) for x in str(entry["source_frames"]).split("..")]
+    if len(numbers) != 2 or not all(numbers):
+        log.warning(
+            "%s: source_frames %r not understood: not compared with the evaluation sets",
+            entry.get("name"),
+            entry.get("source_frames"),
+        )
         return None
+    first, last = (int(m.group(1)) for m in numbers if m)
     return first, last
 
 

@@ -12,6 +12,7 @@ import dataclasses
 import logging
 import math
 import os
+import pickle
 import signal
 import time
 from pathlib import Path
@@ -515,7 +516,7 @@ class Trainer:
             return False
         try:
             state = torch.load(path, map_location=self.device, weights_only=False)
-        except (EOFError, RuntimeError, OSError, ValueError) as exc:
+        except (EOFError, RuntimeError, OSError, ValueError, pickle.UnpicklingError) as exc:
             raise RuntimeError(
                 f"checkpoint {path} cannot be read ({exc}): resume from another one in "
                 f"{path.parent} (epochNNNN.pt, best.pt) copied to {path.name}, or start afresh "
