@@ -231,25 +231,18 @@ def test_forbidden_root_is_refused(tmp_path):
         Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
 
 
-def test_shared_clips_are_forbidden_by_default(tmp_path, monkeypatch):
-    """A user's preset that names no forbidden folder still never trains on the evaluation clips."""
+@pytest.mark.parametrize("listed", [None, [], ["{shared}/other"]], ids=["default", "none", "others"])
+def test_shared_clips_are_always_forbidden(tmp_path, monkeypatch, listed):
+    """A user's preset that names no forbidden folder, none (``[]``: that used to replace the clips
+    default) or others still never trains on the evaluation clips."""
     monkeypatch.setenv("TSIAMTPN_SHARED", str(tmp_path / "shared"))
     clips = tmp_path / "shared" / "clips"
     fixtures.write_local_images(clips, names=("seqA", "seqB"), n=30)
     cfg = _config(tmp_path)
-    del cfg["data"]["forbidden_roots"]
-    cfg["data"]["datasets"] = [{"kind": "local_img", "root": str(clips)}]
-    with pytest.raises(ValueError, match="forbidden"):
-        Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
-
-
-def test_the_clips_stay_forbidden_when_a_preset_lists_none(tmp_path, monkeypatch):
-    """``forbidden_roots: []`` (or a preset's own list) used to replace the clips default."""
-    monkeypatch.setenv("TSIAMTPN_SHARED", str(tmp_path / "shared"))
-    clips = tmp_path / "shared" / "clips"
-    fixtures.write_local_images(clips, names=("seqA", "seqB"), n=30)
-    cfg = _config(tmp_path)
-    cfg["data"]["forbidden_roots"] = []
+    if listed is None:
+        del cfg["data"]["forbidden_roots"]
+    else:
+        cfg["data"]["forbidden_roots"] = listed
     cfg["data"]["datasets"] = [{"kind": "local_img", "root": str(clips)}]
     with pytest.raises(ValueError, match="forbidden"):
         Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
