@@ -227,7 +227,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         log_path = log_path / "frames.jsonl"
     try:
         paths = render_report(log_path, args.out)
-    except (OSError, ValueError) as exc:
+    except ValueError as exc:  # an empty or unreadable log (file errors: main's OSError line)
         print(f"error: {exc}", file=sys.stderr)
         return 1
     for path in paths:

@@ -791,8 +791,8 @@ class Daemon:
             return ZERO
         if sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
             # stopped, except a climb back above the floor (the controller's only motion there)
-            climb = sp.vz_m_s if isinstance(sp.vz_m_s, int | float) and math.isfinite(sp.vz_m_s) else 0.0
-            return (0.0, 0.0, max(min(float(climb), 0.0), -self.cfg.max_vertical_m_s), 0.0)
+            climb = min(sp.vz_m_s, 0.0) if isinstance(sp.vz_m_s, int | float) else sp.vz_m_s
+            sp = replace(sp, vx_m_s=0.0, vy_m_s=0.0, vz_m_s=climb, yaw_rate_rad_s=0.0)
         values, note = guard_setpoint(sp, self.cfg)
         if note:
             log.warning("%s: %s", note, sp)

@@ -318,8 +318,8 @@ class FollowController:
             self._reject(obs, "frame older than the filter state", malformed=True)
             return
         closing = self._closing_speed(t_exp, bearing.azimuth_rad)
-        gap_s = t_exp - self._filter.t_s if self._filter.t_s is not None else 0.0
-        if self._filter.initialized and gap_s > self.cfg.supervisor.coast_time_s:
+        gap_s = t_exp - self._filter.t_s if self._filter.t_s is not None else 0.0  # None: not started
+        if gap_s > self.cfg.supervisor.coast_time_s:
             # the rates it carries are a guess by now: fed forward, a target standing still after
             # the gap was turned after at the old rate for many frames
             self._filter.start(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf)

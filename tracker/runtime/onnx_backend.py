@@ -27,6 +27,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
+from tracker.files import durable_replace
 from tracker.runtime.backend import (
     InferenceBackend,
     final_classifier,
@@ -61,15 +62,18 @@ def model_key(model: Any) -> str:
     return h.hexdigest()[:16]
 
 
-def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path, Path]:
+def export_graphs(
+    model: Any, cache_dir: str | Path | None = None, key: str | None = None
+) -> tuple[Path, Path]:
     """Template graph and speed-rewritten per-frame graph for ``model`` (fp32), exported once.
 
     Also leaves ``frame.base.onnx`` (deconvolutions rewritten, attention not yet fused) beside
     them: int8 quantisation starts from it, since the quantiser cannot type the fused node.
+    ``key``: the model's :func:`model_key` when the caller has it already (it hashes every weight).
     """
     from tracker.model.export import export_onnx
 
-    out = Path(cache_dir or DEFAULT_CACHE) / model_key(model)
+    out = Path(cache_dir or DEFAULT_CACHE) / (key or model_key(model))
     tpath, base, fast = out / "template.onnx", out / "frame.base.onnx", out / "frame.fast.onnx"
     if tpath.is_file() and base.is_file() and fast.is_file():
         # in use: pruning goes by this time and must not evict a model loaded every start (a
@@ -92,26 +96,13 @@ def export_graphs(model: Any, cache_dir: str | Path | None = None) -> tuple[Path
         onnx.save(graph, str(tmp / base.name))
         fuse_attention(graph)
         onnx.save(graph, str(tmp / fast.name))
-        _durable_replace(raw_t, tpath)
-        _durable_replace(tmp / base.name, base)
-        _durable_replace(tmp / fast.name, fast)
+        durable_replace(raw_t, tpath)
+        durable_replace(tmp / base.name, base)
+        durable_replace(tmp / fast.name, fast)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     _prune_cache(out.parent)
     return tpath, fast
-
-
-def _durable_replace(src: Path, dst: Path) -> None:
-    """``os.replace``, with the data on disk first: a power cut right after an export must not leave
-    an empty graph under the final name (a rename can reach the disk before the data)."""
-    with open(src, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(src, dst)
-    dir_fd = os.open(dst.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def _prune_cache(root: Path, keep: int = 4) -> None:
@@ -156,16 +147,16 @@ def quantized_frame_graph(fast_path: Path) -> Path:
         graph = onnx.load(str(tmp))
         fuse_attention(graph)
         onnx.save(graph, str(tmp))
-        _durable_replace(tmp, qpath)
+        durable_replace(tmp, qpath)
     finally:
         logging.disable(previous)
         shutil.rmtree(work, ignore_errors=True)
     return qpath
 
 
-def _graphs(model: Any, precision: str, cache: Path) -> tuple[Path, Path]:
+def _graphs(model: Any, precision: str, cache: Path, key: str) -> tuple[Path, Path]:
     """Template graph and the per-frame graph of ``precision`` in ``cache``, exported when missing."""
-    tpath, fpath = export_graphs(model, cache)
+    tpath, fpath = export_graphs(model, cache, key)
     return tpath, quantized_frame_graph(fpath) if precision == "int8" else fpath
 
 
@@ -202,11 +193,12 @@ class OnnxBackend(InferenceBackend):
         self.num_templates = cfg.fusion.num_templates
         self.threads = threads
         cache = Path(cache_dir or DEFAULT_CACHE)
-        key_dir = cache / model_key(model)
+        key = model_key(model)  # hashes every weight: once
+        key_dir = cache / key
         was_cached = key_dir.is_dir()
 
         def load(folder: Path) -> Path:
-            tpath, fpath = _graphs(model, precision, folder)
+            tpath, fpath = _graphs(model, precision, folder, key)
             self._template = make_session(tpath, threads, spinning)
             self._frame = make_session(fpath, threads, spinning)
             return fpath

@@ -7,6 +7,7 @@ carrying sampler state.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -81,28 +82,23 @@ def without_shared_frames(dataset: ListDataset, root: Path, forbidden: Sequence[
         return dataset
     kept = []
     for seq in dataset.sequences:
-        drop = shared.get(seq.name, set())
+        drop = shared.get(seq.name)
+        if not drop:
+            kept.append(seq)
+            continue
         n = len(seq)
         first = next((i for i in range(n) if i not in drop), n)
         last = next((i for i in range(n - 1, -1, -1) if i not in drop), -1)
-        if not drop:
-            kept.append(seq)
-        elif first > last or drop & set(range(first, last + 1)):
+        if first > last or drop & set(range(first, last + 1)):
             log.warning("%s: left out, it shares frames with an evaluation set inside its range", seq.name)
-        else:
-            log.info("%s: %d frame(s) shared with an evaluation set left out", seq.name, len(drop))
-            cut = slice(first, last + 1)
-            kept.append(
-                TrainSequence(
-                    seq.name,
-                    list(seq.frames[cut]),
-                    seq.boxes_px[cut],
-                    seq.visible[cut],
-                    seq.is_image,
-                    seq.others_px,
-                    seq.group,
-                )
+            continue
+        log.info("%s: %d frame(s) shared with an evaluation set left out", seq.name, len(drop))
+        cut = slice(first, last + 1)
+        kept.append(
+            dataclasses.replace(
+                seq, frames=list(seq.frames[cut]), boxes_px=seq.boxes_px[cut], visible=seq.visible[cut]
             )
+        )
     return ListDataset(dataset.name, kept)
 
 

@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 from tqdm import tqdm
 
+from tracker.files import durable_replace
+
 log = logging.getLogger(__name__)
 
 DONE_MARKER = ".complete"
@@ -81,7 +83,7 @@ def decode_video(video: Path, cache_dir: Path) -> int:
     os.sync()
     tmp = cache_dir / f"{DONE_MARKER}.tmp"
     tmp.write_text(f"{n} {_video_stamp(video)}\n")
-    os.replace(tmp, cache_dir / DONE_MARKER)
+    durable_replace(tmp, cache_dir / DONE_MARKER)
     return n
 
 

@@ -389,11 +389,10 @@ def read_local_videos(
             continue
         boxes = read_boxes(video.parent / "groundtruth.txt")
         cache_dir = cache_root / name
-        count = cached_frame_count(cache_dir, video)
+        # decode_video checks the cache first, and decodes only what is missing, broken or stale
+        count = decode_video(video, cache_dir) if decode_missing else cached_frame_count(cache_dir, video)
         if count is None:
-            if not decode_missing:
-                raise FileNotFoundError(f"no frame cache for {name} in {cache_root}")
-            count = decode_video(video, cache_dir)
+            raise FileNotFoundError(f"no frame cache for {name} in {cache_root}")
         if count != len(boxes):
             raise ValueError(f"{name}: {count} decoded frames but {len(boxes)} ground-truth lines")
         frames = PatternFrames(str(cache_dir / "{:06d}.jpg"), count, first=1)

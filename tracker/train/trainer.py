@@ -27,6 +27,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from tracker.files import durable_replace
 from tracker.model import ModelConfig, TSiamTPN, build_model, model_config_from_dict
 from tracker.model.decode import foreground_score, ltrb_to_xyxy
 from tracker.train.config import InitConfig, PhaseConfig, TrainConfig, config_to_dict, resolve_path
@@ -463,16 +464,8 @@ class Trainer:
         if not self.is_main:
             return None
         tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as fh:
-            torch.save(self._state(), fh)
-            fh.flush()
-            os.fsync(fh.fileno())  # on disk before the rename: a power cut leaves the old one whole
-        os.replace(tmp, path)  # atomic: a crash mid-write never leaves a broken checkpoint
-        dir_fd = os.open(self.out_dir, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        torch.save(self._state(), tmp)
+        durable_replace(tmp, path)  # a crash or a power cut mid-write never leaves a broken checkpoint
         log.info(
             "checkpoint %s (epoch %d, step %d, %d samples)",
             path,
