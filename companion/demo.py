@@ -149,7 +149,13 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
 def run_sim(cfg: Config, install_signals: Callable[[Callable[[str], None]], None]) -> int:
     """``companion run`` with ``camera.source: sim`` / ``mavlink.url: sim``: the daemon with this
     config against the simulator, until ``daemon.duration_s`` or a signal."""
-    scene = demo_scene("walker", cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
+    scene = demo_scene(
+        "walker",
+        cfg.camera.width_px or 1280,
+        cfg.camera.height_px or 720,
+        hfov_deg=cfg.camera.hfov_deg,  # the simulated camera is the configured one
+        mount_pitch_deg=cfg.camera.mount_pitch_deg,
+    )
     sim = SimOptions(
         tracker=cfg.tracker.kind,
         stepped=False,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import queue
 import socket
 import threading
@@ -149,6 +150,19 @@ def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = 
     )
 
 
+def _warn_replaced_camera(base: Config, scene: Scene) -> None:
+    """Say so when the scene's camera replaces the configured one (the daemon must see the camera
+    it is shown; a user who set ``camera.hfov_deg`` expects to be told it has no effect here)."""
+    for name, configured, simulated in (
+        ("hfov_deg", base.camera.hfov_deg, scene.hfov_deg),
+        ("mount_pitch_deg", base.camera.mount_pitch_deg, scene.mount_pitch_deg),
+    ):
+        if not math.isclose(configured, simulated, abs_tol=1e-6):
+            log.warning(
+                "simulator: camera.%s %g replaced by the simulated camera's %g", name, configured, simulated
+            )
+
+
 class SimSession:
     """Fake autopilot + scene + daemon; use as a context manager."""
 
@@ -162,6 +176,8 @@ class SimSession:
     ) -> None:
         self.scene = scene
         self.opts = opts
+        if base is not None:
+            _warn_replaced_camera(base, scene)
         # the tracker is built before the simulated clock starts: loading a network takes seconds
         self.tracker = tracker or make_tracker(sim_config(opts, scene, 0, base))
         self.clock: Any = SteppedClock() if opts.stepped else RealTimeClock(opts.speed)

@@ -50,9 +50,12 @@ def demo_scene(
     width_px: int = 1280,
     height_px: int = 720,
     hidden: tuple[tuple[float, float], ...] = (),
+    hfov_deg: float = 80.0,
+    mount_pitch_deg: float = -35.0,
 ) -> WorldScene:
     """About a minute of a person walking (or a car driving) a loop with turns and a stop, 12 m ahead
-    of the drone at the start, with trees near the path."""
+    of the drone at the start, with trees near the path, seen by a camera of ``hfov_deg`` pitched
+    ``mount_pitch_deg``."""
     if kind == "car":
         path = TargetPath(
             (12.0, 0.0),
@@ -88,7 +91,7 @@ def demo_scene(
         body = person()
     props = (Prop(tree(), 30.0, -9.0), Prop(tree(), 45.0, 10.0), Prop(tree(), 20.0, 14.0))
     world = World(Actor(body, path, hidden=hidden), props=props)
-    rig = CameraRig(Intrinsics.from_hfov(width_px, height_px, 80.0), mount_pitch_deg=-35.0)
+    rig = CameraRig(Intrinsics.from_hfov(width_px, height_px, hfov_deg), mount_pitch_deg=mount_pitch_deg)
     return WorldScene(world, rig)
 
 

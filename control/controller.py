@@ -320,6 +320,10 @@ class FollowController:
         closing = self._closing_speed(t_exp, bearing.azimuth_rad)
         gap_s = t_exp - self._filter.t_s if self._filter.t_s is not None else 0.0  # None: not started
         if gap_s > self.cfg.supervisor.coast_time_s:
+            if conf < self.cfg.supervisor.reacquire_confidence:
+                # a fresh filter on a weak box would gate out the real target's next bearings
+                self._supervisor.on_frame(obs.t_capture_s, False, conf, "low confidence after a gap")
+                return
             # the rates it carries are a guess by now: fed forward, a target standing still after
             # the gap was turned after at the old rate for many frames
             self._filter.start(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf)

@@ -254,3 +254,46 @@ def test_a_start_that_fails_after_making_its_run_folder_releases_it(
     later = new_run_dir(tmp_path / "logs", keep=1)
     assert not failed.exists()  # no longer held: pruned like any finished run
     release_run_dir(later)
+
+
+def test_the_simulator_films_with_the_configured_camera(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """``companion run`` against the simulator renders with ``camera.hfov_deg`` and
+    ``mount_pitch_deg`` (it used a fixed 80°, −35° camera and told the daemon so, silently)."""
+    import companion.demo as demo
+    from companion.config import load_config
+
+    seen: list[Any] = []
+
+    class StopError(Exception):
+        pass
+
+    def capture(scene: Any, *_args: Any, **_kwargs: Any) -> Any:
+        seen.append(scene)
+        raise StopError
+
+    monkeypatch.setattr(demo, "SimSession", capture)
+    cfg = load_config(
+        None,
+        [
+            f"output.dir={tmp_path}",
+            *("camera.source=sim", "mavlink.url=sim", "camera.hfov_deg=62", "camera.mount_pitch_deg=-50"),
+        ],
+    )
+    with pytest.raises(StopError):
+        demo.run_sim(cfg, install_signals=lambda _stop: None)
+    assert (seen[0].hfov_deg, seen[0].mount_pitch_deg) == pytest.approx((62.0, -50.0))
+
+
+def test_a_simulated_camera_that_replaces_the_configured_one_is_logged(
+    caplog: pytest.LogCaptureFixture, tmp_path: Path
+) -> None:
+    from companion.config import load_config
+
+    cfg = load_config(None, ["camera.hfov_deg=62"])
+    scene = BoxScene(path=lambda t: (12.0, 0.0))  # a 90° camera
+    with caplog.at_level(logging.WARNING, logger="companion.sim"):
+        SimSession(scene, SimOptions(out_dir=tmp_path), base=cfg, tracker=OracleTracker())
+    assert "camera.hfov_deg 62 replaced by the simulated camera's 90" in caplog.text
+    assert "mount_pitch_deg" not in caplog.text

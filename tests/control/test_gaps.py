@@ -87,3 +87,19 @@ def test_after_a_short_stall_the_command_resumes_near_what_the_vehicle_still_doe
     after = math.hypot(*_horizontal(ctl, scene, round(t + DT, 9)))
     accel = CFG.follow.max_horizontal_accel_m_s2
     assert before - accel * 0.15 - accel * DT - 1e-9 <= after <= before - accel * 0.15 + accel * DT + 1e-9
+
+
+def test_a_weak_box_after_a_gap_does_not_restart_the_filter() -> None:
+    """After a gap the filter restarts only on a box at ``reacquire_confidence``, as the
+    rejection restart does: a fresh filter on a weak box (0.1 ≤ conf < 0.3, likely a look-alike)
+    would gate out the real target's next bearings."""
+    scene = Scene(CFG, distance_m=20.0)
+    ctl = FollowController(CFG)
+    ctl.operator_confirm()
+    t = _follow(ctl, scene, 0.0, 2.0)
+    t = round(t + 5.0, 9)
+    weak = 0.5 * (CFG.supervisor.min_confidence + CFG.supervisor.reacquire_confidence)
+    out = ctl.update(scene.observation(t, confidence=weak), scene.vehicle(t), t)
+    assert "filter restarted" not in out.reason
+    t = round(t + DT, 9)
+    assert "filter restarted after" in ctl.update(scene.observation(t), scene.vehicle(t), t).reason

@@ -609,6 +609,39 @@ def test_init_from_shipped_safetensors(tmp_path):
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-2) for k in a)
 
 
+def _clean_of(tmp_path: Path, forbidden: Path, **over) -> dict:
+    """A run on another data root that declares ``forbidden`` (the first runs' data) off limits."""
+    other = tmp_path / "data2"
+    if not other.exists():
+        fixtures.write_local_images(other, names=("seqA", "seqB", "seqC"), n=30)
+    cfg = _config(tmp_path, **over)
+    cfg["data"] = {**cfg["data"], "forbidden_roots": [str(forbidden)]}
+    cfg["data"]["datasets"] = [{**cfg["data"]["datasets"][0], "root": str(other)}]
+    cfg["val"] = {**cfg["val"], "datasets": [{**cfg["val"]["datasets"][0], "root": str(other)}]}
+    return cfg
+
+
+def test_starting_weights_that_saw_a_forbidden_folder_are_refused_down_the_chain(tmp_path):
+    """A checkpoint records what it and the runs it started from trained on; a run refuses
+    starting weights that saw one of its forbidden folders, even through a clean run in between
+    and an export to safetensors (before, only the run's own dataset roots were checked)."""
+    from tracker.train.export import export
+
+    first = _trainer(tmp_path, out="first")  # trains on tmp_path/data
+    first.save_checkpoint()
+    middle = _trainer(tmp_path, out="middle", init={"checkpoint": str(tmp_path / "first" / CHECKPOINT)})
+    middle.save_checkpoint()  # its own data is the same root: nothing forbidden for it
+    weights, _ = export(tmp_path / "middle" / CHECKPOINT, "middle", out_dir=tmp_path / "exp")
+    for source in (tmp_path / "first" / CHECKPOINT, tmp_path / "middle" / CHECKPOINT, weights):
+        cfg = _clean_of(tmp_path, tmp_path / "data", init={"checkpoint": str(source)})
+        with pytest.raises(ValueError, match="was trained on .*data"):
+            Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "refused")
+    clean = _clean_of(tmp_path, tmp_path / "elsewhere", init={"checkpoint": str(weights)})
+    later = Trainer(train_config_from_dict(clean), out_dir=tmp_path / "later")
+    roots = {str((tmp_path / name).resolve()) for name in ("data", "data2")}
+    assert later.data_roots == sorted(roots)
+
+
 def test_augment_probabilities_are_validated(tmp_path):
     with pytest.raises(TrainConfigError, match="augment"):
         train_config_from_dict(_config(tmp_path, augment={"channel_shuffle_prob": 1.5}))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ from tracker.model import build_model, model_config_from_dict
 from tracker.model.weights import WEIGHTS_DIR, save_weights
 from tracker.train.config import PhaseConfig, active_phase
 from tracker.train.hardware import describe_hardware
+from tracker.train.lineage import LINEAGE_KEY, roots_of_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +183,11 @@ def export(
         model,  # type: ignore[arg-type]
         path,
         dtype=torch.float16,
-        extra={"samples_seen": str(state["samples_seen"]), "checkpoint": str(ckpt)},
+        extra={
+            "samples_seen": str(state["samples_seen"]),
+            "checkpoint": str(ckpt),
+            LINEAGE_KEY: json.dumps(roots_of_checkpoint(state) or []),
+        },
     )
     n_params = sum(p.numel() for p in model.parameters())
     card = model_card(name, sha, path.stat().st_size, ckpt, state, n_params, eval_table, notes)

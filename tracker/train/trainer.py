@@ -42,6 +42,13 @@ from tracker.train.data import (
 )
 from tracker.train.hardware import describe_hardware
 from tracker.train.labels import GridLabels, build_labels
+from tracker.train.lineage import (
+    LINEAGE_KEY,
+    check_lineage,
+    dataset_roots,
+    roots_of_checkpoint,
+    roots_of_weights,
+)
 from tracker.train.losses import LossTerms, LossWeights, tracking_loss
 
 log = logging.getLogger(__name__)
@@ -202,6 +209,8 @@ class Trainer:
         self.train_seconds = 0.0
         self.wall_seconds = 0.0
         self.best_val_iou = -math.inf
+        # what these weights were trained on: this run's data and that of the runs it started from
+        self.data_roots = dataset_roots(cfg.data.datasets)
         self._phase: PhaseConfig | None = None
         self._forward: nn.Module | None = None
         self._stop_signal: int | None = None
@@ -447,6 +456,7 @@ class Trainer:
             "train_seconds": self.train_seconds,
             "wall_seconds": self.wall_seconds,
             "best_val_iou": self.best_val_iou,
+            LINEAGE_KEY: self.data_roots,
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "config": config_to_dict(self.cfg),
@@ -482,10 +492,17 @@ class Trainer:
             if path.suffix == ".safetensors":  # shipped weights (fp16): through the model loader
                 from tracker.model.weights import load_model
 
+                parent_roots = roots_of_weights(path)
                 saved = {k: v.float() for k, v in load_model(path)[0].state_dict().items()}
             else:
-                saved = torch.load(path, map_location=self.device, weights_only=False)
-                saved = saved.get("model", saved)
+                state = torch.load(path, map_location=self.device, weights_only=False)
+                parent_roots = roots_of_checkpoint(state) if "model" in state else None
+                saved = state.get("model", state)
+            if parent_roots is None:
+                log.warning("%s records no training data: its lineage cannot be checked", path)
+            else:
+                check_lineage(path, parent_roots, self.cfg.data.forbidden_roots)
+                self.data_roots = sorted({*self.data_roots, *parent_roots})
             if init.partial:
                 own = self.model.state_dict()
                 saved = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
@@ -530,6 +547,7 @@ class Trainer:
         self.train_seconds = float(state["train_seconds"])
         self.wall_seconds = float(state.get("wall_seconds", state["train_seconds"]))
         self.best_val_iou = float(state["best_val_iou"])
+        self.data_roots = sorted({*self.data_roots, *(roots_of_checkpoint(state) or [])})
         torch.set_rng_state(state["torch_rng"].cpu())
         if state["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
