@@ -136,10 +136,12 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return client
 
 
-def _print_ack(result: int) -> int:
+def _print_ack(result: int, reason: str = "") -> int:
+    """The ACK's name, and for a refusal the reason the daemon gave (e.g. "DENIED: vehicle disarmed")."""
     from companion.client import RESULT_NAMES
 
-    print(RESULT_NAMES.get(result, str(result)))
+    name = RESULT_NAMES.get(result, str(result))
+    print(f"{name}: {reason}" if result != 0 and reason else name)
     return 0 if result == 0 else 1
 
 
@@ -150,7 +152,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         if not args.norm:
             width, height = client.camera_resolution()
             x, y, w, h = x / width, y / height, w / width, h / height
-        return _print_ack(client.track_rectangle(x, y, x + w, y + h))
+        return _print_ack(client.track_rectangle(x, y, x + w, y + h), client.last_reason)
     finally:
         client.close()
 
@@ -163,7 +165,7 @@ def cmd_point(args: argparse.Namespace) -> int:
         if not args.norm:
             width, height = client.camera_resolution()
             x, y, radius = x / width, y / height, radius / width
-        return _print_ack(client.track_point(x, y, radius))
+        return _print_ack(client.track_point(x, y, radius), client.last_reason)
     finally:
         client.close()
 
@@ -171,7 +173,7 @@ def cmd_point(args: argparse.Namespace) -> int:
 def cmd_stop(args: argparse.Namespace) -> int:
     client = _client(args)
     try:
-        return _print_ack(client.stop())
+        return _print_ack(client.stop(), client.last_reason)
     finally:
         client.close()
 

@@ -88,6 +88,7 @@ class OperatorClient:
         self.camera_system = 1
         self.camera_component = 100
         self.resolution: tuple[int, int] | None = None
+        self.last_reason = ""  # the STATUSTEXT the camera sent after its last track/stop ACK
         self._ignored: set[tuple[int, int, str]] = set()  # (sysid, compid, type) of replies dropped
 
     def close(self) -> None:
@@ -145,6 +146,13 @@ class OperatorClient:
 
     def command(self, command: int, *params: float, collect: tuple[str, ...] = ()) -> tuple[int, list[Any]]:
         """COMMAND_LONG with retransmission; returns the ACK result and messages of ``collect`` types."""
+        result, before, after = self._command(command, *params, collect=collect)
+        return result, before + after
+
+    def _command(
+        self, command: int, *params: float, collect: tuple[str, ...] = ()
+    ) -> tuple[int, list[Any], list[Any]]:
+        """:meth:`command`, with the ``collect`` messages received before and after the ACK apart."""
         p = [*params, *([0.0] * (7 - len(params)))]
         collected: list[Any] = []
         for confirmation in range(3):
@@ -158,11 +166,12 @@ class OperatorClient:
                     break
                 if msg.get_type() == "COMMAND_ACK":
                     if msg.command == command:
-                        # give messages that follow the ACK (status values) a moment to arrive
+                        # give messages that follow the ACK (status values, a reason) a moment to arrive
                         end = time.monotonic() + 0.3
+                        after: list[Any] = []
                         while collect and (m := self._recv(list(collect), end)) is not None:
-                            collected.append(m)
-                        return int(msg.result), collected
+                            after.append(m)
+                        return int(msg.result), collected, after
                 else:
                     collected.append(msg)
         ignored = ", ".join(sorted({f"{sys_id}/{comp_id}" for sys_id, comp_id, _ in self._ignored}))
@@ -188,14 +197,21 @@ class OperatorClient:
             self.resolution = (int(info.resolution_h), int(info.resolution_v))
         return self.resolution
 
+    def _operator_command(self, command: int, *params: float) -> int:
+        """A track/stop command's ACK result; the reason the camera sent with it (its first
+        STATUSTEXT after the ACK, e.g. "vehicle disarmed") in :attr:`last_reason`."""
+        result, _, after = self._command(command, *params, collect=("STATUSTEXT",))
+        self.last_reason = next((_text(m.text) for m in after), "")
+        return result
+
     def track_rectangle(self, x0: float, y0: float, x1: float, y1: float) -> int:
-        return self.command(MAV_CMD_CAMERA_TRACK_RECTANGLE, x0, y0, x1, y1, 0.0)[0]
+        return self._operator_command(MAV_CMD_CAMERA_TRACK_RECTANGLE, x0, y0, x1, y1, 0.0)
 
     def track_point(self, x: float, y: float, radius: float = 0.0) -> int:
-        return self.command(MAV_CMD_CAMERA_TRACK_POINT, x, y, radius, 0.0)[0]
+        return self._operator_command(MAV_CMD_CAMERA_TRACK_POINT, x, y, radius, 0.0)
 
     def stop(self) -> int:
-        return self.command(MAV_CMD_CAMERA_STOP_TRACKING, 0.0)[0]
+        return self._operator_command(MAV_CMD_CAMERA_STOP_TRACKING, 0.0)
 
     def status(self) -> tuple[int, StatusReport]:
         result, msgs = self.command(
@@ -215,7 +231,7 @@ class OperatorClient:
                 name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
                 report.values[name.rstrip("\0")] = float(m.value)
             elif kind == "STATUSTEXT" and not report.text:
-                report.text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+                report.text = _text(m.text)
         return result, report
 
     def snapshot(self) -> tuple[int, str]:
@@ -230,6 +246,11 @@ class OperatorClient:
             "" if cap is None else (cap.file_url if isinstance(cap.file_url, str) else cap.file_url.decode())
         )
         return result, url.rstrip("\0")
+
+
+def _text(value: str | bytes) -> str:
+    """A STATUSTEXT's text (pymavlink gives str or bytes), without its padding."""
+    return (value if isinstance(value, str) else value.decode(errors="replace")).rstrip("\0")
 
 
 def copy_snapshot(url: str, out: str | Path) -> None:

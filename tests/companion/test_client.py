@@ -96,6 +96,21 @@ def test_acks_for_another_requester_are_ignored_unset_targets_accepted() -> None
         assert c.command(2010, 1.0)[0] == ACCEPTED
 
 
+def test_a_refusal_is_printed_with_the_reason_the_daemon_sent(capsys: pytest.CaptureFixture[str]) -> None:
+    """The daemon follows a refusal's ACK with a STATUSTEXT saying why; ``companion track`` prints
+    it (before: a bare DENIED, and the operator had to guess). A STATUSTEXT before the ACK (a
+    status stream) is not taken for the reason."""
+
+    def respond(cmd: Any, cam: mavlink.MAVLink, rogue: mavlink.MAVLink) -> None:
+        cam.statustext_send(mavlink.MAV_SEVERITY_INFO, b"idle -")  # the periodic status line
+        ack(cam, cmd, DENIED)
+        cam.statustext_send(mavlink.MAV_SEVERITY_INFO, b"vehicle disarmed: arm and fly first")
+
+    with camera(respond) as url:
+        code = main(["track", "--url", url, "--box", "0.2,0.2,0.1,0.1", "--norm", "--timeout", "2"])
+    assert (code, capsys.readouterr().out.strip()) == (1, "DENIED: vehicle disarmed: arm and fly first")
+
+
 def test_no_ack_from_the_camera_is_an_error_naming_who_answered() -> None:
     def respond(cmd: Any, cam: mavlink.MAVLink, rogue: mavlink.MAVLink) -> None:
         ack(rogue, cmd, ACCEPTED)

@@ -51,7 +51,7 @@ def test_eval_writes_results_json_and_plots(tmp_path: Path, capsys: pytest.Captu
     assert doc["sequences"]["slow"]["frames_counted"] == 7  # the NaN frame is left out
     assert set(doc["results"]["mil"]["attributes"]) == {"FM"}
     lines = (out / "slow.txt").read_text().splitlines()
-    assert len(lines) == 8 and lines[0] == "20.00,30.00,24.00,24.00"
+    assert len(lines) == 8 and lines[0] == "20.0000,30.0000,24.0000,24.0000"
     for png in ("success_plot.png", "precision_plot.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     printed = capsys.readouterr().out

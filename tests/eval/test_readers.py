@@ -59,6 +59,8 @@ def test_clips_layout_with_nan_rows_and_index_attributes(tmp_path: Path) -> None
     assert [s.name for s in load_sequences(tmp_path, names=["b"])] == ["b"]
     with pytest.raises(ValueError, match="not in"):
         load_sequences(tmp_path, names=["zzz"])
+    with pytest.raises(ValueError, match="named more than once: b"):
+        load_sequences(tmp_path, names=["b", "a", "b"])
 
 
 def test_video_layout(tmp_path: Path) -> None:

@@ -74,13 +74,13 @@ def test_evaluate_scores_and_writes_raw_results(tmp_path: Path) -> None:
     # off: only the init frame matches
     assert runs["off"].scores[0].precision_20 == pytest.approx(1 / 4)
     lines = (out / "off" / "s.txt").read_text().splitlines()
-    assert lines[0] == "1.00,2.00,8.00,6.00" and len(lines) == 4
+    assert lines[0] == "1.0000,2.0000,8.0000,6.0000" and len(lines) == 4
     np.testing.assert_array_equal(read_boxes(out / "perfect" / "s.txt"), seq.gt)
 
 
 def test_write_results_format(tmp_path: Path) -> None:
-    write_results(tmp_path / "x" / "a.txt", np.array([[1.234, 2, 3, 4.5]]))
-    assert (tmp_path / "x" / "a.txt").read_text() == "1.23,2.00,3.00,4.50\n"
+    write_results(tmp_path / "x" / "a.txt", np.array([[1.23456, 2, 3, 4.5]]))
+    assert (tmp_path / "x" / "a.txt").read_text() == "1.2346,2.0000,3.0000,4.5000\n"
 
 
 class FailingCV:

@@ -108,7 +108,7 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         "--absent-frames",
         default="exclude",
         choices=ABSENT_RULES,
-        help="frames where the target is absent: exclude them from every metric (default, GOT-10k's "
+        help="frames where the target is absent: exclude them from every metric (default, LaSOT's "
         "rule) or count them as pysot does for UAV123/OTB/DTB70 (a miss in success, a hit in precision)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -4,10 +4,15 @@ Boxes are ``(x, y, w, h)`` rows in pixels. Ground-truth rows that are not finite
 frames where the target is absent. The toolkits disagree on those frames, so the rule is a choice
 (``absent``, one of :data:`ABSENT_RULES`):
 
-- ``"exclude"`` (default): absent frames are left out of every metric, as GOT-10k's toolkit does.
+- ``"exclude"`` (default): absent frames are left out of every metric, as LaSOT's toolkit does
+  (GOT-10k's also leaves out frame 1; here the first frame always counts).
 - ``"pysot"``: every frame counts, as in pysot's OPE benchmark (used for the UAV123, UAV123@10fps,
   UAV20L, DTB70 and OTB figures of most papers): an absent frame is a miss in the success curve
   (IoU -1) and a hit at every threshold of both precision curves (distance -1).
+
+Normalised precision (``norm_precision``) is the area under its curve over 0..0.5, as the LaSOT
+and TrackingNet papers define it and as the peers' reference figures were measured; pysot and
+pytracking print the curve's value at 0.2 instead, which is higher (4–9 points on our runs).
 
 On sequences without absent frames both rules give the same numbers. A sequence's curves are
 fractions of its counted frames; a dataset's curves are the mean of its sequences' curves (the

@@ -413,6 +413,9 @@ def load_sequences(root: Path, fmt: str = "auto", names: Iterable[str] | None = 
         unknown = [n for n in wanted if n not in by_name]
         if unknown:
             raise ValueError(f"sequences not in {root}: {', '.join(unknown)}")
+        repeated = sorted({n for n in wanted if wanted.count(n) > 1})
+        if repeated:  # it would weigh twice in the overall score while the report lists it once
+            raise ValueError(f"sequences named more than once: {', '.join(repeated)}")
         seqs = [by_name[n] for n in wanted]
     if not seqs:
         raise ValueError(f"no sequences found under {root} (format {fmt})")

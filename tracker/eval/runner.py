@@ -101,9 +101,10 @@ def run_sequence(
 
 
 def write_results(path: Path, boxes: np.ndarray) -> None:
-    """Write one ``x,y,w,h`` line per frame (the UAV123 / OTB raw-results format)."""
+    """Write one ``x,y,w,h`` line per frame (the UAV123 / OTB raw-results format), with enough
+    digits that scoring the file gives the report's figures (two decimals flipped IoU thresholds)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(f"{x:.2f},{y:.2f},{w:.2f},{h:.2f}\n" for x, y, w, h in boxes))
+    path.write_text("".join(f"{x:.4f},{y:.4f},{w:.4f},{h:.4f}\n" for x, y, w, h in boxes))
 
 
 @dataclass(frozen=True, eq=False)
