@@ -734,7 +734,9 @@ class Daemon:
         s = self._s
         if s.state == DaemonState.FOLLOWING:
             if not tel.in_follow_mode or not tel.armed:
-                self._stop_commanding_locked(DaemonState.PILOT, f"vehicle left the follow mode ({tel.mode})")
+                # no zeros to a disarmed vehicle (PX4 takes a stream as leave to arm in OFFBOARD)
+                why = f"vehicle left the follow mode ({tel.mode}{'' if tel.armed else ', disarmed'})"
+                self._stop_commanding_locked(DaemonState.PILOT, why, burst=tel.armed)
                 return None, False
             return self._current_setpoint_locked(now_s), False
         if s.state != DaemonState.ENGAGING:

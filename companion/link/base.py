@@ -9,6 +9,9 @@ from dataclasses import dataclass
 from typing import Protocol
 
 FOLLOW_MODES = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
+# SET_POSITION_TARGET_LOCAL_NED as both backends send it: MAV_FRAME_BODY_NED, velocity + yaw rate used
+FRAME_BODY_NED = 8
+MASK_VELOCITY_YAW_RATE = 1479
 HEIGHT_MAX_AGE_S = 1.0  # an older height is unknown, as an older velocity is (the daemon's rule)
 
 

@@ -1,12 +1,19 @@
-"""MAVSDK 4.x backend (``pip install mavsdk``): offboard velocity-body setpoints and telemetry callbacks.
+"""MAVSDK 4.x backend (``pip install mavsdk``): velocity-body setpoints and telemetry callbacks.
 
 MAVSDK speaks to the vehicle itself, so this backend carries no camera component on the vehicle link;
 the camera component still runs on ``mavlink.operator_url``. ``url`` is a MAVSDK connection URL
 (``udpin://127.0.0.1:14550``); pymavlink-style ``udpin:HOST:PORT`` is converted.
+
+Setpoints and mode requests go out as raw messages (MAVSDK's MavlinkDirect plugin), the same
+SET_POSITION_TARGET_LOCAL_NED and DO_SET_MODE as the pymavlink backend sends. Not through its
+Offboard plugin: that re-sends the last setpoint at 20 Hz on its own, so when the daemon stops
+commanding (operator STOP, give-up, a hung streamer) the autopilot's setpoint timeout and offboard
+failsafe never fire, and its ``start()`` refuses unless a setpoint was set first.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -15,12 +22,21 @@ from dataclasses import replace
 from typing import Any
 
 from companion.clock import Clock, MonotonicClock
-from companion.link.base import FOLLOW_MODES, AttitudeHistory, AttitudeSample, LinkError, Telemetry
+from companion.link.base import (
+    FOLLOW_MODES,
+    FRAME_BODY_NED,
+    MASK_VELOCITY_YAW_RATE,
+    AttitudeHistory,
+    AttitudeSample,
+    LinkError,
+    Telemetry,
+)
 
 log = logging.getLogger(__name__)
 
 AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 SYSTEM_POLL_S = 0.1
+MAV_CMD_DO_SET_MODE = 176
 
 
 def mavsdk_url(url: str) -> str:
@@ -57,10 +73,9 @@ class MavsdkLink:
         self._telemetry: Telemetry | None = None
         self._mavsdk: Any = None
         self._system: Any = None
-        self._offboard: Any = None
+        self._direct: Any = None  # MavlinkDirect: raw messages to the vehicle
+        self._message_cls: Any = None
         self._telemetry_plugin: Any = None
-        self._offboard_started = False
-        self._setpoint_cls: Any = None
         self.setpoints_sent = 0
         self.vehicle_type: Any = None  # mavsdk.Vehicle of the bound system
         self._mode_refusals = 0
@@ -68,7 +83,7 @@ class MavsdkLink:
     def start(self) -> None:
         try:
             from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk, Vehicle
-            from mavsdk.plugins.offboard import Offboard, VelocityBodyYawspeed
+            from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkMessage
             from mavsdk.plugins.telemetry import Telemetry as MavsdkTelemetry
         except ImportError as exc:
             raise LinkError(
@@ -93,8 +108,8 @@ class MavsdkLink:
         self._telemetry = Telemetry(
             heartbeat_t_s=now, autopilot=autopilot, mode="UNKNOWN", armed=False, multirotor=multirotor
         )
-        self._setpoint_cls = VelocityBodyYawspeed
-        self._offboard = Offboard(system)
+        self._message_cls = MavlinkMessage
+        self._direct = MavlinkDirect(system)
         tel = MavsdkTelemetry(system)
         self._telemetry_plugin = tel
         # MAVSDK hides HEARTBEAT, but calls these two back once per heartbeat: they stamp liveness.
@@ -130,7 +145,10 @@ class MavsdkLink:
                 if ours and chosen is None:
                     chosen = system
                     continue
-                if sysid not in warned and system.has_autopilot():
+                # our system id, its autopilot not yet identified (GENERIC until its heartbeat is
+                # read): not a stranger; asked again at the next poll
+                undecided = sysid == self.sysid and system.autopilot_type() not in supported
+                if sysid not in warned and system.has_autopilot() and not undecided:
                     warned.add(sysid)
                     log.warning(
                         "IGNORING vehicle %d (%s): not our vehicle %d/%d (ArduPilot or PX4). "
@@ -161,8 +179,6 @@ class MavsdkLink:
         # MAVSDK reports ArduPilot GUIDED as OFFBOARD: use the autopilot's own name for the follow mode
         mode = FOLLOW_MODES.get(autopilot, name) if name == "OFFBOARD" else name
         self._update(mode=mode, heartbeat_t_s=self.clock.now_s())
-        if name != "OFFBOARD":
-            self._offboard_started = False
 
     def _on_attitude(self, e: Any) -> None:
         now = self.clock.now_s()
@@ -192,40 +208,61 @@ class MavsdkLink:
         with self._lock:
             return self._telemetry
 
+    def _send(self, name: str, **fields: float) -> None:
+        """One raw MAVLink message to the vehicle's autopilot component (sent once: no re-sending)."""
+        target = {"target_system": self.sysid, "target_component": AUTOPILOT_COMPID}
+        msg = self._message_cls(
+            name, self.sysid, self.compid, self.sysid, AUTOPILOT_COMPID, json.dumps({**target, **fields})
+        )
+        try:
+            self._direct.send_message(msg)
+        except Exception as exc:  # MavlinkDirectError: the caller's error path, as a socket's
+            raise OSError(f"MAVSDK could not send {name}: {exc}") from exc
+
     def send_velocity_body(
         self, forward_m_s: float, right_m_s: float, down_m_s: float, yaw_rate_rad_s: float
     ) -> None:
         values = (forward_m_s, right_m_s, down_m_s, yaw_rate_rad_s)
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"non-finite setpoint {values}")
-        sp = self._setpoint_cls(forward_m_s, right_m_s, down_m_s, math.degrees(yaw_rate_rad_s))
-        self._offboard.set_velocity_body(sp)
+        self._send(
+            "SET_POSITION_TARGET_LOCAL_NED",
+            time_boot_ms=int(self.clock.now_s() * 1000) & 0xFFFFFFFF,
+            coordinate_frame=FRAME_BODY_NED,
+            type_mask=MASK_VELOCITY_YAW_RATE,
+            **dict.fromkeys(("x", "y", "z", "afx", "afy", "afz", "yaw"), 0.0),
+            vx=forward_m_s,
+            vy=right_m_s,
+            vz=down_m_s,
+            yaw_rate=yaw_rate_rad_s,
+        )
         self.setpoints_sent += 1
 
     def request_follow_mode(self) -> None:
-        if self._offboard_started:
-            return
         tel = self.telemetry()
         if tel is not None and not tel.multirotor:
-            # offboard.start() is DO_SET_MODE custom 4 on ArduPilot: ACRO on a plane, HOLD on a
-            # rover. in_follow_mode stays False, so the daemon sends no velocity setpoints either.
+            # custom mode 4 is ACRO on ArduPlane and HOLD on Rover. in_follow_mode stays False, so
+            # the daemon sends no velocity setpoints either.
             self._mode_refusals += 1
             log.log(
                 logging.ERROR if self._mode_refusals == 1 else logging.DEBUG,
-                "NOT starting offboard: the vehicle is %s, not a multicopter; no velocity "
+                "NOT requesting a follow mode: the vehicle is %s, not a multicopter; no velocity "
                 "setpoints will be flown",
                 getattr(self.vehicle_type, "name", self.vehicle_type),
             )
             return
-        # offboard.start() blocks until the vehicle answers: keep it off the streamer thread
-        threading.Thread(target=self._start_offboard, name="mavsdk-offboard", daemon=True).start()
-
-    def _start_offboard(self) -> None:
-        try:
-            self._offboard.start()
-            self._offboard_started = True
-        except Exception as exc:
-            log.warning("offboard start refused: %s", exc)
+        autopilot = tel.autopilot if tel is not None else self.forced_autopilot
+        # custom mode flag, then PX4 main mode OFFBOARD (6) or ArduCopter GUIDED (4); the daemon
+        # watches the mode and asks again (MAVSDK would have blocked on the ACK here)
+        mode = 6.0 if autopilot == "px4" else 4.0
+        self._send(
+            "COMMAND_LONG",
+            command=MAV_CMD_DO_SET_MODE,
+            confirmation=0,
+            param1=1.0,
+            param2=mode,
+            **dict.fromkeys(("param3", "param4", "param5", "param6", "param7"), 0.0),
+        )
 
     def close(self) -> None:
         if self._mavsdk is not None:

@@ -19,15 +19,20 @@ from pymavlink import mavutil
 
 import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
 from companion.clock import Clock, MonotonicClock
-from companion.link.base import AttitudeHistory, AttitudeSample, LinkError, Telemetry
+from companion.link.base import (
+    FRAME_BODY_NED,
+    MASK_VELOCITY_YAW_RATE,
+    AttitudeHistory,
+    AttitudeSample,
+    LinkError,
+    Telemetry,
+)
 from companion.security import SigningSetup
 from companion.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
 mavlink = mavutil.mavlink
 
-FRAME_BODY_NED = 8
-MASK_VELOCITY_YAW_RATE = 1479
 COMPANION_HEARTBEAT_S = 1.0
 # A requested stream silent this long (or 3 of its periods, if longer) since its last message and
 # since the last request is asked for again: the request may have been lost, or the vehicle

@@ -186,6 +186,22 @@ def test_disarm_while_engaging_drops_the_selection(personality: str, tmp_path: P
         assert mode_requests(ap) == []
 
 
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_disarm_while_following_sends_no_zeros(personality: str, tmp_path: Path) -> None:
+    """A vehicle disarmed while followed gets no stop burst, as when engaging: PX4 takes a
+    setpoint stream as leave to arm in OFFBOARD (before: ~0.5 s of zeros after the disarm)."""
+    with hovering_in(personality, HOLD_MODE[personality], tmp_path) as s:
+        ap = s.autopilot
+        assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
+        s.run_for(4.0)
+        assert s.daemon.state == DaemonState.FOLLOWING, state_log(s)
+        assert ap.disarm(force=True)
+        s.run_for(2.0)
+        assert s.daemon.state != DaemonState.FOLLOWING, state_log(s)
+        t_seen = next(t for t, why in s.daemon.state_changes if "left the follow mode" in why)
+        assert setpoints_received(ap, t_seen + 0.01) == []
+
+
 # -- 1 and 8. a bounded ENGAGING; request_mode off never asks for a mode ----------------------------
 @pytest.mark.parametrize("personality", PERSONALITIES)
 def test_engaging_without_mode_requests_expires_to_idle(

@@ -21,27 +21,40 @@ def test_url_conversion() -> None:
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
-def test_mavsdk_link_telemetry_offboard_and_setpoints(personality: str) -> None:
+def test_mavsdk_link_telemetry_offboard_and_setpoints(
+    personality: str, caplog: pytest.LogCaptureFixture
+) -> None:
     with FakeAutopilot(personality) as ap:
         link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
         link.start()
         try:
             tel = link.telemetry()
             assert tel is not None and tel.autopilot == ("px4" if personality == "px4" else "ardupilot")
+            # our own vehicle, seen before its autopilot type was known, is no stranger
+            assert "IGNORING vehicle 1 " not in caplog.text
             assert ap.arm() and ap.takeoff(10.0, teleport=True)
             assert ap.wait_until(
                 lambda: link.telemetry().armed and math.isfinite(link.telemetry().attitude_t_s)
             )
-            for _ in range(10):  # set a setpoint before offboard.start(), as MAVSDK requires
-                link.send_velocity_body(0.0, 0.0, 0.0, 0.0)
-                time.sleep(0.05)
+            if personality == "px4":  # PX4 enters OFFBOARD only on a live stream (the daemon's pre-stream)
+                for _ in range(10):
+                    link.send_velocity_body(0.0, 0.0, 0.0, 0.0)
+                    time.sleep(0.05)
+            # ArduCopter: GUIDED without any setpoint first (MAVSDK's Offboard plugin refused to ask)
             link.request_follow_mode()
             assert ap.wait_until(lambda: link.telemetry().in_follow_mode, timeout_s=8.0), ap.events[-5:]
             link.send_velocity_body(1.5, 0.0, 0.0, 0.2)
             sp = ap.wait_received("SET_POSITION_TARGET_LOCAL_NED", where=lambda m: m.fields["vx"] > 1.0)[-1]
             assert sp.fields["coordinate_frame"] == 8 and sp.fields["type_mask"] == 1479
             assert sp.fields["yaw_rate"] == pytest.approx(0.2, abs=1e-3)
-            assert sp.src_component == 191
+            assert (sp.src_system, sp.src_component) == (1, 191)
+            assert (sp.fields["target_system"], sp.fields["target_component"]) == (1, 1)
+            # each call sends one message: when the daemon stops commanding, the stream stops, and
+            # the autopilot's own timeout acts (MAVSDK's Offboard plugin re-sent the last for ever)
+            time.sleep(0.2)
+            sent = len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED"))
+            time.sleep(1.0)
+            assert len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED")) == sent
             with pytest.raises(ValueError):
                 link.send_velocity_body(math.inf, 0.0, 0.0, 0.0)
         finally:
@@ -68,3 +81,37 @@ def test_mavsdk_link_loss_shows_within_the_heartbeat_timeout(silence: str) -> No
     finally:
         link.close()
         ap.stop()
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_the_daemon_on_mavsdk_engages_and_its_stream_ends_with_a_stop(personality: str, tmp_path) -> None:
+    """The daemon over the MAVSDK backend, closed loop in real time: a selection gets the vehicle
+    into its follow mode (on ArduPilot the Offboard plugin refused to ask: no setpoint set before
+    ``start()``), and after an operator STOP the setpoints end with the stop burst, so the
+    autopilot's own timeout acts (the plugin re-sent the last setpoint at 20 Hz for ever)."""
+    from companion.daemon import DaemonState
+    from companion.operator import ACCEPTED, Action, ActionKind
+    from companion.sim import SimOptions, SimSession
+    from companion.sim_scene import BoxScene
+    from tracker.types import Box
+
+    opts = SimOptions(
+        personality=personality,
+        out_dir=tmp_path,
+        overrides=["mavlink.backend=mavsdk"],
+        stepped=False,
+        auto_select=False,
+    )
+    with SimSession(BoxScene(path=lambda t: (12.0, 1.0 * t)), opts) as s:
+        s.run_for(2.0)  # MAVSDK's armed state comes with the heartbeats
+        x, y, w, h = s.records[-1]["truth_box"]
+        assert s.select(Box(x, y, w, h), *s.scene.image_size) == ACCEPTED
+        assert s.autopilot.wait_until(lambda: s.daemon.state == DaemonState.FOLLOWING, timeout_s=8.0)
+        assert s.autopilot.mode == ("GUIDED" if personality == "arducopter" else "OFFBOARD")
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        t_stop = s.clock.now_s()
+        s.run_for(2.5)
+        late = [
+            m for m in s.autopilot.received_of("SET_POSITION_TARGET_LOCAL_NED") if m.time_s > t_stop + 1.0
+        ]
+        assert late == []
