@@ -224,7 +224,8 @@ class SigningClock:
     seen. Ours is the newest of the wall clock, every timestamp we sent and every timestamp we
     accepted: a companion without RTC/NTP whose clock lags the autopilot's by more than a minute
     would otherwise send "new streams from long ago" that the autopilot drops, for good.
-    Only the clock is shared: each connection keeps its own replay state (:class:`SharedSigning`).
+    Only the clock and the accepted commands (:class:`AcceptedCommands`) are shared: each
+    connection keeps its own per-stream replay state (:class:`SharedSigning`).
     """
 
     def __init__(self) -> None:
@@ -241,6 +242,39 @@ class SigningClock:
                 self.newest = int(timestamp)
 
 
+COMMAND_MSG_IDS = frozenset({75, 76})  # COMMAND_INT, COMMAND_LONG: what the camera component acts on
+RECENT_COMMANDS_KEPT = 4096
+
+
+class AcceptedCommands:
+    """Signed commands accepted on any connection of one :class:`SigningSetup`, by their signature
+    block (link id, timestamp, signature), so a command captured on one connection and played back
+    on another (which never saw its stream, so takes it for a new one) is refused.
+
+    Per-stream timestamps stay per connection (two signers with the same ids on two connections
+    must not lock each other out); a replay is the same bytes, which no other signer produces.
+    Kept while a replay could still pass as a new stream (:data:`NEW_STREAM_MAX_AGE` behind the
+    newest, with a margin), at most :data:`RECENT_COMMANDS_KEPT`.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._seen: dict[bytes, int] = {}  # signature block -> timestamp, oldest first
+
+    def first_time(self, block: bytes, timestamp: int, reference: int) -> bool:
+        """Record ``block``; False when it was accepted before (on any connection)."""
+        with self._lock:
+            if block in self._seen:
+                return False
+            horizon = reference - 2 * NEW_STREAM_MAX_AGE
+            while self._seen and (
+                len(self._seen) >= RECENT_COMMANDS_KEPT or next(iter(self._seen.values())) < horizon
+            ):
+                del self._seen[next(iter(self._seen))]
+            self._seen[block] = timestamp
+            return True
+
+
 class SharedSigning:
     """A drop-in for pymavlink's ``MAVLinkSigning`` whose ``timestamp`` is the shared clock's.
 
@@ -249,8 +283,16 @@ class SharedSigning:
     clock), so another connection's signer using the same ids or a clock far ahead changes nothing.
     """
 
-    def __init__(self, clock: SigningClock, key: bytes, link_id: int, allow_unsigned: Any) -> None:
+    def __init__(
+        self,
+        clock: SigningClock,
+        key: bytes,
+        link_id: int,
+        allow_unsigned: Any,
+        commands: AcceptedCommands | None = None,
+    ) -> None:
         self.clock = clock
+        self.commands = commands if commands is not None else AcceptedCommands()
         self.secret_key: bytes | None = key
         self.link_id = link_id
         self.sign_outgoing = True
@@ -298,6 +340,9 @@ def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component
         reference = max(s.newest_accepted, signing_timestamp_now())
         if last is None and timestamp + NEW_STREAM_MAX_AGE < reference:
             return False  # a "new" stream from long ago: a recorded session played back
+        msg_id = msgbuf[7] | msgbuf[8] << 8 | msgbuf[9] << 16
+        if msg_id in COMMAND_MSG_IDS and not s.commands.first_time(bytes(msgbuf[-13:]), timestamp, reference):
+            return False  # accepted on another connection already: played back here
         s.stream_timestamps[stream] = timestamp
         s.newest_accepted = max(s.newest_accepted, timestamp)
     s.clock.advance(timestamp)  # our outgoing timestamp follows the newest accepted anywhere
@@ -313,6 +358,7 @@ class SigningSetup:
     _next_link_id: int = field(default=1, repr=False)
     refused: int = field(default=0, repr=False)
     clock: SigningClock = field(default_factory=SigningClock, repr=False, compare=False)
+    commands: AcceptedCommands = field(default_factory=AcceptedCommands, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if len(self.key) != SIGNING_KEY_BYTES:
@@ -338,8 +384,9 @@ class SigningSetup:
 
     def apply_to_encoder(self, mav: Any) -> None:
         """A ``MAVLink`` encoder/parser (e.g. ``companion.link.pymavlink_link.Sender.mav``): sign its
-        output, verify its input; its timestamp is this setup's shared clock, its replay state its own."""
-        mav.signing = SharedSigning(self.clock, self.key, self._link_id(), self.allow_unsigned)
+        output, verify its input; its timestamp is this setup's shared clock, its per-stream replay
+        state its own, the commands it accepted known to every connection of this setup."""
+        mav.signing = SharedSigning(self.clock, self.key, self._link_id(), self.allow_unsigned, self.commands)
         mav.check_signature = types.MethodType(_check_signature, mav)
 
 

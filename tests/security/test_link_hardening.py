@@ -290,3 +290,21 @@ def test_same_ids_on_two_connections_with_different_clocks_are_both_accepted() -
     # the shared outgoing clock still follows the newest accepted on any connection
     assert signature_timestamp(bytes(hb.pack(link_parser))) >= ahead
     assert signature_timestamp(bytes(hb.pack(endpoint_parser))) >= ahead
+
+
+def test_a_command_accepted_on_one_connection_is_refused_when_played_back_on_another() -> None:
+    """The operator endpoint accepted a signed TRACK; the same bytes sent up the telemetry radio
+    reach the vehicle link, which never saw that stream and took it for a new one: the daemon
+    re-selected a target the operator had stopped. Now refused; the genuine next command passes."""
+    setup = SigningSetup(KEY)  # one process: the vehicle link and the operator endpoint
+    link_parser, endpoint_parser = mavlink.MAVLink(None), mavlink.MAVLink(None)
+    for p in (link_parser, endpoint_parser):
+        p.robust_parsing = True
+        setup.apply_to_encoder(p)
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    SigningSetup(KEY).apply_to_encoder(gcs)
+    track = bytes(mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.4, 0.4, 0.6, 0.6, 0, 0, 0).pack(gcs))
+    assert [m.get_type() for m in endpoint_parser.parse_buffer(track)] == ["COMMAND_LONG"]
+    assert [m.get_type() for m in link_parser.parse_buffer(track)] == ["BAD_DATA"]
+    stop = bytes(mavlink.MAVLink_command_long_message(1, 100, 2010, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs))
+    assert [m.get_type() for m in link_parser.parse_buffer(stop)] == ["COMMAND_LONG"]
