@@ -303,7 +303,8 @@ def test_a_command_accepted_on_one_connection_is_refused_when_played_back_on_ano
         setup.apply_to_encoder(p)
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     SigningSetup(KEY).apply_to_encoder(gcs)
-    track = bytes(mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.4, 0.4, 0.6, 0.6, 0, 0, 0).pack(gcs))
+    rectangle = mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.4, 0.4, 0.6, 0.6, 0, 0, 0)
+    track = bytes(rectangle.pack(gcs))
     assert [m.get_type() for m in endpoint_parser.parse_buffer(track)] == ["COMMAND_LONG"]
     assert [m.get_type() for m in link_parser.parse_buffer(track)] == ["BAD_DATA"]
     stop = bytes(mavlink.MAVLink_command_long_message(1, 100, 2010, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs))
