@@ -597,13 +597,20 @@ class PymavlinkLink:
             self._stop.wait(COMPANION_HEARTBEAT_S / getattr(self.clock, "speed", 1.0))
 
     def _rx_loop(self) -> None:
+        failing = False
         while not self._stop.is_set():
             try:
                 msg = self._conn.recv_match(blocking=True, timeout=0.1)
             except OSError as exc:
-                log.warning("receive failed: %s", exc)
+                # once per outage, not ten times a second
+                log.log(logging.DEBUG if failing else logging.WARNING, "receive failed: %s", exc)
+                failing = True
+                self._reopen_serial()
                 self._stop.wait(0.1)
                 continue
+            if failing:
+                log.info("receiving again on %s", self.url)
+                failing = False
             if msg is not None and msg.get_type() != "BAD_DATA":
                 if self.tlog is not None:
                     self.tlog.write(msg)
@@ -615,6 +622,15 @@ class PymavlinkLink:
                 self._check_streams(self.clock.now_s())
             except Exception:  # the receive thread must outlive any failed request
                 log.exception("stream request failed")
+
+    def _reopen_serial(self) -> None:
+        """A serial port that fails (a flight controller rebooting over USB re-enumerates its
+        device) is opened again by name, else it stays dead until the daemon restarts."""
+        if not isinstance(self._conn, mavutil.mavserial):
+            return
+        with self._lock:  # the senders write through the port being replaced
+            if self._conn.reset():
+                log.warning("serial port %s reopened", self._conn.device)
 
     def _dispatch(self, msg: Any) -> None:
         kind = msg.get_type()

@@ -247,3 +247,91 @@ def test_a_second_listener_on_a_port_in_use_is_refused() -> None:
     finally:
         first.close()
     open_connection(f"udpin:127.0.0.1:{port}", 57600, 1, 191).close()  # free again once closed
+
+
+class SerialBridge:
+    """A flight controller on a serial device: a pty whose master end is bridged to the fake
+    autopilot's UDP port, named through a symlink so that "re-enumerating" (a USB reboot) is a
+    new pty behind the same name."""
+
+    def __init__(self, device: Any, udp_port: int) -> None:
+        import os
+        import socket
+
+        self.device = device
+        self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.udp.connect(("127.0.0.1", udp_port))
+        self.master = -1
+        self._os = os
+        self.plug()
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._pump, daemon=True)
+        self.thread.start()
+
+    def plug(self) -> None:
+        import tty
+
+        master, slave = self._os.openpty()
+        tty.setraw(slave)
+        self.slave = slave
+        if self.device.is_symlink():
+            self.device.unlink()
+        self.device.symlink_to(self._os.ttyname(slave))
+        self.master = master
+
+    def unplug(self) -> None:
+        master, self.master = self.master, -1
+        self._os.close(master)
+        self._os.close(self.slave)  # the device node goes away with its last holder
+
+    def _pump(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            master = self.master
+            fds = [self.udp] + ([master] if master >= 0 else [])
+            try:
+                ready, _, _ = select.select(fds, [], [], 0.05)
+                for fd in ready:
+                    if fd is self.udp:
+                        data = self.udp.recv(65536)
+                        if self.master >= 0:
+                            self._os.write(self.master, data)
+                    else:
+                        self.udp.send(self._os.read(master, 65536))
+            except OSError:
+                continue
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(2.0)
+        if self.master >= 0:
+            self.unplug()
+        self.udp.close()
+
+
+def test_a_serial_flight_controller_that_re_enumerates_is_reopened(tmp_path: Any) -> None:
+    """A flight controller rebooting over USB drops its serial device and brings up a new one by
+    the same name; the link opens it again and hears the vehicle (before: receive errors ten times
+    a second until the daemon was restarted)."""
+    with FakeAutopilot("arducopter") as ap:
+        bridge = SerialBridge(tmp_path / "ttyACM0", ap.port)
+        link = PymavlinkLink(str(tmp_path / "ttyACM0"), baud=115200, wait_heartbeat_s=5.0)
+        try:
+            # the fake answers the address it last heard from: the bridge's socket
+            link.start()
+            assert ap.wait_until(lambda: link.telemetry() is not None)
+            bridge.unplug()
+            time.sleep(0.5)
+            bridge.plug()
+            t_back = time.monotonic()
+            assert ap.wait_until(
+                lambda: link.telemetry().heartbeat_t_s > link.clock.now_s() - 0.5
+                and time.monotonic() - t_back > 1.5,
+                timeout_s=6.0,
+            )
+            n = len(ap.received_of("HEARTBEAT"))
+            assert ap.wait_until(lambda: len(ap.received_of("HEARTBEAT")) > n, timeout_s=3.0)  # and is heard
+        finally:
+            link.close()
+            bridge.close()
