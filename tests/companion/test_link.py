@@ -326,8 +326,10 @@ def test_a_serial_flight_controller_that_re_enumerates_is_reopened(tmp_path: Any
             bridge.plug()
             t_back = time.monotonic()
             assert ap.wait_until(
-                lambda: link.telemetry().heartbeat_t_s > link.clock.now_s() - 0.5
-                and time.monotonic() - t_back > 1.5,
+                lambda: (
+                    link.telemetry().heartbeat_t_s > link.clock.now_s() - 0.5
+                    and time.monotonic() - t_back > 1.5
+                ),
                 timeout_s=6.0,
             )
             n = len(ap.received_of("HEARTBEAT"))
