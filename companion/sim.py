@@ -62,15 +62,25 @@ class SimCamera:
     """A frame reader that renders ``scene`` from the fake autopilot's vehicle at the clock's time.
 
     ``stepped``: each :meth:`trigger` releases one frame (the capture thread runs in lockstep).
+    ``latency_frames``: 0 = each frame carries its exposure time (the pose it was rendered from);
+    N > 0 = a camera pipeline N frames deep, as a real camera's: a read returns the frame rendered
+    N reads before, with no exposure time, so the daemon stamps it on arrival and subtracts its
+    configured ``capture_latency_s`` (the real-camera path).
     """
 
     live = False
 
-    def __init__(self, scene: Scene, autopilot: FakeAutopilot, clock: Any, stepped: bool) -> None:
+    def __init__(
+        self, scene: Scene, autopilot: FakeAutopilot, clock: Any, stepped: bool, latency_frames: int = 0
+    ) -> None:
+        if latency_frames < 0:
+            raise ValueError(f"latency_frames must be >= 0, got {latency_frames}")
         self.scene = scene
         self.autopilot = autopilot
         self.clock = clock
         self.stepped = stepped
+        self.latency_frames = latency_frames
+        self._pipeline: deque[RawFrame] = deque()
         self._triggers: queue.Queue[bool] = queue.Queue()
         self.blank = False  # camera fault injection: deliver empty frames
 
@@ -97,7 +107,13 @@ class SimCamera:
         vehicle = self.autopilot.vehicle
         # exposure = the pose's time: rendering takes a while, as a real camera's readout does
         image, truth = self.scene.render(vehicle.t_s, vehicle)
-        return RawFrame(image, truth, vehicle.t_s)
+        if not self.latency_frames:
+            return RawFrame(image, truth, vehicle.t_s)
+        frame = RawFrame(image, truth)  # no exposure time: a camera that only says when it arrived
+        while len(self._pipeline) < self.latency_frames:  # a camera starting up: its first picture
+            self._pipeline.append(frame)
+        self._pipeline.append(frame)
+        return self._pipeline.popleft()
 
     def close(self) -> None:
         pass
@@ -122,6 +138,7 @@ class SimOptions:
     operator_url: str = ""  # serve the CLI endpoint here ('' = none)
     records_limit: int = 0  # keep only the newest records in memory (0 = all)
     vehicle_params: VehicleParams | None = None  # airframe response (None = the fake's default)
+    camera_latency_frames: int = 0  # a camera pipeline this many frames deep (see SimCamera)
     autopilot_record_limit: int = 200_000  # messages the fake autopilot keeps for assertions
     overrides: list[str] = field(default_factory=list)
     auto_select: bool = True
@@ -130,8 +147,9 @@ class SimOptions:
 def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = None) -> Config:
     cfg = base if base is not None else load_config(None, opts.overrides)
     control = dict(cfg.control)
-    # frames carry their exposure time (the rendered pose's): no exposure-to-timestamp latency to add
-    control["camera"] = {**dict(control.get("camera") or {}), "capture_latency_s": 0.0}
+    # frames carry their exposure time (the rendered pose's), or arrive latency_frames late
+    latency_s = opts.camera_latency_frames / opts.fps
+    control["camera"] = {**dict(control.get("camera") or {}), "capture_latency_s": latency_s}
     return dataclasses.replace(
         cfg,
         control=control,
@@ -187,7 +205,7 @@ class SimSession:
             vehicle_params=opts.vehicle_params,
             record_limit=opts.autopilot_record_limit,
         )
-        self.camera = SimCamera(scene, self.autopilot, self.clock, opts.stepped)
+        self.camera = SimCamera(scene, self.autopilot, self.clock, opts.stepped, opts.camera_latency_frames)
         self.records: deque[dict[str, Any]] = deque(maxlen=opts.records_limit or None)
         self._user_on_step = on_step
         self._base = base

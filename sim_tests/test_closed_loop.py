@@ -51,15 +51,21 @@ WALKER = Target(1.5, (0.5, 0.5, 1.7), "person")
 CAR = Target(8.0, (1.8, 4.5, 1.5), "car")
 
 
-def session(personality: str, target: Target, tmp_path, hidden=lambda t: False, extra=()) -> SimSession:
-    """The walker or the car against the fake autopilot; ``extra``: more config overrides."""
+def session(
+    personality: str, target: Target, tmp_path, hidden=lambda t: False, extra=(), latency_frames: int = 0
+) -> SimSession:
+    """The walker or the car against the fake autopilot; ``extra``: more config overrides;
+    ``latency_frames``: a camera pipeline that deep, stamped on arrival (see SimCamera)."""
     scene = BoxScene(path=target.path, size_m=target.size_m, hidden=hidden)
     overrides = [
         f"control.range={{default_class: {target.target_class}}}",
         f"control.follow={{follow_distance_m: {FOLLOW_DISTANCE_M}}}",
         *extra,
     ]
-    return SimSession(scene, SimOptions(personality=personality, out_dir=tmp_path, overrides=overrides))
+    opts = SimOptions(
+        personality=personality, out_dir=tmp_path, overrides=overrides, camera_latency_frames=latency_frames
+    )
+    return SimSession(scene, opts)
 
 
 def follow_errors(s: SimSession, after_s: float) -> tuple[float, list[float]]:
@@ -93,6 +99,24 @@ def is_zero(m) -> bool:
 @pytest.mark.parametrize("target", [WALKER, CAR], ids=["walker", "car"])
 def test_follows_walker_and_car(personality: str, target: Target, tmp_path) -> None:
     with session(personality, target, tmp_path) as s:
+        s.run_for(24.0)
+        assert s.daemon.state == DaemonState.FOLLOWING
+        settle_s = s.records[0]["t_capture_s"] + 8.0
+        in_frame, errors = follow_errors(s, settle_s)
+    rms = math.sqrt(sum(e * e for e in errors) / len(errors))
+    assert in_frame >= 0.99, in_frame
+    assert rms <= 1.5, (rms, max(errors), min(errors))
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_follows_through_a_camera_that_stamps_frames_on_arrival(personality: str, tmp_path) -> None:
+    """A camera pipeline 3 frames (120 ms) deep that gives no exposure time, as most real ones:
+    the daemon stamps each frame on arrival and takes ``capture_latency_s`` off to find the
+    attitude it was taken at (elsewhere in these tests the frames carry their exposure time).
+    Measured: RMS 0.11 m (ArduCopter) and 0.05 m (PX4); with ``capture_latency_s`` 0 instead,
+    2.6–3.6 m and the walker out of frame 6–8 % of the time."""
+    with session(personality, WALKER, tmp_path, latency_frames=3) as s:
+        assert s.daemon.controller.cfg.camera.capture_latency_s == pytest.approx(0.12)
         s.run_for(24.0)
         assert s.daemon.state == DaemonState.FOLLOWING
         settle_s = s.records[0]["t_capture_s"] + 8.0

@@ -17,7 +17,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from sim_tests.fake_autopilot import FakeAutopilot, RealTimeClock
+from sim_tests.fake_autopilot import FakeAutopilot, RealTimeClock, VehicleParams
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 CMD_SET_MODE, CMD_ARM, CMD_TAKEOFF = 176, 400, 22
@@ -110,6 +110,13 @@ def arducopter() -> Iterator[FakeAutopilot]:
 
 
 @pytest.fixture
+def quick_arducopter() -> Iterator[FakeAutopilot]:
+    """ArduCopter rules on the quick generic airframe (5 m/s², no jerk limit): hard manoeuvres."""
+    with FakeAutopilot("arducopter", clock="stepped", vehicle_params=VehicleParams()) as ap:
+        yield ap
+
+
+@pytest.fixture
 def px4() -> Iterator[FakeAutopilot]:
     with FakeAutopilot("px4", clock="stepped") as ap:
         yield ap
@@ -189,7 +196,7 @@ def test_guid_timeout_parameter_over_the_wire(arducopter: FakeAutopilot) -> None
     assert echo.param_id == "GUID_TIMEOUT" and echo.param_value == pytest.approx(0.5)
     _hover(ap, c)
     c.stream(1.0, vx=2.0)
-    ap.advance(1.5)
+    ap.advance(2.0)  # 0.5 s, then braking from 2 m/s within WPNAV_ACCEL and PSC_JERK_XY
     assert _speed(ap) < 0.3
     c.close()
 
@@ -225,8 +232,8 @@ def test_body_ned_is_rotated_by_heading_only(personality: str) -> None:
         c.close()
 
 
-def test_body_ned_rotation_ignores_tilt_while_accelerating(arducopter: FakeAutopilot) -> None:
-    ap, c = arducopter, _client(arducopter)
+def test_body_ned_rotation_ignores_tilt_while_accelerating(quick_arducopter: FakeAutopilot) -> None:
+    ap, c = quick_arducopter, _client(quick_arducopter)
     _hover(ap, c)
     c.stream(0.3, vy=5.0)  # hard sideways acceleration: the vehicle rolls
     assert abs(ap.vehicle.roll_rad) > 0.2
@@ -386,8 +393,8 @@ def test_default_rates_and_telemetry_content(arducopter: FakeAutopilot) -> None:
     c.close()
 
 
-def test_attitude_rates_are_body_rates_within_the_tilt_rate_limit(arducopter: FakeAutopilot) -> None:
-    ap, c = arducopter, _client(arducopter)
+def test_attitude_rates_are_body_rates_within_the_tilt_rate_limit(quick_arducopter: FakeAutopilot) -> None:
+    ap, c = quick_arducopter, _client(quick_arducopter)
     _hover(ap, c)
     for msg_id in (30, 31):  # ATTITUDE, ATTITUDE_QUATERNION at every 50 Hz tick
         assert c.command(CMD_SET_INTERVAL, msg_id, 20_000) == ACCEPTED

@@ -292,9 +292,13 @@ def test_mode_or_arming_change_mid_follow(personality, change, tmp_path, caplog,
         assert s.daemon_alive and s.daemon.state == DaemonState.PILOT
         t_seen = next(t for t, what in s.daemon.state_changes if what.startswith("pilot"))
         assert t_seen - t_change <= 1.0 + 2 * TICK_S  # the next 1 Hz heartbeat, then a streamer tick
-        delay = assert_zero_within(s, t_seen)
-        # the zero burst, then silence: no stream the pilot's mode would have to ignore
-        assert setpoints_received(s.autopilot, t_seen + s.daemon.cfg.stop_burst_s + 2 * TICK_S) == []
+        if change == "mode":
+            delay = assert_zero_within(s, t_seen)
+            # the zero burst, then silence: no stream the pilot's mode would have to ignore
+            assert setpoints_received(s.autopilot, t_seen + s.daemon.cfg.stop_burst_s + 2 * TICK_S) == []
+        else:  # nothing at all to a disarmed vehicle: PX4 takes a stream as leave to arm in OFFBOARD
+            assert setpoints_received(s.autopilot, t_seen + TICK_S) == []
+            delay = 0.0
         assert logged(caplog, "vehicle left the follow mode")
         assert_wire_safe(setpoints_received(s.autopilot))
         observe(request, s, seen_after_s=t_seen - t_change, zero_after_seen_s=delay)

@@ -66,6 +66,18 @@ MULTIROTOR_TYPES = frozenset(
         mavlink.MAV_TYPE_GENERIC_MULTIROTOR,
     }
 )
+def heartbeat_mode(hb: Any) -> str:
+    """The mode name a heartbeat reports. An ArduPilot multirotor's custom mode is ArduCopter's
+    whatever its MAV_TYPE: pymavlink knows Copter's table only for some types (a
+    GENERIC_MULTIROTOR in GUIDED read "Mode(4)", never the follow mode)."""
+    custom = bool(hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+    if hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.type in MULTIROTOR_TYPES and custom:
+        name = mavutil.mode_mapping_acm.get(hb.custom_mode)
+        if name is not None:
+            return str(name)
+    return str(mavutil.mode_string_v10(hb))
+
+
 SUPPORTED_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4})
 OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not remembered
 
@@ -665,7 +677,7 @@ class PymavlinkLink:
     def _on_heartbeat(self, hb: Any) -> None:
         autopilot = decode_autopilot(hb) if self.forced_autopilot == "auto" else self.forced_autopilot
         now = self.clock.now_s()
-        mode = mavutil.mode_string_v10(hb)
+        mode = heartbeat_mode(hb)
         armed = bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         self.vehicle_type = hb.type
         multirotor = hb.type in MULTIROTOR_TYPES

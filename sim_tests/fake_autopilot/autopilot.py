@@ -41,6 +41,7 @@ from sim_tests.fake_autopilot.personality import (
     PARAM_TYPE_INT32,
     PARAM_TYPE_REAL32,
     Personality,
+    airframe_params,
     get_personality,
 )
 from sim_tests.fake_autopilot.telemetry import GeoPoint, TelemetryBuilder
@@ -184,7 +185,9 @@ class FakeAutopilot:
             if name not in self.params:
                 raise ValueError(f"{self.personality.name} has no parameter {name!r}")
             self.params[name] = float(value)
-        self.model = MulticopterModel(vehicle_params, start_position_ned_m, start_yaw_rad)
+        # the airframe its autopilot's parameters give, unless a test sets one
+        airframe = vehicle_params or airframe_params(self.personality, self.params)
+        self.model = MulticopterModel(airframe, start_position_ned_m, start_yaw_rad)
         self.logic = FlightLogic(self.personality, self.model, self.params, notify=self._on_notice)
         lat, lon, alt = home or self.personality.home_lat_lon_alt
         self.home = GeoPoint(lat, lon, alt)

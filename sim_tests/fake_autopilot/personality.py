@@ -10,6 +10,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from sim_tests.fake_autopilot.vehicle import VehicleParams
+
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_QUADROTOR = 2  # the heartbeat's default vehicle type (see Personality.mav_type)
@@ -140,6 +142,13 @@ ARDUCOPTER = Personality(
         "WP_YAW_BEHAVIOR": 2.0,  # face direction of travel
         "SYSID_THISMAV": 1.0,
         "FS_EKF_ACTION": 1.0,  # EKF failsafe: 1 Land, 2 AltHold, 3 Land even in Stabilize
+        # the airframe limits GUIDED flies velocity targets with (see airframe_params)
+        "WPNAV_ACCEL": 250.0,  # cm/s/s
+        "WPNAV_ACCEL_Z": 100.0,  # cm/s/s
+        "PSC_JERK_XY": 5.0,  # m/s/s/s
+        "ANGLE_MAX": 3000.0,  # cdeg
+        "ATC_SLEW_YAW": 6000.0,  # cdeg/s
+        "ATC_ACCEL_Y_MAX": 27000.0,  # cdeg/s/s
     },
     streams_hz={
         "HEARTBEAT": 1.0,
@@ -164,6 +173,8 @@ ARDUCOPTER = Personality(
         "WP_YAW_BEHAVIOR": PARAM_TYPE_INT8,
         "SYSID_THISMAV": PARAM_TYPE_INT16,
         "FS_EKF_ACTION": PARAM_TYPE_INT8,
+        "ANGLE_MAX": PARAM_TYPE_INT16,
+        "ATC_SLEW_YAW": PARAM_TYPE_INT16,
     },
 )
 
@@ -191,6 +202,8 @@ PX4 = Personality(
         "RTL_RETURN_ALT": 30.0,
         "COM_DISARM_PRFLT": 10.0,
         "MAV_SYS_ID": 1.0,
+        "MPC_TILTMAX_AIR": 45.0,  # deg
+        "MC_YAWRATE_MAX": 200.0,  # deg/s
     },
     streams_hz={
         "HEARTBEAT": 1.0,
@@ -267,3 +280,26 @@ def with_signing(personality: Personality, key: bytes, link_id: int = 0) -> Pers
     unsigned or badly signed packets except RADIO_STATUS / RADIO (see ``FakeAutopilot``)."""
     # its length is checked by FakeAutopilot, which takes a key from here or as an argument
     return dataclasses.replace(personality, signing_key=bytes(key), signing_link_id=int(link_id))
+
+
+def airframe_params(personality: Personality, params: dict[str, float]) -> VehicleParams:
+    """The airframe response its autopilot's parameters give (the defaults, unless set).
+
+    ArduCopter GUIDED flies a velocity target through its position controller with the waypoint
+    navigation limits (acceleration WPNAV_ACCEL, vertical WPNAV_ACCEL_Z, jerk PSC_JERK_XY), leaning
+    at most ANGLE_MAX and yawing at most ATC_SLEW_YAW (ATC_ACCEL_Y_MAX). PX4 OFFBOARD feeds the
+    velocity to its velocity loop, bounded by MPC_TILTMAX_AIR and MC_YAWRATE_MAX.
+    """
+    if personality.autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return VehicleParams(
+            max_accel_xy_m_s2=params["WPNAV_ACCEL"] / 100.0,
+            max_accel_z_m_s2=params["WPNAV_ACCEL_Z"] / 100.0,
+            max_jerk_xy_m_s3=params["PSC_JERK_XY"],
+            max_tilt_rad=math.radians(params["ANGLE_MAX"] / 100.0),
+            max_yaw_rate_rad_s=math.radians(params["ATC_SLEW_YAW"] / 100.0),
+            max_yaw_accel_rad_s2=math.radians(params["ATC_ACCEL_Y_MAX"] / 100.0),
+        )
+    return VehicleParams(
+        max_tilt_rad=math.radians(params["MPC_TILTMAX_AIR"]),
+        max_yaw_rate_rad_s=math.radians(params["MC_YAWRATE_MAX"]),
+    )

@@ -31,6 +31,9 @@ class VehicleParams:
     velocity_time_constant_s: float = 0.4
     max_accel_xy_m_s2: float = 5.0
     max_accel_z_m_s2: float = 3.0
+    # how fast the horizontal acceleration asked for may change (ArduCopter shapes its velocity
+    # targets with PSC_JERK_XY; PX4's offboard velocity goes to its velocity loop unshaped)
+    max_jerk_xy_m_s3: float = math.inf
     max_tilt_rad: float = math.radians(35.0)
     # tilt response, first order: PX4's angle gain MC_ROLL_P 6.5 is 1/0.15 s, ArduCopter shapes its
     # input with ATC_INPUT_TC 0.15 s; a little quicker here (a well-tuned small quad). <= 0: at once
@@ -165,6 +168,19 @@ def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     return v * (limit / n) if n > limit else v
 
 
+def _sqrt_controller(error: np.ndarray, gain_1_s: float, accel_m_s2: float) -> np.ndarray:
+    """Velocity towards a position ``error`` away: proportional near it, and farther off the speed
+    from which ``accel_m_s2`` still stops in time (ArduPilot's sqrt_controller; a plain P gain
+    overshoots once the acceleration is limited)."""
+    distance = float(np.linalg.norm(error))
+    if distance < 1e-12 or not math.isfinite(distance):
+        return gain_1_s * error
+    linear = accel_m_s2 / gain_1_s**2
+    if distance <= linear:
+        return gain_1_s * error
+    return error / distance * math.sqrt(2.0 * accel_m_s2 * (distance - 0.5 * linear))
+
+
 class MulticopterModel:
     """Integrates the airframe with fixed steps; the ground plane is z = 0."""
 
@@ -212,9 +228,12 @@ class MulticopterModel:
         controlled = np.isfinite(target)
         accel = np.array(guidance.acceleration_ned_m_s2, dtype=float)
         feed_forward = np.isfinite(accel)
+        p = self.params
         with np.errstate(over="ignore", invalid="ignore"):  # absurd targets are clamped just below
-            cmd[controlled] += self.params.position_gain_1_s * (target[controlled] - self.pos[controlled])
-            cmd[feed_forward] += self.params.velocity_time_constant_s * accel[feed_forward]
+            error = np.where(controlled, target - self.pos, 0.0)
+            cmd[:2] += _sqrt_controller(error[:2], p.position_gain_1_s, p.max_accel_xy_m_s2)
+            cmd[2:] += _sqrt_controller(error[2:], p.position_gain_1_s, p.max_accel_z_m_s2)
+            cmd[feed_forward] += p.velocity_time_constant_s * accel[feed_forward]
         cmd = np.nan_to_num(np.clip(cmd, -1e6, 1e6))
         cmd[:2] = _clip_norm(cmd[:2], limits.max_xy_m_s)
         cmd[2] = float(np.clip(cmd[2], -limits.max_up_m_s, limits.max_down_m_s))
@@ -251,6 +270,8 @@ class MulticopterModel:
             self.yaw_rate = 0.0
         acc = (vel_cmd - self.vel) / p.velocity_time_constant_s
         acc[:2] = _clip_norm(acc[:2], p.max_accel_xy_m_s2)
+        if math.isfinite(p.max_jerk_xy_m_s3):
+            acc[:2] = self.acc_cmd[:2] + _clip_norm(acc[:2] - self.acc_cmd[:2], p.max_jerk_xy_m_s3 * dt_s)
         acc[2] = float(np.clip(acc[2], -p.max_accel_z_m_s2, p.max_accel_z_m_s2))
         self.acc_cmd = acc.copy()
         yaw_before = self.yaw

@@ -198,6 +198,22 @@ def test_no_mode_request_for_a_vehicle_that_is_no_multirotor(
             link.close()
 
 
+@pytest.mark.parametrize("mav_type", [mavlink.MAV_TYPE_GENERIC_MULTIROTOR, mavlink.MAV_TYPE_DECAROTOR])
+def test_an_ardupilot_multirotor_of_any_type_is_seen_in_guided(mav_type: int) -> None:
+    """ArduCopter's mode numbers whatever its MAV_TYPE: a GENERIC_MULTIROTOR in GUIDED read
+    "Mode(4)" (pymavlink's table), so the daemon switched it to GUIDED and never followed."""
+    with FakeAutopilot(with_mav_type(get_personality("arducopter"), mav_type)) as ap:
+        link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
+        link.start()
+        try:
+            assert ap.arm() and ap.takeoff(10.0, teleport=True)
+            link.request_follow_mode()
+            assert ap.wait_until(lambda: link.telemetry().in_follow_mode, timeout_s=3.0), link.telemetry()
+            assert link.telemetry().mode == "GUIDED"
+        finally:
+            link.close()
+
+
 def test_mode_request_for_a_helicopter() -> None:
     feed = Feed(mav_type=mavlink.MAV_TYPE_HELICOPTER)
     feed.link.request_follow_mode()
