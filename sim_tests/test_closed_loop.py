@@ -95,17 +95,21 @@ def is_zero(m) -> bool:
     return (f["vx"], f["vy"], f["vz"], f["yaw_rate"]) == (0.0, 0.0, 0.0, 0.0)
 
 
+def assert_follows_for_24_s(s: SimSession) -> None:
+    """Following throughout: the target in frame, the distance within 1.5 m RMS after 8 s."""
+    s.run_for(24.0)
+    assert s.daemon.state == DaemonState.FOLLOWING
+    in_frame, errors = follow_errors(s, s.records[0]["t_capture_s"] + 8.0)
+    rms = math.sqrt(sum(e * e for e in errors) / len(errors))
+    assert in_frame >= 0.99, in_frame
+    assert rms <= 1.5, (rms, max(errors), min(errors))
+
+
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
 @pytest.mark.parametrize("target", [WALKER, CAR], ids=["walker", "car"])
 def test_follows_walker_and_car(personality: str, target: Target, tmp_path) -> None:
     with session(personality, target, tmp_path) as s:
-        s.run_for(24.0)
-        assert s.daemon.state == DaemonState.FOLLOWING
-        settle_s = s.records[0]["t_capture_s"] + 8.0
-        in_frame, errors = follow_errors(s, settle_s)
-    rms = math.sqrt(sum(e * e for e in errors) / len(errors))
-    assert in_frame >= 0.99, in_frame
-    assert rms <= 1.5, (rms, max(errors), min(errors))
+        assert_follows_for_24_s(s)
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
@@ -117,13 +121,7 @@ def test_follows_through_a_camera_that_stamps_frames_on_arrival(personality: str
     2.6–3.6 m and the walker out of frame 6–8 % of the time."""
     with session(personality, WALKER, tmp_path, latency_frames=3) as s:
         assert s.daemon.controller.cfg.camera.capture_latency_s == pytest.approx(0.12)
-        s.run_for(24.0)
-        assert s.daemon.state == DaemonState.FOLLOWING
-        settle_s = s.records[0]["t_capture_s"] + 8.0
-        in_frame, errors = follow_errors(s, settle_s)
-    rms = math.sqrt(sum(e * e for e in errors) / len(errors))
-    assert in_frame >= 0.99, in_frame
-    assert rms <= 1.5, (rms, max(errors), min(errors))
+        assert_follows_for_24_s(s)
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])

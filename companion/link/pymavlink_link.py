@@ -66,6 +66,8 @@ MULTIROTOR_TYPES = frozenset(
         mavlink.MAV_TYPE_GENERIC_MULTIROTOR,
     }
 )
+
+
 def heartbeat_mode(hb: Any) -> str:
     """The mode name a heartbeat reports. An ArduPilot multirotor's custom mode is ArduCopter's
     whatever its MAV_TYPE: pymavlink knows Copter's table only for some types (a
