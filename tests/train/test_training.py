@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import shutil
 import signal
 from pathlib import Path
 
@@ -248,16 +249,31 @@ def test_shared_clips_are_always_forbidden(tmp_path, monkeypatch, listed):
         Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
 
 
-def test_a_root_whose_sequences_link_into_the_clips_is_refused(tmp_path, monkeypatch):
+@pytest.mark.parametrize("linked", ["sequence", "image folder", "frame", "holder"])
+def test_a_root_that_links_into_or_holds_the_clips_is_refused(tmp_path, monkeypatch, linked):
+    """A sequence folder, its image folder or single frames linked into the clips, or a root
+    holding the clips folder (before, only links one level down were looked at)."""
     monkeypatch.setenv("TSIAMTPN_SHARED", str(tmp_path / "shared"))
     clips = tmp_path / "shared" / "clips"
     fixtures.write_local_images(clips, names=("seqA", "seqB"), n=30)
     mix = tmp_path / "mix"
-    mix.mkdir()
-    (mix / "seqA").symlink_to(clips / "seqA")
+    fixtures.write_local_images(mix, names=("seqA", "seqB"), n=30)
+    if linked == "sequence":
+        shutil.rmtree(mix / "seqA")
+        (mix / "seqA").symlink_to(clips / "seqA")
+    elif linked == "image folder":
+        shutil.rmtree(mix / "seqA" / "img")
+        (mix / "seqA" / "img").symlink_to(clips / "seqA" / "img")
+    elif linked == "frame":
+        (mix / "seqA" / "img" / "000003.jpg").unlink()
+        (mix / "seqA" / "img" / "000003.jpg").symlink_to(clips / "seqA" / "img" / "000003.jpg")
+    else:
+        mix = tmp_path / "shared"
     cfg = _config(tmp_path)
     cfg["data"]["datasets"] = [{"kind": "local_img", "root": str(mix)}]
-    with pytest.raises(ValueError, match="leads into, the forbidden folder"):
+    with pytest.raises(
+        ValueError, match="holds, the forbidden" if linked == "holder" else "leads into the forbidden"
+    ):
         Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
 
 

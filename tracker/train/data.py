@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,16 +60,45 @@ def forbidden_folders(forbidden: Sequence[str]) -> list[Path]:
     return [resolve_path(f).resolve() for f in (*EVALUATION_SETS, *forbidden)]
 
 
+LINK_SCAN_DEPTH = 3  # root/sequence/img/frame.jpg, LaSOT's root/category/sequence/img
+
+
+def _links_within(root: Path, depth: int) -> list[Path]:
+    """The symbolic links (to files or folders) ``depth`` levels down from ``root``, not followed."""
+    links: list[Path] = []
+    level = [root]
+    for _ in range(depth):
+        below: list[Path] = []
+        for folder in level:
+            try:
+                entries = list(os.scandir(folder))
+            except OSError:
+                continue
+            for entry in entries:
+                if entry.is_symlink():
+                    links.append(Path(entry.path))
+                elif entry.is_dir(follow_symlinks=False):
+                    below.append(Path(entry.path))
+        level = below
+    return links
+
+
 def check_not_forbidden(root: Path, forbidden: Sequence[str]) -> None:
     """Refuse a dataset root inside a forbidden folder (the evaluation clips are never trained on),
-    or one whose sequence folders lead into one (symbolic links)."""
+    one that holds one, or one with a symbolic link into one within :data:`LINK_SCAN_DEPTH` levels
+    (a sequence folder, an image folder or single frames linked there)."""
     folders = forbidden_folders(forbidden)
-    inside = [root, *(p for p in root.iterdir() if p.is_dir())] if root.is_dir() else [root]
-    for path in inside:
-        r = path.resolve()
+    r = root.resolve()
+    for fr in folders:
+        if r == fr or fr in r.parents or r in fr.parents:
+            raise ValueError(f"dataset root {root} lies in, or holds, the forbidden folder {fr}")
+    if not root.is_dir():
+        return
+    for link in _links_within(root, LINK_SCAN_DEPTH):
+        target = link.resolve()
         for fr in folders:
-            if r == fr or fr in r.parents:
-                raise ValueError(f"dataset root {root} lies in, or leads into, the forbidden folder {fr}")
+            if target == fr or fr in target.parents:
+                raise ValueError(f"dataset root {root} leads into the forbidden folder {fr} ({link})")
 
 
 def without_shared_frames(dataset: ListDataset, root: Path, forbidden: Sequence[str]) -> ListDataset:
