@@ -88,10 +88,13 @@ def test_local_video_decoded_once(tmp_path):
     assert (cache / "clipA" / "000001.jpg").stat().st_mtime_ns == mtime  # not decoded again
 
 
-@pytest.mark.parametrize("damage", ["marker cut short", "frame missing", "frame empty", "video replaced"])
+@pytest.mark.parametrize(
+    "damage", ["marker cut short", "frame missing", "frame empty", "video replaced", "marker unstamped"]
+)
 def test_a_broken_or_stale_frame_cache_is_decoded_again(tmp_path, damage):
     """A marker cut short was a bare ``invalid literal for int()``; missing or empty frames were
-    trained on unnoticed (their draws silently redrawn); a replaced video kept its old frames."""
+    trained on unnoticed (their draws silently redrawn); a replaced video kept its old frames; a
+    marker from before the video stamp (the frame count alone) vouched for any video."""
     fixtures.write_local_video(tmp_path / "train")
     video = tmp_path / "train" / "clipA" / "video.mp4"
     cache = tmp_path / "cache" / "clipA"
@@ -102,6 +105,8 @@ def test_a_broken_or_stale_frame_cache_is_decoded_again(tmp_path, damage):
         (cache / "000007.jpg").unlink()
     elif damage == "frame empty":
         (cache / "000007.jpg").write_bytes(b"")
+    elif damage == "marker unstamped":
+        (cache / ".complete").write_text("24\n")
     else:
         fixtures.write_local_video(tmp_path / "train", n=20)  # another video under the same name
     assert cached_frame_count(cache, video) is None

@@ -43,8 +43,8 @@ def cached_frame_count(cache_dir: Path, video: Path | None = None) -> int | None
         n = int(fields[0])
     except (OSError, ValueError, IndexError):
         return None
-    if video is not None and len(fields) == 3 and " ".join(fields[1:]) != _video_stamp(video):
-        return None
+    if video is not None and " ".join(fields[1:]) != _video_stamp(video):
+        return None  # another or an older video, or a marker from before the stamp: decode again
     for i in range(n):
         try:
             if frame_path(cache_dir, i).stat().st_size == 0:
@@ -80,7 +80,12 @@ def decode_video(video: Path, cache_dir: Path) -> int:
         raise OSError(f"no frame decoded from {video}")
     # The marker is written last, after the frames are on disk, and whole (a rename), so that an
     # interrupted decode or a power cut is redone, not trusted.
-    os.sync()
+    for i in range(n):
+        fd = os.open(frame_path(cache_dir, i), os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
     tmp = cache_dir / f"{DONE_MARKER}.tmp"
     tmp.write_text(f"{n} {_video_stamp(video)}\n")
     durable_replace(tmp, cache_dir / DONE_MARKER)
