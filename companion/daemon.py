@@ -222,6 +222,7 @@ class Daemon:
         self._stop_requested = False
         self._stop_why = ""
         self._tracking = False
+        self._tracked_size = (0, 0)  # the frame size the target was selected in
         self._last_frame: Frame | None = None
         self._last_attitude_t_s = -math.inf
         self._streamer = threading.Thread(target=self._stream_loop, name="streamer", daemon=True)
@@ -286,15 +287,7 @@ class Daemon:
             if action.kind == ActionKind.STOP:
                 self._s.pending = None
                 self._s.selection_gen += 1
-                self._s.tracking_mode = 0
-                self._stop_commanding_locked(DaemonState.IDLE, "operator stop")
-                self._tracking = False
-                # the status must not go on showing the stopped target's state, range and score
-                self._s.follow_state = ""
-                self._s.diagnostics = {}
-                self._s.last_box = None
-                self._s.last_confidence = 0.0
-                self._s.selection_score = math.nan
+                self._drop_target_locked("operator stop")
                 return ACCEPTED, "tracking stopped"
             if action.kind == ActionKind.SNAPSHOT:
                 frame = self._last_frame
@@ -375,6 +368,18 @@ class Daemon:
             log.info("daemon %s -> %s (%s)", self._s.state.value, state.value, why)
             self._s.state = state
             self._s.state_changes.append((self.clock.now_s(), f"{state.value}: {why}"))
+
+    def _drop_target_locked(self, why: str) -> None:
+        """Stop tracking and commanding (IDLE, zero burst); the status forgets the target."""
+        self._s.tracking_mode = 0
+        self._stop_commanding_locked(DaemonState.IDLE, why)
+        self._tracking = False
+        # the status must not go on showing the dropped target's state, range and score
+        self._s.follow_state = ""
+        self._s.diagnostics = {}
+        self._s.last_box = None
+        self._s.last_confidence = 0.0
+        self._s.selection_score = math.nan
 
     def _stop_commanding_locked(self, state: DaemonState, why: str, *, burst: bool = True) -> None:
         """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints."""
@@ -504,6 +509,7 @@ class Daemon:
                 log.info("selection %s dropped: stopped while the tracker initialised", box)
                 return
             self._tracking = True
+            self._tracked_size = (w, h)
             self._s.selection_score = math.nan if score is None else score
             self._s.tracking_mode = mode
             self._s.last_box = box
@@ -545,6 +551,13 @@ class Daemon:
         h, w = frame.image_rgb.shape[:2]
         with self._lock:
             self._s.frame_size = (w, h)
+            if self._tracking and (w, h) != self._tracked_size:
+                # a camera reconnected in another mode: the box is in the old frame's pixels
+                old_w, old_h = self._tracked_size
+                self._drop_target_locked(
+                    f"camera frame size changed {old_w}x{old_h} -> {w}x{h}: target dropped, select it again"
+                )
+                log.warning("camera frame size changed %dx%d -> %dx%d: target dropped", old_w, old_h, w, h)
         self._apply_selection(frame)
         record: dict[str, Any] = {
             "frame": frame.index,

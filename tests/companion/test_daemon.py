@@ -4,6 +4,7 @@ errors in sim_tests/test_fault_matrix.py."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -179,3 +180,26 @@ def test_streamer_failure_stops_the_daemon_with_zero_velocity(tmp_path) -> None:
         assert s.exit_code == 1
         tail = [m for m in setpoints(s.autopilot, t_fail) if m.src_component == 191]
     assert trailing_zeros(tail) >= stop_burst_len(s)
+
+
+def test_a_camera_back_at_another_resolution_drops_the_target(session) -> None:
+    """The box is in the old frame's pixels: after a camera came back at 640×480 instead of
+    1280×720 the daemon kept steering on it (the target 'at the right edge': a hard yaw). It now
+    drops the target with a zero burst and asks for a new selection."""
+    import cv2
+
+    assert session.daemon.state == DaemonState.FOLLOWING
+    read = session.camera.read
+
+    def smaller():  # type: ignore[no-untyped-def]
+        raw = read()
+        image = cv2.resize(raw.image, (raw.image.shape[1] // 2, raw.image.shape[0] // 2))
+        return dataclasses.replace(raw, image=image, truth_box=None)
+
+    session.camera.read = smaller
+    t_change = session.clock.now_s()
+    session.run_for(1.5)
+    assert session.daemon.state == DaemonState.IDLE, session.daemon.state_changes
+    assert any("frame size changed" in why for _, why in session.daemon.state_changes)
+    after = setpoints(session.autopilot, t_change + 0.2)
+    assert after and all(is_zero(m) for m in after)

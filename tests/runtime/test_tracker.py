@@ -381,3 +381,93 @@ def test_selection_score_is_the_median_first_frame_score_and_warns_when_weak(cap
         tracker.initialize(frame(), BOX)  # the scripted default scores 0.9 everywhere
     assert tracker.selection_score == pytest.approx(0.9) and "weak selection" not in caplog.text
     assert make()[0].selection_score is None  # calibration off: not measured
+
+
+def test_a_corrected_frame_is_no_measurement() -> None:
+    """A rejected jump restores the last stable box: that frame reports no confidence (it was the
+    rejected detection's) and cuts no template at the restored box, even when an update is due
+    (before: a template of whatever was there, and a 'tracking' box the tracker had rejected)."""
+    over = {
+        "smoothing": {"enabled": False},
+        "correction": {"enabled": True, "max_corrections": None},
+        "update": {"interval_frames": 1},
+    }
+    tracker, backend = make(over)
+    backend.push(Peak(0.95, shifted(dx=0.5)))  # a confident jump, on a frame whose update is due
+    r = tracker.track(frame(1))
+    assert r.box.as_tuple() == pytest.approx(BOX)
+    assert r.confidence == 0.0 and r.state is TrackState.UNCERTAIN
+    assert len(backend.encoded) == 1  # the static template only
+    backend.push(Peak(0.95))  # the target where it was: measured again, and updated
+    r = tracker.track(frame(2))
+    assert r.confidence > 0.9 and r.state is TrackState.TRACKING and len(backend.encoded) == 2
+
+
+def test_a_frame_of_another_size_than_the_selection_is_refused() -> None:
+    """The box is in the selection frame's pixels: a camera that came back at another resolution
+    squeezed it into a corner of the new frame, silently."""
+    tracker, backend = make()
+    backend.push(Peak(0.9))
+    with pytest.raises(ValueError, match="initialize again"):
+        tracker.track(np.zeros((H // 2, W // 2, 3), np.uint8))
+    assert tracker.track(frame(1)).state is TrackState.TRACKING  # the right size still tracks
+
+
+def test_the_reported_box_stays_in_the_frame_while_lost() -> None:
+    """A lost search keeps the initial box, which may reach outside the frame; the reported box
+    does not (it was returned as given, x < 0)."""
+    backend = ScriptedBackend(num_templates=5)
+    tracker = TSiamTPNTracker(backend, with_overrides(TrackerConfig(), FOLLOW))
+    tracker.initialize(frame(), (-30.0, -20.0, 60.0, 50.0))
+    for i in range(1, 8):
+        backend.push(Peak(0.05), Peak(0.05), Peak(0.05))
+        r = tracker.track(frame(i))
+        assert r.box.x >= 0.0 and r.box.y >= 0.0, (i, r)
+    assert r.state is TrackState.LOST
+
+
+@pytest.mark.parametrize("box", ["1234", b"dddd", (True, True, True, True)])
+def test_a_box_that_is_not_four_numbers_is_refused(box: object) -> None:
+    backend = ScriptedBackend(num_templates=5)
+    with pytest.raises(ValueError, match="numbers"):
+        TSiamTPNTracker(backend).initialize(frame(), box)  # type: ignore[arg-type]
+
+
+def test_clip_box_in_a_frame_smaller_than_the_margin() -> None:
+    from tracker.runtime.crops import clip_box
+
+    x, y, w, h = clip_box((1.0, 1.0, 2.0, 2.0), 5, 5, margin=10.0)
+    assert min(x, y) >= 0.0 and x + w <= 5.0 and y + h <= 5.0
+
+
+def test_a_selection_during_a_running_track_is_not_overwritten() -> None:
+    """initialize() from another thread while track() runs: the new target stands afterwards
+    (before: the running track() wrote the old target's state back over it)."""
+    import threading
+
+    class SlowBackend(ScriptedBackend):
+        def __init__(self) -> None:
+            super().__init__(num_templates=5)
+            self.entered, self.release = threading.Event(), threading.Event()
+
+        def track(self, search_norm, feats):  # type: ignore[no-untyped-def]
+            self.entered.set()
+            self.release.wait(5.0)
+            return super().track(search_norm, feats)
+
+    backend = SlowBackend()
+    tracker = TSiamTPNTracker(backend, with_overrides(TrackerConfig(), {"smoothing": {"enabled": False}}))
+    backend.release.set()
+    tracker.initialize(frame(), BOX)
+    backend.release.clear()
+    backend.push(Peak(0.9), Peak(0.9))
+    running = threading.Thread(target=tracker.track, args=(frame(1),))
+    running.start()
+    assert backend.entered.wait(5.0)
+    new_box = (200.0, 150.0, 30.0, 30.0)
+    selecting = threading.Thread(target=tracker.initialize, args=(frame(2), new_box))
+    selecting.start()
+    backend.release.set()
+    running.join(5.0)
+    selecting.join(5.0)
+    assert tracker.box is not None and tracker.box.as_tuple() == pytest.approx(new_box)

@@ -167,7 +167,8 @@ def clip_box(
     """Clamp x1 to [0, W−m], x2 to [m, W] and keep at least m pixels of size (same for y); m is at
     least 1 pixel, since a box of no size cannot be tracked from."""
     x, y, w, h = box
-    margin = max(margin, 1.0)
+    # at least 1 px, and no more than the frame (a margin above its size put the box outside it)
+    margin = min(max(margin, 1.0), float(width), float(height))
     x1 = min(max(x, 0.0), width - margin)
     y1 = min(max(y, 0.0), height - margin)
     x2 = min(max(x + w, margin), float(width))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -90,6 +91,7 @@ class _State:
     selection_score: float | None = None  # median network score in the first-frame crops
     reported: BoxT | None = None  # the box last returned by track(), in the operator's convention
     classifier: Classifier | None = None  # the first-frame fit's layer; None: the network's own
+    frame_shape: tuple[int, ...] = ()  # of the frame the target was selected in
 
 
 @dataclass(frozen=True)
@@ -134,6 +136,9 @@ class TSiamTPNTracker:
         self._grid = np.asarray(grid_centers(n), dtype=np.float64)
         self._hann = np.asarray(hanning_window(n), dtype=np.float64)
         self._state: _State | None = None
+        # initialize/track/reset read the state and swap in a new one: one call at a time, so a
+        # re-selection from another thread is never overwritten by a track() already running
+        self._calls = threading.Lock()
 
     # ----------------------------------------------------------------- public API
     @property
@@ -160,10 +165,15 @@ class TSiamTPNTracker:
 
     def reset(self) -> None:
         """Forget the target; ``track`` needs a new ``initialize``."""
-        self._state = None
+        with self._calls:
+            self._state = None
 
     def initialize(self, frame: np.ndarray, box: Box | Sequence[float]) -> None:
         """Start tracking ``box`` (x, y, w, h in pixels; must overlap the frame) in ``frame``."""
+        with self._calls:
+            self._initialize(frame, box)
+
+    def _initialize(self, frame: np.ndarray, box: Box | Sequence[float]) -> None:
         _check_frame(frame)
         b = _check_box(box, frame.shape[1], frame.shape[0])
         static = self._template(frame, b)
@@ -189,6 +199,7 @@ class TSiamTPNTracker:
             size_gain=gain,
             selection_score=score,
             classifier=self._fit_classifier(frame, b, feats, score, views),
+            frame_shape=frame.shape,
         )
         if score is not None and score < self.config.health.weak_selection_score:
             log.warning(
@@ -199,19 +210,31 @@ class TSiamTPNTracker:
             )
 
     def track(self, frame: np.ndarray) -> TrackResult:
-        """Track one frame; returns the box, the network's confidence in it and the health state."""
+        """Track one frame; returns the box, the network's confidence in it and the health state.
+
+        The frame must have the size of the one given to ``initialize`` (the boxes are in its pixels;
+        a camera that changed resolution needs a new selection)."""
+        with self._calls:
+            return self._track(frame)
+
+    def _track(self, frame: np.ndarray) -> TrackResult:
         if self._state is None:
             raise ValueError("track() called before initialize()")
         _check_frame(frame)
+        if frame.shape != self._state.frame_shape:
+            raise ValueError(
+                f"frame is {frame.shape[1]}x{frame.shape[0]}, the target was selected in a "
+                f"{self._state.frame_shape[1]}x{self._state.frame_shape[0]} one: initialize again"
+            )
         st = dataclasses.replace(self._state, frame_index=self._state.frame_index + 1)
         if st.health is TrackState.LOST:
             st, conf = self._recover(frame, st)
         else:
             st, conf = self._step(frame, st)
-        reported = st.box
-        if st.size_gain != (1.0, 1.0):
-            h, w = frame.shape[:2]
-            reported = clip_box(_scaled(st.box, st.size_gain), w, h, self.config.crops.clip_margin_px)
+        # in the frame whatever the state holds (a lost search keeps the initial box, which may
+        # reach outside it)
+        h, w = frame.shape[:2]
+        reported = clip_box(_scaled(st.box, st.size_gain), w, h, self.config.crops.clip_margin_px)
         self._state = st = dataclasses.replace(st, reported=reported)
         return TrackResult(box=Box(*reported), confidence=conf, state=st.health, frame_index=st.frame_index)
 
@@ -225,17 +248,22 @@ class TSiamTPNTracker:
         if cfg.smoothing.enabled:
             box = _blend(box, prev, cfg.smoothing.alpha)
         dynamic, last_stable, corrections = st.dynamic, st.last_stable, st.corrections
+        confidence = cand.confidence
+        corrected = False
         c = cfg.correction
         if c.enabled and (c.max_corrections is None or corrections < c.max_corrections):
             if _jumped(box, prev, c.theta_d, c.theta_s):
                 restore = last_stable or _Stable(prev, dynamic)
                 log.debug("frame %d: box correction, back to %s", st.frame_index, restore.box)
                 box, dynamic, corrections = restore.box, restore.dynamic, corrections + 1
+                # the detection was rejected: the restored box is no measurement of this frame, so
+                # no template is cut at it and its score (the rejected box's) is not reported
+                corrected, confidence = True, 0.0
             else:
                 last_stable = _Stable(box, dynamic)
         # The initial box may leave the frame; blending with it must not put the output outside.
         box = clip_box(box, frame.shape[1], frame.shape[0], cfg.crops.clip_margin_px)
-        low = cand.confidence < cfg.health.uncertain_conf_th
+        low = corrected or cand.confidence < cfg.health.uncertain_conf_th
         low_frames = st.low_frames + 1 if low else 0
         health = TrackState.UNCERTAIN if low else TrackState.TRACKING
         st = dataclasses.replace(
@@ -254,7 +282,7 @@ class TSiamTPNTracker:
             log.info("frame %d: target lost after %d uncertain frames", st.frame_index, low_frames)
             health = TrackState.LOST
             st = dataclasses.replace(st, box=st.anchor or box, lost_frames=0, scan_cursor=0)
-        return dataclasses.replace(st, health=health), cand.confidence
+        return dataclasses.replace(st, health=health), confidence
 
     def _views(
         self,
@@ -552,7 +580,11 @@ def _check_frame(frame: object) -> None:
 
 
 def _check_box(box: Box | Sequence[float], width: int, height: int) -> BoxT:
+    if isinstance(box, str | bytes | bytearray):  # tuple("1234") would be a box
+        raise ValueError(f"box must be (x, y, w, h) numbers, got {box!r}")
     values = box.as_tuple() if isinstance(box, Box) else tuple(box)
+    if any(isinstance(v, bool | str | bytes) for v in values):
+        raise ValueError(f"box values must be numbers, got {values!r}")
     if len(values) != 4:
         raise ValueError(f"box must be (x, y, w, h), got {values!r}")
     try:
