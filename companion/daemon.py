@@ -223,6 +223,7 @@ class Daemon:
         self._stop_why = ""
         self._tracking = False
         self._tracked_size = (0, 0)  # the frame size the target was selected in
+        self._final_burst_taken = False
         self._last_frame: Frame | None = None
         self._last_attitude_t_s = -math.inf
         self._streamer = threading.Thread(target=self._stream_loop, name="streamer", daemon=True)
@@ -702,10 +703,36 @@ class Daemon:
                 elif next_s > now + period_s:  # the clock went back: do not stall the stream
                     next_s = now + period_s
                 self.clock.sleep(next_s - now)
+            # the stop's zeros at once, from here: the main thread may be inside a slow (or hung)
+            # tracker call, and until it reaches _shutdown the vehicle would hear nothing
+            if self._take_final_burst():
+                self._send_final_burst()
         except Exception:
             log.exception("streamer failed")
         finally:
             self._streamer_done.set()
+
+    def _take_final_burst(self) -> bool:
+        """Whether the stop needs its zero burst; True once at most (the streamer or the
+        shutdown, whichever comes first, sends it)."""
+        with self._lock:
+            if self._final_burst_taken:
+                return False
+            self._final_burst_taken = True
+            # Only our own commanding ends in zeros: a vehicle in GUIDED/OFFBOARD that we were not
+            # commanding may be flying a GCS's target, which a restart must not override.
+            was_commanding = self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING)
+            # a stop burst cut short by the shutdown, or a setpoint of ours the vehicle may still fly
+            recent_s = max(self.cfg.setpoint_timeout_s, self.cfg.stop_burst_s)
+            return was_commanding or self.clock.now_s() - self._s.commanding_ended_s <= recent_s
+
+    def _send_final_burst(self) -> None:
+        # A fixed count at the stream rate, not "until the time is up": a starved process (or a
+        # simulated clock run ahead) must still send the whole burst.
+        period_s = 1.0 / self.cfg.rate_hz
+        for _ in range(max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))):
+            self._send(ZERO, self.clock.now_s())
+            self.clock.sleep(period_s)
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
         try:
@@ -815,23 +842,13 @@ class Daemon:
 
     # -- shutdown -----------------------------------------------------------------------------------
     def _shutdown(self) -> None:
+        self._stop_requested = True
+        burst = self._take_final_burst()  # unless the streamer has taken it already
         with self._lock:
-            was_commanding = self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING)
-            # a stop burst cut short by the shutdown, or a setpoint of ours the vehicle may still fly
-            recent_s = max(self.cfg.setpoint_timeout_s, self.cfg.stop_burst_s)
-            was_commanding |= self.clock.now_s() - self._s.commanding_ended_s <= recent_s
-            self._stop_requested = True
             self._set_state_locked(DaemonState.STOPPED, "shutdown")
         self._streamer_done.wait(timeout=2.0)
-        # Only our own commanding ends in zeros: a vehicle in GUIDED/OFFBOARD that we were not
-        # commanding may be flying a GCS's target, which a restart must not override.
-        if was_commanding:
-            # A fixed count at the stream rate, not "until the time is up": a starved process
-            # (or a simulated clock run ahead) must still send the whole burst.
-            period_s = 1.0 / self.cfg.rate_hz
-            for _ in range(max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))):
-                self._send(ZERO, self.clock.now_s())
-                self.clock.sleep(period_s)
+        if burst:
+            self._send_final_burst()
         log.info(
             "daemon stopped: %d frames, %d setpoints (%d zero)",
             self.frames_processed,

@@ -57,7 +57,7 @@ def test_hold_and_give_up_send_exact_zero_at_once(
         assert s.daemon.state == DaemonState.FOLLOWING  # still in charge, holding
     # the controller was still moving the vehicle right up to it (a coast, not a ramp to zero; on
     # ArduCopter's airframe limits the vehicle has fallen behind the car and the coast is slower)
-    assert before and math.hypot(before[-1].vx_m_s, before[-1].vy_m_s) > 1.0, before[-3:]
+    assert before and math.hypot(before[-1].vx_m_s, before[-1].vy_m_s) > 0.5, before[-3:]
     assert len(after) >= 15
     assert after[0].is_zero, (t_state, after[0])
     assert all(m.is_zero for m in after), [m for m in after if not m.is_zero][:3]

@@ -203,3 +203,35 @@ def test_a_camera_back_at_another_resolution_drops_the_target(session) -> None:
     assert any("frame size changed" in why for _, why in session.daemon.state_changes)
     after = setpoints(session.autopilot, t_change + 0.2)
     assert after and all(is_zero(m) for m in after)
+
+
+class StallingTracker(OracleTracker):
+    """The oracle, whose track() stalls for seconds once ``stall`` is set (a hung network call)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stall = threading.Event()
+        self.stalled = threading.Event()
+
+    def track(self, frame):  # type: ignore[no-untyped-def]
+        if self.stall.is_set():
+            self.stalled.set()
+            time.sleep(3.0)
+        return super().track(frame)
+
+
+def test_a_stop_sends_its_zeros_at_once_while_the_tracker_hangs(tmp_path) -> None:
+    """SIGTERM mid-follow while the main thread is inside a slow tracker call: the streamer sends
+    the zero burst at once (before: silence until the call returned, and none if it never did)."""
+    tracker = StallingTracker()
+    opts = SimOptions(personality="arducopter", out_dir=tmp_path, stepped=False)
+    with SimSession(walker_scene(), opts, tracker=tracker) as s:
+        ap = s.autopilot
+        assert ap.wait_until(lambda: s.daemon.state == DaemonState.FOLLOWING, timeout_s=10.0)
+        tracker.stall.set()
+        assert tracker.stalled.wait(5.0)
+        t_stop = s.clock.now_s()
+        s.daemon.request_stop("test")
+        assert ap.wait_until(lambda: len(setpoints(ap, t_stop)) >= stop_burst_len(s), timeout_s=2.0)
+        burst = setpoints(ap, t_stop)
+        assert all(is_zero(m) for m in burst) and burst[0].time_s - t_stop < 0.3

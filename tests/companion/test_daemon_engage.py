@@ -468,7 +468,7 @@ def test_a_hold_streamed_as_a_stop_restarts_the_controller_limits(
     hold = Setpoint(now, 6.0, -2.0, vz_m_s, 0.3, FollowState.HOLD, True, "lost")
     monkeypatch.setattr(h.daemon.controller, "update", lambda *_args: hold)
     monkeypatch.setattr(h.daemon.controller, "zero_sent", lambda vertical=True: told.append(vertical))
-    h.daemon._tracking = True
+    h.daemon._tracking, h.daemon._tracked_size = True, (160, 96)
     h.daemon._s.setpoint_made_s = now  # a live stream: not the stalled-stream restart
     lost = TrackResult(Box(60.0, 30.0, 20.0, 20.0), 0.0, TrackState.LOST, 1)
     monkeypatch.setattr(h.daemon.tracker, "track", lambda _frame: lost)
@@ -505,7 +505,7 @@ def test_the_silent_camera_hold_restarts_the_controller_limits(
         "zero_sent",
         lambda seconds=math.inf, vertical=True: told.append(seconds),
     )
-    h.daemon._tracking = True
+    h.daemon._tracking, h.daemon._tracked_size = True, (160, 96)
     h.clock.t_s = h.daemon._last_frame.t_arrival_s + h.daemon.frame_timeout_s + 0.1  # its frame: too old
     h.daemon._no_frame()
     assert told == [math.inf]
