@@ -69,3 +69,44 @@ def test_jsonl_video_tlog_and_report(tmp_path, capsys) -> None:
     assert main(["report", str(cut / "empty")]) == 1  # a run that logged no frame: an error line
     assert main(["report", str(cut / "missing.jsonl")]) == 1
     assert "holds no records" in capsys.readouterr().err
+
+
+def test_a_slow_disk_never_holds_back_the_link(tmp_path) -> None:
+    """The tlog is written by its own thread: a write that takes seconds (an SD card flush) held
+    every send and receive for that long (2.5 s between setpoints measured, then "link lost")."""
+    import threading
+    import time
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from companion.tlog import TlogWriter
+
+    tlog = TlogWriter(tmp_path / "t.tlog")
+    release = threading.Event()
+
+    class SlowFile:
+        def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
+            self.inner = inner
+
+        def write(self, data):  # type: ignore[no-untyped-def]
+            release.wait(10.0)
+            return self.inner.write(data)
+
+        def close(self) -> None:
+            self.inner.close()
+
+    tlog._f = SlowFile(tlog._f)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    hb = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
+    hb.pack(mav)
+    t0 = time.monotonic()
+    for _ in range(200):
+        tlog.write(hb)
+    assert time.monotonic() - t0 < 0.5  # queued, not written
+    release.set()
+    tlog.close()
+    log = mavutil.mavlink_connection(str(tmp_path / "t.tlog"))
+    n = 0
+    while log.recv_match(type="HEARTBEAT") is not None:
+        n += 1
+    assert n == 200 and tlog.dropped == 0
