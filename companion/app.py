@@ -8,7 +8,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from companion.camera_component import CameraComponent, OwnComponentResponder
 from companion.clock import Clock, MonotonicClock
@@ -28,6 +28,8 @@ from control import ControlConfig, FollowController
 from tracker.types import Box
 
 log = logging.getLogger(__name__)
+
+LogT = TypeVar("LogT")
 
 
 def control_config(cfg: Config, width_px: int, height_px: int) -> ControlConfig:
@@ -75,6 +77,18 @@ def make_link(
         tlog=tlog,
         signing=signing,
     )
+
+
+def _open_log(kind: Callable[..., LogT], path: Path, wanted: bool, **kwargs: Any) -> LogT | None:
+    """A log file opened at ``path``, or None when it is off or cannot be opened (logged: a full
+    disk must not stop the start)."""
+    if not wanted:
+        return None
+    try:
+        return kind(path, **kwargs)
+    except OSError as exc:
+        log.error("NO %s for this run: %s", path.name, exc)
+        return None
 
 
 @dataclass
@@ -137,14 +151,22 @@ def build(
         reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
         # the run folder only once the config, key and model are good: a start that fails on them
         # leaves no empty folder behind (and so deletes no old run to make room for one)
-        if new_run:
-            out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs)
-            stack.callback(release_run_dir, out_dir)
-        else:
-            out_dir = Path(cfg.output.dir)
-            out_dir.mkdir(parents=True, exist_ok=True)
+        logs = True
+        try:
+            if new_run:
+                out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs)
+                stack.callback(release_run_dir, out_dir)
+            else:
+                out_dir = Path(cfg.output.dir)
+                out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            # a full or read-only card (ext4 remounts read-only after errors): follow without logs
+            # rather than not at all (a service restarting in vain)
+            log.error("NO LOGS for this run: cannot create a run folder in %s: %s", cfg.output.dir, exc)
+            out_dir, logs = Path(cfg.output.dir), False
         overwrite = not new_run
-        tlog = TlogWriter(out_dir / "telemetry.tlog", overwrite=overwrite) if cfg.output.tlog else None
+        tlog_path = out_dir / "telemetry.tlog"
+        tlog = _open_log(TlogWriter, tlog_path, logs and cfg.output.tlog, overwrite=overwrite)
         if tlog is not None:
             stack.callback(tlog.close)
         mailbox = Mailbox()
@@ -163,10 +185,10 @@ def build(
         link = make_link(cfg, clock, tlog, signing)
         link.start()
         stack.callback(link.close)
-        jsonl = JsonlLog(out_dir / "frames.jsonl", overwrite=overwrite) if cfg.output.jsonl else None
+        jsonl = _open_log(JsonlLog, out_dir / "frames.jsonl", logs and cfg.output.jsonl, overwrite=overwrite)
         if jsonl is not None:
             stack.callback(jsonl.close)
-        video = VideoLog(out_dir / "annotated.mp4", cfg.camera.fps) if cfg.output.video else None
+        video = _open_log(VideoLog, out_dir / "annotated.mp4", logs and cfg.output.video, fps=cfg.camera.fps)
         if video is not None:
             stack.callback(video.close)
         m = cfg.mavlink

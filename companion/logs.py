@@ -115,8 +115,10 @@ def new_run_dir(base: str | Path, keep: int = 20) -> Path:
     base.mkdir(parents=True, exist_ok=True)
     guard = _lock_dir(base, wait=True)
     try:
-        run, older = _make_run_dir(base)
-        _prune(older, keep)
+        # old runs go first: on a full disk the new folder needs their room
+        runs = _runs(base)
+        _prune([path for _, path in runs], keep)
+        run = _make_run_dir(base, runs[-1][0] + 1 if runs else 1)
     finally:
         if guard is not None:
             os.close(guard)
@@ -124,10 +126,8 @@ def new_run_dir(base: str | Path, keep: int = 20) -> Path:
     return run
 
 
-def _make_run_dir(base: Path) -> tuple[Path, list[Path]]:
-    """The new run folder (marked in use, ``latest`` pointed at it) and the run folders before it."""
-    runs = _runs(base)
-    seq = runs[-1][0] + 1 if runs else 1
+def _make_run_dir(base: Path, seq: int) -> Path:
+    """The new run folder, numbered ``seq`` or above (marked in use, ``latest`` pointed at it)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
     while True:
         run = base / f"{seq:05d}-{stamp}"
@@ -143,7 +143,7 @@ def _make_run_dir(base: Path) -> tuple[Path, list[Path]]:
         _point_latest(base, run)
     except OSError as exc:  # e.g. a file system without symlinks: the run itself still logs
         log.warning("cannot point %s at %s: %s", base / LATEST, run, exc)
-    return run, [p for _, p in runs]  # listed before this run's folder was made
+    return run
 
 
 def _prune(older: list[Path], keep: int) -> None:
@@ -269,12 +269,16 @@ class VideoLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.fps = fps
         self._writer: cv2.VideoWriter | None = None
+        self._size = (0, 0)
         self.frames = 0
 
     def write(self, image_rgb: np.ndarray) -> None:
+        h, w = image_rgb.shape[:2]
         if self._writer is None:
-            h, w = image_rgb.shape[:2]
             self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h))
+            self._size = (w, h)
+        if (w, h) != self._size:  # a camera back at another resolution: the writer takes one size
+            image_rgb = cv2.resize(image_rgb, self._size, interpolation=cv2.INTER_AREA)
         self._writer.write(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
         self.frames += 1
 

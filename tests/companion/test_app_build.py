@@ -297,3 +297,53 @@ def test_a_simulated_camera_that_replaces_the_configured_one_is_logged(
         SimSession(scene, SimOptions(out_dir=tmp_path), base=cfg, tracker=OracleTracker())
     assert "camera.hfov_deg 62 replaced by the simulated camera's 90" in caplog.text
     assert "mount_pitch_deg" not in caplog.text
+
+
+def test_a_log_folder_that_cannot_be_written_does_not_stop_the_start(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A full or read-only card (here: output.dir under a plain file) stopped every start ("cannot
+    start", exit 1, a service restarting in vain); the daemon now follows without logs."""
+    monkeypatch.setattr("companion.app.make_reader", lambda *a, **k: FakeCamera(15, False, EOFError))
+    monkeypatch.setattr("companion.app.make_tracker", lambda cfg: OracleTracker())
+    monkeypatch.setattr("companion.cli._install_signals", lambda stop: None)
+    (tmp_path / "card").write_text("not a folder")
+    with FakeAutopilot("arducopter") as ap:
+        args = [
+            "run",
+            "camera.source=/dev/video-test",
+            f"mavlink.url=udpout:127.0.0.1:{ap.port}",
+            "mavlink.operator_url=",
+            "mavlink.wait_heartbeat_s=5",
+            "camera.width_px=320",
+            "camera.height_px=180",
+            f"output.dir={tmp_path / 'card' / 'logs'}",
+        ]
+        with caplog.at_level(logging.ERROR, logger="companion"):
+            assert main(args) == 0  # the file camera ended: a normal end
+    assert "NO LOGS for this run" in caplog.text
+
+
+def test_old_runs_are_pruned_before_the_new_folder_is_made(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On a full card the new run folder needs the room of the runs it replaces: they were
+    deleted only after it was made, so the mkdir failed with ENOSPC and nothing was freed."""
+    import companion.logs as logs
+
+    base = tmp_path / "logs"
+    for _ in range(3):
+        run = new_run_dir(base, keep=5)
+        (run / "frames.jsonl").write_text("{}\n")
+        release_run_dir(run)
+    make = logs._make_run_dir
+
+    def full_until_pruned(b: Path, seq: int):  # type: ignore[no-untyped-def]
+        if len(logs._runs(b)) >= 2:
+            raise OSError(28, "No space left on device")
+        return make(b, seq)
+
+    monkeypatch.setattr(logs, "_make_run_dir", full_until_pruned)
+    run = new_run_dir(base, keep=2)
+    assert len(logs._runs(base)) == 2 and run.is_dir()
+    release_run_dir(run)
