@@ -10,6 +10,7 @@ import math
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -150,6 +151,29 @@ class FakeCamera:
         pass
 
 
+def fake_run(monkeypatch: pytest.MonkeyPatch, camera: Callable[[], Any]) -> None:
+    """``companion run`` on a new ``camera()`` each start, with the oracle tracker, pytest's signal
+    handlers kept."""
+    monkeypatch.setattr("companion.app.make_reader", lambda *a, **k: camera())
+    monkeypatch.setattr("companion.app.make_tracker", lambda cfg: OracleTracker())
+    monkeypatch.setattr("companion.cli._install_signals", lambda stop: None)
+
+
+def run_args(ap: FakeAutopilot, out_dir: Path, *extra: str) -> list[str]:
+    """``companion run`` arguments against the fake autopilot ``ap``, logging under ``out_dir``."""
+    return [
+        "run",
+        "camera.source=/dev/video-test",
+        f"mavlink.url=udpout:127.0.0.1:{ap.port}",
+        "mavlink.operator_url=",
+        "mavlink.wait_heartbeat_s=5",
+        "camera.width_px=320",
+        "camera.height_px=180",
+        f"output.dir={out_dir}",
+        *extra,
+    ]
+
+
 @pytest.mark.parametrize(
     ("live", "end", "code"),
     [(True, RuntimeError, 1), (True, EOFError, 1), (False, EOFError, 0), (False, RuntimeError, 1)],
@@ -163,22 +187,10 @@ def test_companion_run_logs_each_run_apart_and_exits_1_when_its_camera_fails(
     end: Any,
     code: int,
 ) -> None:
-    monkeypatch.setattr("companion.app.make_reader", lambda *a, **k: FakeCamera(15, live, end))
-    monkeypatch.setattr("companion.app.make_tracker", lambda cfg: OracleTracker())
-    monkeypatch.setattr("companion.cli._install_signals", lambda stop: None)  # keep pytest's handlers
+    fake_run(monkeypatch, lambda: FakeCamera(15, live, end))
     base = tmp_path / "var"
     with FakeAutopilot("arducopter") as ap:
-        args = [
-            "run",
-            "camera.source=/dev/video-test",
-            f"mavlink.url=udpout:127.0.0.1:{ap.port}",
-            "mavlink.operator_url=",
-            "mavlink.wait_heartbeat_s=5",
-            "camera.width_px=320",
-            "camera.height_px=180",
-            f"output.dir={base}",
-            "output.keep_runs=2",
-        ]
+        args = run_args(ap, base, "output.keep_runs=2")
         with caplog.at_level(logging.ERROR, logger="companion"):
             assert main(args) == code
         if code:
@@ -304,21 +316,10 @@ def test_a_log_folder_that_cannot_be_written_does_not_stop_the_start(
 ) -> None:
     """A full or read-only card (here: output.dir under a plain file) stopped every start ("cannot
     start", exit 1, a service restarting in vain); the daemon now follows without logs."""
-    monkeypatch.setattr("companion.app.make_reader", lambda *a, **k: FakeCamera(15, False, EOFError))
-    monkeypatch.setattr("companion.app.make_tracker", lambda cfg: OracleTracker())
-    monkeypatch.setattr("companion.cli._install_signals", lambda stop: None)
+    fake_run(monkeypatch, lambda: FakeCamera(15, False, EOFError))
     (tmp_path / "card").write_text("not a folder")
     with FakeAutopilot("arducopter") as ap:
-        args = [
-            "run",
-            "camera.source=/dev/video-test",
-            f"mavlink.url=udpout:127.0.0.1:{ap.port}",
-            "mavlink.operator_url=",
-            "mavlink.wait_heartbeat_s=5",
-            "camera.width_px=320",
-            "camera.height_px=180",
-            f"output.dir={tmp_path / 'card' / 'logs'}",
-        ]
+        args = run_args(ap, tmp_path / "card" / "logs")
         with caplog.at_level(logging.ERROR, logger="companion"):
             assert main(args) == 0  # the file camera ended: a normal end
     assert "NO LOGS for this run" in caplog.text
