@@ -34,7 +34,9 @@ def _floats(text: str, n: int, what: str) -> list[float]:
 
 
 def _install_signals(stop: Callable[[str], None]) -> None:
-    """SIGINT/SIGTERM call ``stop`` (``Daemon.request_stop``), which then logs and stops.
+    """SIGINT/SIGTERM/SIGHUP call ``stop`` (``Daemon.request_stop``), which then logs and stops
+    (SIGHUP: the terminal or SSH session of a ``companion run`` went away; its default kills the
+    process at once, with no zero burst).
 
     The handler runs on the main thread between two bytecodes, possibly inside a ``with lock:`` of
     the daemon loop or a log write: so it takes no lock and writes no log itself.
@@ -45,6 +47,7 @@ def _install_signals(stop: Callable[[str], None]) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGHUP, handler)
 
 
 def _check_parts(cfg: Config) -> None:
@@ -87,6 +90,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (LinkError, OSError, SecurityError, WeightsError) as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # Ctrl-C while waiting for the vehicle: nothing was commanded yet
+        print("interrupted before the start", file=sys.stderr)
+        return 130
     _install_signals(running.daemon.request_stop)
     code = running.run()
     why = running.unexpected_end()

@@ -1,5 +1,6 @@
-"""``companion run`` as a process (simulator defaults): SIGTERM and SIGINT end in zero velocity; a signal
-that lands while the daemon loop holds its lock does not deadlock it."""
+"""``companion run`` as a process (simulator defaults): SIGTERM, SIGINT and SIGHUP (a closed terminal or
+SSH session) end in zero velocity; a signal that lands while the daemon loop holds its lock does not
+deadlock it."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from pymavlink import mavutil
 REPO = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
 def test_signal_stops_with_zero_velocity(sig: signal.Signals, tmp_path: Path) -> None:
     out = tmp_path / "run"
     cmd = [
