@@ -75,6 +75,21 @@ def valid_image(img: object) -> bool:
     )
 
 
+def to_rgb8(image: object) -> np.ndarray | None:
+    """An OpenCV capture's picture as 8-bit RGB: BGR, grey (H×W or H×W×1), BGRA/BGRx (a GStreamer
+    pipeline's) and 16-bit depths are converted; None for anything else (a camera in such a mode
+    could otherwise never be tracked from)."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
+        return None
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    if image.dtype != np.uint8:
+        return None
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    code = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}.get(channels)
+    return None if code is None else cv2.cvtColor(image, code)
+
+
 class OpenCVReader:
     """Camera index, device path, video file, RTSP/HTTP URL or ``gst:`` GStreamer pipeline."""
 
@@ -107,14 +122,13 @@ class OpenCVReader:
     def read(self) -> RawFrame:
         if self._cap is None:
             raise OSError("source not open")
-        ok, bgr = self._cap.read()
+        ok, image = self._cap.read()
         if not ok:
             if not self._live:
                 raise EOFError(self.spec)
             return RawFrame(None)
-        if not valid_image(bgr):
-            return RawFrame(None)
-        return RawFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        rgb = to_rgb8(image)
+        return RawFrame(rgb if rgb is not None and valid_image(rgb) else None)
 
     def close(self) -> None:
         if self._cap is not None:
@@ -277,6 +291,7 @@ class CaptureThread(threading.Thread):
         if not self._open_with_backoff():
             return
         consecutive_bad = 0
+        reopen_wait_s = self.reconnect_initial_s  # between reopens of a camera giving bad frames
         next_t = self.clock.now_s()
         while not self._halt.is_set():
             try:
@@ -294,13 +309,19 @@ class CaptureThread(threading.Thread):
                 self.stats.bad += 1
                 consecutive_bad += 1
                 if self.reader.live and consecutive_bad >= 30:
-                    log.warning("camera returns no frames; reopening")
+                    # backed off like a failed open: a camera that opens and gives only unusable
+                    # frames was reopened thousands of times a second (a log line each)
+                    log.warning("camera returns no usable frames; reopening in %.1f s", reopen_wait_s)
                     self.reader.close()
+                    self.stats.reconnects += 1
                     consecutive_bad = 0
+                    self._halt.wait(reopen_wait_s)
+                    reopen_wait_s = min(reopen_wait_s * 2.0, self.reconnect_max_s)
                     if not self._open_with_backoff():
                         return
                 continue
             consecutive_bad = 0
+            reopen_wait_s = self.reconnect_initial_s
             t_capture_s = raw.exposure_t_s if raw.exposure_t_s is not None else t_read_s
             frame = Frame(
                 image_rgb=image,

@@ -129,3 +129,48 @@ def test_empty_frames_counted_and_silent_camera_reopened() -> None:
     assert cap.stats.bad >= 35 + 40
     assert cam.opens >= 3 and cap.stats.reconnects >= 1  # reopened after 30 bad reads; one open failed
     assert cap.stats.captured > 100
+
+
+class GreyCamera:
+    """A live camera that opens fine and only ever gives frames the tracker cannot take."""
+
+    live = True
+
+    def __init__(self) -> None:
+        self.opens = 0
+        self.reads = 0
+
+    def open(self) -> None:
+        self.opens += 1
+
+    def read(self) -> RawFrame:
+        self.reads += 1
+        return RawFrame(None)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_camera_giving_only_unusable_frames_is_reopened_with_backoff() -> None:
+    """It was reopened at once every 30 reads, ~4,900 times (and warning lines) a second."""
+    cam = GreyCamera()
+    cap = CaptureThread(cam, Mailbox(), reconnect_initial_s=0.05, reconnect_max_s=0.2)
+    cap.start()
+    time.sleep(1.0)
+    cap.stop()
+    cap.join(2.0)
+    assert 2 <= cam.opens <= 10 and cap.stats.reconnects >= cam.opens - 1, (cam.opens, cam.reads)
+
+
+def test_grey_bgra_and_16_bit_captures_become_rgb() -> None:
+    from companion.frames import to_rgb8
+
+    grey = np.full((20, 30), 77, np.uint8)
+    assert to_rgb8(grey).shape == (20, 30, 3) and (to_rgb8(grey) == 77).all()
+    assert to_rgb8(grey[..., None]).shape == (20, 30, 3)
+    bgra = np.zeros((20, 30, 4), np.uint8)
+    bgra[..., 0] = 255  # blue
+    assert (to_rgb8(bgra)[..., 2] == 255).all() and (to_rgb8(bgra)[..., 0] == 0).all()
+    deep = np.full((20, 30, 3), 40000, np.uint16)
+    assert to_rgb8(deep).dtype == np.uint8 and int(to_rgb8(deep)[0, 0, 0]) == 40000 >> 8
+    assert to_rgb8(np.zeros((20, 30, 3), np.float32)) is None and to_rgb8(None) is None
