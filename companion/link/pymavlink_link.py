@@ -81,6 +81,9 @@ def heartbeat_mode(hb: Any) -> str:
 
 
 SUPPORTED_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4})
+# how fast the vehicle-to-our-clock offset may rise (vehicle clock slower than ours): above the
+# drift of two crystals (±50 ppm each), far below a delay that would hide in it
+CLOCK_DRIFT_PPM = 200.0
 OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not remembered
 
 # udpin: besides the bound vehicle, at most this many addresses get what we send (the newest that
@@ -364,6 +367,7 @@ class PymavlinkLink:
         self.stream_rates_hz = dict(DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz)
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
         self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
+        self._offset_aged_s = 0.0  # our time when the offset last rose by the drift allowance
         self._offset_outliers = 0
         # per requested message id: last received from the vehicle (or asked for), last asked for,
         # re-requests since it was last seen
@@ -576,9 +580,15 @@ class PymavlinkLink:
         """Our clock at the vehicle's ``time_boot_ms``: receive time minus the smallest delay seen.
 
         The offset is the running minimum of (receive time - vehicle time), which removes link and
-        scheduling delay; a vehicle reboot (time going back by seconds) restarts it.
+        scheduling delay, allowed to rise by :data:`CLOCK_DRIFT_PPM` of the time since: a vehicle
+        clock slower than ours (a crystal's tolerance, NTP slewing ours) otherwise left it behind,
+        50 ppm lagged 150 ms after 51 min, and frames were rejected as "attitude too old". A
+        vehicle reboot (time going back by seconds) restarts it.
         """
         diff = now_s - time_boot_ms / 1000.0
+        if self._boot_offset_s is not None:
+            self._boot_offset_s += CLOCK_DRIFT_PPM * 1e-6 * max(now_s - self._offset_aged_s, 0.0)
+        self._offset_aged_s = now_s
         if self._boot_offset_s is None or diff < self._boot_offset_s:
             self._boot_offset_s = diff
             self._offset_outliers = 0

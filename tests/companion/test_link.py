@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Any
 
+import numpy as np
 import pytest
 
 from companion.link.base import LinkError
@@ -337,3 +338,20 @@ def test_a_serial_flight_controller_that_re_enumerates_is_reopened(tmp_path: Any
         finally:
             link.close()
             bridge.close()
+
+
+@pytest.mark.parametrize("drift_ppm", [-50.0, 0.0, 50.0, 100.0])
+def test_the_vehicle_clock_mapping_follows_a_drifting_vehicle_clock(drift_ppm: float) -> None:
+    """Vehicle timestamps at 50 Hz over two hours, each received 5-40 ms late, from a vehicle
+    whose clock runs ``drift_ppm`` slow: the mapped time stays within 20 ms of the truth (the
+    running minimum lagged 50 ppm × the uptime: 150 ms after 51 min, frames then rejected)."""
+    link = PymavlinkLink("udpout:127.0.0.1:9", wait_heartbeat_s=1.0)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for k in range(0, 2 * 3600 * 50, 7):  # every 7th sample of a 50 Hz stream
+        t_true = 100.0 + k / 50.0  # our clock when the vehicle stamped it
+        boot_ms = round(1000.0 * (t_true - 100.0) * (1.0 - drift_ppm * 1e-6))
+        mapped = link.vehicle_time_s(boot_ms, t_true + rng.uniform(0.005, 0.040))
+        if k > 50 * 60:  # after the first minute
+            worst = max(worst, abs(mapped - t_true))
+    assert worst < 0.020, worst
