@@ -119,6 +119,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError, ValueError) as exc:
         print(f"tsiamtpn {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # e.g. --json naming a folder, a full disk: a line, not a traceback
+        print(f"tsiamtpn {args.command}: error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

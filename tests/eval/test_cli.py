@@ -138,3 +138,26 @@ def test_main_cli_dispatches_eval(tmp_path: Path) -> None:
     argv = ["eval", "--root", str(tmp_path / "data"), "--tracker", "mil", "--results-dir", str(out)]
     assert main(argv) == 0
     assert json.loads((out / "eval.json").read_text())["trackers"] == ["mil"]
+
+
+def test_eval_a_sequence_absent_in_frame_1_starts_where_it_is_seen(tmp_path: Path) -> None:
+    """One pass stopped with an error after the earlier sequences had run (no report at all)."""
+    make_dataset(tmp_path / "data")
+    gt = tmp_path / "data" / "slow" / "groundtruth.txt"
+    rows = gt.read_text().splitlines()
+    gt.write_text("\n".join(["NaN,NaN,NaN,NaN", *rows[1:]]) + "\n")
+    out = tmp_path / "out"
+    argv = ["--root", str(tmp_path / "data"), "--tracker", "mil", "--results-dir", str(out), "--no-progress"]
+    assert run_eval(parse(add_eval_arguments, [*argv, "--json", str(tmp_path / "r.json")])) == 0
+    assert set(json.loads((tmp_path / "r.json").read_text())["sequences"]) == {"slow@2", "fast"}
+
+
+def test_a_json_report_naming_a_folder_or_no_tracker_fails_before_the_run(tmp_path: Path) -> None:
+    from tracker.cli import main
+
+    make_dataset(tmp_path / "data")
+    base = ["eval", "--root", str(tmp_path / "data"), "--results-dir", str(tmp_path / "o"), "--no-progress"]
+    assert main([*base, "--tracker", "mil", "--json", str(tmp_path)]) == 2  # was a traceback at the end
+    assert not (tmp_path / "o").exists()  # nothing ran
+    assert main([*base, "--tracker", ","]) == 2  # was StopIteration after decoding every frame
+    assert main(["bench", "--tracker", ",", "--frames", "2"]) == 2  # was exit 0, an empty table

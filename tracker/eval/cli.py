@@ -15,12 +15,12 @@ from tqdm import tqdm
 
 from tracker.eval.bench import FRAME_H, FRAME_W, bench
 from tracker.eval.compare import METRICS, paired_difference, read_absent_rule, read_sequence_scores
-from tracker.eval.metrics import ABSENT_RULES, aggregate
+from tracker.eval.metrics import ABSENT_RULES, aggregate, present_mask
 from tracker.eval.plots import save_plots
 from tracker.eval.readers import FORMATS, detect_format, load_sequences, read_attributes
 from tracker.eval.report import bench_report, eval_report, eval_tables, format_table, machine_name, write_json
 from tracker.eval.runner import evaluate
-from tracker.eval.sequences import temporal_segments
+from tracker.eval.sequences import Sequence, temporal_segments
 from tracker.eval.trackers import (
     FORMAT_PRESETS,
     TRACKERS,
@@ -35,6 +35,8 @@ log = logging.getLogger(__name__)
 
 def _tracker_names(values: list[str] | None) -> list[str]:
     names = [n.strip() for v in values or ["tsiamtpn"] for n in v.split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"--tracker names no tracker; choose from {', '.join(TRACKERS)}")
     unknown = [n for n in names if n not in TRACKERS]
     if unknown:
         raise ValueError(f"unknown tracker(s) {', '.join(unknown)}; choose from {', '.join(TRACKERS)}")
@@ -122,8 +124,26 @@ def _selection(args: argparse.Namespace) -> tuple[str, list[str] | None]:
     return fmt, names
 
 
+def _check_json_path(path: Path | None) -> None:
+    """Fail before the run, not after it, on a --json that names a folder."""
+    if path is not None and path.is_dir():
+        raise ValueError(f"--json {path} is a folder; name a file")
+
+
+def _one_pass(seq: Sequence) -> Sequence:
+    """``seq`` from frame 1, or from the target's first frame in view where it is absent there."""
+    if present_mask(seq.gt[:1])[0]:
+        return seq
+    later = temporal_segments(seq, 1)
+    if not later:
+        raise ValueError(f"{seq.name}: the target is never in view")
+    log.warning("%s: the target is absent in frame 1; evaluated as %s", seq.name, later[0].name)
+    return later[0]
+
+
 def run_eval(args: argparse.Namespace) -> int:
     """Run ``tsiamtpn eval``; returns the exit status."""
+    _check_json_path(args.json)
     fmt, names = _selection(args)
     if args.tre < 1:
         raise ValueError(f"--tre must be >= 1, got {args.tre}")
@@ -133,8 +153,12 @@ def run_eval(args: argparse.Namespace) -> int:
         attributes.update(read_attributes(args.attributes))
     if args.tre > 1:
         segments = [(s.name, seg) for s in sequences for seg in temporal_segments(s, args.tre)]
-        attributes = {seg.name: attributes[base] for base, seg in segments if base in attributes}
-        sequences = [seg for _, seg in segments]
+    else:
+        # one pass from frame 1, or, where the target is absent there, from its first frame in
+        # view (before: an error after every earlier sequence had run, and no report)
+        segments = [(s.name, _one_pass(s)) for s in sequences]
+    attributes = {seg.name: attributes[base] for base, seg in segments if base in attributes}
+    sequences = [seg for _, seg in segments]
     try:
         trackers = _build_trackers(args, FORMAT_PRESETS.get(fmt))
     except TrackerUnavailableError as exc:
@@ -175,6 +199,7 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_bench(args: argparse.Namespace) -> int:
     """Run ``tsiamtpn bench``; returns the exit status."""
+    _check_json_path(args.json)
     try:
         trackers = _build_trackers(args, None)
     except TrackerUnavailableError as exc:
@@ -208,6 +233,7 @@ def add_probe_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_probe(args: argparse.Namespace) -> int:
     """Run ``tsiamtpn probe``; prints per sequence the mean score and the share above 0.5 per gap."""
+    _check_json_path(args.json)
     from tracker.eval.probe import self_match, summary_rows
     from tracker.runtime.factory import build_tracker
 
