@@ -2,7 +2,8 @@
 # detection images (data ratio 0.5 instead of 0.1): each of their 600 boxes has dozens of look-alikes
 # in the same image (cars of a parking lot), so a search crop off the target on the next car is only
 # told apart by the templates. The local-neg recipe otherwise, at the training crops (80/320),
-# backbone frozen, a quarter of local-neg's learning rate.
+# backbone frozen, a quarter of local-neg's learning rate. Measured (BENCHMARKS.md, two seeds): held-out
+# TRE up, dev clips down on both seeds; not shipped.
 name: local-mnv2-neg-det
 model: configs/tsiamtpn.yaml
 model_overrides:
