@@ -47,7 +47,8 @@ def _install_signals(stop: Callable[[str], None]) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGHUP, handler)
+    if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:  # `nohup companion run` keeps running
+        signal.signal(signal.SIGHUP, handler)
 
 
 def _check_parts(cfg: Config) -> None:

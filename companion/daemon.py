@@ -265,7 +265,7 @@ class Daemon:
             if height is None:
                 return TEMPORARILY_REJECTED, "height above ground unknown"
             if height < floor:
-                return DENIED, f"vehicle at {height:.1f} m, below the {floor:g} m floor: take off first"
+                return DENIED, f"at {height:.1f} m, below the {floor:g} m floor: take off first"
         last = self._last_frame
         if last is None or now_s - last.t_arrival_s > self.frame_timeout_s:
             # accepted, it would be dropped at the next frame (or never applied): the operator is
@@ -277,8 +277,9 @@ class Daemon:
         if action.kind == ActionKind.SELECT and action.box is not None:
             refusal = self._selection_refusal(self.clock.now_s())
             if refusal is not None:
+                # the reason alone (the ACK says refused): a STATUSTEXT carries 50 characters
                 log.warning("target selection refused: %s", refusal[1])
-                return refusal[0], f"select refused: {refusal[1]}"
+                return refusal
         with self._lock:
             if action.kind == ActionKind.SELECT and action.box is not None:
                 if self._stop_requested:
@@ -846,7 +847,8 @@ class Daemon:
         burst = self._take_final_burst()  # unless the streamer has taken it already
         with self._lock:
             self._set_state_locked(DaemonState.STOPPED, "shutdown")
-        self._streamer_done.wait(timeout=2.0)
+        # the streamer may be sending the burst: the link must stay open until it is out
+        self._streamer_done.wait(timeout=2.0 + self.cfg.stop_burst_s)
         if burst:
             self._send_final_burst()
         log.info(

@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 SYSTEM_POLL_S = 0.1
 MAV_CMD_DO_SET_MODE = 176
+AUTOPILOT_IDENTIFY_S = 3.0  # MAVSDK reports a new system's autopilot as GENERIC until it knows it
 
 
 def mavsdk_url(url: str) -> str:
@@ -131,7 +132,8 @@ class MavsdkLink:
         """
         supported = (autopilot_enum.PX4, autopilot_enum.ARDUPILOT)
         warned: set[int] = set()
-        deadline = time.monotonic() + self.wait_heartbeat_s
+        started = time.monotonic()
+        deadline = started + self.wait_heartbeat_s
         while True:
             chosen = None
             for system in self._mavsdk.get_systems():
@@ -146,8 +148,12 @@ class MavsdkLink:
                     chosen = system
                     continue
                 # our system id, its autopilot not yet identified (GENERIC until its heartbeat is
-                # read): not a stranger; asked again at the next poll
-                undecided = sysid == self.sysid and system.autopilot_type() not in supported
+                # read): not a stranger for the first seconds; one that stays so is warned about
+                undecided = (
+                    sysid == self.sysid
+                    and system.autopilot_type() in (autopilot_enum.UNKNOWN, autopilot_enum.GENERIC)
+                    and time.monotonic() - started < AUTOPILOT_IDENTIFY_S
+                )
                 if sysid not in warned and system.has_autopilot() and not undecided:
                     warned.add(sysid)
                     log.warning(

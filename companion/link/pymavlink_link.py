@@ -653,6 +653,10 @@ class PymavlinkLink:
         if not isinstance(self._conn, mavutil.mavserial):
             return
         with self._lock:  # the senders write through the port being replaced
+            # the dead port first: while it is held the kernel keeps its device number, and the
+            # re-enumerated device comes back under another name (ttyACM1)
+            with contextlib.suppress(Exception):
+                self._conn.port.close()
             if self._conn.reset():
                 log.warning("serial port %s reopened", self._conn.device)
 

@@ -232,6 +232,33 @@ def test_a_stop_sends_its_zeros_at_once_while_the_tracker_hangs(tmp_path) -> Non
         assert tracker.stalled.wait(5.0)
         t_stop = s.clock.now_s()
         s.daemon.request_stop("test")
-        assert ap.wait_until(lambda: len(setpoints(ap, t_stop)) >= stop_burst_len(s), timeout_s=2.0)
-        burst = setpoints(ap, t_stop)
-        assert all(is_zero(m) for m in burst) and burst[0].time_s - t_stop < 0.3
+        zeros = lambda: [m for m in setpoints(ap, t_stop) if is_zero(m)]  # noqa: E731
+        assert ap.wait_until(lambda: len(zeros()) >= stop_burst_len(s), timeout_s=2.0)
+        assert zeros()[0].time_s - t_stop < 0.5  # at once, not after the 3 s tracker call
+        # a tick sent just before the stop may be stamped after it on receipt; nothing later moves
+        assert all(is_zero(m) for m in setpoints(ap, t_stop + 0.1))
+
+
+class SlowTracker(OracleTracker):
+    """The oracle at 0.3 s a frame (a slow computer): a stop usually lands inside a track() call."""
+
+    def track(self, frame):  # type: ignore[no-untyped-def]
+        time.sleep(0.3)
+        return super().track(frame)
+
+
+def test_a_long_stop_burst_is_sent_whole(tmp_path) -> None:
+    """A 3 s stop burst taken by the streamer: the shutdown waited for it only 2 s and then
+    closed the link under it (45 of 80 zeros measured for 4 s)."""
+    opts = SimOptions(
+        personality="arducopter", out_dir=tmp_path, stepped=False, overrides=["mavlink.stop_burst_s=3.0"]
+    )
+    s = SimSession(walker_scene(), opts, tracker=SlowTracker())
+    with s:
+        ap = s.autopilot
+        assert ap.wait_until(lambda: s.daemon.state == DaemonState.FOLLOWING, timeout_s=10.0)
+        t_stop = s.clock.now_s()
+        s.daemon.request_stop("test")
+        s._thread.join(10.0)  # type: ignore[union-attr]
+        zeros = [m for m in setpoints(ap, t_stop) if is_zero(m)]
+    assert len(zeros) >= stop_burst_len(s) - 1, len(zeros)

@@ -152,6 +152,7 @@ def test_selection_on_an_armed_vehicle_on_the_ground_is_denied(personality: str,
             Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
         )
         assert result == DENIED and "take off first" in text, text
+        assert len(text) <= 50, text  # one STATUSTEXT: the operator CLI prints it whole
         s.run_for(6.0)
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
         assert mode_requests(ap) == [] and setpoints_received(ap) == []
@@ -518,10 +519,10 @@ def test_a_selection_without_a_live_camera_is_temporarily_rejected(tmp_path: Pat
     armed_heartbeat(h)
     select = Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
     h.daemon._last_frame = None
-    assert h.daemon.apply_action(select) == (TEMPORARILY_REJECTED, "select refused: no camera frame")
+    assert h.daemon.apply_action(select) == (TEMPORARILY_REJECTED, "no camera frame")
     live_camera(h)
     h.clock.t_s += h.daemon.frame_timeout_s + 0.1
     armed_heartbeat(h)
-    assert h.daemon.apply_action(select) == (TEMPORARILY_REJECTED, "select refused: camera silent")
+    assert h.daemon.apply_action(select) == (TEMPORARILY_REJECTED, "camera silent")
     live_camera(h)
     assert h.daemon.apply_action(select)[0] == ACCEPTED

@@ -100,3 +100,19 @@ def test_signal_while_the_loop_holds_its_lock_does_not_deadlock(tmp_path: Path) 
         pytest.fail("the daemon deadlocked in its SIGTERM handler")
     assert done.returncode == 0, done.stderr[-2000:]
     assert "stopping: signal 15" in done.stderr
+
+
+def test_sighup_ignored_by_nohup_stays_ignored() -> None:
+    """Under ``nohup`` SIGHUP is ignored on purpose: the handler must not undo that (the run
+    would stop when the SSH session closes)."""
+    from companion.cli import _install_signals
+
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        _install_signals(lambda _why: None)
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+        assert callable(signal.getsignal(signal.SIGTERM))
+    finally:
+        for s, handler in saved.items():
+            signal.signal(s, handler)

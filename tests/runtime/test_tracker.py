@@ -446,27 +446,32 @@ def test_a_selection_during_a_running_track_is_not_overwritten() -> None:
     import threading
 
     class SlowBackend(ScriptedBackend):
+        """Blocks the one network call made on the thread named ``slow`` until released."""
+
         def __init__(self) -> None:
             super().__init__(num_templates=5)
             self.entered, self.release = threading.Event(), threading.Event()
 
         def track(self, search_norm, feats):  # type: ignore[no-untyped-def]
-            self.entered.set()
-            self.release.wait(5.0)
+            if threading.current_thread().name == "slow":
+                self.entered.set()
+                self.release.wait(5.0)
             return super().track(search_norm, feats)
 
     backend = SlowBackend()
-    tracker = TSiamTPNTracker(backend, with_overrides(TrackerConfig(), {"smoothing": {"enabled": False}}))
-    backend.release.set()
+    cfg = with_overrides(
+        TrackerConfig(), {"smoothing": {"enabled": False}, "size_calibration": {"enabled": False}}
+    )
+    tracker = TSiamTPNTracker(backend, cfg)
     tracker.initialize(frame(), BOX)
-    backend.release.clear()
-    backend.push(Peak(0.9), Peak(0.9))
-    running = threading.Thread(target=tracker.track, args=(frame(1),))
+    backend.push(Peak(0.9))
+    running = threading.Thread(target=tracker.track, args=(frame(1),), name="slow")
     running.start()
     assert backend.entered.wait(5.0)
     new_box = (200.0, 150.0, 30.0, 30.0)
     selecting = threading.Thread(target=tracker.initialize, args=(frame(2), new_box))
     selecting.start()
+    selecting.join(0.3)  # without the lock it has finished by now, and the track() overwrites it
     backend.release.set()
     running.join(5.0)
     selecting.join(5.0)

@@ -658,6 +658,26 @@ def test_starting_weights_that_saw_a_forbidden_folder_are_refused_down_the_chain
     assert later.data_roots == sorted(roots)
 
 
+def test_weights_without_a_data_record_stay_unknown_down_the_chain(tmp_path):
+    """A run from weights that record no training data (the shipped ones predate the record) is
+    recorded as of unknown lineage, and so is its export: before, it exported an empty list, which
+    the next generation read as clean."""
+    from tracker.model.weights import save_weights
+    from tracker.train.export import export
+    from tracker.train.lineage import UNKNOWN_ROOT, roots_of_weights
+
+    first = _trainer(tmp_path, out="first")
+    plain = tmp_path / "plain.safetensors"
+    save_weights(first.model, plain)  # no data record in its metadata
+    second = _trainer(tmp_path, out="second", init={"checkpoint": str(plain)})
+    assert UNKNOWN_ROOT in second.data_roots
+    second.save_checkpoint()
+    weights, _ = export(tmp_path / "second" / CHECKPOINT, "second", out_dir=tmp_path / "exp")
+    assert UNKNOWN_ROOT in (roots_of_weights(weights) or [])
+    third = _trainer(tmp_path, out="third", init={"checkpoint": str(weights)})
+    assert UNKNOWN_ROOT in third.data_roots
+
+
 def test_augment_probabilities_are_validated(tmp_path):
     with pytest.raises(TrainConfigError, match="augment"):
         train_config_from_dict(_config(tmp_path, augment={"channel_shuffle_prob": 1.5}))

@@ -83,6 +83,11 @@ def _links_within(root: Path, depth: int) -> list[Path]:
     return links
 
 
+def overlaps(path: Path, folder: Path) -> bool:
+    """Whether the resolved ``path`` is ``folder``, lies in it or holds it."""
+    return path == folder or folder in path.parents or path in folder.parents
+
+
 def check_not_forbidden(root: Path, forbidden: Sequence[str]) -> None:
     """Refuse a dataset root inside a forbidden folder (the evaluation clips are never trained on),
     one that holds one, or one with a symbolic link into one within :data:`LINK_SCAN_DEPTH` levels
@@ -90,7 +95,7 @@ def check_not_forbidden(root: Path, forbidden: Sequence[str]) -> None:
     folders = forbidden_folders(forbidden)
     r = root.resolve()
     for fr in folders:
-        if r == fr or fr in r.parents or r in fr.parents:
+        if overlaps(r, fr):
             raise ValueError(f"dataset root {root} lies in, or holds, the forbidden folder {fr}")
     if not root.is_dir():
         return

@@ -179,16 +179,11 @@ def export(
     """Write ``<out_dir>/<name>.safetensors`` (fp16) and ``<name>.md``; returns (path, SHA-256)."""
     model, state = load_checkpoint_model(ckpt)
     path = out_dir / f"{name}.safetensors"
-    sha = save_weights(
-        model,  # type: ignore[arg-type]
-        path,
-        dtype=torch.float16,
-        extra={
-            "samples_seen": str(state["samples_seen"]),
-            "checkpoint": str(ckpt),
-            LINEAGE_KEY: json.dumps(roots_of_checkpoint(state) or []),
-        },
-    )
+    extra = {"samples_seen": str(state["samples_seen"]), "checkpoint": str(ckpt)}
+    roots = roots_of_checkpoint(state)
+    if roots is not None:  # no record stays no record (an empty list would read as clean)
+        extra[LINEAGE_KEY] = json.dumps(roots)
+    sha = save_weights(model, path, dtype=torch.float16, extra=extra)  # type: ignore[arg-type]
     n_params = sum(p.numel() for p in model.parameters())
     card = model_card(name, sha, path.stat().st_size, ckpt, state, n_params, eval_table, notes)
     path.with_suffix(".md").write_text(card, encoding="utf-8")

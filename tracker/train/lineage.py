@@ -14,11 +14,14 @@ from pathlib import Path
 from typing import Any
 
 from tracker.train.config import DatasetConfig, resolve_path
-from tracker.train.data import forbidden_folders
+from tracker.train.data import forbidden_folders, overlaps
 
 log = logging.getLogger(__name__)
 
 LINEAGE_KEY = "data_roots"  # in a checkpoint's state and in exported weights' metadata
+# recorded for an ancestor whose data is not known (weights from before the record): it stays in
+# every descendant's record, so "unknown" never turns into "clean" a generation later
+UNKNOWN_ROOT = "<unknown: weights without a data record>"
 
 
 def dataset_roots(datasets: Iterable[DatasetConfig]) -> list[str]:
@@ -35,7 +38,8 @@ def roots_of_checkpoint(state: dict[str, Any]) -> list[str] | None:
     if not datasets:
         return None
     log.info("checkpoint without a data record: only its own run's datasets are checked")
-    return sorted({str(resolve_path(str(d["root"])).resolve()) for d in datasets})
+    own = {str(resolve_path(str(d["root"])).resolve()) for d in datasets}
+    return sorted({*own, UNKNOWN_ROOT})  # what its runs before it trained on is not known
 
 
 def roots_of_weights(path: Path) -> list[str] | None:
@@ -55,10 +59,16 @@ def roots_of_weights(path: Path) -> list[str] | None:
 def check_lineage(source: Path, roots: Sequence[str], forbidden: Sequence[str]) -> None:
     """Refuse weights from ``source`` trained on a root inside, equal to, or holding a forbidden folder."""
     folders = forbidden_folders(forbidden)
+    if UNKNOWN_ROOT in roots:
+        log.warning(
+            "%s descends from weights without a data record: part of its lineage is unchecked", source
+        )
     for root in roots:
+        if root == UNKNOWN_ROOT:
+            continue
         r = Path(root).resolve()
         for fr in folders:
-            if r == fr or fr in r.parents or r in fr.parents:
+            if overlaps(r, fr):
                 raise ValueError(
                     f"init.checkpoint {source} was trained on {root}, which is or holds the forbidden "
                     f"folder {fr}: the evaluation clips are never trained on, not even by an earlier run"

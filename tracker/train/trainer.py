@@ -44,6 +44,7 @@ from tracker.train.hardware import describe_hardware
 from tracker.train.labels import GridLabels, build_labels
 from tracker.train.lineage import (
     LINEAGE_KEY,
+    UNKNOWN_ROOT,
     check_lineage,
     dataset_roots,
     roots_of_checkpoint,
@@ -500,9 +501,9 @@ class Trainer:
                 saved = state.get("model", state)
             if parent_roots is None:
                 log.warning("%s records no training data: its lineage cannot be checked", path)
-            else:
-                check_lineage(path, parent_roots, self.cfg.data.forbidden_roots)
-                self.data_roots = sorted({*self.data_roots, *parent_roots})
+                parent_roots = [UNKNOWN_ROOT]
+            check_lineage(path, parent_roots, self.cfg.data.forbidden_roots)
+            self.data_roots = sorted({*self.data_roots, *parent_roots})
             if init.partial:
                 own = self.model.state_dict()
                 saved = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
