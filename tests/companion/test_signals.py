@@ -32,7 +32,15 @@ def test_signal_stops_with_zero_velocity(sig: signal.Signals, tmp_path: Path) ->
         "mavlink.operator_url=",
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        # a test run under nohup passes SIGHUP on ignored, which the daemon (rightly) keeps
+        preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 60.0
         log = out / "frames.jsonl"
