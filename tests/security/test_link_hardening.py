@@ -264,21 +264,32 @@ def test_an_encoder_never_signs_older_than_the_newest_accepted_timestamp() -> No
     assert ours == sorted(set(ours))  # and never repeated or going back
 
 
+def daemon_parsers() -> tuple[mavlink.MAVLink, mavlink.MAVLink]:
+    """The parsers of one daemon's vehicle link and operator endpoint: one signing setup."""
+    setup = SigningSetup(KEY)
+    parsers = mavlink.MAVLink(None), mavlink.MAVLink(None)
+    for p in parsers:
+        p.robust_parsing = True
+        setup.apply_to_encoder(p)
+    return parsers
+
+
+def signer(sysid: int, compid: int) -> mavlink.MAVLink:
+    """An encoder signing with the key from a setup of its own (another process)."""
+    enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    SigningSetup(KEY).apply_to_encoder(enc)
+    return enc
+
+
 def test_same_ids_on_two_connections_with_different_clocks_are_both_accepted() -> None:
     """The operator CLI signs as 255/190 link id 1 from its own setup; a GCS forwarded over the
     vehicle link commonly uses the same ids, its clock following an autopilot 2 min ahead. Replay
     state is per connection: neither rejects the other (was: the CLI's STOP dropped, no ACK)."""
-    setup = SigningSetup(KEY)  # one process: the vehicle link and the operator endpoint
-    link_parser, endpoint_parser = mavlink.MAVLink(None), mavlink.MAVLink(None)
-    for p in (link_parser, endpoint_parser):
-        p.robust_parsing = True
-        setup.apply_to_encoder(p)
-    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    SigningSetup(KEY).apply_to_encoder(gcs)
+    link_parser, endpoint_parser = daemon_parsers()
+    gcs = signer(255, 190)
     ahead = signing_timestamp_now() + 120 * 100_000
     gcs.signing.timestamp = ahead
-    cli = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    SigningSetup(KEY).apply_to_encoder(cli)
+    cli = signer(255, 190)
     assert gcs.signing.link_id == cli.signing.link_id == 1
     hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 4, 3)
     stop = mavlink.MAVLink_command_long_message(1, 100, 2010, 0, 0, 0, 0, 0, 0, 0, 0)
@@ -296,13 +307,8 @@ def test_a_command_accepted_on_one_connection_is_refused_when_played_back_on_ano
     """The operator endpoint accepted a signed TRACK; the same bytes sent up the telemetry radio
     reach the vehicle link, which never saw that stream and took it for a new one: the daemon
     re-selected a target the operator had stopped. Now refused; the genuine next command passes."""
-    setup = SigningSetup(KEY)  # one process: the vehicle link and the operator endpoint
-    link_parser, endpoint_parser = mavlink.MAVLink(None), mavlink.MAVLink(None)
-    for p in (link_parser, endpoint_parser):
-        p.robust_parsing = True
-        setup.apply_to_encoder(p)
-    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    SigningSetup(KEY).apply_to_encoder(gcs)
+    link_parser, endpoint_parser = daemon_parsers()
+    gcs = signer(255, 190)
     rectangle = mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.4, 0.4, 0.6, 0.6, 0, 0, 0)
     track = bytes(rectangle.pack(gcs))
     assert [m.get_type() for m in endpoint_parser.parse_buffer(track)] == ["COMMAND_LONG"]
