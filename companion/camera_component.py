@@ -26,7 +26,7 @@ from typing import Any
 from pymavlink import mavutil
 
 import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
-from companion.clock import Clock, MonotonicClock
+from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.pymavlink_link import Sender
 from companion.operator import (
     ACCEPTED,
@@ -259,18 +259,12 @@ class CameraComponent:
         """The operator context at the camera's real frame size: CAMERA_INFORMATION advertised the
         configured size, so a ground station's pixel boxes landed elsewhere on a camera that gives
         another (a UVC camera ignoring the request, ``width_px: 0``)."""
-        size = self._frame_size() if self._frame_size is not None else (0, 0)
-        if (
-            size[0] <= 0
-            or size[1] <= 0
-            or size
-            == (
-                self._configured_ctx.image_width_px,
-                self._configured_ctx.image_height_px,
-            )
-        ):
-            return self._configured_ctx
-        return replace(self._configured_ctx, image_width_px=size[0], image_height_px=size[1])
+        configured = self._configured_ctx
+        width, height = self._frame_size() if self._frame_size is not None else (0, 0)
+        unchanged = (width, height) == (configured.image_width_px, configured.image_height_px)
+        if min(width, height) <= 0 or unchanged:
+            return configured
+        return replace(configured, image_width_px=width, image_height_px=height)
 
     # -- snapshot worker ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -439,7 +433,7 @@ class CameraComponent:
 
     def _send_captured(self, sender: Sender, path: str) -> None:
         self._images += 1
-        t_ms = int(self.clock.now_s() * 1000) & 0xFFFFFFFF
+        t_ms = time_boot_ms(self.clock)
         sender.send(
             "camera_image_captured_send",
             t_ms,
@@ -466,7 +460,7 @@ class CameraComponent:
         )
         vendor = list(b"tsiamtpn-follow".ljust(32, b"\0"))
         model = list(b"T-SiamTPN tracker".ljust(32, b"\0"))
-        t_ms = int(self.clock.now_s() * 1000) & 0xFFFFFFFF
+        t_ms = time_boot_ms(self.clock)
         sender.send(
             "camera_information_send",
             t_ms,
@@ -509,7 +503,7 @@ class CameraComponent:
             y1,
         )
         if with_values:
-            t_ms = int(self.clock.now_s() * 1000) & 0xFFFFFFFF
+            t_ms = time_boot_ms(self.clock)
             for name, value in st.values.items():
                 sender.send("named_value_float_send", t_ms, name.encode()[:10], float(value))
             if st.text:

@@ -12,6 +12,11 @@ class Clock(Protocol):
     def sleep(self, duration_s: float) -> None: ...
 
 
+def time_boot_ms(clock: Clock) -> int:
+    """``clock``'s time as a MAVLink ``time_boot_ms`` field (uint32 milliseconds, wrapping)."""
+    return int(clock.now_s() * 1000) & 0xFFFFFFFF
+
+
 class MonotonicClock:
     """``time.monotonic`` seconds; what the daemon uses on a vehicle."""
 

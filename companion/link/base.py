@@ -9,6 +9,14 @@ from dataclasses import dataclass
 from typing import Protocol
 
 FOLLOW_MODES = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
+
+
+def follow_mode_params(autopilot: str) -> tuple[float, float]:
+    """MAV_CMD_DO_SET_MODE's param1 and param2 asking for the follow mode: the custom-mode flag,
+    then PX4's main mode OFFBOARD (6) or ArduCopter's GUIDED (4)."""
+    return 1.0, 6.0 if autopilot == "px4" else 4.0
+
+
 # SET_POSITION_TARGET_LOCAL_NED as both backends send it: MAV_FRAME_BODY_NED, velocity + yaw rate used
 FRAME_BODY_NED = 8
 MASK_VELOCITY_YAW_RATE = 1479

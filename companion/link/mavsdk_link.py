@@ -21,7 +21,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from companion.clock import Clock, MonotonicClock
+from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
     FOLLOW_MODES,
     FRAME_BODY_NED,
@@ -30,6 +30,7 @@ from companion.link.base import (
     AttitudeSample,
     LinkError,
     Telemetry,
+    follow_mode_params,
 )
 
 log = logging.getLogger(__name__)
@@ -233,7 +234,7 @@ class MavsdkLink:
             raise ValueError(f"non-finite setpoint {values}")
         self._send(
             "SET_POSITION_TARGET_LOCAL_NED",
-            time_boot_ms=int(self.clock.now_s() * 1000) & 0xFFFFFFFF,
+            time_boot_ms=time_boot_ms(self.clock),
             coordinate_frame=FRAME_BODY_NED,
             type_mask=MASK_VELOCITY_YAW_RATE,
             **dict.fromkeys(("x", "y", "z", "afx", "afy", "afz", "yaw"), 0.0),
@@ -258,14 +259,13 @@ class MavsdkLink:
             )
             return
         autopilot = tel.autopilot if tel is not None else self.forced_autopilot
-        # custom mode flag, then PX4 main mode OFFBOARD (6) or ArduCopter GUIDED (4); the daemon
-        # watches the mode and asks again (MAVSDK would have blocked on the ACK here)
-        mode = 6.0 if autopilot == "px4" else 4.0
+        # sent once: the daemon watches the mode and asks again (MAVSDK would block on the ACK here)
+        flag, mode = follow_mode_params(autopilot)
         self._send(
             "COMMAND_LONG",
             command=MAV_CMD_DO_SET_MODE,
             confirmation=0,
-            param1=1.0,
+            param1=flag,
             param2=mode,
             **dict.fromkeys(("param3", "param4", "param5", "param6", "param7"), 0.0),
         )

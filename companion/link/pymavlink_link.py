@@ -18,7 +18,7 @@ from typing import Any
 from pymavlink import mavutil
 
 import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
-from companion.clock import Clock, MonotonicClock
+from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
@@ -26,6 +26,7 @@ from companion.link.base import (
     AttitudeSample,
     LinkError,
     Telemetry,
+    follow_mode_params,
 )
 from companion.security import SigningSetup
 from companion.tlog import TlogWriter
@@ -769,7 +770,7 @@ class PymavlinkLink:
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"non-finite setpoint {values}")  # the caller's guard already zeroed these
         assert self.sender is not None
-        t_ms = int(self.clock.now_s() * 1000) & 0xFFFFFFFF
+        t_ms = time_boot_ms(self.clock)
         self.sender.send(
             "set_position_target_local_ned_send",
             t_ms,
@@ -810,15 +811,14 @@ class PymavlinkLink:
                 self.vehicle_type,
             )
             return
-        # custom mode flag, then PX4 main mode OFFBOARD (6) or ArduCopter GUIDED (4)
-        params = (1.0, 6.0, 0.0) if autopilot == "px4" else (1.0, 4.0, 0.0)
         self.sender.send(
             "command_long_send",
             self.target_system,
             self.target_component,
             mavlink.MAV_CMD_DO_SET_MODE,
             0,
-            *params,
+            *follow_mode_params(autopilot),
+            0.0,
             0.0,
             0.0,
             0.0,

@@ -24,9 +24,14 @@ LINEAGE_KEY = "data_roots"  # in a checkpoint's state and in exported weights' m
 UNKNOWN_ROOT = "<unknown: weights without a data record>"
 
 
+def _resolved(root: str) -> str:
+    """A dataset root as recorded: ``{shared}`` filled in, absolute, links resolved."""
+    return str(resolve_path(root).resolve())
+
+
 def dataset_roots(datasets: Iterable[DatasetConfig]) -> list[str]:
     """The resolved roots of a run's training datasets (validation data is not trained on)."""
-    return sorted({str(resolve_path(d.root).resolve()) for d in datasets})
+    return sorted({_resolved(d.root) for d in datasets})
 
 
 def roots_of_checkpoint(state: dict[str, Any]) -> list[str] | None:
@@ -38,7 +43,7 @@ def roots_of_checkpoint(state: dict[str, Any]) -> list[str] | None:
     if not datasets:
         return None
     log.info("checkpoint without a data record: only its own run's datasets are checked")
-    own = {str(resolve_path(str(d["root"])).resolve()) for d in datasets}
+    own = {_resolved(str(d["root"])) for d in datasets}
     return sorted({*own, UNKNOWN_ROOT})  # what its runs before it trained on is not known
 
 
