@@ -249,10 +249,11 @@ def test_shared_clips_are_always_forbidden(tmp_path, monkeypatch, listed):
         Trainer(train_config_from_dict(cfg), out_dir=tmp_path / "o")
 
 
-@pytest.mark.parametrize("linked", ["sequence", "image folder", "frame", "holder"])
+@pytest.mark.parametrize("linked", ["sequence", "image folder", "frame", "holder", "link to holder"])
 def test_a_root_that_links_into_or_holds_the_clips_is_refused(tmp_path, monkeypatch, linked):
-    """A sequence folder, its image folder or single frames linked into the clips, or a root
-    holding the clips folder (before, only links one level down were looked at)."""
+    """A sequence folder, its image folder or single frames linked into the clips, a root holding
+    the clips folder, or a link to a folder holding it (before, only links one level down were
+    looked at, and a link to the shared folder the clips lie in passed)."""
     monkeypatch.setenv("TSIAMTPN_SHARED", str(tmp_path / "shared"))
     clips = tmp_path / "shared" / "clips"
     fixtures.write_local_images(clips, names=("seqA", "seqB"), n=30)
@@ -267,6 +268,8 @@ def test_a_root_that_links_into_or_holds_the_clips_is_refused(tmp_path, monkeypa
     elif linked == "frame":
         (mix / "seqA" / "img" / "000003.jpg").unlink()
         (mix / "seqA" / "img" / "000003.jpg").symlink_to(clips / "seqA" / "img" / "000003.jpg")
+    elif linked == "link to holder":
+        (mix / "all").symlink_to(tmp_path / "shared")
     else:
         mix = tmp_path / "shared"
     cfg = _config(tmp_path)

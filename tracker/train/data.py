@@ -90,8 +90,9 @@ def overlaps(path: Path, folder: Path) -> bool:
 
 def check_not_forbidden(root: Path, forbidden: Sequence[str]) -> None:
     """Refuse a dataset root inside a forbidden folder (the evaluation clips are never trained on),
-    one that holds one, or one with a symbolic link into one within :data:`LINK_SCAN_DEPTH` levels
-    (a sequence folder, an image folder or single frames linked there)."""
+    one that holds one, or one with a symbolic link within :data:`LINK_SCAN_DEPTH` levels into one
+    or to a folder holding one (a sequence folder, an image folder or single frames linked into the
+    clips, or a link to the shared folder they lie in)."""
     folders = forbidden_folders(forbidden)
     r = root.resolve()
     for fr in folders:
@@ -102,7 +103,7 @@ def check_not_forbidden(root: Path, forbidden: Sequence[str]) -> None:
     for link in _links_within(root, LINK_SCAN_DEPTH):
         target = link.resolve()
         for fr in folders:
-            if target == fr or fr in target.parents:
+            if overlaps(target, fr):
                 raise ValueError(f"dataset root {root} leads into the forbidden folder {fr} ({link})")
 
 
