@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import shutil
 import signal
 from pathlib import Path
@@ -111,6 +112,31 @@ def test_fifty_steps_overfit_a_batch(tmp_path):
     tr._train_mode()
     losses = [tr.train_step(batch).total.item() for _ in range(50)]
     assert losses[-1] < 0.5 * losses[0], losses[::10]
+
+
+def test_a_non_finite_gradient_skips_the_step_and_a_run_of_them_stops_training(tmp_path):
+    """Clipping spread one NaN gradient over every parameter and AdamW stepped on it: the loss of
+    that step was finite, the weights (and the checkpoint saved next) all NaN."""
+    from tracker.train.trainer import MAX_SKIPPED_STEPS
+
+    torch.manual_seed(0)
+    tr = _trainer(tmp_path)
+    tr._apply_phase(tr.cfg.phase_at(0))
+    batch = _fixed_batch(tr)
+    tr._train_mode()
+    param = next(p for p in tr.model.parameters() if p.requires_grad)
+    hook = param.register_hook(lambda g: torch.full_like(g, float("nan")))
+    before = {k: v.clone() for k, v in tr.model.named_parameters()}
+    assert math.isfinite(tr.train_step(batch).total.item())
+    assert all(torch.equal(before[k], v) for k, v in tr.model.named_parameters())  # nothing stepped
+    with pytest.raises(FloatingPointError, match="non-finite gradients"):
+        for _ in range(MAX_SKIPPED_STEPS):
+            tr.train_step(batch)
+    hook.remove()
+    tr.skipped_steps = 0
+    tr.train_step(batch)
+    assert all(torch.isfinite(v).all() for v in tr.model.state_dict().values() if v.is_floating_point())
+    assert any(not torch.equal(before[k], v) for k, v in tr.model.named_parameters())
 
 
 def test_resumed_run_reproduces_the_loss_curve(tmp_path):
@@ -364,6 +390,39 @@ def test_config_errors_name_the_field(tmp_path):
 
 
 @pytest.mark.parametrize(
+    ("section", "option", "value"),
+    [
+        ("optim", "backbone_lr_scale", -1.0),  # trained as gradient ascent, no error
+        ("optim", "gate_lr_scale", -5.0),
+        ("optim", "lr_drop_gamma", 0.0),
+        ("optim", "weight_decay", -1.0),  # AdamW's own error, deep in Trainer()
+        ("runtime", "seed", -1),  # crashed at the first sample
+        ("augment", "search_factor", 0.0),
+        ("augment", "scale_jitter", -1.0),
+    ],
+)
+def test_values_that_broke_training_quietly_are_refused(tmp_path, section, option, value):
+    cfg = _config(tmp_path)
+    cfg[section] = {**cfg.get(section, {}), option: value}
+    with pytest.raises(TrainConfigError, match=rf"train config: {section}\."):
+        train_config_from_dict(cfg)
+
+
+def test_every_ratio_zero_is_refused_and_validation_every_zero_epochs_means_never(tmp_path):
+    cfg = _config(tmp_path)
+    cfg["data"]["datasets"][0]["ratio"] = 0.0
+    with pytest.raises(TrainConfigError, match="ratio"):
+        train_config_from_dict(cfg)
+    never = {**_config(tmp_path)["val"], "every_epochs": 0}  # the documented "never" was refused
+    tr = _trainer(tmp_path, val=never)
+    tr.run()
+    assert (
+        not (tmp_path / "out" / "val.csv").exists()
+        or (tmp_path / "out" / "val.csv").read_text().count("\n") <= 1
+    )
+
+
+@pytest.mark.parametrize(
     "preset",
     [
         "local",
@@ -479,6 +538,55 @@ def test_export_writes_weights_and_card_that_load(tmp_path):
     assert torch.allclose(want, got, atol=2e-2, rtol=2e-2)  # fp16 weights
 
 
+EXPORTED = ["tiny-test.md", "tiny-test.safetensors"]
+
+
+def test_export_refuses_weights_fp16_cannot_hold_and_keeps_the_earlier_export(tmp_path):
+    """A weight beyond fp16's range became inf: the file exported, loaded and passed its SHA check."""
+    from tracker.model.weights import WeightsError, load_model
+    from tracker.train.export import export
+
+    tr = _trainer(tmp_path)
+    tr.run(max_steps=1)
+    good = tr.save_checkpoint()
+    path, sha = export(good, "tiny-test", out_dir=tmp_path / "weights")
+    with torch.no_grad():
+        next(tr.model.parameters()).view(-1)[0] = 1e5
+    with pytest.raises(WeightsError, match="range"):
+        export(tr.save_checkpoint(), "tiny-test", out_dir=tmp_path / "weights")
+    load_model(path, sha)  # the earlier export stands, card and all
+    assert sorted(p.name for p in (tmp_path / "weights").iterdir()) == [
+        "tiny-test.md",
+        "tiny-test.safetensors",
+    ]
+
+
+def test_a_card_that_fails_to_render_leaves_the_earlier_export_loadable(tmp_path, monkeypatch):
+    """The weights were written first: a card that then failed left new weights beside the old
+    card, whose SHA-256 refused them (a shipped default would no longer load)."""
+    import tracker.train.export as export_mod
+    from tracker.model.weights import load_model
+
+    tr = _trainer(tmp_path)
+    tr.run(max_steps=1)
+    ckpt = tr.save_checkpoint()
+    path, _ = export_mod.export(ckpt, "tiny-test", out_dir=tmp_path / "weights")
+    tr.run(max_steps=1)
+    ckpt = tr.save_checkpoint()
+
+    def broken(*args, **kwargs):
+        raise KeyError("samples_per_s")
+
+    monkeypatch.setattr(export_mod, "model_card", broken)
+    with pytest.raises(KeyError):
+        export_mod.export(ckpt, "tiny-test", out_dir=tmp_path / "weights")
+    load_model(path)  # checked against its card
+    assert sorted(p.name for p in (tmp_path / "weights").iterdir()) == [
+        "tiny-test.md",
+        "tiny-test.safetensors",
+    ]
+
+
 def test_export_records_the_crop_sizes_of_the_last_trained_phase(tmp_path):
     from tracker.model.weights import load_model
     from tracker.train.export import export
@@ -495,6 +603,7 @@ def test_export_records_the_crop_sizes_of_the_last_trained_phase(tmp_path):
     tr.run()
     second = export(tr.save_checkpoint(), "after-second", out_dir=tmp_path / "w")[0]
     assert (load_model(second)[1].template_size, load_model(second)[1].search_size) == (48, 96)
+    assert "crops 48/96" in second.with_suffix(".md").read_text()  # the card said the model file's 32/64
 
 
 CURRICULUM = [

@@ -12,6 +12,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import os
 import re
 from pathlib import Path
 
@@ -55,16 +56,31 @@ def card_sha256(card: str | Path) -> str:
 def save_weights(
     model: TSiamTPN, path: str | Path, dtype: torch.dtype = torch.float16, extra: dict[str, str] | None = None
 ) -> str:
-    """Write the model's state (floating tensors cast to ``dtype``) and config; returns the SHA-256."""
+    """Write the model's state (floating tensors cast to ``dtype``) and config; returns the SHA-256.
+
+    Refuses (``WeightsError``, nothing written) a tensor that is not finite, or that the cast makes
+    infinite (beyond fp16's ±65504): the file would load and pass its SHA check, and track nothing.
+    The file appears whole or not at all (written beside it, then renamed)."""
     state = {}
     for k, v in model.state_dict().items():
         v = v.detach().cpu()
-        state[k] = (v.to(dtype) if v.is_floating_point() else v).contiguous()
+        if v.is_floating_point():
+            if not bool(torch.isfinite(v).all()):
+                raise WeightsError(f"{k} holds non-finite values: not saved")
+            cast = v.to(dtype)
+            if not bool(torch.isfinite(cast).all()):
+                largest = v.abs().max().item()
+                raise WeightsError(f"{k} has values beyond {dtype}'s range (up to {largest:.4g}): not saved")
+            v = cast
+        state[k] = v.contiguous()
     # The saved weights already contain the backbone: rebuilding must not load ImageNet weights again.
     cfg = dataclasses.replace(model.cfg, backbone=dataclasses.replace(model.cfg.backbone, pretrained=None))
     meta = {"config": json.dumps(model_config_to_dict(cfg)), **(extra or {})}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    save_file(state, str(path), metadata=meta)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    save_file(state, str(partial), metadata=meta)
+    os.replace(partial, path)
     return sha256_of(path)
 
 

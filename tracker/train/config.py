@@ -234,10 +234,46 @@ class TrainConfig:
                 "< epochs",
             ),
             ("optim.lr", self.optim.lr > 0, "> 0"),
+            # a negative scale is gradient ascent, a gamma of 0 ends learning at the drop
+            ("optim.backbone_lr_scale", self.optim.backbone_lr_scale >= 0, "≥ 0"),
+            ("optim.gate_lr_scale", self.optim.gate_lr_scale >= 0, "≥ 0"),
+            ("optim.weight_decay", self.optim.weight_decay >= 0, "≥ 0"),
+            ("optim.lr_drop_gamma", 0.0 < self.optim.lr_drop_gamma <= 1.0, "in (0, 1]"),
+            (
+                "optim.*_weight",
+                all(w >= 0 for w in (self.optim.cls_weight, self.optim.giou_weight, self.optim.l1_weight)),
+                "≥ 0",
+            ),
+            ("data.datasets.ratio", all(d.ratio >= 0 for d in self.data.datasets), "≥ 0"),
+            (
+                "data.datasets.ratio",
+                any(d.ratio > 0 for d in self.data.datasets),
+                "> 0 for one dataset at least",
+            ),
+            (
+                "augment.*_factor",
+                self.augment.template_factor > 0 and self.augment.search_factor > 0,
+                "> 0",
+            ),
+            (
+                "augment.*_jitter",
+                all(
+                    v >= 0
+                    for v in (
+                        self.augment.scale_jitter,
+                        self.augment.center_jitter,
+                        self.augment.brightness_jitter,
+                    )
+                ),
+                "≥ 0",
+            ),
+            ("runtime.seed", self.runtime.seed >= 0, "≥ 0"),
+            ("val.seed", self.val.seed >= 0, "≥ 0"),
+            ("val.samples", self.val.samples >= 0, "≥ 0 (0: no validation)"),
             ("optim.grad_clip", self.optim.grad_clip > 0, "> 0"),
             ("optim.lr_drop_epoch", self.optim.lr_drop_epoch >= 1, "≥ 1"),
             ("val.batch_size", self.val.batch_size >= 1, "≥ 1"),
-            ("val.every_epochs", self.val.every_epochs >= 1, "≥ 1"),
+            ("val.every_epochs", self.val.every_epochs >= 0, "≥ 0 (0: never)"),
             ("runtime.num_workers", self.runtime.num_workers >= 0, "≥ 0"),
             ("output.checkpoint_minutes", self.output.checkpoint_minutes > 0, "> 0"),
             ("output.log_every_steps", self.output.log_every_steps >= 1, "≥ 1"),

@@ -13,6 +13,7 @@ import argparse
 import csv
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +95,8 @@ def model_card(
 ) -> str:
     cfg = state["config"]
     mcfg = state["model_config"]
+    # the sizes the weights were last trained at, as load_checkpoint_model builds them
+    crops = trained_crop_sizes(state) or (mcfg["template_size"], mcfg["search_size"])
     run_dir = ckpt.parent
     # The run's current config: its phases are the ones the logged throughput rows ran under.
     run_yaml = run_dir / "config.yaml"
@@ -112,7 +115,7 @@ def model_card(
         "",
         f"T-SiamTPN ({mcfg['fusion']['kind']} fusion, {mcfg['fusion']['num_templates']} templates, "
         f"{mcfg['tpn']['blocks']} TPN blocks) with a `{mcfg['backbone']['name']}` backbone, "
-        f"{n_params:,} parameters, crops {mcfg['template_size']}/{mcfg['search_size']}.",
+        f"{n_params:,} parameters, crops {crops[0]}/{crops[1]}.",
         "",
         f"- File: `{name}.safetensors`, fp16, {size_bytes / 1e6:.1f} MB",
         f"- SHA-256: {sha256}",
@@ -183,10 +186,21 @@ def export(
     roots = roots_of_checkpoint(state)
     if roots is not None:  # no record stays no record (an empty list would read as clean)
         extra[LINEAGE_KEY] = json.dumps(roots)
-    sha = save_weights(model, path, dtype=torch.float16, extra=extra)  # type: ignore[arg-type]
-    n_params = sum(p.numel() for p in model.parameters())
-    card = model_card(name, sha, path.stat().st_size, ckpt, state, n_params, eval_table, notes)
-    path.with_suffix(".md").write_text(card, encoding="utf-8")
+    # Weights and card are both made before either replaces an earlier export: a card that fails
+    # to render must not leave new weights beside an old card (its SHA-256 would refuse them).
+    staged = path.with_name(path.name + ".new")
+    card_path = path.with_suffix(".md")
+    staged_card = card_path.with_name(card_path.name + ".new")
+    try:
+        sha = save_weights(model, staged, dtype=torch.float16, extra=extra)  # type: ignore[arg-type]
+        n_params = sum(p.numel() for p in model.parameters())
+        card = model_card(name, sha, staged.stat().st_size, ckpt, state, n_params, eval_table, notes)
+        staged_card.write_text(card, encoding="utf-8")
+        os.replace(staged, path)
+        os.replace(staged_card, card_path)
+    finally:
+        staged.unlink(missing_ok=True)
+        staged_card.unlink(missing_ok=True)
     log.info("wrote %s (%.1f MB, SHA-256 %s) and its card", path, path.stat().st_size / 1e6, sha)
     return path, sha
 

@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT = "last.pt"
 BEST = "best.pt"
+MAX_SKIPPED_STEPS = 10  # non-finite gradients in a row that stop a run
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -201,6 +202,7 @@ class Trainer:
         if self.amp_dtype is torch.float16 and self.device.type != "cuda":
             raise ValueError("fp16 autocast needs CUDA; use amp: bf16 on CPUs")
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp_dtype is torch.float16)
+        self.skipped_steps = 0  # consecutive steps skipped for a non-finite gradient
         self.weights = LossWeights(cfg.optim.cls_weight, cfg.optim.giou_weight, cfg.optim.l1_weight)
 
         self.epoch = 0
@@ -361,7 +363,19 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(terms.total).backward()
         self.scaler.unscale_(self.optimizer)
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        if not self.scaler.is_enabled() and not bool(torch.isfinite(norm)):
+            # Clipping spreads one non-finite gradient over every parameter and AdamW would step
+            # on it: the weights (and the next checkpoint) all NaN. fp16's scaler skips such steps
+            # itself; without it the step is skipped here, and a run of them stops the run.
+            self.skipped_steps += 1
+            log.warning("step %d: non-finite gradient norm, step skipped", self.global_step)
+            if self.skipped_steps >= MAX_SKIPPED_STEPS:
+                raise FloatingPointError(
+                    f"{MAX_SKIPPED_STEPS} steps in a row with non-finite gradients (step {self.global_step})"
+                )
+            return terms
+        self.skipped_steps = 0
         self.scaler.step(self.optimizer)
         self.scaler.update()
         return terms
