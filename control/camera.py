@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 
 import cv2
@@ -9,6 +11,8 @@ import numpy as np
 import numpy.typing as npt
 
 from control.config import CameraConfig
+
+log = logging.getLogger(__name__)
 
 # Iterate the undistortion to convergence: OpenCV's default is 5 fixed iterations.
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-10)
@@ -18,6 +22,7 @@ class CameraModel:
     """Intrinsics ``K`` and distortion ``dist`` for one image resolution."""
 
     def __init__(self, cfg: CameraConfig) -> None:
+        self._cfg = cfg
         w, h = cfg.width_px, cfg.height_px
         if cfg.fx_px is not None:
             fx = cfg.fx_px
@@ -47,8 +52,27 @@ class CameraModel:
         if image_size is None or image_size == (self.width_px, self.height_px):
             return self.K
         if image_size not in self._scaled:
-            sx, sy = image_size[0] / self.width_px, image_size[1] / self.height_px
-            self._scaled[image_size] = np.diag([sx, sy, 1.0]) @ self.K
+            cfg = self._cfg
+            fov_only = (cfg.fx_px, cfg.fy_px, cfg.vfov_deg, cfg.cx_px, cfg.cy_px) == (None,) * 5
+            if fov_only:
+                # A camera described by its horizontal field of view alone (square pixels) at
+                # another size: the same view at that size. Scaling the axes apart would stretch a
+                # 4:3 frame into the 16:9 one's vertical field of view (ranges off by ~20 %).
+                width, height = image_size
+                self._scaled[image_size] = CameraModel(
+                    dataclasses.replace(cfg, width_px=width, height_px=height)
+                ).K
+            else:
+                sx, sy = image_size[0] / self.width_px, image_size[1] / self.height_px
+                if abs(sx / sy - 1.0) > 0.01:
+                    log.warning(
+                        "frames are %dx%d, the camera was calibrated at %dx%d (another aspect ratio): "
+                        "its intrinsics scaled per axis; calibrate at the size the camera delivers",
+                        *image_size,
+                        self.width_px,
+                        self.height_px,
+                    )
+                self._scaled[image_size] = np.diag([sx, sy, 1.0]) @ self.K
         return self._scaled[image_size]
 
     def rays(

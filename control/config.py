@@ -8,6 +8,7 @@ are in degrees (``_deg``) because people write them; the code converts once.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import types
 import typing
@@ -15,6 +16,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 class ControlConfigError(ValueError):
@@ -203,6 +206,17 @@ class FollowConfig:
     yaw_deadband_deg: float = _opt(0.5, "azimuth error ignored by the proportional term", lo=0.0, hi=30.0)
     range_gain_per_s: float = _opt(1.2, "forward speed per metre of range error", lo=0.0, hi=20.0)
     range_deadband_m: float = _opt(0.2, "range error ignored by the proportional term", lo=0.0, hi=50.0)
+    # Proportional closing alone arrives at speed: v = k·e needs k·v of braking (12 m/s² at 10 m/s
+    # with the defaults), and a target selected 30 m away was overflown. Beyond a few metres the
+    # closing speed is the one that can still stop at the follow distance at this deceleration.
+    range_brake_accel_m_s2: float = _opt(
+        2.0,
+        "deceleration the closing speed is planned for (the speed from which the vehicle can still "
+        "stop at the follow distance); at most max_horizontal_accel_m_s2, with room left for the "
+        "autopilot's own acceleration and jerk limits",
+        lo=0.01,
+        hi=50.0,
+    )
     velocity_ff_gain: float = _opt(
         1.0, "share of the target's estimated velocity along the line of sight fed forward", lo=0.0, hi=2.0
     )
@@ -258,11 +272,12 @@ class FollowConfig:
     max_horizontal_jerk_m_s3: float = _opt(8.0, "limit on the horizontal jerk (norm)", lo=0.01, hi=1000.0)
     max_vertical_jerk_m_s3: float = _opt(5.0, "limit on the vertical jerk", lo=0.01, hi=1000.0)
     max_yaw_jerk_deg_s3: float = _opt(1000.0, "limit on the yaw jerk", lo=0.1, hi=100000.0)
+    # below the tick period every tick would restart the limits: all-zero commands while TRACKING
     max_tick_s: float = _opt(
         0.5,
         "a longer gap between ticks (a stalled loop) restarts the limits from standstill, so a stall "
-        "cannot release a large step",
-        lo=0.01,
+        "cannot release a large step; above the setpoint period",
+        lo=0.1,
         hi=10.0,
     )
 
@@ -278,11 +293,17 @@ class SupervisorConfig:
     min_confidence: float = _opt(0.1, "frames below this confidence count as missing", lo=0.0, hi=1.0)
     reacquire_confidence: float = _opt(0.3, "confidence needed by the re-acquire frames", lo=0.0, hi=1.0)
     reacquire_frames: int = _opt(5, "consecutive confident frames needed to (re-)acquire", lo=1, hi=1000)
+    # Both at least a few frames (30 fps) and the capture-to-tick delay: below that every tick
+    # found the last good frame "lost", and with coast_time_s 0 the filter restarted on every frame
+    # (no rates, the vehicle's own speed fed forward as the target's: the range swung and grew).
     loss_timeout_s: float = _opt(
-        0.3, "no good frame for this long while TRACKING starts COASTING", lo=0.01, hi=10.0
+        0.3, "no good frame for this long while TRACKING starts COASTING", lo=0.1, hi=10.0
     )
     coast_time_s: float = _opt(
-        1.5, "COASTING lasts this long after the last good frame, then HOLD", lo=0.0, hi=30.0
+        1.5,
+        "COASTING lasts this long after the last good frame, then HOLD (at least loss_timeout_s)",
+        lo=0.1,
+        hi=30.0,
     )
     give_up_time_s: float = _opt(
         10.0, "HOLD turns into GIVE_UP this long after the last good frame", lo=0.1, hi=3600.0
@@ -346,6 +367,13 @@ def _check_consistency(cfg: ControlConfig) -> None:
         raise ControlConfigError(
             "control.follow.range_ignore_rel_sigma: must be above follow.range_trust_rel_sigma"
         )
+    if cfg.follow.range_brake_accel_m_s2 > cfg.follow.max_horizontal_accel_m_s2:
+        raise ControlConfigError(
+            "control.follow.range_brake_accel_m_s2: must be at most follow.max_horizontal_accel_m_s2"
+        )
+    if cfg.supervisor.loss_timeout_s > cfg.supervisor.coast_time_s:
+        # it would fly on prediction at full strength, TRACKING, until the loss timeout
+        raise ControlConfigError("control.supervisor.loss_timeout_s: must be <= supervisor.coast_time_s")
     if cfg.supervisor.give_up_time_s < cfg.supervisor.coast_time_s:
         raise ControlConfigError("control.supervisor.give_up_time_s: must be >= supervisor.coast_time_s")
     need_s = cfg.camera.capture_latency_s + cfg.supervisor.max_observation_age_s
@@ -355,11 +383,41 @@ def _check_consistency(cfg: ControlConfig) -> None:
             f"camera.capture_latency_s + supervisor.max_observation_age_s = {need_s:g} s, so the "
             "attitude at an accepted frame's exposure time could already be forgotten"
         )
+    _check_target_in_view(cfg)
     n = len(cfg.camera.dist_coeffs)
     if n not in (0, 4, 5, 8, 12, 14):
         raise ControlConfigError(f"control.camera.dist_coeffs: expected 0, 4, 5, 8, 12 or 14 values, got {n}")
     if any(c != 0.0 for c in cfg.camera.dist_coeffs):
         _check_distortion_inverts(cfg.camera)
+
+
+def _check_target_in_view(cfg: ControlConfig) -> None:
+    """Warn unless the target's ground point at the follow position lies inside the image's vertical
+    field of view (level flight): else a fixed camera loses it out of the frame's edge as the
+    vehicle closes in. (20 m over a target 5 m away is 76° down; the default camera sees 6°–64° down.)"""
+    from control.camera import CameraModel  # camera.py imports this module
+
+    cam = cfg.camera
+    model = CameraModel(cam)
+    pitch = math.radians(cam.mount_pitch_deg)
+    cy = float(model.K[1, 2])
+    top = pitch + math.atan2(cy, model.fy_px)
+    bottom = pitch - math.atan2(cam.height_px - cy, model.fy_px)
+    wanted = -math.atan2(cfg.follow.follow_height_m, cfg.follow.follow_distance_m)
+    if not bottom <= wanted <= top:
+        # a warning, not an error: a gimbal reports its own angles with each frame, and the mount
+        # pitch is then only its neutral
+        log.warning(
+            "control.follow: at follow_height_m %g and follow_distance_m %g the target is %.0f° below "
+            "the horizon, outside a fixed camera's view (%.0f° to %.0f° below it, from "
+            "camera.mount_pitch_deg and the field of view): unless a gimbal tilts the camera, it "
+            "will leave the frame",
+            cfg.follow.follow_height_m,
+            cfg.follow.follow_distance_m,
+            math.degrees(-wanted),
+            math.degrees(-top),
+            math.degrees(-bottom),
+        )
 
 
 def _check_distortion_inverts(camera: CameraConfig) -> None:

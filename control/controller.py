@@ -32,6 +32,7 @@ from control.types import AttitudeSample, FollowState, Setpoint, TargetObservati
 log = logging.getLogger(__name__)
 
 _MAX_HEIGHT_M = 10_000.0
+_MEAN_CLOSING_MIN_S = 0.1  # a gap longer than this is predicted with its mean closing speed
 _MAX_VEHICLE_SPEED_M_S = 100.0
 _MAX_BOX_SCALE = 4.0  # a box larger than this many frames is nonsense
 _MAX_SIGMA_FOR_YAW_RAD = math.radians(45.0)  # bearing too uncertain to steer by
@@ -317,8 +318,10 @@ class FollowController:
         if self._filter.initialized and self._filter.t_s is not None and t_exp <= self._filter.t_s:
             self._reject(obs, "frame older than the filter state", malformed=True)
             return
-        closing = self._closing_speed(t_exp, bearing.azimuth_rad)
         gap_s = t_exp - self._filter.t_s if self._filter.t_s is not None else 0.0  # None: not started
+        # The filter predicts over the whole gap with one closing speed: the mean over the gap, or
+        # a vehicle that slowed while the target was hidden credits its own braking to the target
+        closing = self._closing_speed(t_exp, bearing.azimuth_rad, since_s=t_exp - gap_s)
         if gap_s > self.cfg.supervisor.coast_time_s:
             if conf < self.cfg.supervisor.reacquire_confidence:
                 # a fresh filter on a weak box would gate out the real target's next bearings
@@ -445,13 +448,20 @@ class FollowController:
             return
         self._velocity_history.append((now_s, vn, ve))
 
-    def _closing_speed(self, t_s: float, azimuth_rad: float) -> float:
-        """The vehicle's horizontal speed toward ``azimuth_rad`` at about ``t_s``."""
+    def _closing_speed(self, t_s: float, azimuth_rad: float, since_s: float | None = None) -> float:
+        """The vehicle's horizontal speed toward ``azimuth_rad`` at about ``t_s``, or its mean over
+        ``since_s`` .. ``t_s`` (linear between the recorded velocities) when that is longer than a tick."""
         hist = self._velocity_history
         if not hist:
             return 0.0
-        i = bisect.bisect_left([h[0] for h in hist], t_s)
-        _, vn, ve = hist[min(i, len(hist) - 1)]
+        times = [h[0] for h in hist]
+        if since_s is not None and t_s - since_s > _MEAN_CLOSING_MIN_S and len(hist) > 1:
+            grid = np.linspace(since_s, t_s, max(2, int((t_s - since_s) / 0.01) + 1))
+            vn = float(np.mean(np.interp(grid, times, [h[1] for h in hist])))
+            ve = float(np.mean(np.interp(grid, times, [h[2] for h in hist])))
+        else:
+            i = bisect.bisect_left(times, t_s)
+            _, vn, ve = hist[min(i, len(hist) - 1)]
         return vn * math.cos(azimuth_rad) + ve * math.sin(azimuth_rad)
 
     def _check_vehicle(self, vehicle: VehicleState, now_s: float) -> _Vehicle | str:

@@ -1,15 +1,16 @@
 """Follow law: desired NED velocity and yaw rate from the filtered bearing and range.
 
-Along the line of sight the forward speed closes the range error and feeds forward the target's
-own speed; across it an optional follow angle steers the vehicle around the target; yaw turns the
-camera onto the target with the filtered azimuth rate fed forward; vertical speed holds the height
-above ground and never descends through the floor; at or below the floor the vehicle only climbs
-(no horizontal motion, as PX4 follow below its safety altitude), ramping horizontal speed back in
-over ``FLOOR_RAMP_M`` above it. All horizontal motion rests on the range filter, so it fades out
-as the range's relative uncertainty grows (no range fix for a while: the range is only dead-reckoned
-with the target's last speed), while yaw keeps following the bearing. Horizontal speed and yaw rate
-are clipped to their limits before these fades, so a fade acts on what can be flown; acceleration
-and jerk limits are applied afterwards (``limits.py``).
+Along the line of sight the forward speed closes the range error (no faster than it can still brake
+to the follow distance) and feeds forward the target's own speed; across it an optional follow angle
+steers the vehicle around the target; yaw turns the camera onto the target with the filtered azimuth
+rate fed forward; vertical speed holds the height above ground and never descends through the floor;
+at or below the floor the vehicle only climbs (no horizontal motion, as PX4 follow below its safety
+altitude), ramping horizontal speed back in over ``FLOOR_RAMP_M`` above it. All horizontal motion
+rests on the range filter, so it fades out as the range's relative uncertainty grows (no range fix
+for a while: the range is only dead-reckoned with the target's last speed), while yaw keeps
+following the bearing. Horizontal speed and yaw rate are clipped to their limits before these fades,
+so a fade acts on what can be flown; acceleration and jerk limits are applied afterwards
+(``limits.py``).
 """
 
 from __future__ import annotations
@@ -45,6 +46,19 @@ class FollowCommand:
 def deadband(value: float, width: float) -> float:
     """Continuous deadband: zero inside ±width, shifted linear outside."""
     return math.copysign(max(abs(value) - width, 0.0), value)
+
+
+def closing_speed(error_m: float, gain_per_s: float, brake_accel_m_s2: float) -> float:
+    """Speed that closes ``error_m`` (a square-root controller, as ArduPilot's position loops):
+    ``gain·error`` near zero, and beyond ``accel / gain²`` the speed from which braking at
+    ``brake_accel_m_s2`` stops exactly at zero error; continuous, with a continuous slope."""
+    if gain_per_s <= 0.0:
+        return 0.0
+    linear_m = brake_accel_m_s2 / (gain_per_s * gain_per_s)
+    e = abs(error_m)
+    if e <= linear_m:
+        return gain_per_s * error_m
+    return math.copysign(math.sqrt(2.0 * brake_accel_m_s2 * (e - 0.5 * linear_m)), error_m)
 
 
 def vertical_speed(height_agl_m: float, cfg: FollowConfig) -> float:
@@ -113,7 +127,9 @@ def follow_command(
         tv = t_along * u_los + t_across * u_right
         target_v = (float(tv[0]), float(tv[1]))
         range_err = r - cfg.follow_distance_m
-        along = cfg.range_gain_per_s * deadband(range_err, cfg.range_deadband_m)
+        along = closing_speed(
+            deadband(range_err, cfg.range_deadband_m), cfg.range_gain_per_s, cfg.range_brake_accel_m_s2
+        )
         along += cfg.velocity_ff_gain * t_along
         across = cfg.lateral_ff_gain * t_across
         speed = float(np.linalg.norm(tv))

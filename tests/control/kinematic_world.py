@@ -127,17 +127,19 @@ def run_follow(
     seed: int = 0,
     settle_s: float = 3.0,
     hidden_s: tuple[float, float] | None = None,
+    start_distance_m: float | None = None,
 ) -> RunResult:
     """Fly the controller behind a target; ``path(t) -> (position NE, heading)``.
 
-    The drone starts at the follow height, follow distance behind the target, facing it; during
-    ``hidden_s`` the tracker sees nothing."""
+    The drone starts at the follow height, follow distance (or ``start_distance_m``) behind the
+    target, facing it; during ``hidden_s`` the tracker sees nothing."""
     rng = np.random.default_rng(seed)
     ctl = FollowController(cfg)
     model = BearingModel(cfg.camera)
     f = cfg.follow
     p0, h0 = path(0.0)
-    start = p0 - f.follow_distance_m * np.array([math.cos(h0), math.sin(h0)])
+    behind = f.follow_distance_m if start_distance_m is None else start_distance_m
+    start = p0 - behind * np.array([math.cos(h0), math.sin(h0)])
     drone = Drone(np.array([start[0], start[1], -f.follow_height_m]), h0)
     ctl.operator_confirm()
     dt = 0.01

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import cv2
@@ -90,6 +91,24 @@ def test_fov_model_edges_and_resolution_scaling():
     # the same direction in a half-size frame
     half = model.rays([[640.0, 180.0]], image_size=(640, 360))[0]
     assert np.allclose(half, right, atol=1e-9)
+
+
+def test_a_fov_camera_at_another_aspect_ratio_keeps_square_pixels(caplog):
+    """Frames of 640x480 from a camera configured by hfov at the default 1280x720 (width/height 0,
+    "the source's own", falls back to it): fy was scaled by 480/720 and fx by 640/1280, so the
+    bottom edge read 29.4° below the axis instead of 36.9° (ranges off by 20 %)."""
+    model = CameraModel(CameraConfig(width_px=1280, height_px=720, hfov_deg=90.0))
+    bottom = model.rays([[320.0, 480.0]], image_size=(640, 480))[0]
+    assert math.degrees(math.atan2(bottom[1], bottom[2])) == pytest.approx(
+        math.degrees(math.atan(0.75)), abs=1e-6
+    )
+    right = model.rays([[640.0, 240.0]], image_size=(640, 480))[0]
+    assert math.degrees(math.atan2(right[0], right[2])) == pytest.approx(45.0, abs=1e-6)
+    # a calibrated camera is scaled, and a frame of another aspect ratio is warned about
+    calibrated = CameraModel(CameraConfig(width_px=1280, height_px=720, fx_px=640.0))
+    with caplog.at_level(logging.WARNING, logger="control.camera"):
+        calibrated.rays([[320.0, 240.0]], image_size=(640, 480))
+    assert "another aspect ratio" in caplog.text
 
 
 def test_mount_pitch_points_image_centre_down():

@@ -42,6 +42,23 @@ def test_follows_in_frame_at_distance(path, shape):
     assert max(speeds) <= cfg.follow.max_horizontal_speed_m_s + 1e-9
 
 
+# From 60 m at 8 m height the person is 7.6° below the horizon, at the top edge of the image of a
+# camera pitched 35° down: the forward tilt of the acceleration tips it out for a while.
+@pytest.mark.parametrize(("start_m", "min_in_frame"), [(20.0, 0.85), (30.0, 0.85), (60.0, 0.7)])
+def test_a_far_selection_is_approached_without_overflying_the_target(start_m, min_in_frame):
+    """Closing at range_gain × error arrived at speed: from 30 m the vehicle passed over the
+    standing person (closest 0.0 m) and gave up; from 20 m it came within 3 m."""
+    cfg = ControlConfig.from_dict({})
+    res = run_follow(
+        lambda t: (np.zeros(2), 0.0), PERSON, cfg, 20.0, noise_px=0.5, settle_s=0.0, start_distance_m=start_m
+    )
+    distance = res.distance_errors_m + cfg.follow.follow_distance_m
+    assert distance.min() >= 0.7 * cfg.follow.follow_distance_m
+    assert abs(distance[-1] - cfg.follow.follow_distance_m) <= 0.5
+    assert res.setpoints[-1].follow_state is FollowState.TRACKING
+    assert res.in_frame_fraction >= min_in_frame
+
+
 def test_occlusion_coasts_then_recovers():
     """The walker is hidden for 1 s: the vehicle coasts on the prediction and picks it up again."""
     cfg = ControlConfig.from_dict({})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 from pathlib import Path
 
 import pytest
@@ -54,6 +55,19 @@ def test_every_option_is_documented():
         ({"follow": {"min_height_m": 9.0, "follow_height_m": 8.0}}, "control.follow.min_height_m"),
         ({"supervisor": {"coast_time_s": 5.0, "give_up_time_s": 2.0}}, "give_up_time_s"),
         ({"range": {"default_class": "whale"}}, "control.range.default_class"),
+        # stayed TRACKING, flying on prediction at full strength, until the loss timeout
+        ({"supervisor": {"loss_timeout_s": 5.0, "coast_time_s": 1.5}}, "control.supervisor.loss_timeout_s"),
+        (
+            {"supervisor": {"coast_time_s": 0.0}},
+            "control.supervisor.coast_time_s: 0.0 is outside the allowed range",
+        ),
+        ({"supervisor": {"loss_timeout_s": 0.02}}, "control.supervisor.loss_timeout_s: 0.02 is outside"),
+        # every tick restarted the limits: zero commands while TRACKING, no reason given
+        ({"follow": {"max_tick_s": 0.04}}, "control.follow.max_tick_s: 0.04 is outside the allowed range"),
+        (
+            {"follow": {"range_brake_accel_m_s2": 5.0, "max_horizontal_accel_m_s2": 4.0}},
+            "control.follow.range_brake_accel_m_s2: must be at most",
+        ),
         ({"camera": 3}, "control.camera: expected a mapping"),
         # range fusion divides by these
         ({"range": {"box_sigma_px": 0}}, "control.range.box_sigma_px: must be greater than 0"),
@@ -108,3 +122,14 @@ def test_a_real_lens_calibration_is_accepted():
     coeffs = [-0.28, 0.09, 0.0012, -0.0008, -0.012]
     cfg = ControlConfig.from_dict({"camera": {**intrinsics, "dist_coeffs": coeffs}})
     assert cfg.camera.dist_coeffs[0] == -0.28
+
+
+def test_a_follow_position_outside_a_fixed_cameras_view_is_warned_about(caplog):
+    """20 m above a target 5 m away is 76° down; the default camera (35° down, 59° vertical field)
+    sees 6°–64° down: the vehicle closed in, lost the target out of the bottom edge and gave up,
+    from a config that loaded without a word. A warning, since a gimbal may tilt the camera."""
+    with caplog.at_level(logging.WARNING, logger="control.config"):
+        ControlConfig.from_dict({})
+        assert "outside a fixed camera's view" not in caplog.text
+        ControlConfig.from_dict({"follow": {"follow_height_m": 20.0, "follow_distance_m": 5.0}})
+    assert "76° below the horizon" in caplog.text

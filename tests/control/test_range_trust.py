@@ -24,8 +24,8 @@ def _estimate(range_m: float, sigma_m: float, speed_m_s: float = 1.0) -> Estimat
 
 def test_horizontal_command_fades_with_the_relative_range_sigma():
     f = ControlConfig().follow
-    sure = follow_command(_estimate(14.0, 0.3), 0.0, 0.0, (0.0, 0.0), 8.0, f)
-    lost = follow_command(_estimate(14.0, 7.0), 0.0, 0.0, (0.0, 0.0), 8.0, f)
+    sure = follow_command(_estimate(24.0, 0.3), 0.0, 0.0, (0.0, 0.0), 8.0, f)
+    lost = follow_command(_estimate(24.0, 12.0), 0.0, 0.0, (0.0, 0.0), 8.0, f)
     assert math.hypot(sure.vn_m_s, sure.ve_m_s) > 5.0 and sure.range_weight == 1.0
     assert lost.vn_m_s == lost.ve_m_s == 0.0 and lost.range_weight == 0.0
     assert lost.yaw_rate_rad_s == pytest.approx(sure.yaw_rate_rad_s) and lost.yaw_rate_rad_s > 0.1

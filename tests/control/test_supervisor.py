@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import math
@@ -140,7 +141,7 @@ def test_coasting_slows_down_from_a_saturated_command():
     cfg = ControlConfig.from_dict(
         {"camera": {"capture_latency_s": 0.0}, "supervisor": {"coast_time_s": 2.0, "reacquire_frames": 4}}
     )
-    scene = Scene(cfg, distance_m=30.0, height_m=12.0)
+    scene = Scene(cfg, distance_m=60.0, height_m=12.0)
     ctl = FollowController(cfg)
     tracked = _run(ctl, scene, 0.0, 4.0)
     v_track = math.hypot(tracked[-1][1].vx_m_s, tracked[-1][1].vy_m_s)
@@ -282,3 +283,40 @@ def test_middling_confidence_keeps_filtering_but_does_not_extend_coasting():
     # 0.5 is above min_confidence (filter updates) but below reacquire_confidence (0.7)
     states = _run(ctl, scene, 1.05, 3.0, conf=0.5)
     assert _first(states, FollowState.HOLD) == pytest.approx(0.95 + cfg.supervisor.coast_time_s, abs=1e-6)
+
+
+class _ApproachScene(Scene):
+    """The vehicle flies at the standing person at 5 m/s and brakes to a stop (linearly, by
+    ``stop_s``) while the person is hidden."""
+
+    def __init__(self, cfg: ControlConfig, brake_s: float, stop_s: float) -> None:
+        super().__init__(cfg, distance_m=40.0)
+        self.brake_s, self.stop_s = brake_s, stop_s
+
+    def speed(self, t: float) -> float:
+        return 5.0 * min(max((self.stop_s - t) / (self.stop_s - self.brake_s), 0.0), 1.0)
+
+    def at(self, t: float) -> None:
+        ts = np.linspace(0.0, t, 2001)
+        self.drone[0] = float(np.trapezoid([self.speed(x) for x in ts], ts))
+
+    def vehicle(self, t: float, *, follow: bool = True, armed: bool = True):
+        self.at(t)
+        state = super().vehicle(t, follow=follow, armed=armed)
+        return dataclasses.replace(state, velocity_ned_m_s=(self.speed(t), 0.0, 0.0))
+
+
+def test_a_vehicle_braking_during_an_occlusion_is_not_taken_for_target_motion():
+    """The gap was predicted with the closing speed at its end (0): the 3 m the vehicle flew while
+    braking were credited to the standing person, estimated at −4 m/s on reacquisition (with the
+    target-speed feed-forward: a command to back away)."""
+    cfg = ControlConfig.from_dict({"camera": {"capture_latency_s": 0.0}})
+    scene = _ApproachScene(cfg, brake_s=2.0, stop_s=3.2)
+    ctl = FollowController(cfg)
+    ctl.operator_confirm()
+    _run(ctl, scene, 0.0, 2.0)
+    _run(ctl, scene, 2.0, 3.3, obs=False)  # hidden 1.3 s: within the coast, no filter restart
+    back = _run(ctl, scene, 3.3, 3.35)
+    assert back[-1][1].follow_state in (FollowState.COASTING, FollowState.TRACKING)
+    speed = ctl.telemetry()["kf_target_speed_along_m_s"]
+    assert abs(speed) < 1.0, speed
