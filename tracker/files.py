@@ -12,7 +12,12 @@ def durable_replace(src: Path, dst: Path) -> None:
     with open(src, "rb") as fh:
         os.fsync(fh.fileno())
     os.replace(src, dst)
-    dir_fd = os.open(dst.parent, os.O_RDONLY)
+    fsync_dir(dst.parent)
+
+
+def fsync_dir(folder: Path) -> None:
+    """Sync a folder's entries (a rename or a new file in it) to disk."""
+    dir_fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:

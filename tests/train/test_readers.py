@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -214,3 +216,41 @@ def test_box_lines_formats():
     assert arr.shape == (3, 4) and np.isnan(arr[2]).all() and arr[1, 3] == 8
     with pytest.raises(ValueError, match=":2: expected 4 values"):
         parse_box_lines("1,2,3,4\n1,2\n")
+
+
+def _decode_after(barrier, video: str, cache: str, out) -> None:  # a process of the test below
+    from pathlib import Path
+
+    from tracker.train.frame_cache import decode_video
+
+    barrier.wait()
+    try:
+        out.put(decode_video(Path(video), Path(cache)))
+    except Exception as exc:  # reported to the test, which fails on it
+        out.put(repr(exc))
+
+
+def test_processes_decoding_one_cache_at_once_all_get_it_whole(tmp_path):
+    """The ranks of a torchrun job (or two runs) decode the same cache in Trainer start-up: they all
+    wrote one marker's .tmp, and all but one died on the rename (28 of 40 trials with 4 processes),
+    or trained on frames another one was rewriting."""
+    import multiprocessing
+
+    fixtures.write_local_video(tmp_path / "train")
+    video = tmp_path / "train" / "clipA" / "video.mp4"
+    cache = tmp_path / "cache" / "clipA"
+    ctx = multiprocessing.get_context("spawn")
+    for _ in range(2):  # a fresh cache, then a stale one (another video) decoded again
+        barrier, out = ctx.Barrier(4), ctx.Queue()
+        procs = [
+            ctx.Process(target=_decode_after, args=(barrier, str(video), str(cache), out)) for _ in range(4)
+        ]
+        for p in procs:
+            p.start()
+        results = [out.get(timeout=120) for _ in procs]
+        for p in procs:
+            p.join(timeout=60)
+        assert results == [24] * 4
+        assert cached_frame_count(cache, video) == 24
+        assert sorted(p.name for p in cache.parent.iterdir()) == ["clipA", "clipA.lock"]
+        os.utime(video, ns=(1, 1))  # the video "changed": the cache is stale now

@@ -7,15 +7,19 @@ them would cost far more than the training step, so the videos are decoded once 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import logging
 import os
+import shutil
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 from tqdm import tqdm
 
-from tracker.files import durable_replace
+from tracker.files import durable_replace, fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -54,12 +58,54 @@ def cached_frame_count(cache_dir: Path, video: Path | None = None) -> int | None
     return n
 
 
+@contextlib.contextmanager
+def _exclusive(cache_dir: Path) -> Iterator[None]:
+    """An exclusive lock on ``cache_dir`` among processes (a ``.lock`` file beside it)."""
+    lock = cache_dir.with_name(cache_dir.name + ".lock")
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def decode_video(video: Path, cache_dir: Path) -> int:
-    """Decode ``video`` into ``cache_dir`` unless a complete cache is there; returns the frame count."""
+    """Decode ``video`` into ``cache_dir`` unless a complete cache is there; returns the frame count.
+
+    Several processes may ask at once (the ranks of a torchrun job, two runs on one cache): one
+    decodes under a lock while the others wait and then find it done. The frames are decoded into a
+    folder of the process's own and moved into place whole, so a job reading a stale cache never
+    reads a frame half rewritten."""
     done = cached_frame_count(cache_dir, video)
     if done is not None:
         return done
-    cache_dir.mkdir(parents=True, exist_ok=True)
+    cache_dir.parent.mkdir(parents=True, exist_ok=True)
+    with _exclusive(cache_dir):
+        done = cached_frame_count(cache_dir, video)
+        if done is not None:
+            return done  # decoded by another process while this one waited
+        staging = cache_dir.with_name(f"{cache_dir.name}.decoding-{os.getpid()}")
+        shutil.rmtree(staging, ignore_errors=True)
+        try:
+            n = _decode_into(video, staging)
+            if cache_dir.exists():
+                stale = cache_dir.with_name(f"{cache_dir.name}.stale-{os.getpid()}")
+                shutil.rmtree(stale, ignore_errors=True)
+                os.replace(cache_dir, stale)  # open files of it stay readable
+                os.replace(staging, cache_dir)
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                os.replace(staging, cache_dir)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        fsync_dir(cache_dir.parent)
+    return n
+
+
+def _decode_into(video: Path, cache_dir: Path) -> int:
+    """Every frame of ``video`` into the new folder ``cache_dir``, then its completion marker."""
+    cache_dir.mkdir(parents=True)
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         raise OSError(f"cannot open video {video}")

@@ -473,7 +473,8 @@ class Trainer:
             "best_val_iou": self.best_val_iou,
             LINEAGE_KEY: self.data_roots,
             "torch_rng": torch.get_rng_state(),
-            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            # this process's device only: another machine (or CUDA_VISIBLE_DEVICES) may have fewer
+            "cuda_rng": [self._cuda_rng()] if self.device.type == "cuda" else [],
             "config": config_to_dict(self.cfg),
             "model_config": dataclasses.asdict(self.model_cfg),
             "hardware": describe_hardware(self.device, self.world),
@@ -485,7 +486,12 @@ class Trainer:
             # Each rank keeps its own dropout RNG; only rank 0 writes the shared state.
             rng_dir = self.out_dir / "rng"
             rng_dir.mkdir(parents=True, exist_ok=True)
-            torch.save({"torch_rng": torch.get_rng_state()}, rng_dir / f"rank{self.rank}.pt")
+            own = rng_dir / f"rank{self.rank}.pt"
+            rng = {"torch_rng": torch.get_rng_state(), "global_step": self.global_step}
+            if self.device.type == "cuda":
+                rng["cuda_rng"] = self._cuda_rng()
+            torch.save(rng, own.with_suffix(".tmp"))
+            durable_replace(own.with_suffix(".tmp"), own)
         if not self.is_main:
             return None
         tmp = path.with_suffix(".tmp")
@@ -564,17 +570,51 @@ class Trainer:
         self.best_val_iou = float(state["best_val_iou"])
         self.data_roots = sorted({*self.data_roots, *(roots_of_checkpoint(state) or [])})
         torch.set_rng_state(state["torch_rng"].cpu())
-        if state["cuda_rng"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
-        rank_rng = self.out_dir / "rng" / f"rank{self.rank}.pt"
-        if self.distributed and rank_rng.is_file():
-            torch.set_rng_state(torch.load(rank_rng, weights_only=False)["torch_rng"])
+        if state["cuda_rng"] and self.device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"][0].cpu(), self.device)
+        if self.distributed:
+            self._restore_rank_rng(path)
         if state.get("config") != config_to_dict(self.cfg):
             log.warning("resuming %s with a changed training config", path)
         log.info(
             "resumed %s: epoch %d, step %d, %d samples", path, self.epoch, self.global_step, self.samples_seen
         )
         return True
+
+    def _cuda_rng(self) -> Tensor:
+        return torch.cuda.get_rng_state(self.device)
+
+    def _restore_rank_rng(self, path: Path) -> None:
+        """This rank's own RNG, saved beside the checkpoint at the same step (else left as seeded,
+        with a warning: the resumed loss curve then differs from an uninterrupted one)."""
+        rank_rng = self.out_dir / "rng" / f"rank{self.rank}.pt"
+        try:
+            rng = torch.load(rank_rng, weights_only=False)
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
+            log.warning("rank %d: no usable RNG state beside %s (%s): seeded afresh", self.rank, path, exc)
+            return
+        if rng.get("global_step") != self.global_step:
+            log.warning(
+                "rank %d: RNG state of step %s beside a checkpoint of step %d: seeded afresh",
+                self.rank,
+                rng.get("global_step"),
+                self.global_step,
+            )
+            return
+        torch.set_rng_state(rng["torch_rng"])
+        if "cuda_rng" in rng and self.device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda_rng"].cpu(), self.device)
+
+    def _agree(self, stop: bool, due: bool) -> tuple[bool, bool]:
+        """Whether to stop and whether to checkpoint, the same on every rank: a SIGTERM to one rank
+        (``kill $(cat train.pid)`` reaches rank 0 only) or a checkpoint timer running a little
+        ahead on one of them stopped or saved that rank alone, and the others hung or died in the
+        next step's all-reduce."""
+        if not self.distributed:
+            return stop, due
+        flags = torch.tensor([float(stop), float(due)], device=self.device)
+        dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+        return bool(flags[0] > 0), bool(flags[1] > 0)
 
     # ------------------------------------------------------------------ loop
 
@@ -660,17 +700,24 @@ class Trainer:
                         self._log_step(terms, rate)
                         bar.set_postfix(loss=f"{loss:.3f}", sps=f"{rate:.2f}", ep=self.epoch)
                         window_t, window_n = time.monotonic(), 0
-                    due = time.monotonic() - last_ckpt > cfg.output.checkpoint_minutes * 60
-                    if self._stop_signal is not None or due:
+                    stop, due = self._agree(
+                        self._stop_signal is not None,
+                        time.monotonic() - last_ckpt > cfg.output.checkpoint_minutes * 60,
+                    )
+                    if stop or due:
                         self.save_checkpoint()
                         last_ckpt = time.monotonic()
-                    if self._stop_signal is not None:
-                        log.info("signal %d: checkpointed, stopping", self._stop_signal)
+                    if stop:
+                        log.info("signal %s: checkpointed, stopping", self._stop_signal or "on another rank")
                         return losses
                     if max_steps is not None and len(losses) >= max_steps:
                         return losses
-                self._end_epoch()
+                self._end_epoch()  # checkpointed
                 last_ckpt = time.monotonic()
+                if self._agree(self._stop_signal is not None, False)[0]:
+                    # a signal during the epoch's validation: stop now, not a step into the next epoch
+                    log.info("signal %s: checkpointed, stopping", self._stop_signal or "on another rank")
+                    return losses
             return losses
         finally:
             bar.close()
