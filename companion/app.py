@@ -224,7 +224,11 @@ def build(
         camera = None
         if m.camera:
             ctx = OperatorContext(
-                camera_compid=m.camera_compid, image_width_px=width_px, image_height_px=height_px
+                camera_compid=m.camera_compid,
+                image_width_px=width_px,
+                image_height_px=height_px,
+                # the status stream goes out on the streamer's ticks: no faster rate can be kept
+                min_interval_us=max(OperatorContext.min_interval_us, math.ceil(1e6 / m.setpoint_rate_hz)),
             )
             camera = CameraComponent(
                 ctx,

@@ -2,7 +2,8 @@
 
 It answers CAMERA_INFORMATION with the tracking flags, turns TRACK_RECTANGLE / TRACK_POINT / STOP into
 daemon actions through ``companion.operator.handle_command`` (the one code path) and streams
-CAMERA_TRACKING_IMAGE_STATUS at the rate a GCS asked for with SET_MESSAGE_INTERVAL.
+CAMERA_TRACKING_IMAGE_STATUS (and CAMERA_INFORMATION, as Mission Planner asks for it) at the rate a
+GCS asked for with SET_MESSAGE_INTERVAL.
 
 Anyone on the link may ask the read-only questions, so they cost the sender more than they cost us:
 replies are rate-limited per sender (and in total), and on the vehicle link -- where the autopilot
@@ -71,6 +72,8 @@ class _Endpoint:
     sender: Sender
     status_interval_s: float = 0.0
     next_status_s: float = 0.0
+    info_interval_s: float = 0.0  # CAMERA_INFORMATION, when a GCS asked for it as a stream
+    next_info_s: float = 0.0
     next_heartbeat_s: float = 0.0
     routed: bool = False  # the vehicle link: what we send without a target reaches every link
 
@@ -152,6 +155,7 @@ def _command_in(msg: Any) -> CommandIn:
         source_component=msg.get_srcComponent(),
         target_component=msg.target_component,
         confirmation=msg.confirmation if msg.get_type() == "COMMAND_LONG" else 0,
+        counted=msg.get_type() == "COMMAND_LONG",
     )
 
 
@@ -359,21 +363,24 @@ class CameraComponent:
             # the first ones, then one in a thousand: a flood must not fill the log
             if self.commands_refused <= 20 or self.commands_refused % 1000 == 0:
                 log.warning("%s (%d refused so far)", refusal, self.commands_refused)
-            result, action = DENIED, None
-        else:
-            repeat = self.recent.repeat_result(cmd, self.clock.now_s())
-            if repeat is not None:
-                log.info(
-                    "command %d from %d/%d repeated (confirmation %d): answered %d again, not redone",
-                    cmd.command,
-                    cmd.source_system,
-                    cmd.source_component,
-                    cmd.confirmation,
-                    repeat,
-                )
-                _send_ack(sender, cmd, repeat)
-                return
-            result, action = handle_command(cmd, self.ctx)
+            # answered, but never remembered: an unauthenticated copy must not change what the
+            # sender's real retransmissions get (nor supersede its selection, as a STOP would)
+            if not broadcast:
+                _send_ack(sender, cmd, DENIED)
+            return
+        repeat = self.recent.repeat_result(cmd, self.clock.now_s())
+        if repeat is not None:
+            log.info(
+                "command %d from %d/%d repeated (confirmation %d): answered %d again, not redone",
+                cmd.command,
+                cmd.source_system,
+                cmd.source_component,
+                cmd.confirmation,
+                repeat,
+            )
+            _send_ack(sender, cmd, repeat)
+            return
+        result, action = handle_command(cmd, self.ctx)
         if broadcast and result != ACCEPTED:
             return  # a broadcast for some other component: stay quiet
         sent_by = (cmd.source_system, cmd.source_component)
@@ -400,8 +407,11 @@ class CameraComponent:
         if action.kind == ActionKind.SET_INTERVAL:
             ep = self._endpoint(sender)
             if ep is not None:
-                ep.status_interval_s = action.interval_us / 1e6 if action.interval_us > 0 else 0.0
-                ep.next_status_s = self.clock.now_s()
+                interval_s = action.interval_us / 1e6 if action.interval_us > 0 else 0.0
+                if action.message_id == MSG_CAMERA_INFORMATION:
+                    ep.info_interval_s, ep.next_info_s = interval_s, self.clock.now_s()
+                else:
+                    ep.status_interval_s, ep.next_status_s = interval_s, self.clock.now_s()
             return ACCEPTED, ""
         return self.apply_action(action)
 
@@ -483,17 +493,19 @@ class CameraComponent:
     def _send_status(self, sender: Sender, *, with_values: bool = False) -> None:
         st = self.get_status()
         nan = math.nan
+        target_data = TARGET_DATA_IN_STATUS
         if st.box_norm is not None and st.status_flags != STATUS_IDLE:
             x0, y0, x1, y1 = st.box_norm
             px, py = (x0 + x1) / 2.0, (y0 + y1) / 2.0
             radius = (x1 - x0) / 2.0 if st.tracking_mode == 1 else nan
         else:
             x0 = y0 = x1 = y1 = px = py = radius = nan
+            target_data = 0  # no target: the message carries none
         sender.send(
             "camera_tracking_image_status_send",
             st.status_flags,
             st.tracking_mode,
-            TARGET_DATA_IN_STATUS,
+            target_data,
             px,
             py,
             radius,
@@ -529,5 +541,8 @@ class CameraComponent:
                 if ep.status_interval_s > 0 and now >= ep.next_status_s:
                     self._send_status(ep.sender)
                     ep.next_status_s = max(ep.next_status_s + ep.status_interval_s, now)
+                if ep.info_interval_s > 0 and now >= ep.next_info_s:
+                    self._send_information(ep.sender)
+                    ep.next_info_s = max(ep.next_info_s + ep.info_interval_s, now)
             except OSError as exc:
                 log.debug("camera endpoint send failed: %s", exc)

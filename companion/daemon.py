@@ -158,8 +158,9 @@ class _Shared:
     """State the main loop, the streamer and the operator threads share (under ``Daemon._lock``)."""
 
     state: DaemonState = DaemonState.IDLE
-    # operator selection not yet applied to a frame: box, tracking mode, daemon time of the ACK
-    pending: tuple[NormBox, int, float] | None = None
+    # operator selection not yet applied to a frame: box, tracking mode, daemon time of the ACK,
+    # size (w, h) of the frame it was drawn on (None: the frame it is applied to)
+    pending: tuple[NormBox, int, float, tuple[int, int] | None] | None = None
     tracking_mode: int = 0
     selection_gen: int = 0  # bumped by an operator STOP: a selection popped before it is void
     setpoint: Setpoint | None = None
@@ -284,7 +285,9 @@ class Daemon:
             if action.kind == ActionKind.SELECT and action.box is not None:
                 if self._stop_requested:
                     return TEMPORARILY_REJECTED, "daemon stopping"
-                self._s.pending = (action.box, action.tracking_mode, self.clock.now_s())
+                shown = self._last_frame
+                size = None if shown is None else (shown.image_rgb.shape[1], shown.image_rgb.shape[0])
+                self._s.pending = (action.box, action.tracking_mode, self.clock.now_s(), size)
                 return ACCEPTED, "target selected"
             if action.kind == ActionKind.STOP:
                 self._s.pending = None
@@ -472,7 +475,12 @@ class Daemon:
             box = self.auto_select(frame)
             if box is not None:
                 h, w = frame.image_rgb.shape[:2]
-                pending = (NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h), 2, now)
+                pending = (
+                    NormBox(box.x / w, box.y / h, (box.x + box.w) / w, (box.y + box.h) / h),
+                    2,
+                    now,
+                    None,
+                )
                 automatic = True
         if pending is None:
             return
@@ -485,13 +493,22 @@ class Daemon:
         if refusal is not None:
             log.warning("target selection dropped: %s", refusal[1])
             return
-        norm, mode, selected_s = pending
+        norm, mode, selected_s, drawn_on = pending
         age_s = frame.t_capture_s - selected_s
         if age_s > self.frame_timeout_s:
             # the camera stalled after the ACK: this frame may show another scene than the operator's
             log.warning("target selection dropped: the next frame came %.1f s after it", age_s)
             return
         h, w = frame.image_rgb.shape[:2]
+        if drawn_on is not None and drawn_on != (w, h):
+            # the camera came back in another mode: the box would land on another part of the view
+            log.warning(
+                "target selection dropped: drawn on a %dx%d frame, the camera now gives %dx%d",
+                *drawn_on,
+                w,
+                h,
+            )
+            return
         box = Box(*norm.to_pixels(w, h))
         try:
             self.tracker.initialize(frame, box)

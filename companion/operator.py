@@ -76,6 +76,8 @@ class CommandIn:
     source_component: int = 190
     target_component: int = 0
     confirmation: int = 0  # COMMAND_LONG's retransmission counter (COMMAND_INT has none: 0)
+    # COMMAND_INT carries no retransmission counter: a copy can only be told by being identical
+    counted: bool = True
 
 
 @dataclass(frozen=True)
@@ -92,11 +94,14 @@ def _finite(*values: float) -> bool:
     return all(isinstance(v, int | float) and math.isfinite(v) for v in values)
 
 
-def _camera_id_ok(value: float, ctx: OperatorContext) -> bool:
-    # 0 = all cameras, NaN = unset (older senders), 1 = first camera, or our compid
+def _camera_id_ok(value: float, cmd: CommandIn, ctx: OperatorContext) -> bool:
+    # 0 = all cameras, NaN = unset (older senders), our compid; 1 ("the first camera") only when
+    # addressed to our component: in a broadcast, ids 1-6 name the autopilot's own cameras
     if not math.isfinite(value):
         return True
-    return value in (0.0, 1.0, float(ctx.camera_compid))
+    if value == 1.0:
+        return cmd.target_component == ctx.camera_compid
+    return value in (0.0, float(ctx.camera_compid))
 
 
 def rectangle_box(x0: float, y0: float, x1: float, y1: float, ctx: OperatorContext) -> NormBox | None:
@@ -114,7 +119,9 @@ def point_box(x: float, y: float, radius: float, ctx: OperatorContext) -> NormBo
     """Square box of half-side ``radius`` (fraction of image width) around the point, clipped to the image."""
     if not _finite(x, y, radius) or not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0 and 0.0 <= radius <= 1.0):
         return None
-    r = radius if radius > 0 else ctx.point_default_radius
+    # "0 is one pixel": any radius gives at least the smallest box we track
+    smallest = ctx.min_box_px / (2.0 * ctx.image_width_px) * (1.0 + 1e-9)  # rounding: not below it
+    r = max(radius, smallest) if radius > 0 else ctx.point_default_radius
     half_w = r
     half_h = r * ctx.image_width_px / ctx.image_height_px
     return rectangle_box(
@@ -122,25 +129,34 @@ def point_box(x: float, y: float, radius: float, ctx: OperatorContext) -> NormBo
     )
 
 
+# Messages a GCS may ask to have streamed (SET_MESSAGE_INTERVAL): (interval for "default" 0, the
+# fastest we agree to), µs. Status: QGC's 2 Hz. Camera information: Mission Planner asks for it
+# every 30 s and checks its tracking flags before it offers tracking; it hardly changes.
+STREAMED_MESSAGES = {
+    MSG_CAMERA_TRACKING_IMAGE_STATUS: (500_000, 0),
+    MSG_CAMERA_INFORMATION: (30_000_000, 1_000_000),
+}
+
+
 def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | None]:
     """COMMAND_ACK result for ``cmd`` and what the daemon should do (None: nothing)."""
     p = cmd.params
     if cmd.command == MAV_CMD_CAMERA_TRACK_RECTANGLE:
-        if not _camera_id_ok(p[4], ctx):
+        if not _camera_id_ok(p[4], cmd, ctx):
             return DENIED, None
         box = rectangle_box(p[0], p[1], p[2], p[3], ctx)
         if box is None:
             return DENIED, None
         return ACCEPTED, Action(ActionKind.SELECT, box=box, tracking_mode=2)
     if cmd.command == MAV_CMD_CAMERA_TRACK_POINT:
-        if not _camera_id_ok(p[3], ctx):
+        if not _camera_id_ok(p[3], cmd, ctx):
             return DENIED, None
         box = point_box(p[0], p[1], p[2], ctx)
         if box is None:
             return DENIED, None
         return ACCEPTED, Action(ActionKind.SELECT, box=box, tracking_mode=1)
     if cmd.command == MAV_CMD_CAMERA_STOP_TRACKING:
-        if not _camera_id_ok(p[0], ctx):
+        if not _camera_id_ok(p[0], cmd, ctx):
             return DENIED, None
         return ACCEPTED, Action(ActionKind.STOP)
     if cmd.command == MAV_CMD_REQUEST_MESSAGE:
@@ -150,18 +166,16 @@ def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | 
     if cmd.command == MAV_CMD_REQUEST_CAMERA_INFORMATION:
         return ACCEPTED, Action(ActionKind.SEND_MESSAGE, message_id=MSG_CAMERA_INFORMATION)
     if cmd.command == MAV_CMD_SET_MESSAGE_INTERVAL:
-        if not _finite(p[0], p[1]) or int(p[0]) != MSG_CAMERA_TRACKING_IMAGE_STATUS:
+        if not _finite(p[0]) or int(p[0]) not in STREAMED_MESSAGES:
             return UNSUPPORTED, None
-        interval = int(p[1])
-        if interval == 0:
-            interval = 500_000  # "default rate": QGC's 2 Hz
-        if 0 < interval < ctx.min_interval_us:
+        if not _finite(p[1]) or p[1] < -1:  # -1 stops the stream, 0 asks for the default rate
             return DENIED, None
-        return ACCEPTED, Action(
-            ActionKind.SET_INTERVAL,
-            message_id=MSG_CAMERA_TRACKING_IMAGE_STATUS,
-            interval_us=max(interval, -1),
-        )
+        message_id = int(p[0])
+        default_us, fastest_us = STREAMED_MESSAGES[message_id]
+        interval = int(p[1]) or default_us
+        if 0 < interval < max(fastest_us, ctx.min_interval_us):
+            return DENIED, None
+        return ACCEPTED, Action(ActionKind.SET_INTERVAL, message_id=message_id, interval_us=interval)
     if cmd.command == MAV_CMD_IMAGE_START_CAPTURE:
         # single image only (param3 = 1 image, 0 would mean "until stopped")
         if not _finite(p[2]) or int(p[2]) != 1:
@@ -190,52 +204,65 @@ class RecentCommands:
     ``confirmation`` incremented; the receiver answers it with the result it already gave. Without
     this a lost ACK re-selects the target (tracker and controller reset) and a late copy re-engages
     after the pilot took over. Keyed on sender (system, component), command and params; a
-    ``confirmation`` 0 command is always new (the operator clicked again). An entry lasts ``ttl_s``
-    after the last copy seen. Thread-safe: the vehicle link and the operator endpoint call it from
-    their own receive threads.
+    ``confirmation`` 0 COMMAND_LONG is always new (the operator clicked again). COMMAND_INT has no
+    counter: an identical one within ``uncounted_window_s`` of the last copy is taken for a copy.
+    An entry lasts ``ttl_s`` after the last copy seen.
+
+    A later command with an effect from the same sender (a STOP, another selection) supersedes
+    the earlier ones: their copies are answered DENIED and not carried out, so a selection resent
+    after the operator's STOP does not re-engage. (A re-click whose first copy was lost is then
+    DENIED too; the operator clicks again.) Thread-safe: the vehicle link and the operator endpoint
+    call it from their own receive threads.
     """
 
-    def __init__(self, ttl_s: float = 5.0, max_entries: int = 64) -> None:
+    def __init__(self, ttl_s: float = 5.0, max_entries: int = 64, uncounted_window_s: float = 2.0) -> None:
         self.ttl_s = ttl_s
+        self.uncounted_window_s = uncounted_window_s
         self.max_entries = max_entries  # a flood of distinct commands must not grow memory
-        self._results: OrderedDict[tuple[object, ...], tuple[float, int]] = OrderedDict()
+        # key -> (time of the last copy, result sent, superseded since)
+        self._results: OrderedDict[tuple[object, ...], tuple[float, int, bool]] = OrderedDict()
         self._lock = threading.Lock()
 
     @staticmethod
     def _key(cmd: CommandIn) -> tuple[object, ...]:
         # NaN never equals itself: map it to None so a NaN "unset" param still matches its repeat
         params = tuple(None if math.isnan(p) else p for p in cmd.params)
-        return (cmd.source_system, cmd.source_component, cmd.command, params)
+        return (cmd.source_system, cmd.source_component, cmd.command, cmd.counted, params)
 
     def repeat_result(self, cmd: CommandIn, now_s: float) -> int | None:
-        """The result already sent if ``cmd`` is a retransmission of a recent command, else None."""
-        if cmd.confirmation <= 0 or cmd.command not in REPEAT_SENSITIVE:
+        """The result already sent if ``cmd`` is a retransmission of a recent command (``DENIED``
+        once superseded), else None."""
+        if cmd.command not in REPEAT_SENSITIVE or (cmd.counted and cmd.confirmation <= 0):
             return None
         with self._lock:
             self._expire_locked(now_s)
             key = self._key(cmd)
-            entry = self._results.pop(key, None)
-            if entry is None:
+            entry = self._results.get(key)
+            if entry is None or (not cmd.counted and now_s - entry[0] > self.uncounted_window_s):
                 return None
+            del self._results[key]
             # each copy keeps the entry alive: a late copy counts from the last one seen
-            self._results[key] = (now_s, entry[1])
-        return entry[1]
+            self._results[key] = (now_s, *entry[1:])
+        return DENIED if entry[2] else entry[1]
 
     def remember(self, cmd: CommandIn, result: int, now_s: float) -> None:
         """Record the final result sent for ``cmd`` (the ACK its retransmissions will get). A command
-        with an effect forgets the sender's earlier ones: select A, stop, select A again (its first
-        copy lost) is a new selection. A temporary rejection is not final: a retry is evaluated."""
+        with an effect supersedes the sender's earlier ones: their copies get DENIED from now on.
+        A temporary rejection is not final: a retry is evaluated."""
         if cmd.command not in WITH_EFFECT:
             return
         with self._lock:
             self._expire_locked(now_s)
-            sender = (cmd.source_system, cmd.source_component)
-            for key in [k for k in self._results if k[:2] == sender]:
-                del self._results[key]
-            if cmd.command not in REPEAT_SENSITIVE or result == TEMPORARILY_REJECTED:
-                return
             key = self._key(cmd)
-            self._results[key] = (now_s, result)
+            self._results.pop(key, None)  # kept in time order: expiry reads from the front
+            if result == TEMPORARILY_REJECTED:
+                return  # it did nothing: nothing superseded, and its retry is evaluated afresh
+            sender = (cmd.source_system, cmd.source_component)
+            for k in [k for k in self._results if k[:2] == sender]:
+                self._results[k] = (*self._results[k][:2], True)
+            if cmd.command not in REPEAT_SENSITIVE:
+                return
+            self._results[key] = (now_s, result, False)
             while len(self._results) > self.max_entries:
                 self._results.popitem(last=False)
 
@@ -244,12 +271,13 @@ class RecentCommands:
         its own entry changes: whatever the sender sent meanwhile stays superseding it."""
         with self._lock:
             key = self._key(cmd)
-            if key not in self._results:
+            entry = self._results.pop(key, None)
+            if entry is None or entry[2]:
+                if entry is not None:
+                    self._results[key] = entry
                 return
-            if result == TEMPORARILY_REJECTED:
-                del self._results[key]
-            else:
-                self._results[key] = (now_s, result)
+            if result != TEMPORARILY_REJECTED:
+                self._results[key] = (now_s, result, False)
 
     def _expire_locked(self, now_s: float) -> None:
         while self._results:

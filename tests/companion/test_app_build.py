@@ -22,7 +22,16 @@ from companion.cli import main
 from companion.daemon import DaemonState
 from companion.frames import RawFrame
 from companion.logs import LATEST, new_run_dir, read_jsonl, release_run_dir
-from companion.operator import MAV_CMD_REQUEST_MESSAGE, MSG_CAMERA_TRACKING_IMAGE_STATUS, UNSUPPORTED
+from companion.operator import (
+    ACCEPTED,
+    DENIED,
+    MAV_CMD_REQUEST_MESSAGE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MSG_CAMERA_TRACKING_IMAGE_STATUS,
+    UNSUPPORTED,
+    CommandIn,
+    handle_command,
+)
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from companion.trackers import OracleTracker
@@ -55,6 +64,21 @@ def test_clamps_and_timeouts_reach_the_streamer_in_its_units(tmp_path: Path) -> 
     assert max(abs(v.vz_m_s) for v in sent) <= 0.3 + 1e-4 and max(abs(v.vz_m_s) for v in sent) > 0.29
     yaw = [abs(v.yaw_rate_rad_s) for v in sent]
     assert max(yaw) <= math.radians(10.0) + 1e-4 and max(yaw) > math.radians(10.0) - 1e-3
+
+
+def test_a_status_rate_faster_than_the_streamer_ticks_is_refused(tmp_path: Path) -> None:
+    """The status stream goes out on the streamer's ticks: at 10 Hz ticks a GCS asking for 50 Hz
+    was told ACCEPTED and got 10."""
+    overrides = ["mavlink.setpoint_rate_hz=10", "mavlink.setpoint_timeout_s=0.5"]
+    with SimSession(
+        BoxScene(path=lambda t: (12.0, 0.0)), SimOptions(out_dir=tmp_path, overrides=overrides)
+    ) as s:
+        assert s.running is not None and s.running.camera is not None
+        ctx = s.running.camera.ctx
+    assert ctx.min_interval_us == 100_000
+    fast = CommandIn(MAV_CMD_SET_MESSAGE_INTERVAL, (MSG_CAMERA_TRACKING_IMAGE_STATUS, 20_000, 0, 0, 0, 0, 0))
+    kept = CommandIn(MAV_CMD_SET_MESSAGE_INTERVAL, (MSG_CAMERA_TRACKING_IMAGE_STATUS, 100_000, 0, 0, 0, 0, 0))
+    assert handle_command(fast, ctx)[0] == DENIED and handle_command(kept, ctx)[0] == ACCEPTED
 
 
 def test_the_configured_heartbeat_timeout_decides_link_loss(tmp_path: Path) -> None:

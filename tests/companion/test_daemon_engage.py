@@ -401,15 +401,17 @@ def test_recent_commands_is_bounded_and_skips_information_requests() -> None:
 
 def test_a_stop_or_a_new_selection_is_never_taken_for_a_repeat() -> None:
     """A STOP whose first copy was lost must stop (once swallowed as a repeat of an earlier STOP it
-    was ACKed while the daemon kept following); select A, stop, select A again is a new selection;
-    a temporary rejection is retried, not replayed."""
+    was ACKed while the daemon kept following); a copy of a selection the STOP superseded is DENIED,
+    never carried out (it re-engaged: the STOP had wiped the record of it); a new click is new; a
+    temporary rejection is retried, not replayed."""
     recent = RecentCommands(ttl_s=5.0)
     stop = CommandIn(MAV_CMD_CAMERA_STOP_TRACKING, (0.0,) * 7)
     recent.remember(stop, ACCEPTED, 100.0)
     recent.remember(track(0), ACCEPTED, 101.0)
     assert recent.repeat_result(CommandIn(stop.command, stop.params, confirmation=1), 102.0) is None
     recent.remember(CommandIn(stop.command, stop.params, confirmation=1), ACCEPTED, 102.0)
-    assert recent.repeat_result(track(1), 103.0) is None  # the stop superseded the selection
+    assert recent.repeat_result(track(1), 103.0) == DENIED  # the stop superseded the selection
+    assert recent.repeat_result(track(0), 103.5) is None  # the operator clicked again
     recent.remember(track(0), TEMPORARILY_REJECTED, 104.0)
     assert recent.repeat_result(track(1), 104.5) is None
 
@@ -454,6 +456,27 @@ def test_a_selection_is_not_applied_to_a_frame_long_after_it(
     assert h.daemon.apply_action(select)[0] == ACCEPTED  # a fresh selection on a live camera applies
     h.clock.t_s += 0.05
     next_frame(h, Frame(image, h.clock.now_s(), 3, Box(64, 38, 32, 20)))
+    assert h.daemon._tracking
+
+
+def test_a_selection_drawn_on_a_frame_of_another_size_is_dropped(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The camera came back in another mode between the ACK and the next frame: the box, drawn
+    on the 160x96 view, was put on the 96x72 one (another part of the picture) and tracked."""
+    h = harness(tmp_path)
+    armed_heartbeat(h)
+    select = Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+    assert h.daemon.apply_action(select)[0] == ACCEPTED  # on live_camera's 160x96 frame
+    h.clock.t_s += 0.1
+    next_frame(h, Frame(np.zeros((72, 96, 3), np.uint8), h.clock.now_s(), 2, Box(38, 29, 19, 14)))
+    assert not h.daemon._tracking
+    assert any(
+        "drawn on a 160x96 frame, the camera now gives 96x72" in r.getMessage() for r in caplog.records
+    )
+    assert h.daemon.apply_action(select)[0] == ACCEPTED  # drawn on the new view: applies
+    h.clock.t_s += 0.05
+    next_frame(h, Frame(np.zeros((72, 96, 3), np.uint8), h.clock.now_s(), 3, Box(38, 29, 19, 14)))
     assert h.daemon._tracking
 
 
