@@ -827,3 +827,18 @@ def test_channel_shuffle_permutes_every_crop_of_a_sample_alike(tmp_path):
     assert moved >= 6  # 5 of the 6 orders move the colours
     assert plain.val_samples is not None and shuffled.val_samples is not None
     np.testing.assert_array_equal(plain.val_samples[0].search, shuffled.val_samples[0].search)
+
+
+def test_a_run_resumed_on_another_number_of_ranks_goes_on_from_the_same_sample(tmp_path):
+    """Step j covers items [j·B·W, (j+1)·B·W): resuming step 1 of a 2-rank run on one rank
+    restarted at item B instead of 2B, so a block of the epoch was trained twice (and from 1 to 2
+    ranks one was skipped); the checkpoint did not record the world size."""
+    tr = _trainer(tmp_path)
+    tr.run(max_steps=1)
+    path = tr.save_checkpoint()
+    state = torch.load(path, weights_only=False)
+    assert state["world"] == 1
+    state["world"] = 2  # as saved by a 2-rank run after its first step
+    torch.save(state, path)
+    resumed = _trainer(tmp_path, resume=True)
+    assert resumed.step_in_epoch == 2

@@ -466,6 +466,7 @@ class Trainer:
             "scaler": self.scaler.state_dict(),
             "epoch": self.epoch,
             "step_in_epoch": self.step_in_epoch,
+            "world": self.world,  # a step's items depend on it
             "global_step": self.global_step,
             "samples_seen": self.samples_seen,
             "train_seconds": self.train_seconds,
@@ -562,7 +563,9 @@ class Trainer:
         self.scheduler.base_lrs = [g["initial_lr"] for g in self.optimizer.param_groups]
         self.scaler.load_state_dict(state["scaler"])
         self.epoch = int(state["epoch"])
-        self.step_in_epoch = int(state["step_in_epoch"])
+        self.step_in_epoch = self._step_for_world(
+            int(state["step_in_epoch"]), int(state.get("world", self.world))
+        )
         self.global_step = int(state["global_step"])
         self.samples_seen = int(state["samples_seen"])
         self.train_seconds = float(state["train_seconds"])
@@ -580,6 +583,27 @@ class Trainer:
             "resumed %s: epoch %d, step %d, %d samples", path, self.epoch, self.global_step, self.samples_seen
         )
         return True
+
+    def _step_for_world(self, step: int, saved_world: int) -> int:
+        """The step of this epoch to resume at when the run saved with ``saved_world`` ranks: step j
+        covers items [j·B·W, (j+1)·B·W), so the same step number on another world size skipped or
+        repeated a block of the epoch's samples."""
+        if saved_world == self.world:
+            return step
+        consumed = step * saved_world  # in per-rank batches
+        resumed = consumed // self.world
+        if consumed % self.world:
+            log.warning(
+                "resumed on %d ranks from a run on %d: the epoch goes on a part of a step back "
+                "(some of its samples seen twice)",
+                self.world,
+                saved_world,
+            )
+        else:
+            log.info(
+                "resumed on %d ranks from a run on %d: step %d of the epoch", self.world, saved_world, resumed
+            )
+        return resumed
 
     def _cuda_rng(self) -> Tensor:
         return torch.cuda.get_rng_state(self.device)
