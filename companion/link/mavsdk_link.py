@@ -9,6 +9,13 @@ SET_POSITION_TARGET_LOCAL_NED and DO_SET_MODE as the pymavlink backend sends. No
 Offboard plugin: that re-sends the last setpoint at 20 Hz on its own, so when the daemon stops
 commanding (operator STOP, give-up, a hung streamer) the autopilot's setpoint timeout and offboard
 failsafe never fire, and its ``start()`` refuses unless a setpoint was set first.
+
+The mode, arming and liveness come from the autopilot's HEARTBEAT itself, decoded as the pymavlink
+backend does: MAVSDK's flight-mode names fold several ArduCopter modes into one (LOITER and BRAKE
+both "HOLD", CIRCLE and SPORT "UNKNOWN"), so a pilot's switch between two of them while the daemon
+engaged went unseen and the daemon took the vehicle from the pilot. The telemetry streams are asked
+for (SET_MESSAGE_INTERVAL, as the pymavlink backend does, again when one falls silent): an ArduCopter
+port with its SRn rates at 0, the stock setting, sends none unasked.
 """
 
 from __future__ import annotations
@@ -21,9 +28,10 @@ import time
 from dataclasses import replace
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
-    FOLLOW_MODES,
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
     AttitudeHistory,
@@ -32,6 +40,7 @@ from companion.link.base import (
     Telemetry,
     follow_mode_params,
 )
+from companion.link.pymavlink_link import STREAM_SILENT_S, heartbeat_mode
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +48,11 @@ AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 SYSTEM_POLL_S = 0.1
 MAV_CMD_DO_SET_MODE = 176
 AUTOPILOT_IDENTIFY_S = 3.0  # MAVSDK reports a new system's autopilot as GENERIC until it knows it
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+# What MAVSDK's telemetry subscriptions below read: ATTITUDE (fast, for frame-time alignment),
+# LOCAL_POSITION_NED, GLOBAL_POSITION_INT; Hz
+STREAM_RATES_HZ = {30: 50.0, 32: 20.0, 33: 10.0}
 
 
 def mavsdk_url(url: str) -> str:
@@ -81,6 +95,7 @@ class MavsdkLink:
         self.setpoints_sent = 0
         self.vehicle_type: Any = None  # mavsdk.Vehicle of the bound system
         self._mode_refusals = 0
+        self._streams_asked_s = -math.inf
 
     def start(self) -> None:
         try:
@@ -114,12 +129,10 @@ class MavsdkLink:
         self._direct = MavlinkDirect(system)
         tel = MavsdkTelemetry(system)
         self._telemetry_plugin = tel
-        # MAVSDK hides HEARTBEAT, but calls these two back once per heartbeat: they stamp liveness.
-        # (Its is_connected() stays true for its own ~3 s timeout: too late for heartbeat_timeout_s.)
-        tel.subscribe_flight_mode(lambda mode, _ud: self._on_mode(mode.name))
-        tel.subscribe_armed(
-            lambda armed, _ud: self._update(armed=bool(armed), heartbeat_t_s=self.clock.now_s())
-        )
+        # The heartbeat itself stamps liveness (MAVSDK's is_connected() stays true for its own ~3 s
+        # timeout: too late for heartbeat_timeout_s).
+        self._direct.subscribe_message("HEARTBEAT", lambda msg, _ud: self._on_heartbeat(msg))
+        self._request_streams()
         tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
         tel.subscribe_position_velocity_ned(lambda pv, _ud: self._on_position(pv))
         tel.subscribe_position(lambda pos, _ud: self._on_global_position(pos))
@@ -180,12 +193,48 @@ class MavsdkLink:
             if self._telemetry is not None:
                 self._telemetry = replace(self._telemetry, **values)
 
-    def _on_mode(self, name: str) -> None:
-        with self._lock:
-            autopilot = self._telemetry.autopilot if self._telemetry else "unknown"
-        # MAVSDK reports ArduPilot GUIDED as OFFBOARD: use the autopilot's own name for the follow mode
-        mode = FOLLOW_MODES.get(autopilot, name) if name == "OFFBOARD" else name
-        self._update(mode=mode, heartbeat_t_s=self.clock.now_s())
+    def _on_heartbeat(self, msg: Any) -> None:
+        """Mode, arming and liveness from our autopilot's HEARTBEAT (MavlinkDirect's JSON fields)."""
+        if (msg.system_id, msg.component_id) != (self.sysid, AUTOPILOT_COMPID):
+            return  # a GCS, a camera, another vehicle
+        try:
+            f = json.loads(msg.fields_json)
+            hb = mavlink.MAVLink_heartbeat_message(
+                f["type"],
+                f["autopilot"],
+                f["base_mode"],
+                f["custom_mode"],
+                f["system_status"],
+                f["mavlink_version"],
+            )
+            mode = heartbeat_mode(hb)
+            armed = bool(hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        except (ValueError, TypeError, KeyError) as exc:
+            log.warning("unreadable HEARTBEAT from the autopilot: %r", exc)
+            return
+        now = self.clock.now_s()
+        self._update(mode=mode, armed=armed, heartbeat_t_s=now)
+        tel = self.telemetry()
+        stale = tel is not None and not all(
+            now - t < STREAM_SILENT_S for t in (tel.attitude_t_s, tel.position_t_s, tel.relative_alt_t_s)
+        )
+        if stale and now - self._streams_asked_s >= STREAM_SILENT_S:
+            self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost
+
+    def _request_streams(self) -> None:
+        self._streams_asked_s = self.clock.now_s()
+        for msg_id, hz in STREAM_RATES_HZ.items():
+            try:
+                self._send(
+                    "COMMAND_LONG",
+                    command=MAV_CMD_SET_MESSAGE_INTERVAL,
+                    confirmation=0,
+                    param1=float(msg_id),
+                    param2=1e6 / hz,
+                    **dict.fromkeys(("param3", "param4", "param5", "param6", "param7"), 0.0),
+                )
+            except OSError as exc:
+                log.warning("cannot ask for telemetry stream %d: %s", msg_id, exc)
 
     def _on_attitude(self, e: Any) -> None:
         now = self.clock.now_s()

@@ -23,6 +23,7 @@ from sim_tests.fake_autopilot.personality import (
     with_mav_type,
     with_rangefinder,
     with_signing,
+    with_silent_streams,
     without_rangefinder,
 )
 from sim_tests.fake_autopilot.vehicle import VehicleParams, VehicleSnapshot
@@ -43,5 +44,6 @@ __all__ = [
     "with_mav_type",
     "with_rangefinder",
     "with_signing",
+    "with_silent_streams",
     "without_rangefinder",
 ]

@@ -266,6 +266,18 @@ def without_rangefinder(personality: Personality) -> Personality:
     )
 
 
+def with_silent_streams(personality: Personality) -> Personality:
+    """``personality`` on a port whose stream rates are 0 (ArduCopter's SRn_* defaults for
+    Copter): only HEARTBEAT goes out unasked; every other stream only once a client asks for it
+    (SET_MESSAGE_INTERVAL)."""
+    return dataclasses.replace(
+        personality,
+        streams_hz={
+            name: (hz if name == "HEARTBEAT" else 0.0) for name, hz in personality.streams_hz.items()
+        },
+    )
+
+
 def with_mav_type(personality: Personality, mav_type: int) -> Personality:
     """``personality`` whose heartbeat reports ``mav_type`` (MAV_TYPE, e.g. 1 fixed wing, 10 ground
     rover, 4 helicopter) instead of a quadrotor. Only the heartbeat changes: modes, rules and the

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from companion.link.mavsdk_link import MavsdkLink, mavsdk_url
-from sim_tests.fake_autopilot import FakeAutopilot
+from sim_tests.fake_autopilot import ARDUCOPTER, FakeAutopilot, with_silent_streams
 
 pytest.importorskip("mavsdk", reason="MAVSDK 4.x is not installed (pip install mavsdk)")
 
@@ -57,6 +57,38 @@ def test_mavsdk_link_telemetry_offboard_and_setpoints(
             assert len(ap.received_of("SET_POSITION_TARGET_LOCAL_NED")) == sent
             with pytest.raises(ValueError):
                 link.send_velocity_body(math.inf, 0.0, 0.0, 0.0)
+        finally:
+            link.close()
+
+
+def test_mavsdk_link_asks_for_its_streams_and_reads_every_mode_apart() -> None:
+    """A stock ArduCopter port (SRn rates 0) sends no telemetry unasked, and the MAVSDK backend
+    asked for none: no attitude, no height, every selection refused. And MAVSDK's mode names fold
+    LOITER and BRAKE into "HOLD", so a pilot's switch between them while the daemon engaged went
+    unseen (the daemon then took the vehicle back into GUIDED)."""
+    with FakeAutopilot(with_silent_streams(ARDUCOPTER)) as ap:
+        link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
+        link.start()
+        try:
+            assert ap.wait_until(
+                lambda: all(
+                    math.isfinite(t)
+                    for t in (
+                        link.telemetry().attitude_t_s,
+                        link.telemetry().position_t_s,
+                        link.telemetry().relative_alt_t_s,
+                    )
+                ),
+                timeout_s=8.0,
+            )
+            seen = []
+            for mode in ("LOITER", "BRAKE", "CIRCLE", "SPORT"):
+                assert ap.set_mode(mode)
+                assert ap.wait_until(lambda m=mode: link.telemetry().mode == m, timeout_s=4.0), (
+                    link.telemetry().mode
+                )
+                seen.append(link.telemetry().mode)
+            assert seen == ["LOITER", "BRAKE", "CIRCLE", "SPORT"]
         finally:
             link.close()
 
