@@ -259,6 +259,11 @@ def build(
             stack.callback(camera.close)
         if isinstance(link, PymavlinkLink):
             link.handlers.append(OwnComponentResponder(m.sysid, m.compid, clock).on_message)
+        if camera is None and auto_select is None:
+            log.warning(
+                "mavlink.camera is false: no camera component and no operator endpoint, so no target "
+                "can be selected (from a ground station or `companion track`): nothing will be followed"
+            )
         log.info("tracker: %s; link: %s %s", tracker.name, m.backend, m.url)
         return Running(
             daemon=daemon,

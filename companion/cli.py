@@ -88,7 +88,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     try:
         running = build(cfg, new_run=True)
-    except (LinkError, OSError, SecurityError, WeightsError) as exc:
+    except (SecurityError, WeightsError) as exc:
+        # a key or model file to mend: not worth a service restart (exit 2, as config errors)
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    except (LinkError, OSError) as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:  # Ctrl-C while waiting for the vehicle: nothing was commanded yet
@@ -138,7 +142,15 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         stop.code = 2  # the exit status of every config error (an int code prints nothing more)
         raise stop from None
     url = client_url(args.url if args.url is not None else cfg.mavlink.operator_url)
-    client = OperatorClient(url, timeout_s=args.timeout, signing=signing)
+    if not url:
+        print("config error: mavlink.operator_url is empty: no operator endpoint to talk to", file=sys.stderr)
+        stop = SystemExit("config error")
+        stop.code = 2
+        raise stop
+    # a system id the daemon takes commands from (security.gcs_sysids): 255 when allowed
+    allowed = cfg.security.gcs_sysids
+    sysid = args.sysid if args.sysid is not None else (255 if not allowed or 255 in allowed else allowed[0])
+    client = OperatorClient(url, sysid=sysid, timeout_s=args.timeout, signing=signing)
     client.connect()
     return client
 
@@ -272,12 +284,16 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
 def cmd_options(_args: argparse.Namespace) -> int:
     section = ""
-    for name, default, doc in describe_options():
-        group = name.rsplit(".", 1)[0]
-        if group != section:  # a header per section (control: per sub-section)
-            print(f"{chr(10) if section else ''}[{group}]")
-            section = group
-        print(f"{name} = {default!r}\n    {doc}")
+    try:
+        for name, default, doc in describe_options():
+            group = name.rsplit(".", 1)[0]
+            if group != section:  # a header per section (control: per sub-section)
+                print(f"{chr(10) if section else ''}[{group}]")
+                section = group
+            print(f"{name} = {default!r}\n    {doc}")
+        sys.stdout.flush()
+    except BrokenPipeError:  # `companion options | head`: the reader left, nothing went wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
     return 0
 
 
@@ -308,7 +324,17 @@ def parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=help_text)
         sp.add_argument("--url", help="daemon operator endpoint (default: from the config's operator_url)")
         sp.add_argument("--config", help="config to read operator_url from")
-        sp.add_argument("--timeout", type=float, default=5.0)
+        sp.add_argument(
+            "--timeout",
+            type=float,
+            default=5.0,
+            help="seconds to wait for the daemon (its heartbeat is 1 Hz)",
+        )
+        sp.add_argument(
+            "--sysid",
+            type=int,
+            help="our MAVLink system id (default: 255 if security.gcs_sysids allows it, else its first)",
+        )
         return sp
 
     t = operator("track", "track a box")
@@ -365,19 +391,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except BrokenPipeError:
-        try:
-            sys.stdout.flush()
-        except BrokenPipeError:  # `companion options | head`: the reader left, nothing went wrong
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
-            return 0
-        print("error: connection closed by the other side", file=sys.stderr)  # a socket's, not stdout's
+        print("error: connection closed by the other side", file=sys.stderr)  # a socket's
         return 1
     except Exception as exc:
         if args.verbose:
             raise
-        if isinstance(exc, CONFIG_ERRORS):
+        # a key or model file to mend (the simulator and demo paths raise these too)
+        if isinstance(exc, CONFIG_ERRORS) or exc.__class__.__name__ in ("SecurityError", "WeightsError"):
             print(f"config error: {exc}", file=sys.stderr)
             return 2
+        if exc.__class__.__name__ == "LinkError":  # e.g. the simulator's UDP port already in use
+            print(f"cannot start: {exc}", file=sys.stderr)
+            return 1
         if exc.__class__.__name__ == "ClientError" or isinstance(exc, OSError):
             # the client's side: a snapshot into a missing folder, a refused TCP connection
             print(f"error: {exc}", file=sys.stderr)

@@ -16,6 +16,7 @@ from pymavlink import mavutil
 
 import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
 from companion.operator import (
+    IN_PROGRESS,
     MAV_CMD_CAMERA_STOP_TRACKING,
     MAV_CMD_CAMERA_TRACK_POINT,
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
@@ -48,8 +49,14 @@ class ClientError(RuntimeError):
 def client_url(operator_url: str) -> str:
     """The daemon listens with ``udpin:HOST:PORT``; the client talks to it with ``udpout:HOST:PORT``
     (a bare ``HOST:PORT`` too: listening there would bind the daemon's own port)."""
-    if operator_url.startswith("udpin:") and not operator_url.startswith("udpin://"):
-        operator_url = operator_url[len("udpin:") :]
+    # what the daemon listens on (pymavlink's udp: is udpin:; tcpin: listens): its peer's URL
+    for listening in ("udpin:", "udp:"):
+        if operator_url.startswith(listening) and not operator_url.startswith(listening + "//"):
+            operator_url = operator_url[len(listening) :]
+            break
+    if operator_url.startswith("tcpin:"):
+        host, _, port = operator_url[len("tcpin:") :].rpartition(":")
+        return f"tcp:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
     first = operator_url.split(":", 1)[0]
     # a scheme (udpout, tcp, udpbcast, COM3, ...) stays; a host (an address, localhost, none) is bare
     looks_like_scheme = first.isalnum() and not first.isdigit() and first != "localhost"
@@ -165,6 +172,11 @@ class OperatorClient:
                 if msg is None:
                     break
                 if msg.get_type() == "COMMAND_ACK":
+                    if msg.command == command and msg.result == IN_PROGRESS:
+                        # working on it (a snapshot being saved): no retransmission, wait for the
+                        # final ACK a while longer
+                        deadline = max(deadline, time.monotonic() + self.timeout_s)
+                        continue
                     if msg.command == command:
                         # give messages that follow the ACK (status values, a reason) a moment to arrive
                         end = time.monotonic() + 0.3
@@ -200,8 +212,11 @@ class OperatorClient:
     def _operator_command(self, command: int, *params: float) -> int:
         """A track/stop command's ACK result; the reason the camera sent with it (its first
         STATUSTEXT after the ACK, e.g. "vehicle disarmed") in :attr:`last_reason`."""
-        result, _, after = self._command(command, *params, collect=("STATUSTEXT",))
-        self.last_reason = next((_text(m.text) for m in after), "")
+        result, before, after = self._command(command, *params, collect=("STATUSTEXT",))
+        # after the ACK, or, when the first ACK was lost, the one that came with it before the
+        # retransmission's: the newest
+        texts = [_text(m.text) for m in after] or [_text(m.text) for m in before[-1:]]
+        self.last_reason = texts[0] if texts else ""
         return result
 
     def track_rectangle(self, x0: float, y0: float, x1: float, y1: float) -> int:

@@ -63,7 +63,7 @@ class CameraConfig:
     )
     loop: bool = _opt(False, "restart a file or folder at its end instead of ending the run")
     hfov_deg: float = _opt(
-        90.0, "horizontal field of view of the (undistorted) image in degrees", lo=1.0, hi=179.0
+        90.0, "horizontal field of view of the (undistorted) image in degrees", lo=1.0, hi=170.0
     )
     mount_pitch_deg: float = _opt(
         -35.0, "camera pitch on its mount, degrees (negative = looking down)", lo=-90.0, hi=30.0
@@ -335,9 +335,13 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     """Read YAML (the shipped default when ``path`` is None), apply overrides, validate."""
     p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
     try:
-        raw = yaml.safe_load(p.read_text()) or {}
+        raw = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
     except FileNotFoundError as exc:
         raise ConfigError(f"config file not found: {p}") from exc
+    except UnicodeDecodeError as exc:  # a comment saved in Latin-1 ("-35°"): a traceback and exit 1
+        raise ConfigError(f"config file {p} is not UTF-8 text: {exc.reason} at byte {exc.start}") from exc
+    except OSError as exc:  # a folder, no permission
+        raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from exc
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {p} is not valid YAML: {exc}") from exc
     return config_from_dict(apply_overrides(raw, overrides or []))

@@ -50,6 +50,27 @@ from tracker.types import Box
 log = logging.getLogger(__name__)
 
 
+# COMMAND_ACK results refusing a mode request. DENIED and UNSUPPORTED are final (MAVLink: do not
+# retry); FAILED is how ArduCopter refuses a mode it cannot enter yet (no position estimate), so it
+# is retried like a temporary rejection, and named when the daemon gives up.
+MODE_REFUSED = {2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
+MODE_REFUSED_FINAL = frozenset({2, 3})
+VEHICLE_TEXT_WINDOW_S = 2.0  # a STATUSTEXT this close to the request is taken as its reason
+
+
+def _mode_refusal(tel: Telemetry, requested_s: float) -> tuple[str, bool]:
+    """Why the vehicle refused our last mode request ("" when it did not, or has not answered),
+    and whether the refusal is final."""
+    if not (math.isfinite(requested_s) and tel.mode_ack_t_s >= requested_s):
+        return "", False
+    name = MODE_REFUSED.get(tel.mode_ack_result)
+    if name is None:
+        return "", False
+    text = tel.vehicle_text if abs(tel.vehicle_text_t_s - requested_s) <= VEHICLE_TEXT_WINDOW_S else ""
+    why = f"vehicle refused the follow mode ({name})" + (f": {text}" if text else "")
+    return why, tel.mode_ack_result in MODE_REFUSED_FINAL
+
+
 class DaemonState(enum.StrEnum):
     IDLE = "idle"  # no target selected; nothing commanded
     ENGAGING = "engaging"  # selected; waiting (at most engage_limit_s) for GUIDED/OFFBOARD (PX4: zeros)
@@ -809,6 +830,11 @@ class Daemon:
         if tel.in_follow_mode:
             self._set_state_locked(DaemonState.FOLLOWING, f"vehicle in {tel.mode}")
             return self._current_setpoint_locked(now_s), False
+        refusal, final = _mode_refusal(tel, s.last_mode_request_s)
+        if final:
+            # the autopilot said no for good: asking again changes nothing
+            self._stop_commanding_locked(DaemonState.IDLE, refusal)
+            return None, False
         if s.engage_mode and tel.mode != s.engage_mode:
             # not the mode we found, not the one we asked for: the pilot chose another; do not retry
             self._stop_commanding_locked(
@@ -825,7 +851,9 @@ class Daemon:
         if want_request and s.mode_requests >= self.cfg.max_mode_requests:
             # never fight the pilot or a refusing autopilot: stop and wait for a new selection
             self._stop_commanding_locked(
-                DaemonState.IDLE, f"vehicle stayed in {tel.mode} after {s.mode_requests} mode requests"
+                DaemonState.IDLE,
+                f"vehicle stayed in {tel.mode} after {s.mode_requests} mode requests"
+                + (f" ({refusal})" if refusal else ""),
             )
             return None, False
         if want_request and (tel.autopilot != "px4" or now_s - s.engaged_s >= self.cfg.px4_prestream_s):

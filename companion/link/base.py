@@ -11,6 +11,15 @@ from typing import Protocol
 FOLLOW_MODES = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
 
 
+MAV_CMD_DO_SET_MODE = 176
+
+
+def statustext(text: str | bytes) -> str:
+    """A STATUSTEXT's text (bytes or str from the decoders, NUL-padded to 50)."""
+    raw = text.decode("utf-8", "replace") if isinstance(text, bytes) else str(text)
+    return raw.split("\0", 1)[0].strip()
+
+
 def follow_mode_params(autopilot: str) -> tuple[float, float]:
     """MAV_CMD_DO_SET_MODE's param1 and param2 asking for the follow mode: the custom-mode flag,
     then PX4's main mode OFFBOARD (6) or ArduCopter's GUIDED (4)."""
@@ -56,6 +65,12 @@ class Telemetry:
     # a multirotor or helicopter (heartbeat MAV_TYPE): only these fly our body-frame velocity
     # setpoints in GUIDED/OFFBOARD; "GUIDED" on a plane or rover is not a follow mode for us
     multirotor: bool = True
+    # the vehicle's answer to our last mode request (COMMAND_ACK of DO_SET_MODE; -1 none yet) and
+    # its last STATUSTEXT (why it refused, often)
+    mode_ack_result: int = -1
+    mode_ack_t_s: float = math.nan
+    vehicle_text: str = ""
+    vehicle_text_t_s: float = math.nan
 
     @property
     def in_follow_mode(self) -> bool:

@@ -34,11 +34,13 @@ from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
+    MAV_CMD_DO_SET_MODE,
     AttitudeHistory,
     AttitudeSample,
     LinkError,
     Telemetry,
     follow_mode_params,
+    statustext,
 )
 from companion.link.pymavlink_link import STREAM_SILENT_S, heartbeat_mode
 
@@ -46,7 +48,6 @@ log = logging.getLogger(__name__)
 
 AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 SYSTEM_POLL_S = 0.1
-MAV_CMD_DO_SET_MODE = 176
 AUTOPILOT_IDENTIFY_S = 3.0  # MAVSDK reports a new system's autopilot as GENERIC until it knows it
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_MODE_FLAG_SAFETY_ARMED = 128
@@ -132,6 +133,8 @@ class MavsdkLink:
         # The heartbeat itself stamps liveness (MAVSDK's is_connected() stays true for its own ~3 s
         # timeout: too late for heartbeat_timeout_s).
         self._direct.subscribe_message("HEARTBEAT", lambda msg, _ud: self._on_heartbeat(msg))
+        self._direct.subscribe_message("COMMAND_ACK", lambda msg, _ud: self._on_vehicle_message(msg))
+        self._direct.subscribe_message("STATUSTEXT", lambda msg, _ud: self._on_vehicle_message(msg))
         self._request_streams()
         tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
         tel.subscribe_position_velocity_ned(lambda pv, _ud: self._on_position(pv))
@@ -220,6 +223,20 @@ class MavsdkLink:
         )
         if stale and now - self._streams_asked_s >= STREAM_SILENT_S:
             self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost
+
+    def _on_vehicle_message(self, msg: Any) -> None:
+        """The answer to our mode request (COMMAND_ACK) and the vehicle's STATUSTEXT (its reason)."""
+        if (msg.system_id, msg.component_id) != (self.sysid, AUTOPILOT_COMPID):
+            return
+        try:
+            f = json.loads(msg.fields_json)
+            now = self.clock.now_s()
+            if msg.message_name == "STATUSTEXT":
+                self._update(vehicle_text=statustext(f["text"]), vehicle_text_t_s=now)
+            elif f["command"] == MAV_CMD_DO_SET_MODE and f.get("target_component", 0) in (0, self.compid):
+                self._update(mode_ack_result=int(f["result"]), mode_ack_t_s=now)
+        except (ValueError, TypeError, KeyError) as exc:
+            log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)
 
     def _request_streams(self) -> None:
         self._streams_asked_s = self.clock.now_s()

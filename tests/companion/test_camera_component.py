@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
 import time
+from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -21,19 +24,11 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@pytest.fixture()
-def camera():
-    actions: list[Action] = []
-    status = {"value": TrackingStatus()}
-
-    def apply(action: Action) -> tuple[int, str]:
-        actions.append(action)
-        return ACCEPTED, "ok"
-
-    ctx = OperatorContext(camera_compid=100, image_width_px=640, image_height_px=360)
-    cam = CameraComponent(ctx, apply, lambda: status["value"], sysid=1, hfov_deg=90.0)
+@contextlib.contextmanager
+def serving(cam: CameraComponent, signing: Any = None) -> Iterator[int]:
+    """``cam`` on an operator endpoint on a free loopback port, ticked every 20 ms; yields the port."""
     port = free_port()
-    endpoint = OperatorEndpoint(f"udpin:127.0.0.1:{port}", 1, 100, cam.on_message)
+    endpoint = OperatorEndpoint(f"udpin:127.0.0.1:{port}", 1, 100, cam.on_message, signing=signing)
     cam.attach(endpoint.sender)
     endpoint.start()
     stop = threading.Event()
@@ -45,13 +40,30 @@ def camera():
 
     t = threading.Thread(target=ticker, daemon=True)
     t.start()
-    client = OperatorClient(f"udpout:127.0.0.1:{port}", timeout_s=3.0)
-    client.connect()
-    yield client, actions, status
-    stop.set()
-    t.join()
-    client.close()
-    endpoint.close()
+    try:
+        yield port
+    finally:
+        stop.set()
+        t.join()
+        endpoint.close()
+
+
+@pytest.fixture()
+def camera():
+    actions: list[Action] = []
+    status = {"value": TrackingStatus()}
+
+    def apply(action: Action) -> tuple[int, str]:
+        actions.append(action)
+        return ACCEPTED, "ok"
+
+    ctx = OperatorContext(camera_compid=100, image_width_px=640, image_height_px=360)
+    cam = CameraComponent(ctx, apply, lambda: status["value"], sysid=1, hfov_deg=90.0)
+    with serving(cam) as port:
+        client = OperatorClient(f"udpout:127.0.0.1:{port}", timeout_s=3.0)
+        client.connect()
+        yield client, actions, status
+        client.close()
 
 
 def test_information_rectangle_point_stop(camera) -> None:
@@ -93,3 +105,26 @@ def test_capability_flags_and_status_stream(camera) -> None:
         pass
     time.sleep(0.5)
     assert client.conn.recv_match(type="CAMERA_TRACKING_IMAGE_STATUS", blocking=True, timeout=0.3) is None
+
+
+def test_a_slow_snapshot_is_waited_for_not_reported_in_progress(tmp_path) -> None:
+    """A retransmission during a save is answered IN_PROGRESS; the client took that for the
+    final answer ("snapshot failed (IN_PROGRESS, ...)", exit 1) though the file was being saved."""
+    shot = tmp_path / "snapshot-1.jpg"
+
+    def apply(action: Action) -> tuple[int, str]:
+        time.sleep(1.6)  # longer than one try of the client (its timeout / 3)
+        shot.write_bytes(b"jpeg")
+        return ACCEPTED, str(shot)
+
+    ctx = OperatorContext(camera_compid=100, image_width_px=640, image_height_px=360)
+    cam = CameraComponent(ctx, apply, TrackingStatus, sysid=1, hfov_deg=90.0)
+    cam.start()  # snapshots on their worker thread
+    with serving(cam) as port:
+        client = OperatorClient(f"udpout:127.0.0.1:{port}", timeout_s=3.0)
+        try:
+            client.connect()
+            assert client.snapshot() == (ACCEPTED, f"file://{shot}")
+        finally:
+            client.close()
+            cam.close()

@@ -113,3 +113,78 @@ def test_every_command_reports_a_bad_override_without_a_traceback(capsys) -> Non
     for command in (["demo", "--stepped", "--no-video"], ["benchmark"]):
         assert main([*command, "camera=1"]) == 2
         assert "config error: override 'camera=1'" in capsys.readouterr().err
+
+
+def test_the_client_talks_to_every_operator_url_the_daemon_may_listen_on() -> None:
+    """pymavlink's udp: listens like udpin:, and tcpin: listens: the CLI bound the daemon's own
+    port ("is the daemon running?", or "Address already in use")."""
+    from companion.client import client_url
+
+    assert client_url("udpin:0.0.0.0:14591") == "udpout:127.0.0.1:14591"
+    assert client_url("udp:127.0.0.1:14591") == "udpout:127.0.0.1:14591"
+    assert client_url("tcpin:0.0.0.0:5760") == "tcp:127.0.0.1:5760"
+    assert client_url("udpout:10.0.0.2:14591") == "udpout:10.0.0.2:14591"
+
+
+def test_the_cli_sends_as_a_system_the_daemon_takes_commands_from(tmp_path, monkeypatch, capsys) -> None:
+    """It always sent as 255: with security.gcs_sysids [254] every track and stop was DENIED."""
+    import companion.client
+
+    made: list[int] = []
+
+    class Recorder:
+        def __init__(self, url, *, sysid=255, compid=190, timeout_s=5.0, signing=None) -> None:
+            made.append(sysid)
+            raise companion.client.ClientError("recorded")
+
+    monkeypatch.setattr(companion.client, "OperatorClient", Recorder)
+    config = tmp_path / "gcs.yaml"
+    config.write_text("security:\n  gcs_sysids: [254, 250]\n")
+    assert main(["stop", "--config", str(config)]) == 1
+    assert main(["stop", "--config", str(config), "--sysid", "254"]) == 1
+    assert main(["stop"]) == 1  # the shipped config: 255
+    assert made == [250, 254, 255]  # (the list is kept sorted)
+
+
+@pytest.mark.parametrize("damage", ["latin-1", "folder"])
+def test_an_unreadable_config_file_is_a_config_error(tmp_path, capsys, damage) -> None:
+    """A Latin-1 comment ("-35°" from a Windows editor) gave a UnicodeDecodeError traceback, a
+    folder "[Errno 21]": both exit 1, which a service restarts in vain."""
+    config = tmp_path / "c.yaml"
+    if damage == "latin-1":
+        config.write_bytes("camera:\n  mount_pitch_deg: -35  # -35\xb0 down\n".encode("latin-1"))
+    else:
+        config.mkdir()
+    assert main(["run", "--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert "config error:" in err and ("not UTF-8" in err if damage == "latin-1" else "cannot read" in err)
+
+
+def test_options_into_a_pipe_closed_early_exits_0() -> None:
+    """`companion options | head -1` printed "error: connection closed by the other side", exit 1."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from companion.cli import main; sys.exit(main(['options']))"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None
+    proc.stdout.readline()
+    proc.stdout.close()  # the reader leaves, as head does
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err.decode()
+    assert b"error" not in err
+
+
+def test_a_bad_key_or_model_file_at_start_is_a_config_error_not_a_restart(tmp_path, capsys) -> None:
+    """A missing signing key or unreadable weights exited 1 ("cannot start"), which systemd
+    restarts up to its limit; they need mending, as config errors (exit 2) do."""
+    real = ["camera.source=0", "mavlink.url=udpin:127.0.0.1:9"]
+    assert main(["run", *real, f"security.signing_key_file={tmp_path / 'none.key'}"]) == 2
+    assert "config error:" in capsys.readouterr().err
+    weights = tmp_path / "w.safetensors"
+    weights.write_text("not weights")
+    assert main(["run", *real, f"tracker.weights={weights}"]) == 2
+    assert "config error:" in capsys.readouterr().err

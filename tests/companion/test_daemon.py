@@ -104,7 +104,10 @@ def test_refused_mode_switch_gives_up_instead_of_fighting(tmp_path) -> None:
         ap = session.autopilot
         requests = [m for m in ap.received_of("COMMAND_LONG") if m.fields["command"] == 176]
         assert session.daemon.state == DaemonState.IDLE, session.daemon.state_changes
-        assert len(requests) == 3 and ap.mode != "GUIDED"
+        assert len(requests) == 3 and ap.mode != "GUIDED"  # FAILED (no position yet) is retried
+        # and the autopilot's reason is kept (it was lost)
+        last = session.daemon.state_changes[-1][1]
+        assert "after 3 mode requests" in last and "FAILED" in last and "requires position" in last, last
         sent = setpoints(ap)  # never in GUIDED: only the zero stop burst of giving up
         assert len(sent) >= stop_burst_len(session) and all(is_zero(m) for m in sent), len(sent)
 

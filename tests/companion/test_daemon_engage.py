@@ -264,6 +264,36 @@ def test_pilot_mode_change_while_engaging_is_a_takeover(personality: str, tmp_pa
         assert all(m.is_zero for m in setpoints_received(ap))
 
 
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_a_refused_mode_request_ends_the_engage_with_the_vehicles_reason(
+    personality: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The autopilot answered DO_SET_MODE DENIED (final: MAVLink says not to retry), with a
+    STATUSTEXT: the daemon ignored the ACK, asked twice more and ended "vehicle stayed in LOITER
+    after 3 mode requests", the autopilot's reason lost."""
+    from sim_tests.fake_autopilot.flight import DENIED as REFUSED
+
+    with hovering_in(personality, HOLD_MODE[personality], tmp_path) as s:
+        ap = s.autopilot
+        own = ap.logic.set_mode
+
+        def refuse(mode: str, now_s: float) -> tuple[int, str]:
+            if mode == ap.personality.follow_mode:
+                ap.logic._say(4, "Mode change refused: no position")
+                return REFUSED, "refused"
+            return own(mode, now_s)
+
+        monkeypatch.setattr(ap.logic, "set_mode", refuse)
+        assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
+        s.run_for(8.0)
+        assert len(mode_requests(ap)) == 1
+        assert s.daemon.state == DaemonState.IDLE
+        assert (
+            "vehicle refused the follow mode (DENIED): Mode change refused: no position" in state_log(s)[-1]
+        )
+        assert ap.mode == HOLD_MODE[personality]
+
+
 # -- the operator path: failed actions, retransmissions, bounded state log ---------------------------
 VEHICLE_ENCODER = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
 GCS_ENCODER = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)

@@ -5,7 +5,6 @@ refused (no ACK, no action), the CLI client signs its commands, and the daemon s
 from __future__ import annotations
 
 import socket
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,7 +16,6 @@ from pymavlink import mavutil
 import companion.link  # noqa: F401  (MAVLink 2)
 from companion.camera_component import CameraComponent, TrackingStatus
 from companion.client import ClientError, OperatorClient
-from companion.endpoint import OperatorEndpoint
 from companion.operator import (
     ACCEPTED,
     DENIED,
@@ -33,17 +31,12 @@ from companion.operator import (
     OperatorContext,
 )
 from companion.security import CommandPolicy, SigningSetup
+from tests.companion.test_camera_component import serving
 
 mavlink = mavutil.mavlink
 KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(101, 133))
 PARAMS7 = (0.4, 0.4, 0.6, 0.6, 0.0, 0.0, 0.0)
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # -- the policy itself ---------------------------------------------------------------------------
@@ -143,25 +136,8 @@ def camera_endpoint(
 
     ctx = OperatorContext(camera_compid=100, image_width_px=640, image_height_px=360)
     cam = CameraComponent(ctx, apply, TrackingStatus, sysid=1, hfov_deg=90.0, policy=policy)
-    port = free_port()
-    endpoint = OperatorEndpoint(f"udpin:127.0.0.1:{port}", 1, 100, cam.on_message, signing=signing)
-    cam.attach(endpoint.sender)
-    endpoint.start()
-    stop = threading.Event()
-
-    def ticker() -> None:
-        while not stop.is_set():
-            cam.tick()
-            time.sleep(0.02)
-
-    t = threading.Thread(target=ticker, daemon=True)
-    t.start()
-    try:
+    with serving(cam, signing) as port:
         yield port, actions
-    finally:
-        stop.set()
-        t.join()
-        endpoint.close()
 
 
 def _client(port: int, sysid: int = 255, key: bytes | None = None, timeout_s: float = 1.5) -> OperatorClient:

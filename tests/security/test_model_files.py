@@ -176,6 +176,6 @@ def test_companion_run_stops_on_weights_that_fail_their_card(tmp_path, small_mod
 
     path, _ = _ship(tmp_path, small_model, tamper=True)
     args = ["run", "camera.source=0", "mavlink.url=udpin:127.0.0.1:9", f"tracker.weights={path}"]
-    assert main(args) == 1
+    assert main(args) == 2  # a file to mend, not worth a service restart
     err = capsys.readouterr().err
-    assert err.startswith("cannot start: ") and "model card" in err and "Traceback" not in err
+    assert err.startswith("config error: ") and "model card" in err and "Traceback" not in err
