@@ -155,6 +155,17 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return client
 
 
+def _system_id(value: str) -> int:
+    """A MAVLink system id for argparse: an integer in 1..255."""
+    try:
+        sysid = int(value)
+    except ValueError:
+        sysid = 0
+    if not 1 <= sysid <= 255:
+        raise argparse.ArgumentTypeError(f"a MAVLink system id is an integer in 1..255, got {value!r}")
+    return sysid
+
+
 def _print_ack(result: int, reason: str = "") -> int:
     """The ACK's name, and for a refusal the reason the daemon gave (e.g. "DENIED: vehicle disarmed")."""
     from companion.client import RESULT_NAMES
@@ -332,7 +343,7 @@ def parser() -> argparse.ArgumentParser:
         )
         sp.add_argument(
             "--sysid",
-            type=int,
+            type=_system_id,
             help="our MAVLink system id (default: 255 if security.gcs_sysids allows it, else its first)",
         )
         return sp

@@ -193,8 +193,9 @@ REPEAT_SENSITIVE = (
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
     MAV_CMD_IMAGE_START_CAPTURE,
 )
-# Any of these from a sender supersedes its earlier commands: a copy of one of those is no repeat.
-WITH_EFFECT = (*REPEAT_SENSITIVE, MAV_CMD_CAMERA_STOP_TRACKING)
+# A STOP, or a selection carried out, supersedes the sender's earlier selections: a copy of one of
+# those is no longer carried out. (A snapshot or a refused selection changes no target.)
+SELECTIONS = (MAV_CMD_CAMERA_TRACK_POINT, MAV_CMD_CAMERA_TRACK_RECTANGLE)
 
 
 class RecentCommands:
@@ -208,9 +209,9 @@ class RecentCommands:
     counter: an identical one within ``uncounted_window_s`` of the last copy is taken for a copy.
     An entry lasts ``ttl_s`` after the last copy seen.
 
-    A later command with an effect from the same sender (a STOP, another selection) supersedes
-    the earlier ones: their copies are answered DENIED and not carried out, so a selection resent
-    after the operator's STOP does not re-engage. (A re-click whose first copy was lost is then
+    A STOP or an accepted selection from the same sender supersedes its earlier selections: their
+    copies are answered DENIED and not carried out, so a selection resent after the operator's
+    STOP does not re-engage. (A re-click whose first copy was lost is then
     DENIED too; the operator clicks again.) Thread-safe: the vehicle link and the operator endpoint
     call it from their own receive threads.
     """
@@ -246,10 +247,10 @@ class RecentCommands:
         return DENIED if entry[2] else entry[1]
 
     def remember(self, cmd: CommandIn, result: int, now_s: float) -> None:
-        """Record the final result sent for ``cmd`` (the ACK its retransmissions will get). A command
-        with an effect supersedes the sender's earlier ones: their copies get DENIED from now on.
-        A temporary rejection is not final: a retry is evaluated."""
-        if cmd.command not in WITH_EFFECT:
+        """Record the final result sent for ``cmd`` (the ACK its retransmissions will get). A STOP
+        or an accepted selection supersedes the sender's earlier selections: their copies get
+        DENIED from now on. A temporary rejection is not final: a retry is evaluated."""
+        if cmd.command not in (*REPEAT_SENSITIVE, MAV_CMD_CAMERA_STOP_TRACKING):
             return
         with self._lock:
             self._expire_locked(now_s)
@@ -257,9 +258,12 @@ class RecentCommands:
             self._results.pop(key, None)  # kept in time order: expiry reads from the front
             if result == TEMPORARILY_REJECTED:
                 return  # it did nothing: nothing superseded, and its retry is evaluated afresh
-            sender = (cmd.source_system, cmd.source_component)
-            for k in [k for k in self._results if k[:2] == sender]:
-                self._results[k] = (*self._results[k][:2], True)
+            if cmd.command == MAV_CMD_CAMERA_STOP_TRACKING or (
+                cmd.command in SELECTIONS and result == ACCEPTED
+            ):
+                sender = (cmd.source_system, cmd.source_component)
+                for k in [k for k in self._results if k[:2] == sender and k[2] in SELECTIONS]:
+                    self._results[k] = (*self._results[k][:2], True)
             if cmd.command not in REPEAT_SENSITIVE:
                 return
             self._results[key] = (now_s, result, False)
@@ -271,11 +275,10 @@ class RecentCommands:
         its own entry changes: whatever the sender sent meanwhile stays superseding it."""
         with self._lock:
             key = self._key(cmd)
-            entry = self._results.pop(key, None)
+            entry = self._results.get(key)
             if entry is None or entry[2]:
-                if entry is not None:
-                    self._results[key] = entry
-                return
+                return  # expired, or superseded: left where it is (expiry reads in time order)
+            del self._results[key]
             if result != TEMPORARILY_REJECTED:
                 self._results[key] = (now_s, result, False)
 

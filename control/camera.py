@@ -48,7 +48,8 @@ class CameraModel:
     def fy_px(self) -> float:
         return float(self.K[1, 1])
 
-    def _k_for(self, image_size: tuple[int, int] | None) -> npt.NDArray[np.float64]:
+    def k_for(self, image_size: tuple[int, int] | None) -> npt.NDArray[np.float64]:
+        """The intrinsics at ``image_size`` (width, height; None: the calibrated size)."""
         if image_size is None or image_size == (self.width_px, self.height_px):
             return self.K
         if image_size not in self._scaled:
@@ -80,7 +81,7 @@ class CameraModel:
     ) -> npt.NDArray[np.float64]:
         """Unit rays (N, 3) through pixel points (N, 2) by undistortion, in the camera frame."""
         pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
-        k = self._k_for(image_size)
+        k = self.k_for(image_size)
         if self.dist.size:
             norm = cv2.undistortPoints(pts, k, self.dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
         else:

@@ -319,10 +319,12 @@ class FollowController:
             self._reject(obs, "frame older than the filter state", malformed=True)
             return
         gap_s = t_exp - self._filter.t_s if self._filter.t_s is not None else 0.0  # None: not started
+        restart = gap_s > self.cfg.supervisor.coast_time_s
         # The filter predicts over the whole gap with one closing speed: the mean over the gap, or
-        # a vehicle that slowed while the target was hidden credits its own braking to the target
-        closing = self._closing_speed(t_exp, bearing.azimuth_rad, since_s=t_exp - gap_s)
-        if gap_s > self.cfg.supervisor.coast_time_s:
+        # a vehicle that slowed while the target was hidden credits its own braking to the target.
+        # (A restarted filter starts from the speed now; its gap is not predicted over.)
+        closing = self._closing_speed(t_exp, bearing.azimuth_rad, since_s=None if restart else t_exp - gap_s)
+        if restart:
             if conf < self.cfg.supervisor.reacquire_confidence:
                 # a fresh filter on a weak box would gate out the real target's next bearings
                 self._supervisor.on_frame(obs.t_capture_s, False, conf, "low confidence after a gap")

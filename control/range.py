@@ -116,7 +116,7 @@ def estimate_range(
     depression_centre = -bearing_of(rays[0]).elevation_rad
     depression_bottom = -bearing_of(rays[1]).elevation_rad
     width, height = image_size or (model.camera.width_px, model.camera.height_px)
-    fy = model.camera.fy_px * height / model.camera.height_px
+    fy = float(model.camera.k_for(image_size)[1, 1])  # as the rays see it (square pixels kept)
     # a box cut by the image border no longer shows the target's ground contact or full size
     cut_bottom = y + h >= height - _BORDER_PX
     cut_size = (

@@ -233,7 +233,11 @@ class MavsdkLink:
             now = self.clock.now_s()
             if msg.message_name == "STATUSTEXT":
                 self._update(vehicle_text=statustext(f["text"]), vehicle_text_t_s=now)
-            elif f["command"] == MAV_CMD_DO_SET_MODE and f.get("target_component", 0) in (0, self.compid):
+            elif (
+                f["command"] == MAV_CMD_DO_SET_MODE
+                and f.get("target_system", 0) in (0, self.sysid)
+                and f.get("target_component", 0) in (0, self.compid)
+            ):
                 self._update(mode_ack_result=int(f["result"]), mode_ack_t_s=now)
         except (ValueError, TypeError, KeyError) as exc:
             log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)

@@ -16,6 +16,7 @@ from companion.operator import (
     MAV_CMD_CAMERA_STOP_TRACKING,
     MAV_CMD_CAMERA_TRACK_POINT,
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
+    MAV_CMD_IMAGE_START_CAPTURE,
     MAV_CMD_REQUEST_MESSAGE,
     MAV_CMD_SET_MESSAGE_INTERVAL,
     MSG_CAMERA_INFORMATION,
@@ -200,3 +201,16 @@ def test_camera_information_can_be_asked_for_as_a_stream() -> None:
     clock.t_s += 60.0
     cam.tick()
     assert len(wire.of("camera_information_send")) == 2
+
+
+def test_a_snapshot_or_a_refused_selection_supersedes_nothing() -> None:
+    """Any command with a final result superseded the sender's selection: after a snapshot, or a
+    refused TRACK, the first TRACK's retransmission was answered DENIED while the daemon went on
+    following it (the ground station showing "denied")."""
+    cam, actions, wire, _ = component()
+    cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), wire)  # its ACK lost
+    cam.on_message(long(MAV_CMD_IMAGE_START_CAPTURE, 0.0, 0.0, 1.0), wire)  # one image
+    cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.6, 0.6, 0.5, 0.5), wire)  # inverted: DENIED
+    cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT, confirmation=1), wire)
+    assert [r for _, r in wire.acks()] == [ACCEPTED, ACCEPTED, DENIED, ACCEPTED]
+    assert kinds(actions) == [ActionKind.SELECT, ActionKind.SNAPSHOT]

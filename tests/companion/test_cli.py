@@ -144,6 +144,9 @@ def test_the_cli_sends_as_a_system_the_daemon_takes_commands_from(tmp_path, monk
     assert main(["stop", "--config", str(config), "--sysid", "254"]) == 1
     assert main(["stop"]) == 1  # the shipped config: 255
     assert made == [250, 254, 255]  # (the list is kept sorted)
+    with pytest.raises(SystemExit) as bad:  # a struct.error traceback at the first send
+        main(["stop", "--sysid", "300"])
+    assert bad.value.code == 2 and "1..255" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("damage", ["latin-1", "folder"])

@@ -126,3 +126,17 @@ def test_a_car_seen_from_a_rolled_camera_is_not_ranged_short_with_confidence(mou
         None,
     )
     assert level is not None and level.size_m is not None
+
+
+def test_a_fov_camera_at_another_aspect_ratio_ranges_as_one_calibrated_at_it():
+    """Frames of 640x480 from a camera set by its field of view at 1280x720: the rays keep square
+    pixels, but the ground range's sigma used fy scaled per axis (25 % too small)."""
+    native = BearingModel(CameraConfig(width_px=640, height_px=480, hfov_deg=90.0, mount_pitch_deg=-35.0))
+    other = BearingModel(CAM)
+    cfg = RangeConfig()
+    box = _box(native, PERSON, 12.0, 8.0)
+    want = estimate_range(native, box, np.eye(3), (0, 0, 0), None, 8.0, cfg.targets["person"], cfg, None)
+    got = estimate_range(other, box, np.eye(3), (0, 0, 0), (640, 480), 8.0, cfg.targets["person"], cfg, None)
+    assert want is not None and got is not None
+    assert got.range_m == pytest.approx(want.range_m, rel=1e-6)
+    assert got.sigma_m == pytest.approx(want.sigma_m, rel=1e-6)

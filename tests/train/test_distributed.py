@@ -13,11 +13,15 @@ import torch
 STOP_AFTER_STEPS = 2
 
 
-def _rank(rank: int, port: int, tmp: str, out: multiprocessing.Queue) -> None:  # one process each
+def _rank(rank: int, port: int, tmp: str, out: multiprocessing.Queue, nan_loss: bool = False) -> None:
+    """One rank (a process each): rank 0 signals itself after STOP_AFTER_STEPS steps, or with
+    ``nan_loss`` has a non-finite loss at that step instead."""
+    import dataclasses
     import datetime
 
     import torch.distributed as dist
 
+    import tracker.train.trainer as trainer_mod
     from tests.train.test_training import _config
     from tracker.train.config import train_config_from_dict
     from tracker.train.trainer import Trainer
@@ -31,10 +35,21 @@ def _rank(rank: int, port: int, tmp: str, out: multiprocessing.Queue) -> None:  
         step = trainer.train_step
         done = [0]
 
+        loss = trainer_mod.tracking_loss
+
+        def broken_loss(*args, **kwargs):
+            terms = loss(*args, **kwargs)
+            if rank == 0 and done[0] == STOP_AFTER_STEPS - 1:
+                return dataclasses.replace(terms, total=terms.total * float("nan"))
+            return terms
+
+        if nan_loss:
+            trainer_mod.tracking_loss = broken_loss
+
         def counted(batch):
             terms = step(batch)
             done[0] += 1
-            if rank == 0 and done[0] == STOP_AFTER_STEPS:
+            if rank == 0 and done[0] == STOP_AFTER_STEPS and not nan_loss:
                 os.kill(os.getpid(), signal.SIGTERM)  # `kill $(cat out/train.pid)`: rank 0 only
             return terms
 
@@ -53,20 +68,37 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_a_sigterm_to_rank_0_stops_and_checkpoints_every_rank_at_the_same_step(tmp_path):
-    """Each rank decided alone: rank 0 saved and returned, rank 1 went on into the next step's
-    all-reduce and died ("Connection closed by peer"; with NCCL it would hang), its RNG unsaved."""
+def _run_ranks(tmp_path: Path, nan_loss: bool = False) -> list[tuple[int, int, str]]:
     ctx = multiprocessing.get_context("spawn")
     out = ctx.Queue()
     port = _free_port()
-    procs = [ctx.Process(target=_rank, args=(r, port, str(tmp_path), out)) for r in (0, 1)]
+    procs = [ctx.Process(target=_rank, args=(r, port, str(tmp_path), out, nan_loss)) for r in (0, 1)]
     for p in procs:
         p.start()
-    results = sorted(out.get(timeout=180) for _ in procs)
-    for p in procs:
-        p.join(timeout=60)
+    try:
+        return sorted(out.get(timeout=180) for _ in procs)
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():  # a hung rank must not keep the CI's CPU
+                p.kill()
+
+
+def test_a_sigterm_to_rank_0_stops_and_checkpoints_every_rank_at_the_same_step(tmp_path):
+    """Each rank decided alone: rank 0 saved and returned, rank 1 went on into the next step's
+    all-reduce and died ("Connection closed by peer"; with NCCL it would hang), its RNG unsaved."""
+    results = _run_ranks(tmp_path)
     assert results == [(0, STOP_AFTER_STEPS, ""), (1, STOP_AFTER_STEPS, "")]
     state = torch.load(tmp_path / "out" / "last.pt", weights_only=False)
     for rank in (0, 1):
         rng = torch.load(tmp_path / "out" / "rng" / f"rank{rank}.pt", weights_only=False)
         assert rng["global_step"] == state["global_step"] == STOP_AFTER_STEPS
+
+
+def test_a_non_finite_loss_on_one_rank_skips_the_step_on_every_rank(tmp_path):
+    """Rank 0 raised on its NaN loss and left; rank 1 died in the next all-reduce (NCCL: a hang).
+    The gradient is non-finite on both after the all-reduce, so both skip that step and go on."""
+    results = _run_ranks(tmp_path, nan_loss=True)
+    assert results == [(0, 8, ""), (1, 8, "")]  # 64 samples / (batch 4 x 2 ranks)
+    state = torch.load(tmp_path / "out" / "last.pt", weights_only=False)
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())

@@ -254,3 +254,23 @@ def test_processes_decoding_one_cache_at_once_all_get_it_whole(tmp_path):
         assert cached_frame_count(cache, video) == 24
         assert sorted(p.name for p in cache.parent.iterdir()) == ["clipA", "clipA.lock"]
         os.utime(video, ns=(1, 1))  # the video "changed": the cache is stale now
+
+
+def test_a_cache_folder_holding_other_files_is_refused_not_replaced(tmp_path):
+    """The staged decode moved the old folder aside and deleted it: a cache pointed at the
+    dataset's own sequence folder lost its video and ground truth."""
+    fixtures.write_local_video(tmp_path / "train")
+    seq = tmp_path / "train" / "clipA"
+    with pytest.raises(OSError, match="holds other files"):
+        decode_video(seq / "video.mp4", seq)
+    assert (seq / "video.mp4").is_file() and (seq / "groundtruth.txt").is_file()
+
+
+def test_what_a_killed_decode_left_is_cleared(tmp_path):
+    fixtures.write_local_video(tmp_path / "train")
+    cache = tmp_path / "cache" / "clipA"
+    for left in ("clipA.decoding-99999", "clipA.stale-99998"):
+        (tmp_path / "cache" / left).mkdir(parents=True)
+        (tmp_path / "cache" / left / "000001.jpg").write_bytes(b"x")
+    assert decode_video(tmp_path / "train" / "clipA" / "video.mp4", cache) == 24
+    assert sorted(p.name for p in cache.parent.iterdir()) == ["clipA", "clipA.lock"]

@@ -79,8 +79,11 @@ def save_weights(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.name + ".partial")
-    save_file(state, str(partial), metadata=meta)
-    os.replace(partial, path)
+    try:
+        save_file(state, str(partial), metadata=meta)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
     return sha256_of(path)
 
 

@@ -70,13 +70,19 @@ def _exclusive(cache_dir: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def _cache_file(name: str) -> bool:
+    """A file a cache folder holds: frames, the marker and its temporary."""
+    return name.endswith(".jpg") or name in (DONE_MARKER, f"{DONE_MARKER}.tmp")
+
+
 def decode_video(video: Path, cache_dir: Path) -> int:
     """Decode ``video`` into ``cache_dir`` unless a complete cache is there; returns the frame count.
 
     Several processes may ask at once (the ranks of a torchrun job, two runs on one cache): one
     decodes under a lock while the others wait and then find it done. The frames are decoded into a
     folder of the process's own and moved into place whole, so a job reading a stale cache never
-    reads a frame half rewritten."""
+    reads a frame half rewritten. A folder holding anything but frames is refused, never replaced
+    (a cache pointed at the dataset itself would lose its videos)."""
     done = cached_frame_count(cache_dir, video)
     if done is not None:
         return done
@@ -85,8 +91,19 @@ def decode_video(video: Path, cache_dir: Path) -> int:
         done = cached_frame_count(cache_dir, video)
         if done is not None:
             return done  # decoded by another process while this one waited
+        if cache_dir.is_dir():
+            foreign = sorted(p.name for p in cache_dir.iterdir() if not _cache_file(p.name))
+            if foreign:
+                raise OSError(
+                    f"frame cache folder {cache_dir} holds other files ({', '.join(foreign[:3])}): "
+                    "give the dataset's cache a folder of its own"
+                )
+        # what a process killed mid-decode left (under the lock no one else is decoding this one)
+        scratch = (f"{cache_dir.name}.decoding-", f"{cache_dir.name}.stale-")
+        for leftover in cache_dir.parent.iterdir():
+            if leftover.name.startswith(scratch) and leftover.is_dir():
+                shutil.rmtree(leftover, ignore_errors=True)
         staging = cache_dir.with_name(f"{cache_dir.name}.decoding-{os.getpid()}")
-        shutil.rmtree(staging, ignore_errors=True)
         try:
             n = _decode_into(video, staging)
             if cache_dir.exists():

@@ -364,16 +364,22 @@ class Trainer:
         self.scaler.scale(terms.total).backward()
         self.scaler.unscale_(self.optimizer)
         norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
-        if not self.scaler.is_enabled() and not bool(torch.isfinite(norm)):
-            # Clipping spreads one non-finite gradient over every parameter and AdamW would step
-            # on it: the weights (and the next checkpoint) all NaN. fp16's scaler skips such steps
-            # itself; without it the step is skipped here, and a run of them stops the run.
-            self.skipped_steps += 1
+        # Clipping spreads one non-finite gradient over every parameter and AdamW would step on
+        # it: the weights (and the next checkpoint) all NaN. Such a step is skipped (fp16's scaler
+        # skips it itself, and lowers its scale), and a run of them stops the run. The norm is of
+        # the all-reduced gradients: every rank decides alike.
+        if not bool(torch.isfinite(norm)):
+            # an fp16 scale still finding its level overflows a few steps in a row by design
+            if not self.scaler.is_enabled() or self.scaler.get_scale() < 1.0:
+                self.skipped_steps += 1
             log.warning("step %d: non-finite gradient norm, step skipped", self.global_step)
             if self.skipped_steps >= MAX_SKIPPED_STEPS:
                 raise FloatingPointError(
                     f"{MAX_SKIPPED_STEPS} steps in a row with non-finite gradients (step {self.global_step})"
                 )
+            if self.scaler.is_enabled():
+                self.scaler.step(self.optimizer)  # skipped, and the scale lowered
+                self.scaler.update()
             return terms
         self.skipped_steps = 0
         self.scaler.step(self.optimizer)
@@ -705,9 +711,11 @@ class Trainer:
                 for batch in loader:
                     t0 = time.monotonic()
                     terms = self.train_step(batch)
+                    # A non-finite loss is no reason to stop this rank alone (the others would wait
+                    # in the next all-reduce for ever): its gradient is non-finite on every rank
+                    # after the all-reduce, so every rank skipped the step, and a run of such steps
+                    # stops all of them together (train_step).
                     loss = terms.total.item()
-                    if not math.isfinite(loss):
-                        raise FloatingPointError(f"non-finite loss {loss} at step {self.global_step}")
                     losses.append(loss)
                     n = phase.batch_size * self.world
                     self.step_in_epoch += 1
