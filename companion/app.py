@@ -188,7 +188,7 @@ def build(
         jsonl = _open_log(JsonlLog, out_dir / "frames.jsonl", logs and cfg.output.jsonl, overwrite=overwrite)
         if jsonl is not None:
             stack.callback(jsonl.close)
-        video = _open_log(VideoLog, out_dir / "annotated.mp4", logs and cfg.output.video, fps=cfg.camera.fps)
+        video = _open_log(VideoLog, out_dir / "annotated.avi", logs and cfg.output.video, fps=cfg.camera.fps)
         if video is not None:
             stack.callback(video.close)
         m = cfg.mavlink

@@ -180,7 +180,7 @@ class OutputConfig:
         hi=100_000,
     )
     jsonl: bool = _opt(True, "write frames.jsonl: one line per frame")
-    video: bool = _opt(False, "write annotated.mp4 (box, state, setpoint drawn on each frame)")
+    video: bool = _opt(False, "write annotated.avi (box, state, setpoint drawn on each frame)")
     tlog: bool = _opt(True, "write telemetry.tlog (every MAVLink message in and out)")
 
 

@@ -32,7 +32,7 @@ from companion.camera_component import (
 from companion.clock import Clock
 from companion.frames import Frame, Mailbox
 from companion.link.base import Link, Telemetry
-from companion.logs import JsonlLog, VideoLog, annotate, draw_grid
+from companion.logs import JsonlLog, VideoLog, draw_grid
 from companion.operator import (
     ACCEPTED,
     DENIED,
@@ -665,7 +665,7 @@ class Daemon:
         if self.jsonl is not None:
             self.jsonl.write(record)
         if self.video is not None:
-            self.video.write(annotate(frame.image_rgb, record))
+            self.video.write(frame.image_rgb, record)
         if self.on_step is not None:
             self.on_step(record)
 

@@ -9,13 +9,14 @@ import math
 import os
 import re
 import shutil
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+
+from companion.queued_writer import QueuedWriter
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +34,9 @@ def clean_json(value: Any) -> Any:
 
 RUN_NAME = re.compile(r"^(\d{5,})-(\d{8}-\d{6})$")  # NNNNN-YYYYmmdd-HHMMSS
 LATEST = "latest"
+JSONL_QUEUE_RECORDS = 10_000  # ~5 min of frames: a stalled card catches up, a dead one is dropped
+VIDEO_QUEUE_FRAMES = 8  # full frames: an encoder falling behind drops frames, not memory
+LOG_CLOSE_WAIT_S = 2.0
 
 
 def _runs(base: Path) -> list[tuple[int, Path]]:
@@ -94,10 +98,15 @@ def _delete_unless_in_use(run: Path) -> bool:
     fd = _lock_dir(run, wait=False)
     if fd is None:
         return not run.exists()
+    failures: list[str] = []
     try:
-        shutil.rmtree(run, ignore_errors=True)
+        shutil.rmtree(run, onerror=lambda _fn, path, info: failures.append(f"{path}: {info[1]}"))
     finally:
         os.close(fd)
+    if failures or run.exists():
+        # a read-only or failing card: it was said deleted while it was still there
+        log.warning("cannot delete old run folder %s: %s", run, failures[0] if failures else "still there")
+        return False
     return True
 
 
@@ -170,31 +179,35 @@ def release_run_dir(run: Path) -> None:
 
 
 class JsonlLog:
+    """One JSON line per record, written by a thread of its own (``QueuedWriter``): the control
+    loop, which records every frame, never waits on the disk (a 1 s SD-card stall in its write
+    had held back 15 setpoints, the streamer sending zeros mid-follow)."""
+
     def __init__(self, path: str | Path, *, overwrite: bool = True) -> None:
         """``overwrite=False``: refuse (FileExistsError) to replace an existing log."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = self.path.open("w" if overwrite else "x", encoding="utf-8")
-        self._lock = threading.Lock()
-        self.failed = False
+        self._writer: QueuedWriter[str] = QueuedWriter(
+            f"frame log {self.path}", lambda lines: self._f.write("".join(lines)), JSONL_QUEUE_RECORDS
+        )
+
+    @property
+    def failed(self) -> bool:
+        return self._writer.failed
 
     def write(self, record: dict[str, Any]) -> None:
-        line = json.dumps(clean_json(record), separators=(",", ":"))
-        with self._lock:
-            if self._f.closed or self.failed:
-                return
-            try:
-                self._f.write(line + "\n")
-            except OSError as exc:  # e.g. disk full: the log stops, the daemon does not
-                self.failed = True
-                log.error("frame log %s disabled: %s", self.path, exc)
+        """Queue one record; never blocks."""
+        if not self._writer.failed:
+            self._writer.put(json.dumps(clean_json(record), separators=(",", ":")) + "\n")
 
     def close(self) -> None:
-        with self._lock:
-            try:
-                self._f.close()
-            except OSError as exc:
-                log.error("frame log %s: close failed: %s", self.path, exc)
+        if not self._writer.close(LOG_CLOSE_WAIT_S):
+            return  # still writing: left open
+        try:
+            self._f.close()
+        except OSError as exc:
+            log.error("frame log %s: close failed: %s", self.path, exc)
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
@@ -262,7 +275,10 @@ def draw_grid(image_rgb: np.ndarray, step_px: int = 100) -> np.ndarray:
 
 
 class VideoLog:
-    """Annotated frames to an MP4 (opened at the first frame's size)."""
+    """Annotated frames to an AVI of Motion-JPEG frames (opened at the first frame's size),
+    annotated and encoded on a thread of its own. AVI, not MP4: an MP4 without its index (a kill,
+    a power cut, systemd's stop timeout) opens nowhere; an AVI cut short still plays to its last
+    frame. Frames the encoder cannot keep up with are dropped, never the control loop's time."""
 
     def __init__(self, path: str | Path, fps: float) -> None:
         self.path = Path(path)
@@ -271,18 +287,32 @@ class VideoLog:
         self._writer: cv2.VideoWriter | None = None
         self._size = (0, 0)
         self.frames = 0
+        self._queue: QueuedWriter[tuple[np.ndarray, dict[str, Any]]] = QueuedWriter(
+            f"video log {self.path}", self._encode, VIDEO_QUEUE_FRAMES, batch=1
+        )
 
-    def write(self, image_rgb: np.ndarray) -> None:
-        h, w = image_rgb.shape[:2]
-        if self._writer is None:
-            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h))
-            self._size = (w, h)
-        if (w, h) != self._size:  # a camera back at another resolution: the writer takes one size
-            image_rgb = cv2.resize(image_rgb, self._size, interpolation=cv2.INTER_AREA)
-        self._writer.write(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
-        self.frames += 1
+    def write(self, image_rgb: np.ndarray, record: dict[str, Any]) -> None:
+        """Queue a frame and its record (drawn on it); never blocks."""
+        self._queue.put((image_rgb, record))
+
+    def _encode(self, items: list[tuple[np.ndarray, dict[str, Any]]]) -> None:
+        for image_rgb, record in items:
+            frame = annotate(image_rgb, record)
+            h, w = frame.shape[:2]
+            if self._writer is None:
+                self._writer = cv2.VideoWriter(
+                    str(self.path), cv2.VideoWriter.fourcc(*"MJPG"), self.fps, (w, h)
+                )
+                if not self._writer.isOpened():
+                    raise OSError(f"cannot open a video writer for {self.path}")
+                self._size = (w, h)
+            if (w, h) != self._size:  # a camera back at another resolution: the writer takes one size
+                frame = cv2.resize(frame, self._size, interpolation=cv2.INTER_AREA)
+            self._writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            self.frames += 1
 
     def close(self) -> None:
-        if self._writer is not None:
+        # still encoding after the wait: not released under the thread (the AVI plays as it is)
+        if self._queue.close(LOG_CLOSE_WAIT_S) and self._writer is not None:
             self._writer.release()
             self._writer = None

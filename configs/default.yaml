@@ -67,7 +67,7 @@ output:
   dir: runs/daemon        # one folder per vehicle run under it, `latest` links the newest
   keep_runs: 20           # older run folders are deleted
   jsonl: true             # frames.jsonl, one line per frame
-  video: false            # annotated.mp4
+  video: false            # annotated.avi
   tlog: true              # telemetry.tlog (MAVLink in and out)
 
 daemon:

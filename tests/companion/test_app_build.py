@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import subprocess
 import sys
 import time
@@ -372,3 +373,24 @@ def test_old_runs_are_pruned_before_the_new_folder_is_made(
     run = new_run_dir(base, keep=2)
     assert len(logs._runs(base)) == 2 and run.is_dir()
     release_run_dir(run)
+
+
+def test_an_old_run_that_cannot_be_deleted_is_not_said_deleted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """On a card remounted read-only the prune logged "deleted old run folder" for folders still
+    there (rmtree's errors ignored), and counted them towards output.keep_runs."""
+    import companion.logs as logs
+
+    base = tmp_path / "logs"
+    for _ in range(2):
+        run = new_run_dir(base, keep=5)
+        release_run_dir(run)
+    read_only = OSError(30, "Read-only file system")
+    monkeypatch.setattr(
+        logs.shutil, "rmtree", lambda path, onerror: onerror(os.rmdir, str(path), (OSError, read_only, None))
+    )
+    with caplog.at_level(logging.INFO, logger="companion.logs"):
+        release_run_dir(new_run_dir(base, keep=1))
+    assert "cannot delete old run folder" in caplog.text and "Read-only file system" in caplog.text
+    assert "deleted old run folder" not in caplog.text

@@ -36,7 +36,7 @@ def test_jsonl_video_tlog_and_report(tmp_path, capsys) -> None:
         assert key in last, key
     assert last["daemon_state"] == "following" and last["follow_state"] == "tracking"
 
-    video = cv2.VideoCapture(str(out / "annotated.mp4"))
+    video = cv2.VideoCapture(str(out / "annotated.avi"))
     n = 0
     while video.read()[0]:
         n += 1
@@ -110,3 +110,61 @@ def test_a_slow_disk_never_holds_back_the_link(tmp_path) -> None:
     while log.recv_match(type="HEARTBEAT") is not None:
         n += 1
     assert n == 200 and tlog.dropped == 0
+
+
+def test_a_stalled_frame_log_never_holds_back_the_control_loop(tmp_path) -> None:
+    """frames.jsonl was written on the control loop's thread: a 1 s SD-card stall in one write held
+    back 15 setpoints (the streamer sent zeros mid-follow). Writes are queued now, as the tlog's."""
+    import threading
+    import time
+
+    from companion.logs import JsonlLog
+
+    frames = JsonlLog(tmp_path / "frames.jsonl")
+    release = threading.Event()
+
+    class StalledFile:
+        def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
+            self.inner = inner
+
+        def write(self, data):  # type: ignore[no-untyped-def]
+            release.wait(10.0)
+            return self.inner.write(data)
+
+        def close(self) -> None:
+            self.inner.close()
+
+    frames._f = StalledFile(frames._f)
+    t0 = time.monotonic()
+    for i in range(300):
+        frames.write({"frame": i})
+    assert time.monotonic() - t0 < 0.5  # queued, not written
+    release.set()
+    frames.close()
+    assert [r["frame"] for r in read_jsonl(tmp_path / "frames.jsonl")] == list(range(300))
+
+
+def test_a_video_cut_short_by_a_kill_still_plays(tmp_path) -> None:
+    """The annotated MP4 had its index written only at the end: after a SIGKILL, a power cut or
+    systemd's stop timeout it opened nowhere ("moov atom not found"). An AVI plays to its cut."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "annotated.avi"
+    script = f"""
+import os, time
+import numpy as np
+from companion.logs import VideoLog
+video = VideoLog({str(path)!r}, 30.0)
+for i in range(300):
+    video.write(np.full((480, 640, 3), i % 256, np.uint8), {{"follow_state": "tracking"}})
+    time.sleep(0.002)
+time.sleep(2.0)
+os._exit(0)  # no close: as a kill
+"""
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=120)
+    video = cv2.VideoCapture(str(path))
+    n = 0
+    while video.read()[0]:
+        n += 1
+    assert video.isOpened() and n >= 100, n
