@@ -202,12 +202,7 @@ class JsonlLog:
             self._writer.put(json.dumps(clean_json(record), separators=(",", ":")) + "\n")
 
     def close(self) -> None:
-        if not self._writer.close(LOG_CLOSE_WAIT_S):
-            return  # still writing: left open
-        try:
-            self._f.close()
-        except OSError as exc:
-            log.error("frame log %s: close failed: %s", self.path, exc)
+        self._writer.close_file(self._f, LOG_CLOSE_WAIT_S)
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:

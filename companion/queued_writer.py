@@ -11,7 +11,7 @@ import logging
 import queue
 import threading
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import IO, Any, Generic, TypeVar
 
 log = logging.getLogger(__name__)
 
@@ -94,3 +94,12 @@ class QueuedWriter(Generic[T]):
         if self.dropped:
             log.warning("%s: %d records dropped (disk too slow)", self.what, self.dropped)
         return True
+
+    def close_file(self, f: IO[Any], wait_s: float) -> None:
+        """:meth:`close`, then the file it wrote to (left open while still being written)."""
+        if not self.close(wait_s):
+            return
+        try:
+            f.close()
+        except OSError as exc:
+            log.error("%s: close failed: %s", self.what, exc)

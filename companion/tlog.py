@@ -53,9 +53,4 @@ class TlogWriter:
 
     def close(self) -> None:
         """Write what is queued (waiting at most a few seconds for the disk), then close."""
-        if not self._writer.close(CLOSE_WAIT_S):
-            return  # still writing: left open
-        try:
-            self._f.close()
-        except OSError as exc:
-            log.error("telemetry log %s: close failed: %s", self.path, exc)
+        self._writer.close_file(self._f, CLOSE_WAIT_S)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+from typing import Any
+
 import cv2
 from pymavlink import mavutil
 
@@ -9,6 +12,21 @@ from companion.cli import main
 from companion.logs import read_jsonl
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
+
+
+class HeldFile:
+    """A log's file whose writes wait for ``release``: a stalled SD card."""
+
+    def __init__(self, inner: Any, release: threading.Event) -> None:
+        self.inner = inner
+        self.release = release
+
+    def write(self, data: Any) -> Any:
+        self.release.wait(10.0)
+        return self.inner.write(data)
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 def test_jsonl_video_tlog_and_report(tmp_path, capsys) -> None:
@@ -83,19 +101,7 @@ def test_a_slow_disk_never_holds_back_the_link(tmp_path) -> None:
 
     tlog = TlogWriter(tmp_path / "t.tlog")
     release = threading.Event()
-
-    class SlowFile:
-        def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
-            self.inner = inner
-
-        def write(self, data):  # type: ignore[no-untyped-def]
-            release.wait(10.0)
-            return self.inner.write(data)
-
-        def close(self) -> None:
-            self.inner.close()
-
-    tlog._f = SlowFile(tlog._f)
+    tlog._f = HeldFile(tlog._f, release)
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
     hb = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
     hb.pack(mav)
@@ -122,19 +128,7 @@ def test_a_stalled_frame_log_never_holds_back_the_control_loop(tmp_path) -> None
 
     frames = JsonlLog(tmp_path / "frames.jsonl")
     release = threading.Event()
-
-    class StalledFile:
-        def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
-            self.inner = inner
-
-        def write(self, data):  # type: ignore[no-untyped-def]
-            release.wait(10.0)
-            return self.inner.write(data)
-
-        def close(self) -> None:
-            self.inner.close()
-
-    frames._f = StalledFile(frames._f)
+    frames._f = HeldFile(frames._f, release)
     t0 = time.monotonic()
     for i in range(300):
         frames.write({"frame": i})
