@@ -60,6 +60,10 @@ def test_hold_and_give_up_send_exact_zero_at_once(
     assert before and math.hypot(before[-1].vx_m_s, before[-1].vy_m_s) > 0.5, before[-3:]
     assert len(after) >= 15
     assert after[0].is_zero, (t_state, after[0])
+    # and the tick on which the state changed: every later tick was zero anyway (the controller's
+    # limits restart at the stop), so only this one shows the rule acting at once
+    first = [m for m in setpoints_received(ap) if m.time_s > t_state]
+    assert first[0].is_zero and first[0].time_s <= t_state + 2 * TICK_S, (t_state, first[:2])
     assert all(m.is_zero for m in after), [m for m in after if not m.is_zero][:3]
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.daemon import STATE_CHANGES_KEPT, ZERO, DaemonState
+from companion.daemon import STATE_CHANGES_KEPT, ZERO, DaemonState, StreamerConfig, guard_setpoint
 from companion.frames import Frame
 from companion.operator import (
     ACCEPTED,
@@ -579,3 +579,38 @@ def test_a_selection_without_a_live_camera_is_temporarily_rejected(tmp_path: Pat
     assert h.daemon.apply_action(select) == (TEMPORARILY_REJECTED, "camera silent")
     live_camera(h)
     assert h.daemon.apply_action(select)[0] == ACCEPTED
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("axis", range(4))
+def test_a_non_finite_component_makes_the_whole_setpoint_zero(axis: int, bad: float) -> None:
+    """Not only the bad component: the others come from the same broken computation."""
+    values = [3.0, -2.0, 0.5, 0.3]
+    values[axis] = bad
+    sent, note = guard_setpoint(Setpoint(0.0, *values, FollowState.TRACKING, True, ""), StreamerConfig())
+    assert sent == ZERO and "non-finite" in note
+
+
+def test_clamped_setpoints_keep_their_direction() -> None:
+    """The limits scale the horizontal vector and clip the vertical and yaw at their own sign (a
+    left turn clamped to a right one would pass a magnitude-only check)."""
+    cfg = StreamerConfig(max_horizontal_m_s=2.0, max_vertical_m_s=1.0, max_yaw_rate_rad_s=1.0)
+    (vx, vy, vz, yaw), _ = guard_setpoint(
+        Setpoint(0.0, -30.0, 40.0, -5.0, -3.0, FollowState.TRACKING, True, ""), cfg
+    )
+    assert (vx, vy) == pytest.approx((-1.2, 1.6)) and vz == -1.0 and yaw == -1.0
+
+
+@pytest.mark.parametrize("personality", PERSONALITIES)
+def test_a_stop_before_the_selection_reached_a_frame_cancels_it(personality: str, tmp_path: Path) -> None:
+    """SELECT acknowledged, then STOP acknowledged before the next frame: the pending selection must
+    go too, or the daemon engages after the operator's acknowledged STOP."""
+    with hovering_in(personality, HOLD_MODE[personality], tmp_path) as s:
+        ap = s.autopilot
+        select = Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+        assert s.daemon.apply_action(select)[0] == ACCEPTED
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED  # before any frame
+        s.run_for(4.0)
+        assert s.daemon.state == DaemonState.IDLE, state_log(s)
+        assert mode_requests(ap) == [] and ap.mode == HOLD_MODE[personality]
+        assert setpoints_received(ap) == []

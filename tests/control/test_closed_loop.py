@@ -70,6 +70,7 @@ def test_occlusion_coasts_then_recovers():
 
     assert at(8.5).follow_state is FollowState.COASTING
     assert at(8.5).vx_m_s > 0.3  # still moving with the target, decelerating
+    assert at(8.9).vx_m_s < 0.7 * at(7.9).vx_m_s  # the coast fades (1.51 -> 0.76 m/s here)
     assert at(13.0).follow_state is FollowState.TRACKING
     assert np.abs(res.distance_errors_m).max() < 2.5
 
