@@ -64,8 +64,6 @@ def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> li
     axes[0].set_ylabel("confidence")
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].plot(t, _series(records, "range_m"), label="range estimate")
-    if any(math.isfinite(v) for v in _series(records, "truth_range_m")):
-        axes[1].plot(t, _series(records, "truth_range_m"), label="true range")
     axes[1].set_ylabel("m")
     axes[1].legend(loc="upper right")
     axes[2].plot(t, _series(records, "brg_deg"), label="bearing (filtered azimuth)")
