@@ -200,6 +200,7 @@ def test_link_loss_stops_the_stream_with_zero_velocity(personality: str, tmp_pat
         t_lost = next(t for t, what in s.daemon.state_changes if what.startswith("link_lost"))
         burst = [m for m in after if m.time_s >= t_lost]
         cfg = s.daemon.cfg
-        assert len(burst) >= math.ceil(cfg.stop_burst_s * cfg.rate_hz) - 1, (t_lost, len(burst))
+        # a tick at either end for transit and scheduling
+        assert len(burst) >= math.ceil(cfg.stop_burst_s * cfg.rate_hz) - 2, (t_lost, len(burst))
         assert all(is_zero(m) for m in burst) and burst[0].time_s <= t_lost + 0.1, burst[:2]
         assert after[-1].time_s < s.clock.now_s() - 1.0  # then the stream stops

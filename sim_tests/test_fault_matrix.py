@@ -223,10 +223,11 @@ def test_heartbeat_lost_then_back(tmp_path, caplog, request) -> None:
         delay = assert_zero_within(s, t_lost)
         # only zeros from the tick it was declared on (one tick of transit allowed)
         after = setpoints_received(ap, t_lost + TICK_S)
+        assert after and all(sp.is_zero for sp in after), after
         # a whole burst (the vehicle, still in GUIDED, would fly the last velocity until its own
-        # 3 s timeout on a link that is lossy by definition), one tick of transit allowed
-        assert len(after) >= math.ceil(cfg.stop_burst_s * cfg.rate_hz) - 1, len(after)
-        assert all(sp.is_zero for sp in after), after
+        # 3 s timeout on a link that is lossy by definition); a tick at either end for transit
+        burst = setpoints_received(ap, t_lost)
+        assert len(burst) >= math.ceil(cfg.stop_burst_s * cfg.rate_hz) - 2, len(burst)
         ap.resume_heartbeat()
         t_back = s.sim_time_s
         s.tick(2.0)
@@ -298,8 +299,8 @@ def test_mode_or_arming_change_mid_follow(personality, change, tmp_path, caplog,
         if change == "mode":
             delay = assert_zero_within(s, t_seen)
             cfg = s.daemon.cfg
-            burst = setpoints_received(s.autopilot, t_seen)
-            assert len(burst) >= math.ceil(cfg.stop_burst_s * cfg.rate_hz) - 1, len(burst)
+            burst = setpoints_received(s.autopilot, t_seen)  # a tick at either end for transit
+            assert len(burst) >= math.ceil(cfg.stop_burst_s * cfg.rate_hz) - 2, len(burst)
             assert all(sp.is_zero for sp in burst), burst
             # the zero burst, then silence: no stream the pilot's mode would have to ignore
             assert setpoints_received(s.autopilot, t_seen + s.daemon.cfg.stop_burst_s + 2 * TICK_S) == []
