@@ -709,6 +709,10 @@ class Daemon:
     def _publish(self, sp: Setpoint, made_s: float) -> None:
         diag = self._diagnostics()
         with self._lock:
+            if not self._tracking:
+                # the target was dropped (an operator STOP) while this frame was computed: its
+                # setpoint and state are void, and would have stayed in the status for ever
+                return
             if sp.follow_state.value != self._s.follow_state:
                 self._s.state_changes.append((made_s, f"follow {sp.follow_state.value}"))
             self._s.setpoint = sp

@@ -357,6 +357,7 @@ def test_selection_denied_on_the_wire_while_disarmed(tmp_path: Path) -> None:
 
 def test_state_changes_are_bounded(tmp_path: Path) -> None:
     h = harness(tmp_path)
+    h.daemon._tracking = True  # frames of a target being followed publish their setpoints
     states = (FollowState.TRACKING, FollowState.COASTING)
     n = 3 * STATE_CHANGES_KEPT
     for i in range(n):
@@ -374,6 +375,7 @@ def test_hold_and_give_up_streams_exact_zero_whatever_the_control_output(
     """The streamer, not the control law's ramp, makes HOLD/GIVE_UP zero, a climb excepted (the wire
     test is in sim_tests/test_daemon_safety.py)."""
     h = harness(tmp_path)
+    h.daemon._tracking = True  # frames of a target being followed publish their setpoints
     now = h.clock.now_s()
     h.daemon._publish(Setpoint(now, 6.0, -2.0, 0.5, 0.3, FollowState.COASTING, True, "coasting"), now)
     with h.daemon._lock:
@@ -529,6 +531,30 @@ def test_a_hold_streamed_as_a_stop_restarts_the_controller_limits(
     picture = np.random.default_rng(0).integers(0, 256, (96, 160, 3), dtype=np.uint8)  # not black
     h.daemon._step(Frame(picture, now, 2, None))
     assert told == [vertical_reset]
+
+
+def test_a_stop_while_a_frame_is_computed_leaves_no_state_behind(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The operator's STOP came while the main loop was inside the controller for a frame: the
+    STOP cleared the status, then that frame's publish wrote "tracking", its setpoint and bearing
+    back, and the status read "idle tracking" for ever (seen in a CI run of the CLI test)."""
+    h = harness(tmp_path)
+    now = h.clock.now_s()
+    moving = Setpoint(now, 3.0, 0.0, 0.0, 0.2, FollowState.TRACKING, True, "")
+
+    def update_then_stopped(*_args: Any) -> Setpoint:
+        assert h.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED  # the operator thread
+        return moving
+
+    monkeypatch.setattr(h.daemon.controller, "update", update_then_stopped)
+    h.daemon._tracking, h.daemon._tracked_size = True, (160, 96)
+    tracked = TrackResult(Box(60.0, 30.0, 20.0, 20.0), 0.9, TrackState.TRACKING, 1)
+    monkeypatch.setattr(h.daemon.tracker, "track", lambda _frame: tracked)
+    picture = np.random.default_rng(0).integers(0, 256, (96, 160, 3), dtype=np.uint8)
+    h.daemon._step(Frame(picture, now, 2, None))
+    assert h.daemon._s.follow_state == "" and h.daemon._s.setpoint is None
+    assert h.daemon.tracking_status().status_flags == 0
 
 
 def test_a_stalled_stream_tells_the_controller_how_long_it_sent_zeros(
