@@ -129,6 +129,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if summary.get("completed") else 1
 
 
+def _config_exit(message: str) -> SystemExit:
+    """Print ``config error: message`` and give the exit to raise: status 2, that of every config
+    error (an int code prints nothing more)."""
+    print(f"config error: {message}", file=sys.stderr)
+    stop = SystemExit(f"config error: {message}")
+    stop.code = 2
+    return stop
+
+
 def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from companion.client import OperatorClient, client_url
     from companion.security import SecurityError, signing_from_config
@@ -137,16 +146,10 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         cfg = load_config(args.config)
         signing = signing_from_config(cfg.security)  # the daemon's key: the CLI signs its commands too
     except (*CONFIG_ERRORS, SecurityError) as exc:
-        print(f"config error: {exc}", file=sys.stderr)
-        stop = SystemExit(f"config error: {exc}")
-        stop.code = 2  # the exit status of every config error (an int code prints nothing more)
-        raise stop from None
+        raise _config_exit(str(exc)) from None
     url = client_url(args.url if args.url is not None else cfg.mavlink.operator_url)
     if not url:
-        print("config error: mavlink.operator_url is empty: no operator endpoint to talk to", file=sys.stderr)
-        stop = SystemExit("config error")
-        stop.code = 2
-        raise stop
+        raise _config_exit("mavlink.operator_url is empty: no operator endpoint to talk to")
     # a system id the daemon takes commands from (security.gcs_sysids): 255 when allowed
     allowed = cfg.security.gcs_sysids
     sysid = args.sysid if args.sysid is not None else (255 if not allowed or 255 in allowed else allowed[0])

@@ -215,8 +215,8 @@ class OperatorClient:
         result, before, after = self._command(command, *params, collect=("STATUSTEXT",))
         # after the ACK, or, when the first ACK was lost, the one that came with it before the
         # retransmission's: the newest
-        texts = [_text(m.text) for m in after] or [_text(m.text) for m in before[-1:]]
-        self.last_reason = texts[0] if texts else ""
+        reasons = after or before[-1:]
+        self.last_reason = _text(reasons[0].text) if reasons else ""
         return result
 
     def track_rectangle(self, x0: float, y0: float, x1: float, y1: float) -> int:

@@ -211,9 +211,9 @@ class RecentCommands:
 
     A STOP or an accepted selection from the same sender supersedes its earlier selections: their
     copies are answered DENIED and not carried out, so a selection resent after the operator's
-    STOP does not re-engage. (A re-click whose first copy was lost is then
-    DENIED too; the operator clicks again.) Thread-safe: the vehicle link and the operator endpoint
-    call it from their own receive threads.
+    STOP does not re-engage. (A re-click whose first copy was lost is then DENIED too; the operator
+    clicks again.) Thread-safe: the vehicle link and the operator endpoint call it from their own
+    receive threads.
     """
 
     def __init__(self, ttl_s: float = 5.0, max_entries: int = 64, uncounted_window_s: float = 2.0) -> None:
@@ -241,9 +241,9 @@ class RecentCommands:
             entry = self._results.get(key)
             if entry is None or (not cmd.counted and now_s - entry[0] > self.uncounted_window_s):
                 return None
-            del self._results[key]
             # each copy keeps the entry alive: a late copy counts from the last one seen
             self._results[key] = (now_s, *entry[1:])
+            self._results.move_to_end(key)  # kept in time order: expiry reads from the front
         return DENIED if entry[2] else entry[1]
 
     def remember(self, cmd: CommandIn, result: int, now_s: float) -> None:
@@ -271,16 +271,17 @@ class RecentCommands:
                 self._results.popitem(last=False)
 
     def settle(self, cmd: CommandIn, result: int, now_s: float) -> None:
-        """The final result of a command remembered as ``IN_PROGRESS`` (a snapshot, queued). Only
-        its own entry changes: whatever the sender sent meanwhile stays superseding it."""
+        """The final result of a command remembered as ``IN_PROGRESS`` (a snapshot, queued; never
+        superseded, as only selections are). Only its own entry changes."""
         with self._lock:
             key = self._key(cmd)
-            entry = self._results.get(key)
-            if entry is None or entry[2]:
-                return  # expired, or superseded: left where it is (expiry reads in time order)
-            del self._results[key]
-            if result != TEMPORARILY_REJECTED:
+            if key not in self._results:
+                return  # expired
+            if result == TEMPORARILY_REJECTED:
+                del self._results[key]
+            else:
                 self._results[key] = (now_s, result, False)
+                self._results.move_to_end(key)
 
     def _expire_locked(self, now_s: float) -> None:
         while self._results:

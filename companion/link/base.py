@@ -14,6 +14,11 @@ FOLLOW_MODES = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
 MAV_CMD_DO_SET_MODE = 176
 
 
+def addressed_to(target_system: int, target_component: int, sysid: int, compid: int) -> bool:
+    """Whether a reply's MAVLink 2 target fields name us (0: not filled in, as MAVLink 1 has none)."""
+    return target_system in (0, sysid) and target_component in (0, compid)
+
+
 def statustext(text: str | bytes) -> str:
     """A STATUSTEXT's text (bytes or str from the decoders, NUL-padded to 50)."""
     raw = text.decode("utf-8", "replace") if isinstance(text, bytes) else str(text)

@@ -39,10 +39,11 @@ from companion.link.base import (
     AttitudeSample,
     LinkError,
     Telemetry,
+    addressed_to,
     follow_mode_params,
     statustext,
 )
-from companion.link.pymavlink_link import STREAM_SILENT_S, heartbeat_mode
+from companion.link.pymavlink_link import DEFAULT_STREAM_RATES_HZ, STREAM_SILENT_S, heartbeat_mode
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +52,9 @@ SYSTEM_POLL_S = 0.1
 AUTOPILOT_IDENTIFY_S = 3.0  # MAVSDK reports a new system's autopilot as GENERIC until it knows it
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_MODE_FLAG_SAFETY_ARMED = 128
-# What MAVSDK's telemetry subscriptions below read: ATTITUDE (fast, for frame-time alignment),
-# LOCAL_POSITION_NED, GLOBAL_POSITION_INT; Hz
-STREAM_RATES_HZ = {30: 50.0, 32: 20.0, 33: 10.0}
+# What MAVSDK's telemetry subscriptions below read, at the pymavlink backend's rates: ATTITUDE,
+# LOCAL_POSITION_NED, GLOBAL_POSITION_INT
+STREAM_RATES_HZ = {msg_id: DEFAULT_STREAM_RATES_HZ[msg_id] for msg_id in (30, 32, 33)}
 
 
 def mavsdk_url(url: str) -> str:
@@ -233,10 +234,8 @@ class MavsdkLink:
             now = self.clock.now_s()
             if msg.message_name == "STATUSTEXT":
                 self._update(vehicle_text=statustext(f["text"]), vehicle_text_t_s=now)
-            elif (
-                f["command"] == MAV_CMD_DO_SET_MODE
-                and f.get("target_system", 0) in (0, self.sysid)
-                and f.get("target_component", 0) in (0, self.compid)
+            elif f["command"] == MAV_CMD_DO_SET_MODE and addressed_to(
+                f.get("target_system", 0), f.get("target_component", 0), self.sysid, self.compid
             ):
                 self._update(mode_ack_result=int(f["result"]), mode_ack_t_s=now)
         except (ValueError, TypeError, KeyError) as exc:
@@ -246,14 +245,7 @@ class MavsdkLink:
         self._streams_asked_s = self.clock.now_s()
         for msg_id, hz in STREAM_RATES_HZ.items():
             try:
-                self._send(
-                    "COMMAND_LONG",
-                    command=MAV_CMD_SET_MESSAGE_INTERVAL,
-                    confirmation=0,
-                    param1=float(msg_id),
-                    param2=1e6 / hz,
-                    **dict.fromkeys(("param3", "param4", "param5", "param6", "param7"), 0.0),
-                )
+                self._send_command(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz)
             except OSError as exc:
                 log.warning("cannot ask for telemetry stream %d: %s", msg_id, exc)
 
@@ -296,6 +288,16 @@ class MavsdkLink:
         except Exception as exc:  # MavlinkDirectError: the caller's error path, as a socket's
             raise OSError(f"MAVSDK could not send {name}: {exc}") from exc
 
+    def _send_command(self, command: int, *params: float) -> None:
+        """A COMMAND_LONG to the autopilot, unset params 0 (confirmation 0: sent once)."""
+        values = [*params, *([0.0] * (7 - len(params)))]
+        self._send(
+            "COMMAND_LONG",
+            command=command,
+            confirmation=0,
+            **{f"param{i}": v for i, v in enumerate(values, start=1)},
+        )
+
     def send_velocity_body(
         self, forward_m_s: float, right_m_s: float, down_m_s: float, yaw_rate_rad_s: float
     ) -> None:
@@ -330,15 +332,7 @@ class MavsdkLink:
             return
         autopilot = tel.autopilot if tel is not None else self.forced_autopilot
         # sent once: the daemon watches the mode and asks again (MAVSDK would block on the ACK here)
-        flag, mode = follow_mode_params(autopilot)
-        self._send(
-            "COMMAND_LONG",
-            command=MAV_CMD_DO_SET_MODE,
-            confirmation=0,
-            param1=flag,
-            param2=mode,
-            **dict.fromkeys(("param3", "param4", "param5", "param6", "param7"), 0.0),
-        )
+        self._send_command(MAV_CMD_DO_SET_MODE, *follow_mode_params(autopilot))
 
     def close(self) -> None:
         if self._mavsdk is not None:

@@ -27,6 +27,7 @@ from companion.link.base import (
     AttitudeSample,
     LinkError,
     Telemetry,
+    addressed_to,
     follow_mode_params,
     statustext,
 )
@@ -688,22 +689,22 @@ class PymavlinkLink:
                 self._on_distance_sensor(msg)
             elif kind == "HOME_POSITION":
                 self._home_down_m = msg.z
-            elif kind == "COMMAND_ACK" and msg.command == MAV_CMD_DO_SET_MODE and self._addressed_to_us(msg):
+            elif (
+                kind == "COMMAND_ACK"
+                and msg.command == MAV_CMD_DO_SET_MODE
+                and addressed_to(
+                    getattr(msg, "target_system", 0),
+                    getattr(msg, "target_component", 0),
+                    self.sysid,
+                    self.compid,
+                )
+            ):
                 self._update(mode_ack_result=int(msg.result), mode_ack_t_s=self.clock.now_s())
             elif kind == "STATUSTEXT":
                 self._update(vehicle_text=statustext(msg.text), vehicle_text_t_s=self.clock.now_s())
         assert self.sender is not None
         for handler in self.handlers:
             handler(msg, self.sender)
-
-    def _addressed_to_us(self, ack: Any) -> bool:
-        # MAVLink 2 names the requester (0: not filled in, as MAVLink 1 has no such fields)
-        return getattr(ack, "target_system", 0) in (0, self.sysid) and getattr(
-            ack, "target_component", 0
-        ) in (
-            0,
-            self.compid,
-        )
 
     # -- telemetry ---------------------------------------------------------------------------------
     def _on_heartbeat(self, hb: Any) -> None:

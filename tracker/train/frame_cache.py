@@ -107,8 +107,7 @@ def decode_video(video: Path, cache_dir: Path) -> int:
         try:
             n = _decode_into(video, staging)
             if cache_dir.exists():
-                stale = cache_dir.with_name(f"{cache_dir.name}.stale-{os.getpid()}")
-                shutil.rmtree(stale, ignore_errors=True)
+                stale = cache_dir.with_name(f"{cache_dir.name}.stale-{os.getpid()}")  # cleared above
                 os.replace(cache_dir, stale)  # open files of it stay readable
                 os.replace(staging, cache_dir)
                 shutil.rmtree(stale, ignore_errors=True)
