@@ -96,7 +96,9 @@ def test_eval_tre_scores_every_segment(tmp_path: Path) -> None:
     assert set(doc["sequences"]) == {"slow@1", "slow@21", "fast@1", "fast@21"}
     assert len((out / "slow@21.txt").read_text().splitlines()) == 20
     assert set(doc["results"]["mil"]["attributes"]) == {"FM"}  # fast's attribute follows its segments
-    assert doc["results"]["mil"]["attributes"]["FM"]["sequences"] == 2
+    fm = doc["results"]["mil"]["attributes"]["FM"]
+    assert (fm["sequences"], fm["segments"]) == (1, 2)  # the table's "seqs" counts sequences
+    assert (doc["overall"]["sequences"], doc["overall"]["segments"]) == (2, 4)
 
 
 def test_eval_unavailable_tracker_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -161,3 +163,35 @@ def test_a_json_report_naming_a_folder_or_no_tracker_fails_before_the_run(tmp_pa
     assert not (tmp_path / "o").exists()  # nothing ran
     assert main([*base, "--tracker", ","]) == 2  # was StopIteration after decoding every frame
     assert main(["bench", "--tracker", ",", "--frames", "2"]) == 2  # was exit 0, an empty table
+
+
+def test_eval_records_its_settings_and_warns_of_another_runs_results(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    make_dataset(tmp_path / "data", n=5)
+    out = tmp_path / "out"
+    argv = ["--root", str(tmp_path / "data"), "--results-dir", str(out), "--no-progress"]
+    pixel = [*argv, "--tracker", "tsiamtpn", "--backend", "pixel", "--preset", "follow"]
+    assert run_eval(parse(add_eval_arguments, pixel)) == 0
+    settings = json.loads((out / "eval.json").read_text())["settings"]
+    assert settings == {"backend": "pixel", "threads": 1, "preset": "follow", "weights": None}
+    with caplog.at_level("WARNING", logger="tracker.eval.cli"):
+        assert run_eval(parse(add_eval_arguments, [*argv, "--tracker", "mil", "--sequence", "slow"])) == 0
+    assert "1 results file(s) of another run (fast.txt)" in caplog.text  # slow.txt is rewritten
+    assert "mil" not in json.loads((out / "eval.json").read_text())["settings"].get("preset", "")
+
+
+def test_weights_are_recorded_by_path_and_sha256(tmp_path: Path) -> None:
+    from tracker.eval.cli import _weights_record
+    from tracker.model.weights import default_model_path, expected_sha256
+
+    shipped = default_model_path()
+    assert shipped is not None
+    record = _weights_record(None)
+    assert record == {"path": str(shipped), "sha256": expected_sha256(shipped)}
+    other = tmp_path / "w.safetensors"
+    other.write_bytes(b"abc")
+    assert _weights_record(other) == {
+        "path": str(other),
+        "sha256": "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad",
+    }

@@ -89,3 +89,24 @@ def test_cli_refuses_runs_scored_under_other_absent_frame_rules(tmp_path, capsys
     assert "absent-target frames differently (exclude and pysot)" in capsys.readouterr().err
     excl = _report(tmp_path / "excl.json", {"t": values}, absent_frames="exclude")
     assert main(["compare", str(excl), str(old)]) == 0
+
+
+def test_cli_refuses_runs_on_other_data_of_the_same_names(tmp_path, capsys):
+    # UAV123 and UAV123@10fps share their sequence names; a difference between them is no result
+    values = {"bike1": 40.0, "boat1": 60.0}
+    full = _report(tmp_path / "full.json", {"t": values}, format="uav123", tre_segments=1)
+    tenfps = _report(tmp_path / "10fps.json", {"t": values}, format="uav123_10fps", tre_segments=1)
+    assert main(["compare", str(full), str(tenfps)]) == 2
+    assert "different dataset layouts (uav123 and uav123_10fps)" in capsys.readouterr().err
+    tre = _report(tmp_path / "tre.json", {"t": values}, format="uav123", tre_segments=3)
+    assert main(["compare", str(full), str(tre)]) == 2
+    assert "different TRE splits (1 and 3)" in capsys.readouterr().err
+    counted = {"t": {"overall": {}, "sequences": _scores(values)}}
+    counted["t"]["sequences"]["bike1"]["frames"] = 3085
+    other = json.loads(json.dumps(counted))
+    other["t"]["sequences"]["bike1"]["frames"] = 1029
+    (tmp_path / "a.json").write_text(json.dumps({"results": counted, "format": "clips"}))
+    (tmp_path / "b.json").write_text(json.dumps({"results": other, "format": "clips"}))
+    assert main(["compare", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 2
+    assert "sequence bike1 has 3085 frames in one run and 1029 in the other" in capsys.readouterr().err
+    assert main(["compare", str(tmp_path / "a.json"), str(tmp_path / "a.json")]) == 0

@@ -108,13 +108,28 @@ def test_pysot_rule_counts_absent_frames_as_success_misses_and_precision_hits() 
     assert pooled.frames_counted == 110 and pooled.success_curve[0] == pytest.approx(80 / 110)
 
 
+def test_miss_rule_counts_absent_frames_as_misses_everywhere() -> None:
+    # pytracking's LaSOT scoring: 10 frames, 5 absent, a tracker exact where the target is visible
+    gt = np.tile([50.0, 50.0, 40.0, 40.0], (10, 1))
+    gt[5:] = np.nan
+    pred = np.tile([50.0, 50.0, 40.0, 40.0], (10, 1))
+    s = score_sequence("s", pred, gt, absent="miss")
+    assert s.frames_counted == 10
+    assert s.success_auc == pytest.approx(0.5 * 20 / 21)  # 47.6, as pytracking gives
+    assert s.precision_20 == 0.5 and s.precision_curve[-1] == 0.5
+    assert s.norm_precision == pytest.approx(0.5)
+    assert s.mean_iou == 1.0
+
+
 def test_absent_rules_agree_without_absent_frames() -> None:
     rng = np.random.default_rng(3)
     gt = np.column_stack([rng.uniform(0, 50, (30, 2)), rng.uniform(5, 30, (30, 2))])
     pred = gt + rng.normal(0, 5, gt.shape)
-    a, b = score_sequence("s", pred, gt), score_sequence("s", pred, gt, absent="pysot")
-    for curve in ("success_curve", "precision_curve", "norm_precision_curve"):
-        np.testing.assert_array_equal(getattr(a, curve), getattr(b, curve))
+    a = score_sequence("s", pred, gt)
+    for rule in ("pysot", "miss"):
+        b = score_sequence("s", pred, gt, absent=rule)
+        for curve in ("success_curve", "precision_curve", "norm_precision_curve"):
+            np.testing.assert_array_equal(getattr(a, curve), getattr(b, curve))
     with pytest.raises(ValueError, match="absent-frame rule 'otb'"):
         score_sequence("s", pred, gt, absent="otb")
 

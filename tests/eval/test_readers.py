@@ -11,7 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from tracker.eval.readers import detect_format, load_sequences, parse_config_seqs, read_attributes
+from tracker.eval.readers import (
+    detect_format,
+    list_images,
+    load_sequences,
+    parse_config_seqs,
+    read_attributes,
+)
 from tracker.eval.sequences import read_boxes
 
 W, H = 32, 24
@@ -299,7 +305,7 @@ def test_malformed_box_rows_are_errors(tmp_path: Path, rows: list[str], message:
 
 
 def test_box_rows_separators_and_trailing_blank_lines(tmp_path: Path) -> None:
-    write_gt(tmp_path / "gt.txt", ["1, 2 ,3;4", "5  6\t7 8", "NaN,NaN,NaN,NaN", "", "  "])
+    write_gt(tmp_path / "gt.txt", ["\ufeff1, 2 ,3;4", "5  6\t7 8", "NaN,NaN,NaN,NaN", "", "  "])
     gt = read_boxes(tmp_path / "gt.txt")
     assert gt.shape == (3, 4) and np.isnan(gt[2]).all()
     np.testing.assert_array_equal(gt[:2], [[1, 2, 3, 4], [5, 6, 7, 8]])
@@ -324,3 +330,16 @@ def test_attribute_files_in_both_shapes(tmp_path: Path) -> None:
     assert read_attributes(tmp_path / "b.json") == {"s1": ("OCC", "SV")}
     with pytest.raises(ValueError, match="list of codes"):
         read_attributes(tmp_path / "c.json")
+
+
+def test_unpadded_frame_numbers_are_read_in_number_order(tmp_path: Path) -> None:
+    # text order would be 1, 10, 11, 12, 2, …: frames 2-9 scored against the wrong boxes
+    folder = tmp_path / "img"
+    folder.mkdir()
+    for i in range(1, 13):
+        (folder / f"{i}.jpg").touch()
+    (folder / "frame_b2.jpg").touch()
+    (folder / "frame_a10.jpg").touch()
+    names = [p.name for p in list_images(folder)]
+    assert names[:12] == [f"{i}.jpg" for i in range(1, 13)]
+    assert names[12:] == ["frame_a10.jpg", "frame_b2.jpg"]

@@ -9,12 +9,13 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
 from tqdm import tqdm
 
 from tracker.eval.bench import FRAME_H, FRAME_W, bench
-from tracker.eval.compare import METRICS, paired_difference, read_absent_rule, read_sequence_scores
+from tracker.eval.compare import METRICS, check_comparable, paired_difference, read_sequence_scores
 from tracker.eval.metrics import ABSENT_RULES, aggregate, present_mask
 from tracker.eval.plots import save_plots
 from tracker.eval.readers import FORMATS, detect_format, load_sequences, read_attributes
@@ -110,8 +111,9 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         "--absent-frames",
         default="exclude",
         choices=ABSENT_RULES,
-        help="frames where the target is absent: exclude them from every metric (default, LaSOT's "
-        "rule) or count them as pysot does for UAV123/OTB/DTB70 (a miss in success, a hit in precision)",
+        help="frames where the target is absent: exclude them from every metric (default, GOT-10k's "
+        "rule), count them as pysot does for UAV123/OTB/DTB70 (a miss in success, a hit in precision), "
+        "or as misses in every metric (miss: pytracking's LaSOT rule)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _tracker_arguments(p)
@@ -141,6 +143,45 @@ def _one_pass(seq: Sequence) -> Sequence:
     return later[0]
 
 
+def _weights_record(path: Path | None) -> dict[str, str] | None:
+    """Path and SHA-256 of a weights file (``None``: the shipped default); ``None`` for none."""
+    from tracker.model.weights import default_model_path, sha256_of
+
+    chosen = path if path is not None else default_model_path()
+    return None if chosen is None else {"path": str(chosen), "sha256": sha256_of(chosen)}
+
+
+def _run_settings(args: argparse.Namespace, names: list[str], preset: str | None) -> dict[str, Any]:
+    """What the trackers ran with, so that two reports can be told apart."""
+    settings: dict[str, Any] = {"backend": args.backend, "threads": args.threads}
+    if "tsiamtpn" in names:
+        settings["preset"] = args.preset or preset or "default"
+        settings["weights"] = None if args.backend == "pixel" else _weights_record(args.weights)
+    if "siamtpn" in names and args.siamtpn_weights is not None:
+        settings["siamtpn_weights"] = _weights_record(args.siamtpn_weights)
+    if args.peer_models is not None:
+        settings["peer_models"] = str(args.peer_models)
+    return settings
+
+
+def _warn_of_other_results(out: Path, trackers: list[str], names: list[str]) -> None:
+    """Results files an earlier run left in ``out`` that this run will not rewrite: they stay, but
+    they are not part of this run's report (nothing here reads them back)."""
+    folders = [out / t for t in trackers] if len(trackers) > 1 else [out]
+    ours = {f"{n}.txt" for n in names}
+    others = sorted(
+        str(p.relative_to(out)) for f in folders if f.is_dir() for p in f.glob("*.txt") if p.name not in ours
+    )
+    if others:
+        log.warning(
+            "%s holds %d results file(s) of another run (%s%s); they are not part of this report",
+            out,
+            len(others),
+            ", ".join(others[:4]),
+            ", …" if len(others) > 4 else "",
+        )
+
+
 def run_eval(args: argparse.Namespace) -> int:
     """Run ``tsiamtpn eval``; returns the exit status."""
     _check_json_path(args.json)
@@ -165,6 +206,7 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"tsiamtpn eval: error: {exc}", file=sys.stderr)
         return 2
     out: Path = args.results_dir
+    _warn_of_other_results(out, list(trackers), [seq.name for seq in sequences])
     runs = evaluate(
         trackers,
         sequences,
@@ -174,7 +216,13 @@ def run_eval(args: argparse.Namespace) -> int:
         absent=args.absent_frames,
     )
     doc = eval_report(
-        runs, attributes, dataset=str(args.root), fmt=fmt, tre_segments=args.tre, absent=args.absent_frames
+        runs,
+        attributes,
+        dataset=str(args.root),
+        fmt=fmt,
+        tre_segments=args.tre,
+        absent=args.absent_frames,
+        settings=_run_settings(args, list(trackers), FORMAT_PRESETS.get(fmt)),
     )
     json_path: Path = args.json or out / "eval.json"
     write_json(json_path, doc)
@@ -283,9 +331,7 @@ def run_compare(args: argparse.Namespace) -> int:
     """Run ``tsiamtpn compare``; prints per-sequence differences and A − B with its interval."""
     a = read_sequence_scores(*_run_file(args.a))
     b = read_sequence_scores(*_run_file(args.b))
-    rules = {read_absent_rule(_run_file(run)[0]) for run in (args.a, args.b)}
-    if len(rules) > 1:
-        raise ValueError(f"the runs score absent-target frames differently ({' and '.join(sorted(rules))})")
+    check_comparable(_run_file(args.a)[0], _run_file(args.b)[0], a, b)
     results = [
         paired_difference(a, b, m, resamples=args.resamples, confidence=args.confidence, seed=args.seed)
         for m in args.metric or METRICS

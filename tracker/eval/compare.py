@@ -72,6 +72,29 @@ def read_absent_rule(path: Path) -> str:
     return str(doc.get("absent_frames", "exclude")) if isinstance(doc, dict) else "exclude"
 
 
+def check_comparable(
+    path_a: Path, path_b: Path, a: dict[str, dict[str, float]], b: dict[str, dict[str, float]]
+) -> None:
+    """Refuse two reports whose scores do not measure the same thing: another absent-frame rule,
+    dataset layout or TRE split, or a sequence of the same name with another frame count (UAV123
+    and UAV123@10fps share their names)."""
+    docs = [json.loads(Path(p).read_text()) for p in (path_a, path_b)]
+    rules = {read_absent_rule(p) for p in (path_a, path_b)}
+    if len(rules) > 1:
+        raise ValueError(f"the runs score absent-target frames differently ({' and '.join(sorted(rules))})")
+    for key, what in (("format", "dataset layouts"), ("tre_segments", "TRE splits")):
+        values = [d.get(key) for d in docs]
+        if values[0] != values[1]:
+            raise ValueError(f"the runs have different {what} ({values[0]} and {values[1]})")
+    frames = [n for n in sorted(set(a) & set(b)) if a[n].get("frames") != b[n].get("frames")]
+    if frames:
+        n = frames[0]
+        raise ValueError(
+            f"sequence {n} has {a[n].get('frames')} frames in one run and {b[n].get('frames')} in the "
+            f"other ({len(frames)} such): not the same data"
+        )
+
+
 def paired_difference(
     a: dict[str, dict[str, float]],
     b: dict[str, dict[str, float]],

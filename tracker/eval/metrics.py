@@ -4,11 +4,13 @@ Boxes are ``(x, y, w, h)`` rows in pixels. Ground-truth rows that are not finite
 frames where the target is absent. The toolkits disagree on those frames, so the rule is a choice
 (``absent``, one of :data:`ABSENT_RULES`):
 
-- ``"exclude"`` (default): absent frames are left out of every metric, as LaSOT's toolkit does
-  (GOT-10k's also leaves out frame 1; here the first frame always counts).
+- ``"exclude"`` (default): absent frames are left out of every metric, as GOT-10k's toolkit does
+  (which also leaves out frame 1; here the first frame always counts).
 - ``"pysot"``: every frame counts, as in pysot's OPE benchmark (used for the UAV123, UAV123@10fps,
   UAV20L, DTB70 and OTB figures of most papers): an absent frame is a miss in the success curve
   (IoU -1) and a hit at every threshold of both precision curves (distance -1).
+- ``"miss"``: every frame counts and an absent frame is a miss in all three curves, as pytracking
+  scores LaSOT (IoU -1, centre distance +inf): a tracker is never rewarded for a box on nothing.
 
 Normalised precision (``norm_precision``) is the area under its curve over 0..0.5, as the LaSOT
 and TrackingNet papers define it and as the peers' reference figures were measured; pysot and
@@ -32,7 +34,7 @@ CENTER_THRESHOLDS_PX = np.arange(0, 51, dtype=np.float64)  # 0..50 px, precision
 NORM_THRESHOLDS = np.arange(0, 51, dtype=np.float64) / 100.0  # 0:0.01:0.5
 PRECISION_AT_PX = 20.0
 
-ABSENT_RULES = ("exclude", "pysot")
+ABSENT_RULES = ("exclude", "pysot", "miss")
 
 
 def _as_boxes(boxes: np.ndarray | Sequence[Sequence[float]], what: str) -> np.ndarray:
@@ -94,7 +96,7 @@ class SequenceScores:
     """Curves and summary numbers of one tracker on one sequence (fractions in [0, 1])."""
 
     name: str
-    frames_counted: int  # frames in the curves' denominators (all frames under the "pysot" rule)
+    frames_counted: int  # frames in the curves' denominators (all frames under "pysot" and "miss")
     success_curve: np.ndarray  # over IOU_THRESHOLDS
     precision_curve: np.ndarray  # over CENTER_THRESHOLDS_PX
     norm_precision_curve: np.ndarray  # over NORM_THRESHOLDS
@@ -151,6 +153,8 @@ def score_sequence(name: str, pred: np.ndarray, gt: np.ndarray, absent: str = "e
     if absent == "pysot":  # absent frames: no success, a precision hit at every threshold
         precision = precision + (len(gt) - n)
         norm_precision = norm_precision + (len(gt) - n)
+        n = len(gt)
+    elif absent == "miss":  # absent frames: counted, and a miss in every curve
         n = len(gt)
     return SequenceScores(
         name=name,

@@ -54,11 +54,16 @@ OTB_FIRST_IMAGE = {"David": 300}
 OTB_INIT_OMIT = {"Tiger1": 5}
 
 
+def _frame_order(path: Path) -> list[tuple[int, str]]:
+    """Sort key reading runs of digits as numbers: ``2.jpg`` before ``10.jpg`` (as text, after it)."""
+    return [(int(part), "") if part.isdigit() else (-1, part) for part in re.split(r"(\d+)", path.name)]
+
+
 def list_images(folder: Path) -> list[Path]:
-    """Image files of a folder in name order."""
+    """Image files of a folder in frame-number order (zero-padded or not)."""
     if not folder.is_dir():
         raise FileNotFoundError(f"frame folder {folder} does not exist")
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_frame_order)
 
 
 def _subdirs(root: Path) -> list[Path]:

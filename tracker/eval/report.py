@@ -6,17 +6,19 @@ import datetime as dt
 import json
 import math
 import platform
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from tracker.eval.bench import FRAME_H, FRAME_W, BenchResult
 from tracker.eval.metrics import AggregateScores, SequenceScores, aggregate, per_attribute
 from tracker.eval.runner import TrackerRun
+from tracker.eval.sequences import segment_sequence
 
 ABSENT_WORDING = {
     "exclude": "absent-target frames excluded",
     "pysot": "absent-target frames counted as pysot does (a miss in success, a hit in precision)",
+    "miss": "absent-target frames counted as misses in every metric (pytracking's LaSOT rule)",
 }
 
 
@@ -47,6 +49,7 @@ def tracker_report(run: TrackerRun, attributes: Mapping[str, Sequence[str]]) -> 
     """``overall`` (mean of per-sequence curves, fps over all frames), ``sequences`` and
     ``attributes`` (per-attribute means, only when attributes are known)."""
     overall = aggregate(run.scores)
+    names = [s.name for s in run.scores]
     biases = [abs(s.size_bias) for s in run.scores if not math.isnan(s.size_bias)]
     seqs = {}
     for r, s in zip(run.runs, run.scores):
@@ -64,7 +67,8 @@ def tracker_report(run: TrackerRun, attributes: Mapping[str, Sequence[str]]) -> 
             **_summary(overall),
             "fps": round(run.fps, 2),
             "mean_abs_size_bias": round(sum(biases) / len(biases), 4) if biases else None,
-            "sequences": overall.sequences,
+            "sequences": _distinct_sequences(names),
+            "segments": overall.sequences,
             "frames_counted": overall.frames_counted,
         },
         "sequences": seqs,
@@ -72,9 +76,19 @@ def tracker_report(run: TrackerRun, attributes: Mapping[str, Sequence[str]]) -> 
     by_attr = per_attribute(run.scores, attributes)
     if by_attr:
         report["attributes"] = {
-            code: {**_summary(a), "sequences": a.sequences} for code, a in by_attr.items()
+            code: {
+                **_summary(a),
+                "sequences": _distinct_sequences(n for n in names if code in attributes.get(n, ())),
+                "segments": a.sequences,
+            }
+            for code, a in by_attr.items()
         }
     return report
+
+
+def _distinct_sequences(names: Iterable[str]) -> int:
+    """How many sequences ``names`` cover, TRE segments of one sequence counted once."""
+    return len({segment_sequence(n) for n in names})
 
 
 def eval_report(
@@ -84,11 +98,13 @@ def eval_report(
     fmt: str,
     tre_segments: int = 1,
     absent: str = "exclude",
+    settings: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``--json`` document: one entry per tracker under ``results``; the first tracker's
     ``overall`` and ``sequences`` are repeated at top level. With ``tre_segments`` > 1 the
     sequences are TRE segments (``<name>@<first frame>``). ``absent`` names the absent-frame rule
-    the scores were computed with (tracker.eval.metrics)."""
+    the scores were computed with (tracker.eval.metrics); ``settings`` what the trackers ran with
+    (backend, threads, preset, weights and their SHA-256)."""
     results = {name: tracker_report(run, attributes) for name, run in runs.items()}
     first = next(iter(results.values()))
     return {
@@ -100,6 +116,7 @@ def eval_report(
         "pooling": f"mean over sequences of per-sequence curves; {ABSENT_WORDING[absent]}",
         "absent_frames": absent,
         "tre_segments": tre_segments,
+        "settings": dict(settings or {}),
         "trackers": list(results),
         "overall": first["overall"],
         "sequences": first["sequences"],

@@ -53,11 +53,11 @@ def read_boxes(path: Path) -> np.ndarray:
     becomes its axis-aligned bounding rectangle. ``NaN`` (any case) is kept as NaN: it marks a
     frame where the target is absent. Any other value count, an empty field or a blank line
     before the last box is an error naming ``path:line`` (a skipped line would shift every later
-    frame); trailing blank lines are fine.
+    frame); trailing blank lines and a UTF-8 byte-order mark are fine.
     """
     rows: list[list[float]] = []
     blank = 0  # first blank line since the last box
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), start=1):
         text = line.strip()
         if not text:
             blank = blank or lineno
