@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
 from collections.abc import Callable
@@ -21,7 +22,13 @@ from companion.link.mavsdk_link import MavsdkLink
 from companion.link.pymavlink_link import PymavlinkLink
 from companion.logs import JsonlLog, VideoLog, new_run_dir, release_run_dir
 from companion.operator import OperatorContext
-from companion.security import CommandPolicy, SecurityError, SigningSetup, signing_from_config
+from companion.security import (
+    SIGNING_STATE_FILE,
+    CommandPolicy,
+    SecurityError,
+    SigningSetup,
+    signing_from_config,
+)
 from companion.tlog import TlogWriter
 from companion.trackers import FrameTracker, NetworkTracker, OracleTracker
 from control import ControlConfig, FollowController
@@ -124,6 +131,43 @@ class Running:
         return ""
 
 
+def listening_host(url: str) -> str | None:
+    """The address a ``udpin:`` / ``tcpin:`` URL (or MAVSDK's ``udpin://``) listens on, else None."""
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in ("udpin", "tcpin"):
+        return None
+    host = rest.removeprefix("//").rpartition(":")[0]
+    return host.strip("[]") or "0.0.0.0"
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: whatever it resolves to may be reachable
+
+
+def _warn_of_open_listeners(url: str, operator_url: str, request_mode: bool) -> None:
+    """Without signing, any host that reaches a listening port can select and stop targets (as GCS
+    255, which every ground station uses): say so at every start where a port listens beyond
+    this computer."""
+    for name, value in (("mavlink.url", url), ("mavlink.operator_url", operator_url)):
+        host = listening_host(value)
+        if host is None or is_loopback(host):
+            continue
+        log.warning(
+            "%s %s listens on %s with signing off: any host that can reach it can select and stop "
+            "targets%s. Behind a mavlink-router on this computer listen on 127.0.0.1; otherwise set "
+            "security.signing_key_file (RELIABILITY.md, 'Who may command the drone')",
+            name,
+            value,
+            host,
+            " and, with mavlink.request_mode, switch the vehicle to GUIDED/OFFBOARD" if request_mode else "",
+        )
+
+
 def build(
     cfg: Config,
     *,
@@ -146,7 +190,12 @@ def build(
     with ExitStack() as stack:
         width_px, height_px = image_size or (cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
         ctrl_cfg = control_config(cfg, width_px, height_px)  # validate before touching any device
-        signing = signing_from_config(cfg.security)  # a bad key file stops the start, before any device
+        # a bad key file stops the start, before any device; the service keeps its replay state
+        # beside its run folders, so a command captured before a restart stays refused after it
+        state_file = Path(cfg.output.dir) / SIGNING_STATE_FILE if new_run else None
+        signing = signing_from_config(cfg.security, state_file)
+        if signing is not None:
+            stack.callback(signing.close)
         tracker = tracker or make_tracker(cfg)
         reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
         # the run folder only once the config, key and model are good: a start that fails on them
@@ -264,6 +313,8 @@ def build(
                 "mavlink.camera is false: no camera component and no operator endpoint, so no target "
                 "can be selected (from a ground station or `companion track`): nothing will be followed"
             )
+        if signing is None:
+            _warn_of_open_listeners(m.url, m.operator_url, m.request_mode)
         log.info("tracker: %s; link: %s %s", tracker.name, m.backend, m.url)
         return Running(
             daemon=daemon,

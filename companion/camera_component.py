@@ -365,7 +365,9 @@ class CameraComponent:
                 log.warning("%s (%d refused so far)", refusal, self.commands_refused)
             # answered, but never remembered: an unauthenticated copy must not change what the
             # sender's real retransmissions get (nor supersede its selection, as a STOP would)
-            if not broadcast:
+            # rate-limited as read-only replies are: a flood of forged ids must not become a
+            # flood of DENIED
+            if not broadcast and self.replies.allow((cmd.source_system, cmd.source_component)):
                 _send_ack(sender, cmd, DENIED)
             return
         repeat = self.recent.repeat_result(cmd, self.clock.now_s())

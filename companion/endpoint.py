@@ -7,7 +7,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from companion.link.pymavlink_link import Sender, open_connection
+from companion.link.pymavlink_link import Sender, open_connection, readable
 from companion.security import SigningSetup
 from companion.tlog import TlogWriter
 
@@ -32,6 +32,7 @@ class OperatorEndpoint:
             signing.apply_to_encoder(self.sender.mav)
         self._on_message = on_message
         self._tlog = tlog
+        self._signing = signing
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="operator-rx", daemon=True)
 
@@ -46,7 +47,7 @@ class OperatorEndpoint:
                 log.debug("operator endpoint receive failed: %s", exc)
                 self._stop.wait(0.1)
                 continue
-            if msg is None or msg.get_type() == "BAD_DATA":
+            if not readable(msg, self._signing):
                 continue
             if self._tlog is not None:
                 self._tlog.write(msg)

@@ -141,7 +141,9 @@ def _make_run_dir(base: Path, seq: int) -> Path:
     while True:
         run = base / f"{seq:05d}-{stamp}"
         try:
-            run.mkdir()  # never an existing folder: a run never writes over another's logs
+            # never an existing folder: a run never writes over another's logs. Not readable by
+            # other users: the tlog holds positions and the operator's signed commands
+            run.mkdir(mode=0o750)
             break
         except FileExistsError:
             seq += 1

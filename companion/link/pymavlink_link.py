@@ -94,6 +94,7 @@ OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not
 # sent a valid packet for us), and each only while it keeps sending (a GCS beats at 1 Hz).
 UDP_PEERS_MAX = 4
 UDP_PEER_TIMEOUT_S = 30.0
+UNSIGNED_PEER_TIMEOUT_S = 2.0  # with signing on (UdpInConnection.peers)
 # a vehicle heartbeat from a new address moves the binding only once the old address is this quiet
 # (a restarted router or bridge sends from a new port)
 VEHICLE_ADDRESS_MOVE_S = 3.0
@@ -174,10 +175,19 @@ class UdpInConnection(mavutil.mavudp):
             self._peers.pop(address, None)
 
     def peers(self) -> list[Address]:
-        """Where a packet goes now: the vehicle, then the fresh peers."""
+        """Where a packet goes now: the vehicle, then the fresh peers. With signing on, a sender
+        never validly signed stays a peer only :data:`UNSIGNED_PEER_TIMEOUT_S`: long enough to
+        hear the refusal of its command, too short to turn one spoofed datagram into a stream of
+        ours towards the address it names."""
         now = time.monotonic()
+        unsigned_timeout = UNSIGNED_PEER_TIMEOUT_S if self._signing_on() else UDP_PEER_TIMEOUT_S
         with self._peers_lock:
-            for address in [a for a, (t, _) in self._peers.items() if now - t > UDP_PEER_TIMEOUT_S]:
+            stale = [
+                a
+                for a, (t, signed) in self._peers.items()
+                if now - t > (UDP_PEER_TIMEOUT_S if signed else unsigned_timeout)
+            ]
+            for address in stale:
                 del self._peers[address]
             out = [] if self.vehicle_address is None else [self.vehicle_address]
             return out + list(self._peers)
@@ -214,7 +224,9 @@ class UdpInConnection(mavutil.mavudp):
         address = self._buffer_address
         msg._source_address = address
         if address is not None:
-            if msg.get_type() != "BAD_DATA":
+            if isinstance(msg, mavlink.MAVLink_unknown) and self._signing_on():
+                pass  # unverified (see readable): neither the vehicle's nor a peer's sign of life
+            elif msg.get_type() != "BAD_DATA":
                 self._heard(address, msg, bool(msg.get_signed()))
             elif msg.reason == "Invalid signature":  # a well-formed frame (CRC passed), not garbage
                 refused = self._decode_refused(msg)
@@ -222,6 +234,9 @@ class UdpInConnection(mavutil.mavudp):
                     self._heard(address, refused, False)
         self.post_message(msg)
         return msg
+
+    def _signing_on(self) -> bool:
+        return getattr(self.mav.signing, "secret_key", None) is not None
 
     def _decode_refused(self, bad: Any) -> Any:
         try:
@@ -258,6 +273,16 @@ class UdpInConnection(mavutil.mavudp):
         for address in self.peers():
             with contextlib.suppress(OSError):  # a peer that went away must not stop the others
                 self.port.sendto(buf, address)
+
+
+def readable(msg: Any, signing: SigningSetup | None) -> bool:
+    """A received message the daemon may log and act on: not garbage, and with signing on not
+    one of an id this dialect does not know. pymavlink hands those on before it checks the
+    signature (it cannot find their CRC seed), so they would pass unsigned into the tlog and the
+    handlers: a flood of them filled the log at 4 MB/s past signing."""
+    if msg is None or msg.get_type() == "BAD_DATA":
+        return False
+    return signing is None or not isinstance(msg, mavlink.MAVLink_unknown)
 
 
 def source_address(msg: Any) -> Address | None:
@@ -639,7 +664,7 @@ class PymavlinkLink:
             if failing:
                 log.info("receiving again on %s", self.url)
                 failing = False
-            if msg is not None and msg.get_type() != "BAD_DATA":
+            if readable(msg, self.signing):
                 if self.tlog is not None:
                     self.tlog.write(msg)
                 try:

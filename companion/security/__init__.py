@@ -10,14 +10,20 @@
   any connection); replay state (the accepted streams) is kept per connection, as in pymavlink, so
   two signers with the same (link id, system, component) on different connections never collide.
 * :class:`CommandPolicy`: the per-command check the camera component runs before acting.
+* :class:`SigningState`: the replay state kept across restarts (newest timestamp, per-stream
+  timestamps), so a command captured before a restart, or signed long ago while this computer's
+  clock is behind (no RTC, no NTP yet), is still refused.
 
 Nothing here takes a file name or a program from the link: the key path comes from the config only.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import json
 import logging
+import math
 import os
 import stat
 import threading
@@ -242,6 +248,118 @@ class SigningClock:
                 self.newest = int(timestamp)
 
 
+Stream = tuple[int, int, int]  # (link id, system, component) of a signer
+SIGNING_STATE_FILE = "signing-state.json"  # the service's, in output.dir beside its run folders
+STATE_SAVE_INTERVAL_S = 5.0  # telemetry moves the saved timestamps on at most this often
+STATE_STREAMS_KEPT = 1024
+
+
+class SigningState:
+    """Replay state of one :class:`SigningSetup`, saved to ``path`` (JSON, replaced atomically) and
+    read back at the next start: the newest timestamp accepted or sent, and each stream's last
+    accepted timestamp. Without it a restarted daemon takes a command captured seconds earlier
+    for the first of a new stream, and a computer whose clock restarts at 1970 accepts one signed
+    a month ago.
+
+    Saves run on a thread of their own (an SD card may stall for a second; the receive threads must
+    not): at once after a command was accepted, else at most every :data:`STATE_SAVE_INTERVAL_S`.
+    An unreadable file is warned about and replaced: it must not keep the vehicle from flying.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.newest = 0
+        self.streams: dict[Stream, int] = {}
+        self._load()
+        self._sources: list[SharedSigning] = []
+        self._clock: SigningClock | None = None
+        self._lock = threading.Lock()
+        self._wanted = threading.Event()
+        self._stop = threading.Event()
+        self._last_request = -math.inf
+        self._thread: threading.Thread | None = None
+        self.failed_saves = 0
+
+    def _load(self) -> None:
+        try:
+            raw = json.loads(self.path.read_text(encoding="utf-8"))
+            newest = raw["newest"]
+            streams = {(int(a), int(b), int(c)): int(t) for a, b, c, t in raw["streams"]}
+            if not isinstance(newest, int) or newest < 0 or any(t < 0 for t in streams.values()):
+                raise ValueError("negative or non-integer timestamp")
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            log.warning("signing state %s unreadable (%s): replay protection starts afresh", self.path, exc)
+            return
+        self.newest, self.streams = newest, streams
+
+    def watch(self, clock: SigningClock, signing: SharedSigning) -> None:
+        """Include ``signing``'s streams (and ``clock``) in what is saved."""
+        with self._lock:
+            self._clock = clock
+            self._sources.append(signing)
+
+    def accepted(self, command: bool) -> None:
+        """A receive thread accepted a signed packet: save soon (at once for a command)."""
+        now = time.monotonic()
+        if not command and now - self._last_request < STATE_SAVE_INTERVAL_S:
+            return
+        self._last_request = now
+        with self._lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="signing-state", daemon=True)
+                self._thread.start()
+        self._wanted.set()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wanted.wait()
+            self._wanted.clear()
+            self.save()
+
+    def snapshot(self) -> tuple[int, dict[Stream, int]]:
+        with self._lock:
+            newest = max(self.newest, self._clock.newest if self._clock is not None else 0)
+            streams = dict(self.streams)
+            sources = list(self._sources)
+        for src in sources:
+            with src.lock:
+                for stream, t in src.stream_timestamps.items():
+                    if t > streams.get(stream, -1):
+                        streams[stream] = t
+                newest = max(newest, src.newest_accepted)
+        if len(streams) > STATE_STREAMS_KEPT:
+            streams = dict(sorted(streams.items(), key=lambda kv: kv[1])[-STATE_STREAMS_KEPT:])
+        return newest, streams
+
+    def save(self) -> None:
+        """Write the state now (the writer thread, and :meth:`close`)."""
+        newest, streams = self.snapshot()
+        text = json.dumps({"newest": newest, "streams": [[*k, t] for k, t in streams.items()]})
+        tmp = self.path.with_name(self.path.name + ".partial")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.path)
+        except OSError as exc:
+            self.failed_saves += 1
+            if self.failed_saves == 1:
+                log.warning("cannot save the signing state to %s: %s", self.path, exc)
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wanted.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.save()
+
+
 COMMAND_MSG_IDS = frozenset({75, 76})  # COMMAND_INT, COMMAND_LONG: what the camera component acts on
 RECENT_COMMANDS_KEPT = 4096
 
@@ -290,16 +408,18 @@ class SharedSigning:
         link_id: int,
         allow_unsigned: Any,
         commands: AcceptedCommands | None = None,
+        state: SigningState | None = None,
     ) -> None:
         self.clock = clock
         self.commands = commands if commands is not None else AcceptedCommands()
+        self.state = state
         self.secret_key: bytes | None = key
         self.link_id = link_id
         self.sign_outgoing = True
         self.allow_unsigned_callback = allow_unsigned
         # (link id, system, component) -> last accepted timestamp, on this connection only
-        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
-        self.newest_accepted = 0
+        self.stream_timestamps: dict[Stream, int] = dict(state.streams) if state is not None else {}
+        self.newest_accepted = state.newest if state is not None else 0
         self.lock = threading.Lock()
         self.sig_count = 0
         self.badsig_count = 0
@@ -346,6 +466,8 @@ def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component
         s.stream_timestamps[stream] = timestamp
         s.newest_accepted = max(s.newest_accepted, timestamp)
     s.clock.advance(timestamp)  # our outgoing timestamp follows the newest accepted anywhere
+    if s.state is not None:
+        s.state.accepted(msg_id in COMMAND_MSG_IDS)
     return True
 
 
@@ -359,10 +481,18 @@ class SigningSetup:
     refused: int = field(default=0, repr=False)
     clock: SigningClock = field(default_factory=SigningClock, repr=False, compare=False)
     commands: AcceptedCommands = field(default_factory=AcceptedCommands, repr=False, compare=False)
+    state: SigningState | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if len(self.key) != SIGNING_KEY_BYTES:
             raise ValueError(f"a signing key has {SIGNING_KEY_BYTES} bytes, got {len(self.key)}")
+        if self.state is not None:
+            self.clock.advance(self.state.newest)  # never sign older than before the restart
+
+    def close(self) -> None:
+        """Save the replay state one last time (when it is kept)."""
+        if self.state is not None:
+            self.state.close()
 
     def allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
         """pymavlink's callback for an unsigned (or badly signed) message: telemetry only, if allowed."""
@@ -386,15 +516,22 @@ class SigningSetup:
         """A ``MAVLink`` encoder/parser (e.g. ``companion.link.pymavlink_link.Sender.mav``): sign its
         output, verify its input; its timestamp is this setup's shared clock, its per-stream replay
         state its own, the commands it accepted known to every connection of this setup."""
-        mav.signing = SharedSigning(self.clock, self.key, self._link_id(), self.allow_unsigned, self.commands)
+        mav.signing = SharedSigning(
+            self.clock, self.key, self._link_id(), self.allow_unsigned, self.commands, self.state
+        )
+        if self.state is not None:
+            self.state.watch(self.clock, mav.signing)
         mav.check_signature = types.MethodType(_check_signature, mav)
 
 
-def signing_from_config(cfg: SecurityConfig) -> SigningSetup | None:
-    """Load the key named by the config (errors name the field), or None when signing is off."""
+def signing_from_config(cfg: SecurityConfig, state_file: str | Path | None = None) -> SigningSetup | None:
+    """Load the key named by the config (errors name the field), or None when signing is off;
+    ``state_file`` keeps the replay state across restarts (:class:`SigningState`)."""
     if not cfg.signing:
         return None
-    return SigningSetup(load_signing_key(cfg.signing_key_file), cfg.unsigned_vehicle_telemetry)
+    key = load_signing_key(cfg.signing_key_file)
+    state = SigningState(state_file) if state_file is not None else None
+    return SigningSetup(key, cfg.unsigned_vehicle_telemetry, state=state)
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ the vehicle link as itself, addressed, without flooding the other links."""
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -107,6 +108,7 @@ def test_run_folders_never_overwrite_point_latest_and_stay_bounded(tmp_path: Pat
     for i in range(4):
         run = new_run_dir(base, keep=3)
         assert run.is_dir() and not any(run.iterdir())  # fresh and empty
+        assert run.stat().st_mode & 0o007 == 0  # other users cannot read a run's logs
         assert (base / LATEST).is_symlink() and (base / LATEST).resolve() == run.resolve()
         (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
         release_run_dir(run)  # the run ended
@@ -394,3 +396,44 @@ def test_an_old_run_that_cannot_be_deleted_is_not_said_deleted(
         release_run_dir(new_run_dir(base, keep=1))
     assert "cannot delete old run folder" in caplog.text and "Read-only file system" in caplog.text
     assert "deleted old run folder" not in caplog.text
+
+
+def test_the_service_keeps_its_signing_replay_state_beside_its_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from companion.security import SIGNING_STATE_FILE, write_signing_key
+
+    key = bytes(range(1, 33))
+    write_signing_key(tmp_path / "signing.key", key)
+    fake_run(monkeypatch, lambda: FakeCamera(15))
+    base = tmp_path / "var"
+    with FakeAutopilot("arducopter", signing_key=key) as ap:
+        assert main(run_args(ap, base, f"security.signing_key_file={tmp_path / 'signing.key'}")) == 1
+    state = json.loads((base / SIGNING_STATE_FILE).read_text())
+    assert state["newest"] > 0 and [1, 1] in [s[1:3] for s in state["streams"]]  # the autopilot's
+
+
+def test_a_port_open_to_the_network_without_signing_is_warned_about(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from companion.app import is_loopback, listening_host
+    from companion.sim import free_udp_port
+
+    assert listening_host("udpin:0.0.0.0:14550") == "0.0.0.0"
+    assert listening_host("udpin://:14540") == "0.0.0.0"  # MAVSDK's form, all addresses
+    assert listening_host("tcpin:[::1]:5760") == "::1"
+    assert listening_host("udpout:10.0.0.2:14550") is None and listening_host("/dev/ttyAMA0") is None
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.5") and not is_loopback("pi.local")
+    fake_run(monkeypatch, lambda: FakeCamera(5))
+    with FakeAutopilot("arducopter") as ap, caplog.at_level(logging.WARNING, logger="companion.app"):
+        args = run_args(ap, tmp_path / "var", f"mavlink.operator_url=udpin:0.0.0.0:{free_udp_port()}")
+        assert main(args) == 1
+    assert "mavlink.operator_url" in caplog.text and "with signing off: any host" in caplog.text
+    caplog.clear()
+    with FakeAutopilot("arducopter") as ap, caplog.at_level(logging.WARNING, logger="companion.app"):
+        assert (
+            main(run_args(ap, tmp_path / "var", f"mavlink.operator_url=udpin:127.0.0.1:{free_udp_port()}"))
+            == 1
+        )
+    assert "with signing off" not in caplog.text

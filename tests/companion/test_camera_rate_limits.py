@@ -20,6 +20,7 @@ from companion.camera_component import (
 )
 from companion.operator import (
     ACCEPTED,
+    DENIED,
     FAILED,
     IN_PROGRESS,
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
@@ -148,6 +149,24 @@ def test_control_commands_are_not_rate_limited() -> None:
     for _ in range(30):
         cam.on_message(command(100, MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.2, 0.2, 0.4, 0.4), out)
     assert len(actions) == 30 and [a[1] for a in out.acks()] == [ACCEPTED] * 30
+
+
+def test_refusals_are_rate_limited_as_replies_are() -> None:
+    # 65,000 forged sender ids gave 65,000 DENIED: a reflection of anything sent to the port
+    clock = ManualClock()
+    cam, actions = make_camera(clock=clock, reply_rate_hz=5.0, reply_burst=10)
+    out = RecordingSender()
+    cam.attach(out)
+    track = (MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.2, 0.2, 0.4, 0.4)
+    cam.on_message(command(100, *track, src=(7, 1)), out)  # one refused sender still learns why
+    assert [a[1] for a in out.acks()] == [DENIED]
+    for i in range(1000):
+        cam.on_message(command(100, *track, src=(1 + i % 250, i // 250)), out)
+    assert len(out.acks()) == 100 and not actions  # the total burst, none acted on
+    assert cam.commands_refused == 1001
+    for _ in range(10):
+        cam.on_message(command(100, *track), out)  # GCS 255 is obeyed, not rate-limited
+    assert len(actions) == 10
 
 
 def test_an_action_that_raises_is_answered_failed() -> None:

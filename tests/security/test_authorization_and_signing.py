@@ -4,10 +4,12 @@ refused (no ACK, no action), the CLI client signs its commands, and the daemon s
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -30,7 +32,7 @@ from companion.operator import (
     CommandIn,
     OperatorContext,
 )
-from companion.security import CommandPolicy, SigningSetup
+from companion.security import SIGNING_STATE_FILE, CommandPolicy, SigningSetup, SigningState
 from tests.companion.test_camera_component import serving
 
 mavlink = mavutil.mavlink
@@ -256,3 +258,71 @@ def test_the_cli_signs_with_the_key_named_in_its_config(tmp_path, capsys) -> Non
         with pytest.raises(SystemExit, match="mode 0644; it must be 0600"):
             main(["stop", "--url", url, "--config", str(open_cfg)])
         assert [a.kind for a in actions] == [ActionKind.SELECT]
+
+
+# -- replay state kept across restarts ------------------------------------------------------------
+def _restarted_parser(state_file: Path) -> tuple[Any, SigningSetup]:
+    setup = SigningSetup(KEY, state=SigningState(state_file))
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = False
+    setup.apply_to_encoder(parser)
+    return parser, setup
+
+
+def test_a_command_captured_before_a_restart_is_refused_after_it(tmp_path: Path) -> None:
+    state_file = tmp_path / SIGNING_STATE_FILE
+    parser, setup = _restarted_parser(state_file)
+    sender = _encoder(255, 190, KEY)
+    captured = _command(sender)
+    assert _decode(parser, captured) is not None
+    deadline = time.monotonic() + 2.0  # saved at once after a command, by the state's own thread
+    while not state_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert state_file.exists()
+    setup.close()
+    assert oct(state_file.stat().st_mode & 0o777) == "0o600"
+    fresh = mavlink.MAVLink(None)
+    fresh.robust_parsing = False
+    SigningSetup(KEY).apply_to_encoder(fresh)
+    assert _decode(fresh, captured) is not None  # what a restart without the state accepted
+    parser, setup = _restarted_parser(state_file)
+    assert _decode(parser, captured) is None
+    assert _decode(parser, _command(sender)) is not None  # the operator's next command is fine
+    setup.close()
+
+
+def test_a_clock_back_at_1970_does_not_open_the_door_to_old_commands(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import companion.security as security
+
+    state_file = tmp_path / SIGNING_STATE_FILE
+    parser, setup = _restarted_parser(state_file)
+    assert _decode(parser, _heartbeat(_encoder(255, 190, KEY))) is not None
+    setup.close()
+    month_old = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)  # pymavlink's own signer
+    month_old.signing.secret_key = KEY
+    month_old.signing.sign_outgoing = True
+    month_old.signing.timestamp = security.signing_timestamp_now() - 30 * 86400 * 100_000
+    packet = _command(month_old)
+    monkeypatch.setattr(security, "signing_timestamp_now", lambda: 0)  # no RTC, no NTP yet
+    fresh = mavlink.MAVLink(None)
+    fresh.robust_parsing = False
+    SigningSetup(KEY).apply_to_encoder(fresh)
+    assert _decode(fresh, packet) is not None  # without the saved state: accepted
+    parser, setup = _restarted_parser(state_file)
+    assert _decode(parser, packet) is None
+    setup.close()
+
+
+def test_an_unreadable_signing_state_is_warned_about_and_replaced(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    state_file = tmp_path / SIGNING_STATE_FILE
+    state_file.write_text('{"newest": "soon"')
+    with caplog.at_level("WARNING", logger="companion.security"):
+        parser, setup = _restarted_parser(state_file)
+    assert "unreadable" in caplog.text
+    assert _decode(parser, _command(_encoder(255, 190, KEY))) is not None
+    setup.close()
+    assert json.loads(state_file.read_text())["newest"] > 0

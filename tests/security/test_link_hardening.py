@@ -14,15 +14,20 @@ from __future__ import annotations
 
 import select
 import socket
+import struct
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import pytest
+from pymavlink import mavutil
 
 from companion.link.pymavlink_link import (
+    UDP_PEER_TIMEOUT_S,
     UDP_PEERS_MAX,
+    UNSIGNED_PEER_TIMEOUT_S,
     PymavlinkLink,
     UdpInConnection,
     mavlink,
@@ -30,6 +35,7 @@ from companion.link.pymavlink_link import (
 )
 from companion.security import SigningSetup, signing_timestamp_now
 from companion.sim import free_udp_port
+from companion.tlog import TlogWriter
 from sim_tests.fake_autopilot import FakeAutopilot
 
 KEY = bytes(range(1, 33))
@@ -315,3 +321,72 @@ def test_a_command_accepted_on_one_connection_is_refused_when_played_back_on_ano
     assert [m.get_type() for m in link_parser.parse_buffer(track)] == ["BAD_DATA"]
     stop = bytes(mavlink.MAVLink_command_long_message(1, 100, 2010, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs))
     assert [m.get_type() for m in link_parser.parse_buffer(stop)] == ["COMMAND_LONG"]
+
+
+def test_with_signing_an_unsigned_sender_is_a_peer_for_seconds_not_half_a_minute(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # one spoofed 21-byte datagram must not point our streams at its victim for 30 s
+    port = free_udp_port()
+    conn = UdpInConnection(f"127.0.0.1:{port}", 1, 191)
+    SigningSetup(KEY).apply_to_connection(conn)
+    now = [1000.0]
+    monkeypatch.setattr(time, "monotonic", lambda: now[0])
+    with (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as unsigned,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as signed,
+    ):
+        unsigned.bind(("127.0.0.1", 0))
+        signed.bind(("127.0.0.1", 0))
+        unsigned.sendto(gcs_heartbeat(), ("127.0.0.1", port))
+        signed.sendto(gcs_heartbeat(signing=SigningSetup(KEY)), ("127.0.0.1", port))
+        drain(conn)
+        assert set(conn.peers()) == {unsigned.getsockname(), signed.getsockname()}
+        now[0] += UNSIGNED_PEER_TIMEOUT_S - 0.5  # still there to hear the refusal of its command
+        assert unsigned.getsockname() in conn.peers()
+        now[0] += 1.0
+        assert conn.peers() == [signed.getsockname()]
+        now[0] += UDP_PEER_TIMEOUT_S
+        assert conn.peers() == []
+    conn.close()
+    plain = UdpInConnection(f"127.0.0.1:{free_udp_port()}", 1, 191)  # signing off: 30 s for all
+    plain._peers[("127.0.0.1", 9)] = (now[0], False)
+    now[0] += UNSIGNED_PEER_TIMEOUT_S + 1.0
+    assert plain.peers() == [("127.0.0.1", 9)]
+    plain.close()
+
+
+def unknown_id_packet(seq: int) -> bytes:
+    """A MAVLink 2 frame of a message id no dialect knows (pymavlink returns it before any
+    signature or CRC check)."""
+    payload = bytes(range(40))
+    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq & 255, 42, 42, 0xBCDE, 0x0A)
+    return header + payload + b"\x00\x00"
+
+
+def test_with_signing_messages_of_unknown_ids_reach_neither_handlers_nor_the_tlog(tmp_path: Path) -> None:
+    port = free_udp_port()
+    ap = FakeAutopilot("arducopter", targets=[("127.0.0.1", port)], signing_key=KEY).start()
+    tlog = TlogWriter(tmp_path / "telemetry.tlog")
+    link = PymavlinkLink(
+        f"udpin:127.0.0.1:{port}", sysid=1, wait_heartbeat_s=5.0, tlog=tlog, signing=SigningSetup(KEY)
+    )
+    seen: list[str] = []
+    try:
+        link.start()
+        link.handlers.append(lambda m, _s: seen.append(m.get_type()))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
+            for i in range(200):
+                attacker.sendto(unknown_id_packet(i), ("127.0.0.1", port))
+        time.sleep(1.0)
+    finally:
+        link.close()
+        ap.stop()
+        tlog.close()
+    assert "HEARTBEAT" in seen  # the signed vehicle is heard
+    assert not [t for t in seen if t.startswith("UNKNOWN")]
+    logged = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
+    types = set()
+    while (m := logged.recv_msg()) is not None:
+        types.add(m.get_type())
+    assert "HEARTBEAT" in types and not [t for t in types if t.startswith("UNKNOWN")]

@@ -104,8 +104,10 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=1,
         metavar="K",
-        help="temporal robustness (OTB TRE): run each sequence from K evenly spaced start frames and "
-        "average over all segments (default 1: one pass from frame 1)",
+        help="temporal robustness, after OTB's TRE: run each sequence from K evenly spaced start frames "
+        "and average over all segments, each weighing the same (default 1: one pass from frame 1). "
+        "Not OTB's own figures: starts leaving under 20 frames are dropped, and OTB pools a sequence's "
+        "segments frame by frame; compare TRE rows with each other only",
     )
     p.add_argument(
         "--absent-frames",
