@@ -7,7 +7,7 @@ shape_penalty: 0.0            # beyond the paper: rank by p·exp(−k·(size·as
 crops:
   template_factor: 1.5        # template crop side = ceil(sqrt(w·h)·factor), resized to 80 px
   search_factor: 5.0          # search crop, resized to 320 px
-  clip_margin_px: 10.0        # output box clipped to the frame, keeping at least this size
+  clip_margin_px: 10.0        # output box clipped to the frame, keeping at least this size (0..64)
 smoothing:                    # paper Alg. 1
   enabled: true
   alpha: 0.9

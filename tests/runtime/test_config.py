@@ -86,6 +86,9 @@ def test_file_with_relative_base_and_overrides(tmp_path: Path) -> None:
         ("network: {search_size: 256}", "network"),
         ("network: {template_size: 40, search_size: 256}", "network.template_size"),
         ("network: {template_size: 64, search_size: 250}", "network.search_size"),
+        # 500 px reported every small target as a ≥ 500 px box, still 'tracking'
+        ("crops: {clip_margin_px: 500}", "crops.clip_margin_px must be in \\[0, 64\\]"),
+        ("crops: {clip_margin_px: -1}", "crops.clip_margin_px"),
     ],
 )
 def test_bad_values_name_the_field(tmp_path: Path, text: str, field: str) -> None:

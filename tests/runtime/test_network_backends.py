@@ -308,3 +308,32 @@ def test_a_failing_fresh_export_is_not_retried_and_leaves_nothing(
         make_backend("onnx", model, 1, cache_dir=tmp_path)
     assert len(calls) == 1
     assert [p for p in tmp_path.rglob("*") if p.is_file()] == []
+
+
+@pytest.mark.parametrize("cached", [True, False])
+def test_work_folders_of_a_killed_export_are_removed_once_stale(
+    model: torch.nn.Module, backends: dict[str, InferenceBackend], tmp_path: Path, cached: bool
+) -> None:
+    """An export or quantisation killed mid-way left its raw-*/quant-* folder in the key folder for
+    ever (each use keeps that folder new, so pruning never removed it). Young ones may be another
+    exporter's at work and stay."""
+    import os
+    import time
+
+    key = Path(backends["onnx"].frame_graph).parent  # type: ignore[attr-defined]
+    copy = tmp_path / "cache"
+    shutil.copytree(key, copy / key.name, ignore=shutil.ignore_patterns("raw-*", "quant-*"))
+    if not cached:
+        (copy / key.name / "frame.fast.onnx").unlink()  # exported again
+    work = {
+        name: copy / key.name / name for name in ("raw-old", "quant-12-old", "raw-young", "quant-3-young")
+    }
+    for path in work.values():
+        path.mkdir()
+        (path / "frame.onnx").write_bytes(b"partial")
+    two_hours_ago = time.time() - 7200
+    for name in ("raw-old", "quant-12-old"):
+        os.utime(work[name], (two_hours_ago, two_hours_ago))
+    again = make_backend("onnx-int8", model, 1, cache_dir=copy)
+    assert _same_output(again, backends["onnx-int8"])
+    assert sorted(p.name for p in (copy / key.name).iterdir() if p.is_dir()) == ["quant-3-young", "raw-young"]

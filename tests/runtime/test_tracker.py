@@ -476,3 +476,18 @@ def test_a_selection_during_a_running_track_is_not_overwritten() -> None:
     running.join(5.0)
     selecting.join(5.0)
     assert tracker.box is not None and tracker.box.as_tuple() == pytest.approx(new_box)
+
+
+def test_a_tiny_selection_lost_at_once_scans_around_its_clipped_box() -> None:
+    """The first anchor was the selection as given, later ones clipped to ≥ clip_margin_px: a
+    1×1 px selection lost before any confident frame scanned ~100k tiles (67 ms a frame)."""
+    backend = ScriptedBackend(num_templates=5)
+    tracker = TSiamTPNTracker(backend, with_overrides(TrackerConfig(), FOLLOW))
+    tracker.initialize(frame(), (150.0, 100.0, 1.0, 1.0))
+    for i in range(1, 4):
+        backend.push(Peak(0.05))
+        r = tracker.track(frame(i))
+    assert r.state is TrackState.LOST
+    st = tracker._state
+    assert st is not None and st.anchor == (150.0, 100.0, 10.0, 10.0)  # clip_margin_px 10
+    assert len(tracker._scan_tiles(frame(), st.anchor)) < 100  # 50 px tiles; 5440 of 5 px before

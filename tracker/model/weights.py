@@ -90,10 +90,12 @@ def save_weights(
 def _read_safetensors(data: bytes, path: str | Path) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
     """Metadata and tensors of a safetensors file's bytes (header: 8-byte length, then JSON)."""
     try:
+        # safetensors' own parser first: it bounds the header's nesting, which Python's json does
+        # not (a header of "[" × 200000 raised RecursionError)
+        tensors = load_safetensors(data)
         size = int.from_bytes(data[:8], "little")
         header = json.loads(data[8 : 8 + size])
-        tensors = load_safetensors(data)
-    except (ValueError, SafetensorError) as exc:  # json's errors are ValueErrors
+    except (ValueError, RecursionError, SafetensorError) as exc:  # json's errors are ValueErrors
         raise WeightsError(f"{path} is not a safetensors weights file: {exc}") from exc
     metadata = header.get("__metadata__") if isinstance(header, dict) else None
     return metadata or {}, tensors
@@ -137,11 +139,57 @@ def load_model(path: str | Path, sha256: str | None = None) -> tuple[TSiamTPN, M
     metadata, tensors = _read_safetensors(data, path)
     if "config" not in metadata:
         raise WeightsError(f"{path} carries no model config in its metadata")
-    cfg = model_config_from_dict(json.loads(metadata["config"]))
-    model = TSiamTPN(cfg)
-    ref = model.state_dict()
-    model.load_state_dict({k: t.to(ref[k].dtype) if k in ref else t for k, t in tensors.items()}, strict=True)
+    try:
+        cfg = model_config_from_dict(json.loads(metadata["config"]))
+    except (ValueError, RecursionError) as exc:  # json's errors and ConfigError are ValueErrors
+        raise WeightsError(f"{path}: the model config in its metadata is unusable: {exc}") from exc
+    # The file's tensors replace every weight, so an ImageNet checkpoint named there is not loaded.
+    structure = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, pretrained=None))
+    state = _checked_state(tensors, structure, path)
+    model = TSiamTPN(structure)
+    model.load_state_dict(state, strict=True)
     return model.eval(), cfg
+
+
+def _few(items: list[str], n: int = 3) -> str:
+    return ", ".join(items[:n]) + (f" (+{len(items) - n} more)" if len(items) > n else "")
+
+
+def _checked_state(
+    tensors: dict[str, torch.Tensor], cfg: ModelConfig, path: str | Path
+) -> dict[str, torch.Tensor]:
+    """The file's tensors cast to the network's dtypes, once they fit ``cfg``'s network exactly.
+
+    Compared against the network built on the meta device (no memory): a small file whose config
+    claims a huge network is refused before that network is allocated."""
+    with torch.device("meta"):
+        ref = TSiamTPN(cfg).state_dict()
+    missing = sorted(ref.keys() - tensors.keys())
+    unexpected = sorted(tensors.keys() - ref.keys())
+    wrong, state = [], {}
+    for k, t in tensors.items():
+        if k not in ref:
+            continue
+        r = ref[k]
+        if t.shape != r.shape or t.is_floating_point() != r.is_floating_point():
+            # an integer tensor cast into a float weight (or back) would load as other numbers
+            wrong.append(f"{k} {t.dtype} {tuple(t.shape)} (network: {r.dtype} {tuple(r.shape)})")
+        else:
+            state[k] = t.to(r.dtype)
+    problems = [
+        f"{what} {_few(keys)}"
+        for what, keys in (("missing", missing), ("unexpected", unexpected), ("mismatched", wrong))
+        if keys
+    ]
+    if problems:
+        raise WeightsError(f"{path}: its tensors do not fit its model config: {'; '.join(problems)}")
+    # save_weights refuses these too: such weights would load, pass their SHA check and track nothing
+    non_finite = sorted(
+        k for k, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())
+    )
+    if non_finite:
+        raise WeightsError(f"{path}: tensors hold non-finite values: {_few(non_finite)}")
+    return state
 
 
 def default_model_path() -> Path | None:

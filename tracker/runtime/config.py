@@ -202,7 +202,8 @@ class TrackerConfig:
             ("shape_penalty", 0.0 <= self.shape_penalty <= 10.0, "in [0, 10]"),
             ("crops.template_factor", self.crops.template_factor > 0, "> 0"),
             ("crops.search_factor", self.crops.search_factor > 0, "> 0"),
-            ("crops.clip_margin_px", self.crops.clip_margin_px >= 0, "≥ 0"),
+            # the least box size reported: beyond a few dozen pixels it inflates every small target
+            ("crops.clip_margin_px", 0.0 <= self.crops.clip_margin_px <= 64.0, "in [0, 64]"),
             ("smoothing.alpha", 0.0 < self.smoothing.alpha <= 1.0, "in (0, 1]"),
             ("correction.theta_d", self.correction.theta_d > 0, "> 0"),
             ("correction.theta_s", self.correction.theta_s > 1, "> 1"),

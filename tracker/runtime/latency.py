@@ -69,25 +69,27 @@ def measure(
 ) -> list[Latency]:
     """Time every backend: ``rounds`` × ``per_round`` network calls and as many ``track`` calls."""
     frames, box = _scene()
-    rng = np.random.default_rng(1)
-    search = rng.standard_normal((3, 320, 320)).astype(np.float32)
-    template = rng.standard_normal((3, 80, 80)).astype(np.float32)
     net: dict[tuple[str, int], list[float]] = {k: [] for k in backends}
     cpu: dict[tuple[str, int], list[float]] = {k: [] for k in backends}
     trk: dict[tuple[str, int], list[float]] = {k: [] for k in backends}
-    trackers, feats = {}, {}
+    trackers, feats, searches = {}, {}, {}
     for key, b in backends.items():
+        # crops of the backend's own input sizes (a backend built with smaller network.* sizes
+        # refused fixed 80 / 320 px ones); one seed, so backends of equal sizes get equal crops
+        rng = np.random.default_rng(1)
+        searches[key] = rng.standard_normal((3, b.search_size, b.search_size)).astype(np.float32)
+        template = rng.standard_normal((3, b.template_size, b.template_size)).astype(np.float32)
         feats[key] = [b.encode_template(template)] * b.num_templates
         trackers[key] = TSiamTPNTracker(b, load_tracker_config("default"))
         trackers[key].initialize(frames[0], box)
         for _ in range(warmup):
-            b.track(search, feats[key])
+            b.track(searches[key], feats[key])
     for r in tqdm(range(rounds), desc="latency rounds", leave=False):
         for key, b in backends.items():
             _apply_threads(b)
             for _ in range(per_round):
                 t, c = time.perf_counter(), time.process_time()
-                b.track(search, feats[key])
+                b.track(searches[key], feats[key])
                 net[key].append(time.perf_counter() - t)
                 cpu[key].append(time.process_time() - c)
             for j in range(per_round):

@@ -19,6 +19,7 @@ import logging
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,9 @@ log = logging.getLogger(__name__)
 DEFAULT_CACHE = Path(os.environ.get("TSIAMTPN_CACHE", Path.home() / ".cache" / "tsiamtpn")) / "onnx"
 # Part of the cache key: bump it whenever the export or rewrite pipeline changes its output.
 GRAPH_VERSION = 6
+# A raw-*/quant-* work folder older than this lost its process mid-way (an export takes minutes
+# even on a small board); a younger one may be a concurrent exporter's.
+STALE_WORK_S = 3600.0
 
 
 def model_key(model: Any) -> str:
@@ -80,6 +84,7 @@ def export_graphs(
         # read-only cache still serves)
         with contextlib.suppress(OSError):
             os.utime(out)
+        _remove_stale_work(out)
         return tpath, fast
     log.info("exporting ONNX graphs to %s", out)
     # A private folder, then atomic renames: concurrent exporters of one model cannot clash (a pid
@@ -101,8 +106,23 @@ def export_graphs(
         durable_replace(tmp / fast.name, fast)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    _remove_stale_work(out)
     _prune_cache(out.parent)
     return tpath, fast
+
+
+def _remove_stale_work(key_dir: Path) -> None:
+    """Remove the work folders a killed export or quantisation left in ``key_dir``: its use keeps
+    the key folder new, so pruning never would."""
+    cutoff = time.time() - STALE_WORK_S
+    try:
+        work = [d for d in key_dir.iterdir() if d.name.startswith(("raw-", "quant-"))]
+    except OSError:  # a read-only or vanished cache still serves
+        return
+    for d in work:
+        with contextlib.suppress(OSError):
+            if d.is_dir() and d.stat().st_mtime < cutoff:
+                shutil.rmtree(d, ignore_errors=True)
 
 
 def _prune_cache(root: Path, keep: int = 4) -> None:

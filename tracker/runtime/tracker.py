@@ -195,7 +195,8 @@ class TSiamTPNTracker:
             static=static,
             dynamic=dynamic,
             last_stable=_Stable(b, dynamic),
-            anchor=b,
+            # clipped, as every later anchor: a 1×1 px selection made the lost scan ~100k tiles
+            anchor=clip_box(b, frame.shape[1], frame.shape[0], self.config.crops.clip_margin_px),
             size_gain=gain,
             selection_score=score,
             classifier=self._fit_classifier(frame, b, feats, score, views),
@@ -231,8 +232,7 @@ class TSiamTPNTracker:
             st, conf = self._recover(frame, st)
         else:
             st, conf = self._step(frame, st)
-        # in the frame whatever the state holds (a lost search keeps the initial box, which may
-        # reach outside it)
+        # in the frame whatever the state holds (the size gain may scale the box beyond it)
         h, w = frame.shape[:2]
         reported = clip_box(_scaled(st.box, st.size_gain), w, h, self.config.crops.clip_margin_px)
         self._state = st = dataclasses.replace(st, reported=reported)
