@@ -9,6 +9,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 
@@ -713,3 +714,40 @@ def test_rangefinder_vehicle_streams_distance_sensor_and_home_off_the_origin() -
         c.stream(8.0, frame=LOCAL_NED, mask=0b110111111000, xyz=(0.0, 0.0, -15.0))
         assert ap.vehicle.height_m == pytest.approx(10.0, abs=0.2)
         c.close()
+
+
+class _JumpingClock:
+    """A real-time clock the test can jump forward (a host that stalled for seconds)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.lock = threading.Lock()
+
+    def now_s(self) -> float:
+        with self.lock:
+            return self.t
+
+    def sleep(self, _seconds: float) -> None:
+        time.sleep(0.001)
+
+    def run(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            with self.lock:
+                self.t += 0.002
+            time.sleep(0.002)
+
+
+def test_after_a_stall_the_airframe_time_skips_with_the_clock() -> None:
+    # frames are stamped with the airframe's time and ATTITUDE with the clock: after a 3 s stall
+    # the frames were 3 s "older" than the attitude for the rest of the run
+    clock = _JumpingClock()
+    ap = FakeAutopilot("arducopter", clock=clock).start()
+    try:
+        clock.run(0.5)
+        with clock.lock:
+            clock.t += 3.0
+        clock.run(0.5)
+        assert abs(clock.now_s() - ap.vehicle.t_s) < 0.1
+    finally:
+        ap.stop()

@@ -533,3 +533,33 @@ def test_arducopter_pos_vel_target_moves_with_its_velocity_and_timeout_keeps_the
     _fly(logic, 2.5, 6.0)  # GUID_TIMEOUT 3 s: velocity dropped, holds at the target reached by then
     assert float(np.linalg.norm(logic.model.vel)) < 0.1
     assert logic.model.pos[0] == pytest.approx(6.0, abs=0.6)
+
+
+def _flown_velocity(
+    autopilot: str, type_mask: int, vx: float, vz: float, x: float = 0.0
+) -> tuple[float, ...]:
+    """Fly a body-frame setpoint for 10 s on the stepped fake; the velocity it settles at."""
+    sp = dict(coordinate_frame=8 if type_mask == 1479 else 1, type_mask=type_mask, x=x, y=0.0, z=-60.0)
+    sp |= dict(vx=vx, vy=0.0, vz=vz, afx=0.0, afy=0.0, afz=0.0, yaw=0.0, yaw_rate=0.0)
+    ap = FakeAutopilot(autopilot, clock="stepped")
+    try:
+        ap.set_mode(ap.personality.follow_mode)
+        ap.arm()
+        ap.takeoff(60.0, teleport=True)
+        for _ in range(200):
+            ap.logic.on_setpoint(sp, ap.time_s)
+            ap.advance(0.05)
+        return tuple(ap.vehicle.velocity_ned_m_s)
+    finally:
+        ap.stop()
+
+
+def test_arducopter_guided_flies_velocity_targets_beyond_its_waypoint_speeds() -> None:
+    # velaccel_control_run clamps no speed: a daemon that sends 12 m/s forward, 2 m/s down gets
+    # them flown (the fake clamped them to WPNAV_SPEED / WPNAV_SPEED_DN and hid such a command)
+    v = _flown_velocity("arducopter", 1479, 12.0, 2.0)
+    assert v[0] == pytest.approx(12.0, abs=0.05) and v[2] == pytest.approx(2.0, abs=0.05)
+    far = _flown_velocity("arducopter", 0b0000_1111_1111_1000, 0.0, 0.0, x=5000.0)  # a position target
+    assert math.hypot(far[0], far[1]) <= ARDUCOPTER.params["WPNAV_SPEED"] / 100.0 + 1e-6
+    px4 = _flown_velocity("px4", 1479, 20.0, 3.0)  # PositionControl constrains to MPC_XY_VEL_MAX
+    assert px4[0] <= PX4.params["MPC_XY_VEL_MAX"] + 1e-6 and px4[2] <= PX4.params["MPC_Z_VEL_MAX_DN"] + 1e-6

@@ -271,3 +271,45 @@ def test_truth_is_consistent_from_any_pose(
         assert t.box.y >= 0.0 and t.box.y + t.box.h <= 90.0 + 1e-6
     else:
         assert t.state in (TruthState.OCCLUDED, TruthState.OUT_OF_FRAME, TruthState.TOO_SMALL)
+
+
+@pytest.mark.parametrize(
+    ("roll_deg", "pitch_deg", "yaw_deg", "mount_pitch_deg", "mount_yaw_deg"),
+    [(0.0, 0.0, 0.0, -35.0, 0.0), (12.0, -15.0, 30.0, -35.0, 0.0), (-8.0, 6.0, -140.0, -50.0, 10.0)],
+)
+def test_the_daemons_bearing_inverts_the_world_cameras_projection(
+    roll_deg: float, pitch_deg: float, yaw_deg: float, mount_pitch_deg: float, mount_yaw_deg: float
+) -> None:
+    # Two implementations of the camera conventions (image axes, mount, body-to-NED): the daemon's
+    # (control.bearing) and the world's. Scenes drawn with the daemon's own projection cannot show
+    # a convention error in it; this one can (an image y taken as body up: 38° off in elevation).
+    from control.bearing import BearingModel, bearing_of
+    from control.config import CameraConfig
+    from control.rotations import euler_to_matrix
+
+    w, h, hfov = 640, 360, 90.0
+    rig = CameraRig(
+        Intrinsics.from_hfov(w, h, hfov), mount_pitch_deg=mount_pitch_deg, mount_yaw_deg=mount_yaw_deg
+    )
+    roll, pitch, yaw = (math.radians(a) for a in (roll_deg, pitch_deg, yaw_deg))
+    drone = np.array([2.0, -1.0, -8.0])
+    cam = rig.pose(DronePose(tuple(drone), roll, pitch, yaw))
+    model = BearingModel(
+        CameraConfig(
+            width_px=w,
+            height_px=h,
+            hfov_deg=hfov,
+            mount_pitch_deg=mount_pitch_deg,
+            mount_yaw_deg=mount_yaw_deg,
+        )
+    )
+    rng = np.random.default_rng(4)
+    targets = drone + rng.uniform([-30, -30, 0.5], [30, 30, 8.5], (400, 3))
+    uv, in_front = cam.project(targets)
+    inside = in_front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    assert inside.sum() > 20
+    for (u, v), target in zip(uv[inside], targets[inside], strict=True):
+        b = model.bearing(float(u), float(v), euler_to_matrix(roll, pitch, yaw))
+        truth = bearing_of(target - drone)
+        assert math.degrees(abs(math.remainder(b.azimuth_rad - truth.azimuth_rad, math.tau))) < 0.01
+        assert abs(math.degrees(b.elevation_rad - truth.elevation_rad)) < 0.01

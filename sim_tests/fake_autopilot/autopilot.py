@@ -530,7 +530,10 @@ class FakeAutopilot:
             with self._lock:
                 if now - self._t_phys > MAX_CATCH_UP_S:
                     log.warning("fake autopilot fell %.1f s behind; skipping ahead", now - self._t_phys)
-                    self._t_phys = now - self.tick_s
+                    skipped = now - self.tick_s - self._t_phys
+                    self._t_phys += skipped
+                    # the airframe's own time too: frames are stamped with it, ATTITUDE with the clock
+                    self.model.t_s += skipped
                 while self._t_phys + self.tick_s <= now:
                     self._step(self.tick_s)
             if sleep is not None:

@@ -23,7 +23,7 @@ from sim_tests.fake_autopilot.setpoints import (
     NAN3,
     decode_setpoint,
 )
-from sim_tests.fake_autopilot.vehicle import Guidance, MulticopterModel, SpeedLimits
+from sim_tests.fake_autopilot.vehicle import AIRFRAME_SPEED_LIMITS, Guidance, MulticopterModel, SpeedLimits
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +105,11 @@ class FlightLogic:
     def speed_limits(self) -> SpeedLimits:
         q = self.params
         if self.is_arducopter:
+            if self.task == "velocity" and not any(map(math.isfinite, self._guidance.position_ned_m)):
+                # GUIDED velocity (and acceleration) targets go to the position controller's
+                # input_vel_accel_xy/_z, which shape acceleration and jerk but clamp no speed
+                # (mode_guided.cpp velaccel_control_run): only position targets keep to WPNAV_SPEED*
+                return AIRFRAME_SPEED_LIMITS
             limits = SpeedLimits(
                 q["WPNAV_SPEED"] / 100.0, q["WPNAV_SPEED_UP"] / 100.0, q["WPNAV_SPEED_DN"] / 100.0
             )

@@ -57,6 +57,11 @@ class SpeedLimits:
     max_down_m_s: float = 1.5
 
 
+# What the airframe itself can fly when its autopilot clamps no speed (a small multirotor's
+# tilt and drag limit, not a parameter)
+AIRFRAME_SPEED_LIMITS = SpeedLimits(max_xy_m_s=20.0, max_up_m_s=6.0, max_down_m_s=4.0)
+
+
 @dataclass(frozen=True)
 class Guidance:
     """What the autopilot asks of the airframe this tick.
