@@ -14,6 +14,7 @@ from sim_tests.world import (
     Stop,
     Straight,
     TargetPath,
+    TruthState,
     Turn,
     World,
     car,
@@ -25,11 +26,17 @@ from tracker.types import Box
 
 
 class WorldScene:
-    """Renders ``world`` through ``rig`` from the fake autopilot's vehicle pose."""
+    """Renders ``world`` through ``rig`` from the fake autopilot's vehicle pose.
 
-    def __init__(self, world: World, rig: CameraRig) -> None:
+    The truth box handed on (what the oracle tracker reports) is the whole target's, or with
+    ``visible_truth`` the part of it in view while it is partly hidden: the box a real tracker
+    draws around a person whose legs a wall hides.
+    """
+
+    def __init__(self, world: World, rig: CameraRig, visible_truth: bool = False) -> None:
         self.world = world
         self.rig = rig
+        self.visible_truth = visible_truth
         self.hfov_deg = rig.intrinsics.hfov_deg
         self.mount_pitch_deg = rig.mount_pitch_deg
         self.image_size = (rig.intrinsics.width_px, rig.intrinsics.height_px)
@@ -37,8 +44,11 @@ class WorldScene:
 
     def render(self, t_s: float, vehicle: VehicleSnapshot) -> tuple[np.ndarray, Box | None]:
         frame = self.world.render(t_s, DronePose.from_vehicle(vehicle), self.rig)
-        self.last_truth_state = frame.truth.state.value
-        return frame.image_rgb, frame.truth.box
+        truth = frame.truth
+        self.last_truth_state = truth.state.value
+        if self.visible_truth and truth.state is TruthState.PARTIAL:
+            return frame.image_rgb, truth.visible_box
+        return frame.image_rgb, truth.box
 
     def target_position_ned_m(self, t_s: float) -> tuple[float, float, float]:
         p = self.world.target.placement(t_s)

@@ -44,6 +44,8 @@ control:
     max_size_tilt_deg: 30.0  # the size range is only used while the box's axis is within this angle of the target's (the camera rolled in a banked turn); below it its sigma grows with the tilt [0.0, 89.0]
     agreement_sigma: 3.0  # ground and size ranges further apart than this many combined sigmas disagree [0.5, 100.0]
     prefer_on_disagreement: filter  # on disagreement use the estimate closer to the filter ('filter'), or always one (filter | ground | size)
+    hidden_aspect_drop: 0.3  # a height-measured target's box this much squatter (height/width) than its recent boxes has its lower part hidden: its range is read from its top alone (0 = off) [0.0, 0.9]
+    hidden_window_s: 2.0  # the recent boxes that set the normal shape [0.1, 60.0]
   follow:
     follow_distance_m: 10.0  # desired horizontal distance to the target [1.0, 200.0]
     follow_height_m: 8.0  # desired height above ground [1.0, 500.0]

@@ -189,6 +189,14 @@ class RangeConfig:
         "on disagreement use the estimate closer to the filter ('filter'), or always one",
         choices=("filter", "ground", "size"),
     )
+    hidden_aspect_drop: float = _opt(
+        0.3,
+        "a height-measured target's box this much squatter (height/width) than its recent boxes has "
+        "its lower part hidden: its range is read from its top alone (0 = off)",
+        lo=0.0,
+        hi=0.9,
+    )
+    hidden_window_s: float = _opt(2.0, "the recent boxes that set the normal shape", lo=0.1, hi=60.0)
 
 
 @dataclass(frozen=True)

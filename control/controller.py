@@ -24,8 +24,8 @@ from control.config import ControlConfig
 from control.follow_law import FollowCommand, follow_command
 from control.kalman import BearingRangeFilter, Estimate
 from control.limits import ScalarLimiter, VectorLimiter
-from control.range import RangeEstimate, estimate_range
-from control.rotations import yaw_of
+from control.range import HiddenBottomCheck, RangeEstimate, box_axis_tilt_rad, estimate_range
+from control.rotations import Matrix, yaw_of
 from control.supervisor import Supervisor
 from control.types import AttitudeSample, FollowState, Setpoint, TargetObservation, VehicleState
 
@@ -38,6 +38,8 @@ _MAX_BOX_SCALE = 4.0  # a box larger than this many frames is nonsense
 _MAX_SIGMA_FOR_YAW_RAD = math.radians(45.0)  # bearing too uncertain to steer by
 _LEAVING_FRAME = "box centre outside the image"
 _BORDER_PX = 1.0  # a box edge this close to the image border is cut by it
+# beyond this roll of the box's axis its height/width says nothing of what is hidden
+_MAX_SHAPE_TILT_RAD = math.radians(5.0)
 _MISSING_TARGET = frozenset({"observation is stale", _LEAVING_FRAME})
 
 
@@ -84,6 +86,8 @@ class FollowController:
         # (t_s, north, east) of the vehicle's velocity (or our command when it is unknown), for the
         # range filter's known closing-speed input
         self._velocity_history: deque[tuple[float, float, float]] = deque(maxlen=256)
+        r = self.cfg.range
+        self._hidden_bottom = HiddenBottomCheck(r.hidden_aspect_drop, r.hidden_window_s)
 
     # ------------------------------------------------------------------ public API
     @property
@@ -110,6 +114,7 @@ class FollowController:
         self._last_bearing = None
         self._last_range = None
         self._last_estimate = None
+        self._hidden_bottom.reset()
 
     def operator_confirm(self) -> None:
         """Operator says "this is the target, follow it": re-engages after a take-over or give-up."""
@@ -332,6 +337,7 @@ class FollowController:
             # the rates it carries are a guess by now: fed forward, a target standing still after
             # the gap was turned after at the old rate for many frames
             self._filter.start(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf)
+            self._hidden_bottom.reset()  # the shape before the gap says nothing of the one now
             self._note(f"filter restarted after {gap_s:.1f} s without a bearing")
             result = None
         else:
@@ -344,6 +350,7 @@ class FollowController:
                 and conf >= self.cfg.supervisor.reacquire_confidence
             ):
                 self._filter.start(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf)
+                self._hidden_bottom.reset()
                 self._note(
                     f"filter restarted after {self.cfg.filter.reset_after_rejections} rejected bearings"
                 )
@@ -355,17 +362,7 @@ class FollowController:
         )
         if obs.target_class is not None and obs.target_class not in self.cfg.range.targets:
             self._note(f"unknown target class {obs.target_class!r}: using {target_class!r}")
-        rng = estimate_range(
-            self._model,
-            (obs.x_px, obs.y_px, obs.w_px, obs.h_px),
-            r_ned_body,
-            gimbal,
-            size,
-            height_agl_m,
-            self.cfg.range.targets[target_class],
-            self.cfg.range,
-            self._filter.predicted_range(),
-        )
+        rng = self._range(obs, t_exp, r_ned_body, gimbal, size, height_agl_m, target_class)
         self._last_range = rng
         if rng is not None:
             if rng.note:
@@ -374,6 +371,49 @@ class FollowController:
             if not r_result.accepted and r_result.reason:
                 self._note(r_result.reason)
         self._supervisor.on_frame(obs.t_capture_s, True, conf)
+
+    def _range(
+        self,
+        obs: TargetObservation,
+        t_exp: float,
+        r_ned_body: Matrix,
+        gimbal: tuple[float, float, float],
+        size: tuple[int, int] | None,
+        height_agl_m: float | None,
+        target_class: str,
+    ) -> RangeEstimate | None:
+        """The range of this box; from its top alone while its lower part looks hidden, however
+        long that lasts: a target that is lower than its class's height (a person who sat down)
+        reads nearer from the top, never further."""
+        target = self.cfg.range.targets[target_class]
+        box = (obs.x_px, obs.y_px, obs.w_px, obs.h_px)
+        hidden = False
+        if target.axis == "height":
+            tilted = box_axis_tilt_rad(self._model, box, r_ned_body, gimbal, size) > _MAX_SHAPE_TILT_RAD
+            hidden = self._hidden_bottom.hidden(
+                t_exp, obs.w_px, obs.h_px, tilted or self._cut_by_border(obs, size)
+            )
+        return estimate_range(
+            self._model,
+            box,
+            r_ned_body,
+            gimbal,
+            size,
+            height_agl_m,
+            target,
+            self.cfg.range,
+            self._filter.predicted_range(),
+            hidden,
+        )
+
+    def _cut_by_border(self, obs: TargetObservation, size: tuple[int, int] | None) -> bool:
+        width, height = size or (self._model.camera.width_px, self._model.camera.height_px)
+        return (
+            obs.y_px <= _BORDER_PX
+            or obs.y_px + obs.h_px >= height - _BORDER_PX
+            or obs.x_px <= _BORDER_PX
+            or obs.x_px + obs.w_px >= width - _BORDER_PX
+        )
 
     def _observation_problem(self, obs: TargetObservation, now_s: float) -> str | None:
         nums = (obs.x_px, obs.y_px, obs.w_px, obs.h_px, obs.confidence, obs.t_capture_s)

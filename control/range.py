@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import statistics
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +64,22 @@ def ground_range(
     return r, sigma
 
 
+def top_range(
+    depression_rad: float, height_agl_m: float, target: TargetSize, fy_px: float, cfg: RangeConfig
+) -> tuple[float, float] | None:
+    """Range and sigma from the ray to the top of a standing target (a person's head, ``size_m``
+    above the ground) hitting that height: what a box whose lower part is hidden still shows. A
+    target lower than that (a person sitting) reads nearer, never further."""
+    drop_m = height_agl_m - target.size_m
+    if depression_rad < math.radians(cfg.min_depression_deg) or drop_m <= 0.0:
+        return None
+    tan_d = math.tan(depression_rad)
+    r = drop_m / tan_d
+    d_angle = drop_m / math.sin(depression_rad) ** 2 * cfg.box_sigma_px / fy_px
+    d_height = math.hypot(cfg.height_sigma_m, target.size_rel_sigma * target.size_m) / tan_d
+    return r, math.sqrt(d_angle**2 + d_height**2 + (cfg.ground_rel_sigma * r) ** 2)
+
+
 def size_range(
     angle_rad: float,
     extent_px: float,
@@ -102,8 +120,11 @@ def estimate_range(
     target: TargetSize,
     cfg: RangeConfig,
     predicted: tuple[float, float] | None,
+    hidden_bottom: bool = False,
 ) -> RangeEstimate | None:
-    """Fuse ground and size ranges for one box ``(x, y, w, h)``; None when neither is usable."""
+    """Fuse ground and size ranges for one box ``(x, y, w, h)``; None when neither is usable.
+    ``hidden_bottom`` (a height-measured target's box cut from below, :class:`HiddenBottomCheck`):
+    the range from the box's top alone (:func:`top_range`)."""
     x, y, w, h = box
     cx, cy = x + w / 2.0, y + h / 2.0
     if target.axis == "height":
@@ -117,6 +138,11 @@ def estimate_range(
     depression_bottom = -bearing_of(rays[1]).elevation_rad
     width, height = image_size or (model.camera.width_px, model.camera.height_px)
     fy = float(model.camera.k_for(image_size)[1, 1])  # as the rays see it (square pixels kept)
+    if hidden_bottom and target.axis == "height":
+        top = top_range(-bearing_of(rays[2]).elevation_rad, height_agl_m or 0.0, target, fy, cfg)
+        if top is None or not 0.0 < top[0] <= cfg.max_range_m:
+            return None
+        return RangeEstimate(top[0], top[1], None, None, "lower part of the box hidden: range from its top")
     # a box cut by the image border no longer shows the target's ground contact or full size
     cut_bottom = y + h >= height - _BORDER_PX
     cut_size = (
@@ -176,3 +202,64 @@ def _choose(
     if predicted is not None:
         return ground if abs(ground[0] - predicted[0]) <= abs(size[0] - predicted[0]) else size
     return ground if ground[1] <= size[1] else size
+
+
+class HiddenBottomCheck:
+    """Tells a box whose lower part is hidden (a person walking behind a wall, a parked car, a bush)
+    by its shape, for targets measured along their height: a box markedly squatter than this
+    target's boxes of the last ``window_s`` has lost its ground contact and its full height, so
+    neither the ground nor the size range can be read from it (both read far, and the vehicle
+    closed in by metres); :func:`top_range` still can. Boxes cut by the image border, or tilted
+    (the camera rolled in a turn squeezes the box's height/width with nothing hidden), neither
+    count as hidden nor set the normal shape."""
+
+    MIN_SAMPLES = 8
+    # for normal boxes shorter than this a pixel of rounding moves the aspect by 5 % and more: a
+    # far target's box jitters past any threshold without being cut
+    MIN_HEIGHT_PX = 24.0
+
+    def __init__(self, drop: float, window_s: float) -> None:
+        self.drop = drop
+        self.window_s = window_s
+        self._aspects: deque[tuple[float, float, float]] = deque()  # (t, height/width, height)
+        self._hidden = False
+
+    def reset(self) -> None:
+        self._aspects.clear()
+        self._hidden = False
+
+    def hidden(self, t_s: float, w_px: float, h_px: float, not_judged: bool) -> bool:
+        """Whether this box (``w_px`` × ``h_px`` at ``t_s``) looks cut from below; ``not_judged``:
+        cut by the image border or tilted (neither hidden nor a sample of the normal shape)."""
+        aspect = h_px / w_px
+        hidden = False
+        judged = self.drop > 0.0 and not not_judged and len(self._aspects) >= self.MIN_SAMPLES
+        if judged and statistics.median(h for _, _, h in self._aspects) >= self.MIN_HEIGHT_PX:
+            hidden = aspect < (1.0 - self.drop) * statistics.median(a for _, a, _ in self._aspects)
+        if hidden:
+            self._hidden = True
+            return True
+        if self._hidden:
+            # out from behind it: the shape before the occlusion is stale by now, and the last
+            # frames before it were already part-hidden
+            self.reset()
+        if not not_judged:
+            self._aspects.append((t_s, aspect, h_px))
+            while self._aspects[0][0] < t_s - self.window_s:
+                self._aspects.popleft()
+        return False
+
+
+def box_axis_tilt_rad(
+    model: BearingModel,
+    box: tuple[float, float, float, float],
+    r_ned_body: Matrix,
+    gimbal: tuple[float, float, float],
+    image_size: tuple[int, int] | None,
+) -> float:
+    """How far the box's vertical axis leans from the world's vertical across the line of sight
+    (:func:`axis_tilt_rad`): the camera's roll in a banked turn."""
+    x, y, w, h = box
+    cx, cy = x + w / 2.0, y + h / 2.0
+    rays = model.rays_ned([[cx, cy], [cx, y], [cx, y + h]], r_ned_body, gimbal, image_size)
+    return axis_tilt_rad(rays[0], rays[1], rays[2], horizontal=False)

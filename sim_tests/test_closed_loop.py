@@ -12,6 +12,19 @@ import pytest
 from companion.daemon import DaemonState
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
+from companion.sim_world import WorldScene
+from sim_tests.world import (
+    Actor,
+    CameraRig,
+    Intrinsics,
+    Prop,
+    Stop,
+    Straight,
+    TargetPath,
+    World,
+    person,
+    wall,
+)
 
 FOLLOW_DISTANCE_M = 10.0
 HOLD_MODE = {"arducopter": "LOITER", "px4": "AUTO.LOITER"}
@@ -204,3 +217,32 @@ def test_link_loss_stops_the_stream_with_zero_velocity(personality: str, tmp_pat
         assert len(burst) >= math.ceil(cfg.stop_burst_s * cfg.rate_hz) - 2, (t_lost, len(burst))
         assert all(is_zero(m) for m in burst) and burst[0].time_s <= t_lost + 0.1, burst[:2]
         assert after[-1].time_s < s.clock.now_s() - 1.0  # then the stream stops
+
+
+@pytest.mark.parametrize("waits", [False, True], ids=["walks-on", "waits-behind-it"])
+def test_a_walker_whose_legs_a_wall_hides_is_not_closed_in_on(waits: bool, tmp_path) -> None:
+    # A person walks past a 1.4 m wall across the path, on or to wait just behind it: the camera
+    # sees only the upper body, and the tracker boxes what it sees. Both ranges then read far (the
+    # box's bottom is the wall's top, its height half the person's): the daemon that believed them
+    # closed to 5.5 m (5.2 m for the one waiting) and lost the person below the frame. Ranged from
+    # the box's top while it is squat, it stays near 10 m.
+    walk = [Straight((30.6 - 12.0) / 1.5), Stop(30.0)] if waits else [Straight(40.0)]
+    world = World(
+        Actor(person(), TargetPath((12.0, 0.0), 0.0, 1.5, walk)),
+        props=(Prop(wall(length_m=30.0, height_m=1.4), 30.0, 0.0),),
+    )
+    scene = WorldScene(world, CameraRig(Intrinsics.from_hfov(640, 360, 80.0), mount_pitch_deg=-35.0), True)
+    states: dict[str, int] = {}
+    closest = math.inf
+    with SimSession(scene, SimOptions(out_dir=tmp_path)) as s:
+        for _ in range(25 * 22):
+            s.step()
+            states[scene.last_truth_state] = states.get(scene.last_truth_state, 0) + 1
+            if s.clock.now_s() > 8.0:  # the approach from 15 m is over
+                v = s.autopilot.vehicle.position_ned_m
+                p = world.target.placement(s.clock.now_s())
+                closest = min(closest, math.hypot(v[0] - p.north_m, v[1] - p.east_m))
+        assert s.daemon.state == DaemonState.FOLLOWING
+    assert states.get("partial", 0) >= (200 if waits else 50)  # seconds of a half-hidden person
+    assert states.get("out_of_frame", 0) == 0
+    assert closest > 8.0, closest

@@ -9,7 +9,7 @@ import pytest
 
 from control.bearing import BearingModel
 from control.config import CameraConfig, RangeConfig, TargetSize
-from control.range import estimate_range
+from control.range import HiddenBottomCheck, box_axis_tilt_rad, estimate_range, top_range
 from control.rotations import euler_to_matrix
 from tests.control.kinematic_world import CAR, PERSON, box_corners, project_box
 
@@ -140,3 +140,49 @@ def test_a_fov_camera_at_another_aspect_ratio_ranges_as_one_calibrated_at_it():
     assert want is not None and got is not None
     assert got.range_m == pytest.approx(want.range_m, rel=1e-6)
     assert got.sigma_m == pytest.approx(want.sigma_m, rel=1e-6)
+
+
+def test_a_squat_box_reads_as_hidden_below_for_as_long_as_it_lasts() -> None:
+    check = HiddenBottomCheck(drop=0.3, window_s=2.0)
+    rng = np.random.default_rng(0)
+    t = 0.0
+    for _ in range(100):  # walking: a 17 × 47 px person whose box wobbles ±10 %
+        t += 0.04
+        assert not check.hidden(t, 17.0, 47.0 * rng.uniform(0.9, 1.1), not_judged=False)
+    hidden = []
+    for _ in range(200):  # legs behind a wall, for 8 s: only the upper 13 px in view
+        t += 0.04
+        hidden.append(check.hidden(t, 17.0, 13.0, not_judged=False))
+    assert all(hidden)  # a person waiting behind the wall stays hidden below
+    assert not check.hidden(t + 0.04, 17.0, 13.0, not_judged=True)  # cut by the border or tilted
+    assert not check.hidden(t + 0.08, 17.0, 47.0, not_judged=False)  # out from behind it
+    assert not HiddenBottomCheck(drop=0.0, window_s=2.0).hidden(0.0, 20.0, 1.0, False)
+    far = HiddenBottomCheck(drop=0.3, window_s=2.0)
+    for i in range(20):  # a far person, 7 × 21 px: a pixel is 5 %, no cut is read from its jitter
+        far.hidden(i * 0.04, 7.0, 21.0, not_judged=False)
+    assert not far.hidden(1.0, 8.0, 13.0, not_judged=False)
+
+
+def test_the_range_from_the_top_of_a_box_whose_bottom_is_hidden() -> None:
+    cfg = RangeConfig()
+    person = cfg.targets["person"]
+    # a head 1.7 m up, 10 m away, seen from 8 m: 6.3 m below the camera
+    r, sigma = top_range(math.atan2(6.3, 10.0), 8.0, person, 700.0, cfg) or (0.0, 0.0)
+    assert r == pytest.approx(10.0) and 0.3 < sigma < 1.5
+    # someone sitting (head 1.2 m up) reads nearer, never further
+    r_sitting, _ = top_range(math.atan2(6.8, 10.0), 8.0, person, 700.0, cfg) or (0.0, 0.0)
+    assert r_sitting < 10.0
+    assert top_range(math.atan2(0.2, 10.0), 8.0, person, 700.0, cfg) is None  # near the horizon
+    assert top_range(0.5, 1.5, person, 700.0, cfg) is None  # the camera below the head
+
+
+def test_a_rolled_camera_tilts_the_box_axis_so_its_shape_is_not_judged() -> None:
+    # a fixed camera banked 12° in a turn makes a standing person's box 30 % squatter with
+    # nothing hidden: the controller does not judge boxes leaning more than 5°
+    model = BearingModel(CameraConfig(width_px=640, height_px=360, hfov_deg=80.0, mount_pitch_deg=-35.0))
+    box = (300.0, 150.0, 17.0, 47.0)
+    level = box_axis_tilt_rad(model, box, euler_to_matrix(0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)
+    banked = box_axis_tilt_rad(
+        model, box, euler_to_matrix(math.radians(12.0), 0.0, 0.0), (0.0, 0.0, 0.0), None
+    )
+    assert math.degrees(level) < 2.0 and math.degrees(banked) > 10.0
