@@ -406,6 +406,14 @@ class Daemon:
         self._s.last_box = None
         self._s.last_confidence = 0.0
         self._s.selection_score = math.nan
+        self._forget_setpoint_locked()
+
+    def _forget_setpoint_locked(self) -> None:
+        """The last target's command is not the next one's: a selection within the setpoint
+        timeout of a STOP streamed the stopped target's velocity (cutting into the STOP's zero
+        burst) while the tracker worked on the new target's first frame."""
+        self._s.setpoint = None
+        self._s.setpoint_made_s = -math.inf
 
     def _stop_commanding_locked(self, state: DaemonState, why: str, *, burst: bool = True) -> None:
         """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints."""
@@ -557,6 +565,7 @@ class Daemon:
             self._s.engage_mode = tel.mode if tel is not None else ""
             self._s.last_mode_request_s = -math.inf
             self._s.mode_requests = 0
+            self._forget_setpoint_locked()  # a re-selection (A to B) must not fly A's command
             scored = "" if score is None else f" (selection score {score:.2f})"
             self._set_state_locked(
                 DaemonState.ENGAGING, f"target selected at {[round(v) for v in box.as_tuple()]}{scored}"

@@ -44,7 +44,9 @@ class Frame:
 @dataclass(frozen=True)
 class RawFrame:
     """What a reader returns: the RGB image (None = failed/empty read), the simulator's truth box,
-    and the exposure time when the source knows it (None = stamp at capture)."""
+    and the exposure time when the source knows it (None = stamp at capture). A source that
+    stamps its frames needs ``control.camera.capture_latency_s: 0``, as the simulator sets it: the
+    controller takes that latency off every frame's time."""
 
     image: np.ndarray | None
     truth_box: Box | None = None
@@ -90,6 +92,18 @@ def to_rgb8(image: object) -> np.ndarray | None:
     return None if code is None else cv2.cvtColor(image, code)
 
 
+def is_live_source(spec: str) -> bool:
+    """A camera (paced by itself, read as fast as it delivers, reopened when it fails) rather than
+    a file: a device, a GStreamer pipeline, any network URL (rtsp, rtsps, rtmp, srt, tcp, udp,
+    http...) or an SDP description of an RTP stream. A network stream read as a file was paced at
+    ``camera.fps``, fell seconds behind a faster camera while each frame was stamped fresh, and
+    ended the run at its first failed read."""
+    lower = spec.strip().lower()
+    scheme, sep, _ = lower.partition("://")
+    url = bool(sep) and scheme.isalnum() and scheme != "file"
+    return lower.isdigit() or url or lower.startswith(("/dev/", "gst:")) or lower.endswith(".sdp")
+
+
 class OpenCVReader:
     """Camera index, device path, video file, RTSP/HTTP URL or ``gst:`` GStreamer pipeline."""
 
@@ -98,7 +112,7 @@ class OpenCVReader:
         self.width_px = width_px
         self.height_px = height_px
         self._cap: cv2.VideoCapture | None = None
-        self._live = spec.isdigit() or spec.startswith(("/dev/", "rtsp://", "http://", "https://", "gst:"))
+        self._live = is_live_source(spec)
 
     @property
     def live(self) -> bool:
@@ -322,7 +336,9 @@ class CaptureThread(threading.Thread):
                 continue
             consecutive_bad = 0
             reopen_wait_s = self.reconnect_initial_s
-            t_capture_s = raw.exposure_t_s if raw.exposure_t_s is not None else t_read_s
+            t_capture_s = t_read_s
+            if raw.exposure_t_s is not None and math.isfinite(raw.exposure_t_s):
+                t_capture_s = min(raw.exposure_t_s, t_read_s)  # never exposed after it was read
             frame = Frame(
                 image_rgb=image,
                 t_capture_s=t_capture_s,

@@ -491,6 +491,30 @@ def test_a_selection_is_not_applied_to_a_frame_long_after_it(
     assert h.daemon._tracking
 
 
+def test_a_new_selection_never_streams_the_last_targets_command(tmp_path: Path) -> None:
+    """A selection within the setpoint timeout (0.3 s) of a STOP, or a re-selection from A to B,
+    streamed A's last velocity while the tracker worked on B's first frame (cutting into the STOP's
+    zero burst): the new target starts from no command."""
+    h = harness(tmp_path)
+    armed_heartbeat(h)
+    select = Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+    image = np.zeros((96, 160, 3), np.uint8)
+    moving = Setpoint(h.clock.now_s(), 2.8, 0.0, 0.0, 0.2, FollowState.TRACKING, True, "")
+    for stop_first in (True, False):
+        assert h.daemon.apply_action(select)[0] == ACCEPTED
+        next_frame(h, Frame(image, h.clock.now_s(), 2, Box(64, 38, 32, 20)))
+        assert h.daemon._tracking
+        with h.daemon._lock:  # target A followed: its last command, made just now
+            h.daemon._s.setpoint, h.daemon._s.setpoint_made_s = moving, h.clock.now_s()
+        if stop_first:
+            assert h.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        h.clock.t_s += 0.05
+        assert h.daemon.apply_action(select)[0] == ACCEPTED  # target B
+        next_frame(h, Frame(image, h.clock.now_s(), 3, Box(64, 38, 32, 20)))
+        with h.daemon._lock:
+            assert h.daemon._current_setpoint_locked(h.clock.now_s()) == ZERO, stop_first
+
+
 def test_a_selection_drawn_on_a_frame_of_another_size_is_dropped(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

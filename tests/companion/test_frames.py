@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import itertools
+import math
 import time
 
 import cv2
 import numpy as np
+import pytest
 
 from companion.frames import (
     CaptureThread,
@@ -76,6 +78,31 @@ def test_video_file_is_read_to_its_end(tmp_path) -> None:
         n += 1
     cap.join(2.0)
     assert n == 6 and cap.stats.ended
+
+
+@pytest.mark.parametrize(
+    ("spec", "live"),
+    [
+        ("0", True),
+        ("/dev/video0", True),
+        ("gst:v4l2src ! appsink", True),
+        ("rtsp://10.0.0.2:8554/cam", True),
+        ("RTSP://10.0.0.2/cam", True),
+        ("rtsps://cam.local/live", True),
+        ("tcp://192.168.2.1:5600", True),
+        ("udp://@:5600", True),
+        ("srt://10.0.0.2:9000", True),
+        ("rtmp://server/live/drone", True),
+        ("/etc/tsiamtpn-follow/rtp-5600.sdp", True),  # an RTP stream described by SDP
+        ("/data/flight.mp4", False),
+        ("file:///data/flight.mp4", False),
+        ("clip.avi", False),
+    ],
+)
+def test_network_streams_are_cameras_not_files(spec: str, live: bool) -> None:
+    # a tcp:// or udp:// stream read as a file was paced at camera.fps, fell seconds behind a
+    # faster camera with every frame stamped fresh, and ended the run at its first failed read
+    assert OpenCVReader(spec).live is live
 
 
 def test_missing_camera_is_retried_with_backoff_until_stopped() -> None:
@@ -174,3 +201,37 @@ def test_grey_bgra_and_16_bit_captures_become_rgb() -> None:
     deep = np.full((20, 30, 3), 40000, np.uint16)
     assert to_rgb8(deep).dtype == np.uint8 and int(to_rgb8(deep)[0, 0, 0]) == 40000 >> 8
     assert to_rgb8(np.zeros((20, 30, 3), np.float32)) is None and to_rgb8(None) is None
+
+
+class StampingCamera:
+    """A source that stamps its frames itself (read in lockstep, as the simulator's camera): NaN,
+    then a time after the read, then a good one."""
+
+    live = False
+
+    def __init__(self) -> None:
+        self.stamps = iter([math.nan, time.monotonic() + 5.0, time.monotonic() - 0.05])
+
+    def open(self) -> None:
+        pass
+
+    def read(self) -> RawFrame:
+        stamp = next(self.stamps, None)
+        if stamp is None:
+            raise EOFError("done")
+        return RawFrame(np.full((48, 64, 3), 90, np.uint8), exposure_t_s=stamp)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_cameras_own_stamps_are_never_non_finite_or_after_the_read() -> None:
+    # a NaN or future exposure time would reach the controller as the frame's time
+    box = Mailbox()
+    cap = CaptureThread(StampingCamera(), box, lockstep=True)
+    cap.start()
+    frames = list(iter(lambda: box.get(1.0), None))
+    cap.join(2.0)
+    assert len(frames) == 3
+    assert all(math.isfinite(f.t_capture_s) and f.t_capture_s <= f.t_read_s for f in frames)
+    assert frames[2].t_read_s - frames[2].t_capture_s > 0.04  # a good stamp is kept
