@@ -67,6 +67,9 @@ class Telemetry:
     relative_alt_t_s: float = math.nan
     local_height_m: float = math.nan  # -LOCAL_POSITION_NED.z, from home's z when the vehicle sent it
     local_height_t_s: float = math.nan
+    # rangefinder height less relative altitude when both were last read together: the ground's
+    # height below home there, carried over to the above-home sources while the rangefinder is out
+    terrain_offset_m: float = math.nan
     # a multirotor or helicopter (heartbeat MAV_TYPE): only these fly our body-frame velocity
     # setpoints in GUIDED/OFFBOARD; "GUIDED" on a plane or rover is not a follow mode for us
     multirotor: bool = True
@@ -85,15 +88,19 @@ class Telemetry:
         """Height above ground from the first fresh source, None when none is.
 
         A rangefinder sees the terrain actually below; relative altitude is above home, with the
-        autopilot's baro/GPS fusion; local z is the fallback for vehicles that send neither.
+        autopilot's baro/GPS fusion; local z is the fallback for vehicles that send neither. Out of
+        the rangefinder's range (or its readings invalid), the above-home sources are corrected by
+        the terrain offset last seen with it: over ground 5 m above home the switch read 5 m too
+        high, and the height hold descended to 3 m above the ground.
         """
-        for value, t_s in (
-            (self.rangefinder_height_m, self.rangefinder_t_s),
-            (self.relative_alt_m, self.relative_alt_t_s),
-            (self.local_height_m, self.local_height_t_s),
+        offset = self.terrain_offset_m if math.isfinite(self.terrain_offset_m) else 0.0
+        for value, t_s, correction in (
+            (self.rangefinder_height_m, self.rangefinder_t_s, 0.0),
+            (self.relative_alt_m, self.relative_alt_t_s, offset),
+            (self.local_height_m, self.local_height_t_s, offset),
         ):
             if math.isfinite(value) and math.isfinite(t_s) and now_s - t_s <= HEIGHT_MAX_AGE_S:
-                return value
+                return value + correction
         return None
 
 

@@ -21,6 +21,7 @@ import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
 from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
     FRAME_BODY_NED,
+    HEIGHT_MAX_AGE_S,
     MASK_VELOCITY_YAW_RATE,
     MAV_CMD_DO_SET_MODE,
     AttitudeHistory,
@@ -95,6 +96,7 @@ OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not
 UDP_PEERS_MAX = 4
 UDP_PEER_TIMEOUT_S = 30.0
 UNSIGNED_PEER_TIMEOUT_S = 2.0  # with signing on (UdpInConnection.peers)
+REORDER_WINDOW_MS = 1000  # an older timed sample within this is a late copy; beyond, a clock restart
 # a vehicle heartbeat from a new address moves the binding only once the old address is this quiet
 # (a restarted router or bridge sends from a new port)
 VEHICLE_ADDRESS_MOVE_S = 3.0
@@ -398,6 +400,10 @@ class PymavlinkLink:
         self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
         self._offset_aged_s = 0.0  # our time when the offset last rose by the drift allowance
         self._offset_outliers = 0
+        self._newest_boot_ms = -1  # the newest time_boot_ms the offset has seen
+        # per (message id, sensor id): the newest time_boot_ms taken (older copies are dropped)
+        self._newest_sample_ms: dict[tuple[int, int], int] = {}
+        self._rangefinder: tuple[int, float] | None = None  # (sensor id, our time) of the one read
         # per requested message id: last received from the vehicle (or asked for), last asked for,
         # re-requests since it was last seen
         self._stream_seen_s: dict[int, float] = {}
@@ -621,13 +627,17 @@ class PymavlinkLink:
         if self._boot_offset_s is None or diff < self._boot_offset_s:
             self._boot_offset_s = diff
             self._offset_outliers = 0
-        elif diff - self._boot_offset_s > 1.0:
+        elif diff - self._boot_offset_s > 1.0 and time_boot_ms < self._newest_boot_ms - 1000:
+            # the vehicle's clock went back: a reboot. (Messages only late, a burst after our
+            # receive thread stalled, keep the offset: they map into the past, where they belong.)
             self._offset_outliers += 1
             if self._offset_outliers >= 5:
                 log.warning("vehicle clock jumped (reboot?): re-syncing")
                 self._boot_offset_s = diff
                 self._offset_outliers = 0
+                self._newest_boot_ms = time_boot_ms
                 self._vehicle_rebooted = True  # a rebooted vehicle is back at its default rates
+        self._newest_boot_ms = max(self._newest_boot_ms, time_boot_ms)
         return min(now_s, time_boot_ms / 1000.0 + self._boot_offset_s)
 
     # -- threads -----------------------------------------------------------------------------------
@@ -699,6 +709,8 @@ class PymavlinkLink:
         ids = (msg.get_srcSystem(), msg.get_srcComponent())
         if not from_vehicle and kind == "HEARTBEAT" and ids != (self.target_system, self.target_component):
             self._warn_other_heartbeat(msg)
+        if from_vehicle and self._superseded(msg):
+            from_vehicle = False  # an older copy (another route, reordered): not the vehicle now
         if from_vehicle:
             if msg.get_msgId() in self._stream_seen_s:
                 self._on_stream_message(msg.get_msgId(), self.clock.now_s())
@@ -730,6 +742,21 @@ class PymavlinkLink:
         assert self.sender is not None
         for handler in self.handlers:
             handler(msg, self.sender)
+
+    def _superseded(self, msg: Any) -> bool:
+        """A timed sample no newer than one already taken of its kind: a copy that came by a slower
+        route (serial and a router both carry the vehicle), or reordered. It overwrote the newer
+        attitude, velocity and height. A step back of more than :data:`REORDER_WINDOW_MS` is the
+        vehicle's clock restarting (a reboot, the 49.7-day wrap): taken."""
+        t_ms = getattr(msg, "time_boot_ms", None)
+        if not isinstance(t_ms, int):
+            return False
+        key = (msg.get_msgId(), int(getattr(msg, "id", 0)) if msg.get_type() == "DISTANCE_SENSOR" else 0)
+        newest = self._newest_sample_ms.get(key)
+        if newest is not None and newest - REORDER_WINDOW_MS <= t_ms <= newest:
+            return True
+        self._newest_sample_ms[key] = t_ms
+        return False
 
     # -- telemetry ---------------------------------------------------------------------------------
     def _on_heartbeat(self, hb: Any) -> None:
@@ -786,18 +813,32 @@ class PymavlinkLink:
         if msg.orientation != mavlink.MAV_SENSOR_ROTATION_PITCH_270:
             return  # forward or sideways obstacle sensors say nothing about the height
         now = self.clock.now_s()
+        held = self._rangefinder
+        if held is not None and held[0] != msg.id and now - held[1] < 1.0:
+            return  # one downward sensor at a time: two of them made the height alternate
+        self._rangefinder = (msg.id, now)
         d = msg.current_distance
         with self._state_lock:
             tel = self._telemetry
             if tel is None:
                 return
             tilt_known = math.isfinite(tel.roll_rad) and math.isfinite(tel.pitch_rad)
-            if d > 0 and msg.min_distance <= d <= msg.max_distance and tilt_known:
+            # signal quality 1 is "invalid" (PX4's and ArduPilot's no-signal readings); 0 unknown
+            valid = d > 0 and msg.min_distance <= d <= msg.max_distance and msg.signal_quality != 1
+            offset = tel.terrain_offset_m
+            if valid and tilt_known:
                 # the slant range along the tilted body z axis, made vertical
                 height = d / 100.0 * math.cos(tel.roll_rad) * math.cos(tel.pitch_rad)
+                above_home = (tel.relative_alt_m, tel.relative_alt_t_s)
+                if not math.isfinite(above_home[0]) or not now - above_home[1] <= HEIGHT_MAX_AGE_S:
+                    above_home = (tel.local_height_m, tel.local_height_t_s)
+                if math.isfinite(above_home[0]) and now - above_home[1] <= HEIGHT_MAX_AGE_S:
+                    offset = height - above_home[0]
             else:
                 height = math.nan  # out of range (or a garbage tilt): the next source is used
-            self._telemetry = replace(tel, rangefinder_height_m=height, rangefinder_t_s=now)
+            self._telemetry = replace(
+                tel, rangefinder_height_m=height, rangefinder_t_s=now, terrain_offset_m=offset
+            )
 
     def telemetry(self) -> Telemetry | None:
         with self._state_lock:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import threading
 import time
@@ -186,32 +187,50 @@ class Feed:
         return tel.height_agl(self.clock.now_s())
 
 
+_BOOT_MS = itertools.count(1000, 20)  # each sample newer than the last: older copies are dropped
+
+
 def local(z: float) -> Any:
-    return mavlink.MAVLink_local_position_ned_message(1000, 0.0, 0.0, z, 0.0, 0.0, 0.0)
+    return mavlink.MAVLink_local_position_ned_message(next(_BOOT_MS), 0.0, 0.0, z, 0.0, 0.0, 0.0)
 
 
 def relative_alt(m: float) -> Any:
-    return mavlink.MAVLink_global_position_int_message(1000, 0, 0, 30000, round(m * 1000), 0, 0, 0, 0)
-
-
-def distance(cm: int, orientation: int = mavlink.MAV_SENSOR_ROTATION_PITCH_270) -> Any:
-    return mavlink.MAVLink_distance_sensor_message(
-        1000, 20, 4000, cm, mavlink.MAV_DISTANCE_SENSOR_LASER, 0, orientation, 0
+    return mavlink.MAVLink_global_position_int_message(
+        next(_BOOT_MS), 0, 0, 30000, round(m * 1000), 0, 0, 0, 0
     )
 
 
-ATTITUDE = mavlink.MAVLink_attitude_message(1000, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0)  # rolled 0.3 rad
+def distance(
+    cm: int, orientation: int = mavlink.MAV_SENSOR_ROTATION_PITCH_270, sensor: int = 0, quality: int = 0
+) -> Any:
+    return mavlink.MAVLink_distance_sensor_message(
+        next(_BOOT_MS),
+        20,
+        4000,
+        cm,
+        mavlink.MAV_DISTANCE_SENSOR_LASER,
+        sensor,
+        orientation,
+        0,
+        signal_quality=quality,
+    )
+
+
+def attitude(roll: float = 0.3, t_ms: int | None = None) -> Any:  # rolled 0.3 rad
+    return mavlink.MAVLink_attitude_message(
+        next(_BOOT_MS) if t_ms is None else t_ms, roll, 0.0, 0.0, 0.0, 0.0, 0.0
+    )
 
 
 def test_height_from_local_position_every_sample_above_home_and_fresh_only() -> None:
     feed = Feed()
-    assert feed(ATTITUDE) is None
+    assert feed(attitude()) is None
     assert feed(local(-0.1)) == pytest.approx(0.1)
     assert feed(local(-12.0)) == pytest.approx(12.0)  # every sample, not only the first
     feed(mavlink.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, -2.0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0))
     assert feed(local(-12.0)) == pytest.approx(10.0)  # above home, not above the local origin
     feed.clock.advance(1.1)
-    assert feed(ATTITUDE) is None  # the stream stopped: unknown, not the last value
+    assert feed(attitude()) is None  # the stream stopped: unknown, not the last value
 
 
 def test_height_from_a_downward_rangefinder_in_range_first_then_relative_altitude() -> None:
@@ -221,15 +240,18 @@ def test_height_from_a_downward_rangefinder_in_range_first_then_relative_altitud
     assert feed(distance(150, mavlink.MAV_SENSOR_ROTATION_NONE)) == pytest.approx(9.5)  # a wall ahead
     assert feed(distance(700)) == pytest.approx(7.0)  # downward rangefinder first
     assert feed(relative_alt(9.5)) == pytest.approx(7.0)  # the sources do not overwrite each other
-    feed(ATTITUDE)
+    feed(attitude())
     assert feed(distance(700)) == pytest.approx(7.0 * math.cos(0.3))  # slant range made vertical
-    assert feed(distance(4001)) == pytest.approx(9.5)  # out of range: no reading, not the last one
-    assert feed(distance(10)) == pytest.approx(9.5)  # below min_distance
+    # out of range: no reading, not the last one; relative altitude with the terrain offset seen
+    # with the last reading (9.5 m above home over ground 9.5 - 7 cos 0.3 m above it)
+    assert feed(distance(4001)) == pytest.approx(7.0 * math.cos(0.3))
+    assert feed(relative_alt(10.5)) == pytest.approx(1.0 + 7.0 * math.cos(0.3))
+    assert feed(distance(10)) == pytest.approx(1.0 + 7.0 * math.cos(0.3))  # below min_distance
     assert feed(distance(700)) == pytest.approx(7.0 * math.cos(0.3))
     feed.clock.advance(0.6)
     assert feed(local(-12.0)) == pytest.approx(7.0 * math.cos(0.3))
     feed.clock.advance(0.6)  # rangefinder and relative altitude 1.2 s old: local z takes over
-    assert feed(ATTITUDE) == pytest.approx(12.0)
+    assert feed(attitude()) == pytest.approx(12.0 + 7.0 * math.cos(0.3) - 10.5)  # with the offset
 
 
 def test_a_second_listener_on_a_port_in_use_is_refused() -> None:
@@ -355,3 +377,66 @@ def test_the_vehicle_clock_mapping_follows_a_drifting_vehicle_clock(drift_ppm: f
         if k > 50 * 60:  # after the first minute
             worst = max(worst, abs(mapped - t_true))
     assert worst < 0.020, worst
+
+
+def test_an_older_copy_of_a_sample_does_not_overwrite_the_newer_one() -> None:
+    """Serial and a router both carry the vehicle, one route 300 ms slower: its copies of the
+    samples overwrote the newer attitude, velocity and height, stamped as fresh."""
+    feed = Feed()
+    feed(attitude(0.0, t_ms=1000))
+    feed(mavlink.MAVLink_global_position_int_message(1000, 0, 0, 30000, 10_000, 0, 0, 0, 0))
+    feed.clock.advance(0.3)
+    feed(attitude(0.5, t_ms=1300))
+    assert feed(mavlink.MAVLink_global_position_int_message(1300, 0, 0, 30000, 13_000, 0, 0, 0, 0)) == 13.0
+    feed.clock.advance(0.01)  # the slow route's copies of the 1.00 s samples
+    feed(attitude(0.0, t_ms=1000))
+    assert feed(mavlink.MAVLink_global_position_int_message(1000, 0, 0, 30000, 10_000, 0, 0, 0, 0)) == 13.0
+    tel = feed.link.telemetry()
+    assert tel is not None and tel.roll_rad == pytest.approx(0.5)
+    assert [round(a.t_s - 100.0, 2) for a in feed.link.attitude.since(0.0)] == [0.0, 0.3]
+    # the vehicle's clock restarting (a reboot: seconds back) is taken, not dropped as a copy
+    feed.clock.advance(5.0)
+    feed(attitude(0.2, t_ms=200))
+    tel = feed.link.telemetry()
+    assert tel is not None and tel.roll_rad == pytest.approx(0.2)
+
+
+def test_invalid_rangefinder_readings_and_a_second_sensor_are_not_flown_on() -> None:
+    feed = Feed()
+    feed(attitude(0.0))
+    assert feed(relative_alt(10.0)) == pytest.approx(10.0)
+    assert feed(distance(1200)) == pytest.approx(12.0)
+    # signal quality 1 is "invalid" (PX4's and ArduPilot's no-signal readings): 1.5 m would have
+    # made the floor climb, or refused a selection (relative altitude with the offset instead)
+    assert feed(distance(150, quality=1)) == pytest.approx(12.0)
+    assert feed(distance(1200, quality=80)) == pytest.approx(12.0)
+    # a second downward sensor over a roof: the height alternated 12 / 8 m with each message
+    assert [feed(distance(800, sensor=1)) for _ in range(3)] == [pytest.approx(12.0)] * 3
+    feed.clock.advance(1.2)  # the first one went quiet: the other is read
+    assert feed(distance(800, sensor=1)) == pytest.approx(8.0)
+
+
+def test_messages_only_late_are_not_taken_for_a_vehicle_reboot(caplog: pytest.LogCaptureFixture) -> None:
+    """Our receive thread stalled 1.5 s, then read the queued burst: taken for a clock jump, the
+    re-sync mapped those samples up to 1.3 s too new."""
+    link = PymavlinkLink("udpout:127.0.0.1:9", wait_heartbeat_s=1.0)
+    for k in range(100):  # 50 Hz, each received 10 ms after it was stamped
+        link.vehicle_time_s(1000 + 20 * k, 100.01 + 0.02 * k)
+    t_stall = 100.01 + 0.02 * 100 + 1.5
+    for k in range(100, 170):  # the 1.4 s of samples queued meanwhile, read at once
+        mapped = link.vehicle_time_s(1000 + 20 * k, t_stall + 0.0001 * (k - 100))
+        assert mapped == pytest.approx(100.01 + 0.02 * k, abs=0.001)
+    assert "reboot" not in caplog.text
+
+
+def test_out_of_the_rangefinders_range_the_height_keeps_the_terrain_it_saw() -> None:
+    """Over ground 5 m above home the rangefinder reads 5 m and relative altitude 10 m: when the
+    rangefinder went out of range the height jumped to 10 m, and the height hold descended to 3 m
+    above the ground."""
+    feed = Feed()
+    feed(attitude(0.0))
+    assert feed(relative_alt(10.0)) == pytest.approx(10.0)
+    assert feed(distance(500)) == pytest.approx(5.0)
+    assert feed(distance(4001)) == pytest.approx(5.0)  # out of range: 10 m above home, 5 m less
+    assert feed(relative_alt(11.0)) == pytest.approx(6.0)  # and it follows the climb
+    assert feed(distance(700)) == pytest.approx(7.0)  # back in range: the rangefinder again
