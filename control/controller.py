@@ -317,8 +317,14 @@ class FollowController:
             return
         self._last_bearing = bearing
         conf = float(obs.confidence)
-        if obs.tracker_state == "lost" or conf < self.cfg.supervisor.min_confidence:
-            self._supervisor.on_frame(obs.t_capture_s, False, conf, "tracker lost or low confidence")
+        if obs.tracker_state == "lost":
+            self._supervisor.on_frame(obs.t_capture_s, False, conf, "tracker lost")
+            return
+        if conf < self.cfg.supervisor.min_confidence:
+            # counts as a missing frame, not as a loss: one such frame among frames of middling
+            # confidence coasted at once, and those frames (below the re-acquire confidence) could
+            # not bring it back: HOLD, then GIVE_UP, on a target tracked throughout
+            self._supervisor.on_frame(obs.t_capture_s, False, conf, "low confidence", at_once=False)
             return
         if self._filter.initialized and self._filter.t_s is not None and t_exp <= self._filter.t_s:
             self._reject(obs, "frame older than the filter state", malformed=True)

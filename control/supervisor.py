@@ -54,10 +54,15 @@ class Supervisor:
         self.good_streak = 0
         self._go(FollowState.DISENGAGED, reason)
 
-    def on_frame(self, t_s: float, good: bool, confidence: float, why: str = "") -> None:
+    def on_frame(
+        self, t_s: float, good: bool, confidence: float, why: str = "", at_once: bool = True
+    ) -> None:
+        """One frame's outcome. A bad frame ends TRACKING ``at_once`` (the tracker says lost, the
+        box left the image), or else counts as a missing one: ``tick`` leaves TRACKING after
+        ``loss_timeout_s`` without a good frame."""
         if not good:
             self.good_streak = 0
-            if self.state is FollowState.TRACKING:
+            if at_once and self.state is FollowState.TRACKING:
                 self._go(FollowState.COASTING, f"target lost ({why or 'bad frame'}): coasting")
             return
         confident = confidence >= self._cfg.reacquire_confidence

@@ -320,3 +320,24 @@ def test_a_vehicle_braking_during_an_occlusion_is_not_taken_for_target_motion():
     assert back[-1][1].follow_state in (FollowState.COASTING, FollowState.TRACKING)
     speed = ctl.telemetry()["kf_target_speed_along_m_s"]
     assert abs(speed) < 1.0, speed
+
+
+def test_a_stray_low_confidence_frame_is_a_missing_frame_not_a_loss():
+    """Every 4th frame at 0.05 (below min_confidence), the others at 0.5 (above it, below the
+    re-acquire confidence): the first such frame coasted at once, the 0.5 frames could not bring it
+    back, and a target tracked throughout went to HOLD. A real loss still coasts, after
+    loss_timeout_s."""
+    cfg = _cfg()
+    scene = Scene(cfg)
+    ctl = FollowController(cfg)
+    _run(ctl, scene, 0.0, 1.0)
+    states = []
+    for i in range(60):
+        t = round(1.0 + i * TICK, 9)
+        o = scene.observation(t, 0.05 if i % 4 == 0 else 0.5)
+        states.append(ctl.update(o, scene.vehicle(t), t).follow_state)
+    assert set(states) == {FollowState.TRACKING}
+    lost = _run(ctl, scene, 4.0, 6.0, conf=0.05)
+    assert _first(lost, FollowState.COASTING) == pytest.approx(
+        3.95 + cfg.supervisor.loss_timeout_s + TICK, abs=TICK
+    )
