@@ -241,11 +241,13 @@ class FollowConfig:
         lo=-180.0,
         hi=180.0,
     )
+    # beyond these a standing target's course is noise, or the orbit overshoots: at a gain of 10 or
+    # a minimum speed of 0 the vehicle flew round a person standing still (61-102 m in 28 s)
     follow_angle_gain_per_s: float = _opt(
-        0.3, "sideways speed per rad of follow-angle error per metre of range", lo=0.0, hi=10.0
+        0.3, "sideways speed per rad of follow-angle error per metre of range", lo=0.0, hi=1.0
     )
     follow_angle_min_speed_m_s: float = _opt(
-        1.0, "the target's course is only trusted above this speed", lo=0.0, hi=50.0
+        1.0, "the target's course is only trusted above this speed", lo=0.5, hi=50.0
     )
     # Normal tracking shows a relative range sigma of about 0.02 (0.06 on the first fix); without
     # range fixes (box cut by the image border) it grows by about 0.05 a second at 10 m.

@@ -138,7 +138,16 @@ def follow_command(
             az_wanted = course + math.radians(cfg.follow_angle_deg) + math.pi
             # holding a place beside the target means matching all of its velocity; moving right of
             # the line of sight turns the azimuth to the target anticlockwise
-            across = t_across + cfg.follow_angle_gain_per_s * r * wrap_pi(az - az_wanted)
+            err = wrap_pi(az - az_wanted)
+            going = float(v_vehicle @ u_right)
+            if abs(err) > 0.75 * math.pi and abs(going) > 0.2 and err * going < 0.0:
+                # near the far side either way round will do: keep going round the way the vehicle
+                # already goes (noise flipped the error's sign, and ±10 m/s sideways commands with it)
+                err -= math.copysign(2.0 * math.pi, err)
+            # at most the push of a quarter turn: the range term keeps its share of the speed limit
+            # (at ±180° the full term filled it, and a target walking back at the drone left the frame)
+            err = min(max(err, -0.5 * math.pi), 0.5 * math.pi)
+            across = t_across + cfg.follow_angle_gain_per_s * r * err
         w_range = range_weight(r, est.range_sigma_m, cfg)
         v_h = w_range * clip_norm(along * u_los + across * u_right, cfg.max_horizontal_speed_m_s)
 

@@ -128,14 +128,15 @@ def estimate_range(
     x, y, w, h = box
     cx, cy = x + w / 2.0, y + h / 2.0
     if target.axis == "height":
-        pts = [[cx, cy], [cx, y + h], [cx, y], [cx, y + h]]
+        pts = [[cx, cy], [cx, y + h], [cx, y], [cx, y + h], [cx, y]]
         extent_px = h
     else:
-        pts = [[cx, cy], [cx, y + h], [x, cy], [x + w, cy]]
+        pts = [[cx, cy], [cx, y + h], [x, cy], [x + w, cy], [cx, y]]
         extent_px = w
     rays = model.rays_ned(pts, r_ned_body, gimbal, image_size)
     depression_centre = -bearing_of(rays[0]).elevation_rad
     depression_bottom = -bearing_of(rays[1]).elevation_rad
+    depression_top = -bearing_of(rays[4]).elevation_rad
     width, height = image_size or (model.camera.width_px, model.camera.height_px)
     fy = float(model.camera.k_for(image_size)[1, 1])  # as the rays see it (square pixels kept)
     if hidden_bottom and target.axis == "height":
@@ -150,9 +151,12 @@ def estimate_range(
         if target.axis == "height"
         else (x <= _BORDER_PX or x + w >= width - _BORDER_PX)
     )
+    # the box's bottom edge is the ground contact only while it lies below its top in the world: a
+    # camera looking straight down at someone behind or beside the point below it sees the head
+    # there (ranged 3.7 m for 2.5 m)
     ground = (
         ground_range(depression_bottom, height_agl_m, target.depth_m, fy, cfg)
-        if height_agl_m is not None and not cut_bottom
+        if height_agl_m is not None and not cut_bottom and depression_bottom > depression_top
         else None
     )
     size = (

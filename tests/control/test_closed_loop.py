@@ -83,3 +83,23 @@ def test_follow_angle_moves_the_vehicle_around_the_target(angle_deg):
     bearing = math.degrees(math.atan2(res.final_offset_ne_m[1], res.final_offset_ne_m[0]))
     assert bearing == pytest.approx(angle_deg, abs=5.0)  # the target walks north: course 0
     assert float(np.hypot(*res.final_offset_ne_m)) == pytest.approx(cfg.follow.follow_distance_m, abs=1.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_target_turning_back_at_the_vehicle_is_gone_round_not_lost(seed: int):
+    """Followed from behind (follow angle 180°), the walker turns back at the drone: the angle
+    error sits at ±180° and flipped sign with noise, sideways commands of ±10 m/s filled the speed
+    limit, the range grew to 19-23 m and the target left the frame. Now the vehicle keeps going
+    round the way it started, with at most a quarter turn's push."""
+
+    def u_turn(t: float) -> tuple[np.ndarray, float]:
+        if t < 8.0:
+            return np.array([1.5 * t, 0.0]), 0.0
+        return np.array([12.0 - 1.5 * (t - 8.0), 0.0]), math.pi
+
+    cfg = ControlConfig.from_dict({"follow": {"follow_angle_deg": 180.0}})
+    res = run_follow(u_turn, PERSON, cfg, 24.0, noise_px=1.5, seed=seed, settle_s=0.0)
+    assert res.in_frame_fraction >= 0.99
+    assert np.max(res.distance_errors_m) < 4.0  # 10 m wanted
+    bearing = math.degrees(math.atan2(res.final_offset_ne_m[1], res.final_offset_ne_m[0]))
+    assert abs(bearing) < 30.0  # behind the south-walking target again: north of it

@@ -133,3 +133,12 @@ def test_a_follow_position_outside_a_fixed_cameras_view_is_warned_about(caplog):
         assert "outside a fixed camera's view" not in caplog.text
         ControlConfig.from_dict({"follow": {"follow_height_m": 20.0, "follow_distance_m": 5.0}})
     assert "76° below the horizon" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("follow_angle_gain_per_s", 10.0), ("follow_angle_min_speed_m_s", 0.0)],
+)
+def test_follow_angle_settings_that_fly_round_a_standing_person_are_refused(key: str, value: float) -> None:
+    with pytest.raises(ControlConfigError, match=f"follow.{key}"):
+        ControlConfig.from_dict({"follow": {"follow_angle_deg": 90.0, key: value}})

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from control import ControlConfig
 from control.bearing import BearingModel
 from control.config import CameraConfig, RangeConfig, TargetSize
 from control.range import HiddenBottomCheck, box_axis_tilt_rad, estimate_range, top_range
@@ -186,3 +187,29 @@ def test_a_rolled_camera_tilts_the_box_axis_so_its_shape_is_not_judged() -> None
         model, box, euler_to_matrix(math.radians(12.0), 0.0, 0.0), (0.0, 0.0, 0.0), None
     )
     assert math.degrees(level) < 2.0 and math.degrees(banked) > 10.0
+
+
+def test_looking_straight_down_the_box_bottom_is_not_taken_for_the_feet_behind_the_drone() -> None:
+    # gimbal pitched to the nadir: for someone behind the point below the drone the box's bottom
+    # edge is the head, and the ground intersection ranged them at 3.7 m for 2.5 m
+    cfg = ControlConfig.from_dict({})
+    model = BearingModel(cfg.camera)
+    gimbal = (0.0, math.radians(-55.0), 0.0)  # with the -35° mount: straight down
+    drone = np.array([0.0, 0.0, -8.0])
+    for north, truth_m in ((2.5, 2.5), (-2.5, 2.5)):
+        corners = box_corners(np.array([north, 0.0]), 0.0, PERSON)
+        px = model.camera.project((corners - drone) @ model.camera_to_body(*gimbal))
+        (x0, y0), (x1, y1) = px.min(0), px.max(0)
+        est = estimate_range(
+            model,
+            (x0, y0, x1 - x0, y1 - y0),
+            np.eye(3),
+            gimbal,
+            None,
+            8.0,
+            cfg.range.targets["person"],
+            cfg.range,
+            None,
+        )
+        assert est is not None and est.range_m == pytest.approx(truth_m, abs=0.3), (north, est)
+        assert (est.ground_m is None) is (north < 0)
