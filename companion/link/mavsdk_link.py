@@ -54,7 +54,7 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 # What MAVSDK's telemetry subscriptions below read, at the pymavlink backend's rates: ATTITUDE,
 # LOCAL_POSITION_NED, GLOBAL_POSITION_INT
-STREAM_RATES_HZ = {msg_id: DEFAULT_STREAM_RATES_HZ[msg_id] for msg_id in (30, 32, 33)}
+STREAM_RATES_HZ = {msg_id: DEFAULT_STREAM_RATES_HZ[msg_id] for msg_id in (30, 32, 33, 242)}
 
 
 def mavsdk_url(url: str) -> str:
@@ -98,6 +98,7 @@ class MavsdkLink:
         self.vehicle_type: Any = None  # mavsdk.Vehicle of the bound system
         self._mode_refusals = 0
         self._streams_asked_s = -math.inf
+        self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
 
     def start(self) -> None:
         try:
@@ -138,8 +139,11 @@ class MavsdkLink:
         self._direct.subscribe_message("STATUSTEXT", lambda msg, _ud: self._on_vehicle_message(msg))
         self._request_streams()
         tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
-        tel.subscribe_position_velocity_ned(lambda pv, _ud: self._on_position(pv))
-        tel.subscribe_position(lambda pos, _ud: self._on_global_position(pos))
+        # Positions as raw messages from the autopilot component: MAVSDK's position plugins take
+        # them from any component of the system (a second one's altitude flipped the height
+        # 10 / 50 m), and its local height is not above home.
+        for name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "HOME_POSITION"):
+            self._direct.subscribe_message(name, lambda msg, _ud: self._on_position_message(msg))
 
     def _wait_system(self, autopilot_enum: Any) -> Any:
         """The configured vehicle: system ``sysid`` with an ArduPilot or PX4 autopilot at compid 1.
@@ -255,23 +259,32 @@ class MavsdkLink:
         self.attitude.add(AttitudeSample(now, roll, pitch, yaw))
         self._update(roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, attitude_t_s=now)
 
-    def _on_position(self, pv: Any) -> None:
-        p, v = pv.position, pv.velocity
-        now = self.clock.now_s()
-        self._update(
-            north_m=p.north_m,
-            east_m=p.east_m,
-            down_m=p.down_m,
-            vn_m_s=v.north_m_s,
-            ve_m_s=v.east_m_s,
-            vd_m_s=v.down_m_s,
-            position_t_s=now,
-            local_height_m=-p.down_m,
-            local_height_t_s=now,
-        )
-
-    def _on_global_position(self, pos: Any) -> None:
-        self._update(relative_alt_m=pos.relative_altitude_m, relative_alt_t_s=self.clock.now_s())
+    def _on_position_message(self, msg: Any) -> None:
+        """LOCAL_POSITION_NED, GLOBAL_POSITION_INT and HOME_POSITION of our autopilot, as the
+        pymavlink backend reads them (heights above home)."""
+        if (msg.system_id, msg.component_id) != (self.sysid, AUTOPILOT_COMPID):
+            return  # a gimbal's, a companion's or another vehicle's idea of where it is
+        try:
+            f = json.loads(msg.fields_json)
+            now = self.clock.now_s()
+            if msg.message_name == "HOME_POSITION":
+                self._home_down_m = float(f["z"])
+            elif msg.message_name == "GLOBAL_POSITION_INT":
+                self._update(relative_alt_m=f["relative_alt"] / 1000.0, relative_alt_t_s=now)
+            else:
+                self._update(
+                    north_m=float(f["x"]),
+                    east_m=float(f["y"]),
+                    down_m=float(f["z"]),
+                    vn_m_s=float(f["vx"]),
+                    ve_m_s=float(f["vy"]),
+                    vd_m_s=float(f["vz"]),
+                    position_t_s=now,
+                    local_height_m=self._home_down_m - float(f["z"]),
+                    local_height_t_s=now,
+                )
+        except (ValueError, TypeError, KeyError) as exc:
+            log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)
 
     def telemetry(self) -> Telemetry | None:
         with self._lock:

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import math
+import socket
+import threading
 import time
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.mavsdk_link import MavsdkLink, mavsdk_url
-from sim_tests.fake_autopilot import ARDUCOPTER, FakeAutopilot, with_silent_streams
+from companion.sim import free_udp_port
+from sim_tests.fake_autopilot import ARDUCOPTER, FakeAutopilot, with_rangefinder, with_silent_streams
 
 pytest.importorskip("mavsdk", reason="MAVSDK 4.x is not installed (pip install mavsdk)")
 
@@ -147,3 +151,42 @@ def test_the_daemon_on_mavsdk_engages_and_its_stream_ends_with_a_stop(personalit
             m for m in s.autopilot.received_of("SET_POSITION_TARGET_LOCAL_NED") if m.time_s > t_stop + 1.0
         ]
         assert late == []
+
+
+def test_mavsdk_positions_are_the_autopilots_and_above_home() -> None:
+    """MAVSDK's position plugins took a second component's LOCAL_POSITION_NED and
+    GLOBAL_POSITION_INT (the height flipped 10 / 50 m) and gave local heights above the local
+    origin, not home."""
+    port = free_udp_port()
+    with FakeAutopilot(with_rangefinder(ARDUCOPTER, home_down_m=3.0), targets=[("127.0.0.1", port)]) as ap:
+        link = MavsdkLink(f"udpin://127.0.0.1:{port}", wait_heartbeat_s=10.0)
+        link.start()
+        stop = threading.Event()
+
+        def second_component() -> None:  # a companion on the same system with its own ideas
+            mav = mavlink.MAVLink(None, 1, 2)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                ms = 0
+                while not stop.is_set():
+                    ms += 50
+                    for m in (
+                        mavlink.MAVLink_global_position_int_message(ms, 0, 0, 0, 50_000, 0, 0, 0, 0),
+                        mavlink.MAVLink_local_position_ned_message(ms, 0.0, 0.0, -50.0, 7.0, 0.0, 0.0),
+                    ):
+                        sock.sendto(m.pack(mav), ("127.0.0.1", port))
+                    time.sleep(0.05)
+
+        injector = threading.Thread(target=second_component, daemon=True)
+        try:
+            assert ap.arm() and ap.takeoff(10.0, teleport=True)
+            assert ap.wait_until(lambda: abs(link.telemetry().relative_alt_m - 10.0) < 0.3, timeout_s=5.0)
+            injector.start()
+            seen = []
+            for _ in range(30):
+                time.sleep(0.05)
+                tel = link.telemetry()
+                seen.append((round(tel.relative_alt_m), round(tel.local_height_m), round(tel.vn_m_s)))
+            assert set(seen) == {(10, 10, 0)}, sorted(set(seen))  # local height above home, not 7 m
+        finally:
+            stop.set()
+            link.close()
