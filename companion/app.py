@@ -132,9 +132,10 @@ class Running:
 
 
 def listening_host(url: str) -> str | None:
-    """The address a ``udpin:`` / ``tcpin:`` URL (or MAVSDK's ``udpin://``) listens on, else None."""
+    """The address a listening URL (``udpin:``, ``udp:`` as pymavlink reads it, ``tcpin:``, or
+    MAVSDK's ``udpin://`` / ``udp://``) listens on, else None."""
     scheme, sep, rest = url.partition(":")
-    if not sep or scheme not in ("udpin", "tcpin"):
+    if not sep or scheme not in ("udpin", "udp", "tcpin"):
         return None
     host = rest.removeprefix("//").rpartition(":")[0]
     return host.strip("[]") or "0.0.0.0"

@@ -221,13 +221,18 @@ class CameraComponent:
         self._endpoints: list[_Endpoint] = []
         self._lock = threading.Lock()
         self._images = 0
-        self.replies = SenderRateLimiter(
-            reply_rate_hz,
-            reply_burst,
-            self.clock,
-            total_rate_hz=10 * reply_rate_hz,
-            total_burst=10 * reply_burst,
-        )
+
+        def per_sender_limiter() -> SenderRateLimiter:
+            return SenderRateLimiter(
+                reply_rate_hz,
+                reply_burst,
+                self.clock,
+                total_rate_hz=10 * reply_rate_hz,
+                total_burst=10 * reply_burst,
+            )
+
+        self.replies = per_sender_limiter()
+        self.refusals = per_sender_limiter()  # apart: refusals of forged ids must not use up the replies
         self._snapshot_rate = RateLimiter(snapshot_rate_hz, max(1.0, snapshot_rate_hz), self.clock)
         self.snapshots_kept = snapshots_kept
         self.snapshots_refused = 0
@@ -365,9 +370,9 @@ class CameraComponent:
                 log.warning("%s (%d refused so far)", refusal, self.commands_refused)
             # answered, but never remembered: an unauthenticated copy must not change what the
             # sender's real retransmissions get (nor supersede its selection, as a STOP would)
-            # rate-limited as read-only replies are: a flood of forged ids must not become a
-            # flood of DENIED
-            if not broadcast and self.replies.allow((cmd.source_system, cmd.source_component)):
+            # rate-limited as read-only replies are, on a limiter of their own: a flood of forged
+            # ids must not become a flood of DENIED, nor silence the genuine GCS's replies
+            if not broadcast and self.refusals.allow((cmd.source_system, cmd.source_component)):
                 _send_ack(sender, cmd, DENIED)
             return
         repeat = self.recent.repeat_result(cmd, self.clock.now_s())

@@ -413,7 +413,9 @@ class Daemon:
         timeout of a STOP streamed the stopped target's velocity (cutting into the STOP's zero
         burst) while the tracker worked on the new target's first frame."""
         self._s.setpoint = None
-        self._s.setpoint_made_s = -math.inf
+        # timed out as of now, not for ever: the controller then hears of the zeros really sent
+        # (from -inf it braked its limits to rest on a re-selection at 6 m/s)
+        self._s.setpoint_made_s = self.clock.now_s() - self.cfg.setpoint_timeout_s
 
     def _stop_commanding_locked(self, state: DaemonState, why: str, *, burst: bool = True) -> None:
         """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints."""

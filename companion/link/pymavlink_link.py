@@ -401,6 +401,7 @@ class PymavlinkLink:
         self._offset_aged_s = 0.0  # our time when the offset last rose by the drift allowance
         self._offset_outliers = 0
         self._newest_boot_ms = -1  # the newest time_boot_ms the offset has seen
+        self._outliers_since_s = 0.0  # our time of the first of the current run of lagging samples
         # per (message id, sensor id): the newest time_boot_ms taken (older copies are dropped)
         self._newest_sample_ms: dict[tuple[int, int], int] = {}
         self._rangefinder: tuple[int, float] | None = None  # (sensor id, our time) of the one read
@@ -627,16 +628,23 @@ class PymavlinkLink:
         if self._boot_offset_s is None or diff < self._boot_offset_s:
             self._boot_offset_s = diff
             self._offset_outliers = 0
-        elif diff - self._boot_offset_s > 1.0 and time_boot_ms < self._newest_boot_ms - 1000:
-            # the vehicle's clock went back: a reboot. (Messages only late, a burst after our
-            # receive thread stalled, keep the offset: they map into the past, where they belong.)
+        elif diff - self._boot_offset_s > 1.0:
+            # Re-synced on a clock that went back (a reboot), or on a lag that lasts over a second
+            # of ours (a vehicle clock slower than the drift allowance, a simulator below real
+            # time). A burst of messages only late (our receive thread stalled) comes within
+            # milliseconds and keeps the offset: they map into the past, where they belong.
+            if self._offset_outliers == 0:
+                self._outliers_since_s = now_s
             self._offset_outliers += 1
-            if self._offset_outliers >= 5:
+            went_back = time_boot_ms < self._newest_boot_ms - 1000
+            if self._offset_outliers >= 5 and (went_back or now_s - self._outliers_since_s > 1.0):
                 log.warning("vehicle clock jumped (reboot?): re-syncing")
                 self._boot_offset_s = diff
                 self._offset_outliers = 0
                 self._newest_boot_ms = time_boot_ms
                 self._vehicle_rebooted = True  # a rebooted vehicle is back at its default rates
+        else:
+            self._offset_outliers = 0
         self._newest_boot_ms = max(self._newest_boot_ms, time_boot_ms)
         return min(now_s, time_boot_ms / 1000.0 + self._boot_offset_s)
 
@@ -726,6 +734,7 @@ class PymavlinkLink:
                 self._on_distance_sensor(msg)
             elif kind == "HOME_POSITION":
                 self._home_down_m = msg.z
+                self._update(terrain_offset_m=math.nan)  # heights above another home
             elif (
                 kind == "COMMAND_ACK"
                 and msg.command == MAV_CMD_DO_SET_MODE
@@ -816,7 +825,6 @@ class PymavlinkLink:
         held = self._rangefinder
         if held is not None and held[0] != msg.id and now - held[1] < 1.0:
             return  # one downward sensor at a time: two of them made the height alternate
-        self._rangefinder = (msg.id, now)
         d = msg.current_distance
         with self._state_lock:
             tel = self._telemetry
@@ -826,6 +834,8 @@ class PymavlinkLink:
             # signal quality 1 is "invalid" (PX4's and ArduPilot's no-signal readings); 0 unknown
             valid = d > 0 and msg.min_distance <= d <= msg.max_distance and msg.signal_quality != 1
             offset = tel.terrain_offset_m
+            if valid:
+                self._rangefinder = (msg.id, now)  # held while it reads: an invalid one is no hold
             if valid and tilt_known:
                 # the slant range along the tilted body z axis, made vertical
                 height = d / 100.0 * math.cos(tel.roll_rad) * math.cos(tel.pitch_rad)
@@ -833,7 +843,10 @@ class PymavlinkLink:
                 if not math.isfinite(above_home[0]) or not now - above_home[1] <= HEIGHT_MAX_AGE_S:
                     above_home = (tel.local_height_m, tel.local_height_t_s)
                 if math.isfinite(above_home[0]) and now - above_home[1] <= HEIGHT_MAX_AGE_S:
-                    offset = height - above_home[0]
+                    # only ground above home is carried over: it makes the height read lower and
+                    # the hold climb. Ground below home (a gully) would make it read higher for the
+                    # rest of the flight, wherever the vehicle goes, and the hold descend.
+                    offset = min(height - above_home[0], 0.0)
             else:
                 height = math.nan  # out of range (or a garbage tilt): the next source is used
             self._telemetry = replace(

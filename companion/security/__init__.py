@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import stat
+import tempfile
 import threading
 import time
 import types
@@ -252,28 +253,39 @@ Stream = tuple[int, int, int]  # (link id, system, component) of a signer
 SIGNING_STATE_FILE = "signing-state.json"  # the service's, in output.dir beside its run folders
 STATE_SAVE_INTERVAL_S = 5.0  # telemetry moves the saved timestamps on at most this often
 STATE_STREAMS_KEPT = 1024
+SIGNING_TIMESTAMP_LIMIT = 1 << 48  # the signature block's timestamp field
+STATE_MAX_AHEAD = 86_400 * 100_000  # a saved timestamp more than a day ahead of the saved clock
 
 
 class SigningState:
     """Replay state of one :class:`SigningSetup`, saved to ``path`` (JSON, replaced atomically) and
-    read back at the next start: the newest timestamp accepted or sent, and each stream's last
-    accepted timestamp. Without it a restarted daemon takes a command captured seconds earlier
-    for the first of a new stream, and a computer whose clock restarts at 1970 accepts one signed
-    a month ago.
+    read back at the next start. Without it a restarted daemon takes a command captured seconds
+    earlier for the first of a new stream, and a computer whose clock restarts at 1970 accepts one
+    signed a month ago. Kept:
 
-    Saves run on a thread of their own (an SD card may stall for a second; the receive threads must
-    not): at once after a command was accepted, else at most every :data:`STATE_SAVE_INTERVAL_S`.
-    An unreadable file is warned about and replaced: it must not keep the vehicle from flying.
+    * ``wall``: our own clock (the signing timestamp of the wall clock) at the last save, the floor
+      a new stream's first timestamp is judged against after a restart (another connection's
+      signer running ahead does not move it: a GCS at the right time stays accepted);
+    * ``sent``: the newest timestamp we signed with, so ours never go back;
+    * each stream's last accepted timestamp, so its replays are refused.
+
+    Values beyond the 48-bit field, or more than a day ahead of ``wall``, are dropped (a corrupt
+    file put timestamp 5 on the wire). Saves run on a thread of their own (an SD card may stall
+    for a second; the receive threads must not): at once after a command was accepted, else at
+    most every :data:`STATE_SAVE_INTERVAL_S`. An unreadable file is warned about and replaced: it
+    must not keep the vehicle from flying (delete it to start afresh).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.newest = 0
+        self.wall = 0
+        self.sent = 0
         self.streams: dict[Stream, int] = {}
         self._load()
         self._sources: list[SharedSigning] = []
         self._clock: SigningClock | None = None
         self._lock = threading.Lock()
+        self._save_lock = threading.Lock()
         self._wanted = threading.Event()
         self._stop = threading.Event()
         self._last_request = -math.inf
@@ -283,16 +295,26 @@ class SigningState:
     def _load(self) -> None:
         try:
             raw = json.loads(self.path.read_text(encoding="utf-8"))
-            newest = raw["newest"]
+            wall, sent = int(raw["wall"]), int(raw["sent"])
             streams = {(int(a), int(b), int(c)): int(t) for a, b, c, t in raw["streams"]}
-            if not isinstance(newest, int) or newest < 0 or any(t < 0 for t in streams.values()):
-                raise ValueError("negative or non-integer timestamp")
+            if not 0 <= wall < SIGNING_TIMESTAMP_LIMIT:
+                raise ValueError(f"wall clock {wall} outside the 48-bit timestamp")
         except FileNotFoundError:
             return
         except (OSError, ValueError, TypeError, KeyError) as exc:
             log.warning("signing state %s unreadable (%s): replay protection starts afresh", self.path, exc)
             return
-        self.newest, self.streams = newest, streams
+        ahead = wall + STATE_MAX_AHEAD
+        dropped = [k for k, t in streams.items() if not 0 <= t <= ahead]
+        if dropped or not 0 <= sent <= ahead:
+            log.warning(
+                "signing state %s: %d timestamp(s) more than a day ahead of its clock dropped",
+                self.path,
+                len(dropped) + (not 0 <= sent <= ahead),
+            )
+        self.wall = wall
+        self.sent = sent if 0 <= sent <= ahead else wall
+        self.streams = {k: t for k, t in streams.items() if k not in dropped}
 
     def watch(self, clock: SigningClock, signing: SharedSigning) -> None:
         """Include ``signing``'s streams (and ``clock``) in what is saved."""
@@ -316,11 +338,13 @@ class SigningState:
         while not self._stop.is_set():
             self._wanted.wait()
             self._wanted.clear()
-            self.save()
+            if not self._stop.is_set():
+                self.save()
 
-    def snapshot(self) -> tuple[int, dict[Stream, int]]:
+    def snapshot(self) -> dict[str, Any]:
         with self._lock:
-            newest = max(self.newest, self._clock.newest if self._clock is not None else 0)
+            wall = max(self.wall, signing_timestamp_now())
+            sent = max(self.sent, self._clock.newest if self._clock is not None else 0)
             streams = dict(self.streams)
             sources = list(self._sources)
         for src in sources:
@@ -328,29 +352,37 @@ class SigningState:
                 for stream, t in src.stream_timestamps.items():
                     if t > streams.get(stream, -1):
                         streams[stream] = t
-                newest = max(newest, src.newest_accepted)
         if len(streams) > STATE_STREAMS_KEPT:
             streams = dict(sorted(streams.items(), key=lambda kv: kv[1])[-STATE_STREAMS_KEPT:])
-        return newest, streams
+        return {"wall": wall, "sent": sent, "streams": [[*k, t] for k, t in streams.items()]}
 
     def save(self) -> None:
-        """Write the state now (the writer thread, and :meth:`close`)."""
-        newest, streams = self.snapshot()
-        text = json.dumps({"newest": newest, "streams": [[*k, t] for k, t in streams.items()]})
-        tmp = self.path.with_name(self.path.name + ".partial")
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, self.path)
-        except OSError as exc:
-            self.failed_saves += 1
-            if self.failed_saves == 1:
-                log.warning("cannot save the signing state to %s: %s", self.path, exc)
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+        """Write the state now (the writer thread, and :meth:`close`), durably: a private temporary
+        file, fsynced, renamed over the old one, and the folder fsynced."""
+        text = json.dumps(self.snapshot())
+        with self._save_lock:
+            tmp: str | None = None
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
+                with os.fdopen(fd, "w", encoding="utf-8") as fh:  # mkstemp: mode 0600
+                    fh.write(text)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, self.path)
+                tmp = None
+                dir_fd = os.open(self.path.parent, os.O_RDONLY)
+                try:
+                    os.fsync(dir_fd)
+                finally:
+                    os.close(dir_fd)
+            except OSError as exc:
+                self.failed_saves += 1
+                if self.failed_saves == 1:
+                    log.warning("cannot save the signing state to %s: %s", self.path, exc)
+            finally:
+                if tmp is not None:
+                    with contextlib.suppress(OSError):
+                        os.unlink(tmp)
 
     def close(self) -> None:
         self._stop.set()
@@ -419,7 +451,9 @@ class SharedSigning:
         self.allow_unsigned_callback = allow_unsigned
         # (link id, system, component) -> last accepted timestamp, on this connection only
         self.stream_timestamps: dict[Stream, int] = dict(state.streams) if state is not None else {}
-        self.newest_accepted = state.newest if state is not None else 0
+        # after a restart new streams are judged against our clock at the last save, not against
+        # what other connections' signers said
+        self.newest_accepted = state.wall if state is not None else 0
         self.lock = threading.Lock()
         self.sig_count = 0
         self.badsig_count = 0
@@ -487,7 +521,7 @@ class SigningSetup:
         if len(self.key) != SIGNING_KEY_BYTES:
             raise ValueError(f"a signing key has {SIGNING_KEY_BYTES} bytes, got {len(self.key)}")
         if self.state is not None:
-            self.clock.advance(self.state.newest)  # never sign older than before the restart
+            self.clock.advance(self.state.sent)  # never sign older than before the restart
 
     def close(self) -> None:
         """Save the replay state one last time (when it is kept)."""

@@ -410,7 +410,7 @@ def test_the_service_keeps_its_signing_replay_state_beside_its_runs(
     with FakeAutopilot("arducopter", signing_key=key) as ap:
         assert main(run_args(ap, base, f"security.signing_key_file={tmp_path / 'signing.key'}")) == 1
     state = json.loads((base / SIGNING_STATE_FILE).read_text())
-    assert state["newest"] > 0 and [1, 1] in [s[1:3] for s in state["streams"]]  # the autopilot's
+    assert state["wall"] > 0 and [1, 1] in [s[1:3] for s in state["streams"]]  # the autopilot's
 
 
 def test_a_port_open_to_the_network_without_signing_is_warned_about(
@@ -420,6 +420,8 @@ def test_a_port_open_to_the_network_without_signing_is_warned_about(
     from companion.sim import free_udp_port
 
     assert listening_host("udpin:0.0.0.0:14550") == "0.0.0.0"
+    assert listening_host("udp:0.0.0.0:14550") == "0.0.0.0"  # pymavlink's udp: listens
+    assert listening_host("udp://:14540") == "0.0.0.0"  # and MAVSDK's
     assert listening_host("udpin://:14540") == "0.0.0.0"  # MAVSDK's form, all addresses
     assert listening_host("tcpin:[::1]:5760") == "::1"
     assert listening_host("udpout:10.0.0.2:14550") is None and listening_host("/dev/ttyAMA0") is None

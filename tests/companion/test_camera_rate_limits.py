@@ -167,6 +167,9 @@ def test_refusals_are_rate_limited_as_replies_are() -> None:
     for _ in range(10):
         cam.on_message(command(100, *track), out)  # GCS 255 is obeyed, not rate-limited
     assert len(actions) == 10
+    before = len(out.acks())
+    cam.on_message(command(100, MAV_CMD_REQUEST_MESSAGE, MSG_CAMERA_INFORMATION, src=(255, 190)), out)
+    assert len(out.acks()) == before + 1  # the refusals did not use up the replies' budget
 
 
 def test_an_action_that_raises_is_answered_failed() -> None:

@@ -513,6 +513,9 @@ def test_a_new_selection_never_streams_the_last_targets_command(tmp_path: Path) 
         next_frame(h, Frame(image, h.clock.now_s(), 3, Box(64, 38, 32, 20)))
         with h.daemon._lock:
             assert h.daemon._current_setpoint_locked(h.clock.now_s()) == ZERO, stop_first
+            # timed out as of the selection, not for ever: the controller is told of the zeros
+            # really sent (from -inf it braked its limits to rest at 6 m/s)
+            assert h.daemon._s.setpoint_made_s >= h.clock.now_s() - 2 * h.daemon.cfg.setpoint_timeout_s
 
 
 def test_a_selection_drawn_on_a_frame_of_another_size_is_dropped(

@@ -407,8 +407,9 @@ def test_invalid_rangefinder_readings_and_a_second_sensor_are_not_flown_on() -> 
     assert feed(relative_alt(10.0)) == pytest.approx(10.0)
     assert feed(distance(1200)) == pytest.approx(12.0)
     # signal quality 1 is "invalid" (PX4's and ArduPilot's no-signal readings): 1.5 m would have
-    # made the floor climb, or refused a selection (relative altitude with the offset instead)
-    assert feed(distance(150, quality=1)) == pytest.approx(12.0)
+    # made the floor climb, or refused a selection (relative altitude instead: the ground here is
+    # below home, which is not carried over)
+    assert feed(distance(150, quality=1)) == pytest.approx(10.0)
     assert feed(distance(1200, quality=80)) == pytest.approx(12.0)
     # a second downward sensor over a roof: the height alternated 12 / 8 m with each message
     assert [feed(distance(800, sensor=1)) for _ in range(3)] == [pytest.approx(12.0)] * 3
@@ -440,3 +441,38 @@ def test_out_of_the_rangefinders_range_the_height_keeps_the_terrain_it_saw() -> 
     assert feed(distance(4001)) == pytest.approx(5.0)  # out of range: 10 m above home, 5 m less
     assert feed(relative_alt(11.0)) == pytest.approx(6.0)  # and it follows the climb
     assert feed(distance(700)) == pytest.approx(7.0)  # back in range: the rangefinder again
+
+
+def test_ground_below_home_is_not_carried_over_and_a_new_home_drops_the_offset() -> None:
+    """Over a 5 m gully the offset was +5: ten minutes later over home-level ground the height
+    read 15 m at 10 m, and the height hold descended."""
+    feed = Feed()
+    feed(attitude(0.0))
+    feed(relative_alt(10.0))
+    assert feed(distance(1500)) == pytest.approx(15.0)  # the gully
+    assert feed(distance(4001)) == pytest.approx(10.0)  # out of range: above home, nothing added
+    feed(relative_alt(10.0))
+    assert feed(distance(500)) == pytest.approx(5.0)  # a hill: carried over while out of range
+    assert feed(distance(4001)) == pytest.approx(5.0)
+    feed(mavlink.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, -2.0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0))
+    assert feed(relative_alt(10.0)) == pytest.approx(10.0)  # another home: the offset is gone
+
+
+def test_an_invalid_reading_does_not_hold_the_first_rangefinder() -> None:
+    feed = Feed()
+    feed(attitude(0.0))
+    feed(relative_alt(20.0))
+    assert feed(distance(4001, sensor=0)) == pytest.approx(20.0)  # out of range
+    assert feed(distance(1500, sensor=1)) == pytest.approx(15.0)  # the other one reads: taken
+
+
+def test_a_vehicle_clock_slower_than_the_drift_allowance_is_re_synced() -> None:
+    """A simulator at 0.9 x real time: mapped times lagged 6 s after a minute, frames then found
+    no attitude young enough."""
+    link = PymavlinkLink("udpout:127.0.0.1:9", wait_heartbeat_s=1.0)
+    worst = 0.0
+    for k in range(60 * 50):
+        now = 100.0 + k / 50.0
+        mapped = link.vehicle_time_s(round(900.0 * (now - 100.0)), now + 0.01)
+        worst = max(worst, now - mapped)
+    assert worst < 1.3, worst

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import socket
+import struct
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -32,7 +33,13 @@ from companion.operator import (
     CommandIn,
     OperatorContext,
 )
-from companion.security import SIGNING_STATE_FILE, CommandPolicy, SigningSetup, SigningState
+from companion.security import (
+    SIGNING_STATE_FILE,
+    CommandPolicy,
+    SigningSetup,
+    SigningState,
+    signing_timestamp_now,
+)
 from tests.companion.test_camera_component import serving
 
 mavlink = mavutil.mavlink
@@ -319,10 +326,41 @@ def test_an_unreadable_signing_state_is_warned_about_and_replaced(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     state_file = tmp_path / SIGNING_STATE_FILE
-    state_file.write_text('{"newest": "soon"')
+    state_file.write_text('{"wall": "soon"')
     with caplog.at_level("WARNING", logger="companion.security"):
         parser, setup = _restarted_parser(state_file)
     assert "unreadable" in caplog.text
     assert _decode(parser, _command(_encoder(255, 190, KEY))) is not None
     setup.close()
-    assert json.loads(state_file.read_text())["newest"] > 0
+    assert json.loads(state_file.read_text())["wall"] > 0
+
+
+def test_a_signer_running_ahead_does_not_lock_out_a_gcs_after_a_restart(tmp_path: Path) -> None:
+    # the vehicle's clock a day ahead: saved as "the newest accepted", it made every new GCS stream
+    # at the right time "from long ago" after each restart, until the file was deleted
+    state_file = tmp_path / SIGNING_STATE_FILE
+    vehicle_parser, setup = _restarted_parser(state_file)
+    ahead = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    ahead.signing.secret_key, ahead.signing.sign_outgoing = KEY, True
+    ahead.signing.timestamp = signing_timestamp_now() + 86_400 * 100_000
+    assert _decode(vehicle_parser, _heartbeat(ahead)) is not None
+    setup.close()
+    gcs_parser, setup = _restarted_parser(state_file)
+    assert _decode(gcs_parser, _command(_encoder(255, 190, KEY))) is not None
+    setup.close()
+
+
+@pytest.mark.parametrize("saved", [{"sent": 2**48 + 5}, {"sent": 2**64}, {"wall": 2**48}])
+def test_a_corrupt_signing_state_never_reaches_the_wire(tmp_path: Path, saved: dict[str, int]) -> None:
+    # sent = 2**48 + 5 signed with timestamp 5 (the field wraps): the vehicle refused everything;
+    # 2**64 made every send raise
+    state_file = tmp_path / SIGNING_STATE_FILE
+    now = signing_timestamp_now()
+    state_file.write_text(json.dumps({"wall": now, "sent": now, "streams": [], **saved}))
+    setup = SigningSetup(KEY, state=SigningState(state_file))
+    sender = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    setup.apply_to_encoder(sender)
+    packet = _heartbeat(sender)
+    t_low, t_high = struct.unpack("<IH", packet[-12:-6])
+    assert abs((t_low + (t_high << 32)) - now) < 60 * 100_000  # our clock, not the file's
+    setup.close()
