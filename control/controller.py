@@ -24,7 +24,7 @@ from control.config import ControlConfig
 from control.follow_law import FollowCommand, follow_command
 from control.kalman import BearingRangeFilter, Estimate
 from control.limits import ScalarLimiter, VectorLimiter
-from control.range import HiddenBottomCheck, RangeEstimate, box_axis_tilt_rad, estimate_range
+from control.range import HiddenBottomCheck, RangeEstimate, box_axis_tilt_rad, estimate_range, unleaned_size
 from control.rotations import Matrix, yaw_of
 from control.supervisor import Supervisor
 from control.types import AttitudeSample, FollowState, Setpoint, TargetObservation, VehicleState
@@ -38,8 +38,8 @@ _MAX_BOX_SCALE = 4.0  # a box larger than this many frames is nonsense
 _MAX_SIGMA_FOR_YAW_RAD = math.radians(45.0)  # bearing too uncertain to steer by
 _LEAVING_FRAME = "box centre outside the image"
 _BORDER_PX = 1.0  # a box edge this close to the image border is cut by it
-# beyond this roll of the box's axis its height/width says nothing of what is hidden
-_MAX_SHAPE_TILT_RAD = math.radians(5.0)
+# beyond this lean of the box's axis its upright shape is too uncertain to tell what is hidden
+_MAX_SHAPE_TILT_RAD = math.radians(20.0)
 _MISSING_TARGET = frozenset({"observation is stale", _LEAVING_FRAME})
 
 
@@ -395,9 +395,11 @@ class FollowController:
         box = (obs.x_px, obs.y_px, obs.w_px, obs.h_px)
         hidden = False
         if target.axis == "height":
-            tilted = box_axis_tilt_rad(self._model, box, r_ned_body, gimbal, size) > _MAX_SHAPE_TILT_RAD
+            tilt = box_axis_tilt_rad(self._model, box, r_ned_body, gimbal, size)
+            # judged upright: a lean (roll, perspective off the centre) squeezes the box by itself
+            w_up, h_up = unleaned_size(obs.w_px, obs.h_px, tilt)
             hidden = self._hidden_bottom.hidden(
-                t_exp, obs.w_px, obs.h_px, tilted or self._cut_by_border(obs, size)
+                t_exp, w_up, h_up, tilt > _MAX_SHAPE_TILT_RAD or self._cut_by_border(obs, size)
             )
         return estimate_range(
             self._model,

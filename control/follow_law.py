@@ -139,7 +139,9 @@ def follow_command(
             # holding a place beside the target means matching all of its velocity; moving right of
             # the line of sight turns the azimuth to the target anticlockwise
             err = wrap_pi(az - az_wanted)
-            going = float(v_vehicle @ u_right)
+            # the vehicle's motion round the target (its own sideways speed less the target's):
+            # moving right of the line of sight turns the azimuth anticlockwise
+            going = -r * est.azimuth_rate_rad_s
             if abs(err) > 0.75 * math.pi and abs(going) > 0.2 and err * going < 0.0:
                 # near the far side either way round will do: keep going round the way the vehicle
                 # already goes (noise flipped the error's sign, and ±10 m/s sideways commands with it)

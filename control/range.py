@@ -74,7 +74,8 @@ def top_range(
     if depression_rad < math.radians(cfg.min_depression_deg) or drop_m <= 0.0:
         return None
     tan_d = math.tan(depression_rad)
-    r = drop_m / tan_d
+    # seen from above the box's top is the target's far top edge: its centre is half a depth nearer
+    r = max(drop_m / tan_d - target.depth_m / 2.0, 0.0)
     d_angle = drop_m / math.sin(depression_rad) ** 2 * cfg.box_sigma_px / fy_px
     d_height = math.hypot(cfg.height_sigma_m, target.size_rel_sigma * target.size_m) / tan_d
     return r, math.sqrt(d_angle**2 + d_height**2 + (cfg.ground_rel_sigma * r) ** 2)
@@ -140,6 +141,8 @@ def estimate_range(
     width, height = image_size or (model.camera.width_px, model.camera.height_px)
     fy = float(model.camera.k_for(image_size)[1, 1])  # as the rays see it (square pixels kept)
     if hidden_bottom and target.axis == "height":
+        if y <= _BORDER_PX:
+            return None  # the top cut by the image border too: nothing of the target's size is left
         top = top_range(-bearing_of(rays[2]).elevation_rad, height_agl_m or 0.0, target, fy, cfg)
         if top is None or not 0.0 < top[0] <= cfg.max_range_m:
             return None
@@ -235,9 +238,11 @@ class HiddenBottomCheck:
     def hidden(self, t_s: float, w_px: float, h_px: float, not_judged: bool) -> bool:
         """Whether this box (``w_px`` × ``h_px`` at ``t_s``) looks cut from below; ``not_judged``:
         cut by the image border or tilted (neither hidden nor a sample of the normal shape)."""
+        if not_judged:
+            return self._hidden  # one rolled or cut frame neither ends an occlusion nor is a sample
         aspect = h_px / w_px
         hidden = False
-        judged = self.drop > 0.0 and not not_judged and len(self._aspects) >= self.MIN_SAMPLES
+        judged = self.drop > 0.0 and len(self._aspects) >= self.MIN_SAMPLES
         if judged and statistics.median(h for _, _, h in self._aspects) >= self.MIN_HEIGHT_PX:
             hidden = aspect < (1.0 - self.drop) * statistics.median(a for _, a, _ in self._aspects)
         if hidden:
@@ -247,10 +252,9 @@ class HiddenBottomCheck:
             # out from behind it: the shape before the occlusion is stale by now, and the last
             # frames before it were already part-hidden
             self.reset()
-        if not not_judged:
-            self._aspects.append((t_s, aspect, h_px))
-            while self._aspects[0][0] < t_s - self.window_s:
-                self._aspects.popleft()
+        self._aspects.append((t_s, aspect, h_px))
+        while self._aspects[0][0] < t_s - self.window_s:
+            self._aspects.popleft()
         return False
 
 
@@ -267,3 +271,14 @@ def box_axis_tilt_rad(
     cx, cy = x + w / 2.0, y + h / 2.0
     rays = model.rays_ned([[cx, cy], [cx, y], [cx, y + h]], r_ned_body, gimbal, image_size)
     return axis_tilt_rad(rays[0], rays[1], rays[2], horizontal=False)
+
+
+def unleaned_size(w_px: float, h_px: float, tilt_rad: float) -> tuple[float, float]:
+    """Width and height of an upright rectangle whose bounding box, leaning by ``tilt_rad`` in the
+    image (camera roll, or perspective off the image centre), is ``w_px`` × ``h_px``: the lean
+    alone squeezes a person's box (a 10° lean: 31 % squatter) with nothing hidden."""
+    c, s = math.cos(tilt_rad), math.sin(tilt_rad)
+    det = c * c - s * s
+    if det <= 0.1:
+        return w_px, h_px  # beyond ~40°: no longer invertible; the caller does not judge such boxes
+    return max((c * w_px - s * h_px) / det, 1e-6), max((c * h_px - s * w_px) / det, 1e-6)

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from control import ControlConfig, FollowState
+from control.follow_law import follow_command
+from control.kalman import Estimate
 from tests.control.kinematic_world import CAR, PERSON, run_follow
 
 
@@ -103,3 +105,20 @@ def test_a_target_turning_back_at_the_vehicle_is_gone_round_not_lost(seed: int):
     assert np.max(res.distance_errors_m) < 4.0  # 10 m wanted
     bearing = math.degrees(math.atan2(res.final_offset_ne_m[1], res.final_offset_ne_m[0]))
     assert abs(bearing) < 30.0  # behind the south-walking target again: north of it
+
+
+def test_near_the_far_side_the_follow_angle_keeps_the_way_round_the_vehicle_goes():
+    """Behind wanted (180°), the target walking SSW and the drone 10 m south of it: matching only
+    the target's own sideways walk is no motion round it, so the shorter way (east) is taken; a
+    vehicle already going round west (the azimuth turning anticlockwise) keeps going west."""
+    cfg = ControlConfig.from_dict({"follow": {"follow_angle_deg": 180.0, "lateral_ff_gain": 0.0}}).follow
+    course = math.radians(-150.0)
+    t_across, t_along = 1.5 * math.sin(course), 1.5 * math.cos(course)
+
+    def east_command(vehicle_east_m_s: float, az_rate_rad_s: float) -> float:
+        est = Estimate(0.0, 0.0, az_rate_rad_s, -0.67, 0.0, 0.01, 0.01, 10.0, 0.0, t_along, 0.2)
+        return follow_command(est, 0.0, 0.0, (0.0, vehicle_east_m_s), 8.0, cfg).ve_m_s
+
+    assert east_command(t_across, 0.0) > 1.0  # matching the walk sideways: not going round
+    assert east_command(0.0, t_across / 10.0) > 1.0  # standing still, the target walking by
+    assert east_command(-2.0, (t_across + 2.0) / 10.0) < -1.0  # going round west already: keeps that way

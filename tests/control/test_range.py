@@ -10,7 +10,7 @@ import pytest
 from control import ControlConfig
 from control.bearing import BearingModel
 from control.config import CameraConfig, RangeConfig, TargetSize
-from control.range import HiddenBottomCheck, box_axis_tilt_rad, estimate_range, top_range
+from control.range import HiddenBottomCheck, box_axis_tilt_rad, estimate_range, top_range, unleaned_size
 from control.rotations import euler_to_matrix
 from tests.control.kinematic_world import CAR, PERSON, box_corners, project_box
 
@@ -155,8 +155,11 @@ def test_a_squat_box_reads_as_hidden_below_for_as_long_as_it_lasts() -> None:
         t += 0.04
         hidden.append(check.hidden(t, 17.0, 13.0, not_judged=False))
     assert all(hidden)  # a person waiting behind the wall stays hidden below
-    assert not check.hidden(t + 0.04, 17.0, 13.0, not_judged=True)  # cut by the border or tilted
-    assert not check.hidden(t + 0.08, 17.0, 47.0, not_judged=False)  # out from behind it
+    # one frame cut by the border or leaning too far is not judged: the occlusion goes on (it
+    # ended it, and the squat boxes after it became the normal shape)
+    assert check.hidden(t + 0.04, 17.0, 13.0, not_judged=True)
+    assert check.hidden(t + 0.08, 17.0, 13.0, not_judged=False)
+    assert not check.hidden(t + 0.12, 17.0, 47.0, not_judged=False)  # out from behind it
     assert not HiddenBottomCheck(drop=0.0, window_s=2.0).hidden(0.0, 20.0, 1.0, False)
     far = HiddenBottomCheck(drop=0.3, window_s=2.0)
     for i in range(20):  # a far person, 7 × 21 px: a pixel is 5 %, no cut is read from its jitter
@@ -167,9 +170,10 @@ def test_a_squat_box_reads_as_hidden_below_for_as_long_as_it_lasts() -> None:
 def test_the_range_from_the_top_of_a_box_whose_bottom_is_hidden() -> None:
     cfg = RangeConfig()
     person = cfg.targets["person"]
-    # a head 1.7 m up, 10 m away, seen from 8 m: 6.3 m below the camera
+    # a head 1.7 m up, its far top edge 10 m away, seen from 8 m: 6.3 m below the camera; the
+    # person's centre is half their depth nearer
     r, sigma = top_range(math.atan2(6.3, 10.0), 8.0, person, 700.0, cfg) or (0.0, 0.0)
-    assert r == pytest.approx(10.0) and 0.3 < sigma < 1.5
+    assert r == pytest.approx(10.0 - person.depth_m / 2.0) and 0.3 < sigma < 1.5
     # someone sitting (head 1.2 m up) reads nearer, never further
     r_sitting, _ = top_range(math.atan2(6.8, 10.0), 8.0, person, 700.0, cfg) or (0.0, 0.0)
     assert r_sitting < 10.0
@@ -179,7 +183,7 @@ def test_the_range_from_the_top_of_a_box_whose_bottom_is_hidden() -> None:
 
 def test_a_rolled_camera_tilts_the_box_axis_so_its_shape_is_not_judged() -> None:
     # a fixed camera banked 12° in a turn makes a standing person's box 30 % squatter with
-    # nothing hidden: the controller does not judge boxes leaning more than 5°
+    # nothing hidden: the controller judges boxes upright (unleaned_size), and none beyond 20°
     model = BearingModel(CameraConfig(width_px=640, height_px=360, hfov_deg=80.0, mount_pitch_deg=-35.0))
     box = (300.0, 150.0, 17.0, 47.0)
     level = box_axis_tilt_rad(model, box, euler_to_matrix(0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)
@@ -213,3 +217,13 @@ def test_looking_straight_down_the_box_bottom_is_not_taken_for_the_feet_behind_t
         )
         assert est is not None and est.range_m == pytest.approx(truth_m, abs=0.3), (north, est)
         assert (est.ground_m is None) is (north < 0)
+
+
+def test_a_leaning_box_is_judged_upright() -> None:
+    # off the image centre a pitched camera leans an upright person's box (5° at 7° of azimuth
+    # with the -35° mount): judged as drawn it read as squat, or was not judged at all
+    w0, h0 = 17.0, 47.0
+    for lean_deg in (0.0, 5.0, 12.0):
+        c, s = math.cos(math.radians(lean_deg)), math.sin(math.radians(lean_deg))
+        w, h = w0 * c + h0 * s, h0 * c + w0 * s  # the bounding box of the leaning rectangle
+        assert unleaned_size(w, h, math.radians(lean_deg)) == pytest.approx((w0, h0))

@@ -110,3 +110,5 @@ def test_cli_refuses_runs_on_other_data_of_the_same_names(tmp_path, capsys):
     assert main(["compare", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 2
     assert "sequence bike1 has 3085 frames in one run and 1029 in the other" in capsys.readouterr().err
     assert main(["compare", str(tmp_path / "a.json"), str(tmp_path / "a.json")]) == 0
+    older = _report(tmp_path / "older.json", {"t": values}, format="uav123")  # no tre_segments yet
+    assert main(["compare", str(full), str(older)]) == 0

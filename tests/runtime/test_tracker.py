@@ -491,3 +491,14 @@ def test_a_tiny_selection_lost_at_once_scans_around_its_clipped_box() -> None:
     st = tracker._state
     assert st is not None and st.anchor == (150.0, 100.0, 10.0, 10.0)  # clip_margin_px 10
     assert len(tracker._scan_tiles(frame(), st.anchor)) < 100  # 50 px tiles; 5440 of 5 px before
+
+
+def test_the_lost_scan_of_a_tiny_anchor_is_bounded_whatever_the_margin() -> None:
+    """With crops.clip_margin_px 0 the anchor stays 1×1 px: tiles of its 5 px search window,
+    5,440 of this frame (about 100k of a 1280×720 one), one or two a frame."""
+    backend = ScriptedBackend(num_templates=5)
+    tracker = TSiamTPNTracker(
+        backend, with_overrides(TrackerConfig(), {**FOLLOW, "crops": {"clip_margin_px": 0.0}})
+    )
+    tiles = tracker._scan_tiles(frame(), (150.0, 100.0, 1.0, 1.0))
+    assert len(tiles) < 200, len(tiles)

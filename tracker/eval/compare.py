@@ -82,8 +82,9 @@ def check_comparable(
     rules = {read_absent_rule(p) for p in (path_a, path_b)}
     if len(rules) > 1:
         raise ValueError(f"the runs score absent-target frames differently ({' and '.join(sorted(rules))})")
-    for key, what in (("format", "dataset layouts"), ("tre_segments", "TRE splits")):
-        values = [d.get(key) for d in docs]
+    # reports written before these were recorded: the layout unknown, one pass
+    for key, what, default in (("format", "dataset layouts", None), ("tre_segments", "TRE splits", 1)):
+        values = [d.get(key, default) for d in docs]
         if values[0] != values[1]:
             raise ValueError(f"the runs have different {what} ({values[0]} and {values[1]})")
     frames = [n for n in sorted(set(a) & set(b)) if a[n].get("frames") != b[n].get("frames")]

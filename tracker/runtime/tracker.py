@@ -458,7 +458,10 @@ class TSiamTPNTracker:
     def _scan_tiles(self, frame: np.ndarray, anchor: BoxT) -> list[tuple[float, float]]:
         """Search-sized tile centres covering the frame, nearest to the anchor first."""
         h, w = frame.shape[:2]
-        side = crop_window(anchor, self.config.crops.search_factor, self.backend.search_size).size
+        # at least a quarter of the network's input: a tiny anchor (clip_margin_px 0) made ~100k
+        # tiles of a 1280×720 frame
+        window = crop_window(anchor, self.config.crops.search_factor, self.backend.search_size).size
+        side = max(float(window), self.backend.search_size / 4.0)
         stride = max(1.0, side * (1.0 - self.config.recovery.scan_overlap))
 
         def centres(extent: int) -> list[float]:
