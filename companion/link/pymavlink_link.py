@@ -401,7 +401,8 @@ class PymavlinkLink:
         self._offset_aged_s = 0.0  # our time when the offset last rose by the drift allowance
         self._offset_outliers = 0
         self._newest_boot_ms = -1  # the newest time_boot_ms the offset has seen
-        self._outliers_since_s = 0.0  # our time of the first of the current run of lagging samples
+        # our time, and the lag, at the first of the current run of lagging samples
+        self._outliers_since_s, self._outliers_first_lag_s = 0.0, 0.0
         # per (message id, sensor id): the newest time_boot_ms taken (older copies are dropped)
         self._newest_sample_ms: dict[tuple[int, int], int] = {}
         self._rangefinder: tuple[int, float] | None = None  # (sensor id, our time) of the one read
@@ -634,15 +635,20 @@ class PymavlinkLink:
             # time). A burst of messages only late (our receive thread stalled) comes within
             # milliseconds and keeps the offset: they map into the past, where they belong.
             if self._offset_outliers == 0:
-                self._outliers_since_s = now_s
+                self._outliers_since_s, self._outliers_first_lag_s = now_s, diff
             self._offset_outliers += 1
             went_back = time_boot_ms < self._newest_boot_ms - 1000
-            if self._offset_outliers >= 5 and (went_back or now_s - self._outliers_since_s > 1.0):
-                log.warning("vehicle clock jumped (reboot?): re-syncing")
+            # a lag that keeps (a slow clock), not one that shrinks (a backlog draining)
+            lagging = now_s - self._outliers_since_s > 1.0 and diff >= self._outliers_first_lag_s
+            if self._offset_outliers >= 5 and (went_back or lagging):
+                if went_back:
+                    log.warning("vehicle clock jumped (reboot?): re-syncing")
+                    self._vehicle_rebooted = True  # a rebooted vehicle is back at its default rates
+                else:
+                    log.info("vehicle clock %.1f s behind ours: re-syncing", diff - self._boot_offset_s)
                 self._boot_offset_s = diff
                 self._offset_outliers = 0
                 self._newest_boot_ms = time_boot_ms
-                self._vehicle_rebooted = True  # a rebooted vehicle is back at its default rates
         else:
             self._offset_outliers = 0
         self._newest_boot_ms = max(self._newest_boot_ms, time_boot_ms)
@@ -733,8 +739,9 @@ class PymavlinkLink:
             elif kind == "DISTANCE_SENSOR":
                 self._on_distance_sensor(msg)
             elif kind == "HOME_POSITION":
+                if msg.z != self._home_down_m:
+                    self._update(terrain_offset_m=math.nan)  # heights above another home now
                 self._home_down_m = msg.z
-                self._update(terrain_offset_m=math.nan)  # heights above another home
             elif (
                 kind == "COMMAND_ACK"
                 and msg.command == MAV_CMD_DO_SET_MODE

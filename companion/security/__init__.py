@@ -254,7 +254,6 @@ SIGNING_STATE_FILE = "signing-state.json"  # the service's, in output.dir beside
 STATE_SAVE_INTERVAL_S = 5.0  # telemetry moves the saved timestamps on at most this often
 STATE_STREAMS_KEPT = 1024
 SIGNING_TIMESTAMP_LIMIT = 1 << 48  # the signature block's timestamp field
-STATE_MAX_AHEAD = 86_400 * 100_000  # a saved timestamp more than a day ahead of the saved clock
 
 
 class SigningState:
@@ -269,11 +268,11 @@ class SigningState:
     * ``sent``: the newest timestamp we signed with, so ours never go back;
     * each stream's last accepted timestamp, so its replays are refused.
 
-    Values beyond the 48-bit field, or more than a day ahead of ``wall``, are dropped (a corrupt
-    file put timestamp 5 on the wire). Saves run on a thread of their own (an SD card may stall
-    for a second; the receive threads must not): at once after a command was accepted, else at
-    most every :data:`STATE_SAVE_INTERVAL_S`. An unreadable file is warned about and replaced: it
-    must not keep the vehicle from flying (delete it to start afresh).
+    Values beyond the 48-bit field are dropped (a corrupt file put timestamp 5 on the wire).
+    Saves run on a thread of their own (an SD card may stall for a second; the receive threads
+    must not): at once after a command was accepted, else at most every
+    :data:`STATE_SAVE_INTERVAL_S`. An unreadable file is warned about and replaced: it must not
+    keep the vehicle from flying (delete it to start afresh).
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -304,16 +303,19 @@ class SigningState:
         except (OSError, ValueError, TypeError, KeyError) as exc:
             log.warning("signing state %s unreadable (%s): replay protection starts afresh", self.path, exc)
             return
-        ahead = wall + STATE_MAX_AHEAD
-        dropped = [k for k, t in streams.items() if not 0 <= t <= ahead]
-        if dropped or not 0 <= sent <= ahead:
+        # Only the field's range bounds them: our own clock may be days behind every peer's (no
+        # RTC, no NTP), and dropping "far ahead" values dropped every stream and the replay
+        # protection with them.
+        dropped = [k for k, t in streams.items() if not 0 <= t < SIGNING_TIMESTAMP_LIMIT]
+        bad_sent = not 0 <= sent < SIGNING_TIMESTAMP_LIMIT
+        if dropped or bad_sent:
             log.warning(
-                "signing state %s: %d timestamp(s) more than a day ahead of its clock dropped",
+                "signing state %s: %d timestamp(s) outside the 48-bit field dropped",
                 self.path,
-                len(dropped) + (not 0 <= sent <= ahead),
+                len(dropped) + bad_sent,
             )
         self.wall = wall
-        self.sent = sent if 0 <= sent <= ahead else wall
+        self.sent = wall if bad_sent else sent
         self.streams = {k: t for k, t in streams.items() if k not in dropped}
 
     def watch(self, clock: SigningClock, signing: SharedSigning) -> None:

@@ -454,8 +454,13 @@ def test_ground_below_home_is_not_carried_over_and_a_new_home_drops_the_offset()
     feed(relative_alt(10.0))
     assert feed(distance(500)) == pytest.approx(5.0)  # a hill: carried over while out of range
     assert feed(distance(4001)) == pytest.approx(5.0)
-    feed(mavlink.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, -2.0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0))
+    home = mavlink.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, -2.0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0)
+    feed(home)
     assert feed(relative_alt(10.0)) == pytest.approx(10.0)  # another home: the offset is gone
+    assert feed(distance(500)) == pytest.approx(5.0)
+    assert feed(distance(4001)) == pytest.approx(5.0)
+    feed(home)  # the same home again (it streams at 0.2 Hz): the offset stays
+    assert feed(relative_alt(10.0)) == pytest.approx(5.0)
 
 
 def test_an_invalid_reading_does_not_hold_the_first_rangefinder() -> None:
@@ -476,3 +481,23 @@ def test_a_vehicle_clock_slower_than_the_drift_allowance_is_re_synced() -> None:
         mapped = link.vehicle_time_s(round(900.0 * (now - 100.0)), now + 0.01)
         worst = max(worst, now - mapped)
     assert worst < 1.3, worst
+
+
+def test_a_draining_backlog_is_not_re_synced_and_a_slow_clock_is_no_reboot() -> None:
+    """A radio backlog taking 1.5 s to drain re-synced once (telemetry 2 s old stamped as new);
+    a slow vehicle clock's re-syncs each re-requested every stream as after a reboot."""
+    link = PymavlinkLink("udpout:127.0.0.1:9", wait_heartbeat_s=1.0)
+    for k in range(100):
+        link.vehicle_time_s(1000 + 20 * k, 100.01 + 0.02 * k)
+    # 2 s of samples arrive over 1.5 s: each later than the last, the lag shrinking from 2 s
+    worst = 0.0
+    for j, k in enumerate(range(100, 200)):
+        now = 104.0 + 0.015 * j
+        mapped = link.vehicle_time_s(1000 + 20 * k, now)
+        worst = max(worst, mapped - (100.01 + 0.02 * k))
+    assert worst < 0.05, worst
+    slow = PymavlinkLink("udpout:127.0.0.1:9", wait_heartbeat_s=1.0)
+    for k in range(30 * 50):
+        now = 100.0 + k / 50.0
+        slow.vehicle_time_s(round(900.0 * (now - 100.0)), now)
+    assert not slow._vehicle_rebooted

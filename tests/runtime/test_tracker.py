@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -500,5 +501,11 @@ def test_the_lost_scan_of_a_tiny_anchor_is_bounded_whatever_the_margin() -> None
     tracker = TSiamTPNTracker(
         backend, with_overrides(TrackerConfig(), {**FOLLOW, "crops": {"clip_margin_px": 0.0}})
     )
-    tiles = tracker._scan_tiles(frame(), (150.0, 100.0, 1.0, 1.0))
-    assert len(tiles) < 200, len(tiles)
+    for anchor in ((150.0, 100.0, 1.0, 1.0), (150.0, 100.0, 10.0, 10.0)):
+        tiles = np.array(tracker._scan_tiles(frame(), anchor))
+        assert len(tiles) < 200, len(tiles)
+        # and they still cover the frame: each searched with a crop of the tile's side
+        half = tracker._scan_side(anchor) / 2.0
+        h, w = frame().shape[:2]
+        for x, y in itertools.product(np.linspace(0, w - 1, 17), np.linspace(0, h - 1, 13)):
+            assert np.any((np.abs(tiles[:, 0] - x) <= half) & (np.abs(tiles[:, 1] - y) <= half)), (x, y)

@@ -364,3 +364,26 @@ def test_a_corrupt_signing_state_never_reaches_the_wire(tmp_path: Path, saved: d
     t_low, t_high = struct.unpack("<IH", packet[-12:-6])
     assert abs((t_low + (t_high << 32)) - now) < 60 * 100_000  # our clock, not the file's
     setup.close()
+
+
+def test_replay_protection_survives_a_restart_on_a_clock_days_behind(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # no NTP: our clock a week behind the GCS's; saved streams "more than a day ahead" of it
+    # were dropped, and a command captured before the restart was accepted after it
+    import companion.security as security
+
+    week = 7 * 86_400 * 100_000
+    real = security.signing_timestamp_now
+    monkeypatch.setattr(security, "signing_timestamp_now", lambda: real() - week)
+    state_file = tmp_path / SIGNING_STATE_FILE
+    parser, setup = _restarted_parser(state_file)
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)  # pymavlink's signer, right time
+    gcs.signing.secret_key, gcs.signing.sign_outgoing = KEY, True
+    gcs.signing.timestamp = real()
+    captured = _command(gcs)
+    assert _decode(parser, captured) is not None
+    setup.close()
+    parser, setup = _restarted_parser(state_file)
+    assert _decode(parser, captured) is None
+    setup.close()

@@ -52,6 +52,7 @@ _CALIBRATION_CROPS = (
 )
 # The classifier fit's background-only crops: centre shifts in target widths / heights.
 _AWAY_CROPS = ((-2.5, 0.0), (2.5, 0.0), (0.0, -2.5), (0.0, 2.5))
+MIN_SCAN_SIDE_PX = 32.0  # the lost scan's smallest tile (TSIAMTPNTracker._scan_side)
 
 Classifier = tuple[np.ndarray, float]  # a final classification layer: weights (C,), bias
 
@@ -429,14 +430,15 @@ class TSiamTPNTracker:
         else:
             static_only = [st.static.feat] * self.backend.num_templates
             tiles = self._scan_tiles(frame, anchor)
+            # each tile searched with a crop of the tile's side, so the tiles cover the frame
+            window = crop_window(anchor, self.config.crops.search_factor, self.backend.search_size).size
+            factor = self.config.crops.search_factor * self._scan_side(anchor) / max(float(window), 1.0)
             best = _Candidate(anchor, 0.0)
             for k in range(min(rec.scan_tiles_per_frame, len(tiles))):
                 centre = tiles[(cursor + k) % len(tiles)]
                 tile_box = (centre[0] - anchor[2] / 2, centre[1] - anchor[3] / 2, anchor[2], anchor[3])
                 # Position in a tile says nothing about the target, so no window prior here.
-                cand = self._search(
-                    frame, tile_box, self.config.crops.search_factor, static_only, 0.0, st.classifier
-                )
+                cand = self._search(frame, tile_box, factor, static_only, 0.0, st.classifier)
                 if cand.confidence > best.confidence:
                     best = cand
             cursor = (cursor + rec.scan_tiles_per_frame) % len(tiles)
@@ -455,13 +457,16 @@ class TSiamTPNTracker:
         st = dataclasses.replace(st, box=anchor, lost_frames=lost_frames, scan_cursor=cursor)
         return st, best.confidence
 
+    def _scan_side(self, anchor: BoxT) -> float:
+        """A scan tile's side: the anchor's search window, at least :data:`MIN_SCAN_SIDE_PX` (a 1 px
+        anchor, with ``clip_margin_px`` 0, made ~100k tiles of a 1280×720 frame)."""
+        window = crop_window(anchor, self.config.crops.search_factor, self.backend.search_size).size
+        return max(float(window), MIN_SCAN_SIDE_PX)
+
     def _scan_tiles(self, frame: np.ndarray, anchor: BoxT) -> list[tuple[float, float]]:
         """Search-sized tile centres covering the frame, nearest to the anchor first."""
         h, w = frame.shape[:2]
-        # at least a quarter of the network's input: a tiny anchor (clip_margin_px 0) made ~100k
-        # tiles of a 1280×720 frame
-        window = crop_window(anchor, self.config.crops.search_factor, self.backend.search_size).size
-        side = max(float(window), self.backend.search_size / 4.0)
+        side = self._scan_side(anchor)
         stride = max(1.0, side * (1.0 - self.config.recovery.scan_overlap))
 
         def centres(extent: int) -> list[float]:
