@@ -399,7 +399,7 @@ class FollowController:
             # judged upright: a lean (roll, perspective off the centre) squeezes the box by itself
             w_up, h_up = unleaned_size(obs.w_px, obs.h_px, tilt)
             hidden = self._hidden_bottom.hidden(
-                t_exp, w_up, h_up, tilt > _MAX_SHAPE_TILT_RAD or self._cut_by_border(obs, size)
+                t_exp, w_up, h_up, tilt > _MAX_SHAPE_TILT_RAD or any(self._border_cuts(obs))
             )
         return estimate_range(
             self._model,
@@ -412,15 +412,6 @@ class FollowController:
             self.cfg.range,
             self._filter.predicted_range(),
             hidden,
-        )
-
-    def _cut_by_border(self, obs: TargetObservation, size: tuple[int, int] | None) -> bool:
-        width, height = size or (self._model.camera.width_px, self._model.camera.height_px)
-        return (
-            obs.y_px <= _BORDER_PX
-            or obs.y_px + obs.h_px >= height - _BORDER_PX
-            or obs.x_px <= _BORDER_PX
-            or obs.x_px + obs.w_px >= width - _BORDER_PX
         )
 
     def _observation_problem(self, obs: TargetObservation, now_s: float) -> str | None:
@@ -466,13 +457,20 @@ class FollowController:
     def _border_scale(self, obs: TargetObservation) -> tuple[float, float]:
         """Noise scale of (azimuth, elevation) for a box cut by the image border: its centre is no
         longer the target's centre along that axis."""
+        cut_x, cut_y = self._border_cuts(obs)
+        k = self.cfg.filter.border_sigma_scale
+        return (k if cut_x else 1.0, k if cut_y else 1.0)
+
+    def _border_cuts(self, obs: TargetObservation) -> tuple[bool, bool]:
+        """Whether the image border cuts the box across (left or right edge) and along (top or
+        bottom edge)."""
         width = obs.image_width_px or self._model.camera.width_px
         height = obs.image_height_px or self._model.camera.height_px
         b = _BORDER_PX
-        cut_x = obs.x_px <= b or obs.x_px + obs.w_px >= width - b
-        cut_y = obs.y_px <= b or obs.y_px + obs.h_px >= height - b
-        k = self.cfg.filter.border_sigma_scale
-        return (k if cut_x else 1.0, k if cut_y else 1.0)
+        return (
+            obs.x_px <= b or obs.x_px + obs.w_px >= width - b,
+            obs.y_px <= b or obs.y_px + obs.h_px >= height - b,
+        )
 
     def _reject(self, obs: TargetObservation, why: str, malformed: bool = False) -> None:
         self._note(f"observation rejected: {why}")

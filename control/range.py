@@ -128,22 +128,25 @@ def estimate_range(
     the range from the box's top alone (:func:`top_range`)."""
     x, y, w, h = box
     cx, cy = x + w / 2.0, y + h / 2.0
+    # centre, bottom and top; a width-measured target's left and right edges too
+    pts = [[cx, cy], [cx, y + h], [cx, y]]
     if target.axis == "height":
-        pts = [[cx, cy], [cx, y + h], [cx, y], [cx, y + h], [cx, y]]
         extent_px = h
     else:
-        pts = [[cx, cy], [cx, y + h], [x, cy], [x + w, cy], [cx, y]]
+        pts += [[x, cy], [x + w, cy]]
         extent_px = w
     rays = model.rays_ned(pts, r_ned_body, gimbal, image_size)
+    # the two ends of the measured extent: top and bottom, or left and right
+    edge_a, edge_b = (rays[2], rays[1]) if target.axis == "height" else (rays[3], rays[4])
     depression_centre = -bearing_of(rays[0]).elevation_rad
     depression_bottom = -bearing_of(rays[1]).elevation_rad
-    depression_top = -bearing_of(rays[4]).elevation_rad
+    depression_top = -bearing_of(rays[2]).elevation_rad
     width, height = image_size or (model.camera.width_px, model.camera.height_px)
     fy = float(model.camera.k_for(image_size)[1, 1])  # as the rays see it (square pixels kept)
     if hidden_bottom and target.axis == "height":
         if y <= _BORDER_PX:
             return None  # the top cut by the image border too: nothing of the target's size is left
-        top = top_range(-bearing_of(rays[2]).elevation_rad, height_agl_m or 0.0, target, fy, cfg)
+        top = top_range(depression_top, height_agl_m or 0.0, target, fy, cfg)
         if top is None or not 0.0 < top[0] <= cfg.max_range_m:
             return None
         return RangeEstimate(top[0], top[1], None, None, "lower part of the box hidden: range from its top")
@@ -166,12 +169,12 @@ def estimate_range(
         None
         if cut_size
         else size_range(
-            _angle_between(rays[2], rays[3]),
+            _angle_between(edge_a, edge_b),
             extent_px,
             depression_centre,
             target,
             cfg,
-            axis_tilt_rad(rays[0], rays[2], rays[3], horizontal=target.axis != "height"),
+            axis_tilt_rad(rays[0], edge_a, edge_b, horizontal=target.axis != "height"),
         )
     )
     cands = [c for c in (ground, size) if c is not None and 0.0 < c[0] <= cfg.max_range_m]

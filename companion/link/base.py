@@ -93,15 +93,52 @@ class Telemetry:
         the terrain offset last seen with it: over ground 5 m above home the switch read 5 m too
         high, and the height hold descended to 3 m above the ground.
         """
-        offset = self.terrain_offset_m if math.isfinite(self.terrain_offset_m) else 0.0
-        for value, t_s, correction in (
-            (self.rangefinder_height_m, self.rangefinder_t_s, 0.0),
-            (self.relative_alt_m, self.relative_alt_t_s, offset),
-            (self.local_height_m, self.local_height_t_s, offset),
+        if _fresh(self.rangefinder_height_m, self.rangefinder_t_s, now_s):
+            return self.rangefinder_height_m
+        above_home = self.above_home_m(now_s)
+        if above_home is None:
+            return None
+        return above_home + (self.terrain_offset_m if math.isfinite(self.terrain_offset_m) else 0.0)
+
+    def above_home_m(self, now_s: float) -> float | None:
+        """Height above home from the first fresh source (relative altitude, then local z)."""
+        for value, t_s in (
+            (self.relative_alt_m, self.relative_alt_t_s),
+            (self.local_height_m, self.local_height_t_s),
         ):
-            if math.isfinite(value) and math.isfinite(t_s) and now_s - t_s <= HEIGHT_MAX_AGE_S:
-                return value + correction
+            if _fresh(value, t_s, now_s):
+                return value
         return None
+
+
+def _fresh(value: float, t_s: float, now_s: float) -> bool:
+    return math.isfinite(value) and math.isfinite(t_s) and now_s - t_s <= HEIGHT_MAX_AGE_S
+
+
+def local_position_fields(
+    x: float,
+    y: float,
+    z: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    t_s: float,
+    home_down_m: float,
+    now_s: float,
+) -> dict[str, float]:
+    """Telemetry fields of a LOCAL_POSITION_NED (``t_s``: when it was measured, on our clock; its
+    local height above home's local z), as both backends read it."""
+    return {
+        "north_m": x,
+        "east_m": y,
+        "down_m": z,
+        "vn_m_s": vx,
+        "ve_m_s": vy,
+        "vd_m_s": vz,
+        "position_t_s": t_s,
+        "local_height_m": home_down_m - z,
+        "local_height_t_s": now_s,
+    }
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ from companion.link.base import (
     Telemetry,
     addressed_to,
     follow_mode_params,
+    local_position_fields,
     statustext,
 )
 from companion.link.pymavlink_link import DEFAULT_STREAM_RATES_HZ, STREAM_SILENT_S, heartbeat_mode
@@ -135,15 +136,19 @@ class MavsdkLink:
         # The heartbeat itself stamps liveness (MAVSDK's is_connected() stays true for its own ~3 s
         # timeout: too late for heartbeat_timeout_s).
         self._direct.subscribe_message("HEARTBEAT", lambda msg, _ud: self._on_heartbeat(msg))
-        self._direct.subscribe_message("COMMAND_ACK", lambda msg, _ud: self._on_vehicle_message(msg))
-        self._direct.subscribe_message("STATUSTEXT", lambda msg, _ud: self._on_vehicle_message(msg))
+        # the answer to our mode request and the vehicle's STATUSTEXT (its reason); and positions
+        # as raw messages: MAVSDK's position plugins take them from any component of the system (a
+        # second one's altitude flipped the height 10 / 50 m), and its local height is not above home
+        for name in (
+            "COMMAND_ACK",
+            "STATUSTEXT",
+            "LOCAL_POSITION_NED",
+            "GLOBAL_POSITION_INT",
+            "HOME_POSITION",
+        ):
+            self._direct.subscribe_message(name, lambda msg, _ud: self._on_vehicle_message(msg))
         self._request_streams()
         tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
-        # Positions as raw messages from the autopilot component: MAVSDK's position plugins take
-        # them from any component of the system (a second one's altitude flipped the height
-        # 10 / 50 m), and its local height is not above home.
-        for name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "HOME_POSITION"):
-            self._direct.subscribe_message(name, lambda msg, _ud: self._on_position_message(msg))
 
     def _wait_system(self, autopilot_enum: Any) -> Any:
         """The configured vehicle: system ``sysid`` with an ArduPilot or PX4 autopilot at compid 1.
@@ -230,18 +235,28 @@ class MavsdkLink:
             self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost
 
     def _on_vehicle_message(self, msg: Any) -> None:
-        """The answer to our mode request (COMMAND_ACK) and the vehicle's STATUSTEXT (its reason)."""
+        """COMMAND_ACK, STATUSTEXT, LOCAL_POSITION_NED, GLOBAL_POSITION_INT and HOME_POSITION of our
+        autopilot (MavlinkDirect's JSON fields), read as the pymavlink backend reads them."""
         if (msg.system_id, msg.component_id) != (self.sysid, AUTOPILOT_COMPID):
-            return
+            return  # a GCS's, a gimbal's, a companion's or another vehicle's
         try:
             f = json.loads(msg.fields_json)
             now = self.clock.now_s()
-            if msg.message_name == "STATUSTEXT":
+            name = msg.message_name
+            if name == "STATUSTEXT":
                 self._update(vehicle_text=statustext(f["text"]), vehicle_text_t_s=now)
-            elif f["command"] == MAV_CMD_DO_SET_MODE and addressed_to(
-                f.get("target_system", 0), f.get("target_component", 0), self.sysid, self.compid
-            ):
-                self._update(mode_ack_result=int(f["result"]), mode_ack_t_s=now)
+            elif name == "COMMAND_ACK":
+                if f["command"] == MAV_CMD_DO_SET_MODE and addressed_to(
+                    f.get("target_system", 0), f.get("target_component", 0), self.sysid, self.compid
+                ):
+                    self._update(mode_ack_result=int(f["result"]), mode_ack_t_s=now)
+            elif name == "HOME_POSITION":
+                self._home_down_m = float(f["z"])
+            elif name == "GLOBAL_POSITION_INT":
+                self._update(relative_alt_m=f["relative_alt"] / 1000.0, relative_alt_t_s=now)
+            else:
+                x, y, z, vx, vy, vz = (float(f[k]) for k in ("x", "y", "z", "vx", "vy", "vz"))
+                self._update(**local_position_fields(x, y, z, vx, vy, vz, now, self._home_down_m, now))
         except (ValueError, TypeError, KeyError) as exc:
             log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)
 
@@ -258,33 +273,6 @@ class MavsdkLink:
         roll, pitch, yaw = (math.radians(v) for v in (e.roll_deg, e.pitch_deg, e.yaw_deg))
         self.attitude.add(AttitudeSample(now, roll, pitch, yaw))
         self._update(roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, attitude_t_s=now)
-
-    def _on_position_message(self, msg: Any) -> None:
-        """LOCAL_POSITION_NED, GLOBAL_POSITION_INT and HOME_POSITION of our autopilot, as the
-        pymavlink backend reads them (heights above home)."""
-        if (msg.system_id, msg.component_id) != (self.sysid, AUTOPILOT_COMPID):
-            return  # a gimbal's, a companion's or another vehicle's idea of where it is
-        try:
-            f = json.loads(msg.fields_json)
-            now = self.clock.now_s()
-            if msg.message_name == "HOME_POSITION":
-                self._home_down_m = float(f["z"])
-            elif msg.message_name == "GLOBAL_POSITION_INT":
-                self._update(relative_alt_m=f["relative_alt"] / 1000.0, relative_alt_t_s=now)
-            else:
-                self._update(
-                    north_m=float(f["x"]),
-                    east_m=float(f["y"]),
-                    down_m=float(f["z"]),
-                    vn_m_s=float(f["vx"]),
-                    ve_m_s=float(f["vy"]),
-                    vd_m_s=float(f["vz"]),
-                    position_t_s=now,
-                    local_height_m=self._home_down_m - float(f["z"]),
-                    local_height_t_s=now,
-                )
-        except (ValueError, TypeError, KeyError) as exc:
-            log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)
 
     def telemetry(self) -> Telemetry | None:
         with self._lock:

@@ -21,7 +21,6 @@ import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
 from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
     FRAME_BODY_NED,
-    HEIGHT_MAX_AGE_S,
     MASK_VELOCITY_YAW_RATE,
     MAV_CMD_DO_SET_MODE,
     AttitudeHistory,
@@ -30,6 +29,7 @@ from companion.link.base import (
     Telemetry,
     addressed_to,
     follow_mode_params,
+    local_position_fields,
     statustext,
 )
 from companion.security import SigningSetup
@@ -813,16 +813,10 @@ class PymavlinkLink:
         )
 
     def _on_local_position(self, msg: Any) -> None:
+        now = self.clock.now_s()
+        t_s = self.vehicle_time_s(msg.time_boot_ms, now)
         self._update(
-            north_m=msg.x,
-            east_m=msg.y,
-            down_m=msg.z,
-            vn_m_s=msg.vx,
-            ve_m_s=msg.vy,
-            vd_m_s=msg.vz,
-            position_t_s=self.vehicle_time_s(msg.time_boot_ms, self.clock.now_s()),
-            local_height_m=self._home_down_m - msg.z,
-            local_height_t_s=self.clock.now_s(),
+            **local_position_fields(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, t_s, self._home_down_m, now)
         )
 
     def _on_distance_sensor(self, msg: Any) -> None:
@@ -846,14 +840,12 @@ class PymavlinkLink:
             if valid and tilt_known:
                 # the slant range along the tilted body z axis, made vertical
                 height = d / 100.0 * math.cos(tel.roll_rad) * math.cos(tel.pitch_rad)
-                above_home = (tel.relative_alt_m, tel.relative_alt_t_s)
-                if not math.isfinite(above_home[0]) or not now - above_home[1] <= HEIGHT_MAX_AGE_S:
-                    above_home = (tel.local_height_m, tel.local_height_t_s)
-                if math.isfinite(above_home[0]) and now - above_home[1] <= HEIGHT_MAX_AGE_S:
+                above_home = tel.above_home_m(now)
+                if above_home is not None:
                     # only ground above home is carried over: it makes the height read lower and
                     # the hold climb. Ground below home (a gully) would make it read higher for the
                     # rest of the flight, wherever the vehicle goes, and the hold descend.
-                    offset = min(height - above_home[0], 0.0)
+                    offset = min(height - above_home, 0.0)
             else:
                 height = math.nan  # out of range (or a garbage tilt): the next source is used
             self._telemetry = replace(

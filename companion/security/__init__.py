@@ -10,9 +10,9 @@
   any connection); replay state (the accepted streams) is kept per connection, as in pymavlink, so
   two signers with the same (link id, system, component) on different connections never collide.
 * :class:`CommandPolicy`: the per-command check the camera component runs before acting.
-* :class:`SigningState`: the replay state kept across restarts (newest timestamp, per-stream
-  timestamps), so a command captured before a restart, or signed long ago while this computer's
-  clock is behind (no RTC, no NTP yet), is still refused.
+* :class:`SigningState`: the replay state kept across restarts (our clock at the save, the newest
+  timestamp we signed with, per-stream timestamps), so a command captured before a restart, or
+  signed long ago while this computer's clock is behind (no RTC, no NTP yet), is still refused.
 
 Nothing here takes a file name or a program from the link: the key path comes from the config only.
 """
@@ -43,6 +43,7 @@ from companion.operator import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
     CommandIn,
 )
+from tracker.files import durable_replace
 
 log = logging.getLogger(__name__)
 
@@ -368,15 +369,8 @@ class SigningState:
                 fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
                 with os.fdopen(fd, "w", encoding="utf-8") as fh:  # mkstemp: mode 0600
                     fh.write(text)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, self.path)
+                durable_replace(Path(tmp), self.path)
                 tmp = None
-                dir_fd = os.open(self.path.parent, os.O_RDONLY)
-                try:
-                    os.fsync(dir_fd)
-                finally:
-                    os.close(dir_fd)
             except OSError as exc:
                 self.failed_saves += 1
                 if self.failed_saves == 1:
