@@ -236,7 +236,7 @@ class Daemon:
         self.rates = Rates()
         self.latencies_ms: deque[float] = deque(maxlen=100_000)
         self.vision = VisionGuard()
-        self.vision_fault = ""  # why the camera/tracker cannot be steered by now ('' = fine)
+        self.hold_fault = ""  # why the vehicle is held instead of steered by vision now ('' = fine)
         self._lock = threading.Lock()
         self._s = _Shared()
         # Set by request_stop, which a signal handler runs on the main thread, possibly while this
@@ -281,6 +281,9 @@ class Daemon:
             return TEMPORARILY_REJECTED, "no vehicle heartbeat"
         if not tel.armed:
             return DENIED, "vehicle disarmed: arm and fly first"
+        estimate = tel.position_estimate_fault(now_s)
+        if estimate:
+            return TEMPORARILY_REJECTED, estimate  # the follow mode needs it (and refuses without)
         floor = self.cfg.min_select_height_m
         if floor > 0.0:
             height = tel.height_agl(now_s)
@@ -439,6 +442,7 @@ class Daemon:
             self.controller.add_attitude(AttitudeSample(a.t_s, a.roll_rad, a.pitch_rad, a.yaw_rad))
             self._last_attitude_t_s = a.t_s
         fresh_pos = math.isfinite(tel.position_t_s) and now_s - tel.position_t_s < 1.0
+        fresh_pos = fresh_pos and not tel.position_estimate_fault(now_s)  # a lost estimate's velocity
         velocity = (tel.vn_m_s, tel.ve_m_s, tel.vd_m_s) if fresh_pos else None
         height = tel.height_agl(now_s)
         t_s = tel.attitude_t_s if math.isfinite(tel.attitude_t_s) else tel.heartbeat_t_s
@@ -583,12 +587,13 @@ class Daemon:
         return self.vision.check(frame.image_rgb, frame.t_capture_s, pose) or ""
 
     def _note_fault(self, fault: str) -> None:
-        """Log a camera/tracker fault once when it starts and once when it clears."""
-        if fault and not self.vision_fault:
+        """Log a fault (camera, tracker, the vehicle's estimate) once when it starts and once when
+        it clears."""
+        if fault and not self.hold_fault:
             log.warning("holding (zero velocity): %s", fault)
-        elif self.vision_fault and not fault:
-            log.info("camera/tracker fault cleared (%s)", self.vision_fault)
-        self.vision_fault = fault
+        elif self.hold_fault and not fault:
+            log.info("fault cleared (%s)", self.hold_fault)
+        self.hold_fault = fault
 
     def _hold(self, sp: Setpoint, why: str) -> Setpoint:
         """``sp`` with zero velocity: a sensor fault is not a lost target, so no coasting on the
@@ -656,11 +661,15 @@ class Daemon:
         if zeros_s > 0.0:  # the streamer has been sending zeros for this long
             self.controller.zero_sent(zeros_s)
         sp = self.controller.update(observation, vehicle, now) if self._tracking else None
+        # the vehicle's own estimate lost: the target is still tracked, but the autopilot cannot
+        # hold velocity commands (its failsafe follows within about a second)
+        tel = self.link.telemetry()
+        estimate = tel.position_estimate_fault(now) if tel is not None and not fault else ""
         if self._tracking:
-            self._note_fault(fault)
-        if sp is not None and fault:
-            sp = self._hold(sp, fault)
-            record["vision_fault"] = fault
+            self._note_fault(fault or estimate)
+        if sp is not None and (fault or estimate):
+            sp = self._hold(sp, fault or estimate)
+            record["vision_fault" if fault else "vehicle_fault"] = fault or estimate
         elif sp is not None and sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
             # streamed as an exact stop, a climb excepted (_current_setpoint_locked)
             self.controller.zero_sent(vertical=sp.vz_m_s >= 0.0)

@@ -283,6 +283,50 @@ def test_udp_loss_and_reordering(loss, tmp_path, caplog, request) -> None:
         )
 
 
+# -- the vehicle's position estimate ------------------------------------------------------------------
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_a_lost_position_estimate_holds_at_once_and_a_brief_one_follows_on(
+    personality, tmp_path, caplog, request
+) -> None:
+    """GPS lost: the autopilot's estimator report says so at once, its failsafe changes the mode only
+    about a second later (and its heartbeat shows it up to a second after that). The daemon steered
+    the vehicle on its vision until then. It now holds within 0.5 s of the report and keeps the
+    target: an estimate back before the failsafe is followed on."""
+    caplog.set_level(logging.INFO)
+    with following(tmp_path, personality) as s:
+        t_lost = s.sim_time_s
+        s.autopilot.set_position_estimate(False)
+        s.tick(0.7)
+        delay = assert_zero_within(s, t_lost)
+        assert logged(caplog, "holding (zero velocity): vehicle estimate: constant-position mode")
+        assert s.daemon.state == DaemonState.FOLLOWING
+        s.autopilot.set_position_estimate(True)
+        assert resumes_following(s), s.daemon.state_changes[-4:]
+        assert logged(caplog, "fault cleared (vehicle estimate")
+        assert_wire_safe(setpoints_received(s.autopilot))
+        observe(request, s, zero_after_s=delay, resumed=True)
+
+
+def test_a_lasting_estimate_loss_ends_in_the_autopilots_failsafe_and_refuses_selections(
+    tmp_path, caplog, request
+) -> None:
+    caplog.set_level(logging.INFO)
+    with following(tmp_path) as s:
+        t_lost = s.sim_time_s
+        s.autopilot.set_position_estimate(False)
+        s.tick(3.0)
+        delay = assert_zero_within(s, t_lost)
+        assert s.autopilot.mode == "LAND" and s.daemon.state == DaemonState.PILOT  # FS_EKF_ACTION 1
+        scene = s.scene
+        assert isinstance(scene, BoxScene)
+        truth = scene.truth(s.sim_time_s, s.autopilot.vehicle)
+        assert truth is not None
+        assert s.select(truth, scene.width_px, scene.height_px) == 1  # TEMPORARILY_REJECTED
+        assert logged(caplog, "target selection refused: vehicle estimate: constant-position mode")
+        assert_wire_safe(setpoints_received(s.autopilot))
+        observe(request, s, zero_after_s=delay, autopilot_mode=s.autopilot.mode)
+
+
 # -- vehicle mode and arming ------------------------------------------------------------------------
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
 @pytest.mark.parametrize("change", ["mode", "disarm"])

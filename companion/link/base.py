@@ -36,6 +36,29 @@ FRAME_BODY_NED = 8
 MASK_VELOCITY_YAW_RATE = 1479
 HEIGHT_MAX_AGE_S = 1.0  # an older height is unknown, as an older velocity is (the daemon's rule)
 
+# The autopilot's own verdict on its position estimate: ArduPilot's EKF_STATUS_REPORT (193) and
+# PX4's ESTIMATOR_STATUS (230) carry the same low flag bits (EKF_STATUS_FLAGS, ESTIMATOR_STATUS_FLAGS).
+ESTIMATE_MESSAGES = {"ardupilot": 193, "px4": 230}
+ESTIMATE_VELOCITY_HORIZ = 2
+ESTIMATE_POS_HORIZ_REL = 8
+ESTIMATE_POS_HORIZ_ABS = 16
+ESTIMATE_CONST_POS_MODE = 128  # no position at all: the estimator holds a constant one
+# An older report says nothing: a vehicle that stopped sending it flies on as one that never did.
+ESTIMATE_MAX_AGE_S = 3.0
+
+
+def estimate_fault(flags: int) -> str:
+    """Why an estimate with these flags cannot fly velocity setpoints ('' when it can): the
+    body-frame velocity commands need the horizontal velocity and a horizontal position (relative
+    will do, as with optical flow) to be held."""
+    if flags & ESTIMATE_CONST_POS_MODE:
+        return "constant-position mode"
+    if not flags & ESTIMATE_VELOCITY_HORIZ:
+        return "no horizontal velocity"
+    if not flags & (ESTIMATE_POS_HORIZ_REL | ESTIMATE_POS_HORIZ_ABS):
+        return "no horizontal position"
+    return ""
+
 
 class LinkError(RuntimeError):
     """The vehicle could not be reached or refused something essential."""
@@ -79,10 +102,21 @@ class Telemetry:
     mode_ack_t_s: float = math.nan
     vehicle_text: str = ""
     vehicle_text_t_s: float = math.nan
+    # the flags of the autopilot's last estimator report (ESTIMATE_MESSAGES; -1 none yet)
+    estimate_flags: int = -1
+    estimate_t_s: float = math.nan
 
     @property
     def in_follow_mode(self) -> bool:
         return self.multirotor and FOLLOW_MODES.get(self.autopilot) == self.mode
+
+    def position_estimate_fault(self, now_s: float) -> str:
+        """Why the vehicle's own position estimate cannot be flown on now ('' when it can, or when
+        no fresh report says otherwise)."""
+        if self.estimate_flags < 0 or not now_s - self.estimate_t_s <= ESTIMATE_MAX_AGE_S:
+            return ""
+        why = estimate_fault(self.estimate_flags)
+        return f"vehicle estimate: {why}" if why else ""
 
     def height_agl(self, now_s: float) -> float | None:
         """Height above ground from the first fresh source, None when none is.

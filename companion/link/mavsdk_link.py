@@ -32,6 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
+    ESTIMATE_MESSAGES,
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
     MAV_CMD_DO_SET_MODE,
@@ -44,7 +45,12 @@ from companion.link.base import (
     local_position_fields,
     statustext,
 )
-from companion.link.pymavlink_link import DEFAULT_STREAM_RATES_HZ, STREAM_SILENT_S, heartbeat_mode
+from companion.link.pymavlink_link import (
+    DEFAULT_STREAM_RATES_HZ,
+    ESTIMATE_RATE_HZ,
+    STREAM_SILENT_S,
+    heartbeat_mode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -145,6 +151,8 @@ class MavsdkLink:
             "LOCAL_POSITION_NED",
             "GLOBAL_POSITION_INT",
             "HOME_POSITION",
+            "EKF_STATUS_REPORT",
+            "ESTIMATOR_STATUS",
         ):
             self._direct.subscribe_message(name, lambda msg, _ud: self._on_vehicle_message(msg))
         self._request_streams()
@@ -235,8 +243,9 @@ class MavsdkLink:
             self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost
 
     def _on_vehicle_message(self, msg: Any) -> None:
-        """COMMAND_ACK, STATUSTEXT, LOCAL_POSITION_NED, GLOBAL_POSITION_INT and HOME_POSITION of our
-        autopilot (MavlinkDirect's JSON fields), read as the pymavlink backend reads them."""
+        """COMMAND_ACK, STATUSTEXT, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, HOME_POSITION and the
+        estimator report of our autopilot (MavlinkDirect's JSON fields), read as the pymavlink
+        backend reads them."""
         if (msg.system_id, msg.component_id) != (self.sysid, AUTOPILOT_COMPID):
             return  # a GCS's, a gimbal's, a companion's or another vehicle's
         try:
@@ -254,6 +263,8 @@ class MavsdkLink:
                 self._home_down_m = float(f["z"])
             elif name == "GLOBAL_POSITION_INT":
                 self._update(relative_alt_m=f["relative_alt"] / 1000.0, relative_alt_t_s=now)
+            elif name in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+                self._update(estimate_flags=int(f["flags"]), estimate_t_s=now)
             else:
                 x, y, z, vx, vy, vz = (float(f[k]) for k in ("x", "y", "z", "vx", "vy", "vz"))
                 self._update(**local_position_fields(x, y, z, vx, vy, vz, now, self._home_down_m, now))
@@ -262,7 +273,12 @@ class MavsdkLink:
 
     def _request_streams(self) -> None:
         self._streams_asked_s = self.clock.now_s()
-        for msg_id, hz in STREAM_RATES_HZ.items():
+        rates = dict(STREAM_RATES_HZ)
+        tel = self.telemetry()
+        estimate_id = ESTIMATE_MESSAGES.get(tel.autopilot if tel is not None else "")
+        if estimate_id is not None:
+            rates[estimate_id] = ESTIMATE_RATE_HZ
+        for msg_id, hz in rates.items():
             try:
                 self._send_command(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz)
             except OSError as exc:

@@ -20,6 +20,7 @@ from pymavlink import mavutil
 import companion.link  # noqa: F401  (selects MAVLink 2 in mavutil)
 from companion.clock import Clock, MonotonicClock, time_boot_ms
 from companion.link.base import (
+    ESTIMATE_MESSAGES,
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
     MAV_CMD_DO_SET_MODE,
@@ -50,11 +51,15 @@ STREAM_RETRY_MAX_S = 30.0
 # Only streams a healthy vehicle may lack back off (no rangefinder; no home before a GPS fix): the
 # others carry the state the daemon flies on (and the boot time a reboot shows in), so after an
 # outage they are asked for every STREAM_SILENT_S until they come back.
-OPTIONAL_STREAMS = frozenset({132, 242})  # DISTANCE_SENSOR, HOME_POSITION
+# The estimator reports (ESTIMATE_MESSAGES) are optional too: a vehicle without them flies as before.
+OPTIONAL_STREAMS = frozenset({132, 242, *ESTIMATE_MESSAGES.values()})  # DISTANCE_SENSOR, HOME_POSITION
 # ATTITUDE fast for frame-time alignment, LOCAL_POSITION_NED for velocity, GLOBAL_POSITION_INT for
 # height above home, DISTANCE_SENSOR for height above the ground below (ArduPilot sends it only in
 # SRn_EXTRA3, PX4 only when asked), HOME_POSITION (slow) for home's local z
 DEFAULT_STREAM_RATES_HZ: dict[int, float] = {30: 50.0, 32: 20.0, 33: 10.0, 132: 10.0, 242: 0.2}
+# The autopilot's estimator report (EKF_STATUS_REPORT or ESTIMATOR_STATUS, whichever it sends), fast
+# enough that a lost estimate stops the setpoints before the autopilot's own failsafe (about 1 s)
+ESTIMATE_RATE_HZ = 4.0
 
 # Vehicle types whose GUIDED (ArduCopter custom mode 4) / OFFBOARD flies our body-frame velocity
 # setpoints. Mode 4 is ACRO on ArduPlane and HOLD on Rover, so nothing else gets a mode request.
@@ -396,6 +401,7 @@ class PymavlinkLink:
         self.sender: Sender | None = None
         self.setpoints_sent = 0
         self.stream_rates_hz = dict(DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz)
+        self._default_streams = stream_rates_hz is None  # then the autopilot's estimator report too
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
         self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
         self._offset_aged_s = 0.0  # our time when the offset last rose by the drift allowance
@@ -427,6 +433,9 @@ class PymavlinkLink:
         hb_thread.start()
         self._threads.append(hb_thread)
         self._wait_vehicle()
+        estimate_id = ESTIMATE_MESSAGES.get(self._telemetry.autopilot if self._telemetry else "")
+        if self._default_streams and estimate_id is not None:
+            self.stream_rates_hz[estimate_id] = ESTIMATE_RATE_HZ
         self._request_streams()
         rx = threading.Thread(target=self._rx_loop, name="mav-rx", daemon=True)
         rx.start()
@@ -755,6 +764,8 @@ class PymavlinkLink:
                 self._update(mode_ack_result=int(msg.result), mode_ack_t_s=self.clock.now_s())
             elif kind == "STATUSTEXT":
                 self._update(vehicle_text=statustext(msg.text), vehicle_text_t_s=self.clock.now_s())
+            elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+                self._update(estimate_flags=int(msg.flags), estimate_t_s=self.clock.now_s())
         assert self.sender is not None
         for handler in self.handlers:
             handler(msg, self.sender)

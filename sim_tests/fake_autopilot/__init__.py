@@ -24,6 +24,7 @@ from sim_tests.fake_autopilot.personality import (
     with_rangefinder,
     with_signing,
     with_silent_streams,
+    without_estimator_report,
     without_rangefinder,
 )
 from sim_tests.fake_autopilot.vehicle import VehicleParams, VehicleSnapshot
@@ -45,5 +46,6 @@ __all__ = [
     "with_rangefinder",
     "with_signing",
     "with_silent_streams",
+    "without_estimator_report",
     "without_rangefinder",
 ]

@@ -162,6 +162,7 @@ ARDUCOPTER = Personality(
         "HOME_POSITION": 0.0,
         "ATTITUDE_QUATERNION": 0.0,
         "DISTANCE_SENSOR": 0.0,
+        "EKF_STATUS_REPORT": 0.0,  # SRn_EXTRA3, as DISTANCE_SENSOR
     },
     home_lat_lon_alt=(-35.363261, 149.165230, 584.0),  # ArduPilot SITL's default home
     version=(4 << 24) | (6 << 16) | (0 << 8) | 255,
@@ -217,6 +218,7 @@ PX4 = Personality(
         "EXTENDED_SYS_STATE": 1.0,
         "HOME_POSITION": 0.5,
         "DISTANCE_SENSOR": 0.0,
+        "ESTIMATOR_STATUS": 0.5,
     },
     home_lat_lon_alt=(47.397742, 8.545594, 488.0),  # PX4 SITL's default home
     version=(1 << 24) | (15 << 16) | (0 << 8) | 255,
@@ -234,6 +236,7 @@ PX4 = Personality(
 )
 
 PERSONALITIES = {"arducopter": ARDUCOPTER, "px4": PX4}
+ESTIMATOR_REPORTS = frozenset({"EKF_STATUS_REPORT", "ESTIMATOR_STATUS"})
 
 
 def get_personality(name: str) -> Personality:
@@ -264,6 +267,13 @@ def without_rangefinder(personality: Personality) -> Personality:
     return dataclasses.replace(
         personality, streams_hz={**personality.streams_hz, "DISTANCE_SENSOR": 0.0}, rangefinder=False
     )
+
+
+def without_estimator_report(personality: Personality) -> Personality:
+    """``personality`` whose estimator report (EKF_STATUS_REPORT / ESTIMATOR_STATUS) never arrives,
+    as through a router that forwards only some messages: requests for it are accepted."""
+    streams = {name: hz for name, hz in personality.streams_hz.items() if name not in ESTIMATOR_REPORTS}
+    return dataclasses.replace(personality, streams_hz=streams)
 
 
 def with_silent_streams(personality: Personality) -> Personality:

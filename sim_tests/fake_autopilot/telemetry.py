@@ -36,6 +36,13 @@ CAP_BASE = (
 # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST / _BYTEWISE (4096 would be COMPASS_CALIBRATION)
 CAP_PARAM_C_CAST, CAP_PARAM_BYTEWISE = 131072, 16
 RANGEFINDER_MIN_CM, RANGEFINDER_MAX_CM, ORIENTATION_DOWN = 20, 4000, 25
+# EKF_STATUS_FLAGS / ESTIMATOR_STATUS_FLAGS: a GPS-aided estimate (attitude, both velocities, relative
+# and absolute horizontal position, vertical position, the predicted positions: ArduPilot's usual
+# 831), + above-ground height with a rangefinder; without a position, attitude and the vertical
+# estimate only, in constant-position mode
+ESTIMATE_GOOD_FLAGS = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512
+ESTIMATE_AGL_FLAG = 64
+ESTIMATE_LOST_FLAGS = 1 | 4 | 32 | 128
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,11 @@ class TelemetryBuilder:
             "AUTOPILOT_VERSION": self.autopilot_version,
             "DISTANCE_SENSOR": self.distance_sensor,
         }
+        # each autopilot's own estimator report: it refuses to stream the other one
+        if logic.is_arducopter:
+            self._builders["EKF_STATUS_REPORT"] = self.ekf_status_report
+        else:
+            self._builders["ESTIMATOR_STATUS"] = self.estimator_status
 
     @property
     def names(self) -> frozenset[str]:
@@ -225,6 +237,33 @@ class TelemetryBuilder:
         reading = min(max(slant_cm, RANGEFINDER_MIN_CM), RANGEFINDER_MAX_CM + 1)  # max+1 = out of range
         return self.mav.distance_sensor_encode(
             boot_ms, RANGEFINDER_MIN_CM, RANGEFINDER_MAX_CM, reading, 0, 0, ORIENTATION_DOWN, 0
+        )
+
+    def estimate_flags(self) -> int:
+        if not self.logic.position_ok:
+            return ESTIMATE_LOST_FLAGS
+        return ESTIMATE_GOOD_FLAGS | (ESTIMATE_AGL_FLAG if self.logic.p.rangefinder else 0)
+
+    def reports_estimate(self, name: str) -> bool:
+        """A personality without its report in ``streams_hz`` stands for a link that never carries
+        it (a router forwarding only some messages): asked for, accepted, never sent."""
+        return name in self.logic.p.streams_hz
+
+    def ekf_status_report(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message | None:
+        """ArduPilot's: variances as test ratios, over 1 where the estimate is lost."""
+        if not self.reports_estimate("EKF_STATUS_REPORT"):
+            return None
+        var = 0.05 if self.logic.position_ok else 1.5
+        return self.mav.ekf_status_report_encode(self.estimate_flags(), var, var, 0.05, 0.05, 0.0, 0.0)
+
+    def estimator_status(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message | None:
+        """PX4's: innovation test ratios, and accuracies in metres."""
+        if not self.reports_estimate("ESTIMATOR_STATUS"):
+            return None
+        ok = self.logic.position_ok
+        ratio, accuracy = (0.1, 0.5) if ok else (1.5, 100.0)
+        return self.mav.estimator_status_encode(
+            boot_ms * 1000, self.estimate_flags(), ratio, ratio, 0.1, 0.1, 0.0, 0.0, accuracy, 0.8
         )
 
     def autopilot_version(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:

@@ -17,7 +17,7 @@ from companion.operator import ACCEPTED, Action, ActionKind
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from companion.trackers import OracleTracker
-from sim_tests.fake_autopilot import ReceivedMessage
+from sim_tests.fake_autopilot import ARDUCOPTER, ReceivedMessage, without_estimator_report
 from tracker.types import Box
 
 
@@ -97,7 +97,10 @@ def test_px4_prestreams_zero_setpoints_before_asking_for_offboard(tmp_path) -> N
 
 
 def test_refused_mode_switch_gives_up_instead_of_fighting(tmp_path) -> None:
-    with SimSession(walker_scene(), SimOptions(personality="arducopter", out_dir=tmp_path)) as session:
+    # a vehicle that does not report its estimate: the daemon learns of the loss from the refusal
+    # (one that reports it has its selection refused first: sim_tests/test_fault_matrix.py)
+    opts = SimOptions(personality=without_estimator_report(ARDUCOPTER), out_dir=tmp_path)
+    with SimSession(walker_scene(), opts) as session:
         # airborne, no frame processed yet (stepped clock): now ArduCopter refuses GUIDED
         session.autopilot.set_position_estimate(False)
         session.run_for(7.0)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.link.base import LinkError
+from companion.link.base import LinkError, Telemetry
 from companion.link.pymavlink_link import (
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
@@ -501,3 +501,51 @@ def test_a_draining_backlog_is_not_re_synced_and_a_slow_clock_is_no_reboot() -> 
         now = 100.0 + k / 50.0
         slow.vehicle_time_s(round(900.0 * (now - 100.0)), now)
     assert not slow._vehicle_rebooted
+
+
+@pytest.mark.parametrize(("personality", "asked", "other"), [("arducopter", 193, 230), ("px4", 230, 193)])
+def test_the_autopilots_estimator_report_is_asked_for_and_read(
+    personality: str, asked: int, other: int
+) -> None:
+    """ArduCopter sends EKF_STATUS_REPORT only when asked (SRn_EXTRA3), PX4 its ESTIMATOR_STATUS; each
+    is asked for its own, and a lost estimate shows in the telemetry at once, long before its
+    failsafe changes the mode."""
+    with FakeAutopilot(personality) as ap:
+        link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
+        link.start()
+        try:
+            assert ap.wait_until(lambda: link.telemetry().estimate_flags >= 0, timeout_s=4.0), ap.events
+            assert link.telemetry().position_estimate_fault(link.clock.now_s()) == ""
+            assert set_interval_requests(ap, asked) and not set_interval_requests(ap, other)
+            assert ap.arm() and ap.takeoff(10.0, teleport=True)
+            ap.set_position_estimate(False)
+            t_lost = time.monotonic()
+            assert ap.wait_until(
+                lambda: link.telemetry().position_estimate_fault(link.clock.now_s()) != "", timeout_s=2.0
+            )
+            assert time.monotonic() - t_lost < 0.5  # asked for at 4 Hz
+            assert "constant-position mode" in link.telemetry().position_estimate_fault(link.clock.now_s())
+            ap.set_position_estimate(True)
+            assert ap.wait_until(
+                lambda: link.telemetry().position_estimate_fault(link.clock.now_s()) == "", timeout_s=2.0
+            )
+        finally:
+            link.close()
+
+
+def test_an_estimate_fault_needs_a_fresh_report_saying_so() -> None:
+    tel = Telemetry(heartbeat_t_s=0.0, autopilot="ardupilot", mode="GUIDED", armed=True)
+    assert tel.position_estimate_fault(10.0) == ""  # never reported: flown as before
+    good = dataclasses.replace(tel, estimate_flags=831, estimate_t_s=10.0)
+    assert good.position_estimate_fault(10.5) == ""
+    optical_flow = dataclasses.replace(good, estimate_flags=1 | 2 | 4 | 8 | 32)  # relative position only
+    assert optical_flow.position_estimate_fault(10.5) == ""
+    for flags, why in (
+        (165, "constant-position mode"),
+        (831 & ~2, "no horizontal velocity"),
+        (831 & ~24, "no horizontal position"),
+    ):
+        bad = dataclasses.replace(good, estimate_flags=flags)
+        assert why in bad.position_estimate_fault(10.5), flags
+        assert bad.position_estimate_fault(13.5) == ""  # stale: says nothing any more
+        assert len(bad.position_estimate_fault(10.5)) <= 50  # fits a STATUSTEXT as a refusal reason

@@ -190,3 +190,22 @@ def test_mavsdk_positions_are_the_autopilots_and_above_home() -> None:
         finally:
             stop.set()
             link.close()
+
+
+@pytest.mark.parametrize("personality", ["arducopter", "px4"])
+def test_mavsdk_link_reads_the_autopilots_estimator_report(personality: str) -> None:
+    """The MAVSDK backend asks for and reads EKF_STATUS_REPORT (ArduCopter, sent only when asked) or
+    ESTIMATOR_STATUS (PX4), as the pymavlink backend does."""
+    with FakeAutopilot(personality) as ap:
+        link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
+        link.start()
+        try:
+            assert ap.wait_until(lambda: link.telemetry().estimate_flags >= 0, timeout_s=6.0)
+            assert link.telemetry().position_estimate_fault(link.clock.now_s()) == ""
+            ap.set_position_estimate(False)
+            assert ap.wait_until(
+                lambda: "constant-position" in link.telemetry().position_estimate_fault(link.clock.now_s()),
+                timeout_s=2.0,
+            )
+        finally:
+            link.close()
