@@ -55,7 +55,13 @@ log = logging.getLogger(__name__)
 # is retried like a temporary rejection, and named when the daemon gives up.
 MODE_REFUSED = {2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
 MODE_REFUSED_FINAL = frozenset({2, 3})
+MAV_RESULT_ACCEPTED = 0
 VEHICLE_TEXT_WINDOW_S = 2.0  # a STATUSTEXT this close to the request is taken as its reason
+# After we ask PX4 for Hold, its heartbeats may show OFFBOARD for this long: a new selection waits
+# it out before it reads the mode (else it "follows" for a moment, then sees the vehicle leave).
+HAND_BACK_SETTLE_S = 2.0
+HAND_BACK_TRIES = 2
+HAND_BACK_PENDING = "?"  # engage_mode of a selection made while a Hold request settles
 
 
 def _mode_refusal(tel: Telemetry, requested_s: float) -> tuple[str, bool]:
@@ -192,6 +198,9 @@ class _Shared:
     last_mode_request_s: float = -math.inf
     mode_requests: int = 0
     burst_until_s: float = -math.inf
+    # PX4 Hold requests still to make once our stop's zero burst is out, and when we last made one
+    hand_backs_left: int = 0
+    hand_back_s: float = -math.inf
     last_sent: tuple[float, float, float, float] = ZERO
     last_box: Box | None = None
     last_confidence: float = 0.0
@@ -236,7 +245,8 @@ class Daemon:
         self.rates = Rates()
         self.latencies_ms: deque[float] = deque(maxlen=100_000)
         self.vision = VisionGuard()
-        self.hold_fault = ""  # why the vehicle is held instead of steered by vision now ('' = fine)
+        # why the vehicle is held instead of steered by vision now, per kind ('' = fine)
+        self.hold_faults = {"vision": "", "vehicle": ""}
         self._lock = threading.Lock()
         self._s = _Shared()
         # Set by request_stop, which a signal handler runs on the main thread, possibly while this
@@ -375,7 +385,12 @@ class Daemon:
             if not self._tracking:
                 return TrackingStatus(STATUS_IDLE, 0, None, values, text)
             flags = STATUS_ACTIVE
-            if s.follow_state == FollowState.COASTING.value:
+            commanding = s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
+            if not commanding:
+                # still tracked, no longer followed (pilot took over, link lost, selection expired
+                # or refused): a ground station drawing an active box would tell the operator it is
+                flags |= STATUS_ERROR
+            elif s.follow_state == FollowState.COASTING.value:
                 flags |= STATUS_COASTING
             elif s.follow_state in (FollowState.HOLD.value, FollowState.GIVE_UP.value):
                 flags |= STATUS_ERROR
@@ -427,6 +442,7 @@ class Daemon:
         if burst and self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
             self._s.burst_until_s = now + self.cfg.stop_burst_s
             self._s.commanding_ended_s = now
+            self._s.hand_backs_left = HAND_BACK_TRIES
         self._s.engaged_s = math.inf
         self._set_state_locked(state, why)
 
@@ -495,9 +511,9 @@ class Daemon:
             return
         if self._tracking:
             sp = self.controller.update(None, self._vehicle_state(now), now)
-            self._publish(
-                self._hold(sp, f"camera silent for {now - (last.t_arrival_s if last else now):.2f} s"), now
-            )
+            why = f"camera silent for {now - (last.t_arrival_s if last else now):.2f} s"
+            self._note_fault("vision", why)
+            self._publish(self._hold(sp, why), now)
 
     def _apply_selection(self, frame: Frame) -> None:
         with self._lock:
@@ -568,7 +584,8 @@ class Daemon:
             self._s.tracking_mode = mode
             self._s.last_box = box
             self._s.engaged_s = self.clock.now_s()
-            self._s.engage_mode = tel.mode if tel is not None else ""
+            settling = self.clock.now_s() - self._s.hand_back_s < HAND_BACK_SETTLE_S
+            self._s.engage_mode = HAND_BACK_PENDING if settling else tel.mode if tel is not None else ""
             self._s.last_mode_request_s = -math.inf
             self._s.mode_requests = 0
             self._forget_setpoint_locked()  # a re-selection (A to B) must not fly A's command
@@ -586,19 +603,19 @@ class Daemon:
             pose = Pose(tel.north_m, tel.east_m, tel.down_m, tel.roll_rad, tel.pitch_rad, tel.yaw_rad)
         return self.vision.check(frame.image_rgb, frame.t_capture_s, pose) or ""
 
-    def _note_fault(self, fault: str) -> None:
-        """Log a fault (camera, tracker, the vehicle's estimate) once when it starts and once when
-        it clears."""
-        if fault and not self.hold_fault:
+    def _note_fault(self, kind: str, fault: str) -> None:
+        """Log a fault of one kind ("vision": camera or tracker; "vehicle": its estimate) once when
+        it starts and once when it clears."""
+        was = self.hold_faults[kind]
+        if fault and not was:
             log.warning("holding (zero velocity): %s", fault)
-        elif self.hold_fault and not fault:
-            log.info("fault cleared (%s)", self.hold_fault)
-        self.hold_fault = fault
+        elif was and not fault:
+            log.info("fault cleared (%s)", was)
+        self.hold_faults[kind] = fault
 
     def _hold(self, sp: Setpoint, why: str) -> Setpoint:
         """``sp`` with zero velocity: a sensor fault is not a lost target, so no coasting on the
         estimate. The controller is told, so that following resumes as a ramp from standstill."""
-        self._note_fault(why)
         self.controller.zero_sent()
         return replace(sp, vx_m_s=0.0, vy_m_s=0.0, vz_m_s=0.0, yaw_rate_rad_s=0.0, reason=why)
 
@@ -664,12 +681,16 @@ class Daemon:
         # the vehicle's own estimate lost: the target is still tracked, but the autopilot cannot
         # hold velocity commands (its failsafe follows within about a second)
         tel = self.link.telemetry()
-        estimate = tel.position_estimate_fault(now) if tel is not None and not fault else ""
+        estimate = tel.position_estimate_fault(now) if tel is not None else ""
         if self._tracking:
-            self._note_fault(fault or estimate)
+            self._note_fault("vision", fault)
+            self._note_fault("vehicle", estimate)
         if sp is not None and (fault or estimate):
             sp = self._hold(sp, fault or estimate)
-            record["vision_fault" if fault else "vehicle_fault"] = fault or estimate
+            if fault:
+                record["vision_fault"] = fault
+            if estimate:
+                record["vehicle_fault"] = estimate
         elif sp is not None and sp.follow_state in (FollowState.HOLD, FollowState.GIVE_UP):
             # streamed as an exact stop, a climb excepted (_current_setpoint_locked)
             self.controller.zero_sent(vertical=sp.vz_m_s >= 0.0)
@@ -796,6 +817,9 @@ class Daemon:
         for _ in range(max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))):
             self._send(ZERO, self.clock.now_s())
             self.clock.sleep(period_s)
+        tel = self.link.telemetry()
+        if tel is not None and tel.autopilot == "px4" and tel.in_follow_mode and tel.armed:
+            self._request_px4_hold()  # the daemon is going: nobody streams to OFFBOARD now
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
         try:
@@ -823,13 +847,38 @@ class Daemon:
                 send, request_mode = self._decide_locked(tel, now_s)
             if send is None and now_s < s.burst_until_s:
                 send = ZERO
+            hand_back = link_ok and tel is not None and self._hand_back_due_locked(tel, now_s)
         if send is not None:
             self._send(send, now_s)
+        if hand_back:
+            self._request_px4_hold()
         if request_mode:
             try:
                 self.link.request_follow_mode()
             except OSError as exc:
                 log.warning("mode request failed: %s", exc)
+
+    def _hand_back_due_locked(self, tel: Telemetry, now_s: float) -> bool:
+        """Whether to ask PX4 for Hold now: we stopped commanding it, our zero burst is out, and it
+        is still in OFFBOARD (a new selection meanwhile keeps it there; a lost request is made
+        once more a mode-retry period later)."""
+        s = self._s
+        if s.hand_backs_left <= 0 or now_s < max(s.burst_until_s, s.hand_back_s + self.cfg.mode_retry_s):
+            return False
+        commanding = s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
+        if commanding or tel.autopilot != "px4" or not tel.in_follow_mode or not tel.armed:
+            s.hand_backs_left = 0
+            return False
+        s.hand_backs_left -= 1
+        s.hand_back_s = now_s
+        return True
+
+    def _request_px4_hold(self) -> None:
+        log.info("stopped commanding PX4 in OFFBOARD: asking for Hold (AUTO.LOITER)")
+        try:
+            self.link.request_px4_hold()
+        except OSError as exc:
+            log.warning("Hold request failed: %s", exc)
 
     def _decide_locked(
         self, tel: Telemetry, now_s: float
@@ -841,6 +890,8 @@ class Daemon:
                 why = f"vehicle left the follow mode ({tel.mode}{'' if tel.armed else ', disarmed'})"
                 self._stop_commanding_locked(DaemonState.PILOT, why, burst=tel.armed)
                 return None, False
+            if tel.position_estimate_fault(now_s):
+                return ZERO, False  # at once, not at the next frame (the main loop holds then)
             return self._current_setpoint_locked(now_s), False
         if s.state != DaemonState.ENGAGING:
             return None, False
@@ -851,6 +902,10 @@ class Daemon:
                 DaemonState.IDLE, f"vehicle disarmed ({tel.mode}): selection dropped", burst=False
             )
             return None, False
+        if now_s - s.hand_back_s < HAND_BACK_SETTLE_S:
+            return ZERO, False  # our Hold request may not show yet (PX4: this is the pre-stream)
+        if s.engage_mode == HAND_BACK_PENDING:
+            s.engage_mode = tel.mode  # the mode found once our Hold request has settled
         if tel.in_follow_mode:
             self._set_state_locked(DaemonState.FOLLOWING, f"vehicle in {tel.mode}")
             return self._current_setpoint_locked(now_s), False
@@ -865,13 +920,29 @@ class Daemon:
                 DaemonState.PILOT, f"pilot switched {s.engage_mode} -> {tel.mode} while engaging"
             )
             return None, False
+        # the follow mode needs a position: no requests (refused, each counted) while it is lost
+        estimate = tel.position_estimate_fault(now_s)
         if now_s - s.engaged_s >= self.cfg.engage_limit_s:
             self._stop_commanding_locked(
                 DaemonState.IDLE,
-                f"selection expired: vehicle still in {tel.mode} after {now_s - s.engaged_s:.1f} s",
+                f"selection expired: vehicle still in {tel.mode} after {now_s - s.engaged_s:.1f} s"
+                + (f" ({estimate})" if estimate else ""),
             )
             return None, False
-        want_request = self.cfg.request_mode and now_s - s.last_mode_request_s >= self.cfg.mode_retry_s
+        # our last request granted (ACCEPTED) but no heartbeat showing it yet (one lost): neither
+        # ask again nor give up until a heartbeat could have shown it; giving up here left the
+        # vehicle in GUIDED/OFFBOARD moments later with nobody commanding it
+        granted = (
+            tel.mode_ack_result == MAV_RESULT_ACCEPTED
+            and tel.mode_ack_t_s >= s.last_mode_request_s
+            and now_s - tel.mode_ack_t_s < self.cfg.heartbeat_timeout_s
+        )
+        want_request = (
+            self.cfg.request_mode
+            and not estimate
+            and not granted
+            and now_s - s.last_mode_request_s >= self.cfg.mode_retry_s
+        )
         if want_request and s.mode_requests >= self.cfg.max_mode_requests:
             # never fight the pilot or a refusing autopilot: stop and wait for a new selection
             self._stop_commanding_locked(

@@ -13,6 +13,7 @@ from companion.daemon import DaemonState
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from companion.sim_world import WorldScene
+from sim_tests.fake_autopilot import Personality
 from sim_tests.world import (
     Actor,
     CameraRig,
@@ -65,7 +66,12 @@ CAR = Target(8.0, (1.8, 4.5, 1.5), "car")
 
 
 def session(
-    personality: str, target: Target, tmp_path, hidden=lambda t: False, extra=(), latency_frames: int = 0
+    personality: str | Personality,
+    target: Target,
+    tmp_path,
+    hidden=lambda t: False,
+    extra=(),
+    latency_frames: int = 0,
 ) -> SimSession:
     """The walker or the car against the fake autopilot; ``extra``: more config overrides;
     ``latency_frames``: a camera pipeline that deep, stamped on arrival (see SimCamera)."""

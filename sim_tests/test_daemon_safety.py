@@ -5,6 +5,7 @@ real daemon against the fake autopilot over loopback UDP; evidence is what the a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -15,6 +16,7 @@ from companion.camera_component import STATUS_IDLE
 from companion.cli import STATUS_LABELS
 from companion.daemon import DaemonState
 from companion.operator import ACCEPTED, Action, ActionKind
+from sim_tests.fake_autopilot import PX4, FakeAutopilot
 from sim_tests.faults import setpoints_received
 from sim_tests.test_closed_loop import CAR, WALKER, session
 
@@ -121,3 +123,54 @@ def test_shutdown_right_after_a_stop_still_ends_in_zeros(tmp_path: Path) -> None
     tail = [m for m in setpoints_received(ap) if m.time_s > t_stop]
     assert len(tail) >= 8 and all(m.is_zero for m in tail)
     assert s.exit_code == 0
+
+
+# -- 10. a stop on PX4 hands it back to Hold -----------------------------------------------------------
+LAND_ON_OFFBOARD_LOSS = dataclasses.replace(PX4, params={**PX4.params, "COM_OBL_RC_ACT": 4.0})
+
+
+def hold_requests(ap: FakeAutopilot, since_s: float) -> list[float]:
+    """When our component asked for PX4's Hold (DO_SET_MODE 1, AUTO, LOITER)."""
+    return [
+        m.time_s
+        for m in ap.received_of("COMMAND_LONG")
+        if m.src_component == 191
+        and m.fields["command"] == 176
+        and (m.fields["param2"], m.fields["param3"]) == (4.0, 3.0)
+        and m.time_s >= since_s
+    ]
+
+
+def test_a_stop_hands_px4_back_to_hold_instead_of_its_offboard_failsafe(tmp_path: Path) -> None:
+    """Left in OFFBOARD without a stream, PX4 runs its offboard-loss failsafe: with COM_OBL_RC_ACT 4
+    (Land, which deployment.md allowed) every STOP landed the drone, and every STOP raised a
+    failsafe warning. The daemon now asks for Hold once its zero burst is out, as MAVSDK's
+    offboard.stop() does."""
+    with session(LAND_ON_OFFBOARD_LOSS, WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        assert s.daemon.state == DaemonState.FOLLOWING and ap.mode == "OFFBOARD"
+        t_stop = s.clock.now_s()
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(3.0)
+        asked = hold_requests(ap, t_stop)
+        assert ap.mode == "AUTO.LOITER", ap.events[-5:]
+        assert len(asked) == 1 and asked[0] - t_stop <= 0.5 + 2 * TICK_S  # after the 0.5 s burst
+        assert not any("Failsafe" in e.detail for e in ap.events if e.time_s > t_stop), ap.events[-5:]
+
+
+def test_a_selection_right_after_a_px4_stop_engages_once_hold_shows(tmp_path: Path) -> None:
+    """A selection while our Hold request is still on its way: the vehicle still showed OFFBOARD, so
+    the daemon "followed" for a moment and then took the switch to Hold for the pilot's."""
+    with session("px4", WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        assert s.daemon.state == DaemonState.FOLLOWING
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(0.7)  # the Hold request is out, its heartbeat not yet
+        scene = s.scene
+        truth = scene.truth(s.clock.now_s(), s.autopilot.vehicle)
+        assert truth is not None
+        assert s.select(truth, scene.width_px, scene.height_px) == ACCEPTED
+        s.run_for(8.0)
+        assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes[-4:]
+        assert not any(what.startswith("pilot") for _, what in s.daemon.state_changes), s.daemon.state_changes

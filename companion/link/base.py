@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 FOLLOW_MODES = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
@@ -31,6 +31,10 @@ def follow_mode_params(autopilot: str) -> tuple[float, float]:
     return 1.0, 6.0 if autopilot == "px4" else 4.0
 
 
+# PX4's Hold: main mode AUTO (4), sub-mode LOITER (3), with the custom-mode flag
+PX4_HOLD_MODE_PARAMS = (1.0, 4.0, 3.0)
+
+
 # SET_POSITION_TARGET_LOCAL_NED as both backends send it: MAV_FRAME_BODY_NED, velocity + yaw rate used
 FRAME_BODY_NED = 8
 MASK_VELOCITY_YAW_RATE = 1479
@@ -43,8 +47,11 @@ ESTIMATE_VELOCITY_HORIZ = 2
 ESTIMATE_POS_HORIZ_REL = 8
 ESTIMATE_POS_HORIZ_ABS = 16
 ESTIMATE_CONST_POS_MODE = 128  # no position at all: the estimator holds a constant one
-# An older report says nothing: a vehicle that stopped sending it flies on as one that never did.
-ESTIMATE_MAX_AGE_S = 3.0
+# No report says nothing: a vehicle that never sends one flies as before. A bad verdict stands until
+# a good report, however old: a report stream that stops after one must not bring the steering back.
+# Bad reports in a row before the estimate counts as lost: one flicker (PX4 clears its solution
+# flags on any momentary fault, accelerometer clipping included) must not brake the vehicle.
+ESTIMATE_BAD_REPORTS = 2
 
 
 def estimate_fault(flags: int) -> str:
@@ -102,21 +109,27 @@ class Telemetry:
     mode_ack_t_s: float = math.nan
     vehicle_text: str = ""
     vehicle_text_t_s: float = math.nan
-    # the flags of the autopilot's last estimator report (ESTIMATE_MESSAGES; -1 none yet)
+    # the flags of the autopilot's last estimator report (ESTIMATE_MESSAGES; -1 none yet), and how
+    # many reports in a row up to it said the estimate cannot be flown on
     estimate_flags: int = -1
     estimate_t_s: float = math.nan
+    estimate_bad_reports: int = 0
 
     @property
     def in_follow_mode(self) -> bool:
         return self.multirotor and FOLLOW_MODES.get(self.autopilot) == self.mode
 
     def position_estimate_fault(self, now_s: float) -> str:
-        """Why the vehicle's own position estimate cannot be flown on now ('' when it can, or when
-        no fresh report says otherwise)."""
-        if self.estimate_flags < 0 or not now_s - self.estimate_t_s <= ESTIMATE_MAX_AGE_S:
+        """Why the vehicle's own position estimate cannot be flown on now: ``ESTIMATE_BAD_REPORTS``
+        bad reports in a row, however old the last ('' when it can be, or nothing says otherwise)."""
+        if self.estimate_bad_reports < ESTIMATE_BAD_REPORTS:
             return ""
-        why = estimate_fault(self.estimate_flags)
-        return f"vehicle estimate: {why}" if why else ""
+        return f"vehicle estimate: {estimate_fault(self.estimate_flags)}"
+
+    def with_estimate_report(self, flags: int, now_s: float) -> Telemetry:
+        """This telemetry after an estimator report with ``flags``, received at ``now_s``."""
+        bad = self.estimate_bad_reports + 1 if estimate_fault(flags) else 0
+        return replace(self, estimate_flags=flags, estimate_t_s=now_s, estimate_bad_reports=bad)
 
     def height_agl(self, now_s: float) -> float | None:
         """Height above ground from the first fresh source, None when none is.
@@ -220,5 +233,9 @@ class Link(Protocol):
 
     def request_follow_mode(self) -> None:
         """Ask for GUIDED (ArduPilot) or OFFBOARD (PX4); the result shows in ``telemetry().mode``."""
+
+    def request_px4_hold(self) -> None:
+        """Ask PX4 for Hold (AUTO.LOITER), as MAVSDK's ``offboard.stop()`` does: left in OFFBOARD
+        without a stream, it runs its offboard-loss failsafe (``COM_OBL_RC_ACT``, Land at worst)."""
 
     def close(self) -> None: ...

@@ -36,6 +36,7 @@ from companion.link.base import (
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
     MAV_CMD_DO_SET_MODE,
+    PX4_HOLD_MODE_PARAMS,
     AttitudeHistory,
     AttitudeSample,
     LinkError,
@@ -50,6 +51,7 @@ from companion.link.pymavlink_link import (
     ESTIMATE_RATE_HZ,
     STREAM_SILENT_S,
     heartbeat_mode,
+    stream_retry_wait_s,
 )
 
 log = logging.getLogger(__name__)
@@ -105,6 +107,8 @@ class MavsdkLink:
         self.vehicle_type: Any = None  # mavsdk.Vehicle of the bound system
         self._mode_refusals = 0
         self._streams_asked_s = -math.inf
+        self._estimate_asked_s = -math.inf  # the estimator report's last request, and retries since
+        self._estimate_retries = 0
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
 
     def start(self) -> None:
@@ -241,6 +245,33 @@ class MavsdkLink:
         )
         if stale and now - self._streams_asked_s >= STREAM_SILENT_S:
             self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost
+        elif tel is not None:
+            self._check_estimate_stream(tel, now)
+
+    def _check_estimate_stream(self, tel: Telemetry, now: float) -> None:
+        """Ask again for a silent estimator report, backing off as the pymavlink backend does for
+        its optional streams: a router may never forward it, and one lost request at start would
+        have left the check off for the whole flight."""
+        estimate_id = ESTIMATE_MESSAGES.get(tel.autopilot)
+        if estimate_id is None:
+            return
+        if now - tel.estimate_t_s < STREAM_SILENT_S:
+            self._estimate_retries = 0
+            return
+        if now - self._estimate_asked_s < stream_retry_wait_s(ESTIMATE_RATE_HZ, self._estimate_retries):
+            return
+        self._estimate_retries += 1
+        self._estimate_asked_s = now
+        log.log(
+            logging.WARNING if self._estimate_retries == 1 else logging.DEBUG,
+            "no estimator report (message %d) from the vehicle: requesting it again (try %d)",
+            estimate_id,
+            self._estimate_retries,
+        )
+        try:
+            self._send_command(MAV_CMD_SET_MESSAGE_INTERVAL, float(estimate_id), 1e6 / ESTIMATE_RATE_HZ)
+        except OSError as exc:
+            log.warning("cannot ask for telemetry stream %d: %s", estimate_id, exc)
 
     def _on_vehicle_message(self, msg: Any) -> None:
         """COMMAND_ACK, STATUSTEXT, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, HOME_POSITION and the
@@ -264,7 +295,11 @@ class MavsdkLink:
             elif name == "GLOBAL_POSITION_INT":
                 self._update(relative_alt_m=f["relative_alt"] / 1000.0, relative_alt_t_s=now)
             elif name in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
-                self._update(estimate_flags=int(f["flags"]), estimate_t_s=now)
+                flags = int(f["flags"])
+                with self._lock:
+                    tel = self._telemetry
+                    if tel is not None:
+                        self._telemetry = tel.with_estimate_report(flags, now)
             else:
                 x, y, z, vx, vy, vz = (float(f[k]) for k in ("x", "y", "z", "vx", "vy", "vz"))
                 self._update(**local_position_fields(x, y, z, vx, vy, vz, now, self._home_down_m, now))
@@ -272,7 +307,7 @@ class MavsdkLink:
             log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)
 
     def _request_streams(self) -> None:
-        self._streams_asked_s = self.clock.now_s()
+        self._streams_asked_s = self._estimate_asked_s = self.clock.now_s()
         rates = dict(STREAM_RATES_HZ)
         tel = self.telemetry()
         estimate_id = ESTIMATE_MESSAGES.get(tel.autopilot if tel is not None else "")
@@ -350,6 +385,9 @@ class MavsdkLink:
         autopilot = tel.autopilot if tel is not None else self.forced_autopilot
         # sent once: the daemon watches the mode and asks again (MAVSDK would block on the ACK here)
         self._send_command(MAV_CMD_DO_SET_MODE, *follow_mode_params(autopilot))
+
+    def request_px4_hold(self) -> None:
+        self._send_command(MAV_CMD_DO_SET_MODE, *PX4_HOLD_MODE_PARAMS)
 
     def close(self) -> None:
         if self._mavsdk is not None:

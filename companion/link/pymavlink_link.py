@@ -24,6 +24,7 @@ from companion.link.base import (
     FRAME_BODY_NED,
     MASK_VELOCITY_YAW_RATE,
     MAV_CMD_DO_SET_MODE,
+    PX4_HOLD_MODE_PARAMS,
     AttitudeHistory,
     AttitudeSample,
     LinkError,
@@ -48,6 +49,15 @@ STREAM_SILENT_S = 2.0
 # without the sensor (no rangefinder: no DISTANCE_SENSOR) accepts the request and never sends it.
 STREAM_FAST_RETRIES = 3
 STREAM_RETRY_MAX_S = 30.0
+# A stream arriving at under STREAM_SLOW_FRACTION of the rate asked for, over a window of
+# STREAM_RATE_WINDOW_S, is asked for again: another client on the port lowered it (a ground
+# station's REQUEST_DATA_STREAM), or the vehicle dropped our request. Each try waits twice as long
+# as the last (to STREAM_RETRY_MAX_S): a radio that cannot carry the rate would otherwise be asked
+# every few seconds for ever. Streams under STREAM_RATE_MIN_HZ give too few messages to judge.
+STREAM_RATE_WINDOW_S = 5.0
+STREAM_SLOW_FRACTION = 0.25
+STREAM_RECOVERED_FRACTION = 0.5  # the back-off starts over only above this (hysteresis)
+STREAM_RATE_MIN_HZ = 2.0
 # Only streams a healthy vehicle may lack back off (no rangefinder; no home before a GPS fix): the
 # others carry the state the daemon flies on (and the boot time a reboot shows in), so after an
 # outage they are asked for every STREAM_SILENT_S until they come back.
@@ -58,8 +68,9 @@ OPTIONAL_STREAMS = frozenset({132, 242, *ESTIMATE_MESSAGES.values()})  # DISTANC
 # SRn_EXTRA3, PX4 only when asked), HOME_POSITION (slow) for home's local z
 DEFAULT_STREAM_RATES_HZ: dict[int, float] = {30: 50.0, 32: 20.0, 33: 10.0, 132: 10.0, 242: 0.2}
 # The autopilot's estimator report (EKF_STATUS_REPORT or ESTIMATOR_STATUS, whichever it sends), fast
-# enough that a lost estimate stops the setpoints before the autopilot's own failsafe (about 1 s)
-ESTIMATE_RATE_HZ = 4.0
+# enough that a lost estimate (two bad reports in a row) stops the setpoints well before the
+# autopilot's own failsafe (about 1 s)
+ESTIMATE_RATE_HZ = 10.0
 
 # Vehicle types whose GUIDED (ArduCopter custom mode 4) / OFFBOARD flies our body-frame velocity
 # setpoints. Mode 4 is ACRO on ArduPlane and HOLD on Rover, so nothing else gets a mode request.
@@ -354,6 +365,12 @@ def stream_retry_wait_s(hz: float, retries: int) -> float:
     return min(STREAM_RETRY_MAX_S, base * 2.0 ** (retries - STREAM_FAST_RETRIES + 1))
 
 
+def slow_stream_retry_wait_s(retries: int) -> float:
+    """Time since the last request before a slow stream is asked for again, after ``retries``
+    tries: one rate window, then doubling to ``STREAM_RETRY_MAX_S``."""
+    return min(STREAM_RETRY_MAX_S, STREAM_RATE_WINDOW_S * 2.0**retries)
+
+
 def decode_autopilot(hb: Any) -> str:
     if hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
         return "ardupilot"
@@ -417,6 +434,11 @@ class PymavlinkLink:
         self._stream_seen_s: dict[int, float] = {}
         self._stream_asked_s: dict[int, float] = {}
         self._stream_retries: dict[int, int] = {}
+        # per requested message id: messages since, and start of, the current rate window; and
+        # re-requests for a slow stream since it was last at its rate
+        self._stream_counts: dict[int, int] = {}
+        self._stream_window_s: dict[int, float] = {}
+        self._slow_retries: dict[int, int] = {}
         self._vehicle_rebooted = False  # set by vehicle_time_s: re-request every stream
         self.vehicle_type: int | None = None  # MAV_TYPE from the vehicle's heartbeat
         self._other_heartbeats: set[tuple[int, int]] = set()  # senders already warned about
@@ -517,6 +539,7 @@ class PymavlinkLink:
             self._request_stream(msg_id, hz, now)
             self._stream_seen_s.setdefault(msg_id, now)  # the first silence is counted from the request
             self._stream_retries.setdefault(msg_id, 0)
+            self._slow_retries.setdefault(msg_id, 0)
 
     def _request_stream(self, msg_id: int, hz: float, now: float) -> None:
         assert self.sender is not None
@@ -535,6 +558,8 @@ class PymavlinkLink:
             0,
         )
         self._stream_asked_s[msg_id] = now
+        self._stream_window_s[msg_id] = now  # the rate is judged afresh once the vehicle has it
+        self._stream_counts[msg_id] = 0
 
     def _check_streams(self, now: float) -> None:
         """Re-request every stream after a reboot, and any requested stream that went silent.
@@ -544,6 +569,7 @@ class PymavlinkLink:
         ``STREAM_FAST_RETRIES`` the wait of an optional stream doubles (to ``STREAM_RETRY_MAX_S``): a
         vehicle without the sensor (DISTANCE_SENSOR without a rangefinder) accepts every request and
         never sends it. The state streams are asked for every ``STREAM_SILENT_S`` until they come.
+        A stream that flows too slowly is asked for again by :meth:`_check_stream_rate`.
         """
         if self._vehicle_rebooted:
             self._vehicle_rebooted = False
@@ -554,7 +580,12 @@ class PymavlinkLink:
             silent_s = now - self._stream_seen_s[msg_id]
             since_asked_s = now - self._stream_asked_s[msg_id]
             backoff = self._stream_retries[msg_id] if msg_id in OPTIONAL_STREAMS else 0
+            flowing = silent_s < stream_retry_wait_s(hz, 0)
+            if not flowing:  # a rate is judged over flowing time only (one message after a silence)
+                self._stream_window_s[msg_id], self._stream_counts[msg_id] = now, 0
             if min(silent_s, since_asked_s) < stream_retry_wait_s(hz, backoff):
+                if flowing:
+                    self._check_stream_rate(msg_id, hz, now)
                 continue
             retries = self._stream_retries[msg_id] = self._stream_retries[msg_id] + 1
             name = mavlink.mavlink_map[msg_id].msgname
@@ -578,7 +609,40 @@ class PymavlinkLink:
                 )
             self._request_stream(msg_id, hz, now)
 
+    def _check_stream_rate(self, msg_id: int, hz: float, now: float) -> None:
+        """Ask again for a stream that came at under ``STREAM_SLOW_FRACTION`` of ``hz`` over the
+        last window, backing off per try (``slow_stream_retry_wait_s``)."""
+        elapsed = now - self._stream_window_s.get(msg_id, now)
+        if 0.0 <= elapsed < STREAM_RATE_WINDOW_S:
+            return
+        count = self._stream_counts.get(msg_id, 0)
+        self._stream_window_s[msg_id], self._stream_counts[msg_id] = now, 0
+        if elapsed < 0.0 or hz < STREAM_RATE_MIN_HZ:
+            return  # our clock went back (a new window from now), or too few messages to judge
+        rate = count / elapsed
+        name = mavlink.mavlink_map[msg_id].msgname
+        tries = self._slow_retries[msg_id]
+        if rate >= hz * STREAM_RECOVERED_FRACTION and tries:
+            log.info("%s at %.1f Hz again (asked for %g Hz)", name, rate, hz)
+            self._slow_retries[msg_id] = 0
+        if rate >= hz * STREAM_SLOW_FRACTION:
+            return
+        if now - self._stream_asked_s[msg_id] < slow_stream_retry_wait_s(tries):
+            return
+        self._slow_retries[msg_id] = tries + 1
+        log.log(
+            logging.WARNING if tries == 0 else logging.DEBUG,
+            "%s from the vehicle at %.1f Hz, asked for %g Hz: requesting it again (try %d; another "
+            "client on the port may have lowered it, or the link cannot carry it)",
+            name,
+            rate,
+            hz,
+            tries + 1,
+        )
+        self._request_stream(msg_id, hz, now)
+
     def _on_stream_message(self, msg_id: int, now: float) -> None:
+        self._stream_counts[msg_id] = self._stream_counts.get(msg_id, 0) + 1
         if self._stream_retries[msg_id]:
             log.info(
                 "%s arriving after %d re-request(s)",
@@ -765,7 +829,7 @@ class PymavlinkLink:
             elif kind == "STATUSTEXT":
                 self._update(vehicle_text=statustext(msg.text), vehicle_text_t_s=self.clock.now_s())
             elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
-                self._update(estimate_flags=int(msg.flags), estimate_t_s=self.clock.now_s())
+                self._on_estimate_report(int(msg.flags))
         assert self.sender is not None
         for handler in self.handlers:
             handler(msg, self.sender)
@@ -812,6 +876,13 @@ class PymavlinkLink:
         with self._state_lock:
             if self._telemetry is not None:
                 self._telemetry = replace(self._telemetry, **values)
+
+    def _on_estimate_report(self, flags: int) -> None:
+        now = self.clock.now_s()
+        with self._state_lock:
+            tel = self._telemetry
+            if tel is not None:
+                self._telemetry = tel.with_estimate_report(flags, now)
 
     def _on_attitude(self, msg: Any) -> None:
         now = self.vehicle_time_s(msg.time_boot_ms, self.clock.now_s())
@@ -916,18 +987,22 @@ class PymavlinkLink:
                 self.vehicle_type,
             )
             return
+        self._send_set_mode(*follow_mode_params(autopilot))
+
+    def request_px4_hold(self) -> None:
+        self._send_set_mode(*PX4_HOLD_MODE_PARAMS)
+
+    def _send_set_mode(self, *params: float) -> None:
+        """MAV_CMD_DO_SET_MODE with ``params`` (base mode flag, main mode, sub-mode), the rest 0."""
+        assert self.sender is not None
+        padded = (*params, *(0.0,) * (7 - len(params)))
         self.sender.send(
             "command_long_send",
             self.target_system,
             self.target_component,
             mavlink.MAV_CMD_DO_SET_MODE,
             0,
-            *follow_mode_params(autopilot),
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
+            *padded,
         )
 
     def close(self) -> None:

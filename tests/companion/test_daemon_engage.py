@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.camera_component import STATUS_ACTIVE, STATUS_ERROR
 from companion.daemon import STATE_CHANGES_KEPT, ZERO, DaemonState, StreamerConfig, guard_setpoint
 from companion.frames import Frame
 from companion.operator import (
@@ -262,6 +263,8 @@ def test_pilot_mode_change_while_engaging_is_a_takeover(personality: str, tmp_pa
         assert len(mode_requests(ap)) == 1  # no re-request against the pilot
         assert ap.mode == OTHER_PILOT_MODE[personality]
         assert all(m.is_zero for m in setpoints_received(ap))
+        # still tracked, no longer followed: the ground station must not draw a plain active box
+        assert s.daemon.tracking_status().status_flags == STATUS_ACTIVE | STATUS_ERROR
 
 
 @pytest.mark.parametrize("personality", PERSONALITIES)
@@ -667,3 +670,27 @@ def test_a_stop_before_the_selection_reached_a_frame_cancels_it(personality: str
         assert s.daemon.state == DaemonState.IDLE, state_log(s)
         assert mode_requests(ap) == [] and ap.mode == HOLD_MODE[personality]
         assert setpoints_received(ap) == []
+
+
+def test_a_granted_mode_switch_not_yet_seen_is_waited_for(tmp_path: Path) -> None:
+    """The first two mode requests lost, the third ACCEPTED but the heartbeat that would show GUIDED
+    lost: the daemon gave up 1.5 s after the request, before the next heartbeat, and the vehicle
+    then sat in GUIDED with nobody commanding it. (A 3 s heartbeat timeout, so that one lost
+    heartbeat is no link loss.)"""
+    opts = SimOptions(
+        personality="arducopter", out_dir=tmp_path, overrides=["mavlink.heartbeat_timeout_s=3.0"]
+    )
+    with SimSession(walker_scene(), opts) as s:
+        ap = s.autopilot
+        ap.inject_command_loss(176, count=2)
+        for _ in range(400):
+            s.run_for(0.05)
+            if mode_requests(ap):  # the third request, the first to arrive
+                break
+        assert len(mode_requests(ap)) == 1
+        ap.pause_heartbeat()
+        s.run_for(1.1)
+        ap.resume_heartbeat()
+        s.run_for(3.0)
+        assert ap.mode == "GUIDED"
+        assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes[-3:]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import re
 import threading
 import time
 from typing import Any
@@ -514,16 +515,18 @@ def test_the_autopilots_estimator_report_is_asked_for_and_read(
         link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
         link.start()
         try:
+            # the request itself (PX4 also sends it unasked, slowly)
+            assert ap.wait_until(lambda: set_interval_requests(ap, asked), timeout_s=4.0), ap.events
             assert ap.wait_until(lambda: link.telemetry().estimate_flags >= 0, timeout_s=4.0), ap.events
             assert link.telemetry().position_estimate_fault(link.clock.now_s()) == ""
-            assert set_interval_requests(ap, asked) and not set_interval_requests(ap, other)
+            assert not set_interval_requests(ap, other)
             assert ap.arm() and ap.takeoff(10.0, teleport=True)
             ap.set_position_estimate(False)
             t_lost = time.monotonic()
             assert ap.wait_until(
                 lambda: link.telemetry().position_estimate_fault(link.clock.now_s()) != "", timeout_s=2.0
             )
-            assert time.monotonic() - t_lost < 0.5  # asked for at 4 Hz
+            assert time.monotonic() - t_lost < 0.5  # two reports at the 10 Hz asked for
             assert "constant-position mode" in link.telemetry().position_estimate_fault(link.clock.now_s())
             ap.set_position_estimate(True)
             assert ap.wait_until(
@@ -533,19 +536,50 @@ def test_the_autopilots_estimator_report_is_asked_for_and_read(
             link.close()
 
 
-def test_an_estimate_fault_needs_a_fresh_report_saying_so() -> None:
+def test_an_estimate_is_lost_on_two_bad_reports_in_a_row_until_a_good_one() -> None:
     tel = Telemetry(heartbeat_t_s=0.0, autopilot="ardupilot", mode="GUIDED", armed=True)
     assert tel.position_estimate_fault(10.0) == ""  # never reported: flown as before
-    good = dataclasses.replace(tel, estimate_flags=831, estimate_t_s=10.0)
-    assert good.position_estimate_fault(10.5) == ""
-    optical_flow = dataclasses.replace(good, estimate_flags=1 | 2 | 4 | 8 | 32)  # relative position only
-    assert optical_flow.position_estimate_fault(10.5) == ""
+    good = tel.with_estimate_report(831, 10.0)
+    assert good.position_estimate_fault(100.0) == ""  # an old good report says nothing either
+    assert (
+        good.with_estimate_report(1 | 2 | 4 | 8 | 32, 10.1).position_estimate_fault(10.2) == ""
+    )  # optical flow
     for flags, why in (
         (165, "constant-position mode"),
         (831 & ~2, "no horizontal velocity"),
         (831 & ~24, "no horizontal position"),
     ):
-        bad = dataclasses.replace(good, estimate_flags=flags)
-        assert why in bad.position_estimate_fault(10.5), flags
-        assert bad.position_estimate_fault(13.5) == ""  # stale: says nothing any more
-        assert len(bad.position_estimate_fault(10.5)) <= 50  # fits a STATUSTEXT as a refusal reason
+        once = good.with_estimate_report(flags, 10.1)
+        assert once.position_estimate_fault(10.2) == ""  # one flicker: not a loss
+        assert (
+            once.with_estimate_report(831, 10.2)
+            .with_estimate_report(flags, 10.3)
+            .position_estimate_fault(10.3)
+            == ""
+        )
+        twice = once.with_estimate_report(flags, 10.2)
+        assert why in twice.position_estimate_fault(10.2), flags
+        assert why in twice.position_estimate_fault(100.0)  # the report stream stopping does not clear it
+        assert len(twice.position_estimate_fault(10.2)) <= 50  # fits a STATUSTEXT as a refusal reason
+        assert twice.with_estimate_report(831, 10.3).position_estimate_fault(10.3) == ""
+
+
+def test_a_stream_another_client_slowed_is_asked_for_again(caplog: pytest.LogCaptureFixture) -> None:
+    """A ground station on the same port set ATTITUDE to 1 Hz: frame-time alignment had one attitude
+    a second for the rest of the flight (only a silent stream was asked for again)."""
+    with FakeAutopilot("arducopter") as ap:
+        link = PymavlinkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=5.0)
+        link.start()
+        try:
+            assert ap.wait_until(lambda: attitude_sent(ap, ap.time_s - 1.0, ap.time_s) >= 40)
+            t_slowed = ap.time_s
+            ap.set_stream_rate("ATTITUDE", 1.0)
+            assert ap.wait_until(lambda: set_interval_requests(ap, 30, t_slowed), timeout_s=12.0)
+            asked = set_interval_requests(ap, 30, t_slowed)[0]
+            assert asked - t_slowed <= 10.5  # within two rate windows
+            # the window may have begun before the slow-down: its rate is not yet the 1 Hz
+            assert re.search(r"ATTITUDE from the vehicle at \d+\.\d Hz, asked for 50 Hz", caplog.text)
+            time.sleep(1.2)
+            assert attitude_sent(ap, ap.time_s - 1.0, ap.time_s) >= 40
+        finally:
+            link.close()

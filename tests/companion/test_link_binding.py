@@ -273,7 +273,8 @@ def test_a_stream_the_vehicle_never_sends_is_asked_less_and_less(caplog: pytest.
     caplog.set_level(logging.INFO)
     feed = Feed()
     link = feed.link
-    link.stream_rates_hz = {30: 50.0, 32: 20.0, 33: 10.0, 132: 10.0, 242: 0.2}
+    # ATTITUDE asked for at the 10 Hz fed (at 50 it would be a slow stream, asked for again)
+    link.stream_rates_hz = {30: 10.0, 32: 20.0, 33: 10.0, 132: 10.0, 242: 0.2}
     link._request_streams()
     t_start = feed.clock.now_s()
     times: list[float] = []
@@ -328,3 +329,30 @@ def test_a_garbage_attitude_does_not_break_the_rangefinder_height() -> None:
     feed.dispatch(mavlink.MAVLink_distance_sensor_message(0, 20, 4000, 800, 0, 0, 25, 0))
     tel = feed.link.telemetry()
     assert tel is not None and math.isnan(tel.rangefinder_height_m)
+
+
+def test_a_stream_the_link_cannot_carry_is_asked_for_less_and_less_often() -> None:
+    """A radio that carries only 5 of the 50 ATTITUDE a second: asked again with a doubling wait, not
+    every few seconds for ever; a stream at over a quarter of its rate is left alone."""
+    feed = Feed()
+    link, clock = feed.link, feed.clock
+    link.stream_rates_hz = {30: 50.0, 33: 10.0}
+    link._request_streams()
+    t0 = clock.now_s()
+    asked = [t0]
+    for i in range(2400):  # 120 s at 20 steps a second
+        clock.advance(0.05)
+        boot_ms = int((clock.now_s() - t0) * 1000)
+        if i % 4 == 0:  # ATTITUDE at 5 Hz
+            feed.dispatch(mavlink.MAVLink_attitude_message(boot_ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        if i % 7 == 0:  # GLOBAL_POSITION_INT at 2.9 Hz: over a quarter of the 10 Hz asked for
+            feed.dispatch(mavlink.MAVLink_global_position_int_message(boot_ms, 0, 0, 0, 10_000, 0, 0, 0, 0))
+        n = len(feed.requests_of(30))
+        link._check_streams(clock.now_s())
+        if len(feed.requests_of(30)) > n:
+            asked.append(clock.now_s())
+    gaps = [b - a for a, b in itertools.pairwise(asked)]
+    assert 4 <= len(gaps) <= 7, [round(t - t0, 1) for t in asked]
+    assert gaps[0] == pytest.approx(5.0, abs=0.2)
+    assert all(b >= a - 0.2 for a, b in itertools.pairwise(gaps)) and max(gaps) <= 35.2, gaps
+    assert len(feed.requests_of(33)) == 1

@@ -195,13 +195,29 @@ def test_mavsdk_positions_are_the_autopilots_and_above_home() -> None:
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
 def test_mavsdk_link_reads_the_autopilots_estimator_report(personality: str) -> None:
     """The MAVSDK backend asks for and reads EKF_STATUS_REPORT (ArduCopter, sent only when asked) or
-    ESTIMATOR_STATUS (PX4), as the pymavlink backend does."""
+    ESTIMATOR_STATUS (PX4), as the pymavlink backend does, and asks again when it falls silent
+    while the other streams flow (one lost request left the check off for the whole flight)."""
+    name, msg_id = ("EKF_STATUS_REPORT", 193) if personality == "arducopter" else ("ESTIMATOR_STATUS", 230)
+
+    def requests() -> int:
+        return sum(
+            1
+            for m in ap.received_of("COMMAND_LONG")
+            if m.fields["command"] == 511 and m.fields["param1"] == msg_id
+        )
+
     with FakeAutopilot(personality) as ap:
         link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
         link.start()
         try:
+            assert ap.wait_until(lambda: requests() == 1, timeout_s=6.0)
             assert ap.wait_until(lambda: link.telemetry().estimate_flags >= 0, timeout_s=6.0)
             assert link.telemetry().position_estimate_fault(link.clock.now_s()) == ""
+            ap.set_stream_rate(name, 0.0)
+            assert ap.wait_until(lambda: requests() == 2, timeout_s=6.0)
+            assert ap.wait_until(
+                lambda: link.clock.now_s() - link.telemetry().estimate_t_s < 0.5, timeout_s=3.0
+            )
             ap.set_position_estimate(False)
             assert ap.wait_until(
                 lambda: "constant-position" in link.telemetry().position_estimate_fault(link.clock.now_s()),
