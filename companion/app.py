@@ -291,6 +291,7 @@ def build(
                 clock=clock,
                 policy=CommandPolicy.from_config(cfg.security),
                 frame_size=daemon.frame_size,
+                take_notices=daemon.take_notices,
             )
             if isinstance(link, PymavlinkLink):
                 link_sender = link.make_sender(m.camera_compid)

@@ -202,13 +202,17 @@ class CameraComponent:
         snapshot_rate_hz: float = 2.0,
         snapshots_kept: int = 50,
         frame_size: Callable[[], tuple[int, int]] | None = None,
+        take_notices: Callable[[], list[str]] | None = None,
     ) -> None:
         """``reply_rate_hz``/``reply_burst``: answers to read-only requests per sender (ten times that
         in total); ``snapshot_rate_hz``: snapshots accepted (all senders); ``snapshots_kept``: newest
         snapshot files kept in the daemon's folder (older ones are deleted); ``frame_size``: the
-        camera's real frame size, (0, 0) before the first frame (then ``ctx``'s configured one)."""
+        camera's real frame size, (0, 0) before the first frame (then ``ctx``'s configured one);
+        ``take_notices``: texts for the operator (why following stopped), each sent once as a
+        STATUSTEXT on every endpoint, through the vehicle link to the ground station too."""
         self._configured_ctx = ctx
         self._frame_size = frame_size
+        self.take_notices = take_notices
         self.policy = policy or CommandPolicy()  # fail closed: only GCS 255 unless configured
         self.commands_refused = 0
         self.apply_action = apply_action
@@ -533,8 +537,11 @@ class CameraComponent:
         now = self.clock.now_s()
         with self._lock:
             endpoints = list(self._endpoints)
+        notices = self.take_notices() if self.take_notices is not None else []
         for ep in endpoints:
             try:
+                for text in notices:
+                    ep.sender.send("statustext_send", mavlink.MAV_SEVERITY_WARNING, text.encode()[:50])
                 if now >= ep.next_heartbeat_s:
                     ep.sender.send(
                         "heartbeat_send",

@@ -133,6 +133,7 @@ class StreamerConfig:
 
 
 ENGAGE_MARGIN_S = 2.0  # > one heartbeat period: the last request's grant has time to show
+NOTICES_KEPT = 8  # operator notices not yet taken: a flood of state changes is not queued up
 STATE_CHANGES_KEPT = 1000  # the newest state changes kept for status and summaries (bounded memory)
 
 
@@ -247,6 +248,8 @@ class Daemon:
         self.vision = VisionGuard()
         # why the vehicle is held instead of steered by vision now, per kind ('' = fine)
         self.hold_faults = {"vision": "", "vehicle": ""}
+        # why following stopped or holds, for the operator's ground station (take_notices)
+        self._notices: deque[str] = deque(maxlen=NOTICES_KEPT)
         self._lock = threading.Lock()
         self._s = _Shared()
         # Set by request_stop, which a signal handler runs on the main thread, possibly while this
@@ -326,7 +329,7 @@ class Daemon:
             if action.kind == ActionKind.STOP:
                 self._s.pending = None
                 self._s.selection_gen += 1
-                self._drop_target_locked("operator stop")
+                self._drop_target_locked("operator stop", announce=False)
                 return ACCEPTED, "tracking stopped"
             if action.kind == ActionKind.SNAPSHOT:
                 frame = self._last_frame
@@ -353,6 +356,14 @@ class Daemon:
     def state(self) -> DaemonState:
         with self._lock:
             return self._s.state
+
+    def take_notices(self) -> list[str]:
+        """What the operator should be told since the last call (why following stopped, or holds),
+        oldest first; the camera component sends each as a STATUSTEXT on every endpoint."""
+        with self._lock:
+            notices = list(self._notices)
+            self._notices.clear()
+        return notices
 
     @property
     def state_changes(self) -> list[tuple[float, str]]:
@@ -413,10 +424,10 @@ class Daemon:
             self._s.state = state
             self._s.state_changes.append((self.clock.now_s(), f"{state.value}: {why}"))
 
-    def _drop_target_locked(self, why: str) -> None:
+    def _drop_target_locked(self, why: str, *, announce: bool = True) -> None:
         """Stop tracking and commanding (IDLE, zero burst); the status forgets the target."""
         self._s.tracking_mode = 0
-        self._stop_commanding_locked(DaemonState.IDLE, why)
+        self._stop_commanding_locked(DaemonState.IDLE, why, announce=announce)
         self._tracking = False
         # the status must not go on showing the dropped target's state, range and score
         self._s.follow_state = ""
@@ -435,9 +446,14 @@ class Daemon:
         # (from -inf it braked its limits to rest on a re-selection at 6 m/s)
         self._s.setpoint_made_s = self.clock.now_s() - self.cfg.setpoint_timeout_s
 
-    def _stop_commanding_locked(self, state: DaemonState, why: str, *, burst: bool = True) -> None:
-        """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints."""
+    def _stop_commanding_locked(
+        self, state: DaemonState, why: str, *, burst: bool = True, announce: bool = True
+    ) -> None:
+        """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints;
+        ``announce``: tell the operator why (not for their own STOP)."""
         now = self.clock.now_s()
+        if announce and self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
+            self._notices.append(f"stopped: {why}")  # 50 characters go out
         # no burst (a disarmed vehicle): no shutdown burst either
         if burst and self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
             self._s.burst_until_s = now + self.cfg.stop_burst_s
@@ -609,6 +625,8 @@ class Daemon:
         was = self.hold_faults[kind]
         if fault and not was:
             log.warning("holding (zero velocity): %s", fault)
+            with self._lock:
+                self._notices.append(f"holding: {fault}")
         elif was and not fault:
             log.info("fault cleared (%s)", was)
         self.hold_faults[kind] = fault

@@ -157,6 +157,8 @@ def test_a_stop_hands_px4_back_to_hold_instead_of_its_offboard_failsafe(tmp_path
         assert ap.mode == "AUTO.LOITER", ap.events[-5:]
         assert len(asked) == 1 and asked[0] - t_stop <= 0.5 + 2 * TICK_S  # after the 0.5 s burst
         assert not any("Failsafe" in e.detail for e in ap.events if e.time_s > t_stop), ap.events[-5:]
+        # the operator's own STOP is not announced back to them
+        assert not [m for m in ap.received_of("STATUSTEXT") if m.fields["text"].startswith("stopped:")]
 
 
 def test_a_selection_right_after_a_px4_stop_engages_once_hold_shows(tmp_path: Path) -> None:

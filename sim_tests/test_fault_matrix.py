@@ -323,6 +323,10 @@ def test_a_lasting_estimate_loss_ends_in_the_autopilots_failsafe_and_refuses_sel
         assert truth is not None
         assert s.select(truth, scene.width_px, scene.height_px) == 1  # TEMPORARILY_REJECTED
         assert logged(caplog, "target selection refused: vehicle estimate: constant-position mode")
+        # the operator is told, through the vehicle link to the ground station (the camera's compid)
+        texts = [m.fields["text"] for m in s.autopilot.received_of("STATUSTEXT") if m.src_component == 100]
+        assert "holding: vehicle estimate: constant-position mode" in texts, texts
+        assert "stopped: vehicle left the follow mode (LAND)" in texts, texts
         assert_wire_safe(setpoints_received(s.autopilot))
         observe(request, s, zero_after_s=delay, autopilot_mode=s.autopilot.mode)
 
