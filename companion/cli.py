@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -28,9 +29,30 @@ def _floats(text: str, n: int, what: str) -> list[float]:
         values = [float(v) for v in text.split(",")]
     except ValueError:
         raise SystemExit(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
-    if len(values) != n:
-        raise SystemExit(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise SystemExit(f"{what}: expected {n} comma-separated finite numbers, got {text!r}")
     return values
+
+
+def _number_type(what: str, *, zero_ok: bool) -> Callable[[str], float]:
+    """An argparse type: a finite number above 0 (or from 0, ``zero_ok``)."""
+
+    def parse(value: str) -> float:
+        try:
+            x = float(value)
+        except ValueError:
+            x = math.nan
+        if not (math.isfinite(x) and (x >= 0.0 if zero_ok else x > 0.0)):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {value!r}")
+        return x
+
+    return parse
+
+
+def _check_normalised(what: str, *values: float) -> None:
+    """--norm coordinates lie in the image: 0..1 (the camera refuses others with a bare DENIED)."""
+    if not all(0.0 <= v <= 1.0 for v in values):
+        raise SystemExit(f"{what}: with --norm, coordinates are in 0..1, got {list(values)}")
 
 
 def _install_signals(stop: Callable[[str], None]) -> None:
@@ -180,11 +202,14 @@ def _print_ack(result: int, reason: str = "") -> int:
 
 def cmd_track(args: argparse.Namespace) -> int:
     x, y, w, h = _floats(args.box, 4, "--box")
+    if not (w > 0 and h > 0):
+        raise SystemExit(f"--box: width and height must be above 0, got {args.box!r}")
     client = _client(args)
     try:
         if not args.norm:
             width, height = client.camera_resolution()
             x, y, w, h = x / width, y / height, w / width, h / height
+        _check_normalised("--box", x, y, x + w, y + h)
         return _print_ack(client.track_rectangle(x, y, x + w, y + h), client.last_reason)
     finally:
         client.close()
@@ -198,6 +223,7 @@ def cmd_point(args: argparse.Namespace) -> int:
         if not args.norm:
             width, height = client.camera_resolution()
             x, y, radius = x / width, y / height, radius / width
+        _check_normalised("--xy", x, y)
         return _print_ack(client.track_point(x, y, radius), client.last_reason)
     finally:
         client.close()
@@ -340,7 +366,7 @@ def parser() -> argparse.ArgumentParser:
         sp.add_argument("--config", help="config to read operator_url from")
         sp.add_argument(
             "--timeout",
-            type=float,
+            type=_number_type("a number of seconds above 0", zero_ok=False),
             default=5.0,
             help="seconds to wait for the daemon (its heartbeat is 1 Hz)",
         )
@@ -357,7 +383,12 @@ def parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_track)
     pt = operator("point", "track around a point")
     pt.add_argument("--xy", required=True, help="X,Y (pixels, or 0..1 with --norm)")
-    pt.add_argument("--radius", type=float, default=0.0, help="half size (pixels, or fraction of width)")
+    pt.add_argument(
+        "--radius",
+        type=_number_type("a radius of 0 or more", zero_ok=True),
+        default=0.0,
+        help="half size (pixels, or fraction of width)",
+    )
     pt.add_argument("--norm", action="store_true")
     pt.set_defaults(func=cmd_point)
     operator("stop", "stop tracking and commanding").set_defaults(func=cmd_stop)

@@ -30,6 +30,10 @@ from companion.security import SigningSetup
 log = logging.getLogger(__name__)
 
 IMAGE_SIGNATURES = (b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n")  # JPEG, PNG
+# A command is sent again at most this long after the last copy: the daemon takes a copy for a
+# repeat (answered, not redone) only within 5 s of the last (RecentCommands.ttl_s); a resend 6 s
+# later (``--timeout 18``) ran the selection again.
+RESEND_MAX_S = 1.5
 
 RESULT_NAMES = {
     0: "ACCEPTED",
@@ -153,20 +157,24 @@ class OperatorClient:
 
     def command(self, command: int, *params: float, collect: tuple[str, ...] = ()) -> tuple[int, list[Any]]:
         """COMMAND_LONG with retransmission; returns the ACK result and messages of ``collect`` types."""
-        result, before, after = self._command(command, *params, collect=collect)
-        return result, before + after
+        result, earlier, current, after = self._command(command, *params, collect=collect)
+        return result, earlier + current + after
 
     def _command(
         self, command: int, *params: float, collect: tuple[str, ...] = ()
-    ) -> tuple[int, list[Any], list[Any]]:
-        """:meth:`command`, with the ``collect`` messages received before and after the ACK apart."""
+    ) -> tuple[int, list[Any], list[Any], list[Any]]:
+        """:meth:`command`, with the ``collect`` messages in three parts: received before the last
+        copy was sent (they may follow an earlier copy's lost ACK), between it and its ACK, after."""
         p = [*params, *([0.0] * (7 - len(params)))]
         collected: list[Any] = []
-        for confirmation in range(3):
+        tries = max(3, math.ceil(self.timeout_s / RESEND_MAX_S))
+        earlier = 0
+        for confirmation in range(tries):
+            earlier = len(collected)
             self.conn.mav.command_long_send(
-                self.camera_system, self.camera_component, command, confirmation, *p
+                self.camera_system, self.camera_component, command, min(confirmation, 255), *p
             )
-            deadline = time.monotonic() + self.timeout_s / 3
+            deadline = time.monotonic() + self.timeout_s / tries
             while True:
                 msg = self._recv(["COMMAND_ACK", *collect], deadline)
                 if msg is None:
@@ -183,13 +191,13 @@ class OperatorClient:
                         after: list[Any] = []
                         while collect and (m := self._recv(list(collect), end)) is not None:
                             after.append(m)
-                        return int(msg.result), collected, after
+                        return int(msg.result), collected[:earlier], collected[earlier:], after
                 else:
                     collected.append(msg)
         ignored = ", ".join(sorted({f"{sys_id}/{comp_id}" for sys_id, comp_id, _ in self._ignored}))
         raise ClientError(
             f"no COMMAND_ACK for command {command} from the camera "
-            f"{self.camera_system}/{self.camera_component} after 3 tries"
+            f"{self.camera_system}/{self.camera_component} after {tries} tries"
             + (f" (ignored replies from {ignored})" if ignored else "")
         )
 
@@ -212,10 +220,12 @@ class OperatorClient:
     def _operator_command(self, command: int, *params: float) -> int:
         """A track/stop command's ACK result; the reason the camera sent with it (its first
         STATUSTEXT after the ACK, e.g. "vehicle disarmed") in :attr:`last_reason`."""
-        result, before, after = self._command(command, *params, collect=("STATUSTEXT",))
+        result, earlier, _, after = self._command(command, *params, collect=("STATUSTEXT",))
         # after the ACK, or, when the first ACK was lost, the one that came with it before the
-        # retransmission's: the newest
-        reasons = after or before[-1:]
+        # retransmission: the newest (between the last copy and its ACK: a status line). Replies
+        # are INFO; the daemon's notices to every endpoint (WARNING: "stopped: ...") answer nothing.
+        earlier, after = _replies(earlier), _replies(after)
+        reasons = after or earlier[-1:]
         self.last_reason = _text(reasons[0].text) if reasons else ""
         return result
 
@@ -235,9 +245,11 @@ class OperatorClient:
             collect=("CAMERA_TRACKING_IMAGE_STATUS", "NAMED_VALUE_FLOAT", "STATUSTEXT"),
         )
         report = StatusReport()
+        got_status = False
         for m in msgs:
             kind = m.get_type()
             if kind == "CAMERA_TRACKING_IMAGE_STATUS":
+                got_status = True
                 report.tracking_status = m.tracking_status
                 report.tracking_mode = m.tracking_mode
                 box = (m.rec_top_x, m.rec_top_y, m.rec_bottom_x, m.rec_bottom_y)
@@ -245,8 +257,10 @@ class OperatorClient:
             elif kind == "NAMED_VALUE_FLOAT":
                 name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
                 report.values[name.rstrip("\0")] = float(m.value)
-            elif kind == "STATUSTEXT" and not report.text:
+            elif kind == "STATUSTEXT" and not report.text and _replies([m]):
                 report.text = _text(m.text)
+        if result == 0 and not got_status:
+            raise ClientError("camera acknowledged but sent no CAMERA_TRACKING_IMAGE_STATUS (lost?)")
         return result, report
 
     def snapshot(self) -> tuple[int, str]:
@@ -261,6 +275,11 @@ class OperatorClient:
             "" if cap is None else (cap.file_url if isinstance(cap.file_url, str) else cap.file_url.decode())
         )
         return result, url.rstrip("\0")
+
+
+def _replies(statustexts: list[Any]) -> list[Any]:
+    """The STATUSTEXTs that answer a command (INFO), not the daemon's notices (WARNING)."""
+    return [m for m in statustexts if m.severity == mavutil.mavlink.MAV_SEVERITY_INFO]
 
 
 def _text(value: str | bytes) -> str:

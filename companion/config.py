@@ -273,8 +273,14 @@ def _build_section(name: str, cls: type, raw: Any) -> Any:
                 "mavlink.compid: 1 is the autopilot's component (MAV_COMP_ID_AUTOPILOT1); "
                 "use another id, e.g. 191 (MAV_COMP_ID_ONBOARD_COMPUTER)"
             )
-        for key in ("url", "operator_url"):
-            _check_network_url(f"mavlink.{key}", getattr(section, key), section.backend)
+        _check_network_url("mavlink.url", section.url, section.backend)
+        # the operator endpoint is always pymavlink's, whatever the vehicle backend
+        _check_network_url("mavlink.operator_url", section.operator_url, "pymavlink")
+        if _udp_port(section.url) is not None and _udp_port(section.url) == _udp_port(section.operator_url):
+            raise ConfigError(
+                f"mavlink.url: {section.url!r} listens on the port of mavlink.operator_url "
+                f"({section.operator_url!r}); give the operator endpoint its own port"
+            )
         if section.camera and section.compid == section.camera_compid:
             raise ConfigError(
                 f"mavlink.compid: {section.compid} equals mavlink.camera_compid; the link and the "
@@ -289,11 +295,22 @@ def _check_network_url(path: str, url: str, backend: str) -> None:
     scheme, sep, rest = url.partition(":")
     if not sep or scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin"):
         return  # 'sim', a serial device, '' (none)
-    if backend == "mavsdk" and rest.startswith("//"):
-        return  # MAVSDK's own udpin://HOST:PORT style
+    if rest.startswith("//"):
+        if backend == "mavsdk":
+            return  # MAVSDK's own udpin://HOST:PORT style
+        raise ConfigError(f"{path}: {url!r} is MAVSDK's style; this endpoint takes {scheme}:HOST:PORT")
     _, colon, port = rest.rpartition(":")
     if not colon or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise ConfigError(f"{path}: {url!r} must be {scheme}:HOST:PORT with a port in 1..65535")
+
+
+def _udp_port(url: str) -> int | None:
+    """The local UDP port a listening URL (udpin:HOST:PORT, udp:HOST:PORT) binds, else None."""
+    scheme, sep, rest = url.partition(":")
+    port = rest.rpartition(":")[2].rstrip("/")
+    if not sep or scheme not in ("udpin", "udp") or not port.isdigit():
+        return None
+    return int(port)
 
 
 def config_from_dict(raw: dict[str, Any]) -> Config:

@@ -60,7 +60,12 @@ VEHICLE_TEXT_WINDOW_S = 2.0  # a STATUSTEXT this close to the request is taken a
 # After we ask PX4 for Hold, its heartbeats may show OFFBOARD for this long: a new selection waits
 # it out before it reads the mode (else it "follows" for a moment, then sees the vehicle leave).
 HAND_BACK_SETTLE_S = 2.0
-HAND_BACK_TRIES = 2
+# After a stop PX4 may be in OFFBOARD (or about to show it: our request granted, no heartbeat since):
+# for this long zeros go on streaming, so that its offboard-loss failsafe (COM_OF_LOSS_T, 0.5-1 s)
+# does not act, and Hold is asked for every HAND_BACK_RETRY_S until a heartbeat shows it out.
+HAND_BACK_WINDOW_S = 3.0
+HAND_BACK_RETRY_S = 0.5
+MODE_SHOWN_S = 0.2  # a heartbeat received this long after a mode request shows its outcome
 HAND_BACK_PENDING = "?"  # engage_mode of a selection made while a Hold request settles
 
 
@@ -199,8 +204,8 @@ class _Shared:
     last_mode_request_s: float = -math.inf
     mode_requests: int = 0
     burst_until_s: float = -math.inf
-    # PX4 Hold requests still to make once our stop's zero burst is out, and when we last made one
-    hand_backs_left: int = 0
+    # until when a stopped PX4 is handed back to Hold (HAND_BACK_WINDOW_S), and our last request
+    hand_back_until_s: float = -math.inf
     hand_back_s: float = -math.inf
     last_sent: tuple[float, float, float, float] = ZERO
     last_box: Box | None = None
@@ -458,7 +463,8 @@ class Daemon:
         if burst and self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
             self._s.burst_until_s = now + self.cfg.stop_burst_s
             self._s.commanding_ended_s = now
-            self._s.hand_backs_left = HAND_BACK_TRIES
+            if self.cfg.request_mode:  # a deployment that changes no modes gets none here either
+                self._s.hand_back_until_s = now + HAND_BACK_WINDOW_S
         self._s.engaged_s = math.inf
         self._set_state_locked(state, why)
 
@@ -829,15 +835,25 @@ class Daemon:
             return was_commanding or self.clock.now_s() - self._s.commanding_ended_s <= recent_s
 
     def _send_final_burst(self) -> None:
+        # PX4 left in OFFBOARD by a daemon that is going: Hold at once, and once more after the
+        # zeros if a heartbeat has not shown it out yet (nobody streams to OFFBOARD afterwards)
+        hand_back = self._px4_left_in_offboard()
+        if hand_back:
+            self._request_px4_hold()
         # A fixed count at the stream rate, not "until the time is up": a starved process (or a
         # simulated clock run ahead) must still send the whole burst.
         period_s = 1.0 / self.cfg.rate_hz
         for _ in range(max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))):
             self._send(ZERO, self.clock.now_s())
             self.clock.sleep(period_s)
+        if hand_back and self._px4_left_in_offboard():
+            self._request_px4_hold()
+
+    def _px4_left_in_offboard(self) -> bool:
         tel = self.link.telemetry()
-        if tel is not None and tel.autopilot == "px4" and tel.in_follow_mode and tel.armed:
-            self._request_px4_hold()  # the daemon is going: nobody streams to OFFBOARD now
+        with self._lock:
+            offboard = tel is not None and self._px4_may_be_in_offboard_locked(tel, self.clock.now_s())
+        return offboard and self.cfg.request_mode
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
         try:
@@ -863,9 +879,11 @@ class Daemon:
                 self._stop_commanding_locked(DaemonState.LINK_LOST, "vehicle heartbeat lost")
             elif link_ok and tel is not None:
                 send, request_mode = self._decide_locked(tel, now_s)
-            if send is None and now_s < s.burst_until_s:
+            hand_back, keep_streaming = False, False
+            if link_ok and tel is not None:
+                hand_back, keep_streaming = self._hand_back_locked(tel, now_s)
+            if send is None and (now_s < s.burst_until_s or keep_streaming):
                 send = ZERO
-            hand_back = link_ok and tel is not None and self._hand_back_due_locked(tel, now_s)
         if send is not None:
             self._send(send, now_s)
         if hand_back:
@@ -876,20 +894,37 @@ class Daemon:
             except OSError as exc:
                 log.warning("mode request failed: %s", exc)
 
-    def _hand_back_due_locked(self, tel: Telemetry, now_s: float) -> bool:
-        """Whether to ask PX4 for Hold now: we stopped commanding it, our zero burst is out, and it
-        is still in OFFBOARD (a new selection meanwhile keeps it there; a lost request is made
-        once more a mode-retry period later)."""
+    def _px4_may_be_in_offboard_locked(self, tel: Telemetry, now_s: float) -> bool:
+        """Whether an armed PX4 is, or may be, in OFFBOARD: it shows it, or our last follow-mode
+        request may have been granted with no heartbeat since to show the outcome."""
+        if tel.autopilot != "px4" or not tel.armed:
+            return False
+        if tel.in_follow_mode:
+            return True
+        asked = self._s.last_mode_request_s
+        refused = tel.mode_ack_t_s >= asked and tel.mode_ack_result != MAV_RESULT_ACCEPTED
+        return (
+            math.isfinite(asked)
+            and now_s - asked < self.cfg.heartbeat_timeout_s
+            and tel.heartbeat_t_s < asked + MODE_SHOWN_S
+            and not refused
+        )
+
+    def _hand_back_locked(self, tel: Telemetry, now_s: float) -> tuple[bool, bool]:
+        """After our stop, while PX4 may be in OFFBOARD (within HAND_BACK_WINDOW_S): whether to ask
+        for Hold now, and whether to keep streaming zeros meanwhile. Ends once a heartbeat shows it
+        out of OFFBOARD (Hold, or the pilot's mode), or at a new selection."""
         s = self._s
-        if s.hand_backs_left <= 0 or now_s < max(s.burst_until_s, s.hand_back_s + self.cfg.mode_retry_s):
-            return False
+        if now_s >= s.hand_back_until_s:
+            return False, False
         commanding = s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
-        if commanding or tel.autopilot != "px4" or not tel.in_follow_mode or not tel.armed:
-            s.hand_backs_left = 0
-            return False
-        s.hand_backs_left -= 1
+        if commanding or not self._px4_may_be_in_offboard_locked(tel, now_s):
+            s.hand_back_until_s = -math.inf
+            return False, False
+        if now_s - s.hand_back_s < HAND_BACK_RETRY_S:
+            return False, True
         s.hand_back_s = now_s
-        return True
+        return True, True
 
     def _request_px4_hold(self) -> None:
         log.info("stopped commanding PX4 in OFFBOARD: asking for Hold (AUTO.LOITER)")
@@ -951,7 +986,8 @@ class Daemon:
         # ask again nor give up until a heartbeat could have shown it; giving up here left the
         # vehicle in GUIDED/OFFBOARD moments later with nobody commanding it
         granted = (
-            tel.mode_ack_result == MAV_RESULT_ACCEPTED
+            math.isfinite(s.last_mode_request_s)
+            and tel.mode_ack_result == MAV_RESULT_ACCEPTED
             and tel.mode_ack_t_s >= s.last_mode_request_s
             and now_s - tel.mode_ack_t_s < self.cfg.heartbeat_timeout_s
         )

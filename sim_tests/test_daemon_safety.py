@@ -6,6 +6,7 @@ real daemon against the fake autopilot over loopback UDP; evidence is what the a
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from pathlib import Path
@@ -144,8 +145,8 @@ def hold_requests(ap: FakeAutopilot, since_s: float) -> list[float]:
 def test_a_stop_hands_px4_back_to_hold_instead_of_its_offboard_failsafe(tmp_path: Path) -> None:
     """Left in OFFBOARD without a stream, PX4 runs its offboard-loss failsafe: with COM_OBL_RC_ACT 4
     (Land, which deployment.md allowed) every STOP landed the drone, and every STOP raised a
-    failsafe warning. The daemon now asks for Hold once its zero burst is out, as MAVSDK's
-    offboard.stop() does."""
+    failsafe warning. The daemon now asks for Hold, as MAVSDK's offboard.stop() does, streaming
+    zeros until a heartbeat shows it."""
     with session(LAND_ON_OFFBOARD_LOSS, WALKER, tmp_path) as s:
         s.run_for(6.0)
         ap = s.autopilot
@@ -155,7 +156,11 @@ def test_a_stop_hands_px4_back_to_hold_instead_of_its_offboard_failsafe(tmp_path
         s.run_for(3.0)
         asked = hold_requests(ap, t_stop)
         assert ap.mode == "AUTO.LOITER", ap.events[-5:]
-        assert len(asked) == 1 and asked[0] - t_stop <= 0.5 + 2 * TICK_S  # after the 0.5 s burst
+        # at once, then every 0.5 s until a heartbeat shows Hold (1 Hz: one or two more)
+        assert asked[0] - t_stop <= 2 * TICK_S and 1 <= len(asked) <= 3, [t - t_stop for t in asked]
+        # zeros go on until then: the offboard-loss timeout never runs out
+        after = [m.time_s for m in setpoints_received(ap, t_stop)]
+        assert all(b - a <= 2 * TICK_S for a, b in itertools.pairwise(after)) and after[-1] > asked[-1]
         assert not any("Failsafe" in e.detail for e in ap.events if e.time_s > t_stop), ap.events[-5:]
         # the operator's own STOP is not announced back to them
         assert not [m for m in ap.received_of("STATUSTEXT") if m.fields["text"].startswith("stopped:")]

@@ -52,6 +52,7 @@ ESTIMATE_CONST_POS_MODE = 128  # no position at all: the estimator holds a const
 # Bad reports in a row before the estimate counts as lost: one flicker (PX4 clears its solution
 # flags on any momentary fault, accelerometer clipping included) must not brake the vehicle.
 ESTIMATE_BAD_REPORTS = 2
+ESTIMATE_COPY_S = 0.04  # reports closer together than this are one report twice (10 Hz asked for)
 
 
 def estimate_fault(flags: int) -> str:
@@ -129,6 +130,8 @@ class Telemetry:
     def with_estimate_report(self, flags: int, now_s: float) -> Telemetry:
         """This telemetry after an estimator report with ``flags``, received at ``now_s``."""
         bad = self.estimate_bad_reports + 1 if estimate_fault(flags) else 0
+        if bad > 1 and now_s - self.estimate_t_s < ESTIMATE_COPY_S:
+            bad -= 1  # the same report by a second route (serial and a router): it has no timestamp
         return replace(self, estimate_flags=flags, estimate_t_s=now_s, estimate_bad_reports=bad)
 
     def height_agl(self, now_s: float) -> float | None:

@@ -58,6 +58,7 @@ STREAM_RATE_WINDOW_S = 5.0
 STREAM_SLOW_FRACTION = 0.25
 STREAM_RECOVERED_FRACTION = 0.5  # the back-off starts over only above this (hysteresis)
 STREAM_RATE_MIN_HZ = 2.0
+SLOW_STREAM_WARN_S = 60.0
 # Only streams a healthy vehicle may lack back off (no rangefinder; no home before a GPS fix): the
 # others carry the state the daemon flies on (and the boot time a reboot shows in), so after an
 # outage they are asked for every STREAM_SILENT_S until they come back.
@@ -439,6 +440,7 @@ class PymavlinkLink:
         self._stream_counts: dict[int, int] = {}
         self._stream_window_s: dict[int, float] = {}
         self._slow_retries: dict[int, int] = {}
+        self._slow_warned_s: dict[int, float] = {}
         self._vehicle_rebooted = False  # set by vehicle_time_s: re-request every stream
         self.vehicle_type: int | None = None  # MAV_TYPE from the vehicle's heartbeat
         self._other_heartbeats: set[tuple[int, int]] = set()  # senders already warned about
@@ -539,7 +541,7 @@ class PymavlinkLink:
             self._request_stream(msg_id, hz, now)
             self._stream_seen_s.setdefault(msg_id, now)  # the first silence is counted from the request
             self._stream_retries.setdefault(msg_id, 0)
-            self._slow_retries.setdefault(msg_id, 0)
+            self._slow_retries[msg_id] = 0  # a rebooted vehicle starts from its defaults
 
     def _request_stream(self, msg_id: int, hz: float, now: float) -> None:
         assert self.sender is not None
@@ -630,8 +632,13 @@ class PymavlinkLink:
         if now - self._stream_asked_s[msg_id] < slow_stream_retry_wait_s(tries):
             return
         self._slow_retries[msg_id] = tries + 1
+        # a ground station that keeps lowering the rate restarts the back-off each time: one
+        # warning a minute per stream
+        warn = tries == 0 and now - self._slow_warned_s.get(msg_id, -math.inf) >= SLOW_STREAM_WARN_S
+        if warn:
+            self._slow_warned_s[msg_id] = now
         log.log(
-            logging.WARNING if tries == 0 else logging.DEBUG,
+            logging.WARNING if warn else logging.DEBUG,
             "%s from the vehicle at %.1f Hz, asked for %g Hz: requesting it again (try %d; another "
             "client on the port may have lowered it, or the link cannot carry it)",
             name,

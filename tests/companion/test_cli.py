@@ -75,8 +75,10 @@ def test_cli_status_snapshot_track_point_stop(daemon_url, capsys, tmp_path) -> N
     assert abs(status["brg_deg"]) < 60.0 and status["hz_sp"] > 10.0, status
     assert status["box_norm"] is not None
 
-    code, out = run_cli(capsys, "track", "--url", url, "--box", "0.6,0.2,-0.1,0.3", "--norm")
-    assert (code, out.strip()) == (1, "DENIED")
+    # a box the camera would refuse is refused here, with the reason (the camera's own refusal of
+    # such a box: tests/companion/test_operator.py)
+    with pytest.raises(SystemExit, match="width and height must be above 0"):
+        run_cli(capsys, "track", "--url", url, "--box", "0.6,0.2,-0.1,0.3", "--norm")
     code, out = run_cli(capsys, "point", "--url", url, "--xy", f"{x + w / 2},{y + h / 2}", "--radius", "8")
     assert (code, out.strip()) == (0, "ACCEPTED")
 

@@ -4,8 +4,10 @@ copies only a plain local JPEG/PNG, whatever path a CAMERA_IMAGE_CAPTURED names.
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -96,19 +98,33 @@ def test_acks_for_another_requester_are_ignored_unset_targets_accepted() -> None
         assert c.command(2010, 1.0)[0] == ACCEPTED
 
 
-def test_a_refusal_is_printed_with_the_reason_the_daemon_sent(capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    ("severity", "text", "printed"),
+    [
+        (
+            mavlink.MAV_SEVERITY_INFO,
+            b"vehicle disarmed: arm and fly first",
+            "DENIED: vehicle disarmed: arm and fly first",
+        ),
+        # the daemon's notices to every endpoint ("stopped: ..."): no answer to this command
+        (mavlink.MAV_SEVERITY_WARNING, b"stopped: vehicle heartbeat lost", "DENIED"),
+    ],
+)
+def test_a_refusal_is_printed_with_the_reason_the_daemon_sent(
+    severity: int, text: bytes, printed: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The daemon follows a refusal's ACK with a STATUSTEXT saying why; ``companion track`` prints
     it (before: a bare DENIED, and the operator had to guess). A STATUSTEXT before the ACK (a
-    status stream) is not taken for the reason."""
+    status stream) is not taken for the reason, nor a notice after it."""
 
     def respond(cmd: Any, cam: mavlink.MAVLink, rogue: mavlink.MAVLink) -> None:
         cam.statustext_send(mavlink.MAV_SEVERITY_INFO, b"idle -")  # the periodic status line
         ack(cam, cmd, DENIED)
-        cam.statustext_send(mavlink.MAV_SEVERITY_INFO, b"vehicle disarmed: arm and fly first")
+        cam.statustext_send(severity, text)
 
     with camera(respond) as url:
         code = main(["track", "--url", url, "--box", "0.2,0.2,0.1,0.1", "--norm", "--timeout", "2"])
-    assert (code, capsys.readouterr().out.strip()) == (1, "DENIED: vehicle disarmed: arm and fly first")
+    assert (code, capsys.readouterr().out.strip()) == (1, printed)
 
 
 def test_no_ack_from_the_camera_is_an_error_naming_who_answered() -> None:
@@ -201,3 +217,63 @@ def test_copy_snapshot_refuses_links_non_files_and_non_images(tmp_path: Path) ->
         with pytest.raises(ClientError, match=why):
             copy_snapshot(url, out)
         assert not out.exists(), url
+
+
+def test_a_long_wait_resends_within_the_daemons_repeat_window() -> None:
+    """``--timeout 18`` resent every 6 s: the daemon, which takes a copy for a repeat only within 5 s
+    of the last, ran the selection a second time."""
+    times: list[float] = []
+
+    def respond(cmd: Any, cam: mavlink.MAVLink, rogue: mavlink.MAVLink) -> None:
+        times.append(time.monotonic())  # never answered
+
+    with camera(respond) as url:
+        c = OperatorClient(url, timeout_s=6.0)
+        try:
+            c.connect()
+            with pytest.raises(ClientError, match="after 4 tries"):
+                c.stop()
+        finally:
+            c.close()
+    assert len(times) == 4 and max(b - a for a, b in itertools.pairwise(times)) <= 1.6
+
+
+def test_status_without_its_status_message_is_an_error_not_idle() -> None:
+    """The ACK came, the CAMERA_TRACKING_IMAGE_STATUS was lost: ``companion status`` printed
+    "idle" and exited 0 for a drone that may be following."""
+
+    def respond(cmd: Any, cam: mavlink.MAVLink, rogue: mavlink.MAVLink) -> None:
+        ack(cam, cmd, ACCEPTED)
+
+    with camera(respond) as url, client(url) as c, pytest.raises(ClientError, match="no CAMERA_TRACKING"):
+        c.status()
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["track", "--box", "0.2,0.2,0,0.1", "--norm"],
+        ["track", "--box", "nan,0.2,0.1,0.1", "--norm"],
+        ["track", "--box", "0.95,0.2,0.1,0.1", "--norm"],
+        ["point", "--xy", "1.5,0.5", "--norm"],
+    ],
+)
+def test_bad_boxes_and_points_are_refused_with_a_reason_before_sending(args: list[str]) -> None:
+    """They went out and came back a bare DENIED (1e40 crashed the encoder)."""
+    sent: list[Any] = []
+
+    def respond(cmd: Any, cam: mavlink.MAVLink, rogue: mavlink.MAVLink) -> None:
+        sent.append(cmd)
+        ack(cam, cmd, DENIED)
+
+    with camera(respond) as url, pytest.raises(SystemExit) as exc:
+        main([*args, "--url", url, "--timeout", "2"])
+    assert isinstance(exc.value.code, str) and args[1] in exc.value.code
+    assert sent == []
+
+
+@pytest.mark.parametrize("args", [["--timeout", "0"], ["--timeout", "nan"], ["--radius", "-5"]])
+def test_bad_waits_and_radii_are_usage_errors(args: list[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["point", "--xy", "0.5,0.5", "--norm", "--url", "udpout:127.0.0.1:9", *args])
+    assert exc.value.code == 2

@@ -49,6 +49,15 @@ def test_every_option_is_documented() -> None:
             {"mavlink": {"url": "udpout:host:99999"}},
             "mavlink.url: 'udpout:host:99999' must be udpout:HOST:PORT",
         ),
+        # the operator endpoint is pymavlink's whatever the backend: this failed at start, exit 1
+        (
+            {"mavlink": {"backend": "mavsdk", "operator_url": "udpin://127.0.0.1:14590"}},
+            "mavlink.operator_url: 'udpin://127.0.0.1:14590' is MAVSDK's style",
+        ),
+        (
+            {"mavlink": {"url": "udpin:0.0.0.0:14590", "operator_url": "udpin:127.0.0.1:14590"}},
+            "listens on the port of mavlink.operator_url",
+        ),
         (
             {"camera": {"fps": 2.0}},  # the default 0.3 s setpoint timeout is shorter than a frame
             "mavlink.setpoint_timeout_s: 0.3 s must be longer than the frame period 1/camera.fps = 0.500 s",

@@ -5,6 +5,7 @@ component and link dispatcher of the MAVLink fuzz harness."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import random
@@ -38,7 +39,7 @@ from companion.operator import (
 from companion.sim import SimOptions, SimSession
 from companion.sim_scene import BoxScene
 from control.types import FollowState, Setpoint
-from sim_tests.fake_autopilot import ReceivedMessage
+from sim_tests.fake_autopilot import PX4, Personality, ReceivedMessage
 from sim_tests.faults import setpoints_received
 from tests.security.mavlink_fuzz import Harness
 from tracker.types import Box, TrackResult, TrackState
@@ -89,7 +90,9 @@ def on_the_ground(
 
 
 @contextmanager
-def hovering_in(personality: str, mode: str, tmp_path: Path, **opts: Any) -> Iterator[SimSession]:
+def hovering_in(
+    personality: str | Personality, mode: str, tmp_path: Path, **opts: Any
+) -> Iterator[SimSession]:
     """Airborne, armed, in ``mode`` (the pilot flies), no target selected yet."""
     opts.setdefault("auto_select", False)
     with SimSession(walker_scene(), SimOptions(personality=personality, out_dir=tmp_path, **opts)) as s:
@@ -694,3 +697,59 @@ def test_a_granted_mode_switch_not_yet_seen_is_waited_for(tmp_path: Path) -> Non
         s.run_for(3.0)
         assert ap.mode == "GUIDED"
         assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes[-3:]
+
+
+LAND_ON_OFFBOARD_LOSS = dataclasses.replace(PX4, params={**PX4.params, "COM_OBL_RC_ACT": 4.0})
+
+
+def px4_hold_requests(ap: Any) -> list[ReceivedMessage]:
+    return [m for m in mode_requests(ap) if (m.fields["param2"], m.fields["param3"]) == (4.0, 3.0)]
+
+
+def test_a_stop_just_after_the_offboard_request_still_hands_px4_back(tmp_path: Path) -> None:
+    """STOP right after our OFFBOARD request: PX4 granted it, but no heartbeat had shown it when
+    the daemon looked, so nobody asked for Hold and the streamless OFFBOARD ended in Land."""
+    with hovering_in(LAND_ON_OFFBOARD_LOSS, "AUTO.LOITER", tmp_path) as s:
+        ap = s.autopilot
+        link = s.daemon.link
+        last_hb = link.telemetry().heartbeat_t_s
+        while link.telemetry().heartbeat_t_s == last_hb:
+            s.step()
+        s.run_for(0.4)  # the request (after the 1 s pre-stream) lands mid-way between heartbeats
+        assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
+        for _ in range(60):
+            s.step()
+            if mode_requests(ap):
+                break
+        assert ap.mode == "OFFBOARD" and s.daemon.state == DaemonState.ENGAGING
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(4.0)
+        assert ap.mode == "AUTO.LOITER", ap.events[-4:]
+        assert px4_hold_requests(ap)
+
+
+def test_a_lost_hold_request_is_made_again_before_the_offboard_failsafe(tmp_path: Path) -> None:
+    with hovering_in(LAND_ON_OFFBOARD_LOSS, "AUTO.LOITER", tmp_path, auto_select=True) as s:
+        ap = s.autopilot
+        s.run_for(5.0)
+        assert s.daemon.state == DaemonState.FOLLOWING and ap.mode == "OFFBOARD", state_log(s)
+        ap.inject_command_loss(176, count=1)  # the first Hold request
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(4.0)
+        assert ap.mode == "AUTO.LOITER", ap.events[-4:]
+        assert not any("Failsafe" in e.detail for e in ap.events), ap.events[-4:]
+
+
+def test_no_mode_requests_while_the_estimate_is_lost_and_the_expiry_says_why(tmp_path: Path) -> None:
+    """Estimate lost while engaging (PX4, during its pre-stream; in Altitude mode, which needs none
+    and so has no failsafe): OFFBOARD would be refused, each refusal counted against the selection
+    with an unrelated reason. No request goes out, and the expiry names the estimate."""
+    with hovering_in("px4", "ALTCTL", tmp_path) as s:
+        ap = s.autopilot
+        assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
+        s.step()
+        ap.set_position_estimate(False)
+        s.run_for(10.0)
+        assert mode_requests(ap) == [] and ap.mode == "ALTCTL"
+        assert s.daemon.state == DaemonState.IDLE
+        assert "(vehicle estimate: constant-position mode)" in state_log(s)[-1], state_log(s)

@@ -551,6 +551,7 @@ def test_an_estimate_is_lost_on_two_bad_reports_in_a_row_until_a_good_one() -> N
     ):
         once = good.with_estimate_report(flags, 10.1)
         assert once.position_estimate_fault(10.2) == ""  # one flicker: not a loss
+        assert once.with_estimate_report(flags, 10.11).position_estimate_fault(10.2) == ""  # a copy
         assert (
             once.with_estimate_report(831, 10.2)
             .with_estimate_report(flags, 10.3)
