@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -207,19 +208,28 @@ class JsonlLog:
         self._writer.close_file(self._f, LOG_CLOSE_WAIT_S)
 
 
-def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    """The records of a JSONL log; a last line cut short (disk full, power cut) is skipped, logged."""
+def iter_jsonl(path: str | Path) -> Iterator[tuple[int, Any]]:
+    """(line number, record) of a JSONL log, one line at a time (a long run's log is hundreds of
+    MB parsed); a last line cut short (disk full, power cut) is skipped, logged; a damaged line
+    before it is a ValueError naming the line."""
+    pending: tuple[int, str] | None = None  # a line that did not parse: fatal unless it is the last
     with Path(path).open(encoding="utf-8", errors="replace") as f:
-        lines = [line for line in f if line.strip()]
-    records = []
-    for i, line in enumerate(lines):
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i != len(lines) - 1:
-                raise
-            log.warning("%s: its last line is cut short (the run ended mid-write): skipped", path)
-    return records
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            if pending is not None:
+                raise ValueError(f"{path}:{pending[0]}: not a JSON record: {pending[1][:60]!r}")
+            try:
+                yield number, json.loads(line)
+            except json.JSONDecodeError:
+                pending = (number, line)
+    if pending is not None:
+        log.warning("%s: its last line is cut short (the run ended mid-write): skipped", path)
+
+
+def read_jsonl(path: str | Path) -> list[Any]:
+    """The records of a JSONL log (see :func:`iter_jsonl`)."""
+    return [record for _, record in iter_jsonl(path)]
 
 
 STATE_COLOURS = {

@@ -12,44 +12,74 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from companion.logs import read_jsonl
+from companion.logs import iter_jsonl
 
 log = logging.getLogger(__name__)
 
 FOLLOW_STATES = ["disengaged", "acquiring", "tracking", "coasting", "hold", "give_up"]
 
 
-def _series(records: list[dict[str, Any]], *keys: str) -> list[float]:
-    out = []
-    for r in records:
-        v: Any = r
-        for k in keys:
-            v = v.get(k) if isinstance(v, dict) else None
-        out.append(float(v) if isinstance(v, int | float) else math.nan)
-    return out
+# the plotted fields of a frames.jsonl record: (column, path of keys)
+COLUMNS = {
+    "vx": ("setpoint", "vx_m_s"),
+    "vy": ("setpoint", "vy_m_s"),
+    "vz": ("setpoint", "vz_m_s"),
+    "yaw_rate": ("setpoint", "yaw_rate_rad_s"),
+    "confidence": ("confidence",),
+    "range_m": ("range_m",),
+    "brg_deg": ("brg_deg",),
+    "latency_ms": ("latency_ms",),
+}
+
+
+def _number(record: dict[str, Any], keys: tuple[str, ...]) -> float:
+    v: Any = record
+    for k in keys:
+        v = v.get(k) if isinstance(v, dict) else None
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+
+
+def read_columns(log_path: Path) -> tuple[list[float], dict[str, list[float]], list[Any]]:
+    """Times, the plotted numbers and the follow states of a log, read line by line and kept as
+    numbers only (the whole parsed log of a 15-minute run took 400 MB). Records without a finite
+    ``t_s`` (not written by the daemon) are skipped, counted in one warning."""
+    t: list[float] = []
+    columns: dict[str, list[float]] = {name: [] for name in COLUMNS}
+    states: list[Any] = []
+    skipped = 0
+    for _, record in iter_jsonl(log_path):
+        t_s = _number(record, ("t_s",)) if isinstance(record, dict) else math.nan
+        if not math.isfinite(t_s):
+            skipped += 1
+            continue
+        t.append(t_s)
+        for name, keys in COLUMNS.items():
+            columns[name].append(_number(record, keys))
+        states.append(record.get("follow_state"))
+    if skipped:
+        log.warning("%s: %d records without a time skipped", log_path, skipped)
+    return t, columns, states
 
 
 def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> list[Path]:
     """Write setpoints.png, tracking.png and latency.png next to the log (or into ``out_dir``)."""
     log_path = Path(log_path)
-    records = read_jsonl(log_path)
-    if not records:
+    times, c, states = read_columns(log_path)
+    if not times:
         raise ValueError(f"{log_path} holds no records")
     out = Path(out_dir) if out_dir is not None else log_path.parent
     out.mkdir(parents=True, exist_ok=True)
-    t0 = records[0]["t_s"]
-    t = [r["t_s"] - t0 for r in records]
+    t = [v - times[0] for v in times]
     written = []
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    axes[0].plot(t, _series(records, "setpoint", "vx_m_s"), label="vx forward")
-    axes[0].plot(t, _series(records, "setpoint", "vy_m_s"), label="vy right")
-    axes[0].plot(t, _series(records, "setpoint", "vz_m_s"), label="vz down")
+    axes[0].plot(t, c["vx"], label="vx forward")
+    axes[0].plot(t, c["vy"], label="vy right")
+    axes[0].plot(t, c["vz"], label="vz down")
     axes[0].set_ylabel("m/s")
     axes[0].legend(loc="upper right")
-    axes[1].plot(t, [math.degrees(v) for v in _series(records, "setpoint", "yaw_rate_rad_s")], color="C3")
+    axes[1].plot(t, [math.degrees(v) for v in c["yaw_rate"]], color="C3")
     axes[1].set_ylabel("yaw rate deg/s")
-    states = [r.get("follow_state") for r in records]
     axes[2].plot(t, [FOLLOW_STATES.index(s) if s in FOLLOW_STATES else math.nan for s in states], ".", ms=2)
     axes[2].set_yticks(range(len(FOLLOW_STATES)), FOLLOW_STATES)
     axes[2].set_xlabel("time s")
@@ -60,13 +90,13 @@ def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> li
     plt.close(fig)
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    axes[0].plot(t, _series(records, "confidence"), ".", ms=2)
+    axes[0].plot(t, c["confidence"], ".", ms=2)
     axes[0].set_ylabel("confidence")
     axes[0].set_ylim(-0.05, 1.05)
-    axes[1].plot(t, _series(records, "range_m"), label="range estimate")
+    axes[1].plot(t, c["range_m"], label="range estimate")
     axes[1].set_ylabel("m")
     axes[1].legend(loc="upper right")
-    axes[2].plot(t, _series(records, "brg_deg"), label="bearing (filtered azimuth)")
+    axes[2].plot(t, c["brg_deg"], label="bearing (filtered azimuth)")
     axes[2].set_ylabel("deg")
     axes[2].legend(loc="upper right")
     axes[2].set_xlabel("time s")
@@ -76,7 +106,7 @@ def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> li
     fig.savefig(written[-1], dpi=90)
     plt.close(fig)
 
-    lat = [v for v in _series(records, "latency_ms") if math.isfinite(v)]
+    lat = [v for v in c["latency_ms"] if math.isfinite(v)]
     fig, ax = plt.subplots(figsize=(8, 4))
     if lat:
         ax.hist(lat, bins=50)

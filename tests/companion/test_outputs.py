@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import threading
+from pathlib import Path
 from typing import Any
 
 import cv2
+import pytest
 from pymavlink import mavutil
 
 from companion.cli import main
@@ -162,3 +165,21 @@ os._exit(0)  # no close: as a kill
     while video.read()[0]:
         n += 1
     assert video.isOpened() and n >= 100, n
+
+
+def test_report_skips_foreign_records_and_names_a_damaged_line(tmp_path: Path, caplog) -> None:
+    """Records without a time (or not objects) were a KeyError/TypeError traceback, a damaged line
+    mid-file a JSON error with no line number."""
+    from companion.report import render_report
+
+    log_file = tmp_path / "frames.jsonl"
+    good = [{"t_s": 10.0 + i, "setpoint": {"vx_m_s": 1.0}, "follow_state": "tracking"} for i in range(5)]
+    lines = [json.dumps(r) for r in good[:2]] + ['{"frame": 3}', "[1, 2]", '{"t_s": null}']
+    lines += [json.dumps(r) for r in good[2:]]
+    log_file.write_text("\n".join(lines) + "\n")
+    written = render_report(log_file)
+    assert [p.name for p in written] == ["setpoints.png", "tracking.png", "latency.png"]
+    assert "3 records without a time skipped" in caplog.text
+    log_file.write_text("\n".join([json.dumps(good[0]), '{"t_s": 1', json.dumps(good[1])]) + "\n")
+    with pytest.raises(ValueError, match=r"frames.jsonl:2: not a JSON record"):
+        render_report(log_file)
