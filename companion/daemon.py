@@ -56,6 +56,10 @@ log = logging.getLogger(__name__)
 MODE_REFUSED = {2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
 MODE_REFUSED_FINAL = frozenset({2, 3})
 MAV_RESULT_ACCEPTED = 0
+# Modes the autopilot flies itself home or down in (ArduCopter's and PX4's names as decoded), and
+# PX4's take-off: a selection then would switch the vehicle out of them into the follow mode.
+RETURN_OR_LAND_MODES = frozenset({"RTL", "SMART_RTL", "AUTO_RTL", "LAND", "RTGS"})
+TAKEOFF_MODES = frozenset({"TAKEOFF"})
 VEHICLE_TEXT_WINDOW_S = 2.0  # a STATUSTEXT this close to the request is taken as its reason
 # After we ask PX4 for Hold, its heartbeats may show OFFBOARD for this long: a new selection waits
 # it out before it reads the mode (else it "follows" for a moment, then sees the vehicle leave).
@@ -299,6 +303,11 @@ class Daemon:
             return TEMPORARILY_REJECTED, "no vehicle heartbeat"
         if not tel.armed:
             return DENIED, "vehicle disarmed: arm and fly first"
+        if tel.mode in RETURN_OR_LAND_MODES:
+            # a failsafe's return or landing (battery, radio) must not become a follow
+            return DENIED, f"vehicle in {tel.mode}: take it back, then select"
+        if tel.mode in TAKEOFF_MODES:
+            return TEMPORARILY_REJECTED, f"vehicle in {tel.mode}: select once it is up"
         estimate = tel.position_estimate_fault(now_s)
         if estimate:
             return TEMPORARILY_REJECTED, estimate  # the follow mode needs it (and refuses without)

@@ -753,3 +753,22 @@ def test_no_mode_requests_while_the_estimate_is_lost_and_the_expiry_says_why(tmp
         assert mode_requests(ap) == [] and ap.mode == "ALTCTL"
         assert s.daemon.state == DaemonState.IDLE
         assert "(vehicle estimate: constant-position mode)" in state_log(s)[-1], state_log(s)
+
+
+@pytest.mark.parametrize(
+    ("personality", "mode"), [("arducopter", "RTL"), ("arducopter", "LAND"), ("px4", "AUTO.RTL")]
+)
+def test_no_selection_takes_the_vehicle_out_of_a_return_or_landing(
+    personality: str, mode: str, tmp_path: Path
+) -> None:
+    """A battery or radio failsafe's RTL, or a landing: a selection then was engaged, and the
+    daemon switched the vehicle to GUIDED/OFFBOARD, out of the failsafe."""
+    with hovering_in(personality, mode, tmp_path) as s:
+        ap = s.autopilot
+        result, text = s.daemon.apply_action(
+            Action(ActionKind.SELECT, box=NormBox(0.4, 0.4, 0.6, 0.6), tracking_mode=2)
+        )
+        assert result == DENIED and "take it back, then select" in text, text
+        s.run_for(3.0)
+        assert mode_requests(ap) == [] and s.daemon.state == DaemonState.IDLE
+        assert ap.mode == mode
