@@ -224,6 +224,7 @@ def cmd_point(args: argparse.Namespace) -> int:
             width, height = client.camera_resolution()
             x, y, radius = x / width, y / height, radius / width
         _check_normalised("--xy", x, y)
+        _check_normalised("--radius", radius)
         return _print_ack(client.track_point(x, y, radius), client.last_reason)
     finally:
         client.close()

@@ -276,7 +276,7 @@ def _build_section(name: str, cls: type, raw: Any) -> Any:
         _check_network_url("mavlink.url", section.url, section.backend)
         # the operator endpoint is always pymavlink's, whatever the vehicle backend
         _check_network_url("mavlink.operator_url", section.operator_url, "pymavlink")
-        if _udp_port(section.url) is not None and _udp_port(section.url) == _udp_port(section.operator_url):
+        if _udp_binds_clash(section.url, section.operator_url):
             raise ConfigError(
                 f"mavlink.url: {section.url!r} listens on the port of mavlink.operator_url "
                 f"({section.operator_url!r}); give the operator endpoint its own port"
@@ -304,13 +304,22 @@ def _check_network_url(path: str, url: str, backend: str) -> None:
         raise ConfigError(f"{path}: {url!r} must be {scheme}:HOST:PORT with a port in 1..65535")
 
 
-def _udp_port(url: str) -> int | None:
-    """The local UDP port a listening URL (udpin:HOST:PORT, udp:HOST:PORT) binds, else None."""
+def _udp_bind(url: str) -> tuple[str, int] | None:
+    """The local (host, port) a listening URL (udpin:HOST:PORT, udp:HOST:PORT) binds, else None."""
     scheme, sep, rest = url.partition(":")
-    port = rest.rpartition(":")[2].rstrip("/")
-    if not sep or scheme not in ("udpin", "udp") or not port.isdigit():
+    host, colon, port = rest.rpartition(":")
+    if not sep or not colon or scheme not in ("udpin", "udp") or not port.isdigit():
         return None
-    return int(port)
+    return host.strip("[]"), int(port)
+
+
+def _udp_binds_clash(a: str, b: str) -> bool:
+    """Two listening URLs on one port and an overlapping address (a wildcard overlaps all)."""
+    bind_a, bind_b = _udp_bind(a), _udp_bind(b)
+    if bind_a is None or bind_b is None or bind_a[1] != bind_b[1]:
+        return False
+    wildcard = {"", "0.0.0.0", "::"}
+    return bind_a[0] == bind_b[0] or bind_a[0] in wildcard or bind_b[0] in wildcard
 
 
 def config_from_dict(raw: dict[str, Any]) -> Config:

@@ -69,7 +69,6 @@ HAND_BACK_SETTLE_S = 2.0
 # does not act, and Hold is asked for every HAND_BACK_RETRY_S until a heartbeat shows it out.
 HAND_BACK_WINDOW_S = 3.0
 HAND_BACK_RETRY_S = 0.5
-MODE_SHOWN_S = 0.2  # a heartbeat received this long after a mode request shows its outcome
 HAND_BACK_PENDING = "?"  # engage_mode of a selection made while a Hold request settles
 
 
@@ -143,6 +142,7 @@ class StreamerConfig:
 
 ENGAGE_MARGIN_S = 2.0  # > one heartbeat period: the last request's grant has time to show
 NOTICES_KEPT = 8  # operator notices not yet taken: a flood of state changes is not queued up
+NOTICE_HOLD_DOWN_S = 10.0
 STATE_CHANGES_KEPT = 1000  # the newest state changes kept for status and summaries (bounded memory)
 
 
@@ -259,6 +259,7 @@ class Daemon:
         self.hold_faults = {"vision": "", "vehicle": ""}
         # why following stopped or holds, for the operator's ground station (take_notices)
         self._notices: deque[str] = deque(maxlen=NOTICES_KEPT)
+        self._noticed_s: dict[str, float] = {}  # per fault kind: when a hold was last announced
         self._lock = threading.Lock()
         self._s = _Shared()
         # Set by request_stop, which a signal handler runs on the main thread, possibly while this
@@ -640,8 +641,15 @@ class Daemon:
         was = self.hold_faults[kind]
         if fault and not was:
             log.warning("holding (zero velocity): %s", fault)
+            now = self.clock.now_s()
             with self._lock:
-                self._notices.append(f"holding: {fault}")
+                # told only while we command the vehicle, and once per NOTICE_HOLD_DOWN_S a kind: a
+                # fault that comes and goes each frame (dusk near the black threshold) must not
+                # flood the radio and the ground station
+                commanding = self._s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
+                if commanding and now - self._noticed_s.get(kind, -math.inf) >= NOTICE_HOLD_DOWN_S:
+                    self._noticed_s[kind] = now
+                    self._notices.append(f"holding: {fault}")
         elif was and not fault:
             log.info("fault cleared (%s)", was)
         self.hold_faults[kind] = fault
@@ -841,13 +849,15 @@ class Daemon:
             was_commanding = self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING)
             # a stop burst cut short by the shutdown, or a setpoint of ours the vehicle may still fly
             recent_s = max(self.cfg.setpoint_timeout_s, self.cfg.stop_burst_s)
-            return was_commanding or self.clock.now_s() - self._s.commanding_ended_s <= recent_s
+            now = self.clock.now_s()
+            # or PX4 being handed back to Hold: the zeros it was kept in OFFBOARD with end here
+            handing_back = now < self._s.hand_back_until_s
+            return was_commanding or handing_back or now - self._s.commanding_ended_s <= recent_s
 
     def _send_final_burst(self) -> None:
         # PX4 left in OFFBOARD by a daemon that is going: Hold at once, and once more after the
-        # zeros if a heartbeat has not shown it out yet (nobody streams to OFFBOARD afterwards)
-        hand_back = self._px4_left_in_offboard()
-        if hand_back:
+        # zeros if it has not answered (nobody streams to OFFBOARD afterwards)
+        if self._px4_hold_due_at_exit():
             self._request_px4_hold()
         # A fixed count at the stream rate, not "until the time is up": a starved process (or a
         # simulated clock run ahead) must still send the whole burst.
@@ -855,14 +865,24 @@ class Daemon:
         for _ in range(max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))):
             self._send(ZERO, self.clock.now_s())
             self.clock.sleep(period_s)
-        if hand_back and self._px4_left_in_offboard():
+        if self._px4_hold_due_at_exit():
             self._request_px4_hold()
 
-    def _px4_left_in_offboard(self) -> bool:
+    def _px4_hold_due_at_exit(self) -> bool:
+        """At shutdown: whether to ask PX4 for Hold now: it is in OFFBOARD, and no Hold asked for
+        in the last HAND_BACK_WINDOW_S has been answered."""
+        if not self.cfg.request_mode:
+            return False
         tel = self.link.telemetry()
+        now = self.clock.now_s()
         with self._lock:
-            offboard = tel is not None and self._px4_may_be_in_offboard_locked(tel, self.clock.now_s())
-        return offboard and self.cfg.request_mode
+            if tel is None or self._px4_offboard_locked(tel, now) != "yes":
+                return False
+            asked = self._s.hand_back_s >= now - HAND_BACK_WINDOW_S
+            if asked and not self._hold_unanswered_locked(tel):
+                return False
+            self._s.hand_back_s = now
+            return True
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
         try:
@@ -903,34 +923,45 @@ class Daemon:
             except OSError as exc:
                 log.warning("mode request failed: %s", exc)
 
-    def _px4_may_be_in_offboard_locked(self, tel: Telemetry, now_s: float) -> bool:
-        """Whether an armed PX4 is, or may be, in OFFBOARD: it shows it, or our last follow-mode
-        request may have been granted with no heartbeat since to show the outcome."""
+    def _px4_offboard_locked(self, tel: Telemetry, now_s: float) -> str:
+        """Whether an armed PX4 is in OFFBOARD: "yes" (its heartbeat shows it, or it ACCEPTED our
+        last mode request and no heartbeat came after that ACK), "unsure" (our request not yet
+        answered), else "no". Only a heartbeat after the ACK shows the outcome: one sent before
+        it arrives late over a radio."""
         if tel.autopilot != "px4" or not tel.armed:
-            return False
+            return "no"
         if tel.in_follow_mode:
-            return True
+            return "yes"
         asked = self._s.last_mode_request_s
-        refused = tel.mode_ack_t_s >= asked and tel.mode_ack_result != MAV_RESULT_ACCEPTED
-        return (
-            math.isfinite(asked)
-            and now_s - asked < self.cfg.heartbeat_timeout_s
-            and tel.heartbeat_t_s < asked + MODE_SHOWN_S
-            and not refused
-        )
+        if not math.isfinite(asked) or now_s - asked >= self.cfg.heartbeat_timeout_s:
+            return "no"
+        if tel.mode_ack_t_s < asked or not math.isfinite(tel.mode_ack_t_s):
+            return "unsure"
+        granted = tel.mode_ack_result == MAV_RESULT_ACCEPTED and tel.heartbeat_t_s <= tel.mode_ack_t_s
+        return "yes" if granted else "no"
+
+    def _hold_unanswered_locked(self, tel: Telemetry) -> bool:
+        """Our last Hold request, if any, has had no COMMAND_ACK."""
+        return not tel.mode_ack_t_s >= self._s.hand_back_s
 
     def _hand_back_locked(self, tel: Telemetry, now_s: float) -> tuple[bool, bool]:
-        """After our stop, while PX4 may be in OFFBOARD (within HAND_BACK_WINDOW_S): whether to ask
-        for Hold now, and whether to keep streaming zeros meanwhile. Ends once a heartbeat shows it
-        out of OFFBOARD (Hold, or the pilot's mode), or at a new selection."""
+        """After our stop, while PX4 is or may be in OFFBOARD (within HAND_BACK_WINDOW_S): whether
+        to ask for Hold now (first, or again after HAND_BACK_RETRY_S without an ACK), and whether to
+        keep streaming zeros meanwhile. Ends once it is known out of OFFBOARD (Hold, the pilot's
+        mode, a refusal), or at a new selection."""
         s = self._s
         if now_s >= s.hand_back_until_s:
             return False, False
-        commanding = s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
-        if commanding or not self._px4_may_be_in_offboard_locked(tel, now_s):
+        offboard = self._px4_offboard_locked(tel, now_s)
+        if s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING) or offboard == "no":
             s.hand_back_until_s = -math.inf
             return False, False
-        if now_s - s.hand_back_s < HAND_BACK_RETRY_S:
+        if offboard == "unsure":
+            return False, True
+        asked_in_window = s.hand_back_s >= s.hand_back_until_s - HAND_BACK_WINDOW_S
+        if asked_in_window and not (
+            self._hold_unanswered_locked(tel) and now_s - s.hand_back_s >= HAND_BACK_RETRY_S
+        ):
             return False, True
         s.hand_back_s = now_s
         return True, True

@@ -8,6 +8,7 @@ Evidence is what the fake autopilot received on the wire. RELIABILITY.md tabulat
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import logging
@@ -22,6 +23,7 @@ import pytest
 from companion.daemon import DaemonState
 from companion.sim import SimOptions
 from companion.sim_scene import BoxScene
+from sim_tests.fake_autopilot import ARDUCOPTER, Personality
 from sim_tests.faults import (
     CameraFault,
     DiskFull,
@@ -67,7 +69,7 @@ def walker() -> BoxScene:
 @contextmanager
 def following(
     tmp_path: Path,
-    personality: str = "arducopter",
+    personality: str | Personality = "arducopter",
     jumping_clock: bool = False,
     scene: BoxScene | None = None,
 ) -> Iterator[FaultSession]:
@@ -182,6 +184,34 @@ def test_corrupt_jpeg_frames_never_steer_on_stale_pictures(tmp_path, caplog, req
         assert resumes_following(s)
         assert_wire_safe(setpoints_received(s.autopilot))
         observe(request, s, zero_after_s=delay, damaged_frames_decoded_in_4_s=decoded, resumed=True)
+
+
+def test_a_flickering_fault_is_announced_once_and_never_to_a_pilot(tmp_path) -> None:
+    """Black frames every other frame for 2 s (dusk near the black threshold): each start of a
+    hold went to the ground station as a STATUSTEXT, at half the frame rate; and after the pilot
+    took over, "holding" was announced for a vehicle the daemon no longer commanded."""
+
+    def holding_notices() -> int:
+        return sum(
+            m.fields["text"].startswith("holding:")
+            for m in s.autopilot.received_of("STATUSTEXT")
+            if m.src_component == 100
+        )
+
+    with following(tmp_path) as s:
+        for _ in range(25):
+            s.camera.fault = CameraFault.BLACK
+            s.tick(0.04)
+            s.camera.fault = CameraFault.NONE
+            s.tick(0.04)
+        assert holding_notices() == 1
+        assert s.autopilot.set_mode(HOLD_MODE["arducopter"])
+        s.tick(2.0)
+        assert s.daemon.state == DaemonState.PILOT
+        s.tick(10.0)  # past the hold-down
+        s.camera.fault = CameraFault.BLACK
+        s.tick(0.5)
+        assert holding_notices() == 1
 
 
 @pytest.mark.parametrize("every", [8, 20])
@@ -311,12 +341,15 @@ def test_a_lasting_estimate_loss_ends_in_the_autopilots_failsafe_and_refuses_sel
     tmp_path, caplog, request
 ) -> None:
     caplog.set_level(logging.INFO)
-    with following(tmp_path) as s:
+    alt_hold_on_ekf_failsafe = dataclasses.replace(
+        ARDUCOPTER, params={**ARDUCOPTER.params, "FS_EKF_ACTION": 2.0}
+    )  # a LAND (the default, 1) refuses every selection already
+    with following(tmp_path, alt_hold_on_ekf_failsafe) as s:
         t_lost = s.sim_time_s
         s.autopilot.set_position_estimate(False)
         s.tick(3.0)
         delay = assert_zero_within(s, t_lost)
-        assert s.autopilot.mode == "LAND" and s.daemon.state == DaemonState.PILOT  # FS_EKF_ACTION 1
+        assert s.autopilot.mode == "ALT_HOLD" and s.daemon.state == DaemonState.PILOT
         scene = s.scene
         assert isinstance(scene, BoxScene)
         truth = scene.truth(s.sim_time_s, s.autopilot.vehicle)
@@ -326,7 +359,7 @@ def test_a_lasting_estimate_loss_ends_in_the_autopilots_failsafe_and_refuses_sel
         # the operator is told, through the vehicle link to the ground station (the camera's compid)
         texts = [m.fields["text"] for m in s.autopilot.received_of("STATUSTEXT") if m.src_component == 100]
         assert "holding: vehicle estimate: constant-position mode" in texts, texts
-        assert "stopped: vehicle left the follow mode (LAND)" in texts, texts
+        assert "stopped: vehicle left the follow mode (ALT_HOLD)" in texts, texts
         assert_wire_safe(setpoints_received(s.autopilot))
         observe(request, s, zero_after_s=delay, autopilot_mode=s.autopilot.mode)
 

@@ -256,6 +256,7 @@ def test_status_without_its_status_message_is_an_error_not_idle() -> None:
         ["track", "--box", "nan,0.2,0.1,0.1", "--norm"],
         ["track", "--box", "0.95,0.2,0.1,0.1", "--norm"],
         ["point", "--xy", "1.5,0.5", "--norm"],
+        ["point", "--radius", "1.5", "--xy", "0.5,0.5", "--norm"],
     ],
 )
 def test_bad_boxes_and_points_are_refused_with_a_reason_before_sending(args: list[str]) -> None:

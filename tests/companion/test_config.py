@@ -275,3 +275,10 @@ def test_the_client_talks_to_the_daemons_endpoint(given: str, client: str) -> No
     from companion.client import client_url
 
     assert client_url(given) == client
+
+
+def test_a_vehicle_and_an_operator_port_on_different_addresses_do_not_clash() -> None:
+    cfg = config_from_dict(
+        {"mavlink": {"url": "udpin:127.0.0.1:14590", "operator_url": "udpin:10.0.0.2:14590"}}
+    )
+    assert cfg.mavlink.url == "udpin:127.0.0.1:14590"

@@ -9,6 +9,7 @@ import dataclasses
 import logging
 import math
 import random
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -772,3 +773,23 @@ def test_no_selection_takes_the_vehicle_out_of_a_return_or_landing(
         s.run_for(3.0)
         assert mode_requests(ap) == [] and s.daemon.state == DaemonState.IDLE
         assert ap.mode == mode
+
+
+def test_a_shutdown_while_px4_is_handed_back_still_asks_for_hold(tmp_path: Path) -> None:
+    """A shutdown a second after a STOP whose Hold requests were lost: the final burst was only for
+    a stop within 0.5 s, so nothing was sent and the streamless OFFBOARD ended in Land."""
+    with hovering_in(LAND_ON_OFFBOARD_LOSS, "AUTO.LOITER", tmp_path, auto_select=True) as s:
+        ap = s.autopilot
+        s.run_for(5.0)
+        assert s.daemon.state == DaemonState.FOLLOWING and ap.mode == "OFFBOARD", state_log(s)
+        ap.inject_command_loss(176, count=2)
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(0.8)
+        assert ap.mode == "OFFBOARD"  # both Hold requests lost
+        s.daemon.request_stop("test")
+        s.camera.end()  # the stepped camera would otherwise hold the main loop in its read
+        for _ in range(150):  # 3 s: the shutdown's zero burst sleeps on the simulated clock
+            ap.advance(0.02)
+            time.sleep(0.002)
+        assert s.daemon.state == DaemonState.STOPPED
+        assert ap.mode == "AUTO.LOITER", ap.events[-4:]
