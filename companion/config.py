@@ -307,7 +307,7 @@ def _check_network_url(path: str, url: str, backend: str) -> None:
 def _udp_bind(url: str) -> tuple[str, int] | None:
     """The local (host, port) a listening URL (udpin:HOST:PORT, udp:HOST:PORT) binds, else None."""
     scheme, sep, rest = url.partition(":")
-    host, colon, port = rest.rpartition(":")
+    host, colon, port = rest.removeprefix("//").rpartition(":")
     if not sep or not colon or scheme not in ("udpin", "udp") or not port.isdigit():
         return None
     return host.strip("[]"), int(port)

@@ -55,7 +55,6 @@ log = logging.getLogger(__name__)
 # is retried like a temporary rejection, and named when the daemon gives up.
 MODE_REFUSED = {2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
 MODE_REFUSED_FINAL = frozenset({2, 3})
-MAV_RESULT_ACCEPTED = 0
 # Modes the autopilot flies itself home or down in (ArduCopter's and PX4's names as decoded), and
 # PX4's take-off: a selection then would switch the vehicle out of them into the follow mode.
 RETURN_OR_LAND_MODES = frozenset({"RTL", "SMART_RTL", "AUTO_RTL", "LAND", "RTGS"})
@@ -66,7 +65,8 @@ VEHICLE_TEXT_WINDOW_S = 2.0  # a STATUSTEXT this close to the request is taken a
 HAND_BACK_SETTLE_S = 2.0
 # After a stop PX4 may be in OFFBOARD (or about to show it: our request granted, no heartbeat since):
 # for this long zeros go on streaming, so that its offboard-loss failsafe (COM_OF_LOSS_T, 0.5-1 s)
-# does not act, and Hold is asked for every HAND_BACK_RETRY_S until a heartbeat shows it out.
+# does not act, and Hold is asked for, again every HAND_BACK_RETRY_S while unanswered, until a
+# heartbeat after the answer shows it out of OFFBOARD.
 HAND_BACK_WINDOW_S = 3.0
 HAND_BACK_RETRY_S = 0.5
 HAND_BACK_PENDING = "?"  # engage_mode of a selection made while a Hold request settles
@@ -85,6 +85,14 @@ def _mode_refusal(tel: Telemetry, requested_s: float) -> tuple[str, bool]:
     return why, tel.mode_ack_result in MODE_REFUSED_FINAL
 
 
+class Offboard(enum.Enum):
+    """What the daemon knows of a PX4's OFFBOARD after it stopped commanding it."""
+
+    YES = "in it, or granted with no heartbeat since"
+    UNSURE = "our request not yet answered"
+    NO = "out of it"
+
+
 class DaemonState(enum.StrEnum):
     IDLE = "idle"  # no target selected; nothing commanded
     ENGAGING = "engaging"  # selected; waiting (at most engage_limit_s) for GUIDED/OFFBOARD (PX4: zeros)
@@ -92,6 +100,9 @@ class DaemonState(enum.StrEnum):
     PILOT = "pilot"  # the pilot left the follow mode: we stopped commanding until a new selection
     LINK_LOST = "link_lost"  # vehicle heartbeat lost: we stopped commanding until a new selection
     STOPPED = "stopped"
+
+
+COMMANDING_STATES = frozenset({DaemonState.ENGAGING, DaemonState.FOLLOWING})
 
 
 class Controller(Protocol):
@@ -142,7 +153,7 @@ class StreamerConfig:
 
 ENGAGE_MARGIN_S = 2.0  # > one heartbeat period: the last request's grant has time to show
 NOTICES_KEPT = 8  # operator notices not yet taken: a flood of state changes is not queued up
-NOTICE_HOLD_DOWN_S = 10.0
+NOTICE_REPEAT_MIN_S = 10.0
 STATE_CHANGES_KEPT = 1000  # the newest state changes kept for status and summaries (bounded memory)
 
 
@@ -208,9 +219,9 @@ class _Shared:
     last_mode_request_s: float = -math.inf
     mode_requests: int = 0
     burst_until_s: float = -math.inf
-    # until when a stopped PX4 is handed back to Hold (HAND_BACK_WINDOW_S), and our last request
+    # until when a stopped PX4 is handed back to Hold (HAND_BACK_WINDOW_S), and our last Hold request
     hand_back_until_s: float = -math.inf
-    hand_back_s: float = -math.inf
+    hold_asked_s: float = -math.inf
     last_sent: tuple[float, float, float, float] = ZERO
     last_box: Box | None = None
     last_confidence: float = 0.0
@@ -309,7 +320,7 @@ class Daemon:
             return DENIED, f"vehicle in {tel.mode}: take it back, then select"
         if tel.mode in TAKEOFF_MODES:
             return TEMPORARILY_REJECTED, f"vehicle in {tel.mode}: select once it is up"
-        estimate = tel.position_estimate_fault(now_s)
+        estimate = tel.position_estimate_fault
         if estimate:
             return TEMPORARILY_REJECTED, estimate  # the follow mode needs it (and refuses without)
         floor = self.cfg.min_select_height_m
@@ -411,15 +422,19 @@ class Daemon:
             if not self._tracking:
                 return TrackingStatus(STATUS_IDLE, 0, None, values, text)
             flags = STATUS_ACTIVE
-            commanding = s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
+            commanding = s.state in COMMANDING_STATES
             if not commanding:
                 # still tracked, no longer followed (pilot took over, link lost, selection expired
                 # or refused): a ground station drawing an active box would tell the operator it is
                 flags |= STATUS_ERROR
             elif s.follow_state == FollowState.COASTING.value:
                 flags |= STATUS_COASTING
-            elif s.follow_state in (FollowState.HOLD.value, FollowState.GIVE_UP.value):
-                flags |= STATUS_ERROR
+            else:
+                # stopped: the supervisor's hold or give-up, or held for a camera, tracker or
+                # estimate fault
+                stopped = s.follow_state in (FollowState.HOLD.value, FollowState.GIVE_UP.value)
+                if stopped or any(self.hold_faults.values()):
+                    flags |= STATUS_ERROR
             box_norm = None
             w, h = s.frame_size
             if s.last_box is not None and w > 0 and h > 0:
@@ -467,10 +482,10 @@ class Daemon:
         """Leave ENGAGING/FOLLOWING for ``state``; ``burst``: end with zero-velocity setpoints;
         ``announce``: tell the operator why (not for their own STOP)."""
         now = self.clock.now_s()
-        if announce and self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
+        if announce and self._s.state in COMMANDING_STATES:
             self._notices.append(f"stopped: {why}")  # 50 characters go out
         # no burst (a disarmed vehicle): no shutdown burst either
-        if burst and self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING):
+        if burst and self._s.state in COMMANDING_STATES:
             self._s.burst_until_s = now + self.cfg.stop_burst_s
             self._s.commanding_ended_s = now
             if self.cfg.request_mode:  # a deployment that changes no modes gets none here either
@@ -490,12 +505,12 @@ class Daemon:
             self.controller.add_attitude(AttitudeSample(a.t_s, a.roll_rad, a.pitch_rad, a.yaw_rad))
             self._last_attitude_t_s = a.t_s
         fresh_pos = math.isfinite(tel.position_t_s) and now_s - tel.position_t_s < 1.0
-        fresh_pos = fresh_pos and not tel.position_estimate_fault(now_s)  # a lost estimate's velocity
+        fresh_pos = fresh_pos and not tel.position_estimate_fault  # a lost estimate's velocity
         velocity = (tel.vn_m_s, tel.ve_m_s, tel.vd_m_s) if fresh_pos else None
         height = tel.height_agl(now_s)
         t_s = tel.attitude_t_s if math.isfinite(tel.attitude_t_s) else tel.heartbeat_t_s
         with self._lock:
-            commanding = self._s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
+            commanding = self._s.state in COMMANDING_STATES
         return VehicleState(
             t_s=t_s,
             height_agl_m=height,
@@ -616,7 +631,7 @@ class Daemon:
             self._s.tracking_mode = mode
             self._s.last_box = box
             self._s.engaged_s = self.clock.now_s()
-            settling = self.clock.now_s() - self._s.hand_back_s < HAND_BACK_SETTLE_S
+            settling = self.clock.now_s() - self._s.hold_asked_s < HAND_BACK_SETTLE_S
             self._s.engage_mode = HAND_BACK_PENDING if settling else tel.mode if tel is not None else ""
             self._s.last_mode_request_s = -math.inf
             self._s.mode_requests = 0
@@ -643,11 +658,11 @@ class Daemon:
             log.warning("holding (zero velocity): %s", fault)
             now = self.clock.now_s()
             with self._lock:
-                # told only while we command the vehicle, and once per NOTICE_HOLD_DOWN_S a kind: a
+                # told only while we command the vehicle, and once per NOTICE_REPEAT_MIN_S a kind: a
                 # fault that comes and goes each frame (dusk near the black threshold) must not
                 # flood the radio and the ground station
-                commanding = self._s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING)
-                if commanding and now - self._noticed_s.get(kind, -math.inf) >= NOTICE_HOLD_DOWN_S:
+                commanding = self._s.state in COMMANDING_STATES
+                if commanding and now - self._noticed_s.get(kind, -math.inf) >= NOTICE_REPEAT_MIN_S:
                     self._noticed_s[kind] = now
                     self._notices.append(f"holding: {fault}")
         elif was and not fault:
@@ -722,7 +737,7 @@ class Daemon:
         # the vehicle's own estimate lost: the target is still tracked, but the autopilot cannot
         # hold velocity commands (its failsafe follows within about a second)
         tel = self.link.telemetry()
-        estimate = tel.position_estimate_fault(now) if tel is not None else ""
+        estimate = tel.position_estimate_fault if tel is not None else ""
         if self._tracking:
             self._note_fault("vision", fault)
             self._note_fault("vehicle", estimate)
@@ -846,7 +861,7 @@ class Daemon:
             self._final_burst_taken = True
             # Only our own commanding ends in zeros: a vehicle in GUIDED/OFFBOARD that we were not
             # commanding may be flying a GCS's target, which a restart must not override.
-            was_commanding = self._s.state in (DaemonState.FOLLOWING, DaemonState.ENGAGING)
+            was_commanding = self._s.state in COMMANDING_STATES
             # a stop burst cut short by the shutdown, or a setpoint of ours the vehicle may still fly
             recent_s = max(self.cfg.setpoint_timeout_s, self.cfg.stop_burst_s)
             now = self.clock.now_s()
@@ -876,12 +891,12 @@ class Daemon:
         tel = self.link.telemetry()
         now = self.clock.now_s()
         with self._lock:
-            if tel is None or self._px4_offboard_locked(tel, now) != "yes":
+            if tel is None or self._px4_offboard_locked(tel, now) is not Offboard.YES:
                 return False
-            asked = self._s.hand_back_s >= now - HAND_BACK_WINDOW_S
+            asked = self._s.hold_asked_s >= now - HAND_BACK_WINDOW_S
             if asked and not self._hold_unanswered_locked(tel):
                 return False
-            self._s.hand_back_s = now
+            self._s.hold_asked_s = now
             return True
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
@@ -904,7 +919,7 @@ class Daemon:
         request_mode = False
         with self._lock:
             s = self._s
-            if not link_ok and s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING):
+            if not link_ok and s.state in COMMANDING_STATES:
                 self._stop_commanding_locked(DaemonState.LINK_LOST, "vehicle heartbeat lost")
             elif link_ok and tel is not None:
                 send, request_mode = self._decide_locked(tel, now_s)
@@ -923,26 +938,38 @@ class Daemon:
             except OSError as exc:
                 log.warning("mode request failed: %s", exc)
 
-    def _px4_offboard_locked(self, tel: Telemetry, now_s: float) -> str:
-        """Whether an armed PX4 is in OFFBOARD: "yes" (its heartbeat shows it, or it ACCEPTED our
-        last mode request and no heartbeat came after that ACK), "unsure" (our request not yet
-        answered), else "no". Only a heartbeat after the ACK shows the outcome: one sent before
-        it arrives late over a radio."""
+    def _granted_unshown_locked(self, tel: Telemetry) -> bool:
+        """Our last follow-mode request was ACCEPTED and no heartbeat has come since the ACK to show
+        the outcome (only one after it does: one sent before it arrives late over a radio)."""
+        asked = self._s.last_mode_request_s
+        return (
+            math.isfinite(asked)
+            and tel.mode_ack_t_s >= asked
+            and tel.mode_ack_result == ACCEPTED
+            and tel.heartbeat_t_s <= tel.mode_ack_t_s
+        )
+
+    def _px4_offboard_locked(self, tel: Telemetry, now_s: float) -> Offboard:
+        """Whether an armed PX4 is in OFFBOARD: its heartbeat shows it, or our request was granted
+        with no heartbeat since; unsure while that request is unanswered."""
         if tel.autopilot != "px4" or not tel.armed:
-            return "no"
+            return Offboard.NO
         if tel.in_follow_mode:
-            return "yes"
+            return Offboard.YES
         asked = self._s.last_mode_request_s
         if not math.isfinite(asked) or now_s - asked >= self.cfg.heartbeat_timeout_s:
-            return "no"
-        if tel.mode_ack_t_s < asked or not math.isfinite(tel.mode_ack_t_s):
-            return "unsure"
-        granted = tel.mode_ack_result == MAV_RESULT_ACCEPTED and tel.heartbeat_t_s <= tel.mode_ack_t_s
-        return "yes" if granted else "no"
+            return Offboard.NO
+        if not tel.mode_ack_t_s >= asked:
+            return Offboard.UNSURE
+        if tel.mode_ack_t_s >= self._s.hold_asked_s > asked and tel.heartbeat_t_s <= tel.mode_ack_t_s:
+            # the latest answer is our Hold's (asked only once OFFBOARD was known): a heartbeat
+            # after it tells, until then it may still be in OFFBOARD
+            return Offboard.YES
+        return Offboard.YES if self._granted_unshown_locked(tel) else Offboard.NO
 
     def _hold_unanswered_locked(self, tel: Telemetry) -> bool:
         """Our last Hold request, if any, has had no COMMAND_ACK."""
-        return not tel.mode_ack_t_s >= self._s.hand_back_s
+        return not tel.mode_ack_t_s >= self._s.hold_asked_s
 
     def _hand_back_locked(self, tel: Telemetry, now_s: float) -> tuple[bool, bool]:
         """After our stop, while PX4 is or may be in OFFBOARD (within HAND_BACK_WINDOW_S): whether
@@ -953,17 +980,17 @@ class Daemon:
         if now_s >= s.hand_back_until_s:
             return False, False
         offboard = self._px4_offboard_locked(tel, now_s)
-        if s.state in (DaemonState.ENGAGING, DaemonState.FOLLOWING) or offboard == "no":
+        if s.state in COMMANDING_STATES or offboard is Offboard.NO:
             s.hand_back_until_s = -math.inf
             return False, False
-        if offboard == "unsure":
+        if offboard is Offboard.UNSURE:
             return False, True
-        asked_in_window = s.hand_back_s >= s.hand_back_until_s - HAND_BACK_WINDOW_S
+        asked_in_window = s.hold_asked_s >= s.hand_back_until_s - HAND_BACK_WINDOW_S
         if asked_in_window and not (
-            self._hold_unanswered_locked(tel) and now_s - s.hand_back_s >= HAND_BACK_RETRY_S
+            self._hold_unanswered_locked(tel) and now_s - s.hold_asked_s >= HAND_BACK_RETRY_S
         ):
             return False, True
-        s.hand_back_s = now_s
+        s.hold_asked_s = now_s
         return True, True
 
     def _request_px4_hold(self) -> None:
@@ -983,7 +1010,7 @@ class Daemon:
                 why = f"vehicle left the follow mode ({tel.mode}{'' if tel.armed else ', disarmed'})"
                 self._stop_commanding_locked(DaemonState.PILOT, why, burst=tel.armed)
                 return None, False
-            if tel.position_estimate_fault(now_s):
+            if tel.position_estimate_fault:
                 return ZERO, False  # at once, not at the next frame (the main loop holds then)
             return self._current_setpoint_locked(now_s), False
         if s.state != DaemonState.ENGAGING:
@@ -995,9 +1022,12 @@ class Daemon:
                 DaemonState.IDLE, f"vehicle disarmed ({tel.mode}): selection dropped", burst=False
             )
             return None, False
-        if now_s - s.hand_back_s < HAND_BACK_SETTLE_S:
+        if now_s - s.hold_asked_s < HAND_BACK_SETTLE_S:
             return ZERO, False  # our Hold request may not show yet (PX4: this is the pre-stream)
         if s.engage_mode == HAND_BACK_PENDING:
+            if tel.mode in RETURN_OR_LAND_MODES:  # a failsafe acted meanwhile: not taken from it
+                self._stop_commanding_locked(DaemonState.IDLE, f"vehicle in {tel.mode}: selection dropped")
+                return None, False
             s.engage_mode = tel.mode  # the mode found once our Hold request has settled
         if tel.in_follow_mode:
             self._set_state_locked(DaemonState.FOLLOWING, f"vehicle in {tel.mode}")
@@ -1014,23 +1044,18 @@ class Daemon:
             )
             return None, False
         # the follow mode needs a position: no requests (refused, each counted) while it is lost
-        estimate = tel.position_estimate_fault(now_s)
-        if now_s - s.engaged_s >= self.cfg.engage_limit_s:
+        estimate = tel.position_estimate_fault
+        # our last request granted but no heartbeat showing it yet (one lost): neither ask again nor
+        # give up (nor expire) until one does; giving up here left the vehicle in GUIDED/OFFBOARD
+        # moments later with nobody commanding it
+        granted = self._granted_unshown_locked(tel)
+        if now_s - s.engaged_s >= self.cfg.engage_limit_s and not granted:
             self._stop_commanding_locked(
                 DaemonState.IDLE,
                 f"selection expired: vehicle still in {tel.mode} after {now_s - s.engaged_s:.1f} s"
                 + (f" ({estimate})" if estimate else ""),
             )
             return None, False
-        # our last request granted (ACCEPTED) but no heartbeat showing it yet (one lost): neither
-        # ask again nor give up until a heartbeat could have shown it; giving up here left the
-        # vehicle in GUIDED/OFFBOARD moments later with nobody commanding it
-        granted = (
-            math.isfinite(s.last_mode_request_s)
-            and tel.mode_ack_result == MAV_RESULT_ACCEPTED
-            and tel.mode_ack_t_s >= s.last_mode_request_s
-            and now_s - tel.mode_ack_t_s < self.cfg.heartbeat_timeout_s
-        )
         want_request = (
             self.cfg.request_mode
             and not estimate

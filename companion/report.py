@@ -64,7 +64,7 @@ def read_columns(log_path: Path) -> tuple[list[float], dict[str, list[float]], l
 def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> list[Path]:
     """Write setpoints.png, tracking.png and latency.png next to the log (or into ``out_dir``)."""
     log_path = Path(log_path)
-    times, c, states = read_columns(log_path)
+    times, columns, states = read_columns(log_path)
     if not times:
         raise ValueError(f"{log_path} holds no records")
     out = Path(out_dir) if out_dir is not None else log_path.parent
@@ -73,12 +73,12 @@ def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> li
     written = []
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    axes[0].plot(t, c["vx"], label="vx forward")
-    axes[0].plot(t, c["vy"], label="vy right")
-    axes[0].plot(t, c["vz"], label="vz down")
+    axes[0].plot(t, columns["vx"], label="vx forward")
+    axes[0].plot(t, columns["vy"], label="vy right")
+    axes[0].plot(t, columns["vz"], label="vz down")
     axes[0].set_ylabel("m/s")
     axes[0].legend(loc="upper right")
-    axes[1].plot(t, [math.degrees(v) for v in c["yaw_rate"]], color="C3")
+    axes[1].plot(t, [math.degrees(v) for v in columns["yaw_rate"]], color="C3")
     axes[1].set_ylabel("yaw rate deg/s")
     axes[2].plot(t, [FOLLOW_STATES.index(s) if s in FOLLOW_STATES else math.nan for s in states], ".", ms=2)
     axes[2].set_yticks(range(len(FOLLOW_STATES)), FOLLOW_STATES)
@@ -90,13 +90,13 @@ def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> li
     plt.close(fig)
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    axes[0].plot(t, c["confidence"], ".", ms=2)
+    axes[0].plot(t, columns["confidence"], ".", ms=2)
     axes[0].set_ylabel("confidence")
     axes[0].set_ylim(-0.05, 1.05)
-    axes[1].plot(t, c["range_m"], label="range estimate")
+    axes[1].plot(t, columns["range_m"], label="range estimate")
     axes[1].set_ylabel("m")
     axes[1].legend(loc="upper right")
-    axes[2].plot(t, c["brg_deg"], label="bearing (filtered azimuth)")
+    axes[2].plot(t, columns["brg_deg"], label="bearing (filtered azimuth)")
     axes[2].set_ylabel("deg")
     axes[2].legend(loc="upper right")
     axes[2].set_xlabel("time s")
@@ -106,7 +106,7 @@ def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> li
     fig.savefig(written[-1], dpi=90)
     plt.close(fig)
 
-    lat = [v for v in c["latency_ms"] if math.isfinite(v)]
+    lat = [v for v in columns["latency_ms"] if math.isfinite(v)]
     fig, ax = plt.subplots(figsize=(8, 4))
     if lat:
         ax.hist(lat, bins=50)

@@ -181,3 +181,31 @@ def test_a_selection_right_after_a_px4_stop_engages_once_hold_shows(tmp_path: Pa
         s.run_for(8.0)
         assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes[-4:]
         assert not any(what.startswith("pilot") for _, what in s.daemon.state_changes), s.daemon.state_changes
+
+
+def test_a_selection_waiting_out_a_hold_request_never_leaves_a_failsafe_return(tmp_path: Path) -> None:
+    """A selection made while our Hold request settled took whatever mode the vehicle showed when
+    the wait ended, a failsafe's RTL included, and then asked for OFFBOARD out of it."""
+    with session("px4", WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        assert s.daemon.state == DaemonState.FOLLOWING
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(0.5)
+        truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
+        assert truth is not None
+        assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
+        s.run_for(0.5)
+        t_rtl = s.clock.now_s()
+        assert ap.set_mode("AUTO.RTL")  # a battery failsafe, say, while the selection waits
+        s.run_for(4.0)
+        assert ap.mode == "AUTO.RTL" and s.daemon.state == DaemonState.IDLE, s.daemon.state_changes[-3:]
+        offboard_requests = [
+            m
+            for m in ap.received_of("COMMAND_LONG")
+            if m.src_component == 191
+            and m.fields["command"] == 176
+            and m.fields["param2"] == 6.0
+            and m.time_s > t_rtl
+        ]
+        assert offboard_requests == []

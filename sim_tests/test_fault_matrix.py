@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from companion.camera_component import STATUS_ACTIVE, STATUS_ERROR
 from companion.daemon import DaemonState
 from companion.sim import SimOptions
 from companion.sim_scene import BoxScene
@@ -330,8 +331,11 @@ def test_a_lost_position_estimate_holds_at_once_and_a_brief_one_follows_on(
         delay = assert_zero_within(s, t_lost)
         assert logged(caplog, "holding (zero velocity): vehicle estimate: constant-position mode")
         assert s.daemon.state == DaemonState.FOLLOWING
+        # held, not followed: the ground station must not see a plain active box
+        assert s.daemon.tracking_status().status_flags == STATUS_ACTIVE | STATUS_ERROR
         s.autopilot.set_position_estimate(True)
         assert resumes_following(s), s.daemon.state_changes[-4:]
+        assert s.daemon.tracking_status().status_flags == STATUS_ACTIVE
         assert logged(caplog, "fault cleared (vehicle estimate")
         assert_wire_safe(setpoints_received(s.autopilot))
         observe(request, s, zero_after_s=delay, resumed=True)

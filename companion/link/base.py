@@ -120,7 +120,8 @@ class Telemetry:
     def in_follow_mode(self) -> bool:
         return self.multirotor and FOLLOW_MODES.get(self.autopilot) == self.mode
 
-    def position_estimate_fault(self, now_s: float) -> str:
+    @property
+    def position_estimate_fault(self) -> str:
         """Why the vehicle's own position estimate cannot be flown on now: ``ESTIMATE_BAD_REPORTS``
         bad reports in a row, however old the last ('' when it can be, or nothing says otherwise)."""
         if self.estimate_bad_reports < ESTIMATE_BAD_REPORTS:

@@ -1000,7 +1000,8 @@ class PymavlinkLink:
         self._send_set_mode(*PX4_HOLD_MODE_PARAMS)
 
     def _send_set_mode(self, *params: float) -> None:
-        """MAV_CMD_DO_SET_MODE with ``params`` (base mode flag, main mode, sub-mode), the rest 0."""
+        """MAV_CMD_DO_SET_MODE with the mode's ``params`` (``follow_mode_params``,
+        ``PX4_HOLD_MODE_PARAMS``), the rest 0."""
         assert self.sender is not None
         padded = (*params, *(0.0,) * (7 - len(params)))
         self.sender.send(

@@ -59,6 +59,10 @@ def test_every_option_is_documented() -> None:
             "listens on the port of mavlink.operator_url",
         ),
         (
+            {"mavlink": {"backend": "mavsdk", "url": "udpin://127.0.0.1:14590"}},
+            "listens on the port of mavlink.operator_url",
+        ),
+        (
             {"camera": {"fps": 2.0}},  # the default 0.3 s setpoint timeout is shorter than a frame
             "mavlink.setpoint_timeout_s: 0.3 s must be longer than the frame period 1/camera.fps = 0.500 s",
         ),

@@ -518,51 +518,43 @@ def test_the_autopilots_estimator_report_is_asked_for_and_read(
             # the request itself (PX4 also sends it unasked, slowly)
             assert ap.wait_until(lambda: set_interval_requests(ap, asked), timeout_s=4.0), ap.events
             assert ap.wait_until(lambda: link.telemetry().estimate_flags >= 0, timeout_s=4.0), ap.events
-            assert link.telemetry().position_estimate_fault(link.clock.now_s()) == ""
+            assert link.telemetry().position_estimate_fault == ""
             assert not set_interval_requests(ap, other)
             assert ap.arm() and ap.takeoff(10.0, teleport=True)
             ap.set_position_estimate(False)
             t_lost = time.monotonic()
-            assert ap.wait_until(
-                lambda: link.telemetry().position_estimate_fault(link.clock.now_s()) != "", timeout_s=2.0
-            )
+            assert ap.wait_until(lambda: link.telemetry().position_estimate_fault != "", timeout_s=2.0)
             assert time.monotonic() - t_lost < 0.5  # two reports at the 10 Hz asked for
-            assert "constant-position mode" in link.telemetry().position_estimate_fault(link.clock.now_s())
+            assert "constant-position mode" in link.telemetry().position_estimate_fault
             ap.set_position_estimate(True)
-            assert ap.wait_until(
-                lambda: link.telemetry().position_estimate_fault(link.clock.now_s()) == "", timeout_s=2.0
-            )
+            assert ap.wait_until(lambda: link.telemetry().position_estimate_fault == "", timeout_s=2.0)
         finally:
             link.close()
 
 
 def test_an_estimate_is_lost_on_two_bad_reports_in_a_row_until_a_good_one() -> None:
     tel = Telemetry(heartbeat_t_s=0.0, autopilot="ardupilot", mode="GUIDED", armed=True)
-    assert tel.position_estimate_fault(10.0) == ""  # never reported: flown as before
+    assert tel.position_estimate_fault == ""  # never reported: flown as before
     good = tel.with_estimate_report(831, 10.0)
-    assert good.position_estimate_fault(100.0) == ""  # an old good report says nothing either
-    assert (
-        good.with_estimate_report(1 | 2 | 4 | 8 | 32, 10.1).position_estimate_fault(10.2) == ""
-    )  # optical flow
+    assert good.position_estimate_fault == ""  # an old good report says nothing either
+    assert good.with_estimate_report(1 | 2 | 4 | 8 | 32, 10.1).position_estimate_fault == ""  # optical flow
     for flags, why in (
         (165, "constant-position mode"),
         (831 & ~2, "no horizontal velocity"),
         (831 & ~24, "no horizontal position"),
     ):
         once = good.with_estimate_report(flags, 10.1)
-        assert once.position_estimate_fault(10.2) == ""  # one flicker: not a loss
-        assert once.with_estimate_report(flags, 10.11).position_estimate_fault(10.2) == ""  # a copy
+        assert once.position_estimate_fault == ""  # one flicker: not a loss
+        assert once.with_estimate_report(flags, 10.11).position_estimate_fault == ""  # a copy
         assert (
-            once.with_estimate_report(831, 10.2)
-            .with_estimate_report(flags, 10.3)
-            .position_estimate_fault(10.3)
+            once.with_estimate_report(831, 10.2).with_estimate_report(flags, 10.3).position_estimate_fault
             == ""
         )
         twice = once.with_estimate_report(flags, 10.2)
-        assert why in twice.position_estimate_fault(10.2), flags
-        assert why in twice.position_estimate_fault(100.0)  # the report stream stopping does not clear it
-        assert len(twice.position_estimate_fault(10.2)) <= 50  # fits a STATUSTEXT as a refusal reason
-        assert twice.with_estimate_report(831, 10.3).position_estimate_fault(10.3) == ""
+        assert why in twice.position_estimate_fault, flags
+        assert why in twice.position_estimate_fault  # the report stream stopping does not clear it
+        assert len(twice.position_estimate_fault) <= 50  # fits a STATUSTEXT as a refusal reason
+        assert twice.with_estimate_report(831, 10.3).position_estimate_fault == ""
 
 
 def test_a_stream_another_client_slowed_is_asked_for_again(caplog: pytest.LogCaptureFixture) -> None:

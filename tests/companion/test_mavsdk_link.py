@@ -212,7 +212,7 @@ def test_mavsdk_link_reads_the_autopilots_estimator_report(personality: str) -> 
         try:
             assert ap.wait_until(lambda: requests() == 1, timeout_s=6.0)
             assert ap.wait_until(lambda: link.telemetry().estimate_flags >= 0, timeout_s=6.0)
-            assert link.telemetry().position_estimate_fault(link.clock.now_s()) == ""
+            assert link.telemetry().position_estimate_fault == ""
             ap.set_stream_rate(name, 0.0)
             assert ap.wait_until(lambda: requests() == 2, timeout_s=6.0)
             assert ap.wait_until(
@@ -220,7 +220,7 @@ def test_mavsdk_link_reads_the_autopilots_estimator_report(personality: str) -> 
             )
             ap.set_position_estimate(False)
             assert ap.wait_until(
-                lambda: "constant-position" in link.telemetry().position_estimate_fault(link.clock.now_s()),
+                lambda: "constant-position" in link.telemetry().position_estimate_fault,
                 timeout_s=2.0,
             )
         finally:
