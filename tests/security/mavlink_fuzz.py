@@ -163,6 +163,12 @@ class Generator:
             return self.rng.choice((4, 0, 5, 6 << 16, self.rng.randint(lo, hi)))
         if name == "autopilot":
             return self.rng.choice((3, 12, 8, 0, self.rng.randint(lo, hi)))
+        if name == "flags":
+            # an estimator report (EKF_STATUS_REPORT, ESTIMATOR_STATUS) mostly says "good", as a
+            # flying vehicle's does: random bits say "lost" thirteen times in sixteen, and a lost
+            # estimate holds and refuses every selection until a good report (the hold itself is
+            # tested in sim_tests/test_fault_matrix.py)
+            return 831 if self.rng.random() < 0.9 else self.rng.randint(lo, hi)
         r = self.rng.random()
         return lo if r < 0.15 else hi if r < 0.3 else self.rng.randint(lo, hi)
 
