@@ -57,8 +57,8 @@ MODE_REFUSED = {2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
 MODE_REFUSED_FINAL = frozenset({2, 3})
 # Modes the autopilot flies itself home or down in (ArduCopter's and PX4's names as decoded), and
 # PX4's take-off: a selection then would switch the vehicle out of them into the follow mode.
-RETURN_OR_LAND_MODES = frozenset({"RTL", "SMART_RTL", "AUTO_RTL", "LAND", "RTGS"})
-TAKEOFF_MODES = frozenset({"TAKEOFF"})
+RETURN_OR_LAND_MODES = frozenset({"RTL", "SMART_RTL", "AUTO_RTL", "LAND", "RTGS", "PRECLAND"})
+TAKEOFF_MODES = frozenset({"TAKEOFF", "VTOL_TAKEOFF"})
 VEHICLE_TEXT_WINDOW_S = 2.0  # a STATUSTEXT this close to the request is taken as its reason
 # After we ask PX4 for Hold, its heartbeats may show OFFBOARD for this long: a new selection waits
 # it out before it reads the mode (else it "follows" for a moment, then sees the vehicle leave).

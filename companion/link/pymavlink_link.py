@@ -90,6 +90,11 @@ MULTIROTOR_TYPES = frozenset(
 )
 
 
+# PX4 AUTO sub-modes pymavlink decodes as UNKNOWN (a precision landing must read as a landing)
+PX4_MAIN_AUTO = 4
+PX4_AUTO_SUB_MODES_UNNAMED = {1: "READY", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
+
+
 def heartbeat_mode(hb: Any) -> str:
     """The mode name a heartbeat reports. An ArduPilot multirotor's custom mode is ArduCopter's
     whatever its MAV_TYPE: pymavlink knows Copter's table only for some types (a
@@ -99,6 +104,11 @@ def heartbeat_mode(hb: Any) -> str:
         name = mavutil.mode_mapping_acm.get(hb.custom_mode)
         if name is not None:
             return str(name)
+    main_mode, sub_mode = (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
+    if hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and custom and main_mode == PX4_MAIN_AUTO:
+        name = PX4_AUTO_SUB_MODES_UNNAMED.get(sub_mode)
+        if name is not None:
+            return name
     return str(mavutil.mode_string_v10(hb))
 
 

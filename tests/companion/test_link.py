@@ -576,3 +576,29 @@ def test_a_stream_another_client_slowed_is_asked_for_again(caplog: pytest.LogCap
             assert attitude_sent(ap, ap.time_s - 1.0, ap.time_s) >= 40
         finally:
             link.close()
+
+
+def test_px4_auto_sub_modes_pymavlink_does_not_name_are_named() -> None:
+    """PX4's precision landing decoded as UNKNOWN, so a selection during it was not refused as one
+    during a landing (companion.daemon.RETURN_OR_LAND_MODES)."""
+    from companion.daemon import RETURN_OR_LAND_MODES, TAKEOFF_MODES
+    from companion.link.pymavlink_link import heartbeat_mode
+
+    def px4(sub: int, main: int = 4) -> Any:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, (main << 16) | (sub << 24), 4, 3
+        )
+
+    names = {sub: heartbeat_mode(px4(sub)) for sub in (1, 2, 3, 5, 6, 9, 10)}
+    assert names == {
+        1: "READY",
+        2: "TAKEOFF",
+        3: "LOITER",
+        5: "RTL",
+        6: "LAND",
+        9: "PRECLAND",
+        10: "VTOL_TAKEOFF",
+    }
+    assert heartbeat_mode(px4(0, main=6)) == "OFFBOARD"
+    assert {"PRECLAND", "RTL", "LAND"} <= RETURN_OR_LAND_MODES and "VTOL_TAKEOFF" in TAKEOFF_MODES
