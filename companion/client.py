@@ -224,7 +224,7 @@ class OperatorClient:
         # after the ACK, or, when the first ACK was lost, the one that came with it before the
         # retransmission: the newest (between the last copy and its ACK: a status line). Replies
         # are INFO; the daemon's notices to every endpoint (WARNING: "stopped: ...") answer nothing.
-        earlier, after = _replies(earlier), _replies(after)
+        earlier, after = [m for m in earlier if _is_reply(m)], [m for m in after if _is_reply(m)]
         reasons = after or earlier[-1:]
         self.last_reason = _text(reasons[0].text) if reasons else ""
         return result
@@ -257,7 +257,7 @@ class OperatorClient:
             elif kind == "NAMED_VALUE_FLOAT":
                 name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
                 report.values[name.rstrip("\0")] = float(m.value)
-            elif kind == "STATUSTEXT" and not report.text and _replies([m]):
+            elif kind == "STATUSTEXT" and not report.text and _is_reply(m):
                 report.text = _text(m.text)
         if result == 0 and not got_status:
             raise ClientError("camera acknowledged but sent no CAMERA_TRACKING_IMAGE_STATUS (lost?)")
@@ -277,9 +277,9 @@ class OperatorClient:
         return result, url.rstrip("\0")
 
 
-def _replies(statustexts: list[Any]) -> list[Any]:
-    """The STATUSTEXTs that answer a command (INFO), not the daemon's notices (WARNING)."""
-    return [m for m in statustexts if m.severity == mavutil.mavlink.MAV_SEVERITY_INFO]
+def _is_reply(statustext: Any) -> bool:
+    """A STATUSTEXT that answers a command (INFO), not one of the daemon's notices (WARNING)."""
+    return bool(statustext.severity == mavutil.mavlink.MAV_SEVERITY_INFO)
 
 
 def _text(value: str | bytes) -> str:

@@ -893,11 +893,7 @@ class Daemon:
         with self._lock:
             if tel is None or self._px4_offboard_locked(tel, now) is not Offboard.YES:
                 return False
-            asked = self._s.hold_asked_s >= now - HAND_BACK_WINDOW_S
-            if asked and not self._hold_unanswered_locked(tel):
-                return False
-            self._s.hold_asked_s = now
-            return True
+            return self._ask_hold_locked(tel, now, since_s=now - HAND_BACK_WINDOW_S, retry_s=-math.inf)
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
         try:
@@ -967,9 +963,15 @@ class Daemon:
             return Offboard.YES
         return Offboard.YES if self._granted_unshown_locked(tel) else Offboard.NO
 
-    def _hold_unanswered_locked(self, tel: Telemetry) -> bool:
-        """Our last Hold request, if any, has had no COMMAND_ACK."""
-        return not tel.mode_ack_t_s >= self._s.hold_asked_s
+    def _ask_hold_locked(self, tel: Telemetry, now_s: float, *, since_s: float, retry_s: float) -> bool:
+        """Whether to ask for Hold now (then noted as asked): none asked since ``since_s``, or the
+        last one has had no COMMAND_ACK for ``retry_s``."""
+        s = self._s
+        unanswered = not tel.mode_ack_t_s >= s.hold_asked_s
+        if s.hold_asked_s >= since_s and not (unanswered and now_s - s.hold_asked_s >= retry_s):
+            return False
+        s.hold_asked_s = now_s
+        return True
 
     def _hand_back_locked(self, tel: Telemetry, now_s: float) -> tuple[bool, bool]:
         """After our stop, while PX4 is or may be in OFFBOARD (within HAND_BACK_WINDOW_S): whether
@@ -985,13 +987,8 @@ class Daemon:
             return False, False
         if offboard is Offboard.UNSURE:
             return False, True
-        asked_in_window = s.hold_asked_s >= s.hand_back_until_s - HAND_BACK_WINDOW_S
-        if asked_in_window and not (
-            self._hold_unanswered_locked(tel) and now_s - s.hold_asked_s >= HAND_BACK_RETRY_S
-        ):
-            return False, True
-        s.hold_asked_s = now_s
-        return True, True
+        window_start_s = s.hand_back_until_s - HAND_BACK_WINDOW_S
+        return self._ask_hold_locked(tel, now_s, since_s=window_start_s, retry_s=HAND_BACK_RETRY_S), True
 
     def _request_px4_hold(self) -> None:
         log.info("stopped commanding PX4 in OFFBOARD: asking for Hold (AUTO.LOITER)")
