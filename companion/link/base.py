@@ -25,6 +25,17 @@ def statustext(text: str | bytes) -> str:
     return raw.split("\0", 1)[0].strip()
 
 
+# The worst STATUSTEXT severity read as a possible refusal reason: ArduPilot's "Mode change to X
+# failed: ..." is a WARNING, PX4's "Switching to mode ... not possible" a CRITICAL; the INFO chatter
+# around a request (ArduPilot's "No ap_message for mavlink id (N)" answering our stream requests) is not.
+REASON_SEVERITY_MAX = 4  # MAV_SEVERITY_WARNING
+
+
+def is_reason_text(severity: int) -> bool:
+    """Whether a STATUSTEXT of ``severity`` may say why the vehicle refused a request."""
+    return 0 <= severity <= REASON_SEVERITY_MAX
+
+
 def follow_mode_params(autopilot: str) -> tuple[float, float]:
     """MAV_CMD_DO_SET_MODE's param1 and param2 asking for the follow mode: the custom-mode flag,
     then PX4's main mode OFFBOARD (6) or ArduCopter's GUIDED (4)."""
@@ -105,7 +116,7 @@ class Telemetry:
     # setpoints in GUIDED/OFFBOARD; "GUIDED" on a plane or rover is not a follow mode for us
     multirotor: bool = True
     # the vehicle's answer to our last mode request (COMMAND_ACK of DO_SET_MODE; -1 none yet) and
-    # its last STATUSTEXT (why it refused, often)
+    # its last STATUSTEXT of WARNING or worse (why it refused, often: REASON_SEVERITY_MAX)
     mode_ack_result: int = -1
     mode_ack_t_s: float = math.nan
     vehicle_text: str = ""

@@ -43,6 +43,7 @@ from companion.link.base import (
     Telemetry,
     addressed_to,
     follow_mode_params,
+    is_reason_text,
     local_position_fields,
     statustext,
 )
@@ -284,7 +285,8 @@ class MavsdkLink:
             now = self.clock.now_s()
             name = msg.message_name
             if name == "STATUSTEXT":
-                self._update(vehicle_text=statustext(f["text"]), vehicle_text_t_s=now)
+                if is_reason_text(int(f["severity"])):
+                    self._update(vehicle_text=statustext(f["text"]), vehicle_text_t_s=now)
             elif name == "COMMAND_ACK":
                 if f["command"] == MAV_CMD_DO_SET_MODE and addressed_to(
                     f.get("target_system", 0), f.get("target_component", 0), self.sysid, self.compid

@@ -31,6 +31,7 @@ from companion.link.base import (
     Telemetry,
     addressed_to,
     follow_mode_params,
+    is_reason_text,
     local_position_fields,
     statustext,
 )
@@ -843,7 +844,7 @@ class PymavlinkLink:
                 )
             ):
                 self._update(mode_ack_result=int(msg.result), mode_ack_t_s=self.clock.now_s())
-            elif kind == "STATUSTEXT":
+            elif kind == "STATUSTEXT" and is_reason_text(int(msg.severity)):
                 self._update(vehicle_text=statustext(msg.text), vehicle_text_t_s=self.clock.now_s())
             elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
                 self._on_estimate_report(int(msg.flags))

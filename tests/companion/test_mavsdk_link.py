@@ -225,3 +225,20 @@ def test_mavsdk_link_reads_the_autopilots_estimator_report(personality: str) -> 
             )
         finally:
             link.close()
+
+
+def test_mavsdk_link_keeps_the_vehicles_warning_not_its_info_chatter() -> None:
+    """A refusal's reason is a WARNING or worse; ArduPilot's INFO "No ap_message ..." answering a
+    stream request, sent just after, had replaced it as the reason the operator was shown."""
+    with FakeAutopilot(ARDUCOPTER) as ap:
+        link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
+        link.start()
+        try:
+            ap.send_statustext("Mode change to GUIDED failed: requires position", severity=4)
+            assert ap.wait_until(lambda: link.telemetry().vehicle_text.startswith("Mode change"))
+            ap.send_statustext("No ap_message for mavlink id (230)", severity=6)
+            ap.send_statustext("Arming motors", severity=6)
+            time.sleep(0.5)
+            assert link.telemetry().vehicle_text == "Mode change to GUIDED failed: requires position"
+        finally:
+            link.close()
