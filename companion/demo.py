@@ -43,9 +43,10 @@ class DemoOptions:
 
 
 def summarize(
-    session: SimSession, scene: WorldScene, follow_distance_m: float, wall_s: float
+    session: SimSession, scene: WorldScene, follow_distance_m: float, wall_s: float, simulated_s: float
 ) -> dict[str, Any]:
-    """The numbers the demo prints: target in frame, follow-distance error, tracker rate, states."""
+    """The numbers the demo prints: target in frame, follow-distance error, tracker rate, states;
+    ``wall_s`` and ``simulated_s`` the flight's (the connection before it not counted)."""
     recs = [r for r in session.records if r.get("follow_state") is not None]
     if not recs:
         return {"completed": False, "error": "the target was never selected"}
@@ -67,7 +68,7 @@ def summarize(
         "completed": True,
         "tracker": session.running.tracker.name if session.running else "?",
         "personality": session.opts.personality,
-        "simulated_s": round(session.clock.now_s(), 2),
+        "simulated_s": round(simulated_s, 2),
         "wall_s": round(wall_s, 2),
         "frames_processed": frames,
         "in_frame_ratio": round(in_frame, 4),
@@ -86,6 +87,9 @@ def summarize(
 
 
 def print_summary(summary: dict[str, Any]) -> None:
+    if not summary.get("completed"):
+        print(f"demo did not complete: {summary.get('error')}")
+        return
     lines = [
         f"tracker:            {summary.get('tracker')}",
         f"autopilot:          fake {summary.get('personality')}",
@@ -107,16 +111,20 @@ def print_summary(summary: dict[str, Any]) -> None:
     print("\n".join(lines))
 
 
-def _run(session: SimSession, duration_s: float, progress: str) -> float:
-    t0 = time.monotonic()
-    step_s = 0.5
+def _run(session: SimSession, duration_s: float, progress: str) -> tuple[float, float]:
+    """Fly ``duration_s`` simulated seconds (less if the daemon ends): (wall, simulated) seconds.
+    Counted on the simulated clock: a stepped run advances in whole frames, 0.48 s per 0.5 s asked
+    at 25 fps (a 30 s demo had flown 28.8 s)."""
+    t0, sim_t0 = time.monotonic(), session.clock.now_s()
+
+    def flown_s() -> float:
+        return session.clock.now_s() - sim_t0
+
     with tqdm(total=round(duration_s), desc=progress, unit="sim s") as bar:
-        done = 0.0
-        while done < duration_s and session.exit_code is None:
-            session.run_for(step_s)
-            done += step_s
-            bar.update(round(done) - bar.n)
-    return time.monotonic() - t0
+        while flown_s() < duration_s - 1e-6 and session.exit_code is None:
+            session.run_for(min(0.5, duration_s - flown_s()))
+            bar.update(min(round(flown_s()), bar.total) - bar.n)
+    return time.monotonic() - t0, flown_s()
 
 
 def run_demo(opts: DemoOptions) -> dict[str, Any]:
@@ -136,8 +144,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     )
     with SimSession(scene, sim) as session:
         follow_m = session.config.control.get("follow", {}).get("follow_distance_m", 10.0)
-        wall_s = _run(session, opts.duration_s, "demo")
-    summary = summarize(session, scene, float(follow_m), wall_s)
+        wall_s, simulated_s = _run(session, opts.duration_s, "demo")
+    summary = summarize(session, scene, float(follow_m), wall_s, simulated_s)
     summary["outputs"] = sorted(str(p) for p in out.iterdir() if p.is_file())
     if (out / "frames.jsonl").is_file():
         summary["outputs"] += [str(p) for p in render_report(out / "frames.jsonl", out)]
@@ -164,6 +172,7 @@ def run_sim(cfg: Config, install_signals: Callable[[Callable[[str], None]], None
         operator_url=cfg.mavlink.operator_url,
         auto_select=cfg.daemon.auto_select,
         fps=cfg.camera.fps,  # the option text says it paces the simulator: it does
+        personality="px4" if cfg.mavlink.autopilot == "px4" else "arducopter",
     )
     print(
         "companion: camera.source/mavlink.url are 'sim': running against the simulator "

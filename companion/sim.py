@@ -147,9 +147,10 @@ class SimOptions:
 def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = None) -> Config:
     cfg = base if base is not None else load_config(None, opts.overrides)
     control = dict(cfg.control)
-    # frames carry their exposure time (the rendered pose's), or arrive latency_frames late
-    latency_s = opts.camera_latency_frames / opts.fps
-    control["camera"] = {**dict(control.get("camera") or {}), "capture_latency_s": latency_s}
+    # The simulated camera is the whole camera model: a pinhole at the scene's field of view, centred,
+    # undistorted, pitched on a fixed mount. Frames carry their exposure time (the rendered pose's),
+    # or arrive latency_frames late.
+    control["camera"] = {"capture_latency_s": opts.camera_latency_frames / opts.fps}
     return dataclasses.replace(
         cfg,
         control=control,
@@ -170,7 +171,8 @@ def sim_config(opts: SimOptions, scene: Scene, port: int, base: Config | None = 
 
 def _warn_replaced_camera(base: Config, scene: Scene) -> None:
     """Say so when the scene's camera replaces the configured one (the daemon must see the camera
-    it is shown; a user who set ``camera.hfov_deg`` expects to be told it has no effect here)."""
+    it is shown; a user who set ``camera.hfov_deg`` or calibrated intrinsics under
+    ``control.camera`` expects to be told they have no effect here)."""
     for name, configured, simulated in (
         ("hfov_deg", base.camera.hfov_deg, scene.hfov_deg),
         ("mount_pitch_deg", base.camera.mount_pitch_deg, scene.mount_pitch_deg),
@@ -179,6 +181,15 @@ def _warn_replaced_camera(base: Config, scene: Scene) -> None:
             log.warning(
                 "simulator: camera.%s %g replaced by the simulated camera's %g", name, configured, simulated
             )
+    replaced = sorted(set(dict(base.control.get("camera") or {})) - {"capture_latency_s"})
+    if replaced:
+        log.warning(
+            "simulator: control.camera.%s ignored: the simulated camera (%.4g deg wide, pitched %.4g deg, "
+            "centred, undistorted) is the camera model",
+            ", ".join(replaced),
+            scene.hfov_deg,
+            scene.mount_pitch_deg,
+        )
 
 
 class SimSession:
@@ -197,11 +208,13 @@ class SimSession:
         if base is not None:
             _warn_replaced_camera(base, scene)
         # the tracker is built before the simulated clock starts: loading a network takes seconds
-        self.tracker = tracker or make_tracker(sim_config(opts, scene, 0, base))
+        planned = sim_config(opts, scene, 0, base)
+        self.tracker = tracker or make_tracker(planned)
         self.clock: Any = SteppedClock() if opts.stepped else RealTimeClock(opts.speed)
         self.autopilot = FakeAutopilot(
             opts.personality,
             clock=self.clock,
+            sysid=planned.mavlink.sysid,  # the vehicle the daemon is configured for
             vehicle_params=opts.vehicle_params,
             record_limit=opts.autopilot_record_limit,
         )
@@ -227,7 +240,9 @@ class SimSession:
     def __enter__(self) -> SimSession:
         ap = self.autopilot.start()
         if not (ap.arm() and ap.takeoff(self.opts.takeoff_m, teleport=True)):
-            raise RuntimeError(f"fake autopilot refused arm/takeoff: {ap.events[-3:]}")
+            events = ap.events[-3:]
+            self._stop_simulation()
+            raise RuntimeError(f"fake autopilot refused arm/takeoff: {events}")
         cfg = sim_config(self.opts, self.scene, ap.port, self._base)
         self.config = cfg
 
@@ -258,7 +273,7 @@ class SimSession:
                 ap.advance(0.1)
             t.join(0.01)
         if "error" in result:
-            ap.stop()
+            self._stop_simulation()
             raise result["error"]
         self.running = result["running"]
         self._thread = threading.Thread(target=self._run, name="daemon-main", daemon=True)
@@ -316,6 +331,9 @@ class SimSession:
                     self._thread.join(0.005)
             elif self._thread is not None:
                 self._thread.join(10.0)
+        self._stop_simulation()
+
+    def _stop_simulation(self) -> None:
         self.autopilot.stop()
         if isinstance(self.clock, SteppedClock):
             self.clock.close()

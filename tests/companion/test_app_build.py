@@ -308,8 +308,8 @@ def test_the_simulator_films_with_the_configured_camera(
     class StopError(Exception):
         pass
 
-    def capture(scene: Any, *_args: Any, **_kwargs: Any) -> Any:
-        seen.append(scene)
+    def capture(scene: Any, opts: SimOptions, *_args: Any, **_kwargs: Any) -> Any:
+        seen.extend((scene, opts))
         raise StopError
 
     monkeypatch.setattr(demo, "SimSession", capture)
@@ -318,11 +318,37 @@ def test_the_simulator_films_with_the_configured_camera(
         [
             f"output.dir={tmp_path}",
             *("camera.source=sim", "mavlink.url=sim", "camera.hfov_deg=62", "camera.mount_pitch_deg=-50"),
+            "mavlink.autopilot=px4",
         ],
     )
     with pytest.raises(StopError):
         demo.run_sim(cfg, install_signals=lambda _stop: None)
     assert (seen[0].hfov_deg, seen[0].mount_pitch_deg) == pytest.approx((62.0, -50.0))
+    # the configured autopilot is simulated (an ArduCopter had read PX4's OFFBOARD request as RTL)
+    assert seen[1].personality == "px4"
+
+
+def test_the_simulated_vehicle_is_the_configured_one_and_so_is_its_camera_model(
+    caplog: pytest.LogCaptureFixture, tmp_path: Path
+) -> None:
+    """``mavlink.sysid`` 3 against a simulated vehicle 1 failed after 10 s ("not our vehicle"), and
+    calibrated intrinsics under ``control.camera`` steered by a camera other than the one rendered."""
+    from companion.config import load_config
+
+    cfg = load_config(
+        None, ["mavlink.sysid=3", "control.camera.fx_px=500", "control.camera.mount_yaw_deg=15"]
+    )
+    scene = BoxScene(path=lambda t: (12.0, 0.0))
+    with caplog.at_level(logging.WARNING, logger="companion.sim"):
+        session = SimSession(
+            scene, SimOptions(out_dir=tmp_path, stepped=True), base=cfg, tracker=OracleTracker()
+        )
+    assert "control.camera.fx_px, mount_yaw_deg ignored" in caplog.text
+    with session:
+        assert session.daemon.link.telemetry() is not None  # it found its vehicle
+        camera = session.daemon.controller.cfg.camera
+        assert camera.fx_px is None and camera.mount_yaw_deg == 0.0
+        assert camera.hfov_deg == pytest.approx(scene.hfov_deg)
 
 
 def test_a_simulated_camera_that_replaces_the_configured_one_is_logged(
@@ -439,3 +465,15 @@ def test_a_port_open_to_the_network_without_signing_is_warned_about(
             == 1
         )
     assert "with signing off" not in caplog.text
+
+
+def test_a_simulation_that_cannot_take_off_leaves_no_vehicle_running(tmp_path: Path) -> None:
+    """A refused take-off raised and left the fake autopilot's threads and socket open."""
+    session = SimSession(
+        BoxScene(path=lambda t: (12.0, 0.0)),
+        SimOptions(out_dir=tmp_path, takeoff_m=0.0),
+        tracker=OracleTracker(),
+    )
+    with pytest.raises(RuntimeError, match="refused arm/takeoff"):
+        session.__enter__()
+    assert session.autopilot._threads == [] and session.autopilot._sock.fileno() == -1

@@ -117,6 +117,33 @@ def test_every_command_reports_a_bad_override_without_a_traceback(capsys) -> Non
         assert "config error: override 'camera=1'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["demo", "--speed", "0"],
+        ["demo", "--speed", "nan"],
+        ["demo", "--speed", "inf"],
+        ["demo", "--duration", "nan"],
+        ["demo", "--duration", "-5"],
+        ["soak", "--minutes", "0"],
+        ["soak", "--speed", "-1"],
+    ],
+)
+def test_the_simulator_commands_refuse_a_bad_duration_or_speed(command: list[str], capsys) -> None:
+    """A raw traceback (clock speed must be > 0, NaN to integer) or a table of None, before."""
+    with pytest.raises(SystemExit) as stop:
+        main([*command, "--no-video"] if command[0] == "demo" else command)
+    assert stop.value.code == 2
+    assert "expected a number above 0" in capsys.readouterr().err
+
+
+def test_a_demo_that_did_not_complete_says_why(capsys) -> None:
+    from companion.demo import print_summary
+
+    print_summary({"completed": False, "error": "the target was never selected"})
+    assert capsys.readouterr().out.strip() == "demo did not complete: the target was never selected"
+
+
 def test_the_client_talks_to_every_operator_url_the_daemon_may_listen_on() -> None:
     """pymavlink's udp: listens like udpin:, and tcpin: listens: the CLI bound the daemon's own
     port ("is the daemon running?", or "Address already in use")."""
