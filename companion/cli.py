@@ -76,8 +76,13 @@ def _install_signals(stop: Callable[[str], None]) -> None:
 def _check_parts(cfg: Config) -> None:
     """The sections other packages validate (control, the tracker preset), before anything starts."""
     from companion.app import control_config
+    from companion.frames import CameraSourceError, check_source
 
     control_config(cfg, cfg.camera.width_px or 1280, cfg.camera.height_px or 720)
+    try:
+        check_source(cfg.camera.source)
+    except CameraSourceError as exc:
+        raise ConfigError(str(exc)) from None
     if cfg.tracker.kind == "tsiamtpn":
         from tracker.runtime.config import load_tracker_config
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,10 +105,27 @@ def is_live_source(spec: str) -> bool:
     return lower.isdigit() or url or lower.startswith(("/dev/", "gst:")) or lower.endswith(".sdp")
 
 
+class CameraSourceError(ValueError):
+    """A ``camera.source`` this machine can never open (retrying would wait for ever)."""
+
+
+def check_source(spec: str) -> None:
+    """Raise CameraSourceError for a source no retry can open: a ``gst:`` pipeline on an OpenCV
+    built without GStreamer (opencv-python-headless from PyPI is one; the pipeline was retried for
+    ever, logged only as "camera unavailable")."""
+    if spec.strip().lower().startswith("gst:") and not cv2.videoio_registry.hasBackend(cv2.CAP_GSTREAMER):
+        raise CameraSourceError(
+            f"camera.source {spec!r}: this OpenCV ({cv2.__version__}) has no GStreamer support; "
+            "install an OpenCV built with it (e.g. the distribution's python3-opencv) or name the "
+            "device or stream URL instead"
+        )
+
+
 class OpenCVReader:
     """Camera index, device path, video file, RTSP/HTTP URL or ``gst:`` GStreamer pipeline."""
 
     def __init__(self, spec: str, width_px: int = 0, height_px: int = 0) -> None:
+        check_source(spec)
         self.spec = spec
         self.width_px = width_px
         self.height_px = height_px
@@ -150,8 +168,14 @@ class OpenCVReader:
             self._cap = None
 
 
+def natural_key(path: Path) -> list[int | str]:
+    """``frame2`` before ``frame10``: digit runs compare as numbers (unpadded frame names played
+    1, 10, 2, the picture jumping back while the time ran on)."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
+
+
 class ImageFolderReader:
-    """Sorted images of a folder; unreadable files come back as failed reads."""
+    """The images of a folder in natural name order; unreadable files come back as failed reads."""
 
     live = False
 
@@ -161,7 +185,9 @@ class ImageFolderReader:
         self._next = 0
 
     def open(self) -> None:
-        files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        files = sorted(
+            (p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key
+        )
         if not files:
             raise OSError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {self.folder}")
         self._files = files
@@ -306,6 +332,7 @@ class CaptureThread(threading.Thread):
             return
         consecutive_bad = 0
         reopen_wait_s = self.reconnect_initial_s  # between reopens of a camera giving bad frames
+        captured_at_open = self.stats.captured
         next_t = self.clock.now_s()
         while not self._halt.is_set():
             try:
@@ -314,8 +341,12 @@ class CaptureThread(threading.Thread):
                 if not self.loop:
                     log.info("frame source ended after %d frames", self.stats.captured)
                     return
+                if self.stats.captured == captured_at_open:
+                    # a looped file or folder of unreadable frames was reread for ever, a core busy
+                    raise OSError("the looped frame source has no usable frame") from None
                 self.reader.close()
                 self.reader.open()
+                captured_at_open = self.stats.captured
                 continue
             t_read_s = self.clock.now_s()
             image = raw.image

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from companion.frames import CaptureThread, Mailbox
 from sim_tests.fake_autopilot import SteppedClock
 from sim_tests.scenarios import SCENARIOS, Scenario, hovering_autopilot, main
 from sim_tests.world import DronePose, GroundSpec, TruthState
@@ -79,8 +80,9 @@ def test_vehicle_camera_on_the_stepped_autopilot_clock() -> None:
 
         def capture() -> None:
             for _ in range(5):
-                image, box = cam.read()
-                got.append((cam.last.t_s, image.shape, box))
+                raw = cam.read()
+                assert raw.image is not None
+                got.append((cam.last.t_s, raw.image.shape, raw.truth_box, raw.exposure_t_s - cam.start_s))
 
         reader = threading.Thread(target=capture)
         reader.start()
@@ -92,10 +94,38 @@ def test_vehicle_camera_on_the_stepped_autopilot_clock() -> None:
         ap.clock.close()
         reader.join(timeout=2.0)
     assert len(got) == 5
-    times = [t for t, _, _ in got]
+    times = [t for t, _, _, _ in got]
     np.testing.assert_allclose(np.diff(times), 0.1, atol=0.021)
-    assert all(shape == (180, 320, 3) for _, shape, _ in got)
-    assert all(box is not None for _, _, box in got)
+    assert all(shape == (180, 320, 3) for _, shape, _, _ in got)
+    assert all(box is not None for _, _, box, _ in got)
+    assert all(exposure == pytest.approx(t) for t, _, _, exposure in got)  # no latency: the moment shown
+
+
+def test_vehicle_camera_is_a_frame_source_for_the_capture_thread() -> None:
+    """It returned a tuple: a capture thread failed on its first frame ('tuple' has no 'image')."""
+    sc = SCENARIOS["walker"](GROUND).scaled(0.25)
+    clock = SteppedClock()
+    cam = VehicleCamera(
+        sc.world, sc.rig, lambda: DronePose((0.0, -14.0, -8.0)), clock, fps=10.0, latency_s=0.2
+    )
+    mailbox = Mailbox()
+    capture = CaptureThread(cam, mailbox, clock=clock)
+    capture.start()
+    frames = []
+    for _ in range(100):
+        clock.advance(0.05)
+        frame = mailbox.get(0.05)
+        if frame is not None:
+            frames.append(frame)
+        if len(frames) >= 3:
+            break
+    capture.finish(2.0)
+    clock.close()
+    assert capture.stats.failure == "" and len(frames) >= 3
+    assert all(f.truth_box is not None and f.image_rgb.shape == (180, 320, 3) for f in frames)
+    # stamped at exposure: the frame shows the moment 0.2 s before it was read (at most, at the start)
+    assert all(f.t_read_s - f.t_capture_s <= 0.2 + 1e-9 for f in frames)
+    assert frames[-1].t_read_s - frames[-1].t_capture_s == pytest.approx(0.2, abs=1e-6)
 
 
 def test_vehicle_camera_latency_shows_the_past() -> None:

@@ -1,8 +1,8 @@
 """A live camera on a simulated vehicle: renders the world from the vehicle's pose at the camera rate.
 
-:class:`VehicleCamera` has the shape of ``companion.frames.FrameReader`` (``open``, ``read`` ->
-``(image_rgb, truth_box)``, ``close``, ``live``) without importing it, so the daemon can use it as a
-frame source in closed-loop tests and the demo.
+:class:`VehicleCamera` is a ``companion.frames.FrameReader`` (``open``, ``read`` -> ``RawFrame``
+with the truth box and the exposure time, ``close``, ``live``), so a capture thread and the daemon
+can take their frames from it.
 """
 
 from __future__ import annotations
@@ -11,11 +11,9 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
-import numpy as np
-
+from companion.frames import RawFrame
 from sim_tests.world.camera import CameraRig, DronePose
 from sim_tests.world.render import RenderedFrame, World
-from tracker.types import Box
 
 
 class _Clock(Protocol):
@@ -90,7 +88,7 @@ class VehicleCamera:
         self.frames += 1
         return frame
 
-    def read(self) -> tuple[np.ndarray | None, Box | None]:
+    def read(self) -> RawFrame:
         if self._next_s is None:
             self.open()
         assert self._next_s is not None
@@ -101,7 +99,9 @@ class VehicleCamera:
         # Keep the cadence; if rendering fell behind, drop the missed frames instead of bursting.
         self._next_s = max(self._next_s + self.period_s, now + self.period_s / 2)
         frame = self.render_now()
-        return frame.image_rgb, frame.truth.box
+        # stamped with the moment shown (latency_s before now), on the clock the reader waits on
+        exposure_t_s = frame.t_s + float(self.start_s or 0.0)
+        return RawFrame(frame.image_rgb, frame.truth.box, exposure_t_s=exposure_t_s)
 
     def close(self) -> None:
         self._next_s = None

@@ -17,6 +17,7 @@ from companion.frames import (
     Mailbox,
     OpenCVReader,
     RawFrame,
+    is_live_source,
     make_reader,
 )
 
@@ -62,6 +63,45 @@ def test_folder_in_lockstep_skips_and_counts_corrupt_files(tmp_path) -> None:
     assert got[3].image_rgb[0, 0, 0] == 60  # RGB, in order, the corrupt one skipped
 
 
+def test_a_folder_of_unpadded_frame_names_plays_in_number_order(tmp_path) -> None:
+    """frame1, frame10, frame2 played in that order: the picture jumped back as the clock ran on."""
+    folder = tmp_path / "img"
+    folder.mkdir()
+    for i in (1, 2, 10, 11):
+        cv2.imwrite(str(folder / f"frame{i}.png"), np.full((48, 64, 3), i, np.uint8))
+    reader = ImageFolderReader(folder)
+    reader.open()
+    shown = [int(reader.read().image[0, 0, 0]) for _ in range(4)]
+    assert shown == [1, 2, 10, 11]
+
+
+def test_a_looped_folder_without_a_usable_image_ends_with_a_failure(tmp_path) -> None:
+    """Looped, it was reread for ever: 110k bad reads a second, a core busy, no frame ever."""
+    folder = tmp_path / "img"
+    folder.mkdir()
+    for name in ("a.jpg", "b.jpg"):
+        (folder / name).write_bytes(b"not a jpeg")
+    box = Mailbox()
+    cap = CaptureThread(make_reader(str(folder)), box, loop=True, period_s=0.01)
+    cap.start()
+    cap.join(2.0)
+    assert cap.stats.ended and "no usable frame" in cap.stats.failure
+    assert cap.stats.bad == 2 and cap.stats.captured == 0
+
+
+def test_a_gstreamer_source_without_gstreamer_is_a_clear_error(capsys) -> None:
+    """This OpenCV (PyPI's headless build) has no GStreamer: the pipeline was retried for ever."""
+    from companion.cli import main
+    from companion.frames import CameraSourceError
+
+    if cv2.videoio_registry.hasBackend(cv2.CAP_GSTREAMER):
+        pytest.skip("this OpenCV has GStreamer")
+    with pytest.raises(CameraSourceError, match="no GStreamer support"):
+        OpenCVReader("gst:videotestsrc ! appsink")
+    assert main(["run", "camera.source=gst:videotestsrc ! appsink", "mavlink.url=udpin:127.0.0.1:9"]) == 2
+    assert "no GStreamer support" in capsys.readouterr().err
+
+
 def test_video_file_is_read_to_its_end(tmp_path) -> None:
     path = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
@@ -102,7 +142,7 @@ def test_video_file_is_read_to_its_end(tmp_path) -> None:
 def test_network_streams_are_cameras_not_files(spec: str, live: bool) -> None:
     # a tcp:// or udp:// stream read as a file was paced at camera.fps, fell seconds behind a
     # faster camera with every frame stamped fresh, and ended the run at its first failed read
-    assert OpenCVReader(spec).live is live
+    assert is_live_source(spec) is live
 
 
 def test_missing_camera_is_retried_with_backoff_until_stopped() -> None:
