@@ -32,6 +32,9 @@ def _rank(rank: int, port: int, tmp: str, out: multiprocessing.Queue, nan_loss: 
         dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=30))
         cfg = train_config_from_dict(_config(Path(tmp), samples_per_epoch=64, epochs=1))
         trainer = Trainer(cfg, out_dir=Path(tmp) / "out")
+        # the weights each rank built, before DDP broadcasts rank 0's (a start-of-run validation
+        # ran on them: with a seed per rank, on a mixture of models that never existed)
+        built = float(sum(p.double().sum() for p in trainer.model.parameters()))
         step = trainer.train_step
         done = [0]
 
@@ -54,9 +57,9 @@ def _rank(rank: int, port: int, tmp: str, out: multiprocessing.Queue, nan_loss: 
             return terms
 
         trainer.train_step = counted  # type: ignore[method-assign]
-        out.put((rank, len(trainer.run()), ""))
+        out.put((rank, len(trainer.run()), "", built))
     except Exception as exc:  # reported to the test
-        out.put((rank, -1, repr(exc)))
+        out.put((rank, -1, repr(exc), 0.0))
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
@@ -68,7 +71,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _run_ranks(tmp_path: Path, nan_loss: bool = False) -> list[tuple[int, int, str]]:
+def _run_ranks(tmp_path: Path, nan_loss: bool = False) -> list[tuple[int, int, str, float]]:
     ctx = multiprocessing.get_context("spawn")
     out = ctx.Queue()
     port = _free_port()
@@ -88,7 +91,8 @@ def test_a_sigterm_to_rank_0_stops_and_checkpoints_every_rank_at_the_same_step(t
     """Each rank decided alone: rank 0 saved and returned, rank 1 went on into the next step's
     all-reduce and died ("Connection closed by peer"; with NCCL it would hang), its RNG unsaved."""
     results = _run_ranks(tmp_path)
-    assert results == [(0, STOP_AFTER_STEPS, ""), (1, STOP_AFTER_STEPS, "")]
+    assert [r[:3] for r in results] == [(0, STOP_AFTER_STEPS, ""), (1, STOP_AFTER_STEPS, "")]
+    assert results[0][3] == results[1][3]  # one model built on both ranks
     state = torch.load(tmp_path / "out" / "last.pt", weights_only=False)
     for rank in (0, 1):
         rng = torch.load(tmp_path / "out" / "rng" / f"rank{rank}.pt", weights_only=False)
@@ -99,6 +103,6 @@ def test_a_non_finite_loss_on_one_rank_skips_the_step_on_every_rank(tmp_path):
     """Rank 0 raised on its NaN loss and left; rank 1 died in the next all-reduce (NCCL: a hang).
     The gradient is non-finite on both after the all-reduce, so both skip that step and go on."""
     results = _run_ranks(tmp_path, nan_loss=True)
-    assert results == [(0, 8, ""), (1, 8, "")]  # 64 samples / (batch 4 x 2 ranks)
+    assert [r[:3] for r in results] == [(0, 8, ""), (1, 8, "")]  # 64 samples / (batch 4 x 2 ranks)
     state = torch.load(tmp_path / "out" / "last.pt", weights_only=False)
     assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())

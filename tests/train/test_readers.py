@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -35,8 +36,37 @@ def test_lasot(tmp_path):
 
 def test_lasot_split_list(tmp_path):
     fixtures.write_lasot(tmp_path)
-    assert len(read_lasot(tmp_path, include=["dog-2"])) == 0
+    assert len(read_lasot(tmp_path, include=["cat-1"])) == 1
     assert len(read_lasot(tmp_path, exclude=["cat-1"])) == 0
+    # a typo trained on what it meant to leave out, or dropped what it meant to keep
+    for names in ({"include": ["dog-2"]}, {"exclude": ["cat-1-typo"]}):
+        with pytest.raises(ValueError, match="are not sequences there"):
+            read_lasot(tmp_path, **names)
+
+
+def test_lasot_without_a_split_list_leaves_its_test_split_out(tmp_path):
+    """The full download keeps the test sequences beside the training ones: the paper preset
+    (no include) trained on the LaSOT test set it is meant to be evaluated on."""
+    fixtures.write_lasot(tmp_path)
+    shutil.copytree(tmp_path / "cat" / "cat-1", tmp_path / "cat" / "cat-2")
+    (tmp_path / "testing_set.txt").write_text("cat-2\n")
+    assert [s.name for s in read_lasot(tmp_path).sequences] == ["cat-1"]
+    assert [s.name for s in read_lasot(tmp_path, include=["cat-2"]).sequences] == ["cat-2"]  # asked for
+
+
+def test_got10k_and_trackingnet_read_their_include_lists_and_check_every_name(tmp_path):
+    got = fixtures.write_got10k(tmp_path / "got")
+    assert [s.name for s in read_got10k(got, include=["GOT-10k_Train_000002"]).sequences] == [
+        "GOT-10k_Train_000002"
+    ]
+    with pytest.raises(ValueError, match="GOT-10k_Train_00001_typo"):
+        read_got10k(got, exclude=["GOT-10k_Train_00001_typo"])
+    net = fixtures.write_trackingnet(tmp_path / "net")
+    assert len(read_trackingnet(net, chunks=[0], include=["vidA"])) == 1
+    with pytest.raises(ValueError, match="nonexistent"):
+        read_trackingnet(net, chunks=[0], include=["nonexistent"])
+    with pytest.raises(FileNotFoundError, match="chunk 13 not unpacked"):
+        read_trackingnet(net, chunks=[0, 13])
 
 
 def test_got10k(tmp_path):
@@ -274,3 +304,16 @@ def test_what_a_killed_decode_left_is_cleared(tmp_path):
         (tmp_path / "cache" / left / "000001.jpg").write_bytes(b"x")
     assert decode_video(tmp_path / "train" / "clipA" / "video.mp4", cache) == 24
     assert sorted(p.name for p in cache.parent.iterdir()) == ["clipA", "clipA.lock"]
+
+
+def test_a_public_dataset_without_its_frames_is_refused_when_opened(tmp_path):
+    """Annotations without their frame archives read fine; every draw then failed and was redrawn
+    from the other datasets: LaSOT's share of the mix went to nothing, logged only by OpenCV."""
+    from tracker.train.config import DatasetConfig
+    from tracker.train.data import open_dataset
+
+    root = fixtures.write_lasot(tmp_path / "lasot")
+    assert len(open_dataset(DatasetConfig(kind="lasot", root=str(root)))) == 1
+    shutil.rmtree(root / "cat" / "cat-1" / "img")
+    with pytest.raises(FileNotFoundError, match="frames not unpacked"):
+        open_dataset(DatasetConfig(kind="lasot", root=str(root)))

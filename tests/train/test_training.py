@@ -152,6 +152,33 @@ def test_resumed_run_reproduces_the_loss_curve(tmp_path):
     assert (tmp_path / "split" / "val.csv").read_text().count("\n") == 1 + 2
 
 
+def test_a_run_resumed_in_fp16_from_one_without_a_loss_scale_starts_a_fresh_scale(tmp_path):
+    """A disabled GradScaler saves {}; the fp16 run's enabled one refused to load it (a traceback)."""
+    first = _trainer(tmp_path)
+    first.run(max_steps=1)
+    first.save_checkpoint()
+    again = _trainer(tmp_path, out="again")
+    # fp16 autocast needs CUDA: the scaler of a CUDA fp16 run, on the CPU
+    again.scaler = torch.amp.GradScaler("cpu", enabled=True)
+    assert again.load_checkpoint(tmp_path / "out" / "last.pt")
+    assert again.scaler.is_enabled() and again.global_step == 1
+
+
+def test_an_improved_epoch_writes_best_before_last(tmp_path, monkeypatch):
+    """last.pt first: a kill between the writes left a best.pt of older weights that no later epoch
+    replaced (last.pt already recorded the better IoU)."""
+    tr = _trainer(tmp_path, epochs=1)
+    written: list[str] = []
+    real_save = tr.save_checkpoint
+    monkeypatch.setattr(
+        tr, "save_checkpoint", lambda *a: (written.append(a[0] if a else "last"), real_save(*a))
+    )
+    monkeypatch.setattr(tr, "validate", lambda: {"iou": 0.9, "loss": 1.0})
+    monkeypatch.setattr(tr, "_record_val", lambda *_: None)
+    tr.run()
+    assert written[:2] == ["best.pt", "last"], written
+
+
 def test_validation_at_start_records_the_starting_weights(tmp_path):
     val = {**_config(tmp_path)["val"], "at_start": True}
     torch.manual_seed(0)
@@ -405,6 +432,30 @@ def test_values_that_broke_training_quietly_are_refused(tmp_path, section, optio
     cfg = _config(tmp_path)
     cfg[section] = {**cfg.get(section, {}), option: value}
     with pytest.raises(TrainConfigError, match=rf"train config: {section}\."):
+        train_config_from_dict(cfg)
+
+
+@pytest.mark.parametrize(
+    ("entry", "unread"),
+    [
+        ({"kind": "coco", "root": "c", "include": ["x"]}, "include"),
+        ({"kind": "local_det", "root": "d", "exclude": ["x"]}, "exclude"),
+        ({"kind": "lasot", "root": "l", "split_file": "s.txt"}, "split_file"),
+        ({"kind": "got10k", "root": "g", "chunks": [0]}, "chunks"),
+    ],
+)
+def test_a_dataset_field_its_kind_does_not_read_is_refused(tmp_path, entry, unread):
+    """Ignored without a word: a validation entry narrowed with one validated on everything."""
+    cfg = _config(tmp_path)
+    cfg["data"]["datasets"].append(entry)
+    with pytest.raises(TrainConfigError, match=rf"\({entry['kind']}\): {unread} not read"):
+        train_config_from_dict(cfg)
+
+
+def test_zero_searches_per_template_is_a_config_error_not_a_division_by_zero(tmp_path):
+    cfg = _config(tmp_path)
+    cfg["data"]["searches_per_template"] = 0
+    with pytest.raises(TrainConfigError, match="searches_per_template"):
         train_config_from_dict(cfg)
 
 

@@ -21,6 +21,8 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DatasetKind = Literal[
     "lasot", "got10k", "trackingnet", "coco", "local_video", "local_img", "local_det", "local_video_boxes"
 ]
+# the kinds made of named sequences (include/exclude apply); coco and local_det are still images
+SEQUENCE_KINDS = ("lasot", "got10k", "trackingnet", "local_video", "local_video_boxes", "local_img")
 SamplerName = Literal["trident_pro", "causal"]
 AmpMode = Literal["none", "bf16", "fp16"]
 
@@ -44,6 +46,22 @@ class DatasetConfig:
     split_file: str | None = None
     cache: str = "runs/cache"
     chunks: list[int] = field(default_factory=lambda: list(range(12)))
+
+    def __post_init__(self) -> None:
+        # a field the kind does not read was ignored without a word (a validation entry narrowed
+        # with include validated on the whole training list)
+        unread = [
+            name
+            for name, is_set, kinds in (
+                ("include", self.include is not None, SEQUENCE_KINDS),
+                ("exclude", bool(self.exclude), SEQUENCE_KINDS),
+                ("split_file", self.split_file is not None, ("got10k",)),
+                ("chunks", self.chunks != list(range(12)), ("trackingnet",)),
+            )
+            if is_set and self.kind not in kinds
+        ]
+        if unread:
+            raise TrainConfigError(f"data.datasets ({self.kind}): {', '.join(unread)} not read for this kind")
 
 
 @dataclass(frozen=True)
@@ -215,7 +233,8 @@ class TrainConfig:
             ),
             (
                 "phases.batch_size",
-                all(p.batch_size % self.data.searches_per_template == 0 for p in self.phases),
+                self.data.searches_per_template < 1
+                or all(p.batch_size % self.data.searches_per_template == 0 for p in self.phases),
                 "a multiple of data.searches_per_template",
             ),
             (

@@ -138,21 +138,38 @@ def without_shared_frames(dataset: ListDataset, root: Path, forbidden: Sequence[
     return ListDataset(dataset.name, kept)
 
 
+def check_frames_present(kind: str, dataset: TrackingDataset) -> None:
+    """The first frame of the first, middle and last sequence must be files: the annotations of a
+    download whose frame archives were not unpacked (or a wrong layout) read fine, every draw from
+    them then failed and was redrawn from the other datasets, the configured mix silently lost."""
+    n = len(dataset)
+    for i in sorted({0, n // 2, n - 1} if n else set()):
+        frame = dataset.sequence(i).frames[0]
+        if not Path(frame).is_file():
+            raise FileNotFoundError(
+                f"dataset {kind}: no frame {frame} (frames not unpacked, or another layout?)"
+            )
+
+
 def open_dataset(cfg: DatasetConfig, forbidden: Sequence[str] = ()) -> TrackingDataset:
     """Read one configured dataset."""
     root = resolve_path(cfg.root)
     check_not_forbidden(root, forbidden)
     if not root.is_dir():
         raise FileNotFoundError(f"dataset {cfg.kind}: no folder {root}")
+    public: TrackingDataset | None = None
     if cfg.kind == "lasot":
-        return read_lasot(root, cfg.include, cfg.exclude)
-    if cfg.kind == "got10k":
+        public = read_lasot(root, cfg.include, cfg.exclude)
+    elif cfg.kind == "got10k":
         split = read_split_indices(resolve_path(cfg.split_file)) if cfg.split_file else None
-        return read_got10k(root, split, cfg.exclude)
-    if cfg.kind == "trackingnet":
-        return read_trackingnet(root, cfg.chunks, cfg.exclude)
-    if cfg.kind == "coco":
-        return read_coco(root)
+        public = read_got10k(root, split, cfg.exclude, cfg.include)
+    elif cfg.kind == "trackingnet":
+        public = read_trackingnet(root, cfg.chunks, cfg.exclude, cfg.include)
+    elif cfg.kind == "coco":
+        public = read_coco(root)
+    if public is not None:
+        check_frames_present(cfg.kind, public)
+        return public
     if cfg.kind in ("local_video", "local_video_boxes"):
         videos = read_local_videos(root, resolve_path(cfg.cache), cfg.include, cfg.exclude)
         videos = without_shared_frames(videos, root, forbidden)

@@ -59,16 +59,29 @@ def _check_named(root: Path, names: Iterable[str], include: set[str] | None, exc
 # ---------------------------------------------------------------- LaSOT
 
 
+def lasot_test_names(root: Path) -> set[str]:
+    """The test split (protocol II) a LaSOT download lists in ``root/testing_set.txt``, if it does."""
+    listed = root / "testing_set.txt"
+    return set(listed.read_text().split()) if listed.is_file() else set()
+
+
 def read_lasot(root: Path, include: Iterable[str] | None = None, exclude: Iterable[str] = ()) -> ListDataset:
     """LaSOT: ``root/<class>/<class>-<id>/img/%08d.jpg`` + ``groundtruth.txt`` + occlusion flags.
 
-    ``include`` is the split list (sequence names such as ``airplane-2``); all sequences when None.
-    Visible = not fully occluded, not out of view, and a positive-size box.
+    ``include`` is the split list (sequence names such as ``airplane-2``). When None: every sequence
+    but the test split of ``root/testing_set.txt`` (the full download keeps the 280 test sequences
+    in the same class folders, and the paper's preset trained on them). Visible = not fully
+    occluded, not out of view, and a positive-size box.
     """
     inc = set(include) if include is not None else None
     exc = set(exclude)
+    gts = sorted(root.glob("*/*/groundtruth.txt"))
+    _check_named(root, (gt.parent.name for gt in gts), inc, exc)
+    if inc is None and (test := lasot_test_names(root)):
+        log.info("%s: the %d test sequences of testing_set.txt left out", root, len(test))
+        exc |= test
     seqs: list[TrainSequence] = []
-    for gt in sorted(root.glob("*/*/groundtruth.txt")):
+    for gt in gts:
         seq_dir = gt.parent
         if not _keep(seq_dir.name, inc, exc):
             continue
@@ -88,25 +101,30 @@ def read_lasot(root: Path, include: Iterable[str] | None = None, exclude: Iterab
 
 
 def read_got10k(
-    root: Path, split_indices: Iterable[int] | None = None, exclude: Iterable[str] = ()
+    root: Path,
+    split_indices: Iterable[int] | None = None,
+    exclude: Iterable[str] = (),
+    include: Iterable[str] | None = None,
 ) -> ListDataset:
     """GOT-10k train: ``root/list.txt`` names, ``<name>/%08d.jpg``, ``groundtruth.txt``, labels.
 
     ``root`` is the ``train`` folder. ``split_indices`` are 0-based indices into ``list.txt`` (the
-    ``vottrain`` / ``votval`` split files); all sequences when None. Visible = not absent, cover > 0
-    and a positive-size box.
+    ``vottrain`` / ``votval`` split files); all sequences when None. ``include`` / ``exclude``
+    narrow that by name. Visible = not absent, cover > 0 and a positive-size box.
     """
     names = [n.strip() for n in (root / "list.txt").read_text().splitlines() if n.strip()]
+    inc = set(include) if include is not None else None
+    exc = set(exclude)
+    _check_named(root, names, inc, exc)
     if split_indices is not None:
         idx = list(split_indices)
         bad = [i for i in idx if not 0 <= i < len(names)]
         if bad:
             raise ValueError(f"GOT-10k split indices out of range 0..{len(names) - 1}: {bad[:5]}")
         names = [names[i] for i in idx]
-    exc = set(exclude)
     seqs: list[TrainSequence] = []
     for name in names:
-        if name in exc:
+        if not _keep(name, inc, exc):
             continue
         seq_dir = root / name
         boxes = read_boxes(seq_dir / "groundtruth.txt")
@@ -143,23 +161,33 @@ def read_split_indices(path: Path) -> list[int]:
 
 
 def read_trackingnet(
-    root: Path, chunks: Iterable[int] = range(12), exclude: Iterable[str] = ()
+    root: Path,
+    chunks: Iterable[int] = range(12),
+    exclude: Iterable[str] = (),
+    include: Iterable[str] | None = None,
 ) -> ListDataset:
     """TrackingNet: ``TRAIN_k/anno/<vid>.txt`` + ``TRAIN_k/frames/<vid>/<i>.jpg`` (0-based).
 
-    Visible = a positive-size box.
+    Every chunk named must be there (a chunk not unpacked was skipped without a word). Visible = a
+    positive-size box.
     """
+    inc = set(include) if include is not None else None
     exc = set(exclude)
-    seqs: list[TrainSequence] = []
+    annos: list[tuple[Path, Path]] = []
     for k in chunks:
         chunk = root / f"TRAIN_{k}"
-        for anno in sorted((chunk / "anno").glob("*.txt")):
-            vid = anno.stem
-            if vid in exc:
-                continue
-            boxes = read_boxes(anno)
-            frames = PatternFrames(str(chunk / "frames" / vid / "{}.jpg"), len(boxes), first=0)
-            seqs.append(TrainSequence(vid, frames, boxes, valid_boxes(boxes)))
+        if not (chunk / "anno").is_dir():
+            raise FileNotFoundError(f"TrackingNet: no {chunk / 'anno'} (chunk {k} not unpacked?)")
+        annos += [(chunk, anno) for anno in sorted((chunk / "anno").glob("*.txt"))]
+    _check_named(root, (anno.stem for _, anno in annos), inc, exc)
+    seqs: list[TrainSequence] = []
+    for chunk, anno in annos:
+        vid = anno.stem
+        if not _keep(vid, inc, exc):
+            continue
+        boxes = read_boxes(anno)
+        frames = PatternFrames(str(chunk / "frames" / vid / "{}.jpg"), len(boxes), first=0)
+        seqs.append(TrainSequence(vid, frames, boxes, valid_boxes(boxes)))
     return ListDataset("trackingnet", seqs)
 
 

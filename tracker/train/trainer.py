@@ -183,12 +183,16 @@ class Trainer:
         rt = cfg.runtime
         if rt.threads > 0:
             torch.set_num_threads(rt.threads)
-        torch.manual_seed(rt.seed + self.rank)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True
 
+        # one model on every rank (the start-of-run validation runs before DDP broadcasts rank 0's),
+        # then a stream of random numbers of each rank's own
+        torch.manual_seed(rt.seed)
         self.model_cfg = model_config_for(cfg)
         model = build_model(self.model_cfg)
+        if self.rank:
+            torch.manual_seed(rt.seed + self.rank)
         if rt.channels_last:
             model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.model = model.to(self.device)
@@ -567,7 +571,10 @@ class Trainer:
         self.scheduler.gamma = self.cfg.optim.lr_drop_gamma
         self._load_optimizer(state["optimizer"])
         self.scheduler.base_lrs = [g["initial_lr"] for g in self.optimizer.param_groups]
-        self.scaler.load_state_dict(state["scaler"])
+        if state["scaler"] and self.scaler.is_enabled():
+            self.scaler.load_state_dict(state["scaler"])
+        elif self.scaler.is_enabled():  # from a bf16/fp32 run: a disabled scaler saves nothing
+            log.info("resumed without a loss scale (the run was not fp16): the scaler starts afresh")
         self.epoch = int(state["epoch"])
         self.step_in_epoch = self._step_for_world(
             int(state["step_in_epoch"]), int(state.get("world", self.world))
@@ -769,9 +776,11 @@ class Trainer:
         improved = val is not None and val["iou"] > self.best_val_iou
         if improved:
             self.best_val_iou = val["iou"]  # type: ignore[index]
-        self.save_checkpoint()
         if improved:
+            # best first: a kill between the two writes must not leave a last.pt whose recorded
+            # best_val_iou no later epoch can beat, over a best.pt of older weights
             self.save_checkpoint(BEST)
+        self.save_checkpoint()
         keep = cfg.output.keep_every_epochs
         if keep > 0 and self.epoch % keep == 0:
             self.save_checkpoint(f"epoch{self.epoch:04d}.pt")
