@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections import deque
 from dataclasses import dataclass, replace
 from typing import Protocol
+
+log = logging.getLogger(__name__)
 
 FOLLOW_MODES = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
 
@@ -50,6 +53,83 @@ PX4_HOLD_MODE_PARAMS = (1.0, 4.0, 3.0)
 FRAME_BODY_NED = 8
 MASK_VELOCITY_YAW_RATE = 1479
 HEIGHT_MAX_AGE_S = 1.0  # an older height is unknown, as an older velocity is (the daemon's rule)
+
+# how fast the vehicle-to-our-clock offset may rise (vehicle clock slower than ours): above the
+# drift of two crystals (±50 ppm each), far below a delay that would hide in it
+CLOCK_DRIFT_PPM = 200.0
+REORDER_WINDOW_MS = 1000  # an older timed sample within this is a late copy; beyond, a clock restart
+
+
+class VehicleClock:
+    """Our clock at the vehicle's ``time_boot_ms``: receive time minus the smallest delay seen.
+
+    The offset is the running minimum of (receive time - vehicle time), which removes link and
+    scheduling delay, allowed to rise by :data:`CLOCK_DRIFT_PPM` of the time since: a vehicle
+    clock slower than ours (a crystal's tolerance, NTP slewing ours) otherwise left it behind,
+    50 ppm lagged 150 ms after 51 min, and frames were rejected as "attitude too old". A
+    vehicle reboot (time going back by seconds) restarts it and sets :attr:`rebooted` (a rebooted
+    vehicle is back at its default stream rates: the link clears it once it asked again).
+    """
+
+    def __init__(self) -> None:
+        self._offset_s: float | None = None  # our clock minus the vehicle's time_boot
+        self._aged_s = 0.0  # our time when the offset last rose by the drift allowance
+        self._outliers = 0
+        self._newest_ms = -1  # the newest time_boot_ms the offset has seen
+        # our time, and the lag, at the first of the current run of lagging samples
+        self._outliers_since_s, self._outliers_first_lag_s = 0.0, 0.0
+        self.rebooted = False
+
+    def to_local_s(self, time_boot_ms: int, now_s: float) -> float:
+        diff = now_s - time_boot_ms / 1000.0
+        if self._offset_s is not None:
+            self._offset_s += CLOCK_DRIFT_PPM * 1e-6 * max(now_s - self._aged_s, 0.0)
+        self._aged_s = now_s
+        if self._offset_s is None or diff < self._offset_s:
+            self._offset_s = diff
+            self._outliers = 0
+        elif diff - self._offset_s > 1.0:
+            # Re-synced on a clock that went back (a reboot), or on a lag that lasts over a second
+            # of ours (a vehicle clock slower than the drift allowance, a simulator below real
+            # time). A burst of messages only late (our receive thread stalled) comes within
+            # milliseconds and keeps the offset: they map into the past, where they belong.
+            if self._outliers == 0:
+                self._outliers_since_s, self._outliers_first_lag_s = now_s, diff
+            self._outliers += 1
+            went_back = time_boot_ms < self._newest_ms - 1000
+            # a lag that keeps (a slow clock), not one that shrinks (a backlog draining)
+            lagging = now_s - self._outliers_since_s > 1.0 and diff >= self._outliers_first_lag_s
+            if self._outliers >= 5 and (went_back or lagging):
+                if went_back:
+                    log.warning("vehicle clock jumped (reboot?): re-syncing")
+                    self.rebooted = True
+                else:
+                    log.info("vehicle clock %.1f s behind ours: re-syncing", diff - self._offset_s)
+                self._offset_s = diff
+                self._outliers = 0
+                self._newest_ms = time_boot_ms
+        else:
+            self._outliers = 0
+        self._newest_ms = max(self._newest_ms, time_boot_ms)
+        return min(now_s, time_boot_ms / 1000.0 + self._offset_s)
+
+
+class SampleOrder:
+    """Drops a timed sample no newer than one already taken of its kind: a copy that came by a
+    slower route (serial and a router both carry the vehicle), or reordered. It overwrote the newer
+    attitude, velocity and height. A step back of more than :data:`REORDER_WINDOW_MS` is the
+    vehicle's clock restarting (a reboot, the 49.7-day wrap): taken."""
+
+    def __init__(self) -> None:
+        self._newest_ms: dict[object, int] = {}
+
+    def superseded(self, kind: object, time_boot_ms: int) -> bool:
+        newest = self._newest_ms.get(kind)
+        if newest is not None and newest - REORDER_WINDOW_MS <= time_boot_ms <= newest:
+            return True
+        self._newest_ms[kind] = time_boot_ms
+        return False
+
 
 # The autopilot's own verdict on its position estimate: ArduPilot's EKF_STATUS_REPORT (193) and
 # PX4's ESTIMATOR_STATUS (230) carry the same low flag bits (EKF_STATUS_FLAGS, ESTIMATOR_STATUS_FLAGS).

@@ -40,7 +40,9 @@ from companion.link.base import (
     AttitudeHistory,
     AttitudeSample,
     LinkError,
+    SampleOrder,
     Telemetry,
+    VehicleClock,
     addressed_to,
     follow_mode_params,
     is_reason_text,
@@ -52,6 +54,7 @@ from companion.link.pymavlink_link import (
     ESTIMATE_RATE_HZ,
     STREAM_SILENT_S,
     heartbeat_mode,
+    refuse_port_in_use,
     stream_retry_wait_s,
 )
 
@@ -62,8 +65,8 @@ SYSTEM_POLL_S = 0.1
 AUTOPILOT_IDENTIFY_S = 3.0  # MAVSDK reports a new system's autopilot as GENERIC until it knows it
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_MODE_FLAG_SAFETY_ARMED = 128
-# What MAVSDK's telemetry subscriptions below read, at the pymavlink backend's rates: ATTITUDE,
-# LOCAL_POSITION_NED, GLOBAL_POSITION_INT
+# The streams read, at the pymavlink backend's rates: ATTITUDE, LOCAL_POSITION_NED,
+# GLOBAL_POSITION_INT, HOME_POSITION
 STREAM_RATES_HZ = {msg_id: DEFAULT_STREAM_RATES_HZ[msg_id] for msg_id in (30, 32, 33, 242)}
 
 
@@ -103,7 +106,9 @@ class MavsdkLink:
         self._system: Any = None
         self._direct: Any = None  # MavlinkDirect: raw messages to the vehicle
         self._message_cls: Any = None
-        self._telemetry_plugin: Any = None
+        # the vehicle's time_boot_ms on our clock, and the newest of each timed message taken
+        self._vehicle_clock = VehicleClock()
+        self._sample_order = SampleOrder()
         self.setpoints_sent = 0
         self.vehicle_type: Any = None  # mavsdk.Vehicle of the bound system
         self._mode_refusals = 0
@@ -114,9 +119,8 @@ class MavsdkLink:
 
     def start(self) -> None:
         try:
-            from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk, Vehicle
+            from mavsdk import Autopilot, ComponentType, Configuration, ConnectionResult, Mavsdk, Vehicle
             from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkMessage
-            from mavsdk.plugins.telemetry import Telemetry as MavsdkTelemetry
         except ImportError as exc:
             raise LinkError(
                 "mavlink.backend 'mavsdk' needs the mavsdk 4.x package (pip install mavsdk)"
@@ -124,8 +128,16 @@ class MavsdkLink:
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         cfg.system_id = self.sysid
         cfg.component_id = self.compid  # MAVSDK 4.x would otherwise use 195
+        if self.url.startswith(("udpin://", "udp://")):
+            # MAVSDK binds with port sharing: a second daemon took the vehicle's packets silently
+            refuse_port_in_use(self.url.partition("://")[2])
         self._mavsdk = Mavsdk(cfg)
         result = self._mavsdk.add_any_connection(self.url)
+        if result != ConnectionResult.SUCCESS:
+            # a bad URL or a missing serial device: said now, not as "no heartbeat" 30 s later
+            self._mavsdk.destroy()
+            self._mavsdk = None
+            raise LinkError(f"MAVSDK cannot open {self.url!r}: {getattr(result, 'name', result)}")
         log.info("mavsdk connection %s: %s", self.url, result)
         system = self._wait_system(Autopilot)
         self._system = system
@@ -142,15 +154,15 @@ class MavsdkLink:
         )
         self._message_cls = MavlinkMessage
         self._direct = MavlinkDirect(system)
-        tel = MavsdkTelemetry(system)
-        self._telemetry_plugin = tel
         # The heartbeat itself stamps liveness (MAVSDK's is_connected() stays true for its own ~3 s
         # timeout: too late for heartbeat_timeout_s).
         self._direct.subscribe_message("HEARTBEAT", lambda msg, _ud: self._on_heartbeat(msg))
-        # the answer to our mode request and the vehicle's STATUSTEXT (its reason); and positions
-        # as raw messages: MAVSDK's position plugins take them from any component of the system (a
-        # second one's altitude flipped the height 10 / 50 m), and its local height is not above home
+        # the answer to our mode request and the vehicle's STATUSTEXT (its reason); and attitude and
+        # positions as raw messages: MAVSDK's telemetry plugin takes them from any component of the
+        # system (a gimbal's attitude, a second one's altitude flipping the height 10 / 50 m), keeps
+        # late copies over newer samples, stamps them on receipt, and its local height is not above home
         for name in (
+            "ATTITUDE",
             "COMMAND_ACK",
             "STATUSTEXT",
             "LOCAL_POSITION_NED",
@@ -161,7 +173,6 @@ class MavsdkLink:
         ):
             self._direct.subscribe_message(name, lambda msg, _ud: self._on_vehicle_message(msg))
         self._request_streams()
-        tel.subscribe_attitude_euler(lambda e, _ud: self._on_attitude(e))
 
     def _wait_system(self, autopilot_enum: Any) -> Any:
         """The configured vehicle: system ``sysid`` with an ArduPilot or PX4 autopilot at compid 1.
@@ -244,7 +255,11 @@ class MavsdkLink:
         stale = tel is not None and not all(
             now - t < STREAM_SILENT_S for t in (tel.attitude_t_s, tel.position_t_s, tel.relative_alt_t_s)
         )
-        if stale and now - self._streams_asked_s >= STREAM_SILENT_S:
+        if self._vehicle_clock.rebooted:
+            self._vehicle_clock.rebooted = False
+            log.warning("vehicle restarted: requesting the telemetry streams again")
+            self._request_streams()
+        elif stale and now - self._streams_asked_s >= STREAM_SILENT_S:
             self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost
         elif tel is not None:
             self._check_estimate_stream(tel, now)
@@ -275,16 +290,25 @@ class MavsdkLink:
             log.warning("cannot ask for telemetry stream %d: %s", estimate_id, exc)
 
     def _on_vehicle_message(self, msg: Any) -> None:
-        """COMMAND_ACK, STATUSTEXT, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, HOME_POSITION and the
-        estimator report of our autopilot (MavlinkDirect's JSON fields), read as the pymavlink
-        backend reads them."""
+        """ATTITUDE, COMMAND_ACK, STATUSTEXT, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
+        HOME_POSITION and the estimator report of our autopilot (MavlinkDirect's JSON fields), read
+        as the pymavlink backend reads them: timed samples on the vehicle's clock, a late copy of
+        one dropped."""
         if (msg.system_id, msg.component_id) != (self.sysid, AUTOPILOT_COMPID):
             return  # a GCS's, a gimbal's, a companion's or another vehicle's
         try:
             f = json.loads(msg.fields_json)
             now = self.clock.now_s()
             name = msg.message_name
-            if name == "STATUSTEXT":
+            t_ms = f.get("time_boot_ms")
+            if isinstance(t_ms, int) and self._sample_order.superseded(name, t_ms):
+                return  # an older copy (another route, reordered): not the vehicle now
+            if name == "ATTITUDE":
+                t_s = self._vehicle_clock.to_local_s(int(f["time_boot_ms"]), now)
+                roll, pitch, yaw = (float(f[k]) for k in ("roll", "pitch", "yaw"))
+                self.attitude.add(AttitudeSample(t_s, roll, pitch, yaw))
+                self._update(roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, attitude_t_s=t_s)
+            elif name == "STATUSTEXT":
                 if is_reason_text(int(f["severity"])):
                     self._update(vehicle_text=statustext(f["text"]), vehicle_text_t_s=now)
             elif name == "COMMAND_ACK":
@@ -304,7 +328,8 @@ class MavsdkLink:
                         self._telemetry = tel.with_estimate_report(flags, now)
             else:
                 x, y, z, vx, vy, vz = (float(f[k]) for k in ("x", "y", "z", "vx", "vy", "vz"))
-                self._update(**local_position_fields(x, y, z, vx, vy, vz, now, self._home_down_m, now))
+                t_s = self._vehicle_clock.to_local_s(int(f["time_boot_ms"]), now)
+                self._update(**local_position_fields(x, y, z, vx, vy, vz, t_s, self._home_down_m, now))
         except (ValueError, TypeError, KeyError) as exc:
             log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)
 
@@ -320,12 +345,6 @@ class MavsdkLink:
                 self._send_command(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz)
             except OSError as exc:
                 log.warning("cannot ask for telemetry stream %d: %s", msg_id, exc)
-
-    def _on_attitude(self, e: Any) -> None:
-        now = self.clock.now_s()
-        roll, pitch, yaw = (math.radians(v) for v in (e.roll_deg, e.pitch_deg, e.yaw_deg))
-        self.attitude.add(AttitudeSample(now, roll, pitch, yaw))
-        self._update(roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, attitude_t_s=now)
 
     def telemetry(self) -> Telemetry | None:
         with self._lock:

@@ -28,7 +28,9 @@ from companion.link.base import (
     AttitudeHistory,
     AttitudeSample,
     LinkError,
+    SampleOrder,
     Telemetry,
+    VehicleClock,
     addressed_to,
     follow_mode_params,
     is_reason_text,
@@ -114,9 +116,6 @@ def heartbeat_mode(hb: Any) -> str:
 
 
 SUPPORTED_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4})
-# how fast the vehicle-to-our-clock offset may rise (vehicle clock slower than ours): above the
-# drift of two crystals (±50 ppm each), far below a delay that would hide in it
-CLOCK_DRIFT_PPM = 200.0
 OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not remembered
 
 # udpin: besides the bound vehicle, at most this many addresses get what we send (the newest that
@@ -124,7 +123,6 @@ OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not
 UDP_PEERS_MAX = 4
 UDP_PEER_TIMEOUT_S = 30.0
 UNSIGNED_PEER_TIMEOUT_S = 2.0  # with signing on (UdpInConnection.peers)
-REORDER_WINDOW_MS = 1000  # an older timed sample within this is a late copy; beyond, a clock restart
 # a vehicle heartbeat from a new address moves the binding only once the old address is this quiet
 # (a restarted router or bridge sends from a new port)
 VEHICLE_ADDRESS_MOVE_S = 3.0
@@ -432,14 +430,8 @@ class PymavlinkLink:
         self.stream_rates_hz = dict(DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz)
         self._default_streams = stream_rates_hz is None  # then the autopilot's estimator report too
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
-        self._boot_offset_s: float | None = None  # our clock minus the vehicle's time_boot
-        self._offset_aged_s = 0.0  # our time when the offset last rose by the drift allowance
-        self._offset_outliers = 0
-        self._newest_boot_ms = -1  # the newest time_boot_ms the offset has seen
-        # our time, and the lag, at the first of the current run of lagging samples
-        self._outliers_since_s, self._outliers_first_lag_s = 0.0, 0.0
-        # per (message id, sensor id): the newest time_boot_ms taken (older copies are dropped)
-        self._newest_sample_ms: dict[tuple[int, int], int] = {}
+        self._vehicle_clock = VehicleClock()
+        self._sample_order = SampleOrder()  # per (message id, sensor id)
         self._rangefinder: tuple[int, float] | None = None  # (sensor id, our time) of the one read
         # per requested message id: last received from the vehicle (or asked for), last asked for,
         # re-requests since it was last seen
@@ -452,7 +444,6 @@ class PymavlinkLink:
         self._stream_window_s: dict[int, float] = {}
         self._slow_retries: dict[int, int] = {}
         self._slow_warned_s: dict[int, float] = {}
-        self._vehicle_rebooted = False  # set by vehicle_time_s: re-request every stream
         self.vehicle_type: int | None = None  # MAV_TYPE from the vehicle's heartbeat
         self._other_heartbeats: set[tuple[int, int]] = set()  # senders already warned about
         self._foreign_addresses: set[Address] = set()  # vehicle ids from a wrong address, warned
@@ -584,8 +575,8 @@ class PymavlinkLink:
         never sends it. The state streams are asked for every ``STREAM_SILENT_S`` until they come.
         A stream that flows too slowly is asked for again by :meth:`_check_stream_rate`.
         """
-        if self._vehicle_rebooted:
-            self._vehicle_rebooted = False
+        if self._vehicle_clock.rebooted:
+            self._vehicle_clock.rebooted = False
             log.warning("vehicle restarted: requesting the telemetry streams again")
             self._request_streams()
             return
@@ -705,45 +696,8 @@ class PymavlinkLink:
         return False
 
     def vehicle_time_s(self, time_boot_ms: int, now_s: float) -> float:
-        """Our clock at the vehicle's ``time_boot_ms``: receive time minus the smallest delay seen.
-
-        The offset is the running minimum of (receive time - vehicle time), which removes link and
-        scheduling delay, allowed to rise by :data:`CLOCK_DRIFT_PPM` of the time since: a vehicle
-        clock slower than ours (a crystal's tolerance, NTP slewing ours) otherwise left it behind,
-        50 ppm lagged 150 ms after 51 min, and frames were rejected as "attitude too old". A
-        vehicle reboot (time going back by seconds) restarts it.
-        """
-        diff = now_s - time_boot_ms / 1000.0
-        if self._boot_offset_s is not None:
-            self._boot_offset_s += CLOCK_DRIFT_PPM * 1e-6 * max(now_s - self._offset_aged_s, 0.0)
-        self._offset_aged_s = now_s
-        if self._boot_offset_s is None or diff < self._boot_offset_s:
-            self._boot_offset_s = diff
-            self._offset_outliers = 0
-        elif diff - self._boot_offset_s > 1.0:
-            # Re-synced on a clock that went back (a reboot), or on a lag that lasts over a second
-            # of ours (a vehicle clock slower than the drift allowance, a simulator below real
-            # time). A burst of messages only late (our receive thread stalled) comes within
-            # milliseconds and keeps the offset: they map into the past, where they belong.
-            if self._offset_outliers == 0:
-                self._outliers_since_s, self._outliers_first_lag_s = now_s, diff
-            self._offset_outliers += 1
-            went_back = time_boot_ms < self._newest_boot_ms - 1000
-            # a lag that keeps (a slow clock), not one that shrinks (a backlog draining)
-            lagging = now_s - self._outliers_since_s > 1.0 and diff >= self._outliers_first_lag_s
-            if self._offset_outliers >= 5 and (went_back or lagging):
-                if went_back:
-                    log.warning("vehicle clock jumped (reboot?): re-syncing")
-                    self._vehicle_rebooted = True  # a rebooted vehicle is back at its default rates
-                else:
-                    log.info("vehicle clock %.1f s behind ours: re-syncing", diff - self._boot_offset_s)
-                self._boot_offset_s = diff
-                self._offset_outliers = 0
-                self._newest_boot_ms = time_boot_ms
-        else:
-            self._offset_outliers = 0
-        self._newest_boot_ms = max(self._newest_boot_ms, time_boot_ms)
-        return min(now_s, time_boot_ms / 1000.0 + self._boot_offset_s)
+        """Our clock at the vehicle's ``time_boot_ms`` (:class:`VehicleClock`)."""
+        return self._vehicle_clock.to_local_s(time_boot_ms, now_s)
 
     # -- threads -----------------------------------------------------------------------------------
     def _heartbeat_loop(self) -> None:
@@ -853,19 +807,12 @@ class PymavlinkLink:
             handler(msg, self.sender)
 
     def _superseded(self, msg: Any) -> bool:
-        """A timed sample no newer than one already taken of its kind: a copy that came by a slower
-        route (serial and a router both carry the vehicle), or reordered. It overwrote the newer
-        attitude, velocity and height. A step back of more than :data:`REORDER_WINDOW_MS` is the
-        vehicle's clock restarting (a reboot, the 49.7-day wrap): taken."""
+        """A timed sample no newer than one already taken of its kind (:class:`SampleOrder`)."""
         t_ms = getattr(msg, "time_boot_ms", None)
         if not isinstance(t_ms, int):
             return False
         key = (msg.get_msgId(), int(getattr(msg, "id", 0)) if msg.get_type() == "DISTANCE_SENSOR" else 0)
-        newest = self._newest_sample_ms.get(key)
-        if newest is not None and newest - REORDER_WINDOW_MS <= t_ms <= newest:
-            return True
-        self._newest_sample_ms[key] = t_ms
-        return False
+        return self._sample_order.superseded(key, t_ms)
 
     # -- telemetry ---------------------------------------------------------------------------------
     def _on_heartbeat(self, hb: Any) -> None:

@@ -501,7 +501,7 @@ def test_a_draining_backlog_is_not_re_synced_and_a_slow_clock_is_no_reboot() -> 
     for k in range(30 * 50):
         now = 100.0 + k / 50.0
         slow.vehicle_time_s(round(900.0 * (now - 100.0)), now)
-    assert not slow._vehicle_rebooted
+    assert not slow._vehicle_clock.rebooted
 
 
 @pytest.mark.parametrize(("personality", "asked", "other"), [("arducopter", 193, 230), ("px4", 230, 193)])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import socket
 import threading
@@ -179,7 +180,13 @@ def test_mavsdk_positions_are_the_autopilots_and_above_home() -> None:
         injector = threading.Thread(target=second_component, daemon=True)
         try:
             assert ap.arm() and ap.takeoff(10.0, teleport=True)
-            assert ap.wait_until(lambda: abs(link.telemetry().relative_alt_m - 10.0) < 0.3, timeout_s=5.0)
+            assert ap.wait_until(
+                lambda: (
+                    abs(link.telemetry().relative_alt_m - 10.0) < 0.3
+                    and abs(link.telemetry().local_height_m - 10.0) < 0.3
+                ),  # HOME_POSITION read too
+                timeout_s=5.0,
+            )
             injector.start()
             seen = []
             for _ in range(30):
@@ -242,3 +249,46 @@ def test_mavsdk_link_keeps_the_vehicles_warning_not_its_info_chatter() -> None:
             assert link.telemetry().vehicle_text == "Mode change to GUIDED failed: requires position"
         finally:
             link.close()
+
+
+def test_mavsdk_attitude_is_the_autopilots_on_its_clock_and_late_copies_are_dropped() -> None:
+    """MAVSDK's telemetry plugin took ATTITUDE from any component of the system (a gimbal's 90°
+    yaw, -45° pitch went into the frame-time attitude history), kept a late copy over a newer
+    sample and stamped each on receipt."""
+    port = free_udp_port()
+    with FakeAutopilot(ARDUCOPTER, targets=[("127.0.0.1", port)]) as ap:
+        link = MavsdkLink(f"udpin://127.0.0.1:{port}", wait_heartbeat_s=10.0)
+        link.start()
+        try:
+            assert ap.wait_until(lambda: math.isfinite(link.telemetry().attitude_t_s), timeout_s=5.0)
+            time.sleep(0.5)
+            newest_ms = ap._boot_ms()  # the vehicle's clock now, 200 ms after its boot at least
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                for srccomp, t_ms in ((154, newest_ms + 5), (1, newest_ms - 200)):  # a gimbal; a late copy
+                    mav = mavlink.MAVLink(None, 1, srccomp)
+                    msg = mavlink.MAVLink_attitude_message(t_ms, 0.0, -0.785, 1.571, 0.0, 0.0, 0.0)
+                    sock.sendto(msg.pack(mav), ("127.0.0.1", port))
+            time.sleep(0.5)
+            yaws = [s.yaw_rad for s in link.attitude.since(-math.inf)]
+            assert yaws and max(abs(y) for y in yaws) < 0.1, yaws  # the fake flies yaw 0
+            samples = link.attitude.since(-math.inf)
+            assert all(a.t_s < b.t_s for a, b in itertools.pairwise(samples))
+            assert link.telemetry().attitude_t_s <= link.clock.now_s()
+        finally:
+            link.close()
+
+
+def test_mavsdk_refuses_a_bad_url_and_a_port_in_use_at_once(tmp_path) -> None:
+    """Both waited 30 s for a heartbeat and then said "no vehicle heartbeat"; a second daemon on the
+    port shared it (MAVSDK binds with port sharing) and took the vehicle's packets."""
+    from companion.link.base import LinkError
+
+    started = time.monotonic()
+    with pytest.raises(LinkError, match="MAVSDK cannot open"):
+        MavsdkLink("serial:///dev/ttyNOPE0:57600", wait_heartbeat_s=30.0).start()
+    assert time.monotonic() - started < 5.0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        with pytest.raises(LinkError, match="already in use"):
+            MavsdkLink(f"udpin://127.0.0.1:{port}", wait_heartbeat_s=30.0).start()
