@@ -313,3 +313,20 @@ def test_the_daemons_bearing_inverts_the_world_cameras_projection(
         truth = bearing_of(target - drone)
         assert math.degrees(abs(math.remainder(b.azimuth_rad - truth.azimuth_rad, math.tau))) < 0.01
         assert abs(math.degrees(b.elevation_rad - truth.elevation_rad)) < 0.01
+
+
+@pytest.mark.parametrize("east_m", [0.0, 10.0, 18.0])
+def test_a_person_in_front_of_a_long_wall_is_drawn_over_it(east_m: float) -> None:
+    """Faces sorted by their centre: a 60 m wall's centre lies "farther" than a person standing
+    3 m in front of it off the wall's middle, so the wall was painted over them (visible 0.3 from
+    10 m east on, the truth agreeing with the wrong picture)."""
+    rig = CameraRig(K, mount_pitch_deg=-10.0)
+    pose = DronePose((15.0, 0.0, -3.0), yaw_rad=math.atan2(east_m, 12.0))  # facing the person
+    walled = World(
+        _standing(27.0, east_m),
+        props=(Prop(wall(length_m=60.0, height_m=3.0), 30.0, 0.0),),
+        ground=SMALL_GROUND,
+        shadows=False,
+    )
+    truth = walled.render(0.0, pose, rig).truth
+    assert truth.state == TruthState.VISIBLE and truth.visible_fraction > 0.99, truth

@@ -2,7 +2,9 @@
 
 Ground: one ``cv2.warpPerspective`` of the tiling texture by the ground-plane homography; above the
 horizon, sky. Bodies: flat-shaded cuboid faces (back faces culled, clipped at a near plane) drawn
-far to near, with sun shadows on the ground. A label image drawn alongside tells which body owns
+far to near, faces larger than ``TILE_M`` drawn as tiles of that size (sorted by its centre, a 60 m
+wall's face was "farther" than a person 3 m in front of it and painted over them), with sun shadows
+on the ground. A label image drawn alongside tells which body owns
 each pixel, which gives the target's visible fraction (occlusion) exactly.
 """
 
@@ -22,6 +24,10 @@ from tracker.types import Box
 
 FACE_INDEX = np.array([idx for idx, _ in FACES])  # (6, 4) corner indices
 NEAR_M = 0.05
+# Faces are sorted by the distance to their centre: one side of a large face lies far nearer than
+# that. Split into tiles of at most this size, a face sorts right against a body more than about a
+# tile away from it (people and cars stay whole).
+TILE_M = 1.0
 SHIFT = 4  # sub-pixel bits for OpenCV polygon drawing
 HORIZON_MARGIN = 0.01  # rays closer than ~0.6 deg to the horizon count as sky
 SKY_TOP_RGB = np.array([120, 160, 215], np.float32)
@@ -74,6 +80,26 @@ class RenderedFrame:
     truth: TargetTruth
     distractors: tuple[TargetTruth, ...]
     camera: CameraPose
+
+
+def _tiles(quad: np.ndarray) -> list[np.ndarray] | None:
+    """A face (4 corners in order, NED m) as tiles of at most ``TILE_M`` a side, None when it is
+    that small already."""
+    along, across = quad[1] - quad[0], quad[3] - quad[0]
+    n = math.ceil(float(np.linalg.norm(along)) / TILE_M)
+    m = math.ceil(float(np.linalg.norm(across)) / TILE_M)
+    if n <= 1 and m <= 1:
+        return None
+    tiles = []
+    for i in range(n):
+        for j in range(m):
+            a0, a1, b0, b1 = i / n, (i + 1) / n, j / m, (j + 1) / m
+            tiles.append(
+                np.array(
+                    [quad[0] + a * along + c * across for a, c in ((a0, b0), (a1, b0), (a1, b1), (a0, b1))]
+                )
+            )
+    return tiles
 
 
 @dataclass(frozen=True)
@@ -271,17 +297,25 @@ class World:
             shade = 0.55 + 0.45 * np.clip(-normals @ self._sun, 0.0, None)
             depth = np.linalg.norm(fc - centre, axis=1)
             for f in np.flatnonzero(facing):
-                if uv is not None:
-                    pts = uv[FACE_INDEX[f]]
-                else:
-                    poly = _clip_near(pcam[FACE_INDEX[f]])
-                    if len(poly) < 3:
-                        continue
-                    pts = cam.project_camera(poly)
                 top = normals[f, 2] < -0.9
                 base = np.array(part.top_rgb if top and part.top_rgb else part.colour_rgb, np.float32)
                 r, g, b = (int(c) for c in np.clip(base * shade[f], 0, 255))
-                faces.append(_Face(float(depth[f]), pts, (r, g, b), lab))
+                tiles = _tiles(quads[f])
+                if tiles is None:  # small: the whole face
+                    if uv is not None:
+                        pts = uv[FACE_INDEX[f]]
+                    else:
+                        poly = _clip_near(pcam[FACE_INDEX[f]])
+                        if len(poly) < 3:
+                            continue
+                        pts = cam.project_camera(poly)
+                    faces.append(_Face(float(depth[f]), pts, (r, g, b), lab))
+                    continue
+                for tile in tiles:
+                    poly = _clip_near(cam.to_camera(tile))
+                    if len(poly) >= 3:
+                        tile_depth = float(np.linalg.norm(tile.mean(axis=0) - centre))
+                        faces.append(_Face(tile_depth, cam.project_camera(poly), (r, g, b), lab))
         return faces
 
     def _draw_shadows(self, img: np.ndarray, cam: CameraPose, all_corners: list[list[np.ndarray]]) -> None:
