@@ -211,19 +211,25 @@ def run_soak(
         autopilot_record_limit=2000,
     )
     samples: list[tuple[float, float]] = []
+    # the first third's latencies, taken when it ends: the daemon keeps only the newest 100k (66 min
+    # at 25 fps), and a longer soak compared two late stretches, blind to growth since the start
+    first: list[float] = []
     with SimSession(scene, sim, base=_soak_config(out_dir)) as session:
         t0 = time.monotonic()
         with tqdm(total=round(minutes), desc="soak", unit="sim min") as bar:
             while session.clock.now_s() < duration_s and session.exit_code is None:
                 session.run_for(10.0)
                 samples.append((session.clock.now_s(), rss_mb()))
+                if not first and session.clock.now_s() >= duration_s / 3:
+                    first = list(session.daemon.latencies_ms)
                 bar.update(int(session.clock.now_s() // 60) - bar.n)
         wall_s = time.monotonic() - t0
         lat = list(session.daemon.latencies_ms)
         frames = session.daemon.frames_processed
         state = session.daemon.state.value
-    third = max(1, len(lat) // 3)
-    first, last = lat[:third], lat[-third:]
+    if not first:  # ended before its first third
+        first = lat[: max(1, len(lat) // 3)]
+    last = lat[-max(1, len(first)) :]
     mem = [m for _, m in samples]
     early_mem = float(np.median(mem[1 : max(2, len(mem) // 3)])) if len(mem) > 2 else mem[0]
     late_mem = float(np.median(mem[-max(1, len(mem) // 3) :]))
