@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 # is retried like a temporary rejection, and named when the daemon gives up.
 MODE_REFUSED = {2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
 MODE_REFUSED_FINAL = frozenset({2, 3})
+HOLD_REFUSED = {TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED", **MODE_REFUSED}
 # Modes the autopilot flies itself home or down in (ArduCopter's and PX4's names as decoded), and
 # PX4's take-off: a selection then would switch the vehicle out of them into the follow mode.
 RETURN_OR_LAND_MODES = frozenset({"RTL", "SMART_RTL", "AUTO_RTL", "LAND", "RTGS", "PRECLAND"})
@@ -222,6 +223,7 @@ class _Shared:
     # until when a stopped PX4 is handed back to Hold (HAND_BACK_WINDOW_S), and our last Hold request
     hand_back_until_s: float = -math.inf
     hold_asked_s: float = -math.inf
+    hold_refusal_told_s: float = -math.inf  # hand_back_until_s of the hand-back whose refusal was told
     last_sent: tuple[float, float, float, float] = ZERO
     last_box: Box | None = None
     last_confidence: float = 0.0
@@ -965,10 +967,12 @@ class Daemon:
 
     def _ask_hold_locked(self, tel: Telemetry, now_s: float, *, since_s: float, retry_s: float) -> bool:
         """Whether to ask for Hold now (then noted as asked): none asked since ``since_s``, or the
-        last one has had no COMMAND_ACK for ``retry_s``."""
+        last one has had no COMMAND_ACK (or one saying TEMPORARILY_REJECTED: try again) for
+        ``retry_s``."""
         s = self._s
-        unanswered = not tel.mode_ack_t_s >= s.hold_asked_s
-        if s.hold_asked_s >= since_s and not (unanswered and now_s - s.hold_asked_s >= retry_s):
+        answered = tel.mode_ack_t_s >= s.hold_asked_s
+        again = not answered or tel.mode_ack_result == TEMPORARILY_REJECTED
+        if s.hold_asked_s >= since_s and not (again and now_s - s.hold_asked_s >= retry_s):
             return False
         s.hold_asked_s = now_s
         return True
@@ -987,8 +991,29 @@ class Daemon:
             return False, False
         if offboard is Offboard.UNSURE:
             return False, True
+        self._tell_hold_refusal_locked(tel)
         window_start_s = s.hand_back_until_s - HAND_BACK_WINDOW_S
         return self._ask_hold_locked(tel, now_s, since_s=window_start_s, retry_s=HAND_BACK_RETRY_S), True
+
+    def _tell_hold_refusal_locked(self, tel: Telemetry) -> None:
+        """PX4 answered our Hold with a refusal: the zeros end with the hand-back window and its
+        offboard-loss failsafe (COM_OBL_RC_ACT) then acts; said once per hand-back, to the log and
+        the operator (before, the failsafe came unexplained)."""
+        s = self._s
+        answered = tel.mode_ack_t_s >= s.hold_asked_s > s.last_mode_request_s
+        if not answered or s.hold_refusal_told_s == s.hand_back_until_s:
+            return
+        name = HOLD_REFUSED.get(tel.mode_ack_result)
+        if name is None:
+            return
+        s.hold_refusal_told_s = s.hand_back_until_s
+        log.warning(
+            "PX4 refused Hold (%s): zeros until %.1f s after the stop, then its offboard-loss failsafe "
+            "(COM_OBL_RC_ACT) acts",
+            name,
+            HAND_BACK_WINDOW_S,
+        )
+        self._notices.append(f"PX4 refused Hold ({name})")
 
     def _request_px4_hold(self) -> None:
         log.info("stopped commanding PX4 in OFFBOARD: asking for Hold (AUTO.LOITER)")

@@ -166,6 +166,42 @@ def test_a_stop_hands_px4_back_to_hold_instead_of_its_offboard_failsafe(tmp_path
         assert not [m for m in ap.received_of("STATUSTEXT") if m.fields["text"].startswith("stopped:")]
 
 
+@pytest.mark.parametrize("answer", ["DENIED", "TEMPORARILY_REJECTED"])
+def test_a_hold_px4_refuses_is_told_and_its_failsafe_follows_the_zeros(
+    answer: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """PX4 refused our Hold: the zeros went on for the hand-back window and its offboard-loss
+    failsafe then acted, with nothing said to the operator; a TEMPORARILY_REJECTED answer was
+    never asked again."""
+    from sim_tests.fake_autopilot import flight
+
+    with session(PX4, WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        assert s.daemon.state == DaemonState.FOLLOWING and ap.mode == "OFFBOARD"
+        own = ap.logic.set_mode
+
+        def refuse_hold(mode: str, now_s: float) -> tuple[int, str]:
+            return (getattr(flight, answer), "refused") if mode == "AUTO.LOITER" else own(mode, now_s)
+
+        monkeypatch.setattr(ap.logic, "set_mode", refuse_hold)
+        t_stop = s.clock.now_s()
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(6.0)
+        asked = hold_requests(ap, t_stop)
+        if answer == "DENIED":
+            assert len(asked) == 1, [t - t_stop for t in asked]  # final: not asked again
+        else:  # asked again every 0.5 s within the hand-back window
+            assert 4 <= len(asked) <= 7 and asked[-1] - t_stop < 3.0, [t - t_stop for t in asked]
+        zeros = [m.time_s - t_stop for m in setpoints_received(ap, t_stop)]
+        assert 2.9 <= zeros[-1] <= 3.2, zeros[-3:]  # the window, then PX4's own failsafe
+        assert any("offboard setpoints lost" in e.detail for e in ap.events if e.time_s > t_stop), ap.events[
+            -5:
+        ]
+        told = [m.fields["text"] for m in ap.received_of("STATUSTEXT") if "refused Hold" in m.fields["text"]]
+        assert told == [f"PX4 refused Hold ({answer})"], told
+
+
 def test_a_selection_right_after_a_px4_stop_engages_once_hold_shows(tmp_path: Path) -> None:
     """A selection while our Hold request is still on its way: the vehicle still showed OFFBOARD, so
     the daemon "followed" for a moment and then took the switch to Hold for the pilot's."""
