@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import os
@@ -18,7 +19,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from sim_tests.fake_autopilot import FakeAutopilot, RealTimeClock, VehicleParams
+from sim_tests.fake_autopilot import PX4, FakeAutopilot, RealTimeClock, VehicleParams
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 CMD_SET_MODE, CMD_ARM, CMD_TAKEOFF = 176, 400, 22
@@ -279,8 +280,46 @@ def test_px4_rejects_offset_frames(px4: FakeAutopilot) -> None:
     c.close()
 
 
-def test_px4_offboard_needs_stream_and_falls_back_to_hold(px4: FakeAutopilot) -> None:
-    ap, c = px4, _client(px4)
+def _offboard_then_lost(ap: FakeAutopilot, c: Client) -> None:
+    """Armed at 10 m in OFFBOARD on a 10 Hz stream, which then stops for COM_OF_LOSS_T and more."""
+    assert c.command(CMD_ARM, 1) == ACCEPTED
+    assert ap.takeoff(10.0, teleport=True)
+    c.stream(1.0, rate_hz=10.0, vx=2.0)
+    assert c.command(CMD_SET_MODE, 1, 6, 0) == ACCEPTED
+    c.stream(1.0, vx=2.0)
+    c.run(1.5)
+
+
+@pytest.mark.parametrize(
+    ("manual_control", "action", "mode"),
+    [
+        (False, 0, "AUTO.RTL"),
+        (False, 1, "AUTO.RTL"),
+        (True, 0, "POSCTL"),
+        (True, 1, "ALTCTL"),
+        (False, 4, "AUTO.LAND"),
+    ],
+)
+def test_px4_offboard_loss_without_rc_returns_home(manual_control: bool, action: int, mode: str) -> None:
+    """COM_OBL_RC_ACT 0 (PX4's default, Position) flies on the pilot's sticks: without RC PX4's mode
+    fallback finds no such mode can run and returns home (the fake defaulted to Hold, so every
+    daemon-loss test saw the benign outcome)."""
+    params = {**PX4.params, "COM_OBL_RC_ACT": float(action)}
+    personality = dataclasses.replace(PX4, params=params, manual_control=manual_control)
+    with FakeAutopilot(personality, clock="stepped") as ap:
+        c = _client(ap)
+        _offboard_then_lost(ap, c)
+        assert ap.mode == mode
+        c.close()
+
+
+def test_px4_offboard_needs_stream_and_falls_back_to_hold() -> None:
+    hold_on_loss = dataclasses.replace(PX4, params={**PX4.params, "COM_OBL_RC_ACT": 5.0})
+    with FakeAutopilot(hold_on_loss, clock="stepped") as ap:
+        _stream_rule_and_hold_fallback(ap, _client(ap))
+
+
+def _stream_rule_and_hold_fallback(ap: FakeAutopilot, c: Client) -> None:
     assert c.command(CMD_ARM, 1) == ACCEPTED
     assert ap.takeoff(10.0, teleport=True)
     assert c.command(CMD_SET_MODE, 1, 6, math.nan) == TEMP_REJECTED  # no stream yet
@@ -655,7 +694,7 @@ def test_capabilities_and_param_encoding(arducopter: FakeAutopilot, px4: FakeAut
     c.conn.mav.param_request_read_send(1, 1, b"COM_OBL_RC_ACT", -1)
     pv = c.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
     assert pv.param_type == 6  # INT32, bytewise
-    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 5
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 0  # PX4's default
     c.conn.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", struct.unpack("<f", struct.pack("<i", 4))[0], 6)
     pv = c.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
     assert (

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -463,9 +464,16 @@ def test_arducopter_ekf_failsafe_lands_about_one_second_after_position_loss() ->
 
 
 def test_px4_offboard_without_local_position_fails_over_to_com_obl_rc_act() -> None:
-    for action, expected in ((5.0, "AUTO.LAND"), (1.0, "ALTCTL"), (4.0, "AUTO.LAND")):
+    with_rc = dataclasses.replace(PX4, manual_control=True)
+    # Altitude without the pilot's RC cannot run: Return, which needs a position: a descent
+    for personality, action, expected in (
+        (PX4, 5.0, "AUTO.LAND"),
+        (with_rc, 1.0, "ALTCTL"),
+        (PX4, 1.0, "AUTO.LAND"),
+        (PX4, 4.0, "AUTO.LAND"),
+    ):
         texts: list[str] = []
-        logic = _logic(PX4, "AUTO.LOITER")
+        logic = _logic(personality, "AUTO.LOITER")
         logic._notify = lambda sev, text, texts=texts: texts.append(text)
         logic.params["COM_OBL_RC_ACT"] = action
         sp = _sp(8, 1479, vx=2.0)

@@ -84,6 +84,7 @@ class Personality:
     signing_link_id: int = 0
     rangefinder: bool = True
     mav_type: int = MAV_TYPE_QUADROTOR
+    manual_control: bool = False  # a pilot's RC is connected (PX4's offboard-loss fallback needs it)
 
     def custom_mode(self, mode: str) -> int:
         return self.modes[mode]
@@ -192,8 +193,8 @@ PX4 = Personality(
     not_armable=frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.FOLLOW_TARGET", "AUTO.READY"}),
     params={
         "COM_OF_LOSS_T": 1.0,
-        # PX4's default is 0 (Position); the fake defaults to Hold, as the daemon's tests expect.
-        "COM_OBL_RC_ACT": 5.0,
+        # PX4's default, 0 (Position): without RC (manual_control) the failsafe returns home
+        "COM_OBL_RC_ACT": 0.0,
         "MPC_XY_VEL_MAX": 12.0,
         "MPC_Z_VEL_MAX_UP": 3.0,
         "MPC_Z_VEL_MAX_DN": 1.5,
