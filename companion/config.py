@@ -21,6 +21,7 @@ from companion.security import (
     security_config_from_dict,
 )
 from tracker.config_schema import apply_overrides as apply_dotted_overrides
+from tracker.config_schema import load_yaml
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
@@ -361,7 +362,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     """Read YAML (the shipped default when ``path`` is None), apply overrides, validate."""
     p = Path(path) if path is not None else DEFAULT_CONFIG_PATH
     try:
-        raw = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+        raw = load_yaml(p.read_text(encoding="utf-8")) or {}
     except FileNotFoundError as exc:
         raise ConfigError(f"config file not found: {p}") from exc
     except UnicodeDecodeError as exc:  # a comment saved in Latin-1 ("-35°"): a traceback and exit 1

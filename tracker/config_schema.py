@@ -16,6 +16,29 @@ import yaml
 T = TypeVar("T")
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A SafeLoader that refuses a key repeated in one mapping: PyYAML keeps the last copy, so a
+    second ``mavlink:`` or ``security:`` section dropped every setting of the first (the speed
+    clamp, signing) without a word."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while reading a mapping", node.start_mark, f"key {key!r} repeated", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(source: Any) -> Any:
+    """YAML text or stream parsed as ``yaml.safe_load`` does, a repeated key being an error (a
+    ``yaml.YAMLError`` naming the key and its line)."""
+    return yaml.load(source, Loader=_UniqueKeyLoader)  # a SafeLoader: no arbitrary objects
+
+
 def build_dataclass(cls: type[T], data: Any, label: str, error: type[Exception]) -> T:
     """``cls`` built from the mapping ``data``, every value checked against its field's type.
 
@@ -43,7 +66,9 @@ def apply_overrides(
             raise error(f"override {item!r}: expected {form}")
         node = out
         for depth, name in enumerate(parts[:-1]):
-            node = node.setdefault(name, {})
+            if node.get(name) is None:  # a section with every option commented out reads as null
+                node[name] = {}
+            node = node[name]
             if not isinstance(node, dict):
                 raise error(f"override {item!r}: {'.'.join(parts[: depth + 1])} is not a section")
         try:

@@ -123,6 +123,38 @@ def test_overrides_parse_yaml_values_and_reject_bad_keys(tmp_path) -> None:
         load_config(bad)
 
 
+def test_a_repeated_section_is_an_error_not_a_silent_replacement(tmp_path) -> None:
+    """PyYAML keeps the last copy of a key: a second ``security:`` section turned signing off and a
+    second ``mavlink:`` dropped the speed clamp, without a word."""
+    from tracker.runtime.config import TrackerConfigError, load_tracker_config
+
+    twice = tmp_path / "vehicle.yaml"
+    twice.write_text(
+        "security: {signing_key_file: /etc/key.bin}\n"
+        "mavlink: {url: /dev/ttyAMA0}\n"
+        "security: {gcs_sysids: [255]}\n"
+    )
+    with pytest.raises(ConfigError, match=r"(?s)key 'security' repeated.*line 3"):
+        load_config(twice)
+    nested = tmp_path / "nested.yaml"
+    nested.write_text("mavlink:\n  max_horizontal_m_s: 3.0\n  max_horizontal_m_s: 12.0\n")
+    with pytest.raises(ConfigError, match="max_horizontal_m_s' repeated"):
+        load_config(nested)
+    preset = tmp_path / "preset.yaml"
+    preset.write_text("window_weight: 0.5\nwindow_weight: 0.1\n")
+    with pytest.raises(TrackerConfigError, match="repeated"):
+        load_tracker_config(str(preset))
+
+
+def test_an_override_into_a_section_left_empty_works(tmp_path) -> None:
+    """``output:`` with every option commented out reads as null: the service unit's
+    ``output.dir=`` override failed ("output is not a section", exit 2, never restarted)."""
+    empty = tmp_path / "vehicle.yaml"
+    empty.write_text("output:\n  # dir: /var/lib/tsiamtpn-follow\ndaemon:\n")
+    cfg = load_config(empty, ["output.dir=/tmp/runs", "daemon.duration_s=5"])
+    assert cfg.output.dir == "/tmp/runs" and cfg.daemon.duration_s == 5.0
+
+
 def test_control_section_is_validated_by_control(tmp_path) -> None:
     from companion.app import control_config
 

@@ -9,7 +9,7 @@ from typing import Any, Literal
 
 import yaml
 
-from tracker.config_schema import build_dataclass
+from tracker.config_schema import build_dataclass, load_yaml
 
 BackboneName = Literal["shufflenet_v2", "mobilenet_v2"]
 FusionKind = Literal["concat", "mean", "sum", "tokens", "xcorr"]
@@ -121,7 +121,10 @@ def model_config_from_dict(data: dict[str, Any]) -> ModelConfig:
 def load_model_config(path: str | Path) -> ModelConfig:
     """Load a model config YAML file (see ``configs/tsiamtpn.yaml``)."""
     with open(path, encoding="utf-8") as fh:
-        data = yaml.safe_load(fh) or {}
+        try:
+            data = load_yaml(fh) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path} is not valid YAML: {exc}") from None
     if "model" in data and isinstance(data["model"], dict):
         data = data["model"]
     try:

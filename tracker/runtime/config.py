@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from tracker.config_schema import build_dataclass
+from tracker.config_schema import build_dataclass, load_yaml
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PRESET_DIR = REPO_ROOT / "configs" / "tracker"
@@ -274,9 +274,11 @@ def _resolve(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
         raise TrackerConfigError(f"tracker config: circular 'base' chain through {path}")
     try:
         with open(path, encoding="utf-8") as fh:
-            data = yaml.safe_load(fh) or {}
+            data = load_yaml(fh) or {}
     except FileNotFoundError:
         raise TrackerConfigError(f"tracker config file not found: {path}") from None
+    except yaml.YAMLError as exc:
+        raise TrackerConfigError(f"{path} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise TrackerConfigError(f"{path}: expected a mapping at the top level")
     base = data.pop("base", None)

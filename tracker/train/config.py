@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 import yaml
 
-from tracker.config_schema import apply_overrides, build_dataclass
+from tracker.config_schema import apply_overrides, build_dataclass, load_yaml
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -336,7 +336,7 @@ def load_train_config(path: str | Path, overrides: list[str] | None = None) -> T
     ``data.distractor_prob=0.5``, ``epochs=12``, ``phases=[{start_epoch: 0, ...}]``), validate."""
     with open(path) as f:
         try:
-            data = yaml.safe_load(f)
+            data = load_yaml(f)
         except yaml.YAMLError as exc:
             raise TrainConfigError(f"{path} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
