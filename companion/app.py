@@ -19,7 +19,7 @@ from companion.endpoint import OperatorEndpoint
 from companion.frames import CaptureThread, Frame, FrameReader, Mailbox, make_reader
 from companion.link.base import Link
 from companion.link.mavsdk_link import MavsdkLink
-from companion.link.pymavlink_link import PymavlinkLink
+from companion.link.pymavlink_link import PymavlinkLink, refuse_port_in_use
 from companion.logs import JsonlLog, VideoLog, new_run_dir, release_run_dir
 from companion.operator import OperatorContext
 from companion.security import (
@@ -37,6 +37,15 @@ from tracker.types import Box
 log = logging.getLogger(__name__)
 
 LogT = TypeVar("LogT")
+
+
+def _udp_listen_address(url: str) -> str | None:
+    """``host:port`` a link URL listens on over UDP (pymavlink's ``udpin:``/``udp:``, MAVSDK's
+    ``udpin://``/``udp://``), None for any other."""
+    for scheme in ("udpin://", "udp://", "udpin:", "udp:"):
+        if url.startswith(scheme):
+            return url[len(scheme) :]
+    return None
 
 
 def control_config(cfg: Config, width_px: int, height_px: int) -> ControlConfig:
@@ -199,6 +208,12 @@ def build(
             stack.callback(signing.close)
         tracker = tracker or make_tracker(cfg)
         reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
+        # a second daemon on the same ports fails here too, before the run folder: it had pruned an
+        # old flight's logs and moved `latest` to its own empty folder before the link refused it
+        for url in (cfg.mavlink.url, cfg.mavlink.operator_url):
+            listen = _udp_listen_address(url)
+            if listen is not None:
+                refuse_port_in_use(listen)
         # the run folder only once the config, key and model are good: a start that fails on them
         # leaves no empty folder behind (and so deletes no old run to make room for one)
         logs = True

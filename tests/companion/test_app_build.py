@@ -477,3 +477,31 @@ def test_a_simulation_that_cannot_take_off_leaves_no_vehicle_running(tmp_path: P
     with pytest.raises(RuntimeError, match="refused arm/takeoff"):
         session.__enter__()
     assert session.autopilot._threads == [] and session.autopilot._sock.fileno() == -1
+
+
+def test_a_second_daemon_on_the_same_port_touches_no_run_folder(tmp_path: Path) -> None:
+    """A mistaken second ``companion run`` beside the service: it made its run folder, pruned an
+    old flight's logs and moved ``latest`` to its own empty folder, then the link refused the port."""
+    import socket
+
+    import companion.app as app
+    from companion.config import load_config
+    from companion.link.base import LinkError
+
+    base = tmp_path / "logs"
+    flights = []
+    for i in range(2):
+        run = new_run_dir(base, keep=2)
+        (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
+        release_run_dir(run)
+        flights.append(run)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as service:
+        service.bind(("127.0.0.1", 0))
+        port = service.getsockname()[1]
+        cfg = load_config(
+            None, [f"output.dir={base}", "output.keep_runs=2", f"mavlink.url=udpin:127.0.0.1:{port}"]
+        )
+        with pytest.raises(LinkError, match="already in use"):
+            app.build(cfg, tracker=OracleTracker(), new_run=True)
+    assert sorted(p for p in base.iterdir() if p.name[:1].isdigit()) == flights  # none pruned, none made
+    assert (base / LATEST).resolve() == flights[-1].resolve()
