@@ -363,6 +363,31 @@ def test_a_serial_flight_controller_that_re_enumerates_is_reopened(tmp_path: Any
             bridge.close()
 
 
+def test_a_serial_device_that_appears_after_the_start_is_waited_for(tmp_path: Any) -> None:
+    """A USB flight controller still powering up: the start failed at once ("No such file"), and a
+    service restarting every few seconds hit systemd's start limit and stayed down."""
+    with FakeAutopilot("arducopter") as ap:
+        device = tmp_path / "ttyACM0"
+        link = PymavlinkLink(str(device), baud=115200, wait_heartbeat_s=8.0)
+        plugged: list[SerialBridge] = []
+        later = threading.Timer(1.5, lambda: plugged.append(SerialBridge(device, ap.port)))
+        later.start()
+        try:
+            started = time.monotonic()
+            link.start()
+            assert time.monotonic() - started >= 1.4 and link.telemetry() is not None
+        finally:
+            later.join()
+            link.close()
+            for bridge in plugged:
+                bridge.close()
+    missing = PymavlinkLink(str(tmp_path / "ttyNOPE"), wait_heartbeat_s=0.6)
+    started = time.monotonic()
+    with pytest.raises(LinkError, match="cannot open MAVLink connection"):
+        missing.start()
+    assert time.monotonic() - started >= 0.5  # waited for it, then said so
+
+
 @pytest.mark.parametrize("drift_ppm", [-50.0, 0.0, 50.0, 100.0])
 def test_the_vehicle_clock_mapping_follows_a_drifting_vehicle_clock(drift_ppm: float) -> None:
     """Vehicle timestamps at 50 Hz over two hours, each received 5-40 ms late, from a vehicle
