@@ -46,6 +46,15 @@ def blue_levels(seq) -> list[int]:  # type: ignore[no-untyped-def]
     return [round(float(f[..., 2].mean()) / 10) for f in seq.frames]
 
 
+def test_a_frame_missing_inside_the_annotated_range_is_an_error(tmp_path: Path) -> None:
+    """Every ground-truth row after a missing image was paired with the next image, silently."""
+    write_images(tmp_path / "seq" / "img", 12)
+    (tmp_path / "seq" / "img" / "000005.jpg").unlink()
+    write_gt(tmp_path / "seq" / "groundtruth.txt", boxes(10))
+    with pytest.raises(ValueError, match="frame 5 is missing"):
+        load_sequences(tmp_path, "clips")
+
+
 def test_clips_layout_with_nan_rows_and_index_attributes(tmp_path: Path) -> None:
     write_images(tmp_path / "a" / "img", 3)
     write_gt(tmp_path / "a" / "groundtruth.txt", ["1,2,8,6", "NaN,NaN,NaN,NaN", "3.5,2,8,6"])
@@ -83,12 +92,14 @@ def test_video_layout(tmp_path: Path) -> None:
     assert len(levels) == 5 and levels == sorted(levels) and levels[-1] > 120
 
 
-def test_otb_layout_two_targets_and_tabs(tmp_path: Path) -> None:
+def test_otb_layout_two_targets_and_tabs(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     write_images(tmp_path / "Jogging" / "img", 3, "{:04d}.jpg")
     write_gt(tmp_path / "Jogging" / "groundtruth_rect.1.txt", boxes(3, "\t"))
     write_gt(tmp_path / "Jogging" / "groundtruth_rect.2.txt", boxes(3, " "))
     assert detect_format(tmp_path) == "otb"
     seqs = {s.name: s for s in load_sequences(tmp_path)}
+    # DTB70 looks the same: a DTB70 root was scored with the otb100 preset without a word
+    assert "pass --format dtb70" in caplog.text
     assert sorted(seqs) == ["Jogging-1", "Jogging-2"]
     np.testing.assert_array_equal(seqs["Jogging-1"].gt[1], [1, 2, 8, 6])
 

@@ -30,6 +30,7 @@ from tracker.eval.sequences import (
     ImageFrames,
     Sequence,
     VideoFrames,
+    check_consecutive,
     match_frames,
     read_boxes,
     read_flags,
@@ -57,6 +58,11 @@ OTB_INIT_OMIT = {"Tiger1": 5}
 def _frame_order(path: Path) -> list[tuple[int, str]]:
     """Sort key reading runs of digits as numbers: ``2.jpg`` before ``10.jpg`` (as text, after it)."""
     return [(int(part), "") if part.isdigit() else (-1, part) for part in re.split(r"(\d+)", path.name)]
+
+
+def _frame_number(path: Path) -> int | None:
+    digits = re.findall(r"\d+", path.stem)
+    return int(digits[-1]) if digits else None
 
 
 def list_images(folder: Path) -> list[Path]:
@@ -263,6 +269,11 @@ def read_uav123(root: Path, subset: str = "UAV123") -> list[Sequence]:
     for name, gt in gts.items():
         r = ranges[name]
         images = list_images(data_dir / r.folder)[r.start_frame - 1 : r.end_frame]
+        check_consecutive(name, images)
+        if images and _frame_number(images[0]) not in (None, r.start_frame):
+            raise ValueError(
+                f"{name}: frame {r.start_frame} is missing (the range starts at {images[0].name})"
+            )
         if len(images) != len(gt):
             raise ValueError(
                 f"{name}: frames {r.start_frame}-{r.end_frame} give {len(images)} images for {len(gt)} rows"
@@ -409,6 +420,8 @@ def load_sequences(root: Path, fmt: str = "auto", names: Iterable[str] | None = 
     if fmt == "auto":
         fmt = detect_format(root)
         log.info("%s: detected format %s", root, fmt)
+        if fmt == "otb":  # the eval's preset follows the format: otb100's settings are not DTB70's
+            log.warning("%s: OTB and DTB70 share a layout: read as OTB; pass --format dtb70 for DTB70", root)
     if fmt not in READERS:
         raise ValueError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     seqs = READERS[fmt](root)

@@ -5,6 +5,7 @@ Frames are read one at a time when iterated, so a long sequence never sits in me
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import re
@@ -192,12 +193,30 @@ def with_absent(gt: np.ndarray, absent: np.ndarray, name: str) -> np.ndarray:
     return out
 
 
+def check_consecutive(name: str, images: list[Path]) -> None:
+    """The images' frame numbers (the last digit run of each name) must follow one another: a
+    missing file shifted every later ground-truth row onto the next image without a word."""
+    numbers = []
+    for path in images:
+        digits = re.findall(r"\d+", path.stem)
+        if not digits:
+            return  # not numbered: nothing to check against
+        numbers.append(int(digits[-1]))
+    for before, after in itertools.pairwise(numbers):
+        if after != before + 1:
+            raise ValueError(
+                f"{name}: frame {before + 1} is missing (after {before}, the next image is {after})"
+            )
+
+
 def match_frames(name: str, images: list[Path], gt: np.ndarray) -> list[Path]:
-    """Pair images with ground truth rows; extra trailing images (unannotated) are dropped."""
+    """Pair images with ground truth rows; extra trailing images (unannotated) are dropped, a
+    missing one inside the annotated range is an error."""
     if len(images) < len(gt):
         raise ValueError(f"{name}: {len(images)} images but {len(gt)} ground-truth rows")
     if len(images) > len(gt):
         log.warning("%s: using the first %d of %d images (annotated range)", name, len(gt), len(images))
+    check_consecutive(name, images[: len(gt)])
     return images[: len(gt)]
 
 
