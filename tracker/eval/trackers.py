@@ -164,6 +164,9 @@ FORMAT_PRESETS = {
 }
 
 
+UNTRAINED_SEED = 0
+
+
 def _load_network(weights: Path | None, baseline: bool) -> Any:
     from tracker.model import build_model, load_model_config
     from tracker.model.builder import CONFIG_DIR
@@ -172,8 +175,13 @@ def _load_network(weights: Path | None, baseline: bool) -> Any:
     if weights is not None:
         return load_model(weights)[0]
     if baseline:
-        log.warning("siamtpn: no --siamtpn-weights given, using an UNTRAINED SiamTPN network")
-        return build_model(load_model_config(CONFIG_DIR / "siamtpn.yaml")).eval()
+        log.warning("siamtpn: no --siamtpn-weights given, using an UNTRAINED SiamTPN network (seed 0)")
+        import torch
+
+        # one untrained network every run (it scored differently each time: AUC 1.49, then 1.63)
+        with torch.random.fork_rng():
+            torch.manual_seed(UNTRAINED_SEED)
+            return build_model(load_model_config(CONFIG_DIR / "siamtpn.yaml")).eval()
     return load_default_model()[0]
 
 
