@@ -58,6 +58,18 @@ def test_another_search_factor_than_the_trained_one_scales_the_extents() -> None
     assert centre == pytest.approx((120.0 - 1.25, 100.0 - 1.25), abs=1e-4)
 
 
+def test_the_recoverys_wider_crops_scale_extents_by_the_square_root_of_the_factor_ratio() -> None:
+    """trained / used at the recovery's factors 7.5 and 10 shrank a re-found box to 0.54 and 0.41
+    of the target's area on the held-out training sequences (the network's boxes grow with the
+    square root of the target's size in the crop); at the preset's own factor nothing changes."""
+    cfg = with_overrides(TrackerConfig(), {"crops": {"search_factor": 4.0}, "recovery": {"enabled": True}})
+    tracker = TSiamTPNTracker(ScriptedBackend(), cfg, trained_search_factor=5.0)
+    assert tracker._extent_scale(4.0) == pytest.approx(1.25)  # the preset's own crops: as before
+    assert tracker._extent_scale(7.5) == pytest.approx(1.25 * math.sqrt(4.0 / 7.5))  # not 5 / 7.5
+    assert tracker._extent_scale(10.0) == pytest.approx(1.25 * math.sqrt(0.4))
+    assert TSiamTPNTracker(ScriptedBackend(), cfg)._extent_scale(10.0) == 1.0  # no trained factor known
+
+
 def test_window_breaks_ties_towards_the_centre() -> None:
     tracker, backend = make({"smoothing": {"enabled": False}})
     # Every point scores the same; only the Hanning window can choose. The scripted box is taken

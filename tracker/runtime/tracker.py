@@ -119,9 +119,12 @@ class TSiamTPNTracker:
     the SiamTPN baseline: no smoothing, correction or update.
 
     ``trained_search_factor``: the search factor the network was trained with. A crop taken with
-    another factor gets its predicted box extents scaled by trained / used: the network sizes a
-    box as if the crop had its training context (measured: the shipped model at 80/256 px,
-    factor 4, scored 19.9 held-out TRE AUC unscaled, 34.1 scaled). ``None``: never scaled.
+    another factor gets its predicted box extents scaled: at the preset's own factor by trained /
+    used, the network sizing a box as if the crop had its training context (measured: the shipped
+    model at 80/256 px, factor 4, scored 19.9 held-out TRE AUC unscaled, 34.1 scaled); at the
+    recovery's wider factors by the square root of the factor ratio beyond that (trained / used
+    there shrank a re-found box to 0.54 of the target's area at 7.5, 0.41 at 10; the square root
+    fits the measured bias at 4 to 10 within 2 %: ``_extent_scale``). ``None``: never scaled.
     """
 
     def __init__(
@@ -415,6 +418,16 @@ class TSiamTPNTracker:
             and conf > u.conf_th
         )
 
+    def _extent_scale(self, factor: float) -> float:
+        """What the network's box extents are multiplied by in a crop of ``factor``. Its boxes grow
+        with the square root of the target's size in the crop, not in proportion: the median box
+        area over the true one on the held-out training sequences (80/256 px, unscaled) was 0.62,
+        0.80, 0.92, 1.21, 1.56 at factors 4, 5, 6, 7.5, 10, i.e. sides of sqrt(6.4 / factor)."""
+        if self.trained_search_factor is None:
+            return 1.0
+        own = self.config.crops.search_factor
+        return (self.trained_search_factor / own) * math.sqrt(own / factor)
+
     def _recover(self, frame: np.ndarray, st: _State) -> tuple[_State, float]:
         """One frame of the lost-target search: wider crops first, then a tiled whole-frame scan."""
         rec = self.config.recovery
@@ -507,8 +520,7 @@ class TSiamTPNTracker:
                 score = sigmoid(np.asarray(hidden, dtype=np.float64) @ classifier[0] + classifier[1])
         score = np.asarray(score, dtype=np.float64)
         ltrb = np.asarray(ltrb, dtype=np.float64)
-        if self.trained_search_factor is not None:
-            ltrb = ltrb * (self.trained_search_factor / factor)
+        ltrb = ltrb * self._extent_scale(factor)
         if score.shape != self._hann.shape or ltrb.shape != (*self._hann.shape, 4):
             raise RuntimeError(f"backend {self.backend.name} returned score {score.shape}, ltrb {ltrb.shape}")
         if not (np.isfinite(score).all() and np.isfinite(ltrb).all()):
