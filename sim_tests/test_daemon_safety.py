@@ -181,8 +181,8 @@ def test_a_hold_px4_refuses_is_told_and_its_failsafe_follows_the_zeros(
         assert s.daemon.state == DaemonState.FOLLOWING and ap.mode == "OFFBOARD"
         own = ap.logic.set_mode
 
-        def refuse_hold(mode: str, now_s: float) -> tuple[int, str]:
-            return (getattr(flight, answer), "refused") if mode == "AUTO.LOITER" else own(mode, now_s)
+        def refuse_hold(mode: str, now_s: float, tell: bool = True) -> tuple[int, str]:
+            return (getattr(flight, answer), "refused") if mode == "AUTO.LOITER" else own(mode, now_s, tell)
 
         monkeypatch.setattr(ap.logic, "set_mode", refuse_hold)
         t_stop = s.clock.now_s()

@@ -37,11 +37,12 @@ class Client:
     overflow the socket buffer); ``drain()`` hands the inbox over.
     """
 
-    def __init__(self, ap: FakeAutopilot) -> None:
+    def __init__(self, ap: FakeAutopilot, compid: int = 191) -> None:
         self.ap = ap
         self.conn = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{ap.port}", source_system=1, source_component=191
+            f"udpout:127.0.0.1:{ap.port}", source_system=1 if compid == 191 else 255, source_component=compid
         )
+        self.compid = compid
         self.conn.mav.heartbeat_send(18, 8, 0, 0, 4)
         self.ap.wait_received("HEARTBEAT")
         self.inbox: list = []
@@ -75,7 +76,7 @@ class Client:
             if ack is not None and ack.get_type() != "COMMAND_ACK":
                 self.inbox.append(ack)
             elif ack is not None and ack.command == command:
-                assert (ack.target_system, ack.target_component) == (1, 191)
+                assert (ack.target_system, ack.target_component) == (self.conn.source_system, self.compid)
                 return int(ack.result)
         raise AssertionError(f"no COMMAND_ACK for {command}")
 
@@ -319,6 +320,23 @@ def test_px4_offboard_needs_stream_and_falls_back_to_hold() -> None:
         _stream_rule_and_hold_fallback(ap, _client(ap))
 
 
+def test_px4_explains_a_refused_mode_to_qgc_only(px4: FakeAutopilot) -> None:
+    """Commander's printRejectMode answers QGC (component 190); a companion gets a bare
+    TEMPORARILY_REJECTED (the fake told everyone, so the daemon's "reason" tests read a text a
+    real PX4 never sends it)."""
+    companion, qgc = _client(px4), Client(px4, compid=190)
+    assert companion.command(CMD_ARM, 1) == ACCEPTED
+    assert px4.takeoff(10.0, teleport=True)
+    companion.drain()
+    assert companion.command(CMD_SET_MODE, 1, 6, 0) == TEMP_REJECTED  # no stream
+    assert not [m for m in companion.drain() if m.get_type() == "STATUSTEXT"]
+    assert qgc.command(CMD_SET_MODE, 1, 6, 0) == TEMP_REJECTED
+    texts = [(m.severity, m.text) for m in qgc.drain() if m.get_type() == "STATUSTEXT"]
+    assert (2, "Switching to OFFBOARD is currently not possible") in texts, texts
+    companion.close()
+    qgc.close()
+
+
 def _stream_rule_and_hold_fallback(ap: FakeAutopilot, c: Client) -> None:
     assert c.command(CMD_ARM, 1) == ACCEPTED
     assert ap.takeoff(10.0, teleport=True)
@@ -508,9 +526,17 @@ def test_tx_loss_and_heartbeat_pause(arducopter: FakeAutopilot) -> None:
 def test_position_estimate_loss_refuses_guided(arducopter: FakeAutopilot) -> None:
     ap, c = arducopter, _client(arducopter)
     ap.set_position_estimate(False)
+    # disarmed, ArduCopter checks no mode's needs (set_mode's ignore_checks): the arming checks do
+    assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
+    assert c.command(CMD_SET_MODE, 1, 5) == ACCEPTED  # back to LOITER
+    ap.set_position_estimate(True)
+    assert ap.arm() and ap.takeoff(10.0, teleport=True)
+    assert c.command(CMD_SET_MODE, 1, 5) == ACCEPTED
+    ap.set_position_estimate(False)
+    c.drain()
     assert c.command(CMD_SET_MODE, 1, 4) == FAILED
-    texts = [m.text for m in c.drain() if m.get_type() == "STATUSTEXT"]  # sent just before the ACK
-    assert any("GUIDED" in t for t in texts)
+    texts = [(m.severity, m.text) for m in c.drain() if m.get_type() == "STATUSTEXT"]  # just before the ACK
+    assert (4, "Mode change to GUIDED failed: requires position") in texts, texts  # a WARNING
     ap.set_position_estimate(True)
     assert c.command(CMD_SET_MODE, 1, 4) == ACCEPTED
     c.close()

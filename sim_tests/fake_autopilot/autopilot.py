@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 Address = tuple[str, int]
 FORCE_MAGIC = 21196
+QGC_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER: the ground station PX4 explains refusals to
 MAX_CATCH_UP_S = 1.0
 # seconds from the UNIX epoch to the MAVLink signing epoch (2015-01-01); timestamps in 10 µs units
 SIGNING_EPOCH_S = 1_420_070_400
@@ -753,10 +754,10 @@ class FakeAutopilot:
         cm = int(rec.fields["custom_mode"])
         base = float(rec.fields["base_mode"])
         if self.logic.is_arducopter:
-            result, reason = self._do_set_mode(base, float(cm), 0.0, rec.time_s)
+            result, reason = self._do_set_mode(base, float(cm), 0.0, rec.time_s, rec.src_component)
         else:
             result, reason = self._do_set_mode(
-                base, float((cm >> 16) & 0xFF), float((cm >> 24) & 0xFF), rec.time_s
+                base, float((cm >> 16) & 0xFF), float((cm >> 24) & 0xFF), rec.time_s, rec.src_component
             )
         self._event("mode", f"SET_MODE {cm}: result {result} {reason}".strip())
         if self.logic.is_arducopter:  # ArduPilot acknowledges SET_MODE with command = 11
@@ -788,7 +789,7 @@ class FakeAutopilot:
         follow_up: mavlink.MAVLink_message | None = None
         lg = self.logic
         if command == 176:  # DO_SET_MODE
-            result, reason = self._do_set_mode(p[0], p[1], p[2], now)
+            result, reason = self._do_set_mode(p[0], p[1], p[2], now, rec.src_component)
         elif command == 400:  # COMPONENT_ARM_DISARM
             force = p[1] == FORCE_MAGIC
             if p[0] == 1.0:
@@ -836,12 +837,15 @@ class FakeAutopilot:
         if follow_up is not None:
             self._send(follow_up)
 
-    def _do_set_mode(self, base: float, main: float, sub: float, now: float) -> tuple[int, str]:
+    def _do_set_mode(
+        self, base: float, main: float, sub: float, now: float, requester_compid: int
+    ) -> tuple[int, str]:
         """DO_SET_MODE and SET_MODE. ArduPilot (_set_mode_common): without the custom-mode bit
-        DENIED; an unknown mode number or a refused change FAILED (+ "No such mode")."""
+        DENIED; an unknown mode number or a refused change FAILED (+ "No such mode"). PX4 says
+        why it refused only to QGC (component 190)."""
         mode = self.personality.decode_set_mode(base, main, sub)
         if mode:
-            return self.logic.set_mode(mode, now)
+            return self.logic.set_mode(mode, now, tell=requester_compid == QGC_COMPID)
         if not self.logic.is_arducopter:
             return UNSUPPORTED, f"unknown mode {(base, main, sub)}"
         if not (int(base) if math.isfinite(base) else 0) & 1:

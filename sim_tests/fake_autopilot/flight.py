@@ -152,22 +152,33 @@ class FlightLogic:
             self._position_lost_s = now_s
 
     # ----------------------------------------------------------------- modes
-    def set_mode(self, mode: str, now_s: float) -> tuple[int, str]:
-        """Switch mode as a DO_SET_MODE would; returns (MAV_RESULT, reason)."""
+    def set_mode(self, mode: str, now_s: float, tell: bool = True) -> tuple[int, str]:
+        """Switch mode as a DO_SET_MODE would; returns (MAV_RESULT, reason). A refusal is said
+        in a STATUSTEXT: ArduCopter's always (a WARNING, ``mode_change_failed``); PX4's only when
+        ``tell`` (Commander's ``printRejectMode`` answers QGC's component 190 alone, so a
+        companion hears a bare TEMPORARILY_REJECTED)."""
         if mode not in self.p.modes:
             return UNSUPPORTED, f"unknown mode {mode}"
         if mode == self.mode:
             return ACCEPTED, ""
-        if self.needs_position(mode) and not self.position_ok:
-            self._say(SEVERITY_CRITICAL, f"Mode change to {mode} failed: requires position")
+        # ArduCopter checks a mode's needs only when armed (set_mode: ignore_checks while disarmed;
+        # the arming checks refuse later)
+        if self.needs_position(mode) and not self.position_ok and (self.armed or not self.is_arducopter):
+            self._refusal_text(f"Mode change to {mode} failed: requires position", mode, tell)
             return self._reject(), "no position estimate"
         if not self.is_arducopter and mode == self.p.follow_mode and not self.stream_alive(now_s):
-            self._say(SEVERITY_CRITICAL, "Switching to Offboard rejected: no setpoint stream")
+            self._refusal_text("", mode, tell)
             return TEMPORARILY_REJECTED, "no offboard setpoint stream"
         if not self.is_arducopter and mode == self.p.takeoff_mode and not self.armed:
             return TEMPORARILY_REJECTED, "takeoff needs an armed vehicle"
         self.enter_mode(mode, now_s)
         return ACCEPTED, ""
+
+    def _refusal_text(self, arducopter_text: str, mode: str, tell: bool) -> None:
+        if self.is_arducopter:
+            self._say(SEVERITY_WARNING, arducopter_text)
+        elif tell:
+            self._say(SEVERITY_CRITICAL, f"Switching to {mode} is currently not possible")
 
     def enter_mode(self, mode: str, now_s: float) -> None:
         old = self.mode

@@ -284,13 +284,13 @@ def test_a_refused_mode_request_ends_the_engage_with_the_vehicles_reason(
         ap = s.autopilot
         own = ap.logic.set_mode
 
-        def refuse(mode: str, now_s: float) -> tuple[int, str]:
+        def refuse(mode: str, now_s: float, tell: bool = True) -> tuple[int, str]:
             if mode == ap.personality.follow_mode:
                 ap.logic._say(4, "Mode change refused: no position")
                 # INFO chatter after the reason (ArduPilot's answer to a stream request) is not it
                 ap.send_statustext("No ap_message for mavlink id (230)", severity=6)
                 return REFUSED, "refused"
-            return own(mode, now_s)
+            return own(mode, now_s, tell)
 
         monkeypatch.setattr(ap.logic, "set_mode", refuse)
         assert s.select(centre_box(s), *s.scene.image_size) == ACCEPTED
