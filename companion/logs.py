@@ -50,11 +50,22 @@ def _runs(base: Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def _logged_frames(run: Path) -> bool:
+# A vehicle's telemetry fills this in seconds; a start that never heard one logs only our own
+# heartbeats (~20 bytes a second) before it gives up.
+TLOG_HEARD_VEHICLE_BYTES = 64 * 1024
+
+
+def _size(path: Path) -> int:
     try:
-        return (run / "frames.jsonl").stat().st_size > 0
+        return path.stat().st_size
     except OSError:
-        return False
+        return 0
+
+
+def _logged_flight(run: Path) -> bool:
+    """Whether a run logged a frame or a vehicle's telemetry: a flight whose camera never gave a
+    frame (the one to look into) has a full telemetry.tlog, and was pruned first as "never flew"."""
+    return _size(run / "frames.jsonl") > 0 or _size(run / "telemetry.tlog") > TLOG_HEARD_VEHICLE_BYTES
 
 
 def _point_latest(base: Path, run: Path) -> None:
@@ -161,9 +172,9 @@ def _make_run_dir(base: Path, seq: int) -> Path:
 def _prune(older: list[Path], keep: int) -> None:
     """Delete the oldest of ``older`` until ``keep`` runs remain with the new one, skipping runs in use."""
     excess = len(older) + 1 - max(1, keep)
-    # runs that never logged a frame (a start that found no vehicle, in a restart loop) go first,
-    # so that such a loop does not delete the logs of the flight that failed
-    order = sorted(range(len(older)), key=lambda i: (_logged_frames(older[i]), i))
+    # runs that logged no frame and no vehicle (a start that found no vehicle, in a restart loop)
+    # go first, so that such a loop does not delete the logs of the flight that failed
+    order = sorted(range(len(older)), key=lambda i: (_logged_flight(older[i]), i))
     for old in (older[i] for i in order):
         if excess <= 0:
             break

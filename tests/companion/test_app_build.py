@@ -125,6 +125,28 @@ def test_run_folders_never_overwrite_point_latest_and_stay_bounded(tmp_path: Pat
     assert runs[3].is_dir()
 
 
+def test_a_flight_without_frames_but_with_the_vehicles_telemetry_is_not_pruned_first(tmp_path: Path) -> None:
+    """The flight whose camera never gave a frame (the one to look into) has the whole flight in
+    its telemetry.tlog, but counted as "never flew" and was deleted before any older run."""
+    base = tmp_path / "logs"
+    flown = []
+    for i in range(3):
+        run = new_run_dir(base, keep=4)
+        (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
+        release_run_dir(run)
+        flown.append(run)
+    blind = new_run_dir(base, keep=4)
+    (blind / "frames.jsonl").write_text("")
+    (blind / "telemetry.tlog").write_bytes(b"\0" * (256 * 1024))  # minutes of a vehicle's traffic
+    release_run_dir(blind)
+    no_vehicle = new_run_dir(base, keep=4)  # a start that never heard a vehicle: our heartbeats only
+    (no_vehicle / "telemetry.tlog").write_bytes(b"\0" * 600)
+    release_run_dir(no_vehicle)
+    release_run_dir(new_run_dir(base, keep=4))
+    kept = sorted(p for p in base.iterdir() if p.name[:1].isdigit())
+    assert blind in kept and no_vehicle not in kept and flown[0] not in kept, kept
+
+
 def test_a_run_folder_in_use_by_another_process_is_never_pruned(tmp_path: Path) -> None:
     """A second ``companion run`` on the service's output.dir (keep_runs 1) must not delete the
     folder the running service logs into; once that process is gone its folder is fair game."""
