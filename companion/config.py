@@ -236,7 +236,12 @@ def _coerce(path: str, value: Any, f: dataclasses.Field[Any]) -> Any:
     elif kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{path}: expected a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # a 400-digit integer: a traceback and exit 1, a restart loop
+            raise ConfigError(
+                f"{path}: expected a finite number, got a {len(str(value))}-digit integer"
+            ) from None
         if not math.isfinite(value):
             raise ConfigError(f"{path}: expected a finite number, got {value!r}")
     elif kind is str:

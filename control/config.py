@@ -499,7 +499,12 @@ def _scalar(path: str, value: Any, kind: Any, f: dataclasses.Field[Any]) -> Any:
     elif kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ControlConfigError(f"{path}: expected a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # a 400-digit integer
+            raise ControlConfigError(
+                f"{path}: expected a finite number, got a {len(str(value))}-digit integer"
+            ) from None
         if not math.isfinite(value):
             raise ControlConfigError(f"{path}: expected a finite number, got {value!r}")
     elif kind is str and not isinstance(value, str):

@@ -50,6 +50,7 @@ def test_values_are_converted_to_their_field_types():
         ({"name": "x", "nmae": 1}, r"unknown field\(s\) \['nmae'\]; allowed: \['extra'"),
         ({"name": "x", "rate": float("nan")}, "rate must be a finite number"),
         ({"name": "x", "rate": True}, "rate must be a finite number"),
+        ({"name": "x", "rate": 10**400}, "rate must be a finite number, got a 401-digit integer"),
         ({"name": "x", "limit": 2.5}, "limit must be an integer"),
         ({"name": "x", "flag": "yes"}, "flag must be true or false"),
         ({"name": "x", "factors": 3}, "factors must be a list"),

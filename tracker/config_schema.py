@@ -133,6 +133,8 @@ class _Builder:
                 raise self.fail(where, f"must be an integer, got {value!r}")
             return value
         if hint is float:
+            if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**300:
+                raise self.fail(where, f"must be a finite number, got a {len(str(value))}-digit integer")
             if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
                 raise self.fail(where, f"must be a finite number, got {value!r}")
             return float(value)

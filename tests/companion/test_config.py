@@ -35,6 +35,8 @@ def test_every_option_is_documented() -> None:
         ({"camara": {}}, "camara: unknown section"),
         ({"mavlink": {"camera": "yes"}}, "mavlink.camera: expected true or false"),
         ({"mavlink": {"setpoint_rate_hz": float("nan")}}, "expected a finite number"),
+        # float() of it raised OverflowError: a traceback and exit 1, a service restart loop
+        ({"daemon": {"duration_s": 10**400}}, "expected a finite number, got a 401-digit integer"),
         ({"camera": {"reconnect_initial_s": 5.0, "reconnect_max_s": 1.0}}, "camera.reconnect_max_s"),
         (
             {"mavlink": {"heartbeat_timeout_s": 0.6}},

@@ -39,6 +39,7 @@ def test_every_option_is_documented():
         ({"follow": {"speed": 3}}, "control.follow.speed: unknown option"),
         ({"filter": {"gate_sigma": "wide"}}, "control.filter.gate_sigma: expected a number"),
         ({"filter": {"gate_sigma": float("nan")}}, "control.filter.gate_sigma: expected a finite number"),
+        ({"filter": {"gate_sigma": 10**400}}, "control.filter.gate_sigma: expected a finite number"),
         (
             {"supervisor": {"reacquire_frames": 2.5}},
             "control.supervisor.reacquire_frames: expected an integer",
