@@ -502,6 +502,36 @@ def test_px4_preflight_disarm_counts_in_offboard_on_the_ground() -> None:
     assert not logic.armed and "Disarmed by auto preflight disarming" in texts
 
 
+def _touchdown_and_disarm_s(
+    logic: FlightLogic, sp: dict | None, seconds: float = 30.0
+) -> tuple[float, float]:
+    """Step until disarmed: (first time on the ground, time disarmed)."""
+    t, down, step = 0.0, math.nan, 0.05
+    while logic.armed and t < seconds:
+        t = _fly(logic, t, step, sp)
+        if math.isnan(down) and logic.model.on_ground:
+            down = t
+    return down, t
+
+
+def test_px4_disarms_com_disarm_land_after_touching_down_in_any_mode() -> None:
+    """Once flown, PX4 disarms 2 s (COM_DISARM_LAND) after its land detector says landed, in
+    OFFBOARD too; the fake waited the preflight 10 s, or disarmed AUTO.LAND at the touchdown."""
+    for mode, sp in (("OFFBOARD", _sp(8, 1479, vz=1.0)), ("AUTO.LAND", None)):
+        logic = _logic(PX4, "AUTO.LOITER", height_m=3.0)
+        if sp is not None:
+            _fly(logic, 0.0, 0.3, sp)
+        assert logic.set_mode(mode, 0.3)[0] == ACCEPTED
+        down, off = _touchdown_and_disarm_s(logic, sp)
+        assert 1.9 <= off - down <= 2.6, (mode, down, off)
+
+
+def test_arducopter_land_disarms_once_its_land_detector_says_landed() -> None:
+    logic = _logic(ARDUCOPTER, "LAND", height_m=3.0)
+    down, off = _touchdown_and_disarm_s(logic, None)
+    assert 0.9 <= off - down <= 1.6, (down, off)  # LAND_DETECTOR_TRIGGER_SEC, not the same tick
+
+
 def test_arducopter_position_only_target_never_times_out() -> None:
     logic = _logic(ARDUCOPTER)
     logic.on_setpoint(_sp(1, 0b110111111000, x=60.0, z=-10.0), 0.0)  # GUID_TIMEOUT is 3 s

@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 # MAV_SEVERITY
 SEVERITY_CRITICAL, SEVERITY_WARNING, SEVERITY_INFO = 2, 4, 6
+ARDUCOPTER_LAND_DETECT_S = 1.0  # LAND_DETECTOR_TRIGGER_SEC
 
 ARDUCOPTER_NEEDS_POSITION = frozenset(
     {"GUIDED", "LOITER", "POSHOLD", "RTL", "SMART_RTL", "AUTO", "CIRCLE", "BRAKE", "FOLLOW", "DRIFT"}
@@ -78,6 +79,7 @@ class FlightLogic:
         self._stream_s: deque[float] = deque(maxlen=PX4_STREAM_MIN_COUNT)  # PX4 proof of life
         self._px4_latest: Guidance | None = None
         self._ground_since_s: float | None = None
+        self._flown = False  # airborne since arming (PX4: COM_DISARM_LAND, not _PRFLT, then)
         self.setpoints_flown = 0
 
     # ----------------------------------------------------------------- helpers
@@ -220,6 +222,7 @@ class FlightLogic:
                 return self._reject(), reason
         self.armed = True
         self._ground_since_s = now_s
+        self._flown = False
         self.home_ned_m = (float(self.model.pos[0]), float(self.model.pos[1]), 0.0)
         self._say(SEVERITY_INFO, "Arming motors" if self.is_arducopter else "Armed by external command")
         return ACCEPTED, ""
@@ -344,12 +347,18 @@ class FlightLogic:
             elif self._stream_s and now_s - self._stream_s[-1] > self.params["COM_OF_LOSS_T"]:
                 self._offboard_failsafe(now_s)
         # ArduCopter: auto-disarm only while idling (not taking off or flying a guided target);
-        # PX4: COM_DISARM_PRFLT counts from arming while landed, whatever the mode or task
+        # PX4, whatever the mode or task: COM_DISARM_PRFLT from arming while it has not flown,
+        # COM_DISARM_LAND from touchdown once it has (the land detector's "landed", any mode)
+        if self.armed and not self.model.on_ground:
+            self._flown = True
         idling = self.task not in ("takeoff", "velocity") or not self.is_arducopter
         if self.armed and self.model.on_ground and idling:
             if self._ground_since_s is None:
                 self._ground_since_s = now_s
-            delay = self.params["DISARM_DELAY" if self.is_arducopter else "COM_DISARM_PRFLT"]
+            if self.is_arducopter:
+                delay = self.params["DISARM_DELAY"]
+            else:
+                delay = self.params["COM_DISARM_LAND" if self._flown else "COM_DISARM_PRFLT"]
             if delay > 0 and now_s - self._ground_since_s > delay:
                 self.armed = False
                 self._ground_since_s = None
@@ -358,6 +367,8 @@ class FlightLogic:
                     SEVERITY_INFO,
                     "Auto disarmed: no takeoff"
                     if self.is_arducopter
+                    else "Disarmed by landing"
+                    if self._flown
                     else "Disarmed by auto preflight disarming",
                 )
         elif not self.model.on_ground:
@@ -418,9 +429,15 @@ class FlightLogic:
                 self.hold_here()
             else:
                 self.enter_mode(self.p.hold_mode, now_s)
-        elif self.task == "land" and m.on_ground and self.armed and np.linalg.norm(m.vel) < 0.05:
-            self.armed = False
-            self._say(SEVERITY_INFO, "Landed: disarmed")
+        elif self.task == "land" and m.on_ground and self.armed and self.is_arducopter:
+            # ArduCopter's LAND disarms once its land detector says landed (LAND_DETECTOR_TRIGGER_SEC,
+            # 1 s on the ground at rest); PX4's waits COM_DISARM_LAND after touchdown, as any mode
+            if np.linalg.norm(m.vel) >= 0.05 or self._ground_since_s is None:
+                self._ground_since_s = now_s
+            elif now_s - self._ground_since_s >= ARDUCOPTER_LAND_DETECT_S:
+                self.armed = False
+                self._ground_since_s = None
+                self._say(SEVERITY_INFO, "Landed: disarmed")
         elif self.task == "rtl":
             self._rtl_progress()
 

@@ -203,6 +203,7 @@ PX4 = Personality(
         "MIS_TAKEOFF_ALT": 2.5,
         "RTL_RETURN_ALT": 30.0,
         "COM_DISARM_PRFLT": 10.0,
+        "COM_DISARM_LAND": 2.0,  # after a flight: seconds on the ground before disarming
         "MAV_SYS_ID": 1.0,
         "MPC_TILTMAX_AIR": 45.0,  # deg
         "MC_YAWRATE_MAX": 200.0,  # deg/s
