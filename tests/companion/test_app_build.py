@@ -125,16 +125,22 @@ def test_run_folders_never_overwrite_point_latest_and_stay_bounded(tmp_path: Pat
     assert runs[3].is_dir()
 
 
+def earlier_flights(base: Path, n: int, keep: int) -> list[Path]:
+    """``n`` finished run folders under ``base`` that logged a frame each, oldest first."""
+    runs = []
+    for i in range(n):
+        run = new_run_dir(base, keep=keep)
+        (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
+        release_run_dir(run)
+        runs.append(run)
+    return runs
+
+
 def test_a_flight_without_frames_but_with_the_vehicles_telemetry_is_not_pruned_first(tmp_path: Path) -> None:
     """The flight whose camera never gave a frame (the one to look into) has the whole flight in
     its telemetry.tlog, but counted as "never flew" and was deleted before any older run."""
     base = tmp_path / "logs"
-    flown = []
-    for i in range(3):
-        run = new_run_dir(base, keep=4)
-        (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
-        release_run_dir(run)
-        flown.append(run)
+    flown = earlier_flights(base, 3, keep=4)
     blind = new_run_dir(base, keep=4)
     (blind / "frames.jsonl").write_text("")
     (blind / "telemetry.tlog").write_bytes(b"\0" * (256 * 1024))  # minutes of a vehicle's traffic
@@ -511,12 +517,7 @@ def test_a_second_daemon_on_the_same_port_touches_no_run_folder(tmp_path: Path) 
     from companion.link.base import LinkError
 
     base = tmp_path / "logs"
-    flights = []
-    for i in range(2):
-        run = new_run_dir(base, keep=2)
-        (run / "frames.jsonl").write_text(f'{{"run": {i}}}\n')
-        release_run_dir(run)
-        flights.append(run)
+    flights = earlier_flights(base, 2, keep=2)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as service:
         service.bind(("127.0.0.1", 0))
         port = service.getsockname()[1]
