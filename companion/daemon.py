@@ -991,20 +991,24 @@ class Daemon:
             return False, False
         if offboard is Offboard.UNSURE:
             return False, True
-        self._tell_hold_refusal_locked(tel)
+        self._tell_hold_refusal_locked(tel, now_s)
         window_start_s = s.hand_back_until_s - HAND_BACK_WINDOW_S
         return self._ask_hold_locked(tel, now_s, since_s=window_start_s, retry_s=HAND_BACK_RETRY_S), True
 
-    def _tell_hold_refusal_locked(self, tel: Telemetry) -> None:
+    def _tell_hold_refusal_locked(self, tel: Telemetry, now_s: float) -> None:
         """PX4 answered our Hold with a refusal: the zeros end with the hand-back window and its
         offboard-loss failsafe (COM_OBL_RC_ACT) then acts; said once per hand-back, to the log and
-        the operator (before, the failsafe came unexplained)."""
+        the operator (before, the failsafe came unexplained). TEMPORARILY_REJECTED is asked again:
+        said only if still the answer in the window's last retry period (a retry granted had been
+        announced as a refusal)."""
         s = self._s
         answered = tel.mode_ack_t_s >= s.hold_asked_s > s.last_mode_request_s
         if not answered or s.hold_refusal_told_s == s.hand_back_until_s:
             return
         name = HOLD_REFUSED.get(tel.mode_ack_result)
         if name is None:
+            return
+        if tel.mode_ack_result == TEMPORARILY_REJECTED and now_s < s.hand_back_until_s - HAND_BACK_RETRY_S:
             return
         s.hold_refusal_told_s = s.hand_back_until_s
         log.warning(

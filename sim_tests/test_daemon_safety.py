@@ -202,6 +202,32 @@ def test_a_hold_px4_refuses_is_told_and_its_failsafe_follows_the_zeros(
         assert told == [f"PX4 refused Hold ({answer})"], told
 
 
+def test_a_hold_px4_grants_on_the_second_try_is_not_told_as_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A first TEMPORARILY_REJECTED was announced "PX4 refused Hold" at once, though the retry
+    half a second later was granted and no failsafe came."""
+    from sim_tests.fake_autopilot import flight
+
+    with session(PX4, WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        own = ap.logic.set_mode
+        answers = iter([flight.TEMPORARILY_REJECTED])
+
+        def busy_once(mode: str, now_s: float, tell: bool = True) -> tuple[int, str]:
+            if mode == "AUTO.LOITER" and (answer := next(answers, None)) is not None:
+                return answer, "busy"
+            return own(mode, now_s, tell)
+
+        monkeypatch.setattr(ap.logic, "set_mode", busy_once)
+        t_stop = s.clock.now_s()
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(4.0)
+        assert ap.mode == "AUTO.LOITER" and len(hold_requests(ap, t_stop)) == 2
+        assert not [m for m in ap.received_of("STATUSTEXT") if "refused Hold" in m.fields["text"]]
+
+
 def test_a_selection_right_after_a_px4_stop_engages_once_hold_shows(tmp_path: Path) -> None:
     """A selection while our Hold request is still on its way: the vehicle still showed OFFBOARD, so
     the daemon "followed" for a moment and then took the switch to Hold for the pilot's."""
