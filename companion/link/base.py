@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,21 @@ HEIGHT_MAX_AGE_S = 1.0  # an older height is unknown, as an older velocity is (t
 # drift of two crystals (±50 ppm each), far below a delay that would hide in it
 CLOCK_DRIFT_PPM = 200.0
 REORDER_WINDOW_MS = 1000  # an older timed sample within this is a late copy; beyond, a clock restart
+
+
+SERIAL_APPEAR_POLL_S = 0.5  # how often a serial device not there yet is looked for at start
+
+
+def wait_for_device(path: str, wait_s: float, clock: Any, stop: threading.Event) -> None:
+    """A serial device not there yet (a USB flight controller still powering up, enumerating) is
+    waited for as long as a silent vehicle is (``wait_s``): it failed at once, and a service
+    restarting every few seconds hit systemd's start limit within two minutes and stayed down."""
+    if os.path.exists(path):
+        return
+    log.warning("serial device %s not there: waiting up to %.0f s", path, wait_s)
+    deadline = clock.now_s() + wait_s
+    while not os.path.exists(path) and clock.now_s() < deadline and not stop.is_set():
+        stop.wait(SERIAL_APPEAR_POLL_S)
 
 
 class VehicleClock:

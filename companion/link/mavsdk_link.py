@@ -48,6 +48,7 @@ from companion.link.base import (
     is_reason_text,
     local_position_fields,
     statustext,
+    wait_for_device,
 )
 from companion.link.pymavlink_link import (
     DEFAULT_STREAM_RATES_HZ,
@@ -128,6 +129,9 @@ class MavsdkLink:
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         cfg.system_id = self.sysid
         cfg.component_id = self.compid  # MAVSDK 4.x would otherwise use 195
+        if self.url.startswith("serial://"):  # serial://DEVICE[:BAUD]
+            device = self.url[len("serial://") :].rsplit(":", 1)[0]
+            wait_for_device(device, self.wait_heartbeat_s, self.clock, threading.Event())
         if self.url.startswith(("udpin://", "udp://")):
             # MAVSDK binds with port sharing: a second daemon took the vehicle's packets silently
             refuse_port_in_use(self.url.partition("://")[2])

@@ -6,7 +6,6 @@ import contextlib
 import errno
 import logging
 import math
-import os
 import socket
 import threading
 import time
@@ -37,6 +36,7 @@ from companion.link.base import (
     is_reason_text,
     local_position_fields,
     statustext,
+    wait_for_device,
 )
 from companion.security import SigningSetup
 from companion.tlog import TlogWriter
@@ -118,8 +118,6 @@ def heartbeat_mode(hb: Any) -> str:
 
 SUPPORTED_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4})
 OTHER_HEARTBEATS_LOGGED_MAX = 64  # senders warned about once each; more are not remembered
-
-SERIAL_APPEAR_POLL_S = 0.5  # how often a serial device not there yet is looked for at start
 
 # udpin: besides the bound vehicle, at most this many addresses get what we send (the newest that
 # sent a valid packet for us), and each only while it keeps sending (a GCS beats at 1 Hz).
@@ -487,16 +485,8 @@ class PymavlinkLink:
         return sender
 
     def _wait_serial_device(self) -> None:
-        """A serial device not there yet (a USB flight controller still powering up, enumerating) is
-        waited for as long as a silent vehicle is: it failed at once, and a service restarting every
-        few seconds hit systemd's start limit within two minutes and stayed down."""
-        network = ":" in self.url.split("/", 1)[0]  # udpin:..., tcp:...; a device is a path
-        if network or os.path.exists(self.url):
-            return
-        log.warning("serial device %s not there: waiting up to %.0f s", self.url, self.wait_heartbeat_s)
-        deadline = self.clock.now_s() + self.wait_heartbeat_s
-        while not os.path.exists(self.url) and self.clock.now_s() < deadline and not self._stop.is_set():
-            self._stop.wait(SERIAL_APPEAR_POLL_S)
+        if ":" not in self.url.split("/", 1)[0]:  # udpin:..., tcp:...; a device is a path
+            wait_for_device(self.url, self.wait_heartbeat_s, self.clock, self._stop)
 
     def _wait_vehicle(self) -> None:
         deadline = self.clock.now_s() + self.wait_heartbeat_s

@@ -292,3 +292,15 @@ def test_mavsdk_refuses_a_bad_url_and_a_port_in_use_at_once(tmp_path) -> None:
         port = taken.getsockname()[1]
         with pytest.raises(LinkError, match="already in use"):
             MavsdkLink(f"udpin://127.0.0.1:{port}", wait_heartbeat_s=30.0).start()
+
+
+def test_mavsdk_waits_for_a_serial_device_that_is_not_there_yet(tmp_path) -> None:
+    """As the pymavlink backend does: it failed at once (CONNECTION_ERROR), a service restart loop."""
+    from companion.link.base import LinkError
+
+    link = MavsdkLink(str(tmp_path / "ttyACM0"), wait_heartbeat_s=0.6)
+    link.url = f"serial://{tmp_path / 'ttyACM0'}:57600"  # a device path, as /dev/... is converted
+    started = time.monotonic()
+    with pytest.raises(LinkError):
+        link.start()
+    assert time.monotonic() - started >= 0.5
