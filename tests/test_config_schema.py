@@ -65,3 +65,15 @@ def test_bad_values_are_named_in_the_error(data, message):
     with pytest.raises(SchemaError, match=message) as err:
         _build(data)
     assert str(err.value).startswith("demo config: ")
+
+
+def test_load_yaml_refuses_repeated_keys_as_yaml_errors_and_keeps_merge_keys():
+    import yaml
+
+    from tracker.config_schema import load_yaml
+
+    # a merge key is no repetition: the anchored mapping's keys, then the mapping's own
+    assert load_yaml("b: &b {a: 1}\nx: {<<: *b, a: 2}\n")["x"] == {"a": 2}
+    for text in ("a: 1\na: 2\n", "? [1, 2]\n: 1\n", "a: " + "9" * 5000 + "\n"):
+        with pytest.raises(yaml.YAMLError):  # not a TypeError or ValueError: a traceback, exit 1
+            load_yaml(text)

@@ -24,8 +24,14 @@ class _UniqueKeyLoader(yaml.SafeLoader):
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: set[Any] = set()
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor`, PyYAML's to flatten
+                continue
             key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
-            if key in seen:
+            try:
+                repeated = key in seen
+            except TypeError:  # an unhashable key: the base class says so as a YAML error
+                break
+            if repeated:
                 raise yaml.constructor.ConstructorError(
                     "while reading a mapping", node.start_mark, f"key {key!r} repeated", key_node.start_mark
                 )
@@ -35,8 +41,12 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 def load_yaml(source: Any) -> Any:
     """YAML text or stream parsed as ``yaml.safe_load`` does, a repeated key being an error (a
-    ``yaml.YAMLError`` naming the key and its line)."""
-    return yaml.load(source, Loader=_UniqueKeyLoader)  # a SafeLoader: no arbitrary objects
+    ``yaml.YAMLError`` naming the key and its line, as is an integer beyond Python's 4300-digit
+    conversion limit, which PyYAML lets out as a ValueError)."""
+    try:
+        return yaml.load(source, Loader=_UniqueKeyLoader)  # a SafeLoader: no arbitrary objects
+    except ValueError as exc:
+        raise yaml.YAMLError(str(exc)) from None
 
 
 def build_dataclass(cls: type[T], data: Any, label: str, error: type[Exception]) -> T:
@@ -72,7 +82,7 @@ def apply_overrides(
             if not isinstance(node, dict):
                 raise error(f"override {item!r}: {'.'.join(parts[: depth + 1])} is not a section")
         try:
-            node[parts[-1]] = yaml.safe_load(text) if text.strip() else ""
+            node[parts[-1]] = load_yaml(text) if text.strip() else ""
         except yaml.YAMLError as exc:
             raise error(f"override {item!r}: the value is not valid YAML ({exc})") from None
     return out

@@ -27,10 +27,18 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from tracker.config_schema import load_yaml
 from tracker.files import durable_replace
 from tracker.model import ModelConfig, TSiamTPN, build_model, model_config_from_dict
 from tracker.model.decode import foreground_score, ltrb_to_xyxy
-from tracker.train.config import InitConfig, PhaseConfig, TrainConfig, config_to_dict, resolve_path
+from tracker.train.config import (
+    InitConfig,
+    PhaseConfig,
+    TrainConfig,
+    TrainConfigError,
+    config_to_dict,
+    resolve_path,
+)
 from tracker.train.data import (
     EPOCH_STRIDE,
     VAL_EPOCH,
@@ -73,7 +81,10 @@ def model_config_for(cfg: TrainConfig) -> ModelConfig:
     weights, and the runtime rescales boxes when it crops with another factor.
     """
     with open(resolve_path(cfg.model)) as f:
-        data = yaml.safe_load(f) or {}
+        try:
+            data = load_yaml(f) or {}
+        except yaml.YAMLError as exc:
+            raise TrainConfigError(f"{cfg.model} is not valid YAML: {exc}") from None
     aug = cfg.augment
     crop_factors = {"template_factor": aug.template_factor, "search_factor": aug.search_factor}
     return model_config_from_dict(_merge(_merge(data, cfg.model_overrides), crop_factors))
