@@ -210,7 +210,8 @@ def build(
         reader = reader or make_reader(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px)
         # a second daemon on the same ports fails here too, before the run folder: it had pruned an
         # old flight's logs and moved `latest` to its own empty folder before the link refused it
-        for url in (cfg.mavlink.url, cfg.mavlink.operator_url):
+        operator_url = cfg.mavlink.operator_url if cfg.mavlink.camera else ""  # opened only then
+        for url in (cfg.mavlink.url, operator_url):
             listen = _udp_listen_address(url)
             if listen is not None:
                 refuse_port_in_use(listen)

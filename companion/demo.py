@@ -121,7 +121,7 @@ def _run(session: SimSession, duration_s: float, progress: str) -> tuple[float, 
         return session.clock.now_s() - sim_t0
 
     with tqdm(total=round(duration_s), desc=progress, unit="sim s") as bar:
-        while flown_s() < duration_s - 1e-6 and session.exit_code is None:
+        while flown_s() < duration_s - 1e-6 and session.exit_code is None and session.daemon_alive:
             session.run_for(min(0.5, duration_s - flown_s()))
             bar.update(min(round(flown_s()), bar.total) - bar.n)
     return time.monotonic() - t0, flown_s()

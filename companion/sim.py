@@ -280,6 +280,11 @@ class SimSession:
         self._thread.start()
         return self
 
+    @property
+    def daemon_alive(self) -> bool:
+        """The daemon's thread is running (it may die of an exception and set no exit code)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def _run(self) -> None:
         assert self.running is not None
         self.exit_code = self.running.run()

@@ -528,3 +528,18 @@ def test_a_second_daemon_on_the_same_port_touches_no_run_folder(tmp_path: Path) 
             app.build(cfg, tracker=OracleTracker(), new_run=True)
     assert sorted(p for p in base.iterdir() if p.name[:1].isdigit()) == flights  # none pruned, none made
     assert (base / LATEST).resolve() == flights[-1].resolve()
+
+
+def test_an_operator_port_never_opened_is_not_checked(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With ``mavlink.camera: false`` no operator endpoint opens; its port in use refused the start."""
+    import socket
+
+    fake_run(monkeypatch, lambda: FakeCamera(5))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other, FakeAutopilot("arducopter") as ap:
+        other.bind(("127.0.0.1", 0))
+        taken = f"mavlink.operator_url=udpin:127.0.0.1:{other.getsockname()[1]}"
+        main(run_args(ap, tmp_path / "var", taken, "mavlink.camera=false"))
+        assert "already in use" not in capsys.readouterr().err
+        assert (tmp_path / "var" / LATEST / "frames.jsonl").stat().st_size > 0  # it ran

@@ -422,7 +422,8 @@ class TSiamTPNTracker:
         """What the network's box extents are multiplied by in a crop of ``factor``. Its boxes grow
         with the square root of the target's size in the crop, not in proportion: the median box
         area over the true one on the held-out training sequences (80/256 px, unscaled) was 0.62,
-        0.80, 0.92, 1.21, 1.56 at factors 4, 5, 6, 7.5, 10, i.e. sides of sqrt(6.4 / factor)."""
+        0.80, 0.92, 1.21, 1.56 at factors 4, 5, 6, 7.5, 10, i.e. sides of sqrt(factor / 6.4), which
+        sqrt(6.4 / factor) undoes (trained / own at the preset's own factor 4 is sqrt(6.25 / 4))."""
         if self.trained_search_factor is None:
             return 1.0
         own = self.config.crops.search_factor
