@@ -280,12 +280,13 @@ def test_mavsdk_attitude_is_the_autopilots_on_its_clock_and_late_copies_are_drop
 
 def test_mavsdk_refuses_a_bad_url_and_a_port_in_use_at_once(tmp_path) -> None:
     """Both waited 30 s for a heartbeat and then said "no vehicle heartbeat"; a second daemon on the
-    port shared it (MAVSDK binds with port sharing) and took the vehicle's packets."""
+    port shared it (MAVSDK binds with port sharing) and took the vehicle's packets. (A serial device
+    not there is waited for: the next test.)"""
     from companion.link.base import LinkError
 
     started = time.monotonic()
-    with pytest.raises(LinkError, match="MAVSDK cannot open"):
-        MavsdkLink("serial:///dev/ttyNOPE0:57600", wait_heartbeat_s=30.0).start()
+    with pytest.raises(LinkError, match="MAVSDK cannot open 'udpin://bad': CONNECTION_URL_INVALID"):
+        MavsdkLink("udpin://bad", wait_heartbeat_s=30.0).start()
     assert time.monotonic() - started < 5.0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
@@ -301,6 +302,6 @@ def test_mavsdk_waits_for_a_serial_device_that_is_not_there_yet(tmp_path) -> Non
     link = MavsdkLink(str(tmp_path / "ttyACM0"), wait_heartbeat_s=0.6)
     link.url = f"serial://{tmp_path / 'ttyACM0'}:57600"  # a device path, as /dev/... is converted
     started = time.monotonic()
-    with pytest.raises(LinkError):
+    with pytest.raises(LinkError, match="MAVSDK cannot open"):
         link.start()
     assert time.monotonic() - started >= 0.5
