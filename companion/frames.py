@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import math
-import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +13,7 @@ import cv2
 import numpy as np
 
 from companion.clock import Clock, MonotonicClock
+from tracker.files import natural_order
 from tracker.types import Box
 
 log = logging.getLogger(__name__)
@@ -168,12 +168,6 @@ class OpenCVReader:
             self._cap = None
 
 
-def natural_key(path: Path) -> list[int | str]:
-    """``frame2`` before ``frame10``: digit runs compare as numbers (unpadded frame names played
-    1, 10, 2, the picture jumping back while the time ran on)."""
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
-
-
 class ImageFolderReader:
     """The images of a folder in natural name order; unreadable files come back as failed reads."""
 
@@ -186,7 +180,9 @@ class ImageFolderReader:
 
     def open(self) -> None:
         files = sorted(
-            (p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key
+            # natural order: unpadded frame names played 1, 10, 2, the picture jumping back in time
+            (p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
+            key=natural_order,
         )
         if not files:
             raise OSError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {self.folder}")

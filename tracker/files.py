@@ -1,9 +1,22 @@
-"""Writing files so that a crash or a power cut leaves the old version or the new one, whole."""
+"""Files: writing them so that a crash or a power cut leaves the old version or the new one, whole;
+and the order and numbers of numbered frame files."""
 
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
+
+
+def natural_order(path: Path) -> list[tuple[int, str]]:
+    """Sort key reading runs of digits as numbers: ``2.jpg`` before ``10.jpg`` (as text, after it)."""
+    return [(int(part), "") if part.isdigit() else (-1, part) for part in re.split(r"(\d+)", path.name)]
+
+
+def frame_number(path: Path) -> int | None:
+    """The last run of digits in a file's stem (``img_000042.jpg``: 42), None without one."""
+    digits = re.findall(r"\d+", path.stem)
+    return int(digits[-1]) if digits else None
 
 
 def durable_replace(src: Path, dst: Path) -> None:

@@ -37,6 +37,7 @@ from tracker.eval.sequences import (
     video_frame_count,
     with_absent,
 )
+from tracker.files import frame_number, natural_order
 
 log = logging.getLogger(__name__)
 
@@ -55,21 +56,11 @@ OTB_FIRST_IMAGE = {"David": 300}
 OTB_INIT_OMIT = {"Tiger1": 5}
 
 
-def _frame_order(path: Path) -> list[tuple[int, str]]:
-    """Sort key reading runs of digits as numbers: ``2.jpg`` before ``10.jpg`` (as text, after it)."""
-    return [(int(part), "") if part.isdigit() else (-1, part) for part in re.split(r"(\d+)", path.name)]
-
-
-def _frame_number(path: Path) -> int | None:
-    digits = re.findall(r"\d+", path.stem)
-    return int(digits[-1]) if digits else None
-
-
 def list_images(folder: Path) -> list[Path]:
     """Image files of a folder in frame-number order (zero-padded or not)."""
     if not folder.is_dir():
         raise FileNotFoundError(f"frame folder {folder} does not exist")
-    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_frame_order)
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_order)
 
 
 def _subdirs(root: Path) -> list[Path]:
@@ -270,7 +261,7 @@ def read_uav123(root: Path, subset: str = "UAV123") -> list[Sequence]:
         r = ranges[name]
         images = list_images(data_dir / r.folder)[r.start_frame - 1 : r.end_frame]
         check_consecutive(name, images)
-        if images and _frame_number(images[0]) not in (None, r.start_frame):
+        if images and frame_number(images[0]) not in (None, r.start_frame):
             raise ValueError(
                 f"{name}: frame {r.start_frame} is missing (the range starts at {images[0].name})"
             )

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from tracker.eval.metrics import present_mask
+from tracker.files import frame_number
 
 log = logging.getLogger(__name__)
 
@@ -196,12 +197,10 @@ def with_absent(gt: np.ndarray, absent: np.ndarray, name: str) -> np.ndarray:
 def check_consecutive(name: str, images: list[Path]) -> None:
     """The images' frame numbers (the last digit run of each name) must follow one another: a
     missing file shifted every later ground-truth row onto the next image without a word."""
-    numbers = []
-    for path in images:
-        digits = re.findall(r"\d+", path.stem)
-        if not digits:
-            return  # not numbered: nothing to check against
-        numbers.append(int(digits[-1]))
+    found = [frame_number(path) for path in images]
+    numbers = [n for n in found if n is not None]
+    if len(numbers) < len(found):
+        return  # not numbered: nothing to check against
     for before, after in itertools.pairwise(numbers):
         if after != before + 1:
             raise ValueError(
