@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 
 from companion.camera_component import CameraComponent, OwnComponentResponder
 from companion.clock import Clock, MonotonicClock
-from companion.config import Config
+from companion.config import Config, udp_bind
 from companion.daemon import Daemon, StreamerConfig
 from companion.endpoint import OperatorEndpoint
 from companion.frames import CaptureThread, Frame, FrameReader, Mailbox, make_reader
@@ -37,15 +37,6 @@ from tracker.types import Box
 log = logging.getLogger(__name__)
 
 LogT = TypeVar("LogT")
-
-
-def _udp_listen_address(url: str) -> str | None:
-    """``host:port`` a link URL listens on over UDP (pymavlink's ``udpin:``/``udp:``, MAVSDK's
-    ``udpin://``/``udp://``), None for any other."""
-    for scheme in ("udpin://", "udp://", "udpin:", "udp:"):
-        if url.startswith(scheme):
-            return url[len(scheme) :]
-    return None
 
 
 def control_config(cfg: Config, width_px: int, height_px: int) -> ControlConfig:
@@ -212,9 +203,9 @@ def build(
         # old flight's logs and moved `latest` to its own empty folder before the link refused it
         operator_url = cfg.mavlink.operator_url if cfg.mavlink.camera else ""  # opened only then
         for url in (cfg.mavlink.url, operator_url):
-            listen = _udp_listen_address(url)
-            if listen is not None:
-                refuse_port_in_use(listen)
+            bind = udp_bind(url)
+            if bind is not None:
+                refuse_port_in_use(f"{bind[0]}:{bind[1]}")
         # the run folder only once the config, key and model are good: a start that fails on them
         # leaves no empty folder behind (and so deletes no old run to make room for one)
         logs = True

@@ -310,7 +310,7 @@ def _check_network_url(path: str, url: str, backend: str) -> None:
         raise ConfigError(f"{path}: {url!r} must be {scheme}:HOST:PORT with a port in 1..65535")
 
 
-def _udp_bind(url: str) -> tuple[str, int] | None:
+def udp_bind(url: str) -> tuple[str, int] | None:
     """The local (host, port) a listening URL (udpin:HOST:PORT, udp:HOST:PORT) binds, else None."""
     scheme, sep, rest = url.partition(":")
     host, colon, port = rest.removeprefix("//").rpartition(":")
@@ -321,7 +321,7 @@ def _udp_bind(url: str) -> tuple[str, int] | None:
 
 def _udp_binds_clash(a: str, b: str) -> bool:
     """Two listening URLs on one port and an overlapping address (a wildcard overlaps all)."""
-    bind_a, bind_b = _udp_bind(a), _udp_bind(b)
+    bind_a, bind_b = udp_bind(a), udp_bind(b)
     if bind_a is None or bind_b is None or bind_a[1] != bind_b[1]:
         return False
     wildcard = {"", "0.0.0.0", "::"}
