@@ -8,7 +8,9 @@ import os
 import threading
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import Protocol
+
+from companion.clock import Clock
 
 log = logging.getLogger(__name__)
 
@@ -64,13 +66,15 @@ REORDER_WINDOW_MS = 1000  # an older timed sample within this is a late copy; be
 SERIAL_APPEAR_POLL_S = 0.5  # how often a serial device not there yet is looked for at start
 
 
-def wait_for_device(path: str, wait_s: float, clock: Any, stop: threading.Event) -> None:
+def wait_for_device(path: str, wait_s: float, clock: Clock, stop: threading.Event | None = None) -> None:
     """A serial device not there yet (a USB flight controller still powering up, enumerating) is
-    waited for as long as a silent vehicle is (``wait_s``): it failed at once, and a service
-    restarting every few seconds hit systemd's start limit within two minutes and stayed down."""
+    waited for as long as a silent vehicle is (``wait_s``, or until ``stop`` is set): it failed at
+    once, and a service restarting every few seconds hit systemd's start limit within two minutes
+    and stayed down."""
     if os.path.exists(path):
         return
     log.warning("serial device %s not there: waiting up to %.0f s", path, wait_s)
+    stop = stop or threading.Event()
     deadline = clock.now_s() + wait_s
     while not os.path.exists(path) and clock.now_s() < deadline and not stop.is_set():
         stop.wait(SERIAL_APPEAR_POLL_S)
@@ -83,8 +87,8 @@ class VehicleClock:
     scheduling delay, allowed to rise by :data:`CLOCK_DRIFT_PPM` of the time since: a vehicle
     clock slower than ours (a crystal's tolerance, NTP slewing ours) otherwise left it behind,
     50 ppm lagged 150 ms after 51 min, and frames were rejected as "attitude too old". A
-    vehicle reboot (time going back by seconds) restarts it and sets :attr:`rebooted` (a rebooted
-    vehicle is back at its default stream rates: the link clears it once it asked again).
+    vehicle reboot (time going back by seconds) restarts it, and :meth:`take_reboot` says so once
+    (a rebooted vehicle is back at its default stream rates: the link asks for its streams again).
     """
 
     def __init__(self) -> None:
@@ -95,6 +99,14 @@ class VehicleClock:
         # our time, and the lag, at the first of the current run of lagging samples
         self._outliers_since_s, self._outliers_first_lag_s = 0.0, 0.0
         self.rebooted = False
+
+    def take_reboot(self) -> bool:
+        """Whether the vehicle restarted since last asked (logged as the streams' reason)."""
+        if not self.rebooted:
+            return False
+        self.rebooted = False
+        log.warning("vehicle restarted: requesting the telemetry streams again")
+        return True
 
     def to_local_s(self, time_boot_ms: int, now_s: float) -> float:
         diff = now_s - time_boot_ms / 1000.0

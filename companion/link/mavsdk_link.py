@@ -131,7 +131,7 @@ class MavsdkLink:
         cfg.component_id = self.compid  # MAVSDK 4.x would otherwise use 195
         if self.url.startswith("serial://"):  # serial://DEVICE[:BAUD]
             device = self.url[len("serial://") :].rsplit(":", 1)[0]
-            wait_for_device(device, self.wait_heartbeat_s, self.clock, threading.Event())
+            wait_for_device(device, self.wait_heartbeat_s, self.clock)
         if self.url.startswith(("udpin://", "udp://")):
             # MAVSDK binds with port sharing: a second daemon took the vehicle's packets silently
             refuse_port_in_use(self.url.partition("://")[2])
@@ -259,9 +259,7 @@ class MavsdkLink:
         stale = tel is not None and not all(
             now - t < STREAM_SILENT_S for t in (tel.attitude_t_s, tel.position_t_s, tel.relative_alt_t_s)
         )
-        if self._vehicle_clock.rebooted:
-            self._vehicle_clock.rebooted = False
-            log.warning("vehicle restarted: requesting the telemetry streams again")
+        if self._vehicle_clock.take_reboot():
             self._request_streams()
         elif stale and now - self._streams_asked_s >= STREAM_SILENT_S:
             self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost

@@ -581,9 +581,7 @@ class PymavlinkLink:
         never sends it. The state streams are asked for every ``STREAM_SILENT_S`` until they come.
         A stream that flows too slowly is asked for again by :meth:`_check_stream_rate`.
         """
-        if self._vehicle_clock.rebooted:
-            self._vehicle_clock.rebooted = False
-            log.warning("vehicle restarted: requesting the telemetry streams again")
+        if self._vehicle_clock.take_reboot():
             self._request_streams()
             return
         for msg_id, hz in self.stream_rates_hz.items():
