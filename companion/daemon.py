@@ -947,6 +947,10 @@ class Daemon:
             and tel.heartbeat_t_s <= tel.mode_ack_t_s
         )
 
+    def _hold_answered_locked(self, tel: Telemetry) -> bool:
+        """The latest COMMAND_ACK answers our Hold request (asked after the last follow request)."""
+        return tel.mode_ack_t_s >= self._s.hold_asked_s > self._s.last_mode_request_s
+
     def _px4_offboard_locked(self, tel: Telemetry, now_s: float) -> Offboard:
         """Whether an armed PX4 is in OFFBOARD: its heartbeat shows it, or our request was granted
         with no heartbeat since; unsure while that request is unanswered."""
@@ -959,7 +963,7 @@ class Daemon:
             return Offboard.NO
         if not tel.mode_ack_t_s >= asked:
             return Offboard.UNSURE
-        if tel.mode_ack_t_s >= self._s.hold_asked_s > asked and tel.heartbeat_t_s <= tel.mode_ack_t_s:
+        if self._hold_answered_locked(tel) and tel.heartbeat_t_s <= tel.mode_ack_t_s:
             # the latest answer is our Hold's (asked only once OFFBOARD was known): a heartbeat
             # after it tells, until then it may still be in OFFBOARD
             return Offboard.YES
@@ -1002,8 +1006,7 @@ class Daemon:
         said only if still the answer in the window's last retry period (a retry granted had been
         announced as a refusal)."""
         s = self._s
-        answered = tel.mode_ack_t_s >= s.hold_asked_s > s.last_mode_request_s
-        if not answered or s.hold_refusal_told_s == s.hand_back_until_s:
+        if not self._hold_answered_locked(tel) or s.hold_refusal_told_s == s.hand_back_until_s:
             return
         name = HOLD_REFUSED.get(tel.mode_ack_result)
         if name is None:
