@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 import yaml
@@ -47,6 +48,16 @@ def load_yaml(source: Any) -> Any:
         return yaml.load(source, Loader=_UniqueKeyLoader)  # a SafeLoader: no arbitrary objects
     except ValueError as exc:
         raise yaml.YAMLError(str(exc)) from None
+
+
+def load_yaml_file(path: str | Path, error: type[Exception]) -> Any:
+    """A UTF-8 YAML file parsed by :func:`load_yaml`; a parse error becomes ``error`` naming the
+    file (a missing file stays FileNotFoundError)."""
+    with open(path, encoding="utf-8") as fh:
+        try:
+            return load_yaml(fh)
+        except yaml.YAMLError as exc:
+            raise error(f"{path} is not valid YAML: {exc}") from None
 
 
 def build_dataclass(cls: type[T], data: Any, label: str, error: type[Exception]) -> T:

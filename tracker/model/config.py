@@ -7,9 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-
-from tracker.config_schema import build_dataclass, load_yaml
+from tracker.config_schema import build_dataclass, load_yaml_file
 
 BackboneName = Literal["shufflenet_v2", "mobilenet_v2"]
 FusionKind = Literal["concat", "mean", "sum", "tokens", "xcorr"]
@@ -120,11 +118,7 @@ def model_config_from_dict(data: dict[str, Any]) -> ModelConfig:
 
 def load_model_config(path: str | Path) -> ModelConfig:
     """Load a model config YAML file (see ``configs/tsiamtpn.yaml``)."""
-    with open(path, encoding="utf-8") as fh:
-        try:
-            data = load_yaml(fh) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path} is not valid YAML: {exc}") from None
+    data = load_yaml_file(path, ConfigError) or {}
     if "model" in data and isinstance(data["model"], dict):
         data = data["model"]
     try:

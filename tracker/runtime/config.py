@@ -12,9 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from tracker.config_schema import build_dataclass, load_yaml
+from tracker.config_schema import build_dataclass, load_yaml_file
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PRESET_DIR = REPO_ROOT / "configs" / "tracker"
@@ -273,12 +271,9 @@ def _resolve(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
     if path in seen:
         raise TrackerConfigError(f"tracker config: circular 'base' chain through {path}")
     try:
-        with open(path, encoding="utf-8") as fh:
-            data = load_yaml(fh) or {}
+        data = load_yaml_file(path, TrackerConfigError) or {}
     except FileNotFoundError:
         raise TrackerConfigError(f"tracker config file not found: {path}") from None
-    except yaml.YAMLError as exc:
-        raise TrackerConfigError(f"{path} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise TrackerConfigError(f"{path}: expected a mapping at the top level")
     base = data.pop("base", None)

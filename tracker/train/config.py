@@ -12,9 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-
-from tracker.config_schema import apply_overrides, build_dataclass, load_yaml
+from tracker.config_schema import apply_overrides, build_dataclass, load_yaml_file
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -334,11 +332,7 @@ def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
 def load_train_config(path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
     """Read a training preset, apply ``[section.]option=value`` overrides (values as YAML:
     ``data.distractor_prob=0.5``, ``epochs=12``, ``phases=[{start_epoch: 0, ...}]``), validate."""
-    with open(path) as f:
-        try:
-            data = load_yaml(f)
-        except yaml.YAMLError as exc:
-            raise TrainConfigError(f"{path} is not valid YAML: {exc}") from None
+    data = load_yaml_file(path, TrainConfigError)
     if not isinstance(data, dict):
         raise TrainConfigError(f"{path}: expected a mapping at the top level")
     return train_config_from_dict(apply_overrides(data, overrides or [], TrainConfigError, top_level=True))

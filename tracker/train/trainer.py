@@ -27,7 +27,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from tracker.config_schema import load_yaml
+from tracker.config_schema import load_yaml_file
 from tracker.files import durable_replace
 from tracker.model import ModelConfig, TSiamTPN, build_model, model_config_from_dict
 from tracker.model.decode import foreground_score, ltrb_to_xyxy
@@ -80,11 +80,7 @@ def model_config_for(cfg: TrainConfig) -> ModelConfig:
     The crop factors are the ones the samples are cut with (``augment``): they travel with the
     weights, and the runtime rescales boxes when it crops with another factor.
     """
-    with open(resolve_path(cfg.model)) as f:
-        try:
-            data = load_yaml(f) or {}
-        except yaml.YAMLError as exc:
-            raise TrainConfigError(f"{cfg.model} is not valid YAML: {exc}") from None
+    data = load_yaml_file(resolve_path(cfg.model), TrainConfigError) or {}
     aug = cfg.augment
     crop_factors = {"template_factor": aug.template_factor, "search_factor": aug.search_factor}
     return model_config_from_dict(_merge(_merge(data, cfg.model_overrides), crop_factors))
