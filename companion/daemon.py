@@ -970,13 +970,14 @@ class Daemon:
         return Offboard.YES if self._granted_unshown_locked(tel) else Offboard.NO
 
     def _ask_hold_locked(self, tel: Telemetry, now_s: float, *, since_s: float, retry_s: float) -> bool:
-        """Whether to ask for Hold now (then noted as asked): none asked since ``since_s``, or the
-        last one has had no COMMAND_ACK (or one saying TEMPORARILY_REJECTED: try again) for
-        ``retry_s``."""
+        """Whether to ask for Hold now (then noted as asked): none asked since ``since_s`` and
+        after the last follow request, or the last one has had no COMMAND_ACK (or one saying
+        TEMPORARILY_REJECTED: try again) for ``retry_s``."""
         s = self._s
-        answered = tel.mode_ack_t_s >= s.hold_asked_s
-        again = not answered or tel.mode_ack_result == TEMPORARILY_REJECTED
-        if s.hold_asked_s >= since_s and not (again and now_s - s.hold_asked_s >= retry_s):
+        # a follow request after our Hold supersedes it, and its ACK is not the Hold's answer
+        asked = s.hold_asked_s >= since_s and s.hold_asked_s > s.last_mode_request_s
+        again = not self._hold_answered_locked(tel) or tel.mode_ack_result == TEMPORARILY_REJECTED
+        if asked and not (again and now_s - s.hold_asked_s >= retry_s):
             return False
         s.hold_asked_s = now_s
         return True

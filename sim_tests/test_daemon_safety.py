@@ -271,3 +271,28 @@ def test_a_selection_waiting_out_a_hold_request_never_leaves_a_failsafe_return(t
             and m.time_s > t_rtl
         ]
         assert offboard_requests == []
+
+
+def test_a_shutdown_soon_after_a_reselection_still_hands_px4_back_to_hold(tmp_path: Path) -> None:
+    """A stop, a re-selection and a shutdown within the hand-back window, once PX4 has granted the
+    new OFFBOARD request: the exit took that request's ACK for the answer to the stop's Hold
+    request, asked for no Hold, and left PX4 in OFFBOARD to its offboard-loss failsafe (Land)."""
+    s = session(LAND_ON_OFFBOARD_LOSS, WALKER, tmp_path)
+    with s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        assert s.daemon.state == DaemonState.FOLLOWING
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        t_stop = s.clock.now_s()
+        s.run_for(0.3)
+        truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
+        assert truth is not None
+        assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
+        while ap.mode != "OFFBOARD" and s.clock.now_s() - t_stop < 2.8:
+            s.run_for(TICK_S)
+        s.run_for(TICK_S)  # the ACK reaches the daemon
+        t_exit = s.clock.now_s()
+        assert ap.mode == "OFFBOARD" and t_exit - t_stop < 3.0, (t_exit - t_stop, ap.mode)
+    assert s.exit_code == 0
+    assert hold_requests(ap, t_exit), [t - t_stop for t in hold_requests(ap, t_stop)]
+    assert ap.mode == "AUTO.LOITER", ap.events[-5:]
