@@ -41,6 +41,8 @@ def test_values_are_converted_to_their_field_types():
     assert cfg.rate == 2.0 and isinstance(cfg.rate, float)
     assert cfg.factors == (1.0, 2.5) and cfg.inners == [Inner(size=3)] and cfg.extra == {"k": 1}
     assert cfg.limit is None and _build({"name": "x", "limit": 4}).limit == 4
+    # as the daemon's and control's readers do: an integer is refused only past a float's range
+    assert _build({"name": "x", "rate": 10**305}).rate == 1e305
 
 
 @pytest.mark.parametrize(

@@ -154,11 +154,16 @@ class _Builder:
                 raise self.fail(where, f"must be an integer, got {value!r}")
             return value
         if hint is float:
-            if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**300:
-                raise self.fail(where, f"must be a finite number, got a {len(str(value))}-digit integer")
-            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+            if not isinstance(value, int | float) or isinstance(value, bool):
                 raise self.fail(where, f"must be a finite number, got {value!r}")
-            return float(value)
+            try:
+                number = float(value)
+            except OverflowError:  # a 400-digit integer
+                digits = len(str(value))
+                raise self.fail(where, f"must be a finite number, got a {digits}-digit integer") from None
+            if not math.isfinite(number):
+                raise self.fail(where, f"must be a finite number, got {value!r}")
+            return number
         if hint is str:
             if not isinstance(value, str):
                 raise self.fail(where, f"must be a string, got {value!r}")
