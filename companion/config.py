@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,9 +39,12 @@ def _opt(
     lo: float | None = None,
     hi: float | None = None,
     why: str = "",
+    path: bool = False,
 ) -> Any:
-    """An option; ``why`` explains a non-obvious range in its error message."""
-    return field(default=default, metadata={"doc": doc, "choices": choices, "lo": lo, "hi": hi, "why": why})
+    """An option; ``why`` explains a non-obvious range in its error message; ``path``: a leading
+    ``~`` is the user's home, as in a shell."""
+    meta = {"doc": doc, "choices": choices, "lo": lo, "hi": hi, "why": why, "path": path}
+    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,7 @@ class CameraConfig:
         "frames: 'sim' (simulated world), a camera index ('0'), a device path "
         "(/dev/video0), a video file, an RTSP/HTTP URL, a GStreamer pipeline "
         "('gst:...'), or an image folder",
+        path=True,
     )
     width_px: int = _opt(1280, "requested capture width in pixels (0 = the source's own)", lo=0, hi=8192)
     height_px: int = _opt(720, "requested capture height in pixels (0 = the source's own)", lo=0, hi=8192)
@@ -84,8 +89,8 @@ class TrackerConfig:
         "'tsiamtpn' (the network) or 'oracle' (test/sim only: reads the simulated world's ground-truth box)",
         choices=("tsiamtpn", "oracle"),
     )
-    weights: str = _opt("default", "'default' (the shipped weights) or a .safetensors path")
-    preset: str = _opt("follow", "tracker preset name (configs/tracker/*.yaml) or a YAML path")
+    weights: str = _opt("default", "'default' (the shipped weights) or a .safetensors path", path=True)
+    preset: str = _opt("follow", "tracker preset name (configs/tracker/*.yaml) or a YAML path", path=True)
     backend: str = _opt(
         "auto", "inference backend", choices=("auto", "torch", "torch-bf16", "onnx", "onnx-int8", "pixel")
     )
@@ -172,6 +177,7 @@ class OutputConfig:
         "runs/daemon",
         "log folder. On a vehicle every run gets its own <dir>/<NNNNN>-<YYYYmmdd-HHMMSS>/ (never "
         "overwritten) and <dir>/latest links to the newest; the simulator writes into <dir> itself",
+        path=True,
     )
     keep_runs: int = _opt(
         20,
@@ -249,6 +255,8 @@ def _coerce(path: str, value: Any, f: dataclasses.Field[Any]) -> Any:
             value = str(value)  # camera.source: 0 means camera index 0
         if not isinstance(value, str):
             raise ConfigError(f"{path}: expected a string, got {value!r}")
+        if f.metadata.get("path"):
+            value = os.path.expanduser(value)
     meta = f.metadata
     if meta.get("choices") and value not in meta["choices"]:
         allowed = ", ".join(str(c) for c in meta["choices"])

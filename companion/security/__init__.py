@@ -157,7 +157,7 @@ def security_config_from_dict(raw: Any) -> SecurityConfig:
             raise SecurityError(
                 f"security.signing_key_file: expected {_FIELDS['signing_key_file']}, got {path!r}"
             )
-        values["signing_key_file"] = path
+        values["signing_key_file"] = os.path.expanduser(path)  # ~ is the home, as in a shell
     if "unsigned_vehicle_telemetry" in raw:
         flag = raw["unsigned_vehicle_telemetry"]
         if not isinstance(flag, bool):

@@ -157,6 +157,29 @@ def test_an_override_into_a_section_left_empty_works(tmp_path) -> None:
     assert cfg.output.dir == "/tmp/runs" and cfg.daemon.duration_s == 5.0
 
 
+def test_a_leading_tilde_in_a_path_option_is_the_home_folder(tmp_path, monkeypatch) -> None:
+    """``output.dir: ~/runs`` made a folder named ``~`` in the service's working folder, and
+    ``signing_key_file: ~/key.bin`` was "does not exist"."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    cfg = load_config(
+        None,
+        [
+            "output.dir=~/runs",
+            "camera.source=~/clip.mp4",
+            "tracker.weights=~/w.safetensors",
+            "tracker.preset=~/p.yaml",
+            "security.signing_key_file=~/key.bin",
+            "mavlink.video_uri=rtsp://h/~x",
+        ],
+    )
+    assert cfg.output.dir == str(tmp_path / "runs") and cfg.camera.source == str(tmp_path / "clip.mp4")
+    assert cfg.tracker.weights == str(tmp_path / "w.safetensors")
+    assert cfg.tracker.preset == str(tmp_path / "p.yaml")
+    assert cfg.security.signing_key_file == str(tmp_path / "key.bin")
+    assert cfg.mavlink.video_uri == "rtsp://h/~x"  # not a path: as written
+    assert load_config(None, ["camera.source=0"]).camera.source == "0"
+
+
 def test_control_section_is_validated_by_control(tmp_path) -> None:
     from companion.app import control_config
 
