@@ -211,7 +211,8 @@ def build(
         logs = True
         try:
             if new_run:
-                out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs)
+                keep_bytes = int(cfg.output.keep_mb * 1e6) if cfg.output.keep_mb > 0 else None
+                out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs, keep_bytes)
                 stack.callback(release_run_dir, out_dir)
             else:
                 out_dir = Path(cfg.output.dir)

@@ -186,6 +186,14 @@ class OutputConfig:
         lo=1,
         hi=100_000,
     )
+    keep_mb: float = _opt(
+        4000.0,
+        "most megabytes the earlier run folders in output.dir keep together (the oldest are deleted "
+        "when a run starts; at 30 fps a run logs about 100 MB an hour following, more with video); "
+        "0 = no limit",
+        lo=0.0,
+        hi=1e9,
+    )
     jsonl: bool = _opt(True, "write frames.jsonl: one line per frame")
     video: bool = _opt(False, "write annotated.avi (box, state, setpoint drawn on each frame)")
     tlog: bool = _opt(True, "write telemetry.tlog (every MAVLink message in and out)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import logging
@@ -122,15 +123,15 @@ def _delete_unless_in_use(run: Path) -> bool:
     return True
 
 
-def new_run_dir(base: str | Path, keep: int = 20) -> Path:
+def new_run_dir(base: str | Path, keep: int = 20, keep_bytes: int | None = None) -> Path:
     """Create a fresh, empty ``base/<NNNNN>-<YYYYmmdd-HHMMSS>/`` for one daemon run and return it.
 
     ``base/latest`` then links to it, and only the newest ``keep`` run folders stay (this one
-    included). The sequence number orders the runs, not the time in the name: a companion computer
-    without a real-time clock may boot with its clock behind the last run's. The new folder is
-    marked in use (an flock on it, released by ``release_run_dir`` or when the process ends,
-    however it ends): no other start on the same ``base`` deletes a running daemon's
-    folder, whatever ``keep`` is.
+    included), the older ones together within ``keep_bytes`` when given. The sequence number
+    orders the runs, not the time in the name: a companion computer without a real-time clock may
+    boot with its clock behind the last run's. The new folder is marked in use (an flock on it,
+    released by ``release_run_dir`` or when the process ends, however it ends): no other start on
+    the same ``base`` deletes a running daemon's folder, whatever ``keep`` is.
     """
     base = Path(base)
     base.mkdir(parents=True, exist_ok=True)
@@ -138,7 +139,7 @@ def new_run_dir(base: str | Path, keep: int = 20) -> Path:
     try:
         # old runs go first: on a full disk the new folder needs their room
         runs = _runs(base)
-        _prune([path for _, path in runs], keep)
+        _prune([path for _, path in runs], keep, keep_bytes)
         run = _make_run_dir(base, runs[-1][0] + 1 if runs else 1)
     finally:
         if guard is not None:
@@ -169,18 +170,33 @@ def _make_run_dir(base: Path, seq: int) -> Path:
     return run
 
 
-def _prune(older: list[Path], keep: int) -> None:
-    """Delete the oldest of ``older`` until ``keep`` runs remain with the new one, skipping runs in use."""
+def _folder_bytes(path: Path) -> int:
+    """Bytes of the files under ``path`` (links not followed)."""
+    total = 0
+    for folder, _, names in os.walk(path):
+        for name in names:
+            with contextlib.suppress(OSError):  # deleted meanwhile
+                total += os.lstat(os.path.join(folder, name)).st_size
+    return total
+
+
+def _prune(older: list[Path], keep: int, keep_bytes: int | None = None) -> None:
+    """Delete the oldest of ``older`` until ``keep`` runs remain with the new one, and (when given)
+    the rest of ``older`` holds at most ``keep_bytes``, skipping runs in use."""
     excess = len(older) + 1 - max(1, keep)
+    sizes = {run: _folder_bytes(run) for run in older} if keep_bytes is not None else {}
+    over_bytes = sum(sizes.values()) - keep_bytes if keep_bytes is not None else 0
     # runs that logged no frame and no vehicle (a start that found no vehicle, in a restart loop)
     # go first, so that such a loop does not delete the logs of the flight that failed
     order = sorted(range(len(older)), key=lambda i: (_logged_flight(older[i]), i))
     for old in (older[i] for i in order):
-        if excess <= 0:
+        if excess <= 0 and over_bytes <= 0:
             break
+        why = f"output.keep_runs {keep}" if excess > 0 else f"output.keep_mb {keep_bytes / 1e6:g}"
         if _delete_unless_in_use(old):
             excess -= 1
-            log.info("deleted old run folder %s (output.keep_runs %d)", old, keep)
+            over_bytes -= sizes.get(old, 0)
+            log.info("deleted old run folder %s (%s)", old, why)
         else:
             log.info("kept run folder %s: a running daemon still logs into it", old)
 

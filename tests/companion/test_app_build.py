@@ -153,6 +153,24 @@ def test_a_flight_without_frames_but_with_the_vehicles_telemetry_is_not_pruned_f
     assert blind in kept and no_vehicle not in kept and flown[0] not in kept, kept
 
 
+def test_earlier_runs_are_pruned_to_the_byte_budget_oldest_first(tmp_path: Path) -> None:
+    """Run folders were bounded by count only: 20 runs of a day's flying with video filled the
+    card, and the next flight's logs stopped."""
+    base = tmp_path / "logs"
+    runs = earlier_flights(base, 4, keep=20)
+    for run in runs:
+        (run / "annotated.avi").write_bytes(b"\0" * 300_000)
+    in_use = new_run_dir(base, keep=20)  # another daemon logs into it: never deleted
+    (in_use / "annotated.avi").write_bytes(b"\0" * 300_000)
+    release_run_dir(new_run_dir(base, keep=20, keep_bytes=1_000_000))
+    kept = sorted(p for p in base.iterdir() if p.name[:1].isdigit())
+    # 1.5 MB before: the two oldest go; the one in use counts, and stays
+    assert runs[0] not in kept and runs[1] not in kept and runs[2] in kept and in_use in kept, kept
+    release_run_dir(in_use)
+    release_run_dir(new_run_dir(base, keep=20))  # no byte budget: count only
+    assert runs[2].is_dir()
+
+
 def test_a_run_folder_in_use_by_another_process_is_never_pruned(tmp_path: Path) -> None:
     """A second ``companion run`` on the service's output.dir (keep_runs 1) must not delete the
     folder the running service logs into; once that process is gone its folder is fair game."""
