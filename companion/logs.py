@@ -184,15 +184,16 @@ def _prune(older: list[Path], keep: int, keep_bytes: int | None = None) -> None:
     """Delete the oldest of ``older`` until ``keep`` runs remain with the new one, and (when given)
     the rest of ``older`` holds at most ``keep_bytes``, skipping runs in use."""
     excess = len(older) + 1 - max(1, keep)
+    budget = math.inf if keep_bytes is None else keep_bytes
     sizes = {run: _folder_bytes(run) for run in older} if keep_bytes is not None else {}
-    over_bytes = sum(sizes.values()) - keep_bytes if keep_bytes is not None else 0
+    over_bytes = sum(sizes.values()) - budget
     # runs that logged no frame and no vehicle (a start that found no vehicle, in a restart loop)
     # go first, so that such a loop does not delete the logs of the flight that failed
     order = sorted(range(len(older)), key=lambda i: (_logged_flight(older[i]), i))
     for old in (older[i] for i in order):
         if excess <= 0 and over_bytes <= 0:
             break
-        why = f"output.keep_runs {keep}" if excess > 0 else f"output.keep_mb {keep_bytes / 1e6:g}"
+        why = f"output.keep_runs {keep}" if excess > 0 else f"output.keep_mb {budget / 1e6:g}"
         if _delete_unless_in_use(old):
             excess -= 1
             over_bytes -= sizes.get(old, 0)
