@@ -217,7 +217,10 @@ class _Shared:
     engaged_s: float = math.inf  # when the current selection was made (PX4 pre-stream, expiry)
     engage_mode: str = ""  # the vehicle's mode when the selection was made (pilot take-over check)
     commanding_ended_s: float = -math.inf  # when we last left ENGAGING/FOLLOWING (shutdown burst)
+    # our last follow-mode request, of any selection (what the vehicle may be doing: a re-selection
+    # does not undo a request granted), and the current selection's own (its retries, refusals)
     last_mode_request_s: float = -math.inf
+    engage_request_s: float = -math.inf
     mode_requests: int = 0
     burst_until_s: float = -math.inf
     # until when a stopped PX4 is handed back to Hold (HAND_BACK_WINDOW_S), and our last Hold request
@@ -635,7 +638,7 @@ class Daemon:
             self._s.engaged_s = self.clock.now_s()
             settling = self.clock.now_s() - self._s.hold_asked_s < HAND_BACK_SETTLE_S
             self._s.engage_mode = HAND_BACK_PENDING if settling else tel.mode if tel is not None else ""
-            self._s.last_mode_request_s = -math.inf
+            self._s.engage_request_s = -math.inf
             self._s.mode_requests = 0
             self._forget_setpoint_locked()  # a re-selection (A to B) must not fly A's command
             scored = "" if score is None else f" (selection score {score:.2f})"
@@ -1062,7 +1065,7 @@ class Daemon:
         if tel.in_follow_mode:
             self._set_state_locked(DaemonState.FOLLOWING, f"vehicle in {tel.mode}")
             return self._current_setpoint_locked(now_s), False
-        refusal, final = _mode_refusal(tel, s.last_mode_request_s)
+        refusal, final = _mode_refusal(tel, s.engage_request_s)
         if final:
             # the autopilot said no for good: asking again changes nothing
             self._stop_commanding_locked(DaemonState.IDLE, refusal)
@@ -1090,7 +1093,7 @@ class Daemon:
             self.cfg.request_mode
             and not estimate
             and not granted
-            and now_s - s.last_mode_request_s >= self.cfg.mode_retry_s
+            and now_s - s.engage_request_s >= self.cfg.mode_retry_s
         )
         if want_request and s.mode_requests >= self.cfg.max_mode_requests:
             # never fight the pilot or a refusing autopilot: stop and wait for a new selection
@@ -1106,11 +1109,11 @@ class Daemon:
             # PX4 refuses OFFBOARD unless setpoints already stream: pre-stream zeros
             ready = now_s - s.engaged_s >= self.cfg.px4_prestream_s
             if want_request and ready:
-                s.last_mode_request_s = now_s
+                s.last_mode_request_s = s.engage_request_s = now_s
                 return ZERO, True
             return ZERO, False
         if want_request:
-            s.last_mode_request_s = now_s
+            s.last_mode_request_s = s.engage_request_s = now_s
             return None, True
         return None, False
 

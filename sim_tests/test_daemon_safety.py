@@ -296,3 +296,30 @@ def test_a_shutdown_soon_after_a_reselection_still_hands_px4_back_to_hold(tmp_pa
     assert s.exit_code == 0
     assert hold_requests(ap, t_exit), [t - t_stop for t in hold_requests(ap, t_stop)]
     assert ap.mode == "AUTO.LOITER", ap.events[-5:]
+
+
+def test_a_stop_after_a_reselection_hands_back_an_offboard_granted_but_not_yet_shown(tmp_path: Path) -> None:
+    """PX4 granted OFFBOARD, no heartbeat showed it yet, and the operator redrew the box: the new
+    selection forgot the granted request, so the STOP that followed took PX4 for out of OFFBOARD,
+    asked for no Hold, and its offboard-loss failsafe landed it."""
+    with session(LAND_ON_OFFBOARD_LOSS, WALKER, tmp_path) as s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        assert ap.set_mode("POSCTL")  # the pilot takes over; the operator selects again
+        s.run_for(2.5)
+        assert s.daemon.state == DaemonState.PILOT, s.daemon.state_changes[-3:]
+        for _ in range(2):
+            truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
+            assert truth is not None
+            assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
+            t_select = s.clock.now_s()
+            while ap.mode != "OFFBOARD" and s.clock.now_s() - t_select < 5.0:
+                s.run_for(TICK_S)
+            s.run_for(TICK_S)  # granted; the heartbeat showing it has not come
+        assert s.daemon.state == DaemonState.ENGAGING, s.daemon.state_changes[-3:]
+        t_stop = s.clock.now_s()
+        assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
+        s.run_for(5.0)
+        assert hold_requests(ap, t_stop) and ap.mode == "AUTO.LOITER", [
+            e for e in ap.events if e.time_s > t_stop
+        ]
