@@ -882,23 +882,37 @@ class Daemon:
         # A fixed count at the stream rate, not "until the time is up": a starved process (or a
         # simulated clock run ahead) must still send the whole burst.
         period_s = 1.0 / self.cfg.rate_hz
-        for _ in range(max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))):
+        burst = max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))
+        # and on while an OFFBOARD request of ours is unanswered (a slow radio): PX4 may be in it,
+        # and leaving then asks for no Hold (UNSURE ends heartbeat_timeout_s after the request)
+        longest = burst + math.ceil(self.cfg.heartbeat_timeout_s * self.cfg.rate_hz)
+        for sent in range(longest):
+            if sent >= burst and self._px4_offboard_at_exit() is not Offboard.UNSURE:
+                break
             self._send(ZERO, self.clock.now_s())
             self.clock.sleep(period_s)
         if self._px4_hold_due_at_exit():
             self._request_px4_hold()
 
+    def _px4_offboard_at_exit(self) -> Offboard:
+        """At shutdown: whether PX4 is in OFFBOARD (NO where we change no modes)."""
+        tel = self.link.telemetry()
+        if not self.cfg.request_mode or tel is None:
+            return Offboard.NO
+        with self._lock:
+            return self._px4_offboard_locked(tel, self.clock.now_s())
+
     def _px4_hold_due_at_exit(self) -> bool:
         """At shutdown: whether to ask PX4 for Hold now: it is in OFFBOARD, and no Hold asked for
         in the last HAND_BACK_WINDOW_S has been answered."""
-        if not self.cfg.request_mode:
+        if self._px4_offboard_at_exit() is not Offboard.YES:
             return False
         tel = self.link.telemetry()
         now = self.clock.now_s()
         with self._lock:
-            if tel is None or self._px4_offboard_locked(tel, now) is not Offboard.YES:
-                return False
-            return self._ask_hold_locked(tel, now, since_s=now - HAND_BACK_WINDOW_S, retry_s=-math.inf)
+            return tel is not None and self._ask_hold_locked(
+                tel, now, since_s=now - HAND_BACK_WINDOW_S, retry_s=-math.inf
+            )
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
         try:

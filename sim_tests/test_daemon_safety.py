@@ -323,3 +323,29 @@ def test_a_stop_after_a_reselection_hands_back_an_offboard_granted_but_not_yet_s
         assert hold_requests(ap, t_stop) and ap.mode == "AUTO.LOITER", [
             e for e in ap.events if e.time_s > t_stop
         ]
+
+
+def test_a_shutdown_with_an_offboard_request_unanswered_waits_for_the_answer(tmp_path: Path) -> None:
+    """The daemon went while its OFFBOARD request was unanswered (a slow radio): it looked twice,
+    before and after its 0.5 s of zeros, found no answer either time and asked for no Hold, and
+    PX4, in OFFBOARD with nothing streaming, ran its offboard-loss failsafe."""
+    s = session(LAND_ON_OFFBOARD_LOSS, WALKER, tmp_path)
+    with s:
+        s.run_for(6.0)
+        ap = s.autopilot
+        assert ap.set_mode("POSCTL")
+        s.run_for(2.5)
+        assert s.daemon.state == DaemonState.PILOT, s.daemon.state_changes[-3:]
+        ap.inject_latency(1.2, "tx")  # the vehicle's answers come 1.2 s late
+        s.run_for(3.0)  # its heartbeats too: the gap as the latency began is over
+        truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
+        assert truth is not None
+        assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
+        t_select = s.clock.now_s()
+        while ap.mode != "OFFBOARD" and s.clock.now_s() - t_select < 5.0:
+            s.run_for(TICK_S)
+        t_exit = s.clock.now_s()
+        assert ap.mode == "OFFBOARD" and s.daemon.state == DaemonState.ENGAGING, s.daemon.state_changes[-3:]
+    assert s.exit_code == 0
+    assert hold_requests(ap, t_exit), [e for e in ap.events if e.time_s > t_exit]
+    assert not any("Failsafe" in e.detail for e in ap.events if e.time_s > t_exit), ap.events[-5:]
