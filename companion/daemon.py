@@ -71,6 +71,9 @@ HAND_BACK_SETTLE_S = 2.0
 HAND_BACK_WINDOW_S = 3.0
 HAND_BACK_RETRY_S = 0.5
 HAND_BACK_PENDING = "?"  # engage_mode of a selection made while a Hold request settles
+# At shutdown, zeros go on at most this long after the stop burst while our OFFBOARD request is
+# unanswered (then Hold is asked for if it was granted); within systemd's TimeoutStopSec (10 s).
+EXIT_ANSWER_WAIT_S = 3.0
 
 
 def _mode_refusal(tel: Telemetry, requested_s: float) -> tuple[str, bool]:
@@ -884,8 +887,9 @@ class Daemon:
         period_s = 1.0 / self.cfg.rate_hz
         burst = max(1, math.ceil(self.cfg.stop_burst_s * self.cfg.rate_hz))
         # and on while an OFFBOARD request of ours is unanswered (a slow radio): PX4 may be in it,
-        # and leaving then asks for no Hold (UNSURE ends heartbeat_timeout_s after the request)
-        longest = burst + math.ceil(self.cfg.heartbeat_timeout_s * self.cfg.rate_hz)
+        # and leaving then asks for no Hold (UNSURE ends heartbeat_timeout_s after the request;
+        # at most EXIT_ANSWER_WAIT_S more here, within systemd's stop timeout)
+        longest = burst + math.ceil(EXIT_ANSWER_WAIT_S * self.cfg.rate_hz)
         for sent in range(longest):
             if sent >= burst and self._px4_offboard_at_exit() is not Offboard.UNSURE:
                 break
@@ -1154,7 +1158,7 @@ class Daemon:
         with self._lock:
             self._set_state_locked(DaemonState.STOPPED, "shutdown")
         # the streamer may be sending the burst: the link must stay open until it is out
-        self._streamer_done.wait(timeout=2.0 + self.cfg.stop_burst_s)
+        self._streamer_done.wait(timeout=2.0 + self.cfg.stop_burst_s + EXIT_ANSWER_WAIT_S)
         if burst:
             self._send_final_burst()
         log.info(
