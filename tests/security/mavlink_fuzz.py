@@ -25,6 +25,7 @@ Longer run (result in RELIABILITY.md)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import random
@@ -36,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -56,6 +58,7 @@ from control.types import FollowState, Setpoint
 from tracker.types import Box
 
 KEY = bytes(range(11, 43))
+FUZZ_SIGNING_T0 = 3_000_000_000_000  # signing time at the run's start: 10 µs units, about 2015-12
 WRONG_KEY = bytes(range(77, 109))
 VEHICLE = (1, 1)
 GCS_SYSIDS = (255, 42)
@@ -295,7 +298,13 @@ class Harness:
 
         ctx = OperatorContext(camera_compid=CAMERA_COMPID, image_width_px=WIDTH_PX, image_height_px=HEIGHT_PX)
         self.camera = CameraComponent(
-            ctx, apply, self.daemon.tracking_status, sysid=1, hfov_deg=90.0, policy=self.policy
+            ctx,
+            apply,
+            self.daemon.tracking_status,
+            sysid=1,
+            hfov_deg=90.0,
+            policy=self.policy,
+            clock=self.clock,
         )
         camera_sender = self.link.make_sender(CAMERA_COMPID)
         self.camera.attach(camera_sender)
@@ -411,8 +420,17 @@ def run_fuzz(inputs: int, seed: int = 0, require_signed: bool = True, progress: 
     for q in quiet:
         q.setLevel(logging.CRITICAL)
     try:
-        with tempfile.TemporaryDirectory() as tmp:
+        with contextlib.ExitStack() as stack:
+            tmp = stack.enter_context(tempfile.TemporaryDirectory())
             h = Harness(require_signed, Path(tmp), rng)
+            # signing timestamps (sent, and checked on receipt) on the harness's clock: on the wall
+            # clock every run signed other bytes, the mutations hit others, and the count drifted
+            stack.enter_context(
+                mock.patch(
+                    "companion.security.signing_timestamp_now",
+                    lambda: FUZZ_SIGNING_T0 + round(h.clock.t_s * 100_000),
+                )
+            )
             h.frame()
             for i in tqdm(range(inputs), disable=not progress, mininterval=2.0, desc="fuzz"):
                 where = f"seed {seed} input {i}"

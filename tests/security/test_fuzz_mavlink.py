@@ -16,9 +16,9 @@ def test_100k_hostile_inputs_signing_on() -> None:
     assert report.inputs == INPUTS
     # the run really reached every part: commands acted on and refused, setpoints moving and clamped
     assert report.actions_applied > 100 and report.commands_refused > 100
-    # 9.4k-11.6k setpoints over PYTHONHASHSEED 0-3 and the failing CI draw (the run depends on the
-    # process's string hashing somewhere): 10,000 failed one run in five
-    assert report.setpoints_checked > 8_000 and report.nonzero_setpoints > 200
+    # 11,025 and 674 on every run: signing time and the camera's rate limits are on the harness's
+    # clock (on the wall clock the count drifted over 9.4k-11.6k, and 10,000 failed one run in five)
+    assert report.setpoints_checked > 10_000 and report.nonzero_setpoints > 200
     assert report.messages_by_outcome["bad_data"] > 1000  # unsigned/forged/garbled ones dropped
 
 
