@@ -228,13 +228,20 @@ def test_export_cache_keeps_the_newest_four(tmp_path: Path) -> None:
 
     from tracker.runtime.onnx_backend import _prune_cache
 
-    for k in range(6):
-        d = tmp_path / f"key{k}"
+    keys = [f"{k:016x}" for k in range(6)]
+    for k, key in enumerate(keys):
+        d = tmp_path / key
         d.mkdir()
         (d / "frame.fast.onnx").write_bytes(b"x")
         os.utime(d, (1000 + k, 1000 + k))
+    # not exports (a cache_dir that holds other things): never deleted, however old
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "ffffffffffffffff").mkdir()
+    (tmp_path / "ffffffffffffffff" / "notes.txt").write_text("mine")
+    for other in ("photos", "ffffffffffffffff"):
+        os.utime(tmp_path / other, (1, 1))
     _prune_cache(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["key2", "key3", "key4", "key5"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [*keys[2:], "ffffffffffffffff", "photos"]
 
 
 def test_smaller_input_sizes_share_the_weights_and_track(model: torch.nn.Module, cache: Path) -> None:

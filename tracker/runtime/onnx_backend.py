@@ -17,6 +17,7 @@ import contextlib
 import hashlib
 import logging
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -125,9 +126,22 @@ def _remove_stale_work(key_dir: Path) -> None:
                 shutil.rmtree(d, ignore_errors=True)
 
 
+EXPORT_KEY = re.compile(r"^[0-9a-f]{16}$")  # a model_key folder
+EXPORT_FILES = frozenset({"template.onnx", "frame.base.onnx", "frame.fast.onnx", "frame.fast.int8.onnx"})
+
+
+def _is_export(folder: Path) -> bool:
+    """Whether ``folder`` is one of our exports: a key's name, and nothing in it but our graphs
+    and work folders (a cache_dir may be a folder that holds other things too)."""
+    if not (EXPORT_KEY.match(folder.name) and folder.is_dir() and not folder.is_symlink()):
+        return False
+    return all(p.name in EXPORT_FILES or p.name.startswith(("raw-", "quant-")) for p in folder.iterdir())
+
+
 def _prune_cache(root: Path, keep: int = 4) -> None:
-    """Keep the ``keep`` newest exports: untrained networks get a new key every process."""
-    dirs = sorted((d for d in root.iterdir() if d.is_dir()), key=lambda d: d.stat().st_mtime, reverse=True)
+    """Keep the ``keep`` newest exports: untrained networks get a new key every process. Only our
+    exports: a ``cache_dir`` of ``~/.cache`` had lost every other folder but the four newest."""
+    dirs = sorted((d for d in root.iterdir() if _is_export(d)), key=lambda d: d.stat().st_mtime, reverse=True)
     for old in dirs[keep:]:
         shutil.rmtree(old, ignore_errors=True)
 
