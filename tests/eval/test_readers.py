@@ -263,6 +263,11 @@ def test_lasot_occlusion_and_out_of_view_are_absent(tmp_path: Path) -> None:
     (seq,) = load_sequences(tmp_path)
     assert seq.name == "airplane-1"
     assert np.isnan(seq.gt[1]).all() and np.isnan(seq.gt[3]).all() and not np.isnan(seq.gt[2]).any()
+    # a flag file one short: named, not a numpy broadcast error (one long had been cut silently)
+    for flags in ("0,1,0", "0,1,0,0,1"):
+        write_gt(d / "out_of_view.txt", [flags])
+        with pytest.raises(ValueError, match=r"airplane-1: out_of_view.txt has \d flags for 4 boxes"):
+            load_sequences(tmp_path)
 
 
 def test_got10k_val_with_absence_and_list(tmp_path: Path) -> None:

@@ -335,7 +335,10 @@ def read_lasot(root: Path) -> list[Sequence]:
         absent = np.zeros(len(gt), dtype=bool)
         for flag_file in ("full_occlusion.txt", "out_of_view.txt"):
             if (d / flag_file).is_file():
-                absent |= read_flags(d / flag_file)[: len(gt)]
+                flags = read_flags(d / flag_file)
+                if len(flags) != len(gt):  # the training reader's check: a count off is a broken file
+                    raise ValueError(f"{d.name}: {flag_file} has {len(flags)} flags for {len(gt)} boxes")
+                absent |= flags
         gt = with_absent(gt, absent, d.name)
         seqs.append(Sequence(d.name, ImageFrames(match_frames(d.name, list_images(d / "img"), gt)), gt))
     return seqs
