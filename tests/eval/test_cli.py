@@ -175,6 +175,12 @@ def test_eval_records_its_settings_and_warns_of_another_runs_results(
     assert run_eval(parse(add_eval_arguments, pixel)) == 0
     settings = json.loads((out / "eval.json").read_text())["settings"]
     assert settings == {"backend": "pixel", "threads": 1, "preset": "follow", "weights": None}
+    # "auto" is recorded as the backend it ran as (an int8 and a torch run had read the same)
+    from tracker.eval.cli import _run_settings
+    from tracker.runtime.backend import auto_backend_name
+
+    auto = _run_settings(parse(add_eval_arguments, [*argv, "--backend", "auto"]), ["tsiamtpn"], None)
+    assert auto["backend"] == auto_backend_name() != "auto"
     with caplog.at_level("WARNING", logger="tracker.eval.cli"):
         assert run_eval(parse(add_eval_arguments, [*argv, "--tracker", "mil", "--sequence", "slow"])) == 0
     assert "1 results file(s) of another run (fast.txt)" in caplog.text  # slow.txt is rewritten

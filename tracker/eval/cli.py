@@ -30,6 +30,7 @@ from tracker.eval.trackers import (
     TrackerUnavailableError,
     make_tracker,
 )
+from tracker.runtime.backend import resolved_backend_name
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +156,8 @@ def _weights_record(path: Path | None) -> dict[str, str] | None:
 
 def _run_settings(args: argparse.Namespace, names: list[str], preset: str | None) -> dict[str, Any]:
     """What the trackers ran with, so that two reports can be told apart."""
-    settings: dict[str, Any] = {"backend": args.backend, "threads": args.threads}
+    # the backend that ran: "auto" read the same for an int8 run and a torch one
+    settings: dict[str, Any] = {"backend": resolved_backend_name(args.backend), "threads": args.threads}
     if "tsiamtpn" in names:
         settings["preset"] = args.preset or preset or "default"
         settings["weights"] = None if args.backend == "pixel" else _weights_record(args.weights)
@@ -262,7 +264,7 @@ def run_bench(args: argparse.Namespace) -> int:
     print(f"input {FRAME_W}x{FRAME_H}, {args.threads} thread(s), {machine_name()}")
     print(format_table(["tracker", "p50 ms", "p95 ms", "FPS", "init p50 ms", "init p95 ms"], rows))
     if args.json is not None:
-        write_json(args.json, bench_report(results, args.backend, args.threads))
+        write_json(args.json, bench_report(results, resolved_backend_name(args.backend), args.threads))
     return 0
 
 

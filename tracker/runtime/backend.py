@@ -191,6 +191,11 @@ def make_backend(
     return OnnxBackend(model, precision=precision, threads=threads, cache_dir=cache_dir, **options)
 
 
+def resolved_backend_name(name: str) -> str:
+    """The backend ``name`` runs as: ``auto`` is :func:`auto_backend_name`, others themselves."""
+    return auto_backend_name() if name == "auto" else name
+
+
 def auto_backend_name() -> str:
     """The fastest backend on this machine, by the measured order (see tracker/runtime/README.md)."""
     try:
