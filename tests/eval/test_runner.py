@@ -118,10 +118,16 @@ def test_opencv_adapter_keeps_previous_box_on_failure() -> None:
 
 def test_opencv_mil_tracks_a_moving_square(tmp_path: Path) -> None:
     trk = make_tracker("mil", TrackerOptions())
+    # a textured square on a noisy background: MIL samples with a process-wide RNG that no seed
+    # controls, and on a flat square its box had drifted 25 px when other tests ran first
+    background = np.random.default_rng(0).integers(0, 60, (120, 160, 3), dtype=np.uint8)
+    yy, xx = np.mgrid[0:30, 0:30]
+    check = np.where((yy // 6 + xx // 6) % 2 == 0, 250, 120).astype(np.uint8)
+    square = np.stack([check, check // 2, 255 - check], axis=-1)
     frames = []
     for i in range(6):
-        f = np.full((120, 160, 3), 30, np.uint8)
-        f[40:70, 40 + 3 * i : 70 + 3 * i] = (250, 200, 20)
+        f = background.copy()
+        f[40:70, 40 + 3 * i : 70 + 3 * i] = square
         frames.append(f)
     trk.initialize(frames[0], (40, 40, 30, 30))
     results = [trk.track(f) for f in frames[1:]]
