@@ -196,6 +196,9 @@ REPEAT_SENSITIVE = (
 # A STOP, or a selection carried out, supersedes the sender's earlier selections: a copy of one of
 # those is no longer carried out. (A snapshot or a refused selection changes no target.)
 SELECTIONS = (MAV_CMD_CAMERA_TRACK_POINT, MAV_CMD_CAMERA_TRACK_RECTANGLE)
+# QGroundControl sends a command at most 3 times, 3-3.5 s apart, every copy with confirmation 0
+# (Vehicle::_sendMavCommandFromList): so many identical copies of a selection are taken for copies.
+UNCOUNTED_COPIES = 2
 
 
 class RecentCommands:
@@ -204,10 +207,11 @@ class RecentCommands:
     MAVLink command protocol: a sender that misses the ACK sends the same command again with
     ``confirmation`` incremented; the receiver answers it with the result it already gave. Without
     this a lost ACK re-selects the target (tracker and controller reset) and a late copy re-engages
-    after the pilot took over. Keyed on sender (system, component), command and params; a
-    ``confirmation`` 0 COMMAND_LONG is always new (the operator clicked again). COMMAND_INT has no
-    counter: an identical one within ``uncounted_window_s`` of the last copy is taken for a copy.
-    An entry lasts ``ttl_s`` after the last copy seen.
+    after the pilot took over. Keyed on sender (system, component), command and params. Copies
+    with no count (COMMAND_INT has no counter; QGroundControl resends COMMAND_LONG with
+    confirmation 0): an identical one within ``uncounted_window_s`` of the last copy is taken for
+    a copy, up to UNCOUNTED_COPIES of them. A confirmation-0 snapshot is always new (every click
+    of it has the same params). An entry lasts ``ttl_s`` after the last copy seen.
 
     A STOP or an accepted selection from the same sender supersedes its earlier selections: their
     copies are answered DENIED and not carried out, so a selection resent after the operator's
@@ -216,12 +220,12 @@ class RecentCommands:
     receive threads.
     """
 
-    def __init__(self, ttl_s: float = 5.0, max_entries: int = 64, uncounted_window_s: float = 2.0) -> None:
+    def __init__(self, ttl_s: float = 5.0, max_entries: int = 64, uncounted_window_s: float = 4.0) -> None:
         self.ttl_s = ttl_s
-        self.uncounted_window_s = uncounted_window_s
+        self.uncounted_window_s = uncounted_window_s  # QGC resends after 3-3.5 s
         self.max_entries = max_entries  # a flood of distinct commands must not grow memory
-        # key -> (time of the last copy, result sent, superseded since)
-        self._results: OrderedDict[tuple[object, ...], tuple[float, int, bool]] = OrderedDict()
+        # key -> (time of the last copy, result sent, superseded since, uncounted copies seen)
+        self._results: OrderedDict[tuple[object, ...], tuple[float, int, bool, int]] = OrderedDict()
         self._lock = threading.Lock()
 
     @staticmethod
@@ -233,16 +237,23 @@ class RecentCommands:
     def repeat_result(self, cmd: CommandIn, now_s: float) -> int | None:
         """The result already sent if ``cmd`` is a retransmission of a recent command (``DENIED``
         once superseded), else None."""
-        if cmd.command not in REPEAT_SENSITIVE or (cmd.counted and cmd.confirmation <= 0):
+        counted_copy = cmd.counted and cmd.confirmation > 0
+        if cmd.command not in REPEAT_SENSITIVE or (
+            cmd.counted and not counted_copy and cmd.command not in SELECTIONS
+        ):
             return None
         with self._lock:
             self._expire_locked(now_s)
             key = self._key(cmd)
             entry = self._results.get(key)
-            if entry is None or (not cmd.counted and now_s - entry[0] > self.uncounted_window_s):
+            if entry is None:
+                return None
+            if not counted_copy and (
+                now_s - entry[0] > self.uncounted_window_s or entry[3] >= UNCOUNTED_COPIES
+            ):
                 return None
             # each copy keeps the entry alive: a late copy counts from the last one seen
-            self._results[key] = (now_s, *entry[1:])
+            self._results[key] = (now_s, entry[1], entry[2], entry[3] + (not counted_copy))
             self._results.move_to_end(key)  # kept in time order: expiry reads from the front
         return DENIED if entry[2] else entry[1]
 
@@ -263,10 +274,10 @@ class RecentCommands:
             ):
                 sender = (cmd.source_system, cmd.source_component)
                 for k in [k for k in self._results if k[:2] == sender and k[2] in SELECTIONS]:
-                    self._results[k] = (*self._results[k][:2], True)
+                    self._results[k] = (*self._results[k][:2], True, self._results[k][3])
             if cmd.command not in REPEAT_SENSITIVE:
                 return
-            self._results[key] = (now_s, result, False)
+            self._results[key] = (now_s, result, False, 0)
             while len(self._results) > self.max_entries:
                 self._results.popitem(last=False)
 
@@ -280,7 +291,7 @@ class RecentCommands:
             if result == TEMPORARILY_REJECTED:
                 del self._results[key]
             else:
-                self._results[key] = (now_s, result, False)
+                self._results[key] = (now_s, result, False, 0)
                 self._results.move_to_end(key)
 
     def _expire_locked(self, now_s: float) -> None:

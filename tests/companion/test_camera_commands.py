@@ -94,17 +94,20 @@ def kinds(actions: list[Action]) -> list[ActionKind]:
 def test_a_selection_resent_after_the_operators_stop_is_denied_not_carried_out() -> None:
     """TRACK (its ACK lost), STOP, then the GCS's retransmission of the TRACK: the STOP had wiped
     the record of the selection, so the copy was taken for a new one and the vehicle followed again
-    after an acknowledged STOP. A new click (confirmation 0) still selects."""
-    cam, actions, wire, clock = component()
-    cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), wire)
-    clock.t_s += 0.3
-    cam.on_message(long(MAV_CMD_CAMERA_STOP_TRACKING), wire)
-    clock.t_s += 0.7
-    cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT, confirmation=1), wire)
-    assert wire.acks()[-1] == (MAV_CMD_CAMERA_TRACK_RECTANGLE, DENIED)
-    assert kinds(actions) == [ActionKind.SELECT, ActionKind.STOP]
-    cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), wire)
-    assert kinds(actions) == [ActionKind.SELECT, ActionKind.STOP, ActionKind.SELECT]
+    after an acknowledged STOP. QGroundControl resends with confirmation 0, 3-3.5 s on: the same.
+    A new click, past QGC's resends, still selects."""
+    for qgc in (False, True):
+        cam, actions, wire, clock = component()
+        cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), wire)
+        clock.t_s += 1.0
+        cam.on_message(long(MAV_CMD_CAMERA_STOP_TRACKING), wire)
+        clock.t_s += 2.2
+        cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT, confirmation=0 if qgc else 1), wire)
+        assert wire.acks()[-1] == (MAV_CMD_CAMERA_TRACK_RECTANGLE, DENIED)
+        assert kinds(actions) == [ActionKind.SELECT, ActionKind.STOP]
+        clock.t_s += 4.5
+        cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), wire)
+        assert kinds(actions) == [ActionKind.SELECT, ActionKind.STOP, ActionKind.SELECT]
 
 
 def test_a_copy_of_a_command_int_selection_is_acked_not_carried_out_again() -> None:
@@ -121,7 +124,7 @@ def test_a_copy_of_a_command_int_selection_is_acked_not_carried_out_again() -> N
     cam.on_message(command_int(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), wire)
     assert wire.acks()[-1] == (MAV_CMD_CAMERA_TRACK_RECTANGLE, DENIED)
     assert kinds(actions) == [ActionKind.SELECT, ActionKind.STOP]
-    clock.t_s += 2.5  # long after: the operator selecting the same box again
+    clock.t_s += 4.5  # long after: the operator selecting the same box again
     cam.on_message(command_int(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), wire)
     assert kinds(actions) == [ActionKind.SELECT, ActionKind.STOP, ActionKind.SELECT]
 

@@ -146,8 +146,8 @@ def test_control_commands_are_not_rate_limited() -> None:
     cam, actions = make_camera(reply_rate_hz=1.0, reply_burst=1)
     out = RecordingSender()
     cam.attach(out)
-    for _ in range(30):
-        cam.on_message(command(100, MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.2, 0.2, 0.4, 0.4), out)
+    for i in range(30):  # 30 selections (30 boxes: identical ones would be taken for QGC's resends)
+        cam.on_message(command(100, MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.2, 0.2, 0.4 + i / 100, 0.4), out)
     assert len(actions) == 30 and [a[1] for a in out.acks()] == [ACCEPTED] * 30
 
 
@@ -164,8 +164,8 @@ def test_refusals_are_rate_limited_as_replies_are() -> None:
         cam.on_message(command(100, *track, src=(1 + i % 250, i // 250)), out)
     assert len(out.acks()) == 100 and not actions  # the total burst, none acted on
     assert cam.commands_refused == 1001
-    for _ in range(10):
-        cam.on_message(command(100, *track), out)  # GCS 255 is obeyed, not rate-limited
+    for i in range(10):  # GCS 255 is obeyed, not rate-limited (ten boxes: not copies of one)
+        cam.on_message(command(100, *track[:-1], 0.4 + i / 100), out)
     assert len(actions) == 10
     before = len(out.acks())
     cam.on_message(command(100, MAV_CMD_REQUEST_MESSAGE, MSG_CAMERA_INFORMATION, src=(255, 190)), out)

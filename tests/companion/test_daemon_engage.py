@@ -28,6 +28,7 @@ from companion.operator import (
     FAILED,
     MAV_CMD_CAMERA_STOP_TRACKING,
     MAV_CMD_CAMERA_TRACK_RECTANGLE,
+    MAV_CMD_IMAGE_START_CAPTURE,
     MAV_CMD_REQUEST_MESSAGE,
     MSG_CAMERA_INFORMATION,
     TEMPORARILY_REJECTED,
@@ -413,7 +414,6 @@ def test_recent_commands_answers_a_retransmission_with_the_first_result() -> Non
     assert recent.repeat_result(track(0), 10.0) is None
     recent.remember(track(0), ACCEPTED, 10.0)
     assert recent.repeat_result(track(1), 11.0) == ACCEPTED  # NaN param matched too
-    assert recent.repeat_result(track(0), 11.0) is None  # confirmation 0: the operator clicked again
     assert recent.repeat_result(track(1, x0=0.2), 11.0) is None  # another box
     other = CommandIn(track(1).command, track(1).params, source_system=42, confirmation=1)
     assert recent.repeat_result(other, 11.0) is None  # another sender
@@ -422,6 +422,22 @@ def test_recent_commands_answers_a_retransmission_with_the_first_result() -> Non
     assert recent.repeat_result(track(3), 24.9) is None  # too old: a new command
     recent.remember(track(0), DENIED, 30.0)
     assert recent.repeat_result(track(1), 31.0) == DENIED  # the same result, whatever it was
+
+
+def test_qgc_resends_with_confirmation_0_are_copies_up_to_its_three_tries() -> None:
+    """QGroundControl resends an unacknowledged command 3-3.5 s apart, every copy with
+    confirmation 0: each was taken for a new click (a box seconds old re-selected, and after a
+    STOP the vehicle followed again)."""
+    recent = RecentCommands()
+    recent.remember(track(0), ACCEPTED, 10.0)
+    assert recent.repeat_result(track(0), 13.2) == ACCEPTED  # QGC's second try
+    assert recent.repeat_result(track(0), 16.5) == ACCEPTED  # and its third, the last it sends
+    assert recent.repeat_result(track(0), 17.0) is None  # a fourth is the operator's click
+    recent.remember(track(0), ACCEPTED, 17.0)
+    assert recent.repeat_result(track(0), 21.5) is None  # 4.5 s on: a click, not a resend
+    snapshot = CommandIn(MAV_CMD_IMAGE_START_CAPTURE, (0.0, 0.0, 1.0, 0.0, math.nan, math.nan, math.nan))
+    recent.remember(snapshot, ACCEPTED, 30.0)
+    assert recent.repeat_result(snapshot, 30.5) is None  # every snapshot click has the same params
 
 
 def test_recent_commands_is_bounded_and_skips_information_requests() -> None:
@@ -452,9 +468,9 @@ def test_a_stop_or_a_new_selection_is_never_taken_for_a_repeat() -> None:
     assert recent.repeat_result(CommandIn(stop.command, stop.params, confirmation=1), 102.0) is None
     recent.remember(CommandIn(stop.command, stop.params, confirmation=1), ACCEPTED, 102.0)
     assert recent.repeat_result(track(1), 103.0) == DENIED  # the stop superseded the selection
-    assert recent.repeat_result(track(0), 103.5) is None  # the operator clicked again
-    recent.remember(track(0), TEMPORARILY_REJECTED, 104.0)
-    assert recent.repeat_result(track(1), 104.5) is None
+    assert recent.repeat_result(track(0), 107.5) is None  # the operator clicked again, 4.5 s on
+    recent.remember(track(0), TEMPORARILY_REJECTED, 108.0)
+    assert recent.repeat_result(track(1), 108.5) is None
 
 
 def test_retransmitted_track_rectangle_is_acked_not_executed_again(tmp_path: Path) -> None:
@@ -473,6 +489,7 @@ def test_retransmitted_track_rectangle_is_acked_not_executed_again(tmp_path: Pat
     late = mavlink.MAVLink_command_long_message(1, 100, 2005, 1, 0.45, 0.30, 0.55, 0.70, 0, 0, 0)
     assert acks(dispatch(h, late)) == [(2005, ACCEPTED)]
     assert len(h.applied) == 1
+    h.clock.t_s += 4.5  # past QGC's resends (confirmation 0, 3-3.5 s apart)
     armed_heartbeat(h)  # (the harness clock ran on without one, and without frames)
     live_camera(h)
     new_click = mavlink.MAVLink_command_long_message(1, 100, 2005, 0, 0.45, 0.30, 0.55, 0.70, 0, 0, 0)
