@@ -221,7 +221,8 @@ class FollowController:
         # who is in charge of the vehicle
         if vehicle is None:
             self._reset_limiters()
-            return self._emit(self._zero(now_s, self._was_in_follow_mode, "no vehicle state"))
+            # active only while we command: after a take-over the pilot's GUIDED is not ours to zero
+            return self._emit(self._zero(now_s, self._engaged(), "no vehicle state"))
         if not vehicle.in_follow_mode or not vehicle.armed:
             if self._was_in_follow_mode and self.state is not FollowState.DISENGAGED:
                 self._supervisor.disengage("pilot changed mode: not commanding until confirmed")
@@ -355,6 +356,8 @@ class FollowController:
                 self._filter.rejections_in_row >= self.cfg.filter.reset_after_rejections
                 and conf >= self.cfg.supervisor.reacquire_confidence
             ):
+                # a new place, perhaps another object: followed only after the re-acquire streak
+                self._supervisor.on_frame(obs.t_capture_s, False, 0.0, "bearings jumped: a new track")
                 self._filter.start(t_exp, bearing.azimuth_rad, bearing.elevation_rad, conf)
                 self._hidden_bottom.reset()
                 self._note(
@@ -477,8 +480,11 @@ class FollowController:
         if malformed:
             self._supervisor.on_invalid(f"invalid observation ({why})")
         else:
+            # a box leaving the image ends TRACKING at once; any other (a gated bearing, a frame
+            # without attitude) is a missing frame: one outlier among frames below the re-acquire
+            # confidence had coasted at once, and those frames could not bring it back (GIVE_UP)
             t = obs.t_capture_s if _finite(obs.t_capture_s) else (self._last_now_s or 0.0)
-            self._supervisor.on_frame(t, False, 0.0, why)
+            self._supervisor.on_frame(t, False, 0.0, why, at_once=why == _LEAVING_FRAME)
 
     # ------------------------------------------------------------------ helpers
     def _record_velocity(self, vehicle: VehicleState | None, now_s: float) -> None:

@@ -302,6 +302,9 @@ def test_stops_while_disengaged_are_inactive():
     for now in (t, math.nan):
         sp = ctl.update(scene.observation(t), scene.vehicle(t), now)
         assert not sp.active and sp.reason in ("time went backwards", "now_s is not finite")
+    # and through a telemetry gap: the pilot's GUIDED was overridden with active zeros
+    sp = ctl.update(None, None, t + 0.1)
+    assert not sp.active and sp.reason == "no vehicle state"
 
 
 def test_internal_error_is_caught(monkeypatch):

@@ -341,3 +341,24 @@ def test_a_stray_low_confidence_frame_is_a_missing_frame_not_a_loss():
     assert _first(lost, FollowState.COASTING) == pytest.approx(
         3.95 + cfg.supervisor.loss_timeout_s + TICK, abs=TICK
     )
+
+
+def test_one_gated_outlier_among_middling_frames_is_a_missing_frame_not_a_loss():
+    """Frames at 0.5 (above min_confidence, below the re-acquire confidence) and one box 150 px off
+    (the tracker on a look-alike for a frame, gated): the outlier coasted at once, the 0.5 frames
+    could not bring it back, and a target tracked throughout went to HOLD, then GIVE_UP."""
+    cfg = _cfg()
+    scene = Scene(cfg)
+    ctl = FollowController(cfg)
+    _run(ctl, scene, 0.0, 1.0)
+    states = []
+    for i in range(60):
+        t = round(1.0 + i * TICK, 9)
+        o = scene.observation(t, 0.5)
+        if i == 5:
+            o = dataclasses.replace(o, x_px=o.x_px + 150.0)
+        sp = ctl.update(o, scene.vehicle(t), t)
+        states.append(sp.follow_state)
+        if i == 5:
+            assert ctl._filter.rejections_in_row == 1  # the outlier was gated, not followed
+    assert set(states) == {FollowState.TRACKING}, states
