@@ -303,9 +303,10 @@ class SupervisorConfig:
     min_confidence: float = _opt(0.1, "frames below this confidence count as missing", lo=0.0, hi=1.0)
     reacquire_confidence: float = _opt(0.3, "confidence needed by the re-acquire frames", lo=0.0, hi=1.0)
     reacquire_frames: int = _opt(5, "consecutive confident frames needed to (re-)acquire", lo=1, hi=1000)
-    # Both at least a few frames (30 fps) and the capture-to-tick delay: below that every tick
-    # found the last good frame "lost", and with coast_time_s 0 the filter restarted on every frame
-    # (no rates, the vehicle's own speed fed forward as the target's: the range swung and grew).
+    # Both at least a few frames (30 fps) long (the loss clock runs from a good frame's arrival):
+    # below that every tick found the last good frame "lost", and with coast_time_s 0 the filter
+    # restarted on every frame (no rates, the vehicle's own speed fed forward as the target's: the
+    # range swung and grew).
     loss_timeout_s: float = _opt(
         0.3, "no good frame for this long while TRACKING starts COASTING", lo=0.1, hi=10.0
     )

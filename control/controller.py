@@ -379,7 +379,9 @@ class FollowController:
             r_result = self._filter.update_range(t_exp, rng.range_m, rng.sigma_m, closing)
             if not r_result.accepted and r_result.reason:
                 self._note(r_result.reason)
-        self._supervisor.on_frame(obs.t_capture_s, True, conf)
+        # the loss clock runs from a good frame's arrival, not its capture: with capture times a
+        # pipeline 0.3 s behind (frames still fresh, within max_observation_age_s) coasted for good
+        self._supervisor.on_frame(now_s, True, conf)
 
     def _range(
         self,

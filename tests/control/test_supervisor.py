@@ -362,3 +362,19 @@ def test_one_gated_outlier_among_middling_frames_is_a_missing_frame_not_a_loss()
         if i == 5:
             assert ctl._filter.rejections_in_row == 1  # the outlier was gated, not followed
     assert set(states) == {FollowState.TRACKING}, states
+
+
+@pytest.mark.parametrize(("fps", "latency_s"), [(20.0, 0.32), (20.0, 0.45), (15.0, 0.26)])
+def test_a_pipeline_behind_by_less_than_the_frame_age_limit_keeps_tracking(fps, latency_s):
+    """Every frame arrives ``latency_s`` after capture, within max_observation_age_s (0.5 s) and
+    accepted: the loss clock ran from capture time, so past loss_timeout_s (0.3 s) every tick
+    coasted (a slower companion followed 25-30 % slow, "target lost" on every tick)."""
+    cfg = ControlConfig.from_dict({})
+    scene = Scene(cfg, distance_m=20.0)
+    ctl = FollowController(cfg)
+    ctl.operator_confirm()
+    states = []
+    for i in range(round(10 * fps)):
+        t = round(1.0 + i / fps, 9)
+        states.append(ctl.update(scene.observation(t - latency_s), scene.vehicle(t), t).follow_state)
+    assert set(states[10:]) == {FollowState.TRACKING}, sorted(set(states))
