@@ -36,6 +36,9 @@ _MEAN_CLOSING_MIN_S = 0.1  # a gap longer than this is predicted with its mean c
 _MAX_VEHICLE_SPEED_M_S = 100.0
 _MAX_BOX_SCALE = 4.0  # a box larger than this many frames is nonsense
 _MAX_SIGMA_FOR_YAW_RAD = math.radians(45.0)  # bearing too uncertain to steer by
+# Within ~6 degrees of straight below, a pixel's noise swings the azimuth by tens of degrees (the
+# filter's 1/cos(elevation) noise model is capped there): no yaw is steered by it.
+_MIN_COS_EL_FOR_YAW = 0.1
 _LEAVING_FRAME = "box centre outside the image"
 _BORDER_PX = 1.0  # a box edge this close to the image border is cut by it
 # beyond this lean of the box's axis its upright shape is too uncertain to tell what is hidden
@@ -270,6 +273,9 @@ class FollowController:
             if est.azimuth_sigma_rad > _MAX_SIGMA_FOR_YAW_RAD:
                 want_h, want_yaw = np.zeros(2), 0.0
                 reason = reason or "bearing too uncertain"
+            elif math.cos(est.elevation_rad) < _MIN_COS_EL_FOR_YAW:
+                want_yaw = 0.0  # it spun at 25-50 deg/s over a target standing below
+                reason = reason or "target below: no yaw"
             want_vd = cmd.vd_m_s
         else:
             want_h, want_yaw = np.zeros(2), 0.0

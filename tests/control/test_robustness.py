@@ -339,3 +339,22 @@ def test_numpy_scalars_are_ordinary_numbers():
         sp = ctl.update(obs, scene.vehicle(t), np.float64(t))
         assert sp.reason == "", sp.reason
     assert sp.follow_state.value == "tracking"
+
+
+def test_a_target_straight_below_turns_the_vehicle_no_yaw():
+    """A down-looking camera, a person 2 cm off the nadir and 1 px of box noise: the azimuth swung
+    by tens of degrees per frame and the vehicle spun at 25-50 deg/s over a target standing still."""
+    cfg = ControlConfig.from_dict({"camera": {"mount_pitch_deg": -90.0}})
+    scene = Scene(cfg, distance_m=0.02)
+    rng = np.random.default_rng(1)
+    ctl = FollowController(cfg)
+    ctl.operator_confirm()
+    yaw_rates = []
+    for i in range(200):
+        t = round(i * 0.05, 9)
+        o = scene.observation(t)
+        noisy = TargetObservation(
+            *(v + rng.normal(0.0, 1.0) for v in (o.x_px, o.y_px, o.w_px, o.h_px)), 0.9, t
+        )
+        yaw_rates.append(ctl.update(noisy, scene.vehicle(t), t).yaw_rate_rad_s)
+    assert max(abs(r) for r in yaw_rates) < 1e-9, max(yaw_rates)
