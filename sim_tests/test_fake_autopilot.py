@@ -20,6 +20,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from sim_tests.fake_autopilot import PX4, FakeAutopilot, RealTimeClock, VehicleParams
+from sim_tests.fake_autopilot.personality import ARDUCOPTER, Personality
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 CMD_SET_MODE, CMD_ARM, CMD_TAKEOFF = 176, 400, 22
@@ -67,10 +68,17 @@ class Client:
 
     def command(self, command: int, *params: float) -> int:
         """COMMAND_LONG; returns the ACK result after checking it is addressed to us."""
+        result = self.command_to(1, command, *params)
+        if result is None:
+            raise AssertionError(f"no COMMAND_ACK for {command}")
+        return result
+
+    def command_to(self, target_system: int, command: int, *params: float, wait_s: float = 3.0) -> int | None:
+        """COMMAND_LONG to ``target_system``; the ACK result, or None when none came in ``wait_s``."""
         self._pull()
         p = [*params] + [0.0] * (7 - len(params))
-        self.conn.mav.command_long_send(1, 1, command, 0, *p)
-        deadline = time.monotonic() + 3.0
+        self.conn.mav.command_long_send(target_system, 1, command, 0, *p)
+        deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
             ack = self.conn.recv_match(blocking=True, timeout=0.5)
             if ack is not None and ack.get_type() != "COMMAND_ACK":
@@ -78,7 +86,7 @@ class Client:
             elif ack is not None and ack.command == command:
                 assert (ack.target_system, ack.target_component) == (self.conn.source_system, self.compid)
                 return int(ack.result)
-        raise AssertionError(f"no COMMAND_ACK for {command}")
+        return None
 
     def setpoint(
         self,
@@ -294,17 +302,19 @@ def _offboard_then_lost(ap: FakeAutopilot, c: Client) -> None:
 @pytest.mark.parametrize(
     ("manual_control", "action", "mode"),
     [
-        (False, 0, "AUTO.RTL"),
-        (False, 1, "AUTO.RTL"),
+        (False, 0, "AUTO.LOITER"),
+        (False, 1, "AUTO.LOITER"),
         (True, 0, "POSCTL"),
         (True, 1, "ALTCTL"),
+        (False, 3, "AUTO.RTL"),
         (False, 4, "AUTO.LAND"),
     ],
 )
-def test_px4_offboard_loss_without_rc_returns_home(manual_control: bool, action: int, mode: str) -> None:
-    """COM_OBL_RC_ACT 0 (PX4's default, Position) flies on the pilot's sticks: without RC PX4's mode
-    fallback finds no such mode can run and returns home (the fake defaulted to Hold, so every
-    daemon-loss test saw the benign outcome)."""
+def test_px4_offboard_loss_without_rc_holds(manual_control: bool, action: int, mode: str) -> None:
+    """COM_OBL_RC_ACT 0 (PX4's default, Position) flies on the pilot's sticks: without RC none of
+    Position, Altitude and Stabilized can run, and PX4's failsafe action falls through them to the
+    next it can run, Hold (FailsafeBase's action fallback: Hold comes before Return and Land). The
+    fake had returned home."""
     params = {**PX4.params, "COM_OBL_RC_ACT": float(action)}
     personality = dataclasses.replace(PX4, params=params, manual_control=manual_control)
     with FakeAutopilot(personality, clock="stepped") as ap:
@@ -816,3 +826,17 @@ def test_after_a_stall_the_airframe_time_skips_with_the_clock() -> None:
         assert abs(clock.now_s() - ap.vehicle.t_s) < 0.1
     finally:
         ap.stop()
+
+
+@pytest.mark.parametrize("personality", [PX4, ARDUCOPTER], ids=["px4", "arducopter"])
+def test_px4_drops_commands_broadcast_to_system_0_arducopter_takes_them(personality: Personality) -> None:
+    """PX4 takes a command only for its own system id (but the capability and protocol-version
+    requests): the fake obeyed a mode change sent to system 0, where a real PX4 stays silent."""
+    with FakeAutopilot(personality, clock="stepped") as ap:
+        c = _client(ap)
+        hold = (1, 4, 3) if personality is PX4 else (1, 4)  # PX4 AUTO.LOITER, ArduCopter GUIDED
+        broadcast = c.command_to(0, CMD_SET_MODE, *hold, wait_s=1.0)
+        assert broadcast == (None if personality is PX4 else ACCEPTED)
+        assert c.command_to(0, 520, 1.0) is not None  # REQUEST_AUTOPILOT_CAPABILITIES: both answer
+        assert c.command(CMD_SET_MODE, *hold) == ACCEPTED  # to its own id: both obey
+        c.close()

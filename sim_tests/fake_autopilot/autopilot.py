@@ -53,6 +53,8 @@ Address = tuple[str, int]
 FORCE_MAGIC = 21196
 QGC_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER: the ground station PX4 explains refusals to
 MAX_CATCH_UP_S = 1.0
+# the commands PX4 takes broadcast (target system 0): REQUEST_PROTOCOL_VERSION, _AUTOPILOT_CAPABILITIES
+PX4_BROADCAST_COMMANDS = frozenset({519, 520})
 # seconds from the UNIX epoch to the MAVLink signing epoch (2015-01-01); timestamps in 10 µs units
 SIGNING_EPOCH_S = 1_420_070_400
 # accepted unsigned (or badly signed) even with a key set: radio modems' own messages, as ArduPilot
@@ -763,16 +765,24 @@ class FakeAutopilot:
         if self.logic.is_arducopter:  # ArduPilot acknowledges SET_MODE with command = 11
             self._ack(11, result, rec)
 
+    def _command_for_me(self, fields: dict[str, Any]) -> bool:
+        """PX4 takes a command only for its own system id (MavlinkReceiver::evaluate_target_ok):
+        a broadcast one (target system 0) is dropped unanswered, but for the capability and
+        protocol-version requests. ArduPilot takes broadcasts."""
+        if not self.logic.is_arducopter and int(fields["command"]) not in PX4_BROADCAST_COMMANDS:
+            return fields.get("target_system") == self.sysid and self._for_me(fields)
+        return self._for_me(fields)
+
     def _on_command_long(self, msg: Any, rec: ReceivedMessage) -> None:
         f = rec.fields
-        if not self._for_me(f):
+        if not self._command_for_me(f):
             return
         params = [float(f[f"param{i}"]) for i in range(1, 8)]
         self._command(int(f["command"]), params, rec)
 
     def _on_command_int(self, msg: Any, rec: ReceivedMessage) -> None:
         f = rec.fields
-        if not self._for_me(f):
+        if not self._command_for_me(f):
             return
         params = [float(f[f"param{i}"]) for i in range(1, 5)] + [float(f["x"]), float(f["y"]), float(f["z"])]
         self._command(int(f["command"]), params, rec)

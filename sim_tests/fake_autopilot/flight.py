@@ -407,12 +407,13 @@ class FlightLogic:
     def _obl_target(self) -> str:
         """COM_OBL_RC_ACT's mode: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, else Hold.
         The first three fly on the pilot's sticks: without RC (``manual_control`` False, a vehicle
-        flown from a companion and a GCS) PX4's mode fallback (``Failsafe::checkModeFallback``)
-        finds none of them can run and returns home, as a stock PX4 (0) does."""
+        flown from a companion and a GCS) none of them can run, and PX4's failsafe action falls
+        through Position, Altitude and Stabilized to the next it can run: Hold (then Return, Land),
+        as a stock PX4 (0) does."""
         action = int(self.params["COM_OBL_RC_ACT"])
         manual = {0: "POSCTL", 1: "ALTCTL", 2: "MANUAL"}.get(action)
         if manual is not None:
-            return manual if self.p.manual_control else self.p.rtl_mode
+            return manual if self.p.manual_control else self.p.hold_mode
         return {3: self.p.rtl_mode, 4: self.p.land_mode}.get(action, self.p.hold_mode)
 
     def _offboard_failsafe(self, now_s: float) -> None:
