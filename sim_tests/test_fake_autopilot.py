@@ -196,7 +196,7 @@ def test_arducopter_keeps_last_velocity_until_guid_timeout(arducopter: FakeAutop
     assert _speed(ap) < 0.05
     travelled = ap.vehicle.position_ned_m[0] - stop_pos[0]
     assert 6.0 < travelled < 8.0  # ~3 s at 2 m/s plus the braking distance
-    assert any("timed out" in e.detail for e in ap.events)
+    assert not any("timed out" in e.detail for e in ap.events)  # silently: ArduCopter sends no text
     c.close()
 
 

@@ -291,7 +291,8 @@ class FlightLogic:
             return f"ignored: mode {self.mode}"
         if decision.stop:
             self.hold_here()
-            self._say(SEVERITY_WARNING, f"Guided target rejected ({decision.reason})")
+            # silently, as ArduCopter does (mode_guided.init): nothing on the link says why
+            log.info("%s: guided target rejected (%s): stopping", self.p.name, decision.reason)
             return f"stopped: {decision.reason}"
         if decision.guidance is None:
             return f"ignored: {decision.reason}"
@@ -333,7 +334,8 @@ class FlightLogic:
                 # velocity and acceleration and go to the position; vel/accel targets stop
                 late = now_s - self._last_setpoint_s > self.params["GUID_TIMEOUT"]
                 if late and self._kind != KIND_POS:
-                    self._say(SEVERITY_WARNING, "GUIDED: target timed out, stopping")
+                    # silently, as ArduCopter does: the daemon must see the stop in telemetry
+                    log.info("%s: guided target timed out (GUID_TIMEOUT): stopping", self.p.name)
                     if self._kind == KIND_POSVELACCEL:
                         self._guidance = replace(
                             self._guidance,
