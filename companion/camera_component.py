@@ -143,11 +143,20 @@ def _send_ack(sender: Sender, cmd: CommandIn, result: int) -> None:
     sender.send("command_ack_send", cmd.command, result, 0, 0, cmd.source_system, cmd.source_component)
 
 
+INT32_MAX = 2**31 - 1
+
+
+def _int_param(value: int) -> float:
+    """A COMMAND_INT x/y as a COMMAND_LONG param: INT32_MAX (unset, as the camera id of a track
+    rectangle may be) is NaN (it had been camera id 2147483647: DENIED)."""
+    return math.nan if value == INT32_MAX else float(value)
+
+
 def _command_in(msg: Any) -> CommandIn:
     if msg.get_type() == "COMMAND_LONG":
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-    else:  # COMMAND_INT: x, y are integers; only the float params matter for our commands
-        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+    else:  # COMMAND_INT: x, y are integers, INT32_MAX "unset" (COMMAND_LONG's NaN)
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, _int_param(msg.x), _int_param(msg.y), msg.z)
     return CommandIn(
         command=msg.command,
         params=params,

@@ -49,9 +49,12 @@ def _number_type(what: str, *, zero_ok: bool) -> Callable[[str], float]:
     return parse
 
 
-def _check_normalised(what: str, *values: float) -> None:
-    """--norm coordinates lie in the image: 0..1 (the camera refuses others with a bare DENIED)."""
+def _check_normalised(what: str, *values: float, frame: tuple[int, int] | None = None) -> None:
+    """Coordinates lie in the image: 0..1 normalised (the camera refuses others with a bare
+    DENIED); ``frame``: they were given in pixels of this camera resolution, and are named so."""
     if not all(0.0 <= v <= 1.0 for v in values):
+        if frame is not None:
+            raise SystemExit(f"{what}: outside the camera's {frame[0]}x{frame[1]} frame")
         raise SystemExit(f"{what}: with --norm, coordinates are in 0..1, got {list(values)}")
 
 
@@ -211,10 +214,11 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise SystemExit(f"--box: width and height must be above 0, got {args.box!r}")
     client = _client(args)
     try:
+        frame = None
         if not args.norm:
-            width, height = client.camera_resolution()
+            frame = width, height = client.camera_resolution()
             x, y, w, h = x / width, y / height, w / width, h / height
-        _check_normalised("--box", x, y, x + w, y + h)
+        _check_normalised("--box", x, y, x + w, y + h, frame=frame)
         return _print_ack(client.track_rectangle(x, y, x + w, y + h), client.last_reason)
     finally:
         client.close()
@@ -225,11 +229,12 @@ def cmd_point(args: argparse.Namespace) -> int:
     client = _client(args)
     try:
         radius = args.radius
+        frame = None
         if not args.norm:
-            width, height = client.camera_resolution()
+            frame = width, height = client.camera_resolution()
             x, y, radius = x / width, y / height, radius / width
-        _check_normalised("--xy", x, y)
-        _check_normalised("--radius", radius)
+        _check_normalised("--xy", x, y, frame=frame)
+        _check_normalised("--radius", radius, frame=frame)
         return _print_ack(client.track_point(x, y, radius), client.last_reason)
     finally:
         client.close()

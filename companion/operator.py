@@ -124,9 +124,19 @@ def point_box(x: float, y: float, radius: float, ctx: OperatorContext) -> NormBo
     r = max(radius, smallest) if radius > 0 else ctx.point_default_radius
     half_w = r
     half_h = r * ctx.image_width_px / ctx.image_height_px
-    return rectangle_box(
-        max(0.0, x - half_w), max(0.0, y - half_h), min(1.0, x + half_w), min(1.0, y + half_h), ctx
-    )
+    x0, x1 = _clip_span(x, half_w, 2.0 * smallest)
+    y0, y1 = _clip_span(y, half_h, 2.0 * smallest * ctx.image_width_px / ctx.image_height_px)
+    return rectangle_box(x0, y0, x1, y1, ctx)
+
+
+def _clip_span(centre: float, half: float, least: float) -> tuple[float, float]:
+    """``centre`` ± ``half`` clipped to 0..1, and at least ``least`` long: a small box at the edge
+    is moved inside rather than cut below the smallest we track (it had been refused)."""
+    lo, hi = max(0.0, centre - half), min(1.0, centre + half)
+    if hi - lo < least:
+        lo = min(max(0.0, centre - least / 2.0), 1.0 - least)
+        hi = lo + least
+    return lo, hi
 
 
 # Messages a GCS may ask to have streamed (SET_MESSAGE_INTERVAL): (interval for "default" 0, the
@@ -168,7 +178,9 @@ def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | 
     if cmd.command == MAV_CMD_SET_MESSAGE_INTERVAL:
         if not _finite(p[0]) or int(p[0]) not in STREAMED_MESSAGES:
             return UNSUPPORTED, None
-        if not _finite(p[1]) or p[1] < -1:  # -1 stops the stream, 0 asks for the default rate
+        # -1 stops the stream, 0 asks for the default rate, others are whole microseconds
+        # (-0.5 and 0.5 had been taken for 0)
+        if not _finite(p[1]) or p[1] != int(p[1]) or p[1] < -1:
             return DENIED, None
         message_id = int(p[0])
         default_us, fastest_us = STREAMED_MESSAGES[message_id]

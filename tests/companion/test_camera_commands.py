@@ -59,9 +59,11 @@ def long(command: int, *params: float, confirmation: int = 0, target: int = 100,
     return _parsed(mavlink.MAVLink_command_long_message(1, target, command, confirmation, *p), signed)
 
 
-def command_int(command: int, p1: float, p2: float, p3: float, p4: float, target: int = 100) -> Any:
+def command_int(
+    command: int, p1: float, p2: float, p3: float, p4: float, target: int = 100, x: int = 0
+) -> Any:
     return _parsed(
-        mavlink.MAVLink_command_int_message(1, target, 0, command, 0, 0, p1, p2, p3, p4, 0, 0, 0.0)
+        mavlink.MAVLink_command_int_message(1, target, 0, command, 0, 0, p1, p2, p3, p4, x, 0, 0.0)
     )
 
 
@@ -217,3 +219,15 @@ def test_a_snapshot_or_a_refused_selection_supersedes_nothing() -> None:
     cam.on_message(long(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT, confirmation=1), wire)
     assert [r for _, r in wire.acks()] == [ACCEPTED, ACCEPTED, DENIED, ACCEPTED]
     assert kinds(actions) == [ActionKind.SELECT, ActionKind.SNAPSHOT]
+
+
+def test_a_command_int_rectangle_with_its_camera_id_unset_is_carried_out() -> None:
+    """COMMAND_INT's "unset" is INT32_MAX (COMMAND_LONG's is NaN): it was taken for camera id
+    2147483647 and DENIED."""
+    cam, actions, wire, _ = component()
+    cam.on_message(command_int(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT, x=2**31 - 1), wire)
+    assert wire.acks() == [(MAV_CMD_CAMERA_TRACK_RECTANGLE, ACCEPTED)] and kinds(actions) == [
+        ActionKind.SELECT
+    ]
+    cam.on_message(command_int(MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT, x=7), wire)  # another camera's
+    assert wire.acks()[-1] == (MAV_CMD_CAMERA_TRACK_RECTANGLE, DENIED)

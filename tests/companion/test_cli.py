@@ -79,6 +79,9 @@ def test_cli_status_snapshot_track_point_stop(daemon_url, capsys, tmp_path) -> N
     # such a box: tests/companion/test_operator.py)
     with pytest.raises(SystemExit, match="width and height must be above 0"):
         run_cli(capsys, "track", "--url", url, "--box", "0.6,0.2,-0.1,0.3", "--norm")
+    # a pixel box past the frame says so (it had spoken of --norm and 0..1, which were not used)
+    with pytest.raises(SystemExit, match=r"--box: outside the camera's 320x180 frame"):
+        run_cli(capsys, "track", "--url", url, "--box", "300,100,40,40")
     code, out = run_cli(capsys, "point", "--url", url, "--xy", f"{x + w / 2},{y + h / 2}", "--radius", "8")
     assert (code, out.strip()) == (0, "ACCEPTED")
 

@@ -72,6 +72,12 @@ def test_point_seeds_a_square_box_clipped_to_the_image() -> None:
     assert x == 0.0 and y == 0.0 and w > 10
     assert handle_command(cmd(MAV_CMD_CAMERA_TRACK_POINT, 1.5, 0.5, 0.05), CTX)[0] == DENIED
     assert handle_command(cmd(MAV_CMD_CAMERA_TRACK_POINT, 0.5, NAN, 0.05), CTX)[0] == DENIED
+    # the smallest box at a corner is moved inside, not cut below the smallest tracked (DENIED)
+    for corner in ((0.0, 0.0), (1.0, 1.0)):
+        result, action = handle_command(cmd(MAV_CMD_CAMERA_TRACK_POINT, *corner, 0.001), CTX)
+        assert result == ACCEPTED and action is not None
+        x, y, w, h = action.box.to_pixels(1280, 720)
+        assert w >= CTX.min_box_px and h >= CTX.min_box_px and x + w <= 1280 and y + h <= 720
 
 
 def test_stop_messages_and_intervals() -> None:
@@ -83,6 +89,8 @@ def test_stop_messages_and_intervals() -> None:
     assert result == ACCEPTED and action.interval_us == 500_000
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, -1), CTX)[1].interval_us == -1
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 1000), CTX)[0] == DENIED  # 1 kHz
+    for meaningless in (-0.5, 0.5, 500_000.5):  # had been taken for 0: the default rate
+        assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, meaningless), CTX)[0] == DENIED
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 30, 1000), CTX)[0] == UNSUPPORTED
     assert handle_command(cmd(MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 1), CTX)[1].kind == ActionKind.SNAPSHOT
     assert handle_command(cmd(MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 0), CTX)[0] == UNSUPPORTED
