@@ -10,6 +10,7 @@ import itertools
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -142,6 +143,28 @@ def hold_requests(ap: FakeAutopilot, since_s: float) -> list[float]:
     ]
 
 
+def select_the_target(s: Any) -> None:
+    """The operator selects the simulated target's true box (ACCEPTED)."""
+    truth = s.scene.truth(s.clock.now_s(), s.autopilot.vehicle)
+    assert truth is not None
+    assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
+
+
+def run_until_offboard(s: Any, limit_s: float) -> None:
+    """Step until the autopilot is in OFFBOARD, for at most ``limit_s``."""
+    t0 = s.clock.now_s()
+    while s.autopilot.mode != "OFFBOARD" and s.clock.now_s() - t0 < limit_s:
+        s.run_for(TICK_S)
+
+
+def follow_then_pilot_takes_over(s: Any) -> None:
+    """Following for 6 s, then the pilot switches PX4 to Position: the daemon is out (PILOT)."""
+    s.run_for(6.0)
+    assert s.autopilot.set_mode("POSCTL")
+    s.run_for(2.5)
+    assert s.daemon.state == DaemonState.PILOT, s.daemon.state_changes[-3:]
+
+
 def test_a_stop_hands_px4_back_to_hold_instead_of_its_offboard_failsafe(tmp_path: Path) -> None:
     """Left in OFFBOARD without a stream, PX4 runs its offboard-loss failsafe: with COM_OBL_RC_ACT 4
     (Land, which deployment.md allowed) every STOP landed the drone, and every STOP raised a
@@ -236,10 +259,7 @@ def test_a_selection_right_after_a_px4_stop_engages_once_hold_shows(tmp_path: Pa
         assert s.daemon.state == DaemonState.FOLLOWING
         assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
         s.run_for(0.7)  # the Hold request is out, its heartbeat not yet
-        scene = s.scene
-        truth = scene.truth(s.clock.now_s(), s.autopilot.vehicle)
-        assert truth is not None
-        assert s.select(truth, scene.width_px, scene.height_px) == ACCEPTED
+        select_the_target(s)
         s.run_for(8.0)
         assert s.daemon.state == DaemonState.FOLLOWING, s.daemon.state_changes[-4:]
         assert not any(what.startswith("pilot") for _, what in s.daemon.state_changes), s.daemon.state_changes
@@ -254,9 +274,7 @@ def test_a_selection_waiting_out_a_hold_request_never_leaves_a_failsafe_return(t
         assert s.daemon.state == DaemonState.FOLLOWING
         assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
         s.run_for(0.5)
-        truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
-        assert truth is not None
-        assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
+        select_the_target(s)
         s.run_for(0.5)
         t_rtl = s.clock.now_s()
         assert ap.set_mode("AUTO.RTL")  # a battery failsafe, say, while the selection waits
@@ -285,11 +303,8 @@ def test_a_shutdown_soon_after_a_reselection_still_hands_px4_back_to_hold(tmp_pa
         assert s.daemon.apply_action(Action(ActionKind.STOP))[0] == ACCEPTED
         t_stop = s.clock.now_s()
         s.run_for(0.3)
-        truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
-        assert truth is not None
-        assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
-        while ap.mode != "OFFBOARD" and s.clock.now_s() - t_stop < 2.8:
-            s.run_for(TICK_S)
+        select_the_target(s)
+        run_until_offboard(s, 2.5)
         s.run_for(TICK_S)  # the ACK reaches the daemon
         t_exit = s.clock.now_s()
         assert ap.mode == "OFFBOARD" and t_exit - t_stop < 3.0, (t_exit - t_stop, ap.mode)
@@ -303,18 +318,11 @@ def test_a_stop_after_a_reselection_hands_back_an_offboard_granted_but_not_yet_s
     selection forgot the granted request, so the STOP that followed took PX4 for out of OFFBOARD,
     asked for no Hold, and its offboard-loss failsafe landed it."""
     with session(LAND_ON_OFFBOARD_LOSS, WALKER, tmp_path) as s:
-        s.run_for(6.0)
         ap = s.autopilot
-        assert ap.set_mode("POSCTL")  # the pilot takes over; the operator selects again
-        s.run_for(2.5)
-        assert s.daemon.state == DaemonState.PILOT, s.daemon.state_changes[-3:]
+        follow_then_pilot_takes_over(s)  # and the operator selects again, twice
         for _ in range(2):
-            truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
-            assert truth is not None
-            assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
-            t_select = s.clock.now_s()
-            while ap.mode != "OFFBOARD" and s.clock.now_s() - t_select < 5.0:
-                s.run_for(TICK_S)
+            select_the_target(s)
+            run_until_offboard(s, 5.0)
             s.run_for(TICK_S)  # granted; the heartbeat showing it has not come
         assert s.daemon.state == DaemonState.ENGAGING, s.daemon.state_changes[-3:]
         t_stop = s.clock.now_s()
@@ -331,19 +339,12 @@ def test_a_shutdown_with_an_offboard_request_unanswered_waits_for_the_answer(tmp
     PX4, in OFFBOARD with nothing streaming, ran its offboard-loss failsafe."""
     s = session(LAND_ON_OFFBOARD_LOSS, WALKER, tmp_path)
     with s:
-        s.run_for(6.0)
         ap = s.autopilot
-        assert ap.set_mode("POSCTL")
-        s.run_for(2.5)
-        assert s.daemon.state == DaemonState.PILOT, s.daemon.state_changes[-3:]
+        follow_then_pilot_takes_over(s)
         ap.inject_latency(1.2, "tx")  # the vehicle's answers come 1.2 s late
         s.run_for(3.0)  # its heartbeats too: the gap as the latency began is over
-        truth = s.scene.truth(s.clock.now_s(), ap.vehicle)
-        assert truth is not None
-        assert s.select(truth, s.scene.width_px, s.scene.height_px) == ACCEPTED
-        t_select = s.clock.now_s()
-        while ap.mode != "OFFBOARD" and s.clock.now_s() - t_select < 5.0:
-            s.run_for(TICK_S)
+        select_the_target(s)
+        run_until_offboard(s, 5.0)
         t_exit = s.clock.now_s()
         assert ap.mode == "OFFBOARD" and s.daemon.state == DaemonState.ENGAGING, s.daemon.state_changes[-3:]
     assert s.exit_code == 0

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from control import ControlConfig, FollowController, FollowState
+from control import ControlConfig, FollowController, FollowState, TargetObservation
 from control.supervisor import Supervisor
 from tests.control.scene import Scene
 
@@ -39,6 +39,16 @@ def _run(ctl, scene, t0, t1, *, obs=True, conf=0.9, follow=True):
         o = scene.observation(t, conf) if obs else None
         sp = ctl.update(o, scene.vehicle(t, follow=follow), t)
         states.append((t, sp))
+    return states
+
+
+def _states_after_tracking(ctl, scene, alter) -> list[FollowState]:
+    """60 ticks from t = 1 s of frames at 0.5 confidence, each passed through ``alter(i, obs)``."""
+    states = []
+    for i in range(60):
+        t = round(1.0 + i * TICK, 9)
+        o = alter(i, scene.observation(t, 0.5))
+        states.append(ctl.update(o, scene.vehicle(t), t).follow_state)
     return states
 
 
@@ -331,11 +341,9 @@ def test_a_stray_low_confidence_frame_is_a_missing_frame_not_a_loss():
     scene = Scene(cfg)
     ctl = FollowController(cfg)
     _run(ctl, scene, 0.0, 1.0)
-    states = []
-    for i in range(60):
-        t = round(1.0 + i * TICK, 9)
-        o = scene.observation(t, 0.05 if i % 4 == 0 else 0.5)
-        states.append(ctl.update(o, scene.vehicle(t), t).follow_state)
+    states = _states_after_tracking(
+        ctl, scene, lambda i, o: o if i % 4 else dataclasses.replace(o, confidence=0.05)
+    )
     assert set(states) == {FollowState.TRACKING}
     lost = _run(ctl, scene, 4.0, 6.0, conf=0.05)
     assert _first(lost, FollowState.COASTING) == pytest.approx(
@@ -351,16 +359,14 @@ def test_one_gated_outlier_among_middling_frames_is_a_missing_frame_not_a_loss()
     scene = Scene(cfg)
     ctl = FollowController(cfg)
     _run(ctl, scene, 0.0, 1.0)
-    states = []
-    for i in range(60):
-        t = round(1.0 + i * TICK, 9)
-        o = scene.observation(t, 0.5)
-        if i == 5:
-            o = dataclasses.replace(o, x_px=o.x_px + 150.0)
-        sp = ctl.update(o, scene.vehicle(t), t)
-        states.append(sp.follow_state)
-        if i == 5:
-            assert ctl._filter.rejections_in_row == 1  # the outlier was gated, not followed
+    rejections = []
+
+    def one_outlier(i: int, o: TargetObservation) -> TargetObservation:
+        rejections.append(ctl._filter.rejections_in_row)  # of the frame before
+        return dataclasses.replace(o, x_px=o.x_px + 150.0) if i == 5 else o
+
+    states = _states_after_tracking(ctl, scene, one_outlier)
+    assert rejections[6] == 1  # the outlier was gated, not followed
     assert set(states) == {FollowState.TRACKING}, states
 
 
