@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -232,6 +233,23 @@ def test_local_images(tmp_path):
     ds = read_local_images(fixtures.write_local_images(tmp_path), exclude=["seqB"])
     assert len(ds) == 1 and len(ds.sequence(0)) == 30
     assert ds.sequence(0).frames[0].endswith("seqA/img/000001.jpg")
+    # names not zero-padded come in frame order: as text, 10.jpg was frame 2 and took line 2's box
+    for i, image in enumerate(sorted((tmp_path / "seqA" / "img").glob("*.jpg"))):
+        image.rename(image.with_name(f"{i + 1}.jpg"))
+    frames = read_local_images(tmp_path, include=["seqA"]).sequence(0).frames
+    assert [Path(f).name for f in frames[:3]] == ["1.jpg", "2.jpg", "3.jpg"] and frames[9].endswith("/10.jpg")
+
+
+def test_two_datasets_sharing_a_cache_with_a_sequence_of_one_name_are_refused(tmp_path):
+    """rootA/clipA and rootB/clipA in one cache: each decoded its own over the other's, and the
+    dataset read first trained on the other's frames with its own boxes."""
+    fixtures.write_local_video(tmp_path / "a")
+    fixtures.write_local_video(tmp_path / "b", n=20)
+    cache = tmp_path / "cache"
+    assert len(read_local_videos(tmp_path / "a", cache).sequence(0)) == 24
+    with pytest.raises(ValueError, match=r"holds the frames of .*a/clipA/video.mp4, not of .*b/clipA"):
+        read_local_videos(tmp_path / "b", cache)
+    assert len(read_local_videos(tmp_path / "b", tmp_path / "cache-b").sequence(0)) == 20
 
 
 def test_detection_images(tmp_path):

@@ -33,22 +33,33 @@ def frame_path(cache_dir: Path, index: int) -> Path:
 
 
 def _video_stamp(video: Path) -> str:
+    """Size, modification time and path of ``video``, as its cache's marker records them."""
     st = video.stat()
-    return f"{st.st_size} {st.st_mtime_ns}"
+    return f"{st.st_size} {st.st_mtime_ns} {video.resolve()}"
 
 
 def cached_frame_count(cache_dir: Path, video: Path | None = None) -> int | None:
     """Number of frames of a completed cache folder, or None when it is missing, partial (a marker
     cut short, a frame missing or empty) or stale (decoded from another or an older ``video``, where
-    the marker records it): the caller then decodes it again."""
+    the marker records it): the caller then decodes it again. A folder decoded from another video
+    that is still there is an error: two datasets with a sequence of one name share a cache (each
+    had decoded its own over the other's, and one trained on the other's frames)."""
     marker = cache_dir / DONE_MARKER
     try:
         fields = marker.read_text().split()
         n = int(fields[0])
     except (OSError, ValueError, IndexError):
         return None
-    if video is not None and " ".join(fields[1:]) != _video_stamp(video):
-        return None  # another or an older video, or a marker from before the stamp: decode again
+    if video is not None:
+        size, mtime, path = _video_stamp(video).split(" ", 2)
+        recorded = " ".join(fields[3:])
+        if recorded and recorded != path and Path(recorded).is_file():
+            raise ValueError(
+                f"frame cache {cache_dir} holds the frames of {recorded}, not of {video}: give "
+                "datasets with sequences of the same name caches of their own"
+            )
+        if fields[1:3] != [size, mtime] or (recorded and recorded != path):
+            return None  # an older video, or one moved: decode again
     for i in range(n):
         try:
             if frame_path(cache_dir, i).stat().st_size == 0:

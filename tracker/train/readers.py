@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from tracker.files import natural_order
 from tracker.train.frame_cache import cached_frame_count, decode_video
 from tracker.train.sequences import (
     ListDataset,
@@ -443,7 +444,8 @@ def read_local_images(
         seq_dir = gt.parent
         if not (seq_dir / "img").is_dir() or not _keep(seq_dir.name, inc, exc):
             continue
-        frames = sorted(str(p) for p in (seq_dir / "img").glob("*.jpg"))
+        # in natural order, as the eval reader: as text, 10.jpg came before 2.jpg and took its box
+        frames = [str(p) for p in sorted((seq_dir / "img").glob("*.jpg"), key=natural_order)]
         boxes = read_boxes(gt)
         if len(frames) != len(boxes):
             raise ValueError(f"{seq_dir.name}: {len(frames)} images but {len(boxes)} ground-truth lines")
