@@ -893,3 +893,24 @@ def test_a_run_resumed_on_another_number_of_ranks_goes_on_from_the_same_sample(t
     torch.save(state, path)
     resumed = _trainer(tmp_path, resume=True)
     assert resumed.step_in_epoch == 2
+
+
+def test_the_always_frozen_stem_keeps_its_bn_statistics_with_the_backbone_trained(tmp_path, monkeypatch):
+    """conv1 is never trained, but with ``frozen_bn: false`` and the backbone trained its BN
+    running statistics had drifted with every step."""
+    monkeypatch.setitem(TINY_MODEL, "backbone", {**TINY_MODEL["backbone"], "frozen_bn": False})
+    phase = {
+        "start_epoch": 0,
+        "template_size": 32,
+        "search_size": 64,
+        "batch_size": 4,
+        "freeze_backbone": False,
+    }
+    tr = _trainer(tmp_path, epochs=1, samples_per_epoch=8, phases=[phase])
+    before = {k: v.clone() for k, v in tr.model.state_dict().items() if k.startswith("backbone.")}
+    tr.run(max_steps=2)
+    after = tr.model.state_dict()
+    stem = [k for k in before if k.startswith("backbone.conv1.") and "running_" in k]
+    assert stem and all(torch.equal(before[k], after[k]) for k in stem)
+    trained = [k for k in before if "running_mean" in k and not k.startswith("backbone.conv1.")]
+    assert any(not torch.equal(before[k], after[k]) for k in trained)  # the rest does learn its statistics

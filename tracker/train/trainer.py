@@ -350,8 +350,13 @@ class Trainer:
 
     def _train_mode(self) -> None:
         self.model.train()
+        backbone = self.model.backbone
         if self._phase is not None and self._phase.freeze_backbone:
-            self.model.backbone.eval()  # a frozen backbone keeps its BN statistics
+            backbone.eval()  # a frozen backbone keeps its BN statistics
+        else:  # and the always-frozen stem its own (with frozen_bn false they had drifted)
+            for name, module in backbone.named_modules():
+                if name and f"{name}.".startswith(backbone.frozen_prefixes()):
+                    module.eval()
 
     def _autocast(self) -> Any:
         return torch.autocast(
