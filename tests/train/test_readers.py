@@ -187,6 +187,9 @@ def test_random_box_views_on_local_video_frames(tmp_path):
         assert seq.frames[0] == (
             videos.sequence(0).frames[k // 16] if k < 24 * 16 else videos.sequence(1).frames[k // 16 - 24]
         )
+        # in its video's group: no "other target" for that video's samples (its crops of their
+        # frames had been labelled background with the target in them)
+        assert seq.group == videos.sequence(0 if k < 24 * 16 else 1).group
         x, y, w, h = seq.box(0)
         assert x >= 0 and y >= 0 and x + w <= w_img + 1e-9 and y + h <= h_img + 1e-9
         sides.append(np.sqrt(w * h))

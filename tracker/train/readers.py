@@ -13,7 +13,7 @@ import json
 import logging
 import re
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -279,6 +279,9 @@ class RandomBoxViews:
     name: str
     frames: list[str]
     frame_sizes: np.ndarray  # (F, 2) width, height
+    # the group of each frame's video: a view is no "other target" for its own video's samples
+    # (its crops of the video's frames had been labelled background with the target in them)
+    groups: list[str] = field(default_factory=list)
     boxes_per_frame: int = 16
     min_side_px: float = 16.0
     max_side_frac: float = 0.3
@@ -305,7 +308,7 @@ class RandomBoxViews:
             box,
             valid_boxes(box),
             is_image=True,
-            group=self.frames[slot],
+            group=self.groups[slot] if self.groups else self.frames[slot],
         )
 
 
@@ -316,6 +319,7 @@ def random_box_views(videos: ListDataset) -> RandomBoxViews:
     """:class:`RandomBoxViews` on every frame of ``videos`` (frame sizes read once per sequence)."""
     frames: list[str] = []
     sizes: list[tuple[int, int]] = []
+    groups: list[str] = []
     for i in range(len(videos)):
         seq = videos.sequence(i)
         if len(seq) == 0:
@@ -323,7 +327,8 @@ def random_box_views(videos: ListDataset) -> RandomBoxViews:
         first = load_bgr(seq.frames[0])
         frames.extend(seq.frames)
         sizes.extend([(first.shape[1], first.shape[0])] * len(seq))
-    return RandomBoxViews("random-boxes", frames, np.asarray(sizes, dtype=np.float64).reshape(-1, 2))
+        groups.extend([seq.group] * len(seq))
+    return RandomBoxViews("random-boxes", frames, np.asarray(sizes, dtype=np.float64).reshape(-1, 2), groups)
 
 
 # ---------------------------------------------------------------- local layouts (../shared/train)
