@@ -81,6 +81,8 @@ TELEMETRY_MSG_IDS = frozenset(
         111,  # TIMESYNC
         132,  # DISTANCE_SENSOR
         147,  # BATTERY_STATUS
+        193,  # EKF_STATUS_REPORT (ArduPilot's estimate: refused, the estimate-loss hold never came)
+        230,  # ESTIMATOR_STATUS (PX4's)
         241,  # VIBRATION
         242,  # HOME_POSITION
         244,  # MESSAGE_INTERVAL

@@ -138,3 +138,14 @@ def test_no_key_accepts_both() -> None:
         finally:
             c.close()
             signed.close()
+
+
+def test_every_message_the_link_reads_is_accepted_unsigned_with_unsigned_vehicle_telemetry() -> None:
+    """With ``unsigned_vehicle_telemetry`` (an autopilot that does not sign), EKF_STATUS_REPORT and
+    ESTIMATOR_STATUS were refused: the link asks for them, and the estimate-loss hold never came."""
+    from companion.link.base import ESTIMATE_MESSAGES
+    from companion.link.pymavlink_link import DEFAULT_STREAM_RATES_HZ
+    from companion.security import TELEMETRY_MSG_IDS
+
+    read = {0, 77, 242, 253, *DEFAULT_STREAM_RATES_HZ, *ESTIMATE_MESSAGES.values()}  # + HEARTBEAT, ACK, ...
+    assert read <= TELEMETRY_MSG_IDS, sorted(read - TELEMETRY_MSG_IDS)
