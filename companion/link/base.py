@@ -247,11 +247,16 @@ class Telemetry:
             return ""
         return f"vehicle estimate: {estimate_fault(self.estimate_flags)}"
 
-    def with_estimate_report(self, flags: int, now_s: float) -> Telemetry:
-        """This telemetry after an estimator report with ``flags``, received at ``now_s``."""
+    def with_estimate_report(self, flags: int, now_s: float, copy: bool | None = None) -> Telemetry:
+        """This telemetry after an estimator report with ``flags``, received at ``now_s``; ``copy``:
+        whether it is the last report again, by a second route (serial and a router), where the
+        link can tell from its header; else one within ESTIMATE_COPY_S is taken for a copy (at a
+        rate over 25 Hz, which another client may ask for, every report is then)."""
         bad = self.estimate_bad_reports + 1 if estimate_fault(flags) else 0
-        if bad > 1 and now_s - self.estimate_t_s < ESTIMATE_COPY_S:
-            bad -= 1  # the same report by a second route (serial and a router): it has no timestamp
+        if copy is None:
+            copy = now_s - self.estimate_t_s < ESTIMATE_COPY_S  # the reports have no timestamp
+        if bad > 1 and copy:
+            bad -= 1
         return replace(self, estimate_flags=flags, estimate_t_s=now_s, estimate_bad_reports=bad)
 
     def height_agl(self, now_s: float) -> float | None:

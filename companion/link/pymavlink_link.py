@@ -49,6 +49,7 @@ COMPANION_HEARTBEAT_S = 1.0
 # since the last request is asked for again: the request may have been lost, or the vehicle
 # rebooted and forgot it (rates are not persisted).
 STREAM_SILENT_S = 2.0
+ESTIMATE_COPY_MAX_S = 0.5  # an estimator report's copy comes this soon (its sequence number wraps)
 # After this many quick re-requests the wait doubles per request up to STREAM_RETRY_MAX_S: a vehicle
 # without the sensor (no rangefinder: no DISTANCE_SENSOR) accepts the request and never sends it.
 STREAM_FAST_RETRIES = 3
@@ -429,6 +430,8 @@ class PymavlinkLink:
         self.sender: Sender | None = None
         self.setpoints_sent = 0
         self.stream_rates_hz = dict(DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz)
+        self._last_estimate_header: tuple[int, int, int] | None = None  # (message id, seq, flags)
+        self._last_estimate_s = -math.inf
         self._default_streams = stream_rates_hz is None  # then the autopilot's estimator report too
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
         self._vehicle_clock = VehicleClock()
@@ -805,7 +808,7 @@ class PymavlinkLink:
             elif kind == "STATUSTEXT" and is_reason_text(int(msg.severity)):
                 self._update(vehicle_text=statustext(msg.text), vehicle_text_t_s=self.clock.now_s())
             elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
-                self._on_estimate_report(int(msg.flags))
+                self._on_estimate_report(msg)
         assert self.sender is not None
         for handler in self.handlers:
             handler(msg, self.sender)
@@ -846,12 +849,17 @@ class PymavlinkLink:
             if self._telemetry is not None:
                 self._telemetry = replace(self._telemetry, **values)
 
-    def _on_estimate_report(self, flags: int) -> None:
+    def _on_estimate_report(self, msg: Any) -> None:
         now = self.clock.now_s()
+        flags = int(msg.flags)
+        # a copy by a second route has the header (sequence number) of the report before it
+        header = (msg.get_msgId(), msg.get_seq(), flags)
+        copy = header == self._last_estimate_header and now - self._last_estimate_s < ESTIMATE_COPY_MAX_S
+        self._last_estimate_header, self._last_estimate_s = header, now
         with self._state_lock:
             tel = self._telemetry
             if tel is not None:
-                self._telemetry = tel.with_estimate_report(flags, now)
+                self._telemetry = tel.with_estimate_report(flags, now, copy)
 
     def _on_attitude(self, msg: Any) -> None:
         now = self.vehicle_time_s(msg.time_boot_ms, self.clock.now_s())

@@ -627,3 +627,32 @@ def test_px4_auto_sub_modes_pymavlink_does_not_name_are_named() -> None:
     }
     assert heartbeat_mode(px4(0, main=6)) == "OFFBOARD"
     assert {"PRECLAND", "RTL", "LAND"} <= RETURN_OR_LAND_MODES and "VTOL_TAKEOFF" in TAKEOFF_MODES
+
+
+def test_bad_estimator_reports_faster_than_25_hz_are_a_lost_estimate_and_copies_are_not_counted() -> None:
+    """Reports under 40 ms apart were each taken for a copy of the one before (by their arrival
+    time): at 30 Hz or more, which another client on the channel may ask for, a lost estimate was
+    never one. A copy by a second route has the report's own header (sequence number)."""
+    clock = SteppedClock(100.0)
+    link = PymavlinkLink("udpout:127.0.0.1:9", clock=clock)
+    link.sender = Sender(None, threading.Lock(), 1, 191, None)
+    encoder, parser = mavlink.MAVLink(None, 1, 1), mavlink.MAVLink(None)
+
+    def from_vehicle(msg: Any) -> bytes:
+        encoder.seq = (encoder.seq + 1) % 256  # as send() does: pack() alone keeps it
+        return bytes(msg.pack(encoder))
+
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    link._dispatch(
+        parser.parse_char(from_vehicle(mavlink.MAVLink_heartbeat_message(2, 12, base, 6 << 16, 4, 3)))
+    )
+    constant_position = from_vehicle(mavlink.MAVLink_estimator_status_message(0, 129, *([1.0] * 8)))
+    for _ in range(2):  # one report, twice (two routes): one bad report
+        clock.advance(0.001)
+        link._dispatch(parser.parse_char(constant_position))
+    assert link.telemetry().estimate_bad_reports == 1 and link.telemetry().position_estimate_fault == ""
+    for i in range(1, 4):  # new reports 20 ms apart
+        clock.advance(0.02)
+        report = mavlink.MAVLink_estimator_status_message(i * 20_000, 129, *([1.0] * 8))
+        link._dispatch(parser.parse_char(from_vehicle(report)))
+    assert link.telemetry().position_estimate_fault == "vehicle estimate: constant-position mode"
