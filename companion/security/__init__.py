@@ -257,6 +257,9 @@ SIGNING_STATE_FILE = "signing-state.json"  # the service's, in output.dir beside
 STATE_SAVE_INTERVAL_S = 5.0  # telemetry moves the saved timestamps on at most this often
 STATE_STREAMS_KEPT = 1024
 SIGNING_TIMESTAMP_LIMIT = 1 << 48  # the signature block's timestamp field
+# Timestamps are refused from a year before the field's end (the year 2104): our own, which
+# follows the newest accepted, would reach the end and go out as 0, 1... (refused by the vehicle)
+SIGNING_TIMESTAMP_MAX = SIGNING_TIMESTAMP_LIMIT - 365 * 86_400 * 100_000
 
 
 class SigningState:
@@ -310,7 +313,7 @@ class SigningState:
         # RTC, no NTP), and dropping "far ahead" values dropped every stream and the replay
         # protection with them.
         dropped = [k for k, t in streams.items() if not 0 <= t < SIGNING_TIMESTAMP_LIMIT]
-        bad_sent = not 0 <= sent < SIGNING_TIMESTAMP_LIMIT
+        bad_sent = not 0 <= sent < SIGNING_TIMESTAMP_MAX  # ours: never to wrap
         if dropped or bad_sent:
             log.warning(
                 "signing state %s: %d timestamp(s) outside the 48-bit field dropped",
@@ -488,6 +491,8 @@ def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component
         last = s.stream_timestamps.get(stream)
         if last is not None and timestamp <= last:
             return False  # a replay (or reordering) of this stream on this connection
+        if timestamp >= SIGNING_TIMESTAMP_MAX:
+            return False  # our clock would follow it to the field's end and wrap
         # not the shared clock: another connection's signer far ahead must not age our new streams
         reference = max(s.newest_accepted, signing_timestamp_now())
         if last is None and timestamp + NEW_STREAM_MAX_AGE < reference:

@@ -238,6 +238,24 @@ def test_a_forged_future_timestamp_cannot_lock_out_the_genuine_stream() -> None:
     assert _decode(ours, second) is not None
 
 
+def test_a_signed_timestamp_at_the_fields_end_is_refused_so_ours_never_wraps() -> None:
+    """A key holder's packet dated at the 48-bit field's end was accepted, our clock followed it,
+    and our next packets went out stamped 0, 1, ...: the vehicle refused every one until a restart."""
+    setup = SigningSetup(KEY)
+    ours = mavlink.MAVLink(None)
+    ours.robust_parsing = False
+    setup.apply_to_encoder(ours)
+    late = _encoder(255, 190, KEY)
+    late.signing.timestamp = (1 << 48) - 1
+    assert _decode(ours, _command(late)) is None
+    sender = mavlink.MAVLink(None, 1, 191)
+    setup.apply_to_encoder(sender)
+    for _ in range(2):
+        packet = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(sender)
+        low, high = struct.unpack("<IH", packet[-12:-6])
+        assert 0 < low + (high << 32) < 1 << 47  # about now, not at the field's end or past it
+
+
 def test_the_cli_signs_with_the_key_named_in_its_config(tmp_path, capsys) -> None:
     from companion.cli import main
     from companion.security import write_signing_key
