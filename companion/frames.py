@@ -19,6 +19,8 @@ from tracker.types import Box
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+# a live camera giving no usable frame for this long is reopened, however few reads that took
+FROZEN_CAMERA_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -330,7 +332,14 @@ class CaptureThread(threading.Thread):
         reopen_wait_s = self.reconnect_initial_s  # between reopens of a camera giving bad frames
         captured_at_open = self.stats.captured
         next_t = self.clock.now_s()
+        last_good_s = next_t  # a frozen camera is reopened on time, not only on a count of reads
         while not self._halt.is_set():
+            if self.lockstep:
+                # before the read, so that a frame is stamped when it is taken, not a tracker
+                # period earlier (a replay's latencies had counted one more period)
+                while not self.mailbox.wait_empty(0.1):
+                    if self._halt.is_set():
+                        return
             try:
                 raw = self.reader.read()
             except EOFError:
@@ -349,7 +358,9 @@ class CaptureThread(threading.Thread):
             if image is None or not valid_image(image):
                 self.stats.bad += 1
                 consecutive_bad += 1
-                if self.reader.live and consecutive_bad >= 30:
+                # a frozen camera's reads each time out (V4L2: after 10 s): 30 of them took 5 min
+                frozen = t_read_s - last_good_s >= FROZEN_CAMERA_S
+                if self.reader.live and (consecutive_bad >= 30 or frozen):
                     # backed off like a failed open: a camera that opens and gives only unusable
                     # frames was reopened thousands of times a second (a log line each)
                     log.warning("camera returns no usable frames; reopening in %.1f s", reopen_wait_s)
@@ -360,7 +371,9 @@ class CaptureThread(threading.Thread):
                     reopen_wait_s = min(reopen_wait_s * 2.0, self.reconnect_max_s)
                     if not self._open_with_backoff():
                         return
+                    last_good_s = self.clock.now_s()
                 continue
+            last_good_s = t_read_s
             consecutive_bad = 0
             reopen_wait_s = self.reconnect_initial_s
             t_capture_s = t_read_s
@@ -374,10 +387,6 @@ class CaptureThread(threading.Thread):
                 t_read_s=t_read_s,
             )
             self.stats.captured += 1
-            if self.lockstep:
-                while not self.mailbox.wait_empty(0.1):
-                    if self._halt.is_set():
-                        return
             self.mailbox.put(frame)
             if self.period_s > 0:
                 next_t += self.period_s

@@ -20,6 +20,7 @@ from companion.frames import (
     is_live_source,
     make_reader,
 )
+from tests.security.mavlink_fuzz import ManualClock
 
 
 def frame(i: int) -> Frame:
@@ -227,6 +228,60 @@ def test_a_camera_giving_only_unusable_frames_is_reopened_with_backoff() -> None
     cap.stop()
     cap.join(2.0)
     assert 2 <= cam.opens <= 10 and cap.stats.reconnects >= cam.opens - 1, (cam.opens, cam.reads)
+
+
+class FrozenCamera(GreyCamera):
+    """A USB camera that froze: each read times out (V4L2 waits 10 s) and gives nothing."""
+
+    def __init__(self, clock: ManualClock) -> None:
+        super().__init__()
+        self.clock = clock
+
+    def read(self) -> RawFrame:
+        self.clock.t_s += 10.0
+        return super().read()
+
+
+def test_a_frozen_camera_is_reopened_after_one_timed_out_read_not_thirty() -> None:
+    """Reopened only after 30 bad reads, a frozen camera (10 s per read) came back after 5 min."""
+    clock = ManualClock()
+    cam = FrozenCamera(clock)
+    cap = CaptureThread(cam, Mailbox(), clock=clock, reconnect_initial_s=0.01, reconnect_max_s=0.01)
+    cap.start()
+    deadline = time.monotonic() + 2.0
+    while cam.opens < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    cap.stop()
+    cap.join(2.0)
+    assert cam.opens >= 3 and cam.reads <= cam.opens + 1, (cam.opens, cam.reads)  # a read per open
+
+
+def test_lockstep_frames_are_stamped_when_taken_not_a_tracker_period_before() -> None:
+    """In lockstep a frame was read (and stamped) while the previous one was still being tracked,
+    so every replayed latency counted one more tracker period."""
+    clock = ManualClock()
+    cap = CaptureThread(GreyCameraOfFrames(), box := Mailbox(), clock=clock, lockstep=True)
+    cap.start()
+    ages = []
+    for _ in range(5):
+        frame = box.get(2.0)
+        assert frame is not None
+        ages.append(clock.now_s() - frame.t_read_s)
+        clock.t_s += 0.05  # the tracker's 50 ms
+        time.sleep(0.05)  # (the capture thread, if it reads ahead, does so meanwhile)
+    cap.stop()
+    cap.join(2.0)
+    assert max(ages) < 0.025, ages
+
+
+class GreyCameraOfFrames(GreyCamera):
+    """A file-like source of grey frames."""
+
+    live = False
+
+    def read(self) -> RawFrame:
+        self.reads += 1
+        return RawFrame(np.full((24, 24, 3), 128, np.uint8))
 
 
 def test_grey_bgra_and_16_bit_captures_become_rgb() -> None:
