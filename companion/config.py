@@ -40,10 +40,19 @@ def _opt(
     hi: float | None = None,
     why: str = "",
     path: bool = False,
+    required: bool = False,
 ) -> Any:
     """An option; ``why`` explains a non-obvious range in its error message; ``path``: a leading
-    ``~`` is the user's home, as in a shell."""
-    meta = {"doc": doc, "choices": choices, "lo": lo, "hi": hi, "why": why, "path": path}
+    ``~`` is the user's home, as in a shell; ``required``: a string that must not be empty."""
+    meta = {
+        "doc": doc,
+        "choices": choices,
+        "lo": lo,
+        "hi": hi,
+        "why": why,
+        "path": path,
+        "required": required,
+    }
     return field(default=default, metadata=meta)
 
 
@@ -55,6 +64,7 @@ class CameraConfig:
         "(/dev/video0), a video file, an RTSP/HTTP URL, a GStreamer pipeline "
         "('gst:...'), or an image folder",
         path=True,
+        required=True,
     )
     width_px: int = _opt(1280, "requested capture width in pixels (0 = the source's own)", lo=0, hi=8192)
     height_px: int = _opt(720, "requested capture height in pixels (0 = the source's own)", lo=0, hi=8192)
@@ -263,6 +273,9 @@ def _coerce(path: str, value: Any, f: dataclasses.Field[Any]) -> Any:
             value = str(value)  # camera.source: 0 means camera index 0
         if not isinstance(value, str):
             raise ConfigError(f"{path}: expected a string, got {value!r}")
+        if f.metadata.get("required") and not value.strip():
+            # an empty camera.source read the working folder as an image folder
+            raise ConfigError(f"{path}: must not be empty")
         if f.metadata.get("path"):
             value = os.path.expanduser(value)
     meta = f.metadata
@@ -368,6 +381,9 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
         security = security_config_from_dict(raw.get("security"))
     except SecurityError as exc:
         raise ConfigError(str(exc)) from None
+    if security.signing and sections["mavlink"].backend == "mavsdk":
+        # found here, not when the link is made: that start had pruned an old flight's run folder
+        raise ConfigError("security.signing_key_file: signing needs mavlink.backend pymavlink")
     return Config(control=dict(control), security=security, **sections)
 
 

@@ -37,6 +37,13 @@ def test_every_option_is_documented() -> None:
         ({"mavlink": {"setpoint_rate_hz": float("nan")}}, "expected a finite number"),
         # float() of it raised OverflowError: a traceback and exit 1, a service restart loop
         ({"daemon": {"duration_s": 10**400}}, "expected a finite number, got a 401-digit integer"),
+        # an empty source read the working folder as the camera (exit 1 after the vehicle link)
+        ({"camera": {"source": " "}}, "camera.source: must not be empty"),
+        # found when the link was made: that start had pruned an old flight's logs first
+        (
+            {"mavlink": {"backend": "mavsdk"}, "security": {"signing_key_file": "/etc/key"}},
+            "signing needs mavlink.backend pymavlink",
+        ),
         ({"camera": {"reconnect_initial_s": 5.0, "reconnect_max_s": 1.0}}, "camera.reconnect_max_s"),
         (
             {"mavlink": {"heartbeat_timeout_s": 0.6}},
