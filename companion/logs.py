@@ -38,6 +38,7 @@ RUN_NAME = re.compile(r"^(\d{5,})-(\d{8}-\d{6})$")  # NNNNN-YYYYmmdd-HHMMSS
 LATEST = "latest"
 JSONL_QUEUE_RECORDS = 10_000  # ~5 min of frames: a stalled card catches up, a dead one is dropped
 VIDEO_QUEUE_FRAMES = 8  # full frames: an encoder falling behind drops frames, not memory
+VIDEO_GROWTH_CHECK_FRAMES = 300  # the video file must have grown over this many frames (OpenCV buffers)
 LOG_CLOSE_WAIT_S = 2.0
 
 
@@ -322,6 +323,7 @@ class VideoLog:
         self._writer: cv2.VideoWriter | None = None
         self._size = (0, 0)
         self.frames = 0
+        self._checked_size = 0
         self._queue: QueuedWriter[tuple[np.ndarray, dict[str, Any]]] = QueuedWriter(
             f"video log {self.path}", self._encode, VIDEO_QUEUE_FRAMES, batch=1
         )
@@ -345,6 +347,16 @@ class VideoLog:
                 frame = cv2.resize(frame, self._size, interpolation=cv2.INTER_AREA)
             self._writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
             self.frames += 1
+            if self.frames % VIDEO_GROWTH_CHECK_FRAMES == 0:
+                self._check_growing()
+
+    def _check_growing(self) -> None:
+        """OpenCV's writer says nothing of a full disk: the file not growing over a check's frames
+        (megabytes of JPEG) is one. It had gone on encoding every frame into nothing."""
+        size = self.path.stat().st_size if self.path.exists() else 0
+        if size <= self._checked_size:
+            raise OSError(f"{self.path} stopped growing at {size} bytes (disk full?)")
+        self._checked_size = size
 
     def close(self) -> None:
         # still encoding after the wait: not released under the thread (the AVI plays as it is)

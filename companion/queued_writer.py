@@ -77,6 +77,9 @@ class QueuedWriter(Generic[T]):
         except (OSError, ValueError) as exc:  # e.g. disk full: the log stops, its caller does not
             self.failed = True
             log.error("%s disabled: %s", self.what, exc)
+        except Exception:  # e.g. cv2.error: the thread had died with the log not marked failed
+            self.failed = True
+            log.exception("%s disabled", self.what)
 
     def close(self, wait_s: float) -> bool:
         """Write what is queued, waiting at most ``wait_s`` for the disk; True when all was."""

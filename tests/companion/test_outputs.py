@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -183,3 +185,21 @@ def test_report_skips_foreign_records_and_names_a_damaged_line(tmp_path: Path, c
     log_file.write_text("\n".join([json.dumps(good[0]), '{"t_s": 1', json.dumps(good[1])]) + "\n")
     with pytest.raises(ValueError, match=r"frames.jsonl:2: not a JSON record"):
         render_report(log_file)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full (Linux)")
+def test_a_video_log_on_a_full_disk_stops_instead_of_encoding_into_nothing() -> None:
+    """OpenCV's writer reports no failed write: on a full disk every frame was still annotated and
+    encoded (24 ms of CPU each at 720p) into nothing, with an FFmpeg warning per frame."""
+    from companion.logs import VIDEO_GROWTH_CHECK_FRAMES, VideoLog
+
+    video = VideoLog(Path("/dev/full"), 30.0)
+    deadline = time.monotonic() + 20.0
+    while not video._queue.failed and time.monotonic() < deadline:
+        video.write(np.full((120, 160, 3), 90, np.uint8), {"follow_state": "tracking"})
+        time.sleep(0.005)
+    frames = video.frames
+    assert video._queue.failed and frames <= 2 * VIDEO_GROWTH_CHECK_FRAMES
+    video.write(np.full((120, 160, 3), 90, np.uint8), {"follow_state": "tracking"})
+    video.close()
+    assert video.frames == frames  # nothing encoded after it stopped
