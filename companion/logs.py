@@ -199,7 +199,8 @@ def _prune(older: list[Path], keep: int, keep_bytes: int | None = None) -> None:
             excess -= 1
             over_bytes -= sizes.get(old, 0)
             log.info("deleted old run folder %s (%s)", old, why)
-        else:
+        else:  # its bytes stay: the others are not deleted for them (they had all gone)
+            over_bytes -= sizes.get(old, 0)
             log.info("kept run folder %s: a running daemon still logs into it", old)
 
 

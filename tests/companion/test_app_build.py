@@ -164,8 +164,9 @@ def test_earlier_runs_are_pruned_to_the_byte_budget_oldest_first(tmp_path: Path)
     (in_use / "annotated.avi").write_bytes(b"\0" * 300_000)
     release_run_dir(new_run_dir(base, keep=20, keep_bytes=1_000_000))
     kept = sorted(p for p in base.iterdir() if p.name[:1].isdigit())
-    # 1.5 MB before: the two oldest go; the one in use counts, and stays
-    assert runs[0] not in kept and runs[1] not in kept and runs[2] in kept and in_use in kept, kept
+    # 1.2 MB of finished runs: the oldest goes; the one in use stays, and no other goes for its
+    # bytes (with a large one in use, every earlier flight had been deleted)
+    assert runs[0] not in kept and runs[1] in kept and in_use in kept, kept
     release_run_dir(in_use)
     release_run_dir(new_run_dir(base, keep=20))  # no byte budget: count only
     assert runs[2].is_dir()
