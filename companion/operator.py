@@ -178,9 +178,9 @@ def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | 
     if cmd.command == MAV_CMD_SET_MESSAGE_INTERVAL:
         if not _finite(p[0]) or int(p[0]) not in STREAMED_MESSAGES:
             return UNSUPPORTED, None
-        # -1 stops the stream, 0 asks for the default rate, others are whole microseconds
-        # (-0.5 and 0.5 had been taken for 0)
-        if not _finite(p[1]) or p[1] != int(p[1]) or p[1] < -1:
+        # -1 stops the stream, 0 asks for the default rate, others are microseconds (33333.3 is
+        # 30 Hz): a value between them means neither (-0.5 and 0.5 had been taken for 0)
+        if not _finite(p[1]) or p[1] < -1 or (-1 < p[1] < 1 and p[1] != 0):
             return DENIED, None
         message_id = int(p[0])
         default_us, fastest_us = STREAMED_MESSAGES[message_id]
@@ -222,8 +222,8 @@ class RecentCommands:
     after the pilot took over. Keyed on sender (system, component), command and params. Copies
     with no count (COMMAND_INT has no counter; QGroundControl resends COMMAND_LONG with
     confirmation 0): an identical one within ``uncounted_window_s`` of the last copy is taken for
-    a copy, up to UNCOUNTED_COPIES of them. A confirmation-0 snapshot is always new (every click
-    of it has the same params). An entry lasts ``ttl_s`` after the last copy seen.
+    a copy, up to UNCOUNTED_COPIES of them. A confirmation-0 COMMAND_LONG snapshot is always new
+    (every click of it has the same params). An entry lasts ``ttl_s`` after the last copy seen.
 
     A STOP or an accepted selection from the same sender supersedes its earlier selections: their
     copies are answered DENIED and not carried out, so a selection resent after the operator's

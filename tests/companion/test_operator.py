@@ -89,8 +89,10 @@ def test_stop_messages_and_intervals() -> None:
     assert result == ACCEPTED and action.interval_us == 500_000
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, -1), CTX)[1].interval_us == -1
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 1000), CTX)[0] == DENIED  # 1 kHz
-    for meaningless in (-0.5, 0.5, 500_000.5):  # had been taken for 0: the default rate
+    for meaningless in (-0.5, 0.5):  # had been taken for 0: the default rate
         assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, meaningless), CTX)[0] == DENIED
+    result, action = handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 1e6 / 30), CTX)
+    assert result == ACCEPTED and action.interval_us == 33_333  # 30 Hz, as a script may ask
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 30, 1000), CTX)[0] == UNSUPPORTED
     assert handle_command(cmd(MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 1), CTX)[1].kind == ActionKind.SNAPSHOT
     assert handle_command(cmd(MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 0), CTX)[0] == UNSUPPORTED
