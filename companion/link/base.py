@@ -250,8 +250,8 @@ class Telemetry:
     def with_estimate_report(self, flags: int, now_s: float, copy: bool | None = None) -> Telemetry:
         """This telemetry after an estimator report with ``flags``, received at ``now_s``; ``copy``:
         whether it is the last report again, by a second route (serial and a router), where the
-        link can tell from its header; else one within ESTIMATE_COPY_S is taken for a copy (at a
-        rate over 25 Hz, which another client may ask for, every report is then)."""
+        link can tell (PX4's report time); None: one within ESTIMATE_COPY_S is taken for a copy
+        (at a rate over 25 Hz, which another client may ask for, every report is then)."""
         bad = self.estimate_bad_reports + 1 if estimate_fault(flags) else 0
         if copy is None:
             copy = now_s - self.estimate_t_s < ESTIMATE_COPY_S  # the reports have no timestamp

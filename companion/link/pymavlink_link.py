@@ -852,10 +852,14 @@ class PymavlinkLink:
     def _on_estimate_report(self, msg: Any) -> None:
         now = self.clock.now_s()
         flags = int(msg.flags)
-        # a copy by a second route has the header (sequence number) of the report before it
-        header = (msg.get_msgId(), msg.get_seq(), flags)
-        copy = header == self._last_estimate_header and now - self._last_estimate_s < ESTIMATE_COPY_MAX_S
+        # A copy by a second route: PX4's report carries its time, which every route keeps;
+        # ArduPilot's none, but a copy forwarded from one port has that port's sequence number
+        # (from another port it has another: then its arrival within ESTIMATE_COPY_S tells)
+        stamped = msg.get_type() == "ESTIMATOR_STATUS"
+        header = (msg.get_msgId(), int(msg.time_usec) if stamped else msg.get_seq(), flags)
+        same = header == self._last_estimate_header and now - self._last_estimate_s < ESTIMATE_COPY_MAX_S
         self._last_estimate_header, self._last_estimate_s = header, now
+        copy: bool | None = same if stamped else (True if same else None)
         with self._state_lock:
             tel = self._telemetry
             if tel is not None:

@@ -651,6 +651,11 @@ def test_bad_estimator_reports_faster_than_25_hz_are_a_lost_estimate_and_copies_
         clock.advance(0.001)
         link._dispatch(parser.parse_char(constant_position))
     assert link.telemetry().estimate_bad_reports == 1 and link.telemetry().position_estimate_fault == ""
+    clock.advance(0.001)  # and by a route from another autopilot port (its own sequence number)
+    link._dispatch(
+        parser.parse_char(from_vehicle(mavlink.MAVLink_estimator_status_message(0, 129, *([1.0] * 8))))
+    )
+    assert link.telemetry().estimate_bad_reports == 1  # the report's own time tells it is one
     for i in range(1, 4):  # new reports 20 ms apart
         clock.advance(0.02)
         report = mavlink.MAVLink_estimator_status_message(i * 20_000, 129, *([1.0] * 8))
