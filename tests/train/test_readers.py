@@ -253,6 +253,11 @@ def test_two_datasets_sharing_a_cache_with_a_sequence_of_one_name_are_refused(tm
     with pytest.raises(ValueError, match=r"holds the frames of .*a/clipA/video.mp4, not of .*b/clipA"):
         read_local_videos(tmp_path / "b", cache)
     assert len(read_local_videos(tmp_path / "b", tmp_path / "cache-b").sequence(0)) == 20
+    # the same video by another path (a copy, another mount) is the same cache: no error, no decode
+    shutil.copytree(tmp_path / "a", tmp_path / "a-copy", copy_function=shutil.copy2)
+    marker = (cache / "clipA" / ".complete").read_text()
+    assert len(read_local_videos(tmp_path / "a-copy", cache).sequence(0)) == 24
+    assert (cache / "clipA" / ".complete").read_text() == marker
 
 
 def test_detection_images(tmp_path):

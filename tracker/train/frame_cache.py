@@ -46,20 +46,20 @@ def cached_frame_count(cache_dir: Path, video: Path | None = None) -> int | None
     had decoded its own over the other's, and one trained on the other's frames)."""
     marker = cache_dir / DONE_MARKER
     try:
-        fields = marker.read_text().split()
+        fields = marker.read_text().strip().split(" ", 3)
         n = int(fields[0])
     except (OSError, ValueError, IndexError):
         return None
     if video is not None:
         size, mtime, path = _video_stamp(video).split(" ", 2)
-        recorded = " ".join(fields[3:])
-        if recorded and recorded != path and Path(recorded).is_file():
-            raise ValueError(
-                f"frame cache {cache_dir} holds the frames of {recorded}, not of {video}: give "
-                "datasets with sequences of the same name caches of their own"
-            )
-        if fields[1:3] != [size, mtime] or (recorded and recorded != path):
-            return None  # an older video, or one moved: decode again
+        if fields[1:3] != [size, mtime]:
+            recorded = fields[3] if len(fields) > 3 else ""
+            if recorded and recorded != path and Path(recorded).is_file():
+                raise ValueError(
+                    f"frame cache {cache_dir} holds the frames of {recorded}, not of {video}: give "
+                    "datasets with sequences of the same name caches of their own"
+                )
+            return None  # an older video: decode again (the same one by another path is kept)
     for i in range(n):
         try:
             if frame_path(cache_dir, i).stat().st_size == 0:
