@@ -909,14 +909,14 @@ class Daemon:
     def _px4_hold_due_at_exit(self) -> bool:
         """At shutdown: whether to ask PX4 for Hold now: it is in OFFBOARD, and no Hold asked for
         in the last HAND_BACK_WINDOW_S has been answered."""
-        if self._px4_offboard_at_exit() is not Offboard.YES:
+        if not self.cfg.request_mode:
             return False
         tel = self.link.telemetry()
         now = self.clock.now_s()
         with self._lock:
-            return tel is not None and self._ask_hold_locked(
-                tel, now, since_s=now - HAND_BACK_WINDOW_S, retry_s=-math.inf
-            )
+            if tel is None or self._px4_offboard_locked(tel, now) is not Offboard.YES:
+                return False
+            return self._ask_hold_locked(tel, now, since_s=now - HAND_BACK_WINDOW_S, retry_s=-math.inf)
 
     def _send(self, values: tuple[float, float, float, float], now_s: float) -> None:
         try:

@@ -302,8 +302,8 @@ class SigningState:
             raw = json.loads(self.path.read_text(encoding="utf-8"))
             wall, sent = int(raw["wall"]), int(raw["sent"])
             streams = {(int(a), int(b), int(c)): int(t) for a, b, c, t in raw["streams"]}
-            if not 0 <= wall < SIGNING_TIMESTAMP_LIMIT:
-                raise ValueError(f"wall clock {wall} outside the 48-bit timestamp")
+            if not 0 <= wall < SIGNING_TIMESTAMP_MAX:
+                raise ValueError(f"wall clock {wall} at or past the 48-bit timestamp's last year")
         except FileNotFoundError:
             return
         except (OSError, ValueError, TypeError, KeyError) as exc:
@@ -316,7 +316,7 @@ class SigningState:
         bad_sent = not 0 <= sent < SIGNING_TIMESTAMP_MAX  # ours: never to wrap
         if dropped or bad_sent:
             log.warning(
-                "signing state %s: %d timestamp(s) outside the 48-bit field dropped",
+                "signing state %s: %d timestamp(s) outside the 48-bit field (ours: in its last year) dropped",
                 self.path,
                 len(dropped) + bad_sent,
             )
