@@ -193,7 +193,7 @@ PX4 = Personality(
     not_armable=frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.FOLLOW_TARGET", "AUTO.READY"}),
     params={
         "COM_OF_LOSS_T": 1.0,
-        # PX4's default, 0 (Position): without RC (manual_control) the failsafe returns home
+        # PX4's default, 0 (Position): without RC (manual_control) the failsafe falls to Hold
         "COM_OBL_RC_ACT": 0.0,
         "MPC_XY_VEL_MAX": 12.0,
         "MPC_Z_VEL_MAX_UP": 3.0,

@@ -437,7 +437,7 @@ def read_local_videos(
 def read_local_images(
     root: Path, include: Iterable[str] | None = None, exclude: Iterable[str] = ()
 ) -> ListDataset:
-    """``<seq>/img/*.jpg`` + ``<seq>/groundtruth.txt`` (frames in name order; groups as in
+    """``<seq>/img/*.jpg`` + ``<seq>/groundtruth.txt`` (frames in natural name order; groups as in
     :func:`read_local_videos`)."""
     inc = set(include) if include is not None else None
     exc = set(exclude)
