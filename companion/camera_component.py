@@ -219,7 +219,7 @@ class CameraComponent:
         camera's real frame size, (0, 0) before the first frame (then ``ctx``'s configured one);
         ``take_notices``: texts for the operator (why following stopped), each sent once as a
         STATUSTEXT on every endpoint, through the vehicle link to the ground station too."""
-        self._configured_ctx = ctx
+        self._configured_ctx = replace(ctx, video_stream=bool(video_uri))
         self._frame_size = frame_size
         self.take_notices = take_notices
         self.policy = policy or CommandPolicy()  # fail closed: only GCS 255 unless configured
@@ -483,11 +483,11 @@ class CameraComponent:
         w, h = self.ctx.image_width_px, self.ctx.image_height_px
         fx_px = (w / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
         focal_mm = fx_px * SENSOR_WIDTH_MM / w
-        flags = (
-            mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_POINT
-            | mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_RECTANGLE
-            | mavlink.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM
-        )
+        flags = mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_POINT | mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_RECTANGLE
+        if self.video_uri:
+            # only a stream with a URI: QGC's VideoManager makes an announced RTSP stream its video
+            # source, and an empty URI had replaced the operator's own (UDP 5600, say) with nothing
+            flags |= mavlink.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM
         vendor = list(b"tsiamtpn-follow".ljust(32, b"\0"))
         model = list(b"T-SiamTPN tracker".ljust(32, b"\0"))
         t_ms = time_boot_ms(self.clock)

@@ -169,7 +169,8 @@ class MavlinkConfig:
     video_uri: str = _opt(
         "",
         "video stream URI announced in VIDEO_STREAM_INFORMATION so a GCS can show "
-        "the picture it selects targets on (e.g. rtsp://192.168.1.10:8554/cam)",
+        "the picture it selects targets on (e.g. rtsp://192.168.1.10:8554/cam); '' = none announced "
+        "(the GCS keeps its own video source)",
     )
     max_horizontal_m_s: float = _opt(
         10.0, "last-line clamp on the commanded horizontal speed", lo=0.0, hi=30.0

@@ -88,6 +88,9 @@ class OperatorContext:
     min_box_px: float = 4.0
     point_default_radius: float = 0.04  # of image width, when TRACK_POINT sends radius 0
     min_interval_us: int = 20_000  # fastest status stream we agree to (50 Hz)
+    # a video stream to announce (mavlink.video_uri set): without one, VIDEO_STREAM_INFORMATION is
+    # UNSUPPORTED (QGC took an empty RTSP stream for its video source, and the operator's went dark)
+    video_stream: bool = True
 
 
 def _finite(*values: float) -> bool:
@@ -171,6 +174,8 @@ def handle_command(cmd: CommandIn, ctx: OperatorContext) -> tuple[int, Action | 
         return ACCEPTED, Action(ActionKind.STOP)
     if cmd.command == MAV_CMD_REQUEST_MESSAGE:
         if not _finite(p[0]) or int(p[0]) not in SUPPORTED_MESSAGES:
+            return UNSUPPORTED, None
+        if int(p[0]) == MSG_VIDEO_STREAM_INFORMATION and not ctx.video_stream:
             return UNSUPPORTED, None
         return ACCEPTED, Action(ActionKind.SEND_MESSAGE, message_id=int(p[0]))
     if cmd.command == MAV_CMD_REQUEST_CAMERA_INFORMATION:

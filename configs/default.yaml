@@ -57,7 +57,7 @@ mavlink:
   wait_heartbeat_s: 30.0
   px4_prestream_s: 1.0    # PX4: stream zeros this long before asking for OFFBOARD
   stop_burst_s: 0.5       # zero setpoints sent this long whenever we stop commanding
-  video_uri: ""           # announced to the GCS in VIDEO_STREAM_INFORMATION
+  video_uri: ""           # announced to the GCS in VIDEO_STREAM_INFORMATION ("" = none)
   max_horizontal_m_s: 10.0  # last-line clamps on anything sent
   max_vertical_m_s: 2.0
   max_yaw_rate_deg_s: 90.0

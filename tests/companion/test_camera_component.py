@@ -15,7 +15,7 @@ import pytest
 from companion.camera_component import STATUS_ACTIVE, STATUS_COASTING, CameraComponent, TrackingStatus
 from companion.client import OperatorClient
 from companion.endpoint import OperatorEndpoint
-from companion.operator import ACCEPTED, DENIED, Action, ActionKind, OperatorContext
+from companion.operator import ACCEPTED, DENIED, UNSUPPORTED, Action, ActionKind, OperatorContext
 
 
 def free_port() -> int:
@@ -86,7 +86,11 @@ def test_capability_flags_and_status_stream(camera) -> None:
 
     _, msgs = client.command(MAV_CMD_REQUEST_MESSAGE, 259, collect=("CAMERA_INFORMATION",))
     info = msgs[0]
-    assert info.flags & 512 and info.flags & 1024 and info.flags & 256  # point, rectangle, video
+    assert info.flags & 512 and info.flags & 1024  # point, rectangle
+    # no video_uri: no stream announced (QGC made the empty RTSP stream its video source, and the
+    # operator's own video, UDP 5600 say, went dark)
+    assert not info.flags & 256
+    assert client.command(MAV_CMD_REQUEST_MESSAGE, 269)[0] == UNSUPPORTED
     status["value"] = TrackingStatus(STATUS_ACTIVE | STATUS_COASTING, 2, (0.1, 0.2, 0.3, 0.4))
     assert client.command(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 100_000)[0] == ACCEPTED  # 10 Hz
     t0 = time.monotonic()
@@ -128,3 +132,23 @@ def test_a_slow_snapshot_is_waited_for_not_reported_in_progress(tmp_path) -> Non
         finally:
             client.close()
             cam.close()
+
+
+def test_a_configured_video_uri_is_announced_as_the_stream() -> None:
+    from companion.operator import MAV_CMD_REQUEST_MESSAGE
+
+    ctx = OperatorContext(camera_compid=100, image_width_px=640, image_height_px=360)
+    uri = "rtsp://192.168.1.10:8554/cam"
+    cam = CameraComponent(
+        ctx, lambda a: (ACCEPTED, ""), TrackingStatus, sysid=1, hfov_deg=90.0, video_uri=uri
+    )
+    with serving(cam) as port:
+        client = OperatorClient(f"udpout:127.0.0.1:{port}", timeout_s=3.0)
+        client.connect()
+        try:
+            _, msgs = client.command(MAV_CMD_REQUEST_MESSAGE, 259, collect=("CAMERA_INFORMATION",))
+            assert msgs[0].flags & 256  # has a video stream
+            result, msgs = client.command(MAV_CMD_REQUEST_MESSAGE, 269, collect=("VIDEO_STREAM_INFORMATION",))
+            assert result == ACCEPTED and msgs[0].uri == uri and msgs[0].flags & 1  # running
+        finally:
+            client.close()
