@@ -11,6 +11,7 @@ import math
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import NamedTuple
 
 # MAVLink ids used here (common.xml)
 MAV_CMD_REQUEST_MESSAGE = 512
@@ -218,6 +219,15 @@ SELECTIONS = (MAV_CMD_CAMERA_TRACK_POINT, MAV_CMD_CAMERA_TRACK_RECTANGLE)
 UNCOUNTED_COPIES = 2
 
 
+class _Answered(NamedTuple):
+    """What :class:`RecentCommands` keeps of an answered command."""
+
+    t_s: float  # when its last copy came
+    result: int  # the ACK sent
+    superseded: bool  # by a STOP or a newer selection of its sender since
+    uncounted: int = 0  # copies taken without a count (COMMAND_INT, QGC's confirmation 0)
+
+
 class RecentCommands:
     """Results of recently answered commands, so a retransmission is re-ACKed, not executed again.
 
@@ -241,8 +251,7 @@ class RecentCommands:
         self.ttl_s = ttl_s
         self.uncounted_window_s = uncounted_window_s  # QGC resends after 3-3.5 s
         self.max_entries = max_entries  # a flood of distinct commands must not grow memory
-        # key -> (time of the last copy, result sent, superseded since, uncounted copies seen)
-        self._results: OrderedDict[tuple[object, ...], tuple[float, int, bool, int]] = OrderedDict()
+        self._results: OrderedDict[tuple[object, ...], _Answered] = OrderedDict()
         self._lock = threading.Lock()
 
     @staticmethod
@@ -266,13 +275,13 @@ class RecentCommands:
             if entry is None:
                 return None
             if not counted_copy and (
-                now_s - entry[0] > self.uncounted_window_s or entry[3] >= UNCOUNTED_COPIES
+                now_s - entry.t_s > self.uncounted_window_s or entry.uncounted >= UNCOUNTED_COPIES
             ):
                 return None
             # each copy keeps the entry alive: a late copy counts from the last one seen
-            self._results[key] = (now_s, entry[1], entry[2], entry[3] + (not counted_copy))
+            self._results[key] = entry._replace(t_s=now_s, uncounted=entry.uncounted + (not counted_copy))
             self._results.move_to_end(key)  # kept in time order: expiry reads from the front
-        return DENIED if entry[2] else entry[1]
+        return DENIED if entry.superseded else entry.result
 
     def remember(self, cmd: CommandIn, result: int, now_s: float) -> None:
         """Record the final result sent for ``cmd`` (the ACK its retransmissions will get). A STOP
@@ -291,10 +300,10 @@ class RecentCommands:
             ):
                 sender = (cmd.source_system, cmd.source_component)
                 for k in [k for k in self._results if k[:2] == sender and k[2] in SELECTIONS]:
-                    self._results[k] = (*self._results[k][:2], True, self._results[k][3])
+                    self._results[k] = self._results[k]._replace(superseded=True)
             if cmd.command not in REPEAT_SENSITIVE:
                 return
-            self._results[key] = (now_s, result, False, 0)
+            self._results[key] = _Answered(now_s, result, False)
             while len(self._results) > self.max_entries:
                 self._results.popitem(last=False)
 
@@ -308,12 +317,12 @@ class RecentCommands:
             if result == TEMPORARILY_REJECTED:
                 del self._results[key]
             else:
-                self._results[key] = (now_s, result, False, 0)
+                self._results[key] = _Answered(now_s, result, False)
                 self._results.move_to_end(key)
 
     def _expire_locked(self, now_s: float) -> None:
         while self._results:
-            t_s = next(iter(self._results.values()))[0]
+            t_s = next(iter(self._results.values())).t_s
             if now_s - t_s <= self.ttl_s and t_s <= now_s:  # t_s > now_s: the clock went back
                 break
             self._results.popitem(last=False)
