@@ -195,12 +195,12 @@ def _prune(older: list[Path], keep: int, keep_bytes: int | None = None) -> None:
         if excess <= 0 and over_bytes <= 0:
             break
         why = f"output.keep_runs {keep}" if excess > 0 else f"output.keep_mb {budget / 1e6:g}"
+        # deleted or in use, its bytes are done with: none other goes for a running daemon's
+        over_bytes -= sizes.get(old, 0)
         if _delete_unless_in_use(old):
             excess -= 1
-            over_bytes -= sizes.get(old, 0)
             log.info("deleted old run folder %s (%s)", old, why)
-        else:  # its bytes stay: the others are not deleted for them (they had all gone)
-            over_bytes -= sizes.get(old, 0)
+        else:
             log.info("kept run folder %s: a running daemon still logs into it", old)
 
 
@@ -354,7 +354,7 @@ class VideoLog:
     def _check_growing(self) -> None:
         """OpenCV's writer says nothing of a full disk: the file not growing over a check's frames
         (megabytes of JPEG) is one. It had gone on encoding every frame into nothing."""
-        size = self.path.stat().st_size if self.path.exists() else 0
+        size = _size(self.path)
         if size <= self._checked_size:
             raise OSError(f"{self.path} stopped growing at {size} bytes (disk full?)")
         self._checked_size = size
