@@ -32,10 +32,10 @@ def frame_path(cache_dir: Path, index: int) -> Path:
     return cache_dir / f"{index + 1:06d}.jpg"
 
 
-def _video_stamp(video: Path) -> str:
+def _video_stamp(video: Path) -> tuple[str, str, str]:
     """Size, modification time and path of ``video``, as its cache's marker records them."""
     st = video.stat()
-    return f"{st.st_size} {st.st_mtime_ns} {video.resolve()}"
+    return str(st.st_size), str(st.st_mtime_ns), str(video.resolve())
 
 
 def cached_frame_count(cache_dir: Path, video: Path | None = None) -> int | None:
@@ -51,7 +51,7 @@ def cached_frame_count(cache_dir: Path, video: Path | None = None) -> int | None
     except (OSError, ValueError, IndexError):
         return None
     if video is not None:
-        size, mtime, path = _video_stamp(video).split(" ", 2)
+        size, mtime, path = _video_stamp(video)
         if fields[1:3] != [size, mtime]:
             recorded = fields[3] if len(fields) > 3 else ""
             if recorded and recorded != path and Path(recorded).is_file():
@@ -160,7 +160,7 @@ def _decode_into(video: Path, cache_dir: Path) -> int:
         finally:
             os.close(fd)
     tmp = cache_dir / f"{DONE_MARKER}.tmp"
-    tmp.write_text(f"{n} {_video_stamp(video)}\n")
+    tmp.write_text(" ".join((str(n), *_video_stamp(video))) + "\n")
     durable_replace(tmp, cache_dir / DONE_MARKER)
     return n
 

@@ -13,7 +13,7 @@ import json
 import logging
 import re
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -281,7 +281,7 @@ class RandomBoxViews:
     frame_sizes: np.ndarray  # (F, 2) width, height
     # the group of each frame's video: a view is no "other target" for its own video's samples
     # (its crops of the video's frames had been labelled background with the target in them)
-    groups: list[str] = field(default_factory=list)
+    groups: list[str]
     boxes_per_frame: int = 16
     min_side_px: float = 16.0
     max_side_frac: float = 0.3
@@ -308,7 +308,7 @@ class RandomBoxViews:
             box,
             valid_boxes(box),
             is_image=True,
-            group=self.groups[slot] if self.groups else self.frames[slot],
+            group=self.groups[slot],
         )
 
 
