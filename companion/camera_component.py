@@ -44,6 +44,7 @@ from companion.operator import (
     CommandIn,
     OperatorContext,
     RecentCommands,
+    denial_reason,
     handle_command,
 )
 from companion.security import CommandPolicy
@@ -329,9 +330,10 @@ class CameraComponent:
             self.recent.settle(cmd, TEMPORARILY_REJECTED, self.clock.now_s())
             _send_ack(sender, cmd, TEMPORARILY_REJECTED)
 
-    def _ack(self, sender: Sender, cmd: CommandIn, result: int) -> None:
-        """The final COMMAND_ACK for ``cmd``, remembered for its retransmissions."""
-        self.recent.remember(cmd, result, self.clock.now_s())
+    def _ack(self, sender: Sender, cmd: CommandIn, result: int, reason: str = "") -> None:
+        """The final COMMAND_ACK for ``cmd``, remembered (with the reason line sent after it)
+        for its retransmissions."""
+        self.recent.remember(cmd, result, self.clock.now_s(), reason)
         _send_ack(sender, cmd, result)
 
     def _snapshot(self, cmd: CommandIn, sender: Sender) -> None:
@@ -390,15 +392,18 @@ class CameraComponent:
             return
         repeat = self.recent.repeat_result(cmd, self.clock.now_s())
         if repeat is not None:
+            repeat_result, repeat_reason = repeat
             log.info(
                 "command %d from %d/%d repeated (confirmation %d): answered %d again, not redone",
                 cmd.command,
                 cmd.source_system,
                 cmd.source_component,
                 cmd.confirmation,
-                repeat,
+                repeat_result,
             )
-            _send_ack(sender, cmd, repeat)
+            _send_ack(sender, cmd, repeat_result)
+            if repeat_reason:
+                sender.send("statustext_send", mavlink.MAV_SEVERITY_INFO, repeat_reason.encode()[:50])
             return
         result, action = handle_command(cmd, self.ctx)
         if broadcast and result != ACCEPTED:
@@ -416,7 +421,9 @@ class CameraComponent:
             except Exception:  # the requester still gets an answer, and the receive thread lives on
                 log.exception("operator action %s failed", action.kind.value)
                 result, text = FAILED, ""
-        self._ack(sender, cmd, result)
+        if result == DENIED and not text:
+            text = denial_reason(cmd, self.ctx)
+        self._ack(sender, cmd, result, text)
         if text:
             sender.send("statustext_send", mavlink.MAV_SEVERITY_INFO, text.encode()[:50])
 

@@ -184,7 +184,11 @@ def _client(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     allowed = cfg.security.gcs_sysids
     sysid = args.sysid if args.sysid is not None else (255 if not allowed or 255 in allowed else allowed[0])
     client = OperatorClient(url, sysid=sysid, timeout_s=args.timeout, signing=signing)
-    client.connect()
+    try:
+        client.connect()
+    except BaseException:  # no heartbeat, Ctrl-C: the socket is not left open (in-process callers)
+        client.close()
+        raise
     return client
 
 
@@ -258,6 +262,11 @@ def cmd_status(args: argparse.Namespace) -> int:
     finally:
         client.close()
     if result != 0:
+        if args.json:  # stdout stays JSON for the script reading it
+            from companion.client import RESULT_NAMES
+
+            print(json.dumps({"error": RESULT_NAMES.get(result, str(result))}))
+            return 1
         return _print_ack(result)
     out = {
         "state": report.text,
@@ -439,14 +448,39 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _joined_negative_values(argv: list[str]) -> list[str]:
+    """``--box -5,10,100,100`` as ``--box=-5,10,100,100``: argparse takes a value that starts with
+    "-" (a box or point left of or above the frame's corner) for an option, and said "expected one
+    argument"."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in ("--box", "--xy") and i + 1 < len(argv) and argv[i + 1].startswith("-"):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
+OPERATOR_COMMANDS = ("track", "point", "stop", "status", "snapshot")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    args = parser().parse_args(_joined_negative_values(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     try:
         return int(args.func(args))
+    except KeyboardInterrupt:
+        if args.command in OPERATOR_COMMANDS:
+            print("interrupted: the command may or may not have reached the daemon", file=sys.stderr)
+        else:
+            print("interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         print("error: connection closed by the other side", file=sys.stderr)  # a socket's
         return 1

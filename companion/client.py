@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import secrets
 import shutil
 import stat
 import time
@@ -50,6 +51,9 @@ class ClientError(RuntimeError):
     pass
 
 
+PEER_SCHEMES = ("udpout", "udpbcast", "tcp", "mcast")  # pymavlink URLs that talk to a listener
+
+
 def client_url(operator_url: str) -> str:
     """The daemon listens with ``udpin:HOST:PORT``; the client talks to it with ``udpout:HOST:PORT``
     (a bare ``HOST:PORT`` too: listening there would bind the daemon's own port)."""
@@ -61,12 +65,12 @@ def client_url(operator_url: str) -> str:
     if operator_url.startswith("tcpin:"):
         host, _, port = operator_url[len("tcpin:") :].rpartition(":")
         return f"tcp:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
-    first = operator_url.split(":", 1)[0]
-    # a scheme (udpout, tcp, udpbcast, COM3, ...) stays; a host (an address, localhost, none) is bare
-    looks_like_scheme = first.isalnum() and not first.isdigit() and first != "localhost"
-    if ":" in operator_url and not looks_like_scheme:
+    # a scheme of a peer's URL stays; the rest is HOST:PORT (a dotless host too: "raspberrypi:14590"
+    # had been kept as it was, which pymavlink opens as a listening socket on the daemon's port)
+    if ":" in operator_url and operator_url.split(":", 1)[0] not in PEER_SCHEMES:
         host, _, port = operator_url.rpartition(":")
-        if port.isdigit() and "/" not in host:
+        serial_device = "/" in host or (host.upper().startswith("COM") and host[3:].isdigit())
+        if port.isdigit() and not serial_device:
             return f"udpout:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
     return operator_url
 
@@ -152,7 +156,7 @@ class OperatorClient:
                 self.camera_component = msg.get_srcComponent()
                 return
         raise ClientError(
-            f"no camera component heartbeat within {self.timeout_s:.0f} s (is the daemon running?)"
+            f"no camera component heartbeat within {self.timeout_s:g} s (is the daemon running?)"
         )
 
     def command(self, command: int, *params: float, collect: tuple[str, ...] = ()) -> tuple[int, list[Any]]:
@@ -230,10 +234,14 @@ class OperatorClient:
         return result
 
     def track_rectangle(self, x0: float, y0: float, x1: float, y1: float) -> int:
-        return self._operator_command(MAV_CMD_CAMERA_TRACK_RECTANGLE, x0, y0, x1, y1, 0.0)
+        return self._operator_command(
+            MAV_CMD_CAMERA_TRACK_RECTANGLE, x0, y0, x1, y1, 0.0, 0.0, _selection_token()
+        )
 
     def track_point(self, x: float, y: float, radius: float = 0.0) -> int:
-        return self._operator_command(MAV_CMD_CAMERA_TRACK_POINT, x, y, radius, 0.0)
+        return self._operator_command(
+            MAV_CMD_CAMERA_TRACK_POINT, x, y, radius, 0.0, 0.0, 0.0, _selection_token()
+        )
 
     def stop(self) -> int:
         return self._operator_command(MAV_CMD_CAMERA_STOP_TRACKING, 0.0)
@@ -275,6 +283,15 @@ class OperatorClient:
             "" if cap is None else (cap.file_url if isinstance(cap.file_url, str) else cap.file_url.decode())
         )
         return result, url.rstrip("\0")
+
+
+def _selection_token() -> float:
+    """A token for a selection's reserved param 7, new for every selection (its retransmissions
+    keep it). The daemon takes an identical confirmation-0 selection within 4 s for a GCS's resend
+    (QGroundControl resends so) and answers it without redoing it: the same ``track`` run again after
+    a take-over or a STOP had been answered ACCEPTED or DENIED and not carried out. A whole number
+    below 2**24, exact in the float32 the param travels as."""
+    return float(secrets.randbelow(2**24 - 1) + 1)
 
 
 def _is_reply(statustext: Any) -> bool:

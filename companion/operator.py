@@ -108,20 +108,35 @@ def _camera_id_ok(value: float, cmd: CommandIn, ctx: OperatorContext) -> bool:
     return value in (0.0, float(ctx.camera_compid))
 
 
-def rectangle_box(x0: float, y0: float, x1: float, y1: float, ctx: OperatorContext) -> NormBox | None:
-    """A valid, non-inverted box inside the image and at least ``min_box_px`` on each side, else None."""
+def rectangle_refusal(x0: float, y0: float, x1: float, y1: float, ctx: OperatorContext) -> str | None:
+    """Why the box is not one we track (a line for the operator), or None for a valid,
+    non-inverted box inside the image and at least ``min_box_px`` on each side."""
     if not _finite(x0, y0, x1, y1):
-        return None
+        return "box corner not a number"
     if not (0.0 <= x0 < x1 <= 1.0 and 0.0 <= y0 < y1 <= 1.0):
-        return None
+        return "box not inside the image, or inverted"
     if (x1 - x0) * ctx.image_width_px < ctx.min_box_px or (y1 - y0) * ctx.image_height_px < ctx.min_box_px:
+        return f"box under {ctx.min_box_px:g} px a side"
+    return None
+
+
+def rectangle_box(x0: float, y0: float, x1: float, y1: float, ctx: OperatorContext) -> NormBox | None:
+    """The box if :func:`rectangle_refusal` finds nothing wrong with it, else None."""
+    if rectangle_refusal(x0, y0, x1, y1, ctx) is not None:
         return None
     return NormBox(x0, y0, x1, y1)
 
 
+def point_refusal(x: float, y: float, radius: float) -> str | None:
+    """Why the point is not one we track, or None (any valid point gives a box: see point_box)."""
+    if not _finite(x, y, radius) or not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0 and 0.0 <= radius <= 1.0):
+        return "point or radius not in 0..1"
+    return None
+
+
 def point_box(x: float, y: float, radius: float, ctx: OperatorContext) -> NormBox | None:
     """Square box of half-side ``radius`` (fraction of image width) around the point, clipped to the image."""
-    if not _finite(x, y, radius) or not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0 and 0.0 <= radius <= 1.0):
+    if point_refusal(x, y, radius) is not None:
         return None
     # "0 is one pixel": any radius gives at least the smallest box we track
     smallest = ctx.min_box_px / (2.0 * ctx.image_width_px) * (1.0 + 1e-9)  # rounding: not below it
@@ -141,6 +156,20 @@ def _clip_span(centre: float, half: float, least: float) -> tuple[float, float]:
         lo = min(max(0.0, centre - least / 2.0), 1.0 - least)
         hi = lo + least
     return lo, hi
+
+
+def denial_reason(cmd: CommandIn, ctx: OperatorContext) -> str:
+    """The operator's line for a track or stop command :func:`handle_command` answered DENIED
+    (a bare DENIED left them guessing: a box 2 px wide, a point off the image)."""
+    p = cmd.params
+    camera_param = {MAV_CMD_CAMERA_TRACK_RECTANGLE: 4, MAV_CMD_CAMERA_TRACK_POINT: 3}.get(cmd.command, 0)
+    if not _camera_id_ok(p[camera_param], cmd, ctx):
+        return f"camera id {p[camera_param]:g} is not this camera"
+    if cmd.command == MAV_CMD_CAMERA_TRACK_RECTANGLE:
+        return rectangle_refusal(p[0], p[1], p[2], p[3], ctx) or ""
+    if cmd.command == MAV_CMD_CAMERA_TRACK_POINT:
+        return point_refusal(p[0], p[1], p[2]) or ""
+    return ""
 
 
 # Messages a GCS may ask to have streamed (SET_MESSAGE_INTERVAL): (interval for "default" 0, the
@@ -217,6 +246,7 @@ SELECTIONS = (MAV_CMD_CAMERA_TRACK_POINT, MAV_CMD_CAMERA_TRACK_RECTANGLE)
 # QGroundControl sends a command at most 3 times, 3-3.5 s apart, every copy with confirmation 0
 # (Vehicle::_sendMavCommandFromList): so many identical copies of a selection are taken for copies.
 UNCOUNTED_COPIES = 2
+SUPERSEDED_REASON = "copy of a selection since replaced: not redone"
 
 
 class _Answered(NamedTuple):
@@ -226,6 +256,7 @@ class _Answered(NamedTuple):
     result: int  # the ACK sent
     superseded: bool  # by a STOP or a newer selection of its sender since
     uncounted: int = 0  # copies taken without a count (COMMAND_INT, QGC's confirmation 0)
+    reason: str = ""  # the line sent with the ACK (why it was DENIED), sent again with a copy's
 
 
 class RecentCommands:
@@ -260,9 +291,9 @@ class RecentCommands:
         params = tuple(None if math.isnan(p) else p for p in cmd.params)
         return (cmd.source_system, cmd.source_component, cmd.command, cmd.counted, params)
 
-    def repeat_result(self, cmd: CommandIn, now_s: float) -> int | None:
-        """The result already sent if ``cmd`` is a retransmission of a recent command (``DENIED``
-        once superseded), else None."""
+    def repeat_result(self, cmd: CommandIn, now_s: float) -> tuple[int, str] | None:
+        """The result and reason line already sent if ``cmd`` is a retransmission of a recent
+        command (``DENIED`` once superseded, with a line that says so), else None."""
         counted_copy = cmd.counted and cmd.confirmation > 0
         if cmd.command not in REPEAT_SENSITIVE or (
             cmd.counted and not counted_copy and cmd.command not in SELECTIONS
@@ -281,10 +312,13 @@ class RecentCommands:
             # each copy keeps the entry alive: a late copy counts from the last one seen
             self._results[key] = entry._replace(t_s=now_s, uncounted=entry.uncounted + (not counted_copy))
             self._results.move_to_end(key)  # kept in time order: expiry reads from the front
-        return DENIED if entry.superseded else entry.result
+        if entry.superseded:
+            return DENIED, SUPERSEDED_REASON
+        return entry.result, entry.reason
 
-    def remember(self, cmd: CommandIn, result: int, now_s: float) -> None:
-        """Record the final result sent for ``cmd`` (the ACK its retransmissions will get). A STOP
+    def remember(self, cmd: CommandIn, result: int, now_s: float, reason: str = "") -> None:
+        """Record the final result (and reason line) sent for ``cmd``: what its retransmissions
+        will get. A STOP
         or an accepted selection supersedes the sender's earlier selections: their copies get
         DENIED from now on. A temporary rejection is not final: a retry is evaluated."""
         if cmd.command not in (*REPEAT_SENSITIVE, MAV_CMD_CAMERA_STOP_TRACKING):
@@ -303,7 +337,7 @@ class RecentCommands:
                     self._results[k] = self._results[k]._replace(superseded=True)
             if cmd.command not in REPEAT_SENSITIVE:
                 return
-            self._results[key] = _Answered(now_s, result, False)
+            self._results[key] = _Answered(now_s, result, False, reason=reason)
             while len(self._results) > self.max_entries:
                 self._results.popitem(last=False)
 

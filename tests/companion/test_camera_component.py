@@ -80,6 +80,24 @@ def test_information_rectangle_point_stop(camera) -> None:
     assert actions[1].tracking_mode == 1
 
 
+def test_the_same_selection_run_again_is_carried_out_again(camera) -> None:
+    """Every client run's first copy has confirmation 0, which the daemon takes for a GCS resend
+    when it matches a selection of the last 4 s: the same ``track`` after a STOP (or a pilot's
+    take-over) had been answered from memory, DENIED or ACCEPTED, and not carried out. Each
+    selection carries a token of its own; a refusal says why."""
+    client, actions, _ = camera
+    for _ in range(2):
+        assert client.track_rectangle(0.25, 0.25, 0.5, 0.75) == ACCEPTED
+        assert client.stop() == ACCEPTED
+        assert client.track_point(0.5, 0.5, 0.1) == ACCEPTED
+    kinds = [a.kind for a in actions]
+    assert kinds == [ActionKind.SELECT, ActionKind.STOP, ActionKind.SELECT] * 2
+    assert client.track_rectangle(0.25, 0.25, 0.252, 0.75) == DENIED  # 1.3 px wide
+    assert client.last_reason == "box under 4 px a side"
+    assert client.track_point(1.5, 0.5) == DENIED
+    assert client.last_reason == "point or radius not in 0..1"
+
+
 def test_capability_flags_and_status_stream(camera) -> None:
     client, _, status = camera
     from companion.operator import MAV_CMD_REQUEST_MESSAGE, MAV_CMD_SET_MESSAGE_INTERVAL

@@ -4,7 +4,9 @@ GCS sends, through the daemon's operator endpoint."""
 from __future__ import annotations
 
 import json
+import socket
 import time
+from typing import ClassVar
 
 import cv2
 import pytest
@@ -156,6 +158,66 @@ def test_the_client_talks_to_every_operator_url_the_daemon_may_listen_on() -> No
     assert client_url("udp:127.0.0.1:14591") == "udpout:127.0.0.1:14591"
     assert client_url("tcpin:0.0.0.0:5760") == "tcp:127.0.0.1:5760"
     assert client_url("udpout:10.0.0.2:14591") == "udpout:10.0.0.2:14591"
+    # a host without a dot had been taken for a scheme and kept: the CLI listened on the daemon's port
+    assert client_url("udpin:raspberrypi:14590") == "udpout:raspberrypi:14590"
+    assert client_url("raspberrypi:14590") == "udpout:raspberrypi:14590"
+    assert client_url("localhost:14590") == "udpout:localhost:14590"
+    assert client_url("udpbcast:192.168.1.255:14590") == "udpbcast:192.168.1.255:14590"
+    assert client_url("/dev/ttyUSB0") == "/dev/ttyUSB0"
+
+
+def test_a_box_left_of_the_frame_parses_and_a_short_timeout_is_said_as_given(capsys) -> None:
+    """``--box -5,...`` was "expected one argument" (argparse took it for an option); a 0.5 s
+    timeout was reported as "within 0 s"."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        url = f"udpout:127.0.0.1:{s.getsockname()[1]}"  # nobody answers there
+    assert main(["track", "--box", "-5,10,100,100", "--url", url, "--timeout", "0.5"]) == 1
+    assert "no camera component heartbeat within 0.5 s" in capsys.readouterr().err
+
+
+class _ScriptedClient:
+    """Stands in for the operator client, to see what the CLI makes of what it answers."""
+
+    closed: ClassVar[list[bool]] = []
+    connect_raises: ClassVar[BaseException | None] = None
+
+    def __init__(self, url, *, sysid=255, compid=190, timeout_s=5.0, signing=None) -> None:
+        pass
+
+    def connect(self) -> None:
+        if self.connect_raises is not None:
+            raise self.connect_raises
+
+    def status(self):
+        from companion.client import StatusReport
+
+        return 1, StatusReport()
+
+    def close(self) -> None:
+        self.closed.append(True)
+
+
+def test_ctrl_c_while_connecting_exits_130_and_closes_the_socket(monkeypatch, capsys) -> None:
+    """A traceback, exit -2, and (in process) the socket left bound."""
+    import companion.client
+
+    monkeypatch.setattr(_ScriptedClient, "connect_raises", KeyboardInterrupt())
+    monkeypatch.setattr(_ScriptedClient, "closed", [])
+    monkeypatch.setattr(companion.client, "OperatorClient", _ScriptedClient)
+    assert main(["stop"]) == 130
+    assert "may or may not have reached the daemon" in capsys.readouterr().err
+    assert _ScriptedClient.closed == [True]
+
+
+def test_status_json_stays_json_when_the_camera_refuses(monkeypatch, capsys) -> None:
+    """``status --json`` printed "TEMPORARILY_REJECTED" on stdout, which a script's JSON parser
+    choked on."""
+    import companion.client
+
+    monkeypatch.setattr(companion.client, "OperatorClient", _ScriptedClient)
+    assert main(["status", "--json"]) == 1
+    assert json.loads(capsys.readouterr().out) == {"error": "TEMPORARILY_REJECTED"}
 
 
 def test_the_cli_sends_as_a_system_the_daemon_takes_commands_from(tmp_path, monkeypatch, capsys) -> None:

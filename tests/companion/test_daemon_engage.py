@@ -31,6 +31,7 @@ from companion.operator import (
     MAV_CMD_IMAGE_START_CAPTURE,
     MAV_CMD_REQUEST_MESSAGE,
     MSG_CAMERA_INFORMATION,
+    SUPERSEDED_REASON,
     TEMPORARILY_REJECTED,
     Action,
     ActionKind,
@@ -413,15 +414,16 @@ def test_recent_commands_answers_a_retransmission_with_the_first_result() -> Non
     recent = RecentCommands(ttl_s=5.0)
     assert recent.repeat_result(track(0), 10.0) is None
     recent.remember(track(0), ACCEPTED, 10.0)
-    assert recent.repeat_result(track(1), 11.0) == ACCEPTED  # NaN param matched too
+    assert recent.repeat_result(track(1), 11.0) == (ACCEPTED, "")  # NaN param matched too
     assert recent.repeat_result(track(1, x0=0.2), 11.0) is None  # another box
     other = CommandIn(track(1).command, track(1).params, source_system=42, confirmation=1)
     assert recent.repeat_result(other, 11.0) is None  # another sender
-    assert recent.repeat_result(track(2), 14.9) == ACCEPTED
-    assert recent.repeat_result(track(2), 19.8) == ACCEPTED  # 5 s after the last copy seen
+    assert recent.repeat_result(track(2), 14.9) == (ACCEPTED, "")
+    assert recent.repeat_result(track(2), 19.8) == (ACCEPTED, "")  # 5 s after the last copy seen
     assert recent.repeat_result(track(3), 24.9) is None  # too old: a new command
-    recent.remember(track(0), DENIED, 30.0)
-    assert recent.repeat_result(track(1), 31.0) == DENIED  # the same result, whatever it was
+    recent.remember(track(0), DENIED, 30.0, "vehicle disarmed")
+    # the same result, whatever it was, and the reason line sent with it
+    assert recent.repeat_result(track(1), 31.0) == (DENIED, "vehicle disarmed")
 
 
 def test_qgc_resends_with_confirmation_0_are_copies_up_to_its_three_tries() -> None:
@@ -430,8 +432,8 @@ def test_qgc_resends_with_confirmation_0_are_copies_up_to_its_three_tries() -> N
     STOP the vehicle followed again)."""
     recent = RecentCommands()
     recent.remember(track(0), ACCEPTED, 10.0)
-    assert recent.repeat_result(track(0), 13.2) == ACCEPTED  # QGC's second try
-    assert recent.repeat_result(track(0), 16.5) == ACCEPTED  # and its third, the last it sends
+    assert recent.repeat_result(track(0), 13.2) == (ACCEPTED, "")  # QGC's second try
+    assert recent.repeat_result(track(0), 16.5) == (ACCEPTED, "")  # and its third, the last it sends
     assert recent.repeat_result(track(0), 17.0) is None  # a fourth is the operator's click
     recent.remember(track(0), ACCEPTED, 17.0)
     assert recent.repeat_result(track(0), 21.5) is None  # 4.5 s on: a click, not a resend
@@ -449,7 +451,7 @@ def test_recent_commands_is_bounded_and_skips_information_requests() -> None:
     for i in range(100):  # a flood of senders
         recent.remember(from_sender(i, 0), ACCEPTED, 1.0)
     assert len(recent._results) == 8
-    assert recent.repeat_result(from_sender(99, 1), 1.0) == ACCEPTED
+    assert recent.repeat_result(from_sender(99, 1), 1.0) == (ACCEPTED, "")
     info = CommandIn(MAV_CMD_REQUEST_MESSAGE, (float(MSG_CAMERA_INFORMATION), 0, 0, 0, 0, 0, 0))
     recent.remember(info, ACCEPTED, 1.0)
     # the information went out with the lost ACK: answer (and send it) again
@@ -467,7 +469,8 @@ def test_a_stop_or_a_new_selection_is_never_taken_for_a_repeat() -> None:
     recent.remember(track(0), ACCEPTED, 101.0)
     assert recent.repeat_result(CommandIn(stop.command, stop.params, confirmation=1), 102.0) is None
     recent.remember(CommandIn(stop.command, stop.params, confirmation=1), ACCEPTED, 102.0)
-    assert recent.repeat_result(track(1), 103.0) == DENIED  # the stop superseded the selection
+    # the stop superseded the selection, and the copy is told so
+    assert recent.repeat_result(track(1), 103.0) == (DENIED, SUPERSEDED_REASON)
     assert recent.repeat_result(track(0), 107.5) is None  # the operator clicked again, 4.5 s on
     recent.remember(track(0), TEMPORARILY_REJECTED, 108.0)
     assert recent.repeat_result(track(1), 108.5) is None
