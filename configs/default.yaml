@@ -41,7 +41,7 @@ control:
 
 mavlink:
   backend: pymavlink      # pymavlink | mavsdk
-  url: sim                # 'sim' (in-process fake autopilot) | udpin:0.0.0.0:14550 | udpout:HOST:PORT
+  url: sim                # 'sim' (in-process fake autopilot) | udpin:127.0.0.1:14550 (behind mavlink-router; 0.0.0.0 only with signing) | udpout:HOST:PORT
                           # | tcp:HOST:PORT | /dev/ttyAMA0 (serial, see baud)
   baud: 921600
   sysid: 1                # our system id = the vehicle's

@@ -300,22 +300,28 @@ def _offboard_then_lost(ap: FakeAutopilot, c: Client) -> None:
 
 
 @pytest.mark.parametrize(
-    ("manual_control", "action", "mode"),
+    ("manual_control", "action", "rc_loss", "mode"),
     [
-        (False, 0, "AUTO.LOITER"),
-        (False, 1, "AUTO.LOITER"),
-        (True, 0, "POSCTL"),
-        (True, 1, "ALTCTL"),
-        (False, 3, "AUTO.RTL"),
-        (False, 4, "AUTO.LAND"),
+        (False, 0, 2, "AUTO.RTL"),
+        (False, 1, 2, "AUTO.RTL"),
+        (False, 0, 1, "AUTO.LOITER"),
+        (False, 2, 3, "AUTO.LAND"),
+        (False, 0, 7, "AUTO.LOITER"),
+        (True, 0, 2, "POSCTL"),
+        (True, 1, 2, "ALTCTL"),
+        (False, 3, 1, "AUTO.RTL"),
+        (False, 4, 2, "AUTO.LAND"),
+        (False, 5, 2, "AUTO.LOITER"),
     ],
 )
-def test_px4_offboard_loss_without_rc_holds(manual_control: bool, action: int, mode: str) -> None:
-    """COM_OBL_RC_ACT 0 (PX4's default, Position) flies on the pilot's sticks: without RC none of
-    Position, Altitude and Stabilized can run, and PX4's failsafe action falls through them to the
-    next it can run, Hold (FailsafeBase's action fallback: Hold comes before Return and Land). The
-    fake had returned home."""
-    params = {**PX4.params, "COM_OBL_RC_ACT": float(action)}
+def test_px4_offboard_loss_without_rc_takes_the_rc_loss_action(
+    manual_control: bool, action: int, rc_loss: int, mode: str
+) -> None:
+    """COM_OBL_RC_ACT 0 (PX4's default, Position), 1 and 2 fly on the pilot's sticks: without RC
+    PX4 (1.17 on, Failsafe::checkModeFallback) carries out NAV_RCL_ACT's action instead, by
+    default Return. The fake had held (a fall-through in FailsafeBase that the manual modes never
+    reach: modeCanRun leaves manual control out)."""
+    params = {**PX4.params, "COM_OBL_RC_ACT": float(action), "NAV_RCL_ACT": float(rc_loss)}
     personality = dataclasses.replace(PX4, params=params, manual_control=manual_control)
     with FakeAutopilot(personality, clock="stepped") as ap:
         c = _client(ap)

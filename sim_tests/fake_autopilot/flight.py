@@ -407,15 +407,19 @@ class FlightLogic:
         self.enter_mode(target, now_s)
 
     def _obl_target(self) -> str:
-        """COM_OBL_RC_ACT's mode: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, else Hold.
+        """COM_OBL_RC_ACT's mode: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, else Hold.
         The first three fly on the pilot's sticks: without RC (``manual_control`` False, a vehicle
-        flown from a companion and a GCS) none of them can run, and PX4's failsafe action falls
-        through Position, Altitude and Stabilized to the next it can run: Hold (then Return, Land),
-        as a stock PX4 (0) does."""
+        flown from a companion and a GCS) PX4 carries out NAV_RCL_ACT instead (1.17 on,
+        Failsafe::checkModeFallback's manualControlLossFallbackAction): 1 Hold, 2 Return (its
+        default, so a stock PX4 returns home), 3 Land, 7 Hold (1.18's Hold by mode switch). The
+        others (no action, terminate, lockdown) are not modelled: Hold."""
         action = int(self.params["COM_OBL_RC_ACT"])
         manual = {0: "POSCTL", 1: "ALTCTL", 2: "MANUAL"}.get(action)
         if manual is not None:
-            return manual if self.p.manual_control else self.p.hold_mode
+            if self.p.manual_control:
+                return manual
+            rc_loss = int(self.params["NAV_RCL_ACT"])
+            return {2: self.p.rtl_mode, 3: self.p.land_mode}.get(rc_loss, self.p.hold_mode)
         return {3: self.p.rtl_mode, 4: self.p.land_mode}.get(action, self.p.hold_mode)
 
     def _offboard_failsafe(self, now_s: float) -> None:

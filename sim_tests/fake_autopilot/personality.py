@@ -193,8 +193,10 @@ PX4 = Personality(
     not_armable=frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.FOLLOW_TARGET", "AUTO.READY"}),
     params={
         "COM_OF_LOSS_T": 1.0,
-        # PX4's default, 0 (Position): without RC (manual_control) the failsafe falls to Hold
+        # PX4's default, 0 (Position): without RC (manual_control) NAV_RCL_ACT's action instead,
+        # by default 2 (Return)
         "COM_OBL_RC_ACT": 0.0,
+        "NAV_RCL_ACT": 2.0,
         "MPC_XY_VEL_MAX": 12.0,
         "MPC_Z_VEL_MAX_UP": 3.0,
         "MPC_Z_VEL_MAX_DN": 1.5,
@@ -223,7 +225,7 @@ PX4 = Personality(
         "ESTIMATOR_STATUS": 0.5,
     },
     home_lat_lon_alt=(47.397742, 8.545594, 488.0),  # PX4 SITL's default home
-    version=(1 << 24) | (15 << 16) | (0 << 8) | 255,
+    version=(1 << 24) | (17 << 16) | (0 << 8) | 255,  # the failsafe modelled is 1.17's
     aliases={
         "HOLD": "AUTO.LOITER",
         "LOITER": "AUTO.LOITER",
@@ -234,7 +236,11 @@ PX4 = Personality(
         "POSITION": "POSCTL",
         "ALTITUDE": "ALTCTL",
     },
-    param_types={"COM_OBL_RC_ACT": PARAM_TYPE_INT32, "MAV_SYS_ID": PARAM_TYPE_INT32},
+    param_types={
+        "COM_OBL_RC_ACT": PARAM_TYPE_INT32,
+        "NAV_RCL_ACT": PARAM_TYPE_INT32,
+        "MAV_SYS_ID": PARAM_TYPE_INT32,
+    },
 )
 
 PERSONALITIES = {"arducopter": ARDUCOPTER, "px4": PX4}
