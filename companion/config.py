@@ -175,7 +175,8 @@ class MavlinkConfig:
     max_horizontal_m_s: float = _opt(
         10.0, "last-line clamp on the commanded horizontal speed", lo=0.0, hi=30.0
     )
-    max_vertical_m_s: float = _opt(2.0, "last-line clamp on the commanded vertical speed", lo=0.0, hi=10.0)
+    # not 0: a vehicle below the height floor could not climb out (as control.follow.max_climb_m_s)
+    max_vertical_m_s: float = _opt(2.0, "last-line clamp on the commanded vertical speed", lo=0.1, hi=10.0)
     max_yaw_rate_deg_s: float = _opt(90.0, "last-line clamp on the commanded yaw rate", lo=0.0, hi=360.0)
     status_rate_hz: float = _opt(
         0.0, "CAMERA_TRACKING_IMAGE_STATUS rate before a GCS asks (0 = only when asked)", lo=0.0, hi=50.0
@@ -270,8 +271,8 @@ def _coerce(path: str, value: Any, f: dataclasses.Field[Any]) -> Any:
         if not math.isfinite(value):
             raise ConfigError(f"{path}: expected a finite number, got {value!r}")
     elif kind is str:
-        if isinstance(value, int) and not isinstance(value, bool):
-            value = str(value)  # camera.source: 0 means camera index 0
+        if isinstance(value, int) and not isinstance(value, bool) and path == "camera.source":
+            value = str(value)  # 0 means camera index 0
         if not isinstance(value, str):
             raise ConfigError(f"{path}: expected a string, got {value!r}")
         if f.metadata.get("required") and not value.strip():
@@ -296,7 +297,7 @@ def _build_section(name: str, cls: type, raw: Any) -> Any:
     if not isinstance(raw, dict):
         raise ConfigError(f"{name}: expected a mapping, got {type(raw).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(raw) - set(fields))
+    unknown = sorted(set(raw) - set(fields), key=str)
     if unknown:
         raise ConfigError(f"{name}.{unknown[0]}: unknown option (allowed: {', '.join(fields)})")
     values = {k: _coerce(f"{name}.{k}", v, fields[k]) for k, v in raw.items()}
@@ -363,7 +364,7 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
     if not isinstance(raw, dict):
         raise ConfigError(f"config: expected a mapping of sections, got {type(raw).__name__}")
     allowed = [*_SECTIONS, "control", "security"]
-    unknown = sorted(set(raw) - set(allowed))
+    unknown = sorted(set(raw) - set(allowed), key=str)
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(allowed)})")
     control = raw.get("control") or {}
@@ -378,6 +379,8 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
             f"the frame period 1/camera.fps = {frame_period_s:.3f} s, or every setpoint expires before "
             "the next frame's"
         )
+    _check_against_frame_period(sections, control, frame_period_s)
+    _check_control_camera(sections["camera"], control)
     try:
         security = security_config_from_dict(raw.get("security"))
     except SecurityError as exc:
@@ -386,6 +389,44 @@ def config_from_dict(raw: dict[str, Any]) -> Config:
         # found here, not when the link is made: that start had pruned an old flight's run folder
         raise ConfigError("security.signing_key_file: signing needs mavlink.backend pymavlink")
     return Config(control=dict(control), security=security, **sections)
+
+
+def _check_against_frame_period(
+    sections: dict[str, Any], control: dict[str, Any], frame_period_s: float
+) -> None:
+    """Timeouts that a frame gap must not reach. At camera.fps 5 with control.follow.max_tick_s
+    0.1 every frame restarted the limits (487 of 491 setpoints zero); at camera.fps 1 the camera
+    was "silent" between every two frames and the follow flapped to holding once a second."""
+    from control.config import ControlConfig, ControlConfigError
+
+    try:
+        ctl = ControlConfig.from_dict(control)
+    except ControlConfigError as exc:  # found at load, as the other sections' errors are
+        raise ConfigError(str(exc)) from None
+    for key, value in (
+        ("daemon.frame_timeout_s", sections["daemon"].frame_timeout_s),
+        ("control.follow.max_tick_s", ctl.follow.max_tick_s),
+        ("control.supervisor.loss_timeout_s", ctl.supervisor.loss_timeout_s),
+    ):
+        if value <= frame_period_s:
+            raise ConfigError(
+                f"{key}: {value} s must be longer than the frame period 1/camera.fps = "
+                f"{frame_period_s:.3f} s, or every gap between two frames reaches it"
+            )
+
+
+def _check_control_camera(camera: CameraConfig, control: dict[str, Any]) -> None:
+    """control.camera.hfov_deg and mount_pitch_deg override camera's for the bearings only: the
+    ground station was told the camera's (configs/control.yaml, merged in, set -35° over -20°)."""
+    ctl_camera = control.get("camera")
+    if not isinstance(ctl_camera, dict):
+        return
+    for key in ("hfov_deg", "mount_pitch_deg"):
+        if key in ctl_camera and ctl_camera[key] != getattr(camera, key):
+            raise ConfigError(
+                f"control.camera.{key}: {ctl_camera[key]!r} differs from camera.{key} "
+                f"({getattr(camera, key)!r}), which the ground station is told; set it once, in camera.{key}"
+            )
 
 
 def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:

@@ -357,6 +357,7 @@ class ControlConfig:
                 raise ControlConfigError(f"control.camera: expected a mapping, got {type(sub).__name__}")
             merged.update(sub)
             raw["camera"] = merged
+        raw = _over_builtin_targets(raw)
         cfg = _build(cls, raw, "control")
         if isinstance(raw.get("range"), dict) and "targets" in raw["range"]:
             # named classes replace or extend the built-in ones instead of dropping them
@@ -364,6 +365,22 @@ class ControlConfig:
             cfg = dataclasses.replace(cfg, range=dataclasses.replace(cfg.range, targets=targets))
         _check_consistency(cfg)
         return cfg
+
+
+def _over_builtin_targets(raw: dict[str, Any]) -> dict[str, Any]:
+    """``range.targets`` entries for a built-in class over that class's values: ``car: {size_m:
+    2.0}`` had built a car from the person's defaults (a 2 m *height*, 0.4 m deep)."""
+    range_raw = raw.get("range")
+    if not isinstance(range_raw, dict) or not isinstance(range_raw.get("targets"), dict):
+        return raw
+    builtin = _default_targets()
+    targets = {}
+    for name, value in range_raw["targets"].items():
+        base = builtin.get(str(name))
+        if base is not None and (value is None or isinstance(value, dict)):
+            value = {**dataclasses.asdict(base), **(value or {})}
+        targets[name] = value
+    return {**raw, "range": {**range_raw, "targets": targets}}
 
 
 def _check_consistency(cfg: ControlConfig) -> None:
@@ -460,7 +477,7 @@ def _build(cls: type, raw: Any, path: str) -> Any:
     if not isinstance(raw, dict):
         raise ControlConfigError(f"{path}: expected a mapping, got {type(raw).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(raw) - set(fields))
+    unknown = sorted(set(raw) - set(fields), key=str)
     if unknown:
         raise ControlConfigError(f"{path}.{unknown[0]}: unknown option (allowed: {', '.join(fields)})")
     hints = typing.get_type_hints(cls)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import re
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
@@ -38,6 +39,36 @@ class _UniqueKeyLoader(yaml.SafeLoader):
                 )
             seen.add(key)
         return super().construct_mapping(node, deep=deep)
+
+
+# Numbers as YAML 1.2 reads them, not PyYAML's YAML 1.1: `010` is 10 (it was 8, octal, so a
+# system id 010 became 8), `1e3` a number (1.1 wants `1.0e+3`), and `1:30` (sexagesimal 90),
+# `2024_05` (202405) and `0b11` stay strings, which a numeric option then refuses by name.
+_INT, _FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+_UniqueKeyLoader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag not in (_INT, _FLOAT)]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_UniqueKeyLoader.add_implicit_resolver(
+    _INT, re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$"), list("-+0123456789")
+)
+_UniqueKeyLoader.add_implicit_resolver(
+    _FLOAT,
+    re.compile(
+        r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"
+    ),
+    list("-+.0123456789"),
+)
+
+
+def _construct_int(loader: yaml.SafeLoader, node: yaml.ScalarNode) -> int:
+    text = str(loader.construct_scalar(node))
+    if text.startswith(("0o", "0x")):
+        return int(text[2:], 8 if text[1] == "o" else 16)
+    return int(text, 10)
+
+
+_UniqueKeyLoader.add_constructor(_INT, _construct_int)
 
 
 def load_yaml(source: Any) -> Any:
@@ -78,6 +109,8 @@ def apply_overrides(
     ``top_level`` a bare ``option=value`` sets a top-level key. A malformed override raises
     ``error`` naming it. The result still goes through :func:`build_dataclass`, so an unknown key
     or a wrong type is reported there."""
+    if overrides and not isinstance(raw, dict):  # a file of a list or a string: said by the builder without
+        raise error(f"expected a mapping of sections, got {type(raw).__name__}")
     out = copy.deepcopy(raw)
     form = "[section.]option=value" if top_level else "section.option=value"
     for item in overrides:
@@ -112,7 +145,7 @@ class _Builder:
             raise self.fail(where, f"must be a mapping, got {data!r}")
         fields = dataclasses.fields(cls)
         names = sorted(f.name for f in fields)
-        unknown = sorted(set(data) - set(names))
+        unknown = sorted(set(data) - set(names), key=str)
         if unknown:
             raise self.fail(where, f"has unknown field(s) {unknown}; allowed: {names}")
         missing = [

@@ -135,7 +135,7 @@ def security_config_from_dict(raw: Any) -> SecurityConfig:
         return SecurityConfig()
     if not isinstance(raw, dict):
         raise SecurityError(f"security: expected a mapping, got {type(raw).__name__}")
-    unknown = sorted(set(raw) - set(_FIELDS))
+    unknown = sorted(set(raw) - set(_FIELDS), key=str)
     if unknown:
         raise SecurityError(f"security.{unknown[0]}: unknown option (allowed: {', '.join(_FIELDS)})")
     values: dict[str, Any] = {}

@@ -192,9 +192,8 @@ def test_control_section_is_validated_by_control(tmp_path) -> None:
 
     cfg = load_config(None, ["control.follow={follow_distance_m: 7.5}"])
     assert control_config(cfg, 640, 360).follow.follow_distance_m == 7.5
-    cfg = load_config(None, ["control.follow={follow_distanse_m: 7.5}"])
-    with pytest.raises(ValueError, match="follow_distanse_m"):
-        control_config(cfg, 640, 360)
+    with pytest.raises(ConfigError, match="follow_distanse_m"):  # found as the config is read
+        load_config(None, ["control.follow={follow_distanse_m: 7.5}"])
 
 
 # -- `companion options` lists control.* too ---------------------------------------------------------
@@ -302,7 +301,7 @@ def test_operator_commands_report_config_errors_with_exit_code_2(tmp_path, capsy
     from companion.cli import main
 
     bad = tmp_path / "bad.yaml"
-    bad.write_text("mavlink:\n  operator_url: 5\n  sysid: 0\n")
+    bad.write_text("mavlink:\n  sysid: 0\n")
     with pytest.raises(SystemExit) as exit_info:
         main(["status", "--config", str(bad), "--timeout", "1"])
     assert exit_info.value.code == 2
@@ -350,3 +349,66 @@ def test_a_vehicle_and_an_operator_port_on_different_addresses_do_not_clash() ->
         {"mavlink": {"url": "udpin:127.0.0.1:14590", "operator_url": "udpin:10.0.0.2:14590"}}
     )
     assert cfg.mavlink.url == "udpin:127.0.0.1:14590"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "fragment"),
+    [
+        (
+            ["camera.fps=5", "control.follow.max_tick_s=0.1"],
+            "control.follow.max_tick_s: 0.1 s must be longer",
+        ),
+        (["camera.fps=2", "mavlink.setpoint_timeout_s=1.0"], "daemon.frame_timeout_s: 0.5 s must be longer"),
+        (
+            [
+                "camera.fps=2",
+                "mavlink.setpoint_timeout_s=1.0",
+                "daemon.frame_timeout_s=1.0",
+                "control.follow.max_tick_s=1.0",
+            ],
+            "control.supervisor.loss_timeout_s: 0.3 s must be longer",
+        ),
+    ],
+)
+def test_timeouts_a_frame_gap_would_reach_are_refused(overrides: list[str], fragment: str) -> None:
+    """At 5 fps with max_tick_s 0.1 every frame restarted the limits (487 of 491 setpoints zero); at
+    1 fps the camera was "silent" between frames and the follow flapped to holding."""
+    with pytest.raises(ConfigError, match=fragment.replace(".", r"\.")):
+        load_config(None, overrides)
+
+
+def test_control_camera_angles_that_differ_from_the_camera_sections_are_refused(tmp_path) -> None:
+    """configs/control.yaml merged into a config set -35° over camera's -20° for the bearings
+    while the ground station was told -20°."""
+    with pytest.raises(ConfigError, match=r"control\.camera\.mount_pitch_deg: -35.0 differs from camera"):
+        config_from_dict(
+            {"camera": {"mount_pitch_deg": -20.0}, "control": {"camera": {"mount_pitch_deg": -35.0}}}
+        )
+    same = config_from_dict({"camera": {"hfov_deg": 60}, "control": {"camera": {"hfov_deg": 60.0}}})
+    assert same.camera.hfov_deg == 60.0
+
+
+def test_odd_keys_and_documents_are_config_errors(tmp_path) -> None:
+    """A number or null beside a name as a key gave a TypeError traceback (exit 1); a file of a
+    list with an override an AttributeError."""
+    odd = tmp_path / "odd.yaml"
+    odd.write_text("camera: {1: x, fooo: y}\n")
+    with pytest.raises(ConfigError, match=r"camera\.1: unknown option"):
+        load_config(odd)
+    listed = tmp_path / "list.yaml"
+    listed.write_text("- a\n")
+    with pytest.raises(ConfigError, match="expected a mapping of sections, got list"):
+        load_config(listed, ["camera.fps=30"])
+
+
+def test_numbers_read_as_yaml_1_2_and_strings_stay_strings(tmp_path) -> None:
+    """PyYAML's YAML 1.1: `010` was 8 (octal), `1e3` a string, `1:30` 90, `2024_05` 202405 (then
+    made the folder name "202405"); and a zero vertical clamp was taken."""
+    cfg = load_config(None, ["mavlink.sysid=010", "camera.fps=1.5e1", "output.dir=2024_05"])
+    assert (cfg.mavlink.sysid, cfg.camera.fps, cfg.output.dir) == (10, 15.0, "2024_05")
+    with pytest.raises(ConfigError, match="daemon.duration_s: expected a number, got '1:30'"):
+        load_config(None, ["daemon.duration_s=1:30"])
+    with pytest.raises(ConfigError, match="output.dir: expected a string, got 2024"):
+        load_config(None, ["output.dir=2024"])
+    with pytest.raises(ConfigError, match="mavlink.max_vertical_m_s"):
+        load_config(None, ["mavlink.max_vertical_m_s=0"])

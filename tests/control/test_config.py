@@ -117,6 +117,15 @@ def test_extra_target_classes_extend_the_built_in_ones():
     assert cfg.range.targets["bike"].size_m == 1.6
 
 
+def test_changing_one_field_of_a_built_in_class_keeps_its_others():
+    """``car: {size_m: 2.0}`` had built the car from the person's defaults (a 2 m height, 0.4 m
+    deep), and ``car: null`` made it a 1.7 m person: the car's size-based range was wrong."""
+    builtin = ControlConfig().range.targets["car"]
+    cfg = ControlConfig.from_dict({"range": {"targets": {"car": {"size_m": 2.0}}}})
+    assert cfg.range.targets["car"] == dataclasses.replace(builtin, size_m=2.0)
+    assert ControlConfig.from_dict({"range": {"targets": {"car": None}}}).range.targets["car"] == builtin
+
+
 def test_a_real_lens_calibration_is_accepted():
     """A typical wide-angle calibration (the bearing tests' intrinsics) inverts over the image."""
     intrinsics = {"fx_px": 700.0, "fy_px": 705.0, "cx_px": 652.0, "cy_px": 351.0}

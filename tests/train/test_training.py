@@ -914,3 +914,11 @@ def test_the_always_frozen_stem_keeps_its_bn_statistics_with_the_backbone_traine
     assert stem and all(torch.equal(before[k], after[k]) for k in stem)
     trained = [k for k in before if "running_mean" in k and not k.startswith("backbone.conv1.")]
     assert any(not torch.equal(before[k], after[k]) for k in trained)  # the rest does learn its statistics
+
+
+def test_an_unknown_device_is_refused_when_the_config_is_read() -> None:
+    """``runtime.device=gpu`` was accepted and failed in torch.device when training started."""
+    preset = Path(__file__).resolve().parents[2] / "configs" / "train" / "local.yaml"
+    with pytest.raises(TrainConfigError, match="runtime.device must be auto, cpu, cuda or cuda:N"):
+        load_train_config(preset, ["runtime.device=gpu"])
+    assert load_train_config(preset, ["runtime.device=cuda:1"]).runtime.device == "cuda:1"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -160,7 +161,7 @@ class InitConfig:
 
 @dataclass(frozen=True)
 class RuntimeConfig:
-    """``device``: auto | cpu | cuda; ``threads``: torch intra-op threads (0 = leave as is)."""
+    """``device``: auto | cpu | cuda | cuda:N; ``threads``: torch intra-op threads (0 = leave as is)."""
 
     device: str = "auto"
     amp: AmpMode = "bf16"
@@ -283,6 +284,12 @@ class TrainConfig:
                     )
                 ),
                 "≥ 0",
+            ),
+            # torch.device("gpu") had failed only when training started
+            (
+                "runtime.device",
+                re.fullmatch(r"auto|cpu|cuda(?::[0-9]+)?", self.runtime.device) is not None,
+                "auto, cpu, cuda or cuda:N",
             ),
             ("runtime.seed", self.runtime.seed >= 0, "≥ 0"),
             ("val.seed", self.val.seed >= 0, "≥ 0"),
