@@ -11,6 +11,7 @@ import math
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -142,6 +143,49 @@ def test_a_corrupt_cached_graph_is_exported_again(
     again = make_backend("onnx-int8", model, 1, cache_dir=copy)
     assert _same_output(again, backends["onnx-int8"])
     assert graph.stat().st_size == intact  # mended on disk: the next start loads it at once
+
+
+def test_a_corrupt_cached_graph_that_cannot_be_removed_is_exported_privately(
+    model: torch.nn.Module,
+    cache: Path,
+    backends: dict[str, InferenceBackend],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A read-only cache (a pre-built one on a read-only root file system): the corrupt graph
+    stayed, loaded again, and the second InvalidProtobuf escaped: a crash loop."""
+    import tracker.runtime.onnx_backend as onnx_backend
+
+    (key,) = cache.iterdir()
+    copy = tmp_path / "cache"
+    shutil.copytree(key, copy / key.name)
+    graph = copy / key.name / "frame.fast.int8.onnx"
+    graph.write_bytes(graph.read_bytes()[:1000])
+    real_rmtree = shutil.rmtree
+
+    def rmtree_outside_the_cache(path: str | Path, *args: Any, **kwargs: Any) -> None:
+        if Path(path).is_relative_to(copy):
+            return  # as a read-only file system's: nothing removed, the error ignored
+        real_rmtree(path, *args, **kwargs)
+
+    monkeypatch.setattr(onnx_backend.shutil, "rmtree", rmtree_outside_the_cache)
+    again = make_backend("onnx-int8", model, 1, cache_dir=copy)
+    assert _same_output(again, backends["onnx-int8"])
+
+
+def test_the_default_cache_is_found_without_a_home_folder(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Found at import, from Path.home(): with no home folder (a bare uid in a container) the import
+    failed, even with TSIAMTPN_CACHE set."""
+    from tracker.runtime.onnx_backend import default_cache
+
+    def no_home() -> Path:
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(Path, "home", staticmethod(no_home))
+    monkeypatch.setenv("TSIAMTPN_CACHE", "/srv/tsiamtpn-cache")
+    assert default_cache() == Path("/srv/tsiamtpn-cache/onnx")
+    monkeypatch.delenv("TSIAMTPN_CACHE")
+    assert default_cache().is_relative_to(tempfile.gettempdir())
 
 
 def test_an_unusable_cache_folder_still_gives_the_graphs(

@@ -47,7 +47,20 @@ from tracker.runtime.onnx_rewrite import (
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CACHE = Path(os.environ.get("TSIAMTPN_CACHE", Path.home() / ".cache" / "tsiamtpn")) / "onnx"
+
+def default_cache() -> Path:
+    """``$TSIAMTPN_CACHE/onnx``, else ``~/.cache/tsiamtpn/onnx``, else (no home folder: a service
+    user with none, a container's bare uid) one under the temporary folder. Looked up when a
+    backend is made: at import, a missing home folder had been a RuntimeError whatever was set."""
+    root = os.environ.get("TSIAMTPN_CACHE")
+    if root:
+        return Path(root) / "onnx"
+    try:
+        return Path.home() / ".cache" / "tsiamtpn" / "onnx"
+    except RuntimeError:
+        return Path(tempfile.gettempdir()) / f"tsiamtpn-{os.getuid()}" / "onnx"
+
+
 # Part of the cache key: bump it whenever the export or rewrite pipeline changes its output.
 GRAPH_VERSION = 6
 # A raw-*/quant-* work folder older than this lost its process mid-way (an export takes minutes
@@ -78,7 +91,7 @@ def export_graphs(
     """
     from tracker.model.export import export_onnx
 
-    out = Path(cache_dir or DEFAULT_CACHE) / (key or model_key(model))
+    out = Path(cache_dir or default_cache()) / (key or model_key(model))
     tpath, base, fast = out / "template.onnx", out / "frame.base.onnx", out / "frame.fast.onnx"
     if tpath.is_file() and base.is_file() and fast.is_file():
         # in use: pruning goes by this time and must not evict a model loaded every start (a
@@ -226,7 +239,7 @@ class OnnxBackend(InferenceBackend):
         self.search_size = cfg.search_size
         self.num_templates = cfg.fusion.num_templates
         self.threads = threads
-        cache = Path(cache_dir or DEFAULT_CACHE)
+        cache = Path(cache_dir or default_cache())
         key = model_key(model)  # hashes every weight: once
         key_dir = cache / key
         was_cached = key_dir.is_dir()
@@ -237,22 +250,28 @@ class OnnxBackend(InferenceBackend):
             self._frame = make_session(fpath, threads, spinning)
             return fpath
 
+        def load_private(why: str) -> Path:
+            private = Path(tempfile.mkdtemp(prefix="tsiamtpn-onnx-"))
+            log.warning("ONNX cache %s: %s: exporting into %s for this run", cache, why, private)
+            try:
+                return load(private)
+            finally:  # the sessions hold the graphs in memory (frame_graph then names a removed file)
+                shutil.rmtree(private, ignore_errors=True)
+
         try:
             fpath = load(cache)
         except OSError as exc:  # not writable, full, or not a folder: the run still gets its graphs
-            private = Path(tempfile.mkdtemp(prefix="tsiamtpn-onnx-"))
-            log.warning("ONNX cache %s is unusable (%s): exporting into %s for this run", cache, exc, private)
-            try:
-                fpath = load(private)
-            finally:  # the sessions hold the graphs in memory (frame_graph then names a removed file)
-                shutil.rmtree(private, ignore_errors=True)
+            fpath = load_private(f"unusable ({exc})")
         except Exception as exc:
             if not was_cached:  # a fresh export that fails: exporting again would fail the same way
                 raise
             # a corrupt or truncated cached graph (power cut, bad SD card)
             log.warning("cached ONNX graphs in %s do not load (%s): exporting them again", key_dir, exc)
             shutil.rmtree(key_dir, ignore_errors=True)
-            fpath = load(cache)
+            try:
+                fpath = load(cache)
+            except Exception as again:  # not removable (a read-only root file system): they stay
+                fpath = load_private(f"its graphs do not load and cannot be replaced ({again})")
         names = [i.name for i in self._frame.get_inputs()]
         self._search_name, self._feat_names = names[0], names[1:]
         if len(self._feat_names) != self.num_templates:
