@@ -41,6 +41,19 @@ def test_siamtpn_parameter_count():
     assert n_params(model.tpn.blocks[0]) == 2_374_848
 
 
+@pytest.mark.parametrize(("template", "search"), [(64, 256), (96, 320), (80, 320)])
+def test_siamtpn_scores_one_cell_per_search_stride_with_any_template_size(template, search):
+    """An even template map (64 or 96 px: 4 or 6 cells) made the cross-correlation's map one cell
+    larger each way (289 scores for 256): the tracker failed on every frame."""
+    cfg = dataclasses.replace(
+        load_model_config(CONFIG_DIR / "siamtpn.yaml"), template_size=template, search_size=search
+    )
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        cls, ltrb = model(torch.rand(1, 1, 3, template, template), torch.rand(1, 3, search, search))
+    assert cls.shape[-2:] == ltrb.shape[-2:] == (search // 16, search // 16)
+
+
 @pytest.mark.parametrize("kind", ["mean", "sum"])
 def test_mean_and_sum_fusion_parameter_count(kind):
     # The spec's own derivation: concat − (LN(960)−LN(192)) − (Linear(960→384)−Linear(192→384))

@@ -49,16 +49,19 @@ class AttentionFusion(nn.Module):
 
 
 class XCorrFusion(nn.Module):
-    """Depth-wise cross-correlation (SiamTPN): search (B,C,H,W) ⋆ template (B,C,k,k) → (B,C,H,W)."""
+    """Depth-wise cross-correlation (SiamTPN): search (B,C,H,W) ⋆ template (B,C,k,k) → (B,C,H,W).
+
+    Padded k//2 before and (k-1)//2 after, so an even k (a 64 or 96 px template: k = 4, 6) keeps
+    H×W too; a symmetric k//2 made it (H+1)×(W+1), and every frame failed in the tracker."""
 
     def forward(self, search: Tensor, templates: list[Tensor]) -> Tensor:
         kernel = templates[0]
         b, c, h, w = search.shape
         k = kernel.shape[-1]
-        out = F.conv2d(
-            search.reshape(1, b * c, h, w), kernel.reshape(b * c, 1, k, k), padding=k // 2, groups=b * c
-        )
-        return out.reshape(b, c, out.shape[-2], out.shape[-1])
+        before, after = k // 2, (k - 1) // 2
+        padded = F.pad(search.reshape(1, b * c, h, w), (before, after, before, after))
+        out = F.conv2d(padded, kernel.reshape(b * c, 1, k, k), groups=b * c)
+        return out.reshape(b, c, h, w)
 
 
 def build_fusion(cfg: ModelConfig) -> nn.Module:
