@@ -34,6 +34,13 @@ class WorldScene:
     """
 
     def __init__(self, world: World, rig: CameraRig, visible_truth: bool = False) -> None:
+        # the daemon is configured with the field of view and the mount pitch only (sim_config): a
+        # mount yawed 10° had rendered a target the daemon placed 10° off, without a word
+        if rig.mount_yaw_deg or rig.mount_roll_deg or rig.stabilized or any(rig.offset_body_m):
+            raise ValueError(
+                "WorldScene: the daemon is told the camera's field of view and mount pitch only; "
+                "a rig with mount yaw or roll, stabilization or an offset is not one it can be told"
+            )
         self.world = world
         self.rig = rig
         self.visible_truth = visible_truth

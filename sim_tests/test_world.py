@@ -274,11 +274,30 @@ def test_truth_is_consistent_from_any_pose(
 
 
 @pytest.mark.parametrize(
-    ("roll_deg", "pitch_deg", "yaw_deg", "mount_pitch_deg", "mount_yaw_deg"),
-    [(0.0, 0.0, 0.0, -35.0, 0.0), (12.0, -15.0, 30.0, -35.0, 0.0), (-8.0, 6.0, -140.0, -50.0, 10.0)],
+    (
+        "roll_deg",
+        "pitch_deg",
+        "yaw_deg",
+        "mount_pitch_deg",
+        "mount_yaw_deg",
+        "gimbal_pitch_deg",
+        "gimbal_yaw_deg",
+    ),
+    [
+        (0.0, 0.0, 0.0, -35.0, 0.0, 0.0, 0.0),
+        (12.0, -15.0, 30.0, -35.0, 0.0, 0.0, 0.0),
+        (-8.0, 6.0, -140.0, -50.0, 10.0, 0.0, 0.0),
+        (5.0, -3.0, 60.0, -35.0, 0.0, -20.0, 30.0),  # gimbal angles had been added to the mount's
+    ],
 )
 def test_the_daemons_bearing_inverts_the_world_cameras_projection(
-    roll_deg: float, pitch_deg: float, yaw_deg: float, mount_pitch_deg: float, mount_yaw_deg: float
+    roll_deg: float,
+    pitch_deg: float,
+    yaw_deg: float,
+    mount_pitch_deg: float,
+    mount_yaw_deg: float,
+    gimbal_pitch_deg: float,
+    gimbal_yaw_deg: float,
 ) -> None:
     # Two implementations of the camera conventions (image axes, mount, body-to-NED): the daemon's
     # (control.bearing) and the world's. Scenes drawn with the daemon's own projection cannot show
@@ -293,7 +312,7 @@ def test_the_daemons_bearing_inverts_the_world_cameras_projection(
     )
     roll, pitch, yaw = (math.radians(a) for a in (roll_deg, pitch_deg, yaw_deg))
     drone = np.array([2.0, -1.0, -8.0])
-    cam = rig.pose(DronePose(tuple(drone), roll, pitch, yaw))
+    cam = rig.pose(DronePose(tuple(drone), roll, pitch, yaw), gimbal_pitch_deg, gimbal_yaw_deg)
     model = BearingModel(
         CameraConfig(
             width_px=w,
@@ -309,7 +328,8 @@ def test_the_daemons_bearing_inverts_the_world_cameras_projection(
     inside = in_front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
     assert inside.sum() > 20
     for (u, v), target in zip(uv[inside], targets[inside], strict=True):
-        b = model.bearing(float(u), float(v), euler_to_matrix(roll, pitch, yaw))
+        gimbal = (0.0, math.radians(gimbal_pitch_deg), math.radians(gimbal_yaw_deg))
+        b = model.bearing(float(u), float(v), euler_to_matrix(roll, pitch, yaw), gimbal)
         truth = bearing_of(target - drone)
         assert math.degrees(abs(math.remainder(b.azimuth_rad - truth.azimuth_rad, math.tau))) < 0.01
         assert abs(math.degrees(b.elevation_rad - truth.elevation_rad)) < 0.01
@@ -330,3 +350,13 @@ def test_a_person_in_front_of_a_long_wall_is_drawn_over_it(east_m: float) -> Non
     )
     truth = walled.render(0.0, pose, rig).truth
     assert truth.state == TruthState.VISIBLE and truth.visible_fraction > 0.99, truth
+
+
+def test_a_scene_refuses_a_rig_the_daemon_cannot_be_told() -> None:
+    """The daemon is configured with the field of view and mount pitch only: a mount yawed 10°
+    rendered a target the daemon placed 10° off."""
+    from companion.sim_world import WorldScene
+
+    world = World(Actor(person(), TargetPath((12.0, 0.0), 0.0, 1.5, ())))
+    with pytest.raises(ValueError, match="mount yaw or roll"):
+        WorldScene(world, CameraRig(Intrinsics.from_hfov(320, 180, 80.0), mount_yaw_deg=10.0))

@@ -109,15 +109,18 @@ class CameraRig:
     def pose(
         self, drone: DronePose, gimbal_pitch_deg: float = 0.0, gimbal_yaw_deg: float = 0.0
     ) -> CameraPose:
-        """Camera pose for a drone pose; gimbal angles are relative to the mount."""
+        """Camera pose for a drone pose; gimbal angles turn the camera in the mount's own axes
+        (mount, then gimbal, as control.bearing composes them: adding them to the mount's Euler
+        angles had yawed a pitched camera about the body's vertical, 4° from the daemon's ray)."""
         full_body = rot_zyx(drone.yaw_rad, drone.pitch_rad, drone.roll_rad)
         body = rot_zyx(drone.yaw_rad, 0.0, 0.0) if self.stabilized else full_body
         mount = rot_zyx(
-            math.radians(self.mount_yaw_deg + gimbal_yaw_deg),
-            math.radians(self.mount_pitch_deg + gimbal_pitch_deg),
+            math.radians(self.mount_yaw_deg),
+            math.radians(self.mount_pitch_deg),
             math.radians(self.mount_roll_deg),
         )
-        r_nc = body @ mount @ BODY_FROM_CAMERA
+        gimbal = rot_zyx(math.radians(gimbal_yaw_deg), math.radians(gimbal_pitch_deg), 0.0)
+        r_nc = body @ mount @ gimbal @ BODY_FROM_CAMERA
         centre = np.array(drone.position_ned_m, dtype=float) + full_body @ np.array(self.offset_body_m)
         return CameraPose(self.intrinsics, r_nc, centre)
 
