@@ -39,6 +39,11 @@ class Target:
     speed_m_s: float
     size_m: tuple[float, float, float]
     target_class: str
+    # how closely it is followed (measured 2026-12-15, ArduCopter / PX4: walker RMS 0.17 / 0.09 m,
+    # mean +0.17 / +0.08; car RMS 0.76 / 0.52, mean +0.13 / +0.07): a bound of 1.5 m RMS for both
+    # had passed a controller holding 10.7 m instead of 10
+    rms_bound_m: float = 0.4
+    bias_bound_m: float = 0.3
     start_s: float = 3.0
 
     def distance_m(self, t_s: float) -> float:
@@ -62,7 +67,7 @@ class Target:
 
 
 WALKER = Target(1.5, (0.5, 0.5, 1.7), "person")
-CAR = Target(8.0, (1.8, 4.5, 1.5), "car")
+CAR = Target(8.0, (1.8, 4.5, 1.5), "car", rms_bound_m=1.1, bias_bound_m=0.4)
 
 
 def session(
@@ -114,21 +119,24 @@ def is_zero(m) -> bool:
     return (f["vx"], f["vy"], f["vz"], f["yaw_rate"]) == (0.0, 0.0, 0.0, 0.0)
 
 
-def assert_follows_for_24_s(s: SimSession) -> None:
-    """Following throughout: the target in frame, the distance within 1.5 m RMS after 8 s."""
+def assert_follows_for_24_s(s: SimSession, target: Target) -> None:
+    """Following throughout: the target in frame, and after 8 s the distance within the target's
+    RMS bound and on average within its bias bound of the follow distance."""
     s.run_for(24.0)
     assert s.daemon.state == DaemonState.FOLLOWING
     in_frame, errors = follow_errors(s, s.records[0]["t_capture_s"] + 8.0)
     rms = math.sqrt(sum(e * e for e in errors) / len(errors))
+    mean = sum(errors) / len(errors)
     assert in_frame >= 0.99, in_frame
-    assert rms <= 1.5, (rms, max(errors), min(errors))
+    assert rms <= target.rms_bound_m, (rms, max(errors), min(errors))
+    assert abs(mean) <= target.bias_bound_m, (mean, rms)
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
 @pytest.mark.parametrize("target", [WALKER, CAR], ids=["walker", "car"])
 def test_follows_walker_and_car(personality: str, target: Target, tmp_path) -> None:
     with session(personality, target, tmp_path) as s:
-        assert_follows_for_24_s(s)
+        assert_follows_for_24_s(s, target)
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
@@ -140,7 +148,7 @@ def test_follows_through_a_camera_that_stamps_frames_on_arrival(personality: str
     2.6–3.6 m and the walker out of frame 6–8 % of the time."""
     with session(personality, WALKER, tmp_path, latency_frames=3) as s:
         assert s.daemon.controller.cfg.camera.capture_latency_s == pytest.approx(0.12)
-        assert_follows_for_24_s(s)
+        assert_follows_for_24_s(s, WALKER)
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])

@@ -77,7 +77,18 @@ steps = st.lists(
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(steps)
 def test_arbitrary_inputs_give_finite_limited_setpoints(seq):
+    """From a controller that follows (a target 20 m off: it moves), arbitrary inputs. Started
+    disengaged, it had only ever made zeros, and the limits were never tried."""
+    scene = Scene(CFG, distance_m=20.0)
     ctl = FollowController(CFG)
+    ctl.operator_confirm()
+    moving = 0
+    for i in range(20):
+        t = i * 0.05
+        sp = ctl.update(scene.observation(t), scene.vehicle(t), t)
+        _check(sp)
+        moving += not sp.is_zero
+    assert moving > 0 and ctl.state == FollowState.TRACKING
     for obs, veh, now in seq:
         _check(ctl.update(obs, veh, now))
     assert isinstance(ctl.telemetry(), dict)

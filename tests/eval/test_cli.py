@@ -12,6 +12,7 @@ import pytest
 
 from tracker.eval.bench import synthetic_clip
 from tracker.eval.cli import add_bench_arguments, add_eval_arguments, run_bench, run_eval
+from tracker.eval.metrics import aggregate, score_sequence
 
 
 def make_dataset(root: Path, n: int = 8) -> None:
@@ -47,6 +48,20 @@ def test_eval_writes_results_json_and_plots(tmp_path: Path, capsys: pytest.Captu
     for key in ("success_auc", "precision_20", "norm_precision", "fps"):
         assert isinstance(overall[key], float)
     assert 0 <= overall["success_auc"] <= 100 and overall["fps"] > 0
+    # the figures are the written boxes' scores (a report of constants had passed every eval test)
+    scores = []
+    for name in ("slow", "fast"):
+        pred = np.loadtxt(out / f"{name}.txt", delimiter=",")
+        gt = np.loadtxt(tmp_path / "data" / name / "groundtruth.txt", delimiter=",")
+        scores.append(score_sequence(name, pred, gt))
+        reported = doc["sequences"][name]
+        assert reported["success_auc"] == pytest.approx(100 * scores[-1].success_auc, abs=1e-3)
+        assert reported["precision_20"] == pytest.approx(100 * scores[-1].precision_20, abs=1e-3)
+        assert reported["norm_precision"] == pytest.approx(100 * scores[-1].norm_precision, abs=1e-3)
+    mean = aggregate(scores)
+    assert overall["success_auc"] == pytest.approx(100 * mean.success_auc, abs=1e-3)
+    assert overall["precision_20"] == pytest.approx(100 * mean.precision_20, abs=1e-3)
+    assert overall["norm_precision"] == pytest.approx(100 * mean.norm_precision, abs=1e-3)
     assert set(doc["sequences"]) == {"slow", "fast"}
     assert doc["sequences"]["slow"]["frames_counted"] == 7  # the NaN frame is left out
     assert set(doc["results"]["mil"]["attributes"]) == {"FM"}
