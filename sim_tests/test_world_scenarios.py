@@ -142,6 +142,11 @@ def test_vehicle_camera_latency_shows_the_past() -> None:
         clock.advance(0.1)
     assert frame.t_s == pytest.approx(0.5 - 0.2)
     assert frame.camera.centre_ned_m[0] == pytest.approx(0.3)
+    # rendered twice as often as fps: the history had been sized by frame count and showed 0.15 s
+    for _ in range(8):
+        frame = cam.render_now()
+        clock.advance(0.05)
+    assert clock.now_s() - 0.05 - frame.t_s == pytest.approx(0.2)
     with pytest.raises(ValueError):
         VehicleCamera(sc.world, sc.rig, vehicle, clock, latency_s=-1.0)
 

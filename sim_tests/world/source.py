@@ -50,7 +50,7 @@ class VehicleCamera:
         if not latency_s >= 0:
             raise ValueError(f"latency must be >= 0, got {latency_s}")
         self.latency_s = latency_s
-        self._history: deque[tuple[float, DronePose]] = deque(maxlen=max(2, round(latency_s * fps) + 2))
+        self._history: deque[tuple[float, DronePose]] = deque()  # pruned by age in render_now
         self.world = world
         self.rig = rig
         self.vehicle = vehicle
@@ -78,6 +78,10 @@ class VehicleCamera:
             self.open()
         now = self.clock.now_s()
         self._history.append((now, DronePose.from_vehicle(self.vehicle())))
+        # kept by age, not by count: renders faster than fps (render_now, a read catching up) had
+        # pushed the sample latency_s old out, and frames showed a shorter delay than asked
+        while len(self._history) > 1 and self._history[1][0] <= now - self.latency_s + 1e-9:
+            self._history.popleft()
         t, pose = self._history[0]  # oldest kept sample when none is old enough yet
         for sample_t, sample in reversed(self._history):
             if sample_t <= now - self.latency_s + 1e-9:
