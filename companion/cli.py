@@ -326,9 +326,16 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         tracker=args.tracker,
         overrides=args.overrides,
     )
-    print(json.dumps(result, indent=2))
+    from companion.logs import clean_json
+
+    # strict JSON (no frame timed: null, not NaN), and no success without a measurement
+    text = json.dumps(clean_json(result), indent=2, allow_nan=False)
+    print(text)
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        Path(args.json).write_text(text + "\n")
+    if not result.get("frames_timed"):
+        print("error: no frame was timed (was the target ever selected?)", file=sys.stderr)
+        return 1
     return 0
 
 

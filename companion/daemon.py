@@ -761,9 +761,12 @@ class Daemon:
         made_s = self.clock.now_s()
         if sp is not None:
             self._publish(sp, made_s)
-            latency_ms = (made_s - frame.t_arrival_s) * 1000.0 / getattr(self.clock, "speed", 1.0)
-            self.latencies_ms.append(latency_ms)
-            record["latency_ms"] = latency_ms
+            # a stepped simulation's clock stands still while we compute: its 0 ms is no
+            # measurement (the report had plotted it as one)
+            if getattr(self.clock, "advances_by_itself", True):
+                latency_ms = (made_s - frame.t_arrival_s) * 1000.0 / getattr(self.clock, "speed", 1.0)
+                self.latencies_ms.append(latency_ms)
+                record["latency_ms"] = latency_ms
         self.frames_processed += 1
         self.rates.tick("frame", made_s)
         record.update(self._record_tail(sp, made_s))

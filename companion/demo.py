@@ -130,6 +130,7 @@ def _run(session: SimSession, duration_s: float, progress: str) -> tuple[float, 
 def run_demo(opts: DemoOptions) -> dict[str, Any]:
     out = Path(opts.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    started = time.time() - 1.0  # file times can round down
     scene = demo_scene(opts.scenario)
     overrides = [] if opts.scenario == "walker" else ["control.range={default_class: car}"]
     overrides += opts.overrides
@@ -146,9 +147,13 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         follow_m = session.config.control.get("follow", {}).get("follow_distance_m", 10.0)
         wall_s, simulated_s = _run(session, opts.duration_s, "demo")
     summary = summarize(session, scene, float(follow_m), wall_s, simulated_s)
-    summary["outputs"] = sorted(str(p) for p in out.iterdir() if p.is_file())
-    if (out / "frames.jsonl").is_file():
-        summary["outputs"] += [str(p) for p in render_report(out / "frames.jsonl", out)]
+    plots = (
+        [str(p) for p in render_report(out / "frames.jsonl", out)] if (out / "frames.jsonl").is_file() else []
+    )
+    # this run's files only, once each (a folder used before had listed an earlier run's video,
+    # and every plot twice)
+    written = {str(p) for p in out.iterdir() if p.is_file() and p.stat().st_mtime >= started}
+    summary["outputs"] = sorted(written | set(plots) | {str(out / "summary.json")})
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print_summary(summary)
     return summary

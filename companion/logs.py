@@ -285,13 +285,17 @@ def annotate(image_rgb: np.ndarray, record: dict[str, Any]) -> np.ndarray:
         x, y, w, h = (round(v) for v in truth)
         cv2.rectangle(out, (x, y), (x + w, y + h), (255, 0, 255), 1)
     sp = record.get("setpoint") or {}
+    t_capture = record.get("t_capture_s")
     lines = [
+        # the frame's number and time, as in frames.jsonl: the AVI holds the processed frames only
+        # (a tracker slower than the camera plays back fast), so this is what lines it up with the log
+        f"frame {record.get('frame', '?')}  t {t_capture:.2f} s" if isinstance(t_capture, float) else "",
         f"{record.get('daemon_state', '?')} / {record.get('follow_state', '?')}  "
         f"conf {record.get('confidence', 0) or 0:.2f}",
         f"vx {sp.get('vx_m_s', 0):+.1f} vy {sp.get('vy_m_s', 0):+.1f} vz {sp.get('vz_m_s', 0):+.1f} m/s  "
         f"yaw {math.degrees(sp.get('yaw_rate_rad_s', 0)):+.0f} deg/s",
     ]
-    for i, text in enumerate(lines):
+    for i, text in enumerate(line for line in lines if line):
         y = 22 + 22 * i
         cv2.putText(out, text, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(out, text, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)

@@ -110,6 +110,10 @@ def render_report(log_path: str | Path, out_dir: str | Path | None = None) -> li
     fig, ax = plt.subplots(figsize=(8, 4))
     if lat:
         ax.hist(lat, bins=50)
+    else:  # a stepped simulation's clock stands still while the daemon computes: none is logged
+        ax.text(
+            0.5, 0.5, "no latency logged (not measured in stepped time)", ha="center", transform=ax.transAxes
+        )
     ax.set_xlabel("capture-to-setpoint latency (ms)")
     ax.set_ylabel("frames")
     fig.tight_layout()

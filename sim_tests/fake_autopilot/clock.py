@@ -32,7 +32,10 @@ class SteppedClock:
 
     ``sleep`` blocks until another thread has advanced the clock far enough, so a daemon thread
     using this clock runs in lock-step with the test that drives it. ``close`` releases sleepers.
+    It stands still while the daemon computes: a latency measured on it is 0 by construction.
     """
+
+    advances_by_itself = False
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._t_s = float(start_s)

@@ -58,6 +58,8 @@ def test_jsonl_video_tlog_and_report(tmp_path, capsys) -> None:
     ):
         assert key in last, key
     assert last["daemon_state"] == "following" and last["follow_state"] == "tracking"
+    # stepped time stands still while the daemon computes: no latency is logged (it had been 0 ms)
+    assert not any("latency_ms" in r for r in recs)
 
     video = cv2.VideoCapture(str(out / "annotated.avi"))
     n = 0
@@ -203,3 +205,44 @@ def test_a_video_log_on_a_full_disk_stops_instead_of_encoding_into_nothing() -> 
     video.write(np.full((120, 160, 3), 90, np.uint8), {"follow_state": "tracking"})
     video.close()
     assert video.frames == frames  # nothing encoded after it stopped
+
+
+def test_annotated_frames_carry_their_number_and_time() -> None:
+    """The AVI holds only the processed frames (a slower tracker plays back fast), and nothing on
+    them said which log record they were."""
+    from companion.logs import annotate
+
+    blank = np.zeros((120, 320, 3), np.uint8)
+    first = annotate(blank, {"frame": 1, "t_capture_s": 0.04})
+    later = annotate(blank, {"frame": 212, "t_capture_s": 8.48})
+    top_row = slice(0, 30)
+    assert first[top_row].any() and not np.array_equal(first[top_row], later[top_row])
+    assert annotate(blank, {"frame": 3}).shape == blank.shape  # no time logged: drawn without it
+
+
+def test_a_benchmark_that_timed_no_frame_fails_with_strict_json(tmp_path, capsys) -> None:
+    """It wrote NaN (not JSON) and exited 0 when the target was never selected."""
+    out = tmp_path / "b.json"
+    argv = ["benchmark", "--tracker", "oracle", "--frames", "10", "--width", "320", "--height", "240"]
+    floor = ["control.follow.min_height_m=30", "control.follow.follow_height_m=40"]
+    assert main([*argv, "--json", str(out), *floor]) == 1
+    doc = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    assert doc["frames_timed"] == 0 and doc["latency_ms_p50"] is None
+    assert "no frame was timed" in capsys.readouterr().err
+
+
+def test_a_demo_lists_its_own_outputs_once(tmp_path) -> None:
+    """Run again into the same folder without video, it listed the first run's annotated.avi and
+    every plot twice."""
+    import os
+
+    from companion.demo import DemoOptions, run_demo
+
+    stale = tmp_path / "annotated.avi"
+    stale.write_bytes(b"RIFF")  # an earlier run's video
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
+    opts = DemoOptions(out_dir=tmp_path, duration_s=2.0, tracker="oracle", stepped=True, video=False)
+    outputs = run_demo(opts)["outputs"]
+    assert len(outputs) == len(set(outputs))
+    assert str(stale) not in outputs
+    assert {str(tmp_path / n) for n in ("frames.jsonl", "latency.png", "summary.json")} <= set(outputs)
