@@ -172,6 +172,30 @@ ESTIMATE_CONST_POS_MODE = 128  # no position at all: the estimator holds a const
 # flags on any momentary fault, accelerometer clipping included) must not brake the vehicle.
 ESTIMATE_BAD_REPORTS = 2
 ESTIMATE_COPY_S = 0.04  # reports closer together than this are one report twice (10 Hz asked for)
+ESTIMATE_COPY_MAX_S = 0.5  # an estimator report's copy comes this soon (a sequence number wraps)
+
+
+class EstimateReportCopies:
+    """Tells the last estimator report again (by a second route: serial and a router) from a new
+    one, for :meth:`Telemetry.with_estimate_report`'s ``copy``. PX4's ESTIMATOR_STATUS carries its
+    time, which every route keeps: a new time is a new report, however soon. ArduPilot's report
+    carries none, but a copy forwarded from one port has that port's sequence number (from another
+    port it has another, or the link has none to give: then arrival time tells, None). Shared by
+    both links: the MAVSDK one had left PX4's to arrival time, and at 50 Hz took every bad report
+    for a copy (the fault never counted two)."""
+
+    def __init__(self) -> None:
+        self._header: tuple[int, int | None, int] | None = None
+        self._t_s = -math.inf
+
+    def copy(self, msg_id: int, stamp: int | None, flags: int, now_s: float, *, stamped: bool) -> bool | None:
+        """``stamp``: PX4's ``time_usec`` (``stamped``), or ArduPilot's sequence number if known."""
+        header = (msg_id, stamp, flags)
+        same = stamp is not None and header == self._header and now_s - self._t_s < ESTIMATE_COPY_MAX_S
+        self._header, self._t_s = header, now_s
+        if stamped:
+            return same
+        return True if same else None
 
 
 def estimate_fault(flags: int) -> str:

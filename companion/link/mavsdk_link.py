@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import replace
@@ -39,6 +40,7 @@ from companion.link.base import (
     PX4_HOLD_MODE_PARAMS,
     AttitudeHistory,
     AttitudeSample,
+    EstimateReportCopies,
     LinkError,
     SampleOrder,
     Telemetry,
@@ -71,15 +73,28 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 STREAM_RATES_HZ = {msg_id: DEFAULT_STREAM_RATES_HZ[msg_id] for msg_id in (30, 32, 33, 242)}
 
 
-def mavsdk_url(url: str) -> str:
-    """``udpin:127.0.0.1:14550`` -> ``udpin://127.0.0.1:14550``; serial device -> ``serial://dev:baud``."""
+def mavsdk_url(url: str, baud: int = 921600) -> str:
+    """``udpin:127.0.0.1:14550`` -> ``udpin://127.0.0.1:14550``; a serial device (any path, as
+    pymavlink takes: only ``/dev/...`` had been given its baud, and MAVSDK refused the rest) ->
+    ``serial://DEVICE:baud``. MAVSDK's URL parser refuses a ``:`` in the device
+    (``/dev/serial/by-path/...-usb-0:1:1.0``): such a link is named by the device it links to."""
     if "://" in url:
         return url
     scheme, sep, rest = url.partition(":")
     if sep and scheme in ("udpin", "udpout", "tcp", "tcpin", "tcpout", "udp"):
         scheme = {"udp": "udpin", "tcp": "tcpout"}.get(scheme, scheme)
         return f"{scheme}://{rest}"
-    return f"serial://{url}"
+    device = os.path.realpath(url) if ":" in url else url
+    if ":" in device:
+        raise LinkError(f"mavlink.url: MAVSDK cannot open a serial device with ':' in its name: {url!r}")
+    return f"serial://{device}:{baud}"
+
+
+def _json_float(value: Any) -> float:
+    """A MavlinkDirect JSON number: its NaN comes as null. One NaN velocity had dropped the whole
+    LOCAL_POSITION_NED (its position too); each field is now taken for what it is, as pymavlink
+    gives it, and the telemetry's checks refuse the non-finite ones."""
+    return math.nan if value is None else float(value)
 
 
 class MavsdkLink:
@@ -94,7 +109,7 @@ class MavsdkLink:
         wait_heartbeat_s: float = 30.0,
         clock: Clock | None = None,
     ) -> None:
-        self.url = mavsdk_url(url) if not url.startswith("/dev/") else f"serial://{url}:{baud}"
+        self.url = mavsdk_url(url, baud)
         self.sysid = sysid
         self.compid = compid
         self.forced_autopilot = autopilot
@@ -110,10 +125,13 @@ class MavsdkLink:
         # the vehicle's time_boot_ms on our clock, and the newest of each timed message taken
         self._vehicle_clock = VehicleClock()
         self._sample_order = SampleOrder()
+        self._estimate_copies = EstimateReportCopies()
+        self._unreadable: set[str] = set()  # message kinds already warned of
         self.setpoints_sent = 0
         self.vehicle_type: Any = None  # mavsdk.Vehicle of the bound system
         self._mode_refusals = 0
         self._streams_asked_s = -math.inf
+        self._stream_retries = 0  # requests of the streams since they last all flowed
         self._estimate_asked_s = -math.inf  # the estimator report's last request, and retries since
         self._estimate_retries = 0
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
@@ -256,13 +274,39 @@ class MavsdkLink:
         now = self.clock.now_s()
         self._update(mode=mode, armed=armed, heartbeat_t_s=now)
         tel = self.telemetry()
-        stale = tel is not None and not all(
-            now - t < STREAM_SILENT_S for t in (tel.attitude_t_s, tel.position_t_s, tel.relative_alt_t_s)
+        silent = (
+            []
+            if tel is None
+            else [
+                name
+                for name, t in (
+                    ("ATTITUDE", tel.attitude_t_s),
+                    ("LOCAL_POSITION_NED", tel.position_t_s),
+                    ("GLOBAL_POSITION_INT", tel.relative_alt_t_s),
+                )
+                if not now - t < STREAM_SILENT_S  # never heard: NaN
+            ]
         )
+        if not silent:
+            self._stream_retries = 0
         if self._vehicle_clock.take_reboot():
+            self._stream_retries = 0
             self._request_streams()
-        elif stale and now - self._streams_asked_s >= STREAM_SILENT_S:
-            self._request_streams()  # never asked yet, a reboot forgot them, or a request was lost
+        elif silent and now - self._streams_asked_s >= stream_retry_wait_s(
+            min(STREAM_RATES_HZ[i] for i in (30, 32, 33)), self._stream_retries
+        ):
+            # never asked yet, a reboot forgot them, or a request was lost; backing off, and said:
+            # a vehicle that never sends one (PX4 without GPS: no GLOBAL_POSITION_INT) had been
+            # asked for all of them every second or two, silently, for the whole flight
+            self._stream_retries += 1
+            if self._stream_retries > 1:
+                log.log(
+                    logging.WARNING if self._stream_retries == 2 else logging.DEBUG,
+                    "no %s from the vehicle: requesting its streams again (try %d)",
+                    ", ".join(silent),
+                    self._stream_retries - 1,
+                )
+            self._request_streams()
         elif tel is not None:
             self._check_estimate_stream(tel, now)
 
@@ -307,7 +351,7 @@ class MavsdkLink:
                 return  # an older copy (another route, reordered): not the vehicle now
             if name == "ATTITUDE":
                 t_s = self._vehicle_clock.to_local_s(int(f["time_boot_ms"]), now)
-                roll, pitch, yaw = (float(f[k]) for k in ("roll", "pitch", "yaw"))
+                roll, pitch, yaw = (_json_float(f[k]) for k in ("roll", "pitch", "yaw"))
                 self.attitude.add(AttitudeSample(t_s, roll, pitch, yaw))
                 self._update(roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, attitude_t_s=t_s)
             elif name == "STATUSTEXT":
@@ -324,16 +368,28 @@ class MavsdkLink:
                 self._update(relative_alt_m=f["relative_alt"] / 1000.0, relative_alt_t_s=now)
             elif name in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
                 flags = int(f["flags"])
+                stamped = name == "ESTIMATOR_STATUS"  # MavlinkDirect gives no sequence number
+                stamp = int(f["time_usec"]) if stamped else None
+                msg_id = ESTIMATE_MESSAGES["px4" if stamped else "ardupilot"]
+                copy = self._estimate_copies.copy(msg_id, stamp, flags, now, stamped=stamped)
                 with self._lock:
                     tel = self._telemetry
                     if tel is not None:
-                        self._telemetry = tel.with_estimate_report(flags, now)
+                        self._telemetry = tel.with_estimate_report(flags, now, copy)
             else:
-                x, y, z, vx, vy, vz = (float(f[k]) for k in ("x", "y", "z", "vx", "vy", "vz"))
+                x, y, z, vx, vy, vz = (_json_float(f[k]) for k in ("x", "y", "z", "vx", "vy", "vz"))
                 t_s = self._vehicle_clock.to_local_s(int(f["time_boot_ms"]), now)
                 self._update(**local_position_fields(x, y, z, vx, vy, vz, t_s, self._home_down_m, now))
         except (ValueError, TypeError, KeyError) as exc:
-            log.warning("unreadable %s from the autopilot: %r", msg.message_name, exc)
+            # once per kind at WARNING: at the stream's rate it had filled the log
+            first = msg.message_name not in self._unreadable
+            self._unreadable.add(msg.message_name)
+            log.log(
+                logging.WARNING if first else logging.DEBUG,
+                "unreadable %s from the autopilot: %r",
+                msg.message_name,
+                exc,
+            )
 
     def _request_streams(self) -> None:
         self._streams_asked_s = self._estimate_asked_s = self.clock.now_s()

@@ -27,6 +27,7 @@ from companion.link.base import (
     PX4_HOLD_MODE_PARAMS,
     AttitudeHistory,
     AttitudeSample,
+    EstimateReportCopies,
     LinkError,
     SampleOrder,
     Telemetry,
@@ -49,7 +50,6 @@ COMPANION_HEARTBEAT_S = 1.0
 # since the last request is asked for again: the request may have been lost, or the vehicle
 # rebooted and forgot it (rates are not persisted).
 STREAM_SILENT_S = 2.0
-ESTIMATE_COPY_MAX_S = 0.5  # an estimator report's copy comes this soon (its sequence number wraps)
 # After this many quick re-requests the wait doubles per request up to STREAM_RETRY_MAX_S: a vehicle
 # without the sensor (no rangefinder: no DISTANCE_SENSOR) accepts the request and never sends it.
 STREAM_FAST_RETRIES = 3
@@ -431,8 +431,7 @@ class PymavlinkLink:
         self.setpoints_sent = 0
         self.stream_rates_hz = dict(DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz)
         # the last estimator report's (message id, time_usec or sequence number, flags)
-        self._last_estimate_header: tuple[int, int, int] | None = None
-        self._last_estimate_s = -math.inf
+        self._estimate_copies = EstimateReportCopies()
         self._default_streams = stream_rates_hz is None  # then the autopilot's estimator report too
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
         self._vehicle_clock = VehicleClock()
@@ -853,14 +852,9 @@ class PymavlinkLink:
     def _on_estimate_report(self, msg: Any) -> None:
         now = self.clock.now_s()
         flags = int(msg.flags)
-        # A copy by a second route: PX4's report carries its time, which every route keeps;
-        # ArduPilot's none, but a copy forwarded from one port has that port's sequence number
-        # (from another port it has another: then its arrival within ESTIMATE_COPY_S tells)
         stamped = msg.get_type() == "ESTIMATOR_STATUS"
-        header = (msg.get_msgId(), int(msg.time_usec) if stamped else msg.get_seq(), flags)
-        same = header == self._last_estimate_header and now - self._last_estimate_s < ESTIMATE_COPY_MAX_S
-        self._last_estimate_header, self._last_estimate_s = header, now
-        copy: bool | None = same if stamped else (True if same else None)
+        stamp = int(msg.time_usec) if stamped else msg.get_seq()
+        copy = self._estimate_copies.copy(msg.get_msgId(), stamp, flags, now, stamped=stamped)
         with self._state_lock:
             tel = self._telemetry
             if tel is not None:

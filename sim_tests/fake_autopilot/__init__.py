@@ -25,6 +25,7 @@ from sim_tests.fake_autopilot.personality import (
     with_signing,
     with_silent_streams,
     without_estimator_report,
+    without_gps,
     without_rangefinder,
 )
 from sim_tests.fake_autopilot.vehicle import VehicleParams, VehicleSnapshot
@@ -47,5 +48,6 @@ __all__ = [
     "with_signing",
     "with_silent_streams",
     "without_estimator_report",
+    "without_gps",
     "without_rangefinder",
 ]

@@ -284,6 +284,12 @@ def without_estimator_report(personality: Personality) -> Personality:
     return dataclasses.replace(personality, streams_hz=streams)
 
 
+def without_gps(personality: Personality) -> Personality:
+    """``personality`` with no GPS: no GLOBAL_POSITION_INT, even when asked for (requests accepted)."""
+    streams = {name: hz for name, hz in personality.streams_hz.items() if name != "GLOBAL_POSITION_INT"}
+    return dataclasses.replace(personality, streams_hz=streams)
+
+
 def with_silent_streams(personality: Personality) -> Personality:
     """``personality`` on a port whose stream rates are 0 (ArduCopter's SRn_* defaults for
     Copter): only HEARTBEAT goes out unasked; every other stream only once a client asks for it

@@ -171,7 +171,11 @@ class TelemetryBuilder:
             boot_ms, n, e, d + self.logic.p.home_down_m, *s.velocity_ned_m_s
         )
 
-    def global_position_int(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message:
+    def global_position_int(self, s: VehicleSnapshot, boot_ms: int) -> mavlink.MAVLink_message | None:
+        """None (never sent, though asked for) for a personality without it in ``streams_hz``: a
+        vehicle without GPS (PX4 sends no GLOBAL_POSITION_INT then)."""
+        if "GLOBAL_POSITION_INT" not in self.logic.p.streams_hz:
+            return None
         g = ned_to_geo(self.home, *s.position_ned_m)
         v = s.velocity_ned_m_s
         return self.mav.global_position_int_encode(

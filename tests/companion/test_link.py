@@ -557,6 +557,22 @@ def test_the_autopilots_estimator_report_is_asked_for_and_read(
             link.close()
 
 
+def test_estimator_report_copies_are_told_by_their_stamp() -> None:
+    """PX4's time_usec: a new time is a new report however soon, the same time and flags a copy;
+    ArduPilot's sequence number marks a copy from the same port, else arrival time decides (None)."""
+    from companion.link.base import EstimateReportCopies
+
+    px4 = EstimateReportCopies()
+    assert px4.copy(230, 1_000, 165, 10.00, stamped=True) is False
+    assert px4.copy(230, 21_000, 165, 10.02, stamped=True) is False  # 50 Hz: new reports
+    assert px4.copy(230, 21_000, 165, 10.03, stamped=True) is True  # the same one by another route
+    ardupilot = EstimateReportCopies()
+    assert ardupilot.copy(193, 7, 165, 10.00, stamped=False) is None
+    assert ardupilot.copy(193, 7, 165, 10.01, stamped=False) is True
+    assert ardupilot.copy(193, None, 165, 10.02, stamped=False) is None  # no sequence number known
+    assert ardupilot.copy(193, None, 165, 10.03, stamped=False) is None
+
+
 def test_an_estimate_is_lost_on_two_bad_reports_in_a_row_until_a_good_one() -> None:
     tel = Telemetry(heartbeat_t_s=0.0, autopilot="ardupilot", mode="GUIDED", armed=True)
     assert tel.position_estimate_fault == ""  # never reported: flown as before

@@ -13,7 +13,14 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.link.mavsdk_link import MavsdkLink, mavsdk_url
 from companion.sim import free_udp_port
-from sim_tests.fake_autopilot import ARDUCOPTER, FakeAutopilot, with_rangefinder, with_silent_streams
+from sim_tests.fake_autopilot import (
+    ARDUCOPTER,
+    PX4,
+    FakeAutopilot,
+    with_rangefinder,
+    with_silent_streams,
+    without_gps,
+)
 
 pytest.importorskip("mavsdk", reason="MAVSDK 4.x is not installed (pip install mavsdk)")
 
@@ -23,6 +30,22 @@ def test_url_conversion() -> None:
     assert mavsdk_url("udpout:127.0.0.1:14555") == "udpout://127.0.0.1:14555"
     assert mavsdk_url("tcp:127.0.0.1:5760") == "tcpout://127.0.0.1:5760"
     assert mavsdk_url("udpin://0.0.0.0:14540") == "udpin://0.0.0.0:14540"
+
+
+def test_any_serial_path_gets_its_baud_and_a_colon_is_resolved(tmp_path) -> None:
+    """Only /dev/... had been given mavlink.baud (MAVSDK refused "serial:///tmp/ttyV0"), and a
+    /dev/serial/by-path name with ':' in it was refused by MAVSDK's URL parser."""
+    from companion.link.base import LinkError
+
+    assert mavsdk_url("/dev/ttyAMA0", 57600) == "serial:///dev/ttyAMA0:57600"
+    assert mavsdk_url(str(tmp_path / "ttyV0"), 57600) == f"serial://{tmp_path / 'ttyV0'}:57600"
+    device = tmp_path / "ttyACM0"
+    device.touch()
+    by_path = tmp_path / "pci-0000:00:14.0-usb-0:1:1.0"
+    by_path.symlink_to(device)
+    assert mavsdk_url(str(by_path), 115200) == f"serial://{device}:115200"
+    with pytest.raises(LinkError, match="':' in its name"):
+        mavsdk_url(str(tmp_path / "usb-0:1.0-missing"))
 
 
 @pytest.mark.parametrize("personality", ["arducopter", "px4"])
@@ -234,6 +257,54 @@ def test_mavsdk_link_reads_the_autopilots_estimator_report(personality: str) -> 
             link.close()
 
 
+def test_mavsdk_link_tells_fast_px4_estimator_reports_from_copies() -> None:
+    """Another client asking PX4 for ESTIMATOR_STATUS at 50 Hz: the MAVSDK backend had taken every
+    report 20 ms after the last for a copy, the bad-report count stuck at one, and a lost estimate
+    went unnoticed (2-5 s, only at a timing gap; the pymavlink backend reads PX4's time_usec)."""
+    with FakeAutopilot("px4") as ap:
+        link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
+        link.start()
+        try:
+            assert ap.wait_until(lambda: link.telemetry().estimate_flags >= 0, timeout_s=6.0)
+            ap.set_stream_rate("ESTIMATOR_STATUS", 50.0)
+            time.sleep(0.5)
+            ap.set_position_estimate(False)
+            t_lost = time.monotonic()
+            assert ap.wait_until(lambda: link.telemetry().position_estimate_fault != "", timeout_s=3.0)
+            assert time.monotonic() - t_lost < 0.5
+        finally:
+            link.close()
+
+
+def test_mavsdk_link_says_which_stream_is_silent_and_backs_off(caplog: pytest.LogCaptureFixture) -> None:
+    """A PX4 without GPS sends no GLOBAL_POSITION_INT: every stream had been asked for again every
+    second or two for the whole flight, and nothing said why."""
+    with FakeAutopilot(without_gps(PX4)) as ap:
+        link = MavsdkLink(f"udpout:127.0.0.1:{ap.port}", wait_heartbeat_s=10.0)
+        link.start()
+        try:
+            assert ap.wait_until(
+                lambda: any(
+                    "no GLOBAL_POSITION_INT from the vehicle" in r.getMessage() for r in caplog.records
+                ),
+                timeout_s=8.0,
+            )
+            t0 = time.monotonic()
+            asked = len(attitude_requests(ap))
+            time.sleep(12.0)
+            # three fast tries 2 s apart, then 4, 8, ... s: not a request per heartbeat or two
+            assert len(attitude_requests(ap)) - asked <= 4, time.monotonic() - t0
+            assert link.telemetry().attitude_t_s > link.clock.now_s() - 0.5  # the others flow
+        finally:
+            link.close()
+
+
+def attitude_requests(ap: FakeAutopilot) -> list:
+    return [
+        m for m in ap.received_of("COMMAND_LONG") if m.fields["command"] == 511 and m.fields["param1"] == 30
+    ]
+
+
 def test_mavsdk_link_keeps_the_vehicles_warning_not_its_info_chatter() -> None:
     """A refusal's reason is a WARNING or worse; ArduPilot's INFO "No ap_message ..." answering a
     stream request, sent just after, had replaced it as the reason the operator was shown."""
@@ -274,6 +345,41 @@ def test_mavsdk_attitude_is_the_autopilots_on_its_clock_and_late_copies_are_drop
             samples = link.attitude.since(-math.inf)
             assert all(a.t_s < b.t_s for a, b in itertools.pairwise(samples))
             assert link.telemetry().attitude_t_s <= link.clock.now_s()
+        finally:
+            link.close()
+
+
+def test_mavsdk_a_nan_velocity_keeps_the_position_and_is_warned_of_once(caplog) -> None:
+    """MavlinkDirect gives NaN as null: float(None) dropped the whole LOCAL_POSITION_NED (its
+    position and height too) with a warning per message, at the stream's rate."""
+    port = free_udp_port()
+    with FakeAutopilot(ARDUCOPTER, targets=[("127.0.0.1", port)]) as ap:
+        link = MavsdkLink(f"udpin://127.0.0.1:{port}", wait_heartbeat_s=10.0)
+        link.start()
+        try:
+            assert ap.wait_until(lambda: math.isfinite(link.telemetry().attitude_t_s), timeout_s=5.0)
+            ap.set_stream_rate("LOCAL_POSITION_NED", 0.0)  # only ours
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                mav = mavlink.MAVLink(None, 1, 1)
+                for i in range(5):
+                    msg = mavlink.MAVLink_local_position_ned_message(
+                        ap._boot_ms() + i, 12.5, -3.0, -10.0, math.nan, 0.0, 0.0
+                    )
+                    sock.sendto(msg.pack(mav), ("127.0.0.1", port))
+                    time.sleep(0.05)
+            taken = []
+
+            def ours_taken() -> bool:
+                tel = link.telemetry()
+                if tel.north_m == 12.5:
+                    taken.append(tel)
+                return bool(taken)
+
+            assert ap.wait_until(ours_taken, timeout_s=2.0)
+            assert taken[0].east_m == -3.0 and math.isnan(taken[0].vn_m_s)
+            assert (
+                sum("unreadable" in r.getMessage() and r.levelname == "WARNING" for r in caplog.records) <= 1
+            )
         finally:
             link.close()
 
