@@ -20,7 +20,7 @@ from companion.frames import CaptureThread, Frame, FrameReader, Mailbox, make_re
 from companion.link.base import Link
 from companion.link.mavsdk_link import MavsdkLink
 from companion.link.pymavlink_link import PymavlinkLink, refuse_port_in_use
-from companion.logs import JsonlLog, VideoLog, new_run_dir, release_run_dir
+from companion.logs import JsonlLog, RunBudget, VideoLog, new_run_dir, release_run_dir
 from companion.operator import OperatorContext
 from companion.security import (
     SIGNING_STATE_FILE,
@@ -214,6 +214,8 @@ def build(
                 keep_bytes = int(cfg.output.keep_mb * 1e6) if cfg.output.keep_mb > 0 else None
                 out_dir = new_run_dir(cfg.output.dir, cfg.output.keep_runs, keep_bytes)
                 stack.callback(release_run_dir, out_dir)
+                if keep_bytes is not None:  # the limit holds while this run grows, too
+                    stack.callback(RunBudget(cfg.output.dir, out_dir, keep_bytes).start().close)
             else:
                 out_dir = Path(cfg.output.dir)
                 out_dir.mkdir(parents=True, exist_ok=True)

@@ -200,9 +200,9 @@ class OutputConfig:
     )
     keep_mb: float = _opt(
         4000.0,
-        "most megabytes the earlier run folders in output.dir keep together (the oldest are deleted "
-        "when a run starts; at 30 fps a run logs about 100 MB an hour following, more with video); "
-        "0 = no limit",
+        "most megabytes the run folders in output.dir keep together, the running one included (the "
+        "oldest are deleted when a run starts and, as it grows, every minute; at 30 fps a run logs "
+        "about 100 MB an hour following, more with video); 0 = no limit",
         lo=0.0,
         hi=1e9,
     )

@@ -10,6 +10,7 @@ import math
 import os
 import re
 import shutil
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -202,6 +203,59 @@ def _prune(older: list[Path], keep: int, keep_bytes: int | None = None) -> None:
             log.info("deleted old run folder %s (%s)", old, why)
         else:
             log.info("kept run folder %s: a running daemon still logs into it", old)
+
+
+RUN_BUDGET_CHECK_S = 60.0  # how often a running run's growth is set against output.keep_mb
+
+
+class RunBudget:
+    """While a run logs, the earlier runs make room for it: every ``check_s`` the oldest earlier
+    run folders under ``base`` are deleted while they and the running one together hold more than
+    ``keep_bytes`` (never one a daemon logs into). The limit had held only at a start: a day-long
+    run (about 100 MB an hour of frames and telemetry) grew past it until the card was full. A run
+    over the limit by itself is said once; it goes on logging (the disk-full stop of each log is
+    the last line)."""
+
+    def __init__(
+        self, base: str | Path, run: Path, keep_bytes: int, check_s: float = RUN_BUDGET_CHECK_S
+    ) -> None:
+        self.base, self.run, self.keep_bytes, self.check_s = Path(base), run, keep_bytes, check_s
+        self._warned = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="run-budget", daemon=True)
+
+    def start(self) -> RunBudget:
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.check_s):
+            try:
+                self.check()
+            except OSError as exc:  # a failing card: the logs say so themselves
+                log.warning("cannot keep output.keep_mb while running: %s", exc)
+
+    def check(self) -> None:
+        running = _folder_bytes(self.run)
+        guard = _lock_dir(self.base, wait=True)
+        try:
+            older = [path for _, path in _runs(self.base) if path != self.run]
+            _prune(older, len(older) + 1, max(0, self.keep_bytes - running))
+        finally:
+            if guard is not None:
+                os.close(guard)
+        if running > self.keep_bytes and not self._warned:
+            self._warned = True
+            log.warning(
+                "this run's logs alone hold %.0f MB, over output.keep_mb %g: on until the disk is full",
+                running / 1e6,
+                self.keep_bytes / 1e6,
+            )
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
 
 
 def release_run_dir(run: Path) -> None:

@@ -66,7 +66,7 @@ mavlink:
 output:
   dir: runs/daemon        # one folder per vehicle run under it, `latest` links the newest
   keep_runs: 20           # older run folders are deleted
-  keep_mb: 4000.0         # and the oldest while the earlier runs hold more (0 = no limit)
+  keep_mb: 4000.0         # and the oldest while all, this run's too, hold more (0 = no limit)
   jsonl: true             # frames.jsonl, one line per frame
   video: false            # annotated.avi
   tlog: true              # telemetry.tlog (MAVLink in and out)

@@ -23,7 +23,7 @@ from pymavlink import mavutil
 from companion.cli import main
 from companion.daemon import DaemonState
 from companion.frames import RawFrame
-from companion.logs import LATEST, new_run_dir, read_jsonl, release_run_dir
+from companion.logs import LATEST, RunBudget, new_run_dir, read_jsonl, release_run_dir
 from companion.operator import (
     ACCEPTED,
     DENIED,
@@ -170,6 +170,34 @@ def test_earlier_runs_are_pruned_to_the_byte_budget_oldest_first(tmp_path: Path)
     release_run_dir(in_use)
     release_run_dir(new_run_dir(base, keep=20))  # no byte budget: count only
     assert runs[2].is_dir()
+
+
+def test_a_growing_run_makes_earlier_ones_give_way_to_the_byte_budget(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """output.keep_mb held only at a start: a day-long run grew past it (about 100 MB an hour)
+    until the card was full. While it runs, the oldest earlier runs make room; a run over the
+    limit by itself is said once."""
+    base = tmp_path / "logs"
+    runs = earlier_flights(base, 3, keep=20)
+    for run in runs:
+        (run / "annotated.avi").write_bytes(b"\0" * 300_000)
+    current = new_run_dir(base, keep=20, keep_bytes=1_000_000)
+    (current / "frames.jsonl").write_bytes(b"\0" * 500_000)
+    budget = RunBudget(base, current, 1_000_000, check_s=0.05).start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while runs[1].exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not runs[0].exists() and not runs[1].exists() and runs[2].is_dir() and current.is_dir()
+        (current / "frames.jsonl").write_bytes(b"\0" * 1_200_000)
+        budget.check()
+        budget.check()
+        assert not runs[2].exists() and current.is_dir()
+        assert sum("alone hold" in r.getMessage() for r in caplog.records) == 1
+    finally:
+        budget.close()
+        release_run_dir(current)
 
 
 def test_a_run_folder_in_use_by_another_process_is_never_pruned(tmp_path: Path) -> None:
