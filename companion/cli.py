@@ -9,9 +9,11 @@ import math
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 from companion.config import Config, ConfigError, describe_options, load_config, uses_simulator
 from control.config import ControlConfigError
@@ -76,6 +78,29 @@ def _install_signals(stop: Callable[[str], None]) -> None:
         signal.signal(signal.SIGHUP, handler)
 
 
+def _run_off_the_main_thread(run: Callable[[], int]) -> int:
+    """``run()`` on a thread of its own, the main thread waiting for it: Python runs signal
+    handlers on the main thread only, between bytecodes, so a SIGTERM that came while the daemon
+    loop sat in a tracker's native call (3 s of ONNX on a stalled board, or a deadlocked driver)
+    waited for it to return (systemd then killed the process at TimeoutStopSec: no Hold, logs not
+    closed). An exception on that thread is raised here."""
+    outcome: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            outcome["code"] = run()
+        except BaseException as exc:  # raised again below, on the main thread
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=target, name="daemon-main", daemon=True)
+    thread.start()
+    while thread.is_alive():
+        thread.join(0.2)
+    if "error" in outcome:
+        raise outcome["error"]
+    return int(outcome["code"])
+
+
 def _check_parts(cfg: Config) -> None:
     """The sections other packages validate (control, the tracker preset), before anything starts."""
     from companion.app import control_config
@@ -129,7 +154,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print("interrupted before the start", file=sys.stderr)
         return 130
     _install_signals(running.daemon.request_stop)
-    code = running.run()
+    code = _run_off_the_main_thread(running.run)
     why = running.unexpected_end()
     if code == 0 and why:
         # exit 0 would read as "stopped as asked" to a supervisor (systemd): this run failed

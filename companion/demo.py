@@ -185,9 +185,14 @@ def run_sim(cfg: Config, install_signals: Callable[[Callable[[str], None]], None
     )
     with SimSession(scene, sim, base=cfg) as session:
         install_signals(session.daemon.request_stop)
-        while session.exit_code is None:
+        # a daemon thread that died of an exception sets no exit code: this loop had spun at
+        # full CPU for ever, deaf to SIGTERM
+        while session.exit_code is None and session.daemon_alive:
             session.run_for(0.5)
-    return session.exit_code or 0
+    if session.exit_code is None:
+        log.error("the daemon thread ended without an exit code (see the traceback above)")
+        return 1
+    return session.exit_code
 
 
 def rss_mb() -> float:

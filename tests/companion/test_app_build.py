@@ -361,7 +361,13 @@ def test_a_start_that_fails_after_making_its_run_folder_releases_it(
         raise RuntimeError("no vehicle")
 
     monkeypatch.setattr(app, "make_link", no_link)
-    cfg = load_config(None, [f"output.dir={tmp_path / 'logs'}", "camera.source=sim", "mavlink.url=sim"])
+    from companion.sim import free_udp_port
+
+    # a port of its own: the default operator port may be another daemon's on this machine
+    operator = f"mavlink.operator_url=udpin:127.0.0.1:{free_udp_port()}"
+    cfg = load_config(
+        None, [f"output.dir={tmp_path / 'logs'}", "camera.source=sim", "mavlink.url=sim", operator]
+    )
     with pytest.raises(RuntimeError, match="no vehicle"):
         app.build(cfg, tracker=OracleTracker(), new_run=True)
     (failed,) = [p for p in (tmp_path / "logs").iterdir() if p.name[:1].isdigit()]

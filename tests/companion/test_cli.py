@@ -285,3 +285,50 @@ def test_a_bad_key_or_model_file_at_start_is_a_config_error_not_a_restart(tmp_pa
     weights.write_text("not weights")
     assert main(["run", *real, f"tracker.weights={weights}"]) == 2
     assert "config error:" in capsys.readouterr().err
+
+
+def test_a_stop_signal_is_taken_while_the_daemon_sits_in_a_native_call() -> None:
+    """Signal handlers run on the main thread between bytecodes: with the daemon loop on the main
+    thread, a SIGTERM during a 3 s native tracker call waited for it (and a call that never
+    returned left systemd to kill the process: no Hold, logs not closed)."""
+    import hashlib
+    import os
+    import signal
+    import threading
+
+    from companion.cli import _install_signals, _run_off_the_main_thread
+
+    times: dict[str, float] = {}
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+
+    def run() -> int:
+        hashlib.pbkdf2_hmac("sha256", b"x", b"y", 4_000_000)  # native, about a second
+        times["returned"] = time.monotonic()
+        return 0
+
+    try:
+        _install_signals(lambda why: times.setdefault("stop", time.monotonic()))
+        threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGTERM)).start()
+        assert _run_off_the_main_thread(run) == 0
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+    assert times["stop"] < times["returned"] - 0.2, times
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_run_on_the_simulator_ends_when_the_daemon_thread_dies(monkeypatch) -> None:
+    """A daemon thread that died of an exception set no exit code: ``companion run`` on the
+    simulator spun at full CPU for ever, deaf to SIGTERM."""
+    import companion.app
+    from companion.config import load_config
+    from companion.demo import run_sim
+
+    def broken_run(self) -> int:
+        raise OSError("the loop failed")
+
+    monkeypatch.setattr(companion.app.Running, "run", broken_run)
+    cfg = load_config(None, ["tracker.kind=oracle", "daemon.duration_s=5"])
+    started = time.monotonic()
+    assert run_sim(cfg, install_signals=lambda stop: None) == 1
+    assert time.monotonic() - started < 30.0
