@@ -7,6 +7,7 @@ import json
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -66,7 +67,7 @@ def _install_signals(stop: Callable[[str], None]) -> None:
     process at once, with no zero burst).
 
     The handler runs on the main thread between two bytecodes, possibly inside a ``with lock:`` of
-    the daemon loop or a log write: so it takes no lock and writes no log itself.
+    the simulator's loop or a log write there: so it takes no lock and writes no log itself.
     """
 
     def handler(signum: int, _frame: FrameType | None) -> None:
@@ -487,7 +488,8 @@ def _joined_negative_values(argv: list[str]) -> list[str]:
     out: list[str] = []
     i = 0
     while i < len(argv):
-        if argv[i] in ("--box", "--xy") and i + 1 < len(argv) and argv[i + 1].startswith("-"):
+        negative = i + 1 < len(argv) and re.match(r"-[0-9.]", argv[i + 1]) is not None
+        if argv[i] in ("--box", "--xy") and negative:  # not an option: "--box --norm" stays an error
             out.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
         else:

@@ -175,7 +175,8 @@ class MavlinkConfig:
     max_horizontal_m_s: float = _opt(
         10.0, "last-line clamp on the commanded horizontal speed", lo=0.0, hi=30.0
     )
-    # not 0: a vehicle below the height floor could not climb out (as control.follow.max_climb_m_s)
+    # not 0: a vehicle below the height floor could not climb out (control.follow.max_climb_m_s
+    # is above 0 for the same reason)
     max_vertical_m_s: float = _opt(2.0, "last-line clamp on the commanded vertical speed", lo=0.1, hi=10.0)
     max_yaw_rate_deg_s: float = _opt(90.0, "last-line clamp on the commanded yaw rate", lo=0.0, hi=360.0)
     status_rate_hz: float = _opt(
@@ -399,8 +400,9 @@ def _check_against_frame_period(
     was "silent" between every two frames and the follow flapped to holding once a second."""
     from control.config import ControlConfig, ControlConfigError
 
-    try:
-        ctl = ControlConfig.from_dict(control)
+    camera = {"hfov_deg": sections["camera"].hfov_deg, "mount_pitch_deg": sections["camera"].mount_pitch_deg}
+    try:  # with the camera's geometry, as the daemon builds it: its view checks then hold for this camera
+        ctl = ControlConfig.from_dict(control, camera=camera)
     except ControlConfigError as exc:  # found at load, as the other sections' errors are
         raise ConfigError(str(exc)) from None
     for key, value in (

@@ -182,9 +182,12 @@ def _folder_bytes(path: Path) -> int:
     return total
 
 
-def _prune(older: list[Path], keep: int, keep_bytes: int | None = None) -> None:
+def _prune(
+    older: list[Path], keep: int, keep_bytes: int | None = None, limit_mb: float | None = None
+) -> None:
     """Delete the oldest of ``older`` until ``keep`` runs remain with the new one, and (when given)
-    the rest of ``older`` holds at most ``keep_bytes``, skipping runs in use."""
+    the rest of ``older`` holds at most ``keep_bytes``, skipping runs in use. ``limit_mb``: the
+    output.keep_mb the log names (``keep_bytes`` when not given)."""
     excess = len(older) + 1 - max(1, keep)
     budget = math.inf if keep_bytes is None else keep_bytes
     sizes = {run: _folder_bytes(run) for run in older} if keep_bytes is not None else {}
@@ -195,7 +198,8 @@ def _prune(older: list[Path], keep: int, keep_bytes: int | None = None) -> None:
     for old in (older[i] for i in order):
         if excess <= 0 and over_bytes <= 0:
             break
-        why = f"output.keep_runs {keep}" if excess > 0 else f"output.keep_mb {budget / 1e6:g}"
+        limit = budget / 1e6 if limit_mb is None else limit_mb
+        why = f"output.keep_runs {keep}" if excess > 0 else f"output.keep_mb {limit:g}"
         # deleted or in use, its bytes are done with: none other goes for a running daemon's
         over_bytes -= sizes.get(old, 0)
         if _delete_unless_in_use(old):
@@ -240,7 +244,7 @@ class RunBudget:
         guard = _lock_dir(self.base, wait=True)
         try:
             older = [path for _, path in _runs(self.base) if path != self.run]
-            _prune(older, len(older) + 1, max(0, self.keep_bytes - running))
+            _prune(older, len(older) + 1, max(0, self.keep_bytes - running), limit_mb=self.keep_bytes / 1e6)
         finally:
             if guard is not None:
                 os.close(guard)

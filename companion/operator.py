@@ -162,7 +162,13 @@ def denial_reason(cmd: CommandIn, ctx: OperatorContext) -> str:
     """The operator's line for a track or stop command :func:`handle_command` answered DENIED
     (a bare DENIED left them guessing: a box 2 px wide, a point off the image)."""
     p = cmd.params
-    camera_param = {MAV_CMD_CAMERA_TRACK_RECTANGLE: 4, MAV_CMD_CAMERA_TRACK_POINT: 3}.get(cmd.command, 0)
+    camera_param = {
+        MAV_CMD_CAMERA_TRACK_RECTANGLE: 4,
+        MAV_CMD_CAMERA_TRACK_POINT: 3,
+        MAV_CMD_CAMERA_STOP_TRACKING: 0,
+    }.get(cmd.command)
+    if camera_param is None:  # another command's DENIED (a stream interval out of range): no line
+        return ""
     if not _camera_id_ok(p[camera_param], cmd, ctx):
         return f"camera id {p[camera_param]:g} is not this camera"
     if cmd.command == MAV_CMD_CAMERA_TRACK_RECTANGLE:
@@ -256,7 +262,7 @@ class _Answered(NamedTuple):
     result: int  # the ACK sent
     superseded: bool  # by a STOP or a newer selection of its sender since
     uncounted: int = 0  # copies taken without a count (COMMAND_INT, QGC's confirmation 0)
-    reason: str = ""  # the line sent with the ACK (why it was DENIED), sent again with a copy's
+    reason: str = ""  # the line sent after the ACK (a refusal's reason, say), sent again with a copy's
 
 
 class RecentCommands:
@@ -318,9 +324,9 @@ class RecentCommands:
 
     def remember(self, cmd: CommandIn, result: int, now_s: float, reason: str = "") -> None:
         """Record the final result (and reason line) sent for ``cmd``: what its retransmissions
-        will get. A STOP
-        or an accepted selection supersedes the sender's earlier selections: their copies get
-        DENIED from now on. A temporary rejection is not final: a retry is evaluated."""
+        will get. A STOP or an accepted selection supersedes the sender's earlier selections:
+        their copies get DENIED from now on. A temporary rejection is not final: a retry is
+        evaluated."""
         if cmd.command not in (*REPEAT_SENSITIVE, MAV_CMD_CAMERA_STOP_TRACKING):
             return
         with self._lock:

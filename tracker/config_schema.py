@@ -72,7 +72,8 @@ _UniqueKeyLoader.add_constructor(_INT, _construct_int)
 
 
 def load_yaml(source: Any) -> Any:
-    """YAML text or stream parsed as ``yaml.safe_load`` does, a repeated key being an error (a
+    """YAML text or stream parsed as ``yaml.safe_load`` does, but for numbers read as YAML 1.2
+    reads them (above) and a repeated key being an error (a
     ``yaml.YAMLError`` naming the key and its line, as is an integer beyond Python's 4300-digit
     conversion limit, which PyYAML lets out as a ValueError)."""
     try:
@@ -109,7 +110,9 @@ def apply_overrides(
     ``top_level`` a bare ``option=value`` sets a top-level key. A malformed override raises
     ``error`` naming it. The result still goes through :func:`build_dataclass`, so an unknown key
     or a wrong type is reported there."""
-    if overrides and not isinstance(raw, dict):  # a file of a list or a string: said by the builder without
+    if overrides and not isinstance(
+        raw, dict
+    ):  # a file of a list or a string (without overrides: the builder says so)
         raise error(f"expected a mapping of sections, got {type(raw).__name__}")
     out = copy.deepcopy(raw)
     form = "[section.]option=value" if top_level else "section.option=value"

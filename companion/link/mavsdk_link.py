@@ -132,6 +132,7 @@ class MavsdkLink:
         self._mode_refusals = 0
         self._streams_asked_s = -math.inf
         self._stream_retries = 0  # requests of the streams since they last all flowed
+        self._silent_streams: set[str] = set()  # of the ones checked, silent at the last heartbeat
         self._estimate_asked_s = -math.inf  # the estimator report's last request, and retries since
         self._estimate_retries = 0
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes
@@ -287,8 +288,13 @@ class MavsdkLink:
                 if not now - t < STREAM_SILENT_S  # never heard: NaN
             ]
         )
-        if not silent:
+        if not silent or not set(silent) <= self._silent_streams:
+            # a stream newly silent is asked for at once and quickly, whatever another one's back-off
+            # (a PX4 without GPS had left a later ATTITUDE outage to the 30 s retry)
             self._stream_retries = 0
+            if silent:
+                self._streams_asked_s = -math.inf
+        self._silent_streams = set(silent)
         if self._vehicle_clock.take_reboot():
             self._stream_retries = 0
             self._request_streams()

@@ -430,7 +430,6 @@ class PymavlinkLink:
         self.sender: Sender | None = None
         self.setpoints_sent = 0
         self.stream_rates_hz = dict(DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz)
-        # the last estimator report's (message id, time_usec or sequence number, flags)
         self._estimate_copies = EstimateReportCopies()
         self._default_streams = stream_rates_hz is None  # then the autopilot's estimator report too
         self._home_down_m = 0.0  # home's local z; 0 (the local origin) until HOME_POSITION comes

@@ -178,6 +178,7 @@ def test_a_growing_run_makes_earlier_ones_give_way_to_the_byte_budget(
     """output.keep_mb held only at a start: a day-long run grew past it (about 100 MB an hour)
     until the card was full. While it runs, the oldest earlier runs make room; a run over the
     limit by itself is said once."""
+    caplog.set_level(logging.INFO, logger="companion.logs")
     base = tmp_path / "logs"
     runs = earlier_flights(base, 3, keep=20)
     for run in runs:
@@ -195,6 +196,8 @@ def test_a_growing_run_makes_earlier_ones_give_way_to_the_byte_budget(
         budget.check()
         assert not runs[2].exists() and current.is_dir()
         assert sum("alone hold" in r.getMessage() for r in caplog.records) == 1
+        # named by the configured limit, not by what was left of it for the earlier runs
+        assert any("(output.keep_mb 1)" in r.getMessage() for r in caplog.records), caplog.text
     finally:
         budget.close()
         release_run_dir(current)

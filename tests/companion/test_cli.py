@@ -317,7 +317,7 @@ def test_a_stop_signal_is_taken_while_the_daemon_sits_in_a_native_call() -> None
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
-def test_run_on_the_simulator_ends_when_the_daemon_thread_dies(monkeypatch) -> None:
+def test_run_on_the_simulator_ends_when_the_daemon_thread_dies(monkeypatch, tmp_path) -> None:
     """A daemon thread that died of an exception set no exit code: ``companion run`` on the
     simulator spun at full CPU for ever, deaf to SIGTERM."""
     import companion.app
@@ -328,7 +328,9 @@ def test_run_on_the_simulator_ends_when_the_daemon_thread_dies(monkeypatch) -> N
         raise OSError("the loop failed")
 
     monkeypatch.setattr(companion.app.Running, "run", broken_run)
-    cfg = load_config(None, ["tracker.kind=oracle", "daemon.duration_s=5"])
+    overrides = ["tracker.kind=oracle", "daemon.duration_s=5", f"output.dir={tmp_path}"]
+    overrides.append(f"mavlink.operator_url=udpin:127.0.0.1:{free_udp_port()}")  # not another daemon's
+    cfg = load_config(None, overrides)
     started = time.monotonic()
     assert run_sim(cfg, install_signals=lambda stop: None) == 1
     assert time.monotonic() - started < 30.0

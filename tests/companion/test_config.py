@@ -412,3 +412,18 @@ def test_numbers_read_as_yaml_1_2_and_strings_stay_strings(tmp_path) -> None:
         load_config(None, ["output.dir=2024"])
     with pytest.raises(ConfigError, match="mavlink.max_vertical_m_s"):
         load_config(None, ["mavlink.max_vertical_m_s=0"])
+
+
+def test_the_view_checks_at_load_use_the_configured_camera(caplog) -> None:
+    """The frame-period check built the control section with the default camera (90°, -35°) and
+    warned of a follow position "outside a fixed camera's view" for a camera pitched -75°."""
+    with caplog.at_level("WARNING"):
+        load_config(
+            None,
+            [
+                "camera.mount_pitch_deg=-75",
+                "control.follow.follow_height_m=20",
+                "control.follow.follow_distance_m=5",
+            ],
+        )
+    assert "view" not in caplog.text, caplog.text

@@ -295,6 +295,13 @@ def test_mavsdk_link_says_which_stream_is_silent_and_backs_off(caplog: pytest.Lo
             # three fast tries 2 s apart, then 4, 8, ... s: not a request per heartbeat or two
             assert len(attitude_requests(ap)) - asked <= 4, time.monotonic() - t0
             assert link.telemetry().attitude_t_s > link.clock.now_s() - 0.5  # the others flow
+            # another stream falling silent is asked for at once, not after the back-off's wait
+            asked = len(attitude_requests(ap))
+            ap.set_stream_rate("ATTITUDE", 0.0)
+            t_silent = time.monotonic()
+            assert ap.wait_until(lambda: len(attitude_requests(ap)) > asked, timeout_s=10.0)
+            # once seen silent (2 s), at the next heartbeat: the back-off would wait 8 s or more
+            assert time.monotonic() - t_silent < 4.0
         finally:
             link.close()
 

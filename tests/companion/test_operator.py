@@ -20,6 +20,7 @@ from companion.operator import (
     ActionKind,
     CommandIn,
     OperatorContext,
+    denial_reason,
     handle_command,
 )
 
@@ -89,6 +90,9 @@ def test_stop_messages_and_intervals() -> None:
     assert result == ACCEPTED and action.interval_us == 500_000
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, -1), CTX)[1].interval_us == -1
     assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 1000), CTX)[0] == DENIED  # 1 kHz
+    # no reason line of the track commands' (it had said "camera id 275 is not this camera")
+    assert denial_reason(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 1000), CTX) == ""
+    assert denial_reason(cmd(MAV_CMD_CAMERA_STOP_TRACKING, 101), CTX) == "camera id 101 is not this camera"
     for meaningless in (-0.5, 0.5):  # had been taken for 0: the default rate
         assert handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, meaningless), CTX)[0] == DENIED
     result, action = handle_command(cmd(MAV_CMD_SET_MESSAGE_INTERVAL, 275, 1e6 / 30), CTX)

@@ -62,7 +62,7 @@ def default_cache() -> Path:
 
 
 # Part of the cache key: bump it whenever the export or rewrite pipeline changes its output.
-GRAPH_VERSION = 6
+GRAPH_VERSION = 7
 # A raw-*/quant-* work folder older than this lost its process mid-way (an export takes minutes
 # even on a small board); a younger one may be a concurrent exporter's.
 STALE_WORK_S = 3600.0
