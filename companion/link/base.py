@@ -60,6 +60,12 @@ HEIGHT_MAX_AGE_S = 1.0  # an older height is unknown, as an older velocity is (t
 # how fast the vehicle-to-our-clock offset may rise (vehicle clock slower than ours): above the
 # drift of two crystals (±50 ppm each), far below a delay that would hide in it
 CLOCK_DRIFT_PPM = 200.0
+# A faster drift is measured: the smallest delay of each DRIFT_WINDOW_S window rising from one
+# window to the next twice in a row, each time by more than jitter moves it (DRIFT_STEP_S): a
+# simulator below real time, NTP slewing ours
+DRIFT_WINDOW_S = 5.0
+DRIFT_STEP_S = 0.001
+DRIFT_MAX = 0.2  # a clock 20 % slower than ours: faster than any drift, a time base gone wrong
 REORDER_WINDOW_MS = 1000  # an older timed sample within this is a late copy; beyond, a clock restart
 
 
@@ -86,7 +92,9 @@ class VehicleClock:
     The offset is the running minimum of (receive time - vehicle time), which removes link and
     scheduling delay, allowed to rise by :data:`CLOCK_DRIFT_PPM` of the time since: a vehicle
     clock slower than ours (a crystal's tolerance, NTP slewing ours) otherwise left it behind,
-    50 ppm lagged 150 ms after 51 min, and frames were rejected as "attitude too old". A
+    50 ppm lagged 150 ms after 51 min, and frames were rejected as "attitude too old". A faster
+    drift is measured from the smallest delay of successive windows and followed (a SITL at a
+    real-time factor of 0.95 had lagged up to a second, and 82 % of frames were refused). A
     vehicle reboot (time going back by seconds) restarts it, and :meth:`take_reboot` says so once
     (a rebooted vehicle is back at its default stream rates: the link asks for its streams again).
     """
@@ -99,6 +107,11 @@ class VehicleClock:
         # our time, and the lag, at the first of the current run of lagging samples
         self._outliers_since_s, self._outliers_first_lag_s = 0.0, 0.0
         self.rebooted = False
+        self._drift_per_s = CLOCK_DRIFT_PPM * 1e-6  # how fast the offset may rise now
+        self._window_start_s: float | None = None
+        self._window_min_s = math.inf  # the smallest (receive - vehicle time) of this window
+        self._window_min_at_s = 0.0  # and when it came
+        self._window_mins: deque[tuple[float, float]] = deque(maxlen=3)  # (when, smallest) of the last
 
     def take_reboot(self) -> bool:
         """Whether the vehicle restarted since last asked (logged as the streams' reason)."""
@@ -108,11 +121,37 @@ class VehicleClock:
         log.warning("vehicle restarted: requesting the telemetry streams again")
         return True
 
+    def _measure_drift(self, diff: float, now_s: float) -> None:
+        """Follow a vehicle clock that falls behind ours faster than the allowance: three windows
+        whose smallest delays rise in turn, by more than jitter, give the rate; the offset then
+        rises at it, from the newest window's smallest delay. A single step (a link that got
+        slower and stays so) rises once, not in turn: it is not followed."""
+        if self._window_start_s is None:
+            self._window_start_s = now_s
+        if diff < self._window_min_s:
+            self._window_min_s, self._window_min_at_s = diff, now_s
+        if now_s - self._window_start_s < DRIFT_WINDOW_S:
+            return
+        self._window_mins.append((self._window_min_at_s, self._window_min_s))
+        self._window_start_s, self._window_min_s = now_s, math.inf
+        rising = False
+        if len(self._window_mins) == 3:
+            (t0, m0), (_, m1), (t2, m2) = self._window_mins
+            rising = m1 - m0 > DRIFT_STEP_S and m2 - m1 > DRIFT_STEP_S
+        if rising and t2 > t0:
+            self._drift_per_s = min(max((m2 - m0) / (t2 - t0), CLOCK_DRIFT_PPM * 1e-6), DRIFT_MAX)
+            caught_up = m2 + self._drift_per_s * (now_s - t2)  # the newest smallest, risen since
+            if self._offset_s is not None and self._offset_s < caught_up:
+                self._offset_s = caught_up
+        else:
+            self._drift_per_s = CLOCK_DRIFT_PPM * 1e-6
+
     def to_local_s(self, time_boot_ms: int, now_s: float) -> float:
         diff = now_s - time_boot_ms / 1000.0
         if self._offset_s is not None:
-            self._offset_s += CLOCK_DRIFT_PPM * 1e-6 * max(now_s - self._aged_s, 0.0)
+            self._offset_s += self._drift_per_s * max(now_s - self._aged_s, 0.0)
         self._aged_s = now_s
+        self._measure_drift(diff, now_s)
         if self._offset_s is None or diff < self._offset_s:
             self._offset_s = diff
             self._outliers = 0
@@ -136,6 +175,9 @@ class VehicleClock:
                 self._offset_s = diff
                 self._outliers = 0
                 self._newest_ms = time_boot_ms
+                if went_back:  # the drift measured before is not this clock's
+                    self._window_mins.clear()
+                    self._drift_per_s = CLOCK_DRIFT_PPM * 1e-6
         else:
             self._outliers = 0
         self._newest_ms = max(self._newest_ms, time_boot_ms)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import random
 import re
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -677,3 +679,39 @@ def test_bad_estimator_reports_faster_than_25_hz_are_a_lost_estimate_and_copies_
         report = mavlink.MAVLink_estimator_status_message(i * 20_000, 129, *([1.0] * 8))
         link._dispatch(parser.parse_char(from_vehicle(report)))
     assert link.telemetry().position_estimate_fault == "vehicle estimate: constant-position mode"
+
+
+def _clock_errors(
+    rate: float, seconds: float, delay_s: Callable[[float], float], seed: int = 0
+) -> list[tuple[float, float]]:
+    """(our time, mapping error) for 50 Hz samples of a vehicle clock running at ``rate`` times
+    ours, received ``delay_s(t)`` after they were taken (plus 0-10 ms jitter); the error is the
+    mapped time less the time the sample was taken, on our clock."""
+    from companion.link.base import VehicleClock
+
+    rng = random.Random(seed)
+    clock = VehicleClock()
+    out = []
+    for i in range(int(seconds * 50)):
+        taken_s = 100.0 + i * 0.02
+        received_s = taken_s + delay_s(taken_s) + rng.uniform(0.0, 0.01)
+        mapped = clock.to_local_s(round(taken_s * rate * 1000.0), received_s)
+        out.append((taken_s - 100.0, mapped - taken_s))
+    return out
+
+
+@pytest.mark.parametrize("rate", [0.95, 0.999, 1.0 - 500e-6])
+def test_a_vehicle_clock_slower_than_ours_is_followed(rate: float) -> None:
+    """The offset could rise only at 200 ppm and re-synced on a lag over 1 s: a SITL at a
+    real-time factor of 0.95 lagged up to a second (82 % of frames refused as "attitude too old"),
+    1000 ppm up to a second, and NTP slewing ours at 500 ppm left a growing lag."""
+    errors = [e for t, e in _clock_errors(rate, 120.0, lambda t: 0.005) if t > 25.0]
+    assert max(abs(e) for e in errors) < 0.03, max(errors, key=abs)
+
+
+def test_a_link_that_gets_slower_once_is_not_taken_for_a_slow_clock() -> None:
+    """A delay that steps up by 40 ms and stays (a busier link): the samples keep their times, not
+    40 ms later ones."""
+    errors = _clock_errors(1.0, 60.0, lambda t: 0.005 if t < 120.0 else 0.045)
+    after = [e for t, e in errors if t > 25.0]
+    assert max(after) < 0.015, max(after)
