@@ -10,7 +10,7 @@ import pytest
 from tests.runtime.fakes import Peak, ScriptedBackend
 from tracker.runtime.backend import foreground_probability, sigmoid
 from tracker.runtime.classifier_fit import fit_classifier, grid_labels
-from tracker.runtime.config import TrackerConfig, TrackerConfigError, with_overrides
+from tracker.runtime.config import TrackerConfig, TrackerConfigError, load_tracker_config, with_overrides
 from tracker.runtime.tracker import TSiamTPNTracker
 from tracker.types import TrackState
 
@@ -149,3 +149,14 @@ def test_max_selection_score_needs_the_calibration_that_measures_it() -> None:
     )
     assert cfg.classifier_fit.max_selection_score == 0.05
     assert math.isfinite(cfg.classifier_fit.l2)
+
+
+def test_follow_without_calibration_and_fit_loads() -> None:
+    """`base: follow` with the calibration and the fit both off (BENCHMARKS.md's "without either"
+    rows) had been refused for the fit's threshold, though the fit was off."""
+    follow = load_tracker_config("follow")
+    off = with_overrides(
+        follow, {"size_calibration": {"enabled": False}, "classifier_fit": {"enabled": False}}
+    )
+    assert not off.size_calibration.enabled and not off.classifier_fit.enabled
+    assert off.classifier_fit.max_selection_score == follow.classifier_fit.max_selection_score

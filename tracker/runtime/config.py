@@ -232,7 +232,10 @@ class TrackerConfig:
             ("classifier_fit.away_crops", 0 <= fit.away_crops <= 4, "in [0, 4]"),
             (
                 "classifier_fit.max_selection_score",
-                fit.max_selection_score is None
+                # a fit switched off needs no score: `base: follow` with the calibration off had
+                # been refused for the fit's threshold, whatever classifier_fit.enabled said
+                not fit.enabled
+                or fit.max_selection_score is None
                 or (0.0 <= fit.max_selection_score <= 1.0 and self.size_calibration.enabled),
                 "null, or in [0, 1] with size_calibration.enabled (which measures the score)",
             ),
