@@ -278,6 +278,13 @@ def test_shared_templates_batch(tmp_path):
     assert len(tr.run(max_steps=2)) == 2
 
 
+def test_zero_max_steps_takes_no_step(tmp_path):
+    """``--max-steps 0`` (the start-of-run validation alone, as BENCHMARKS.md uses it) had taken
+    one training step: the limit was checked only after each step."""
+    tr = _trainer(tmp_path)
+    assert tr.run(max_steps=0) == [] and tr.global_step == 0 and tr.samples_seen == 0
+
+
 def test_forbidden_root_is_refused(tmp_path):
     cfg = _config(tmp_path)
     cfg["data"]["forbidden_roots"] = [str(tmp_path / "data")]

@@ -708,6 +708,9 @@ class Trainer:
                 self._record_val(val, -1)
                 self.best_val_iou = val["iou"]
         try:
+            # --max-steps 0: the start-of-run validation alone (a step had been taken)
+            if max_steps is not None and max_steps <= 0:
+                return losses
             while self.epoch < cfg.epochs:
                 phase = cfg.phase_at(self.epoch)
                 self._apply_phase(phase)
